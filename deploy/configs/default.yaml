@@ -1,0 +1,198 @@
+# navrl config check deploy/configs/default.yaml
+#
+# Every navrl setting at its default. A "(paper: x)" above a key marks the LightNav-0 paper's
+# value (sections "Task-Specific Terminal Rewards", "Optimization Details", "Model
+# Architecture"); the other values are design choices for the embedded CPU default. Each
+# value's unit follows it. Every key is optional: a config file lists only what it changes,
+# and single values can be overridden as dotted keys (learner.grpo.lr=2.0e-6). The checks
+# behind each value live in rl_service/config.py; this file is its commented dump,
+# regenerated (below this header) by
+#   python -c "import rl_service.config as c; print(c.dump_config(c.NavrlConfig(), comments=True))"
+
+
+transport:  # Zenoh session settings.
+  # Root of every key: <ns>/alive/..., <ns>/status/...
+  namespace: navrl  # unitless
+  # Zenoh session mode; router only for `navrl router`.
+  mode: peer  # unitless
+  # Endpoints to connect to (a router).
+  connect: ['tcp/127.0.0.1:7447']  # unitless
+  # Endpoints to listen on; a router lists its own here.
+  listen: []  # unitless
+  # Multicast discovery; off so only explicit endpoints are used.
+  multicast_scouting: false  # unitless
+  # Env var with the HMAC key for weights.
+  shared_key_env: NAVRL_FLEET_KEY  # unitless
+
+tokens:  # The 5-token decision interface.
+  # Pointing-grid rows H_g; the paper gives no value.
+  grid_rows: 8  # count
+  # Pointing-grid columns W_g; the paper gives no value.
+  grid_cols: 8  # count
+  # Action tokens per RVQ level (paper: 256).
+  codebook_size: 256  # count
+  # RVQ action tokens per decision (paper: 3).
+  levels: 3  # count
+  # Timestamp tokens, one per kept history frame.
+  num_timestamps: 64  # count
+
+rvq:  # Residual VQ action tokenizer.
+  # Waypoints per action chunk (paper: 10).
+  horizon: 10  # count
+  # Residual codebooks (paper: 3).
+  levels: 3  # count
+  # Codewords per level (paper: 256).
+  codebook_size: 256  # count
+  # lambda of d_traj = ADE + lambda |dtheta - dtheta_hat| (paper: 0.3).
+  lam: 0.3  # m/rad
+  # Lloyd iterations per level of the greedy residual k-means pass.
+  kmeans_iters: 20  # count
+  # Rounds of joint re-encoding and refit of every level; 0 greedy.
+  refine_rounds: 4  # count
+  # Beam width of the joint search over levels (fit and encode).
+  beam_width: 16  # count
+  # Re-weight the fit towards mean distance (ADE) not mean square.
+  irls: true  # unitless
+  # Seed of the k-means initialisation.
+  seed: 0  # unitless
+  # Time between consecutive waypoints; the paper gives no value.
+  dt: 0.2  # s
+  # Single-level VADv2-style baseline K (paper: 4096).
+  baseline_codebook_size: 4096  # count
+
+history:  # Visual history compression.
+  # Max sampling rate f_s^max; the paper gives no value.
+  f_max: 1.0  # frames/decision step
+  # Decay tau_s of f_s = f_max exp(-dT/tau_s); the paper gives no value.
+  tau_s: 8.0  # decision steps
+  # tau_p of stride max(1, floor(exp(dT/tau_p))); the paper gives no value.
+  tau_p: 16.0  # decision steps
+  # Most history frames kept besides the current view; the paper gives no value.
+  max_frames: 16  # count
+  # Cap on visual tokens per context; the paper gives no value.
+  visual_token_budget: 1024  # tokens
+
+sim:  # Simulation and camera randomisation.
+  # Rendered RGB width (CPU default; the paper streams 480).
+  image_width: 96  # px
+  # Rendered RGB height (CPU default; the paper streams 270).
+  image_height: 96  # px
+  # Sim time a decoded chunk runs before the next decision; the paper gives no value.
+  decision_period: 1.0  # s
+  # Base: differential-drive wheeled or holonomic legged-like.
+  embodiment: wheeled  # unitless
+  # Horizontal FOV sampled per episode (paper: 90-130).
+  fov_range: [90.0, 130.0]  # deg
+  # Camera height sampled per episode (paper: 0.5-1.5).
+  height_range: [0.5, 1.5]  # m
+  # Camera pitch sampled per episode (paper: -15..15).
+  pitch_range: [-15.0, 15.0]  # deg
+  # Episode budget T0 (paper: 300).
+  max_steps: 300  # decision steps
+
+rewards:  # Task-specific terminal rewards.
+  vln:  # Instruction following, R_VLN.
+    # Success if stopped within this distance (paper: 3.0).
+    success_radius: 3.0  # m
+    # Width sigma_d of the proximity kernel (paper: 3.0).
+    sigma_d: 3.0  # m
+    # The kernel is flat below this distance (paper: 2.0).
+    d_clip: 2.0  # m
+    # Charged when the budget ends with no stop (paper: 0.25).
+    timeout_penalty: 0.25  # unitless
+    # Budget T0 whose exhaustion is a timeout (paper: 300).
+    t0: 300  # decision steps
+  obj:  # Object goal navigation, R_OBJ.
+    # Success if stopped within this distance (paper: 1.0).
+    success_radius: 1.0  # m
+    # Width sigma_d of the proximity kernel (paper: 3.0).
+    sigma_d: 3.0  # m
+    # The kernel is flat below this distance (paper: 1.0).
+    d_clip: 1.0  # m
+    # Weight of PL = d0/max(d0, l) on success (paper: 0.25).
+    efficiency_bonus: 0.25  # unitless
+    # Weight of the proximity kernel (paper: 0.25).
+    proximity_weight: 0.25  # unitless
+  evt:  # Embodied visual tracking, R_EVT.
+    # Dead zone alpha_0 of the bearing factor c (paper: 0.14).
+    alpha0: 0.14  # rad
+    # Width sigma_alpha of c outside the dead zone (paper: 0.35).
+    sigma_alpha: 0.35  # rad
+    # Lower edge of the flat range band b (paper: 1.5).
+    band_low: 1.5  # m
+    # Upper edge of the flat range band b (paper: 3.0).
+    band_high: 3.0  # m
+    # Width of b closer than band_low (paper: 0.35).
+    sigma_near: 0.35  # m
+    # Width of b farther than band_high (paper: 1.0).
+    sigma_far: 1.0  # m
+    # Weight of the view quality q_t (paper: 0.7).
+    w_quality: 0.7  # unitless
+    # Weight of the plan match m_t (paper: 0.3).
+    w_motion: 0.3  # unitless
+    # Charged on a collision (paper: 0.5).
+    collision_penalty: 0.5  # unitless
+    # T0 of T_norm = max(T, T0) on an early end (paper: 300).
+    t0: 300  # decision steps
+    # Success needs the target at least this far (paper: 1).
+    success_min_dist: 1.0  # m
+    # Success needs the target at most this far (paper: 3).
+    success_max_dist: 3.0  # m
+    # Success needs |bearing| <= this; the paper gives no value.
+    success_max_bearing: 0.52  # rad
+
+inference:  # Inference server.
+  # Most requests decoded in one batch.
+  max_batch: 64  # count
+  # Longest the first request waits for a batch to fill.
+  max_wait_ms: 5.0  # ms
+  # Idle episode history caches are dropped after this.
+  cache_timeout_s: 120.0  # s
+  # Default RVQ tokens decoded per step, L in {1, 2, 3}.
+  prefix_len: 3  # count
+  # Sampling temperature; 0 decodes greedily.
+  temperature: 1.0  # unitless
+
+learner:  # GRPO learner.
+  grpo:  # GRPO objective and batch shape.
+    # Rollouts G per episode seed (paper: 8).
+    group_size: 8  # count
+    # Seeds B per iteration, distinct scenes (paper: 32).
+    batch_seeds: 32  # count
+    # Clip range epsilon of the surrogate (paper: 0.2).
+    clip_eps: 0.2  # unitless
+    # KL weight beta to the frozen SFT policy (paper: 0.01).
+    kl_beta: 0.01  # unitless
+    # Learning rate (paper: 1e-6).
+    lr: 1.0e-06  # unitless
+    # eps of A = (R - mean) / (std + eps) (paper: 1e-6).
+    adv_eps: 1.0e-06  # unitless
+    # Cap of event-stratified decisions per episode.
+    decisions_per_episode: 32  # decision steps
+    # Optimisation passes over each iteration's samples.
+    epochs: 1  # count
+    # Gradient-norm clip; the paper gives no value.
+    max_grad_norm: 1.0  # unitless
+  pool:  # Difficulty-binned episode pool.
+    # Candidate episodes scored to build the pool.
+    candidates: 256  # count
+    # Rollouts K per candidate; successes pick the bin.
+    rollouts_per_candidate: 8  # count
+    # Pool share of mixed episodes (they dominate).
+    share_mixed: 0.8  # unitless
+    # Pool share of always-solved episodes.
+    share_always: 0.1  # unitless
+    # Pool share of never-solved episodes.
+    share_never: 0.1  # unitless
+  # GRPO iterations to run; the paper gives no value.
+  iterations: 100  # count
+  # Iterations between checkpoints.
+  checkpoint_every: 10  # count
+
+fleet:  # Processes to launch.
+  # Simulator worker processes.
+  num_sim_workers: 2  # count
+  # Inference server processes.
+  num_infer_servers: 1  # count
+  # Run folder: checkpoints, metrics, plots.
+  run_dir: runs/default  # unitless

@@ -1,0 +1,1 @@
+"""navrl inference_server package (filled in by later issues)."""

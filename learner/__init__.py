@@ -1,0 +1,1 @@
+"""navrl learner package (filled in by later issues)."""

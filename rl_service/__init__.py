@@ -1,0 +1,8 @@
+"""navrl shared core: config, wire messages, zenoh keys, the token interface and the RVQ tokenizer.
+
+Every process role (simulator worker, inference server, learner) imports this package and
+nothing of the others; processes meet only through the messages of
+:mod:`rl_service.messages` on the keys of :mod:`rl_service.keys`.
+"""
+
+__version__ = "0.1.0"

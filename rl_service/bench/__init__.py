@@ -1,0 +1,1 @@
+"""Performance benchmarks behind ``navrl bench ...``; each returns a JSON-ready dict."""

@@ -1,0 +1,787 @@
+"""Typed navrl configuration: YAML loaded into frozen, validated dataclasses.
+
+Offers:
+    NavrlConfig: the root, one frozen section per component (TransportConfig, TokensConfig,
+        RVQConfig, HistoryConfig, SimConfig, RewardsConfig with VLN/OBJ/EVTRewardConfig,
+        InferenceConfig, LearnerConfig with GRPOConfig and PoolConfig, FleetConfig).
+    load_config: a YAML file (or nothing) plus dotted overrides into a NavrlConfig.
+    config_from_dict / config_to_dict / dump_config: round trips through plain data and YAML.
+    describe_config: (key path, value, unit, doc) rows for ``navrl config show``.
+    ConfigError: every bad key or value; the message names the key path, what was expected
+        and what arrived, e.g. ``learner.grpo.clip_eps: expected a float in (0, 1), got 'abc'``.
+    param: the field helper that carries each field's doc, unit and bounds as metadata.
+
+Every key is optional and defaults to the paper's value where the paper gives one (its doc
+says "(paper: x)"); the other defaults are design choices for the embedded CPU run. The YAML
+mirrors the dataclasses (``deploy/configs/default.yaml`` lists every key)::
+
+    transport: {namespace: navrl, mode: peer, connect: [tcp/127.0.0.1:7447], listen: []}
+    tokens: {grid_rows: 8, grid_cols: 8, codebook_size: 256, levels: 3, num_timestamps: 64}
+    rvq: {horizon: 10, levels: 3, codebook_size: 256, lam: 0.3, dt: 0.2}
+    history: {f_max: 1.0, tau_s: 8.0, tau_p: 16.0, max_frames: 16, visual_token_budget: 1024}
+    sim: {image_width: 96, embodiment: wheeled, fov_range: [90.0, 130.0], max_steps: 300}
+    rewards:
+      vln: {success_radius: 3.0, sigma_d: 3.0, d_clip: 2.0, timeout_penalty: 0.25, t0: 300}
+      obj: {success_radius: 1.0, sigma_d: 3.0, d_clip: 1.0}
+      evt: {alpha0: 0.14, band_low: 1.5, band_high: 3.0, w_quality: 0.7, w_motion: 0.3}
+    inference: {max_batch: 64, max_wait_ms: 5.0, prefix_len: 3}
+    learner:
+      grpo: {group_size: 8, batch_seeds: 32, clip_eps: 0.2, kl_beta: 0.01, lr: 1.0e-06}
+      pool: {rollouts_per_candidate: 8, share_mixed: 0.8, share_always: 0.1, share_never: 0.1}
+    fleet: {num_sim_workers: 2, num_infer_servers: 1, run_dir: runs/default}
+
+Types follow the type hints: a bool is never an int, an int is accepted for a float, a list
+for a tuple (stored as a tuple), ``Literal[...]`` lists the choices, and a float written
+``1e-6`` (a string to PyYAML, which wants ``1.0e-6``) is read as a float.
+
+Validation runs in each section's ``__post_init__``, so it also guards direct construction
+and ``dataclasses.replace``; there the key path in an error is relative to the section being
+built (``clip_eps: ...``). The loader builds each section inside its parent's
+``__post_init__`` and every parent prefixes its field name onto an error from below, so the
+loader's messages carry the full path (``learner.grpo.clip_eps: ...``).
+
+Example:
+    >>> cfg = load_config(None, ["learner.grpo.lr=2.0e-6"])
+    >>> cfg.learner.grpo.lr, cfg.learner.grpo.group_size
+    (2e-06, 8)
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import operator
+import re
+import textwrap
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, is_dataclass
+from functools import cache, reduce
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A bad config key, value or file; the message starts with the key path.
+
+    Args:
+        key: Dotted key path of the offending entry, or "" for file-level errors.
+        detail: What was expected and what arrived.
+    """
+
+    def __init__(self, key: str, detail: str) -> None:
+        self.key, self.detail = key, detail
+        super().__init__(f"{key}: {detail}" if key else detail)
+
+    def under(self, prefix: str) -> ConfigError:
+        """Return the same error with its key path placed under ``prefix``."""
+        return ConfigError(_join(prefix, self.key), self.detail)
+
+
+def param(
+    default: Any,
+    unit: str,
+    doc: str,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+    pattern: tuple[str, str] | None = None,
+) -> Any:
+    """Declare a config field with its default, unit, doc and bounds.
+
+    Choices come from a ``Literal[...]`` type hint, not from here.
+
+    Args:
+        default: The default, the paper's value where the paper gives one.
+        unit: Unit of the value: "m", "rad", "deg", "s", "decision steps", "count", "unitless"...
+        doc: One-line description, shown by describe_config and the commented YAML dump.
+        ge: Inclusive lower bound (numbers; each element of a tuple).
+        gt: Exclusive lower bound.
+        le: Inclusive upper bound.
+        lt: Exclusive upper bound.
+        pattern: (regex, meaning): a string (each string of a tuple) must fully match regex;
+            errors name the meaning.
+
+    Returns:
+        A ``dataclasses.field`` whose metadata holds doc, unit, lo/hi, lo_open/hi_open, pattern.
+    """
+    meta = {"unit": unit, "doc": doc, "pattern": pattern}
+    meta.update(lo=gt if gt is not None else ge, lo_open=gt is not None)
+    meta.update(hi=lt if lt is not None else le, hi_open=lt is not None)
+    return field(default=default, metadata=meta)
+
+
+def _section(cls: type, doc: str) -> Any:
+    return field(default_factory=cls, metadata={"unit": "section", "doc": doc})
+
+
+class _Section:
+    """Mixin of every section: type, range and cross-field checks when an instance is made."""
+
+    def __post_init__(self) -> None:
+        hints = _hints(type(self))
+        for f in fields(self):
+            try:
+                value = _coerce(getattr(self, f.name), hints[f.name], f.metadata)
+            except ConfigError as exc:
+                raise exc.under(f.name) from None
+            object.__setattr__(self, f.name, value)  # frozen: lists become tuples, ints floats
+        self._check()
+
+    def _check(self) -> None:
+        """Cross-field checks; raise ConfigError with keys relative to this section."""
+
+
+_OPS = {"<": operator.lt, "<=": operator.le, "==": operator.eq, ">=": operator.ge}
+
+
+def _require(cfg: Any, key: str, op: str, other: str, bound: Any = None) -> None:
+    """Raise ConfigError at ``key`` unless ``key op other`` holds (dotted paths into cfg)."""
+    value = reduce(getattr, key.split("."), cfg)
+    bound = reduce(getattr, other.split("."), cfg) if bound is None else bound
+    if not _OPS[op](value, bound):
+        raise ConfigError(key, f"expected a value {op} {other} ({bound!r}), got {value!r}")
+
+
+# (regex, what it means): a string field must fully match the regex; errors show the meaning.
+_ENDPOINT = (r"[a-z0-9]+/\S+", "zenoh endpoints like tcp/127.0.0.1:7447")
+_KEY_EXPR = (r"[^/*$#?\s]+(/[^/*$#?\s]+)*", "zenoh key chunks without wildcards, e.g. navrl")
+_ENV_NAME = (r"[A-Za-z_][A-Za-z0-9_]*", "an environment variable name")
+_NON_EMPTY = (r"\S.*", "a non-empty path")
+_NO_VALUE = "; the paper gives no value."
+
+
+@dataclass(frozen=True)
+class TransportConfig(_Section):
+    """Zenoh session settings shared by every process (DESIGN section 6)."""
+
+    namespace: str = param(  # unitless
+        "navrl", "unitless", "Root of every key: <ns>/alive/..., <ns>/status/...", pattern=_KEY_EXPR
+    )
+    mode: Literal["peer", "client", "router"] = param(  # unitless
+        "peer", "unitless", "Zenoh session mode; router only for `navrl router`."
+    )
+    connect: tuple[str, ...] = param(  # unitless
+        ("tcp/127.0.0.1:7447",),
+        "unitless",
+        "Endpoints to connect to (a router).",
+        pattern=_ENDPOINT,
+    )
+    listen: tuple[str, ...] = param(  # unitless
+        (), "unitless", "Endpoints to listen on; a router lists its own here.", pattern=_ENDPOINT
+    )
+    multicast_scouting: bool = param(  # unitless
+        False, "unitless", "Multicast discovery; off so only explicit endpoints are used."
+    )
+    shared_key_env: str = param(  # unitless
+        "NAVRL_FLEET_KEY", "unitless", "Env var with the HMAC key for weights.", pattern=_ENV_NAME
+    )
+
+
+@dataclass(frozen=True)
+class TokensConfig(_Section):
+    """The 5-token decision interface: pointing grid, action and timestamp tokens."""
+
+    grid_rows: int = param(8, "count", "Pointing-grid rows H_g" + _NO_VALUE, ge=1)  # count
+    grid_cols: int = param(8, "count", "Pointing-grid columns W_g" + _NO_VALUE, ge=1)  # count
+    codebook_size: int = param(  # count
+        256, "count", "Action tokens per RVQ level (paper: 256).", ge=2
+    )
+    levels: int = param(3, "count", "RVQ action tokens per decision (paper: 3).", ge=1)  # count
+    num_timestamps: int = param(  # count
+        64, "count", "Timestamp tokens, one per kept history frame.", ge=1
+    )
+
+
+@dataclass(frozen=True)
+class RVQConfig(_Section):
+    """Residual vector-quantised action tokenizer over 10-waypoint SE(2) chunks."""
+
+    horizon: int = param(10, "count", "Waypoints per action chunk (paper: 10).", ge=1)  # count
+    levels: int = param(3, "count", "Residual codebooks (paper: 3).", ge=1)  # count
+    codebook_size: int = param(256, "count", "Codewords per level (paper: 256).", ge=2)  # count
+    lam: float = param(  # m/rad
+        0.3, "m/rad", "lambda of d_traj = ADE + lambda |dtheta - dtheta_hat| (paper: 0.3).", ge=0
+    )
+    kmeans_iters: int = param(  # count
+        20, "count", "Lloyd iterations per level of the greedy residual k-means pass.", ge=1
+    )
+    refine_rounds: int = param(  # count
+        4, "count", "Rounds of joint re-encoding and refit of every level; 0 greedy.", ge=0
+    )
+    beam_width: int = param(  # count
+        16, "count", "Beam width of the joint search over levels (fit and encode).", ge=1
+    )
+    irls: bool = param(  # unitless
+        True,
+        "unitless",
+        "Re-weight the fit towards mean distance (ADE) not mean square.",
+    )
+    seed: int = param(0, "unitless", "Seed of the k-means initialisation.", ge=0)  # unitless
+    dt: float = param(0.2, "s", "Time between consecutive waypoints" + _NO_VALUE, gt=0)  # s
+    baseline_codebook_size: int = param(  # count
+        4096, "count", "Single-level VADv2-style baseline K (paper: 4096).", ge=2
+    )
+
+
+@dataclass(frozen=True)
+class HistoryConfig(_Section):
+    """Temporally aware history compression (paper eqs. history-sampling, history-pooling).
+
+    The paper gives no numbers for these; the defaults suit the small built-in model.
+    """
+
+    f_max: float = param(  # frames per decision step
+        1.0, "frames/decision step", "Max sampling rate f_s^max" + _NO_VALUE, gt=0, le=1
+    )
+    tau_s: float = param(  # decision steps
+        8.0, "decision steps", "Decay tau_s of f_s = f_max exp(-dT/tau_s)" + _NO_VALUE, gt=0
+    )
+    tau_p: float = param(  # decision steps
+        16.0, "decision steps", "tau_p of stride max(1, floor(exp(dT/tau_p)))" + _NO_VALUE, gt=0
+    )
+    max_frames: int = param(  # count
+        16, "count", "Most history frames kept besides the current view" + _NO_VALUE, ge=0
+    )
+    visual_token_budget: int = param(  # tokens
+        1024, "tokens", "Cap on visual tokens per context" + _NO_VALUE, ge=1
+    )
+
+
+@dataclass(frozen=True)
+class SimConfig(_Section):
+    """MuJoCo simulation, embodiment and camera randomisation."""
+
+    image_width: int = param(  # px
+        96, "px", "Rendered RGB width (CPU default; the paper streams 480).", ge=8
+    )
+    image_height: int = param(  # px
+        96, "px", "Rendered RGB height (CPU default; the paper streams 270).", ge=8
+    )
+    decision_period: float = param(  # s
+        1.0, "s", "Sim time a decoded chunk runs before the next decision" + _NO_VALUE, gt=0
+    )
+    embodiment: Literal["wheeled", "legged"] = param(  # unitless
+        "wheeled", "unitless", "Base: differential-drive wheeled or holonomic legged-like."
+    )
+    fov_range: tuple[float, float] = param(  # deg
+        (90.0, 130.0), "deg", "Horizontal FOV sampled per episode (paper: 90-130).", gt=0, lt=180
+    )
+    height_range: tuple[float, float] = param(  # metres
+        (0.5, 1.5), "m", "Camera height sampled per episode (paper: 0.5-1.5).", gt=0
+    )
+    pitch_range: tuple[float, float] = param(  # deg
+        (-15.0, 15.0), "deg", "Camera pitch sampled per episode (paper: -15..15).", ge=-90, le=90
+    )
+    max_steps: int = param(  # decision steps
+        300, "decision steps", "Episode budget T0 (paper: 300).", ge=1
+    )
+
+    def _check(self) -> None:
+        for name in ("fov_range", "height_range", "pitch_range"):
+            low, high = getattr(self, name)
+            if low > high:
+                raise ConfigError(
+                    name, f"expected [low, high] with low <= high, got {[low, high]!r}"
+                )
+
+
+@dataclass(frozen=True)
+class VLNRewardConfig(_Section):
+    """R_VLN = (1 + nDTW) 1[success] + exp(-max(d_T, d_clip)^2 / sigma_d^2) - 0.25 1[timeout]."""
+
+    success_radius: float = param(  # metres
+        3.0, "m", "Success if stopped within this distance (paper: 3.0).", gt=0
+    )
+    sigma_d: float = param(  # metres
+        3.0, "m", "Width sigma_d of the proximity kernel (paper: 3.0).", gt=0
+    )
+    d_clip: float = param(  # metres
+        2.0, "m", "The kernel is flat below this distance (paper: 2.0).", ge=0
+    )
+    timeout_penalty: float = param(  # unitless
+        0.25, "unitless", "Charged when the budget ends with no stop (paper: 0.25).", ge=0
+    )
+    t0: int = param(  # decision steps
+        300, "decision steps", "Budget T0 whose exhaustion is a timeout (paper: 300).", ge=1
+    )
+
+    def _check(self) -> None:
+        _require(self, "d_clip", "<=", "success_radius")
+
+
+@dataclass(frozen=True)
+class OBJRewardConfig(_Section):
+    """R_OBJ = (1 + 0.25 PL) 1[success] + 0.25 exp(-max(d_T, d_clip)^2 / sigma_d^2)."""
+
+    success_radius: float = param(  # metres
+        1.0, "m", "Success if stopped within this distance (paper: 1.0).", gt=0
+    )
+    sigma_d: float = param(  # metres
+        3.0, "m", "Width sigma_d of the proximity kernel (paper: 3.0).", gt=0
+    )
+    d_clip: float = param(  # metres
+        1.0, "m", "The kernel is flat below this distance (paper: 1.0).", ge=0
+    )
+    efficiency_bonus: float = param(  # unitless
+        0.25, "unitless", "Weight of PL = d0/max(d0, l) on success (paper: 0.25).", ge=0
+    )
+    proximity_weight: float = param(  # unitless
+        0.25, "unitless", "Weight of the proximity kernel (paper: 0.25).", ge=0
+    )
+
+    def _check(self) -> None:
+        _require(self, "d_clip", "<=", "success_radius")
+
+
+@dataclass(frozen=True)
+class EVTRewardConfig(_Section):
+    """R_EVT = 1[success] - 0.5 1[collision] + sum_t (0.7 q_t + 0.3 m_t) / T_norm."""
+
+    alpha0: float = param(  # rad
+        0.14, "rad", "Dead zone alpha_0 of the bearing factor c (paper: 0.14).", ge=0
+    )
+    sigma_alpha: float = param(  # rad
+        0.35, "rad", "Width sigma_alpha of c outside the dead zone (paper: 0.35).", gt=0
+    )
+    band_low: float = param(  # metres
+        1.5, "m", "Lower edge of the flat range band b (paper: 1.5).", ge=0
+    )
+    band_high: float = param(  # metres
+        3.0, "m", "Upper edge of the flat range band b (paper: 3.0).", gt=0
+    )
+    sigma_near: float = param(  # metres
+        0.35, "m", "Width of b closer than band_low (paper: 0.35).", gt=0
+    )
+    sigma_far: float = param(  # metres
+        1.0, "m", "Width of b farther than band_high (paper: 1.0).", gt=0
+    )
+    w_quality: float = param(  # unitless
+        0.7, "unitless", "Weight of the view quality q_t (paper: 0.7).", ge=0
+    )
+    w_motion: float = param(  # unitless
+        0.3, "unitless", "Weight of the plan match m_t (paper: 0.3).", ge=0
+    )
+    collision_penalty: float = param(  # unitless
+        0.5, "unitless", "Charged on a collision (paper: 0.5).", ge=0
+    )
+    t0: int = param(  # decision steps
+        300, "decision steps", "T0 of T_norm = max(T, T0) on an early end (paper: 300).", ge=1
+    )
+    success_min_dist: float = param(  # metres
+        1.0, "m", "Success needs the target at least this far (paper: 1).", ge=0
+    )
+    success_max_dist: float = param(  # metres
+        3.0, "m", "Success needs the target at most this far (paper: 3).", gt=0
+    )
+    success_max_bearing: float = param(  # rad
+        0.52, "rad", "Success needs |bearing| <= this" + _NO_VALUE, gt=0
+    )
+
+    def _check(self) -> None:
+        _require(self, "band_low", "<", "band_high")
+        _require(self, "success_min_dist", "<", "success_max_dist")
+
+
+@dataclass(frozen=True)
+class RewardsConfig(_Section):
+    """Task-specific terminal rewards (paper section Task-Specific Terminal Rewards)."""
+
+    vln: VLNRewardConfig = _section(VLNRewardConfig, "Instruction following, R_VLN.")
+    obj: OBJRewardConfig = _section(OBJRewardConfig, "Object goal navigation, R_OBJ.")
+    evt: EVTRewardConfig = _section(EVTRewardConfig, "Embodied visual tracking, R_EVT.")
+
+
+@dataclass(frozen=True)
+class InferenceConfig(_Section):
+    """Inference server: batching, decoding and the per-episode history cache."""
+
+    max_batch: int = param(64, "count", "Most requests decoded in one batch.", ge=1)  # count
+    max_wait_ms: float = param(  # ms
+        5.0, "ms", "Longest the first request waits for a batch to fill.", ge=0
+    )
+    cache_timeout_s: float = param(  # s
+        120.0, "s", "Idle episode history caches are dropped after this.", gt=0
+    )
+    prefix_len: int = param(  # count
+        3, "count", "Default RVQ tokens decoded per step, L in {1, 2, 3}.", ge=1, le=3
+    )
+    temperature: float = param(  # unitless
+        1.0, "unitless", "Sampling temperature; 0 decodes greedily.", ge=0
+    )
+
+
+@dataclass(frozen=True)
+class GRPOConfig(_Section):
+    """GRPO objective and batch shape (paper section Optimization Details)."""
+
+    group_size: int = param(8, "count", "Rollouts G per episode seed (paper: 8).", ge=2)  # count
+    batch_seeds: int = param(  # count
+        32, "count", "Seeds B per iteration, distinct scenes (paper: 32).", ge=1
+    )
+    clip_eps: float = param(  # unitless
+        0.2, "unitless", "Clip range epsilon of the surrogate (paper: 0.2).", gt=0, lt=1
+    )
+    kl_beta: float = param(  # unitless
+        0.01, "unitless", "KL weight beta to the frozen SFT policy (paper: 0.01).", ge=0
+    )
+    lr: float = param(1e-6, "unitless", "Learning rate (paper: 1e-6).", gt=0)  # unitless
+    adv_eps: float = param(  # unitless
+        1e-6, "unitless", "eps of A = (R - mean) / (std + eps) (paper: 1e-6).", gt=0
+    )
+    decisions_per_episode: int = param(  # decision steps
+        32, "decision steps", "Cap of event-stratified decisions per episode.", ge=2
+    )
+    epochs: int = param(  # count
+        1, "count", "Optimisation passes over each iteration's samples.", ge=1
+    )
+    max_grad_norm: float = param(  # unitless
+        1.0, "unitless", "Gradient-norm clip" + _NO_VALUE, gt=0
+    )
+
+
+@dataclass(frozen=True)
+class PoolConfig(_Section):
+    """Difficulty-binned episode pool built with K rollouts of the SFT policy per candidate."""
+
+    candidates: int = param(  # count
+        256, "count", "Candidate episodes scored to build the pool.", ge=1
+    )
+    rollouts_per_candidate: int = param(  # count
+        8, "count", "Rollouts K per candidate; successes pick the bin.", ge=2
+    )
+    share_mixed: float = param(  # unitless
+        0.8, "unitless", "Pool share of mixed episodes (they dominate).", ge=0, le=1
+    )
+    share_always: float = param(  # unitless
+        0.1, "unitless", "Pool share of always-solved episodes.", ge=0, le=1
+    )
+    share_never: float = param(  # unitless
+        0.1, "unitless", "Pool share of never-solved episodes.", ge=0, le=1
+    )
+
+    def _check(self) -> None:
+        total = self.share_mixed + self.share_always + self.share_never
+        if abs(total - 1.0) > 1e-6:
+            raise ConfigError(
+                "", f"expected share_mixed + share_always + share_never == 1, got {total:g}"
+            )
+
+
+@dataclass(frozen=True)
+class LearnerConfig(_Section):
+    """Learner: GRPO, the episode pool and the iteration schedule."""
+
+    grpo: GRPOConfig = _section(GRPOConfig, "GRPO objective and batch shape.")
+    pool: PoolConfig = _section(PoolConfig, "Difficulty-binned episode pool.")
+    iterations: int = param(100, "count", "GRPO iterations to run" + _NO_VALUE, ge=1)  # count
+    checkpoint_every: int = param(10, "count", "Iterations between checkpoints.", ge=1)  # count
+
+
+@dataclass(frozen=True)
+class FleetConfig(_Section):
+    """How many processes of each role to launch, and where the run writes."""
+
+    num_sim_workers: int = param(2, "count", "Simulator worker processes.", ge=1)  # count
+    num_infer_servers: int = param(1, "count", "Inference server processes.", ge=1)  # count
+    run_dir: str = param(  # unitless
+        "runs/default", "unitless", "Run folder: checkpoints, metrics, plots.", pattern=_NON_EMPTY
+    )
+
+
+@dataclass(frozen=True)
+class NavrlConfig(_Section):
+    """Root of the navrl configuration.
+
+    Cross-section checks: tokens.levels and tokens.codebook_size equal rvq's,
+    inference.prefix_len <= rvq.levels, tokens.num_timestamps >= history.max_frames,
+    sim.decision_period <= rvq.horizon * rvq.dt (a decision never outlives its chunk) and
+    rewards.vln.t0 == sim.max_steps (a timeout is the budget running out).
+    """
+
+    transport: TransportConfig = _section(TransportConfig, "Zenoh session settings.")
+    tokens: TokensConfig = _section(TokensConfig, "The 5-token decision interface.")
+    rvq: RVQConfig = _section(RVQConfig, "Residual VQ action tokenizer.")
+    history: HistoryConfig = _section(HistoryConfig, "Visual history compression.")
+    sim: SimConfig = _section(SimConfig, "Simulation and camera randomisation.")
+    rewards: RewardsConfig = _section(RewardsConfig, "Task-specific terminal rewards.")
+    inference: InferenceConfig = _section(InferenceConfig, "Inference server.")
+    learner: LearnerConfig = _section(LearnerConfig, "GRPO learner.")
+    fleet: FleetConfig = _section(FleetConfig, "Processes to launch.")
+
+    def _check(self) -> None:
+        _require(self, "tokens.levels", "==", "rvq.levels")
+        _require(self, "tokens.codebook_size", "==", "rvq.codebook_size")
+        _require(self, "inference.prefix_len", "<=", "rvq.levels")
+        _require(self, "tokens.num_timestamps", ">=", "history.max_frames")
+        chunk_s = self.rvq.horizon * self.rvq.dt
+        _require(self, "sim.decision_period", "<=", "rvq.horizon * rvq.dt", chunk_s)
+        _require(self, "rewards.vln.t0", "==", "sim.max_steps")
+
+
+# --- type-driven coercion ---------------------------------------------------------------------
+
+_BAD = object()
+_NAMES = {
+    bool: ("a bool", "bools"),
+    int: ("an int", "ints"),
+    float: ("a float", "floats"),
+    str: ("a string", "strings"),
+}
+_EXP_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")  # PyYAML reads 1e-6 as a string
+
+
+@cache
+def _hints(cls: type) -> dict[str, Any]:
+    return get_type_hints(cls)
+
+
+def _join(*parts: str) -> str:
+    return ".".join(p for p in parts if p)
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _coerce(value: Any, hint: Any, meta: Mapping[str, Any]) -> Any:
+    """Return ``value`` checked against ``hint`` and ``meta``, converted; raise ConfigError."""
+    if is_dataclass(hint):
+        if value is None or isinstance(value, Mapping):
+            return _build(hint, value or {})
+        if isinstance(value, hint):
+            return value
+    elif (converted := _convert(value, hint, meta)) is not _BAD:
+        return converted
+    raise ConfigError("", f"expected {_expected(hint, meta)}, got {_show(value)}")
+
+
+def _convert(value: Any, hint: Any, meta: Mapping[str, Any]) -> Any:
+    if get_origin(hint) is tuple:
+        args = get_args(hint)
+        if not isinstance(value, (list, tuple)):
+            return _BAD
+        types = [args[0]] * len(value) if args[1:] == (Ellipsis,) else list(args)
+        if len(types) != len(value):
+            return _BAD
+        items = tuple(_convert(v, t, meta) for v, t in zip(value, types, strict=True))
+        return _BAD if any(item is _BAD for item in items) else items
+    if get_origin(hint) is Literal:  # bool is no int here either: True == 1
+        return value if any(type(value) is type(c) and value == c for c in get_args(hint)) else _BAD
+    if hint is float and isinstance(value, str) and _EXP_FLOAT.fullmatch(value.strip()):
+        value = float(value)
+    if not isinstance(value, hint) and not (hint is float and isinstance(value, int)):
+        return _BAD
+    if isinstance(value, bool) and hint is not bool:
+        return _BAD
+    if hint is float:
+        value = float(value)
+        if not math.isfinite(value):
+            return _BAD
+    if hint is str and meta.get("pattern") and not re.fullmatch(meta["pattern"][0], value):
+        return _BAD
+    return _BAD if hint in (int, float) and not _in_range(value, meta) else value
+
+
+def _in_range(x: float, meta: Mapping[str, Any]) -> bool:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    above = lo is None or x > lo or (x == lo and not meta["lo_open"])
+    below = hi is None or x < hi or (x == hi and not meta["hi_open"])
+    return above and below
+
+
+def _expected(hint: Any, meta: Mapping[str, Any]) -> str:
+    if is_dataclass(hint):
+        return "a mapping (section)"
+    if get_origin(hint) is Literal:
+        return "one of " + ", ".join(repr(c) for c in get_args(hint))
+    if get_origin(hint) is tuple:
+        args = get_args(hint)
+        count = "" if args[1:] == (Ellipsis,) else f"{len(args)} "
+        what = f"a list of {count}{_NAMES[args[0]][1]}"
+    else:
+        what = _NAMES[hint][0]
+    if meta.get("pattern"):
+        return f"{what} ({meta['pattern'][1]})"
+    lo, hi = meta.get("lo"), meta.get("hi")
+    num = "{:g}".format
+    if lo is not None and hi is not None:
+        brackets = "(["[not meta["lo_open"]], ")]"[not meta["hi_open"]]
+        return f"{what} in {brackets[0]}{num(lo)}, {num(hi)}{brackets[1]}"
+    if lo is not None:
+        return f"{what} {'>' if meta['lo_open'] else '>='} {num(lo)}"
+    if hi is not None:
+        return f"{what} {'<' if meta['hi_open'] else '<='} {num(hi)}"
+    return what
+
+
+def _build(cls: type, data: Mapping[str, Any]) -> Any:
+    names = [f.name for f in fields(cls)]
+    for key in data:
+        if key not in names:
+            close = difflib.get_close_matches(str(key), names, n=1)
+            hint = f"did you mean {close[0]!r}?" if close else f"expected one of {', '.join(names)}"
+            raise ConfigError(str(key), f"unknown key, {hint}")
+    return cls(**data)
+
+
+# --- public loading and dumping ---------------------------------------------------------------
+
+
+def config_from_dict(data: Mapping[str, Any]) -> NavrlConfig:
+    """Build a validated NavrlConfig from plain data (missing keys take their defaults).
+
+    Args:
+        data: Nested mapping shaped like the YAML.
+
+    Returns:
+        The frozen config.
+
+    Raises:
+        ConfigError: On an unknown key or a bad value, naming its full key path.
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError("", f"expected a mapping at the top level, got {_show(data)}")
+    return _build(NavrlConfig, data)
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Return plain nested data (tuples as lists) that config_from_dict turns back into cfg."""
+    return {f.name: _plain(getattr(cfg, f.name)) for f in fields(cfg)}
+
+
+def _plain(value: Any) -> Any:
+    if is_dataclass(value):
+        return config_to_dict(value)
+    return list(value) if isinstance(value, tuple) else value
+
+
+def load_config(
+    path: str | Path | None = None, overrides: Mapping[str, Any] | Sequence[str] = ()
+) -> NavrlConfig:
+    """Load a YAML config file, apply dotted-key overrides, validate.
+
+    Args:
+        path: YAML file; None means all defaults. An empty file is all defaults too.
+        overrides: Either a mapping ``{"learner.grpo.lr": 2e-6}`` or strings
+            ``"learner.grpo.lr=2.0e-6"`` whose value part is read with ``yaml.safe_load``.
+            A mapping value given for a section is merged into it.
+
+    Returns:
+        The frozen, validated config.
+
+    Raises:
+        ConfigError: On a missing or unreadable file, a YAML syntax error, a top level that is
+            not a mapping, a malformed override, or any bad key or value.
+    """
+    data: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ConfigError("", f"config file not found: {path}") from None
+        except OSError as exc:
+            raise ConfigError("", f"cannot read config file {path}: {exc.strerror}") from None
+        try:
+            loaded = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError("", f"invalid YAML in {path}: {exc}") from None
+        if not isinstance(loaded, (dict, type(None))):
+            raise ConfigError(
+                "", f"{path}: expected a mapping at the top level, got {_show(loaded)}"
+            )
+        data = loaded or {}
+    for key, value in _parse_overrides(overrides):
+        *parents, leaf = key.split(".")
+        node = data
+        for i, part in enumerate(parents):
+            if node.get(part) is None:
+                node[part] = {}
+            if not isinstance(node[part], dict):
+                raise ConfigError(
+                    _join(*parents[: i + 1]),
+                    f"expected a mapping (section), got {_show(node[part])}",
+                )
+            node = node[part]
+        node[leaf] = _merge(node.get(leaf), value)
+    return config_from_dict(data)
+
+
+def _parse_overrides(overrides: Mapping[str, Any] | Sequence[str]) -> list[tuple[str, Any]]:
+    if isinstance(overrides, Mapping):
+        return [(str(k), v) for k, v in overrides.items()]
+    pairs = []
+    for text in [overrides] if isinstance(overrides, str) else overrides:
+        key, sep, raw = str(text).partition("=")
+        if not sep or not key.strip():
+            raise ConfigError("overrides", f"expected 'dotted.key=value', got {_show(text)}")
+        try:
+            pairs.append((key.strip(), yaml.safe_load(raw)))
+        except yaml.YAMLError:
+            raise ConfigError(
+                key.strip(), f"expected a YAML value after '=', got {raw!r}"
+            ) from None
+    return pairs
+
+
+def _merge(old: Any, new: Any) -> Any:
+    if isinstance(old, dict) and isinstance(new, Mapping):
+        return {**old, **{k: _merge(old.get(k), v) for k, v in new.items()}}
+    return new
+
+
+def dump_config(cfg: NavrlConfig, *, comments: bool = False) -> str:
+    """Return cfg as YAML that load_config reads back to an equal config.
+
+    Args:
+        cfg: The config to write.
+        comments: Put each field's doc above it and its unit after it (the layout of
+            ``deploy/configs/default.yaml``).
+
+    Returns:
+        The YAML text.
+    """
+    if not comments:
+        return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
+    return "\n".join(_commented(cfg, 0)) + "\n"
+
+
+def _commented(obj: Any, depth: int) -> list[str]:
+    pad, lines = "  " * depth, []
+    for f in fields(obj):
+        value, doc = getattr(obj, f.name), f.metadata["doc"]
+        if is_dataclass(value):
+            lines += [""] if depth == 0 else []
+            lines += [f"{pad}{f.name}:  # {doc}", *_commented(value, depth + 1)]
+            continue
+        lines += textwrap.wrap(
+            doc, 96 - len(pad), initial_indent=pad + "# ", subsequent_indent=pad + "# "
+        )
+        flow = yaml.safe_dump([_plain(value)], default_flow_style=True, width=1 << 20)
+        lines.append(f"{pad}{f.name}: {flow.strip()[1:-1]}  # {f.metadata['unit']}")
+    return lines
+
+
+def describe_config(cfg: Any, prefix: str = "") -> list[tuple[str, Any, str, str]]:
+    """Return one (key path, value, unit, doc) row per leaf field, in declaration order.
+
+    Args:
+        cfg: A NavrlConfig or any section of it.
+        prefix: Key path of ``cfg`` itself ("" for the root).
+
+    Returns:
+        Rows such as ``("learner.grpo.clip_eps", 0.2, "unitless", "Clip range ...")``.
+    """
+    rows = []
+    for f in fields(cfg):
+        value, key = getattr(cfg, f.name), _join(prefix, f.name)
+        if is_dataclass(value):
+            rows += describe_config(value, key)
+        else:
+            rows.append((key, value, f.metadata["unit"], f.metadata["doc"]))
+    return rows

@@ -1,0 +1,1 @@
+"""navrl sim_worker package (filled in by later issues)."""
