@@ -30,15 +30,10 @@ mirrors the dataclasses (``deploy/configs/default.yaml`` lists every key)::
       pool: {rollouts_per_candidate: 8, share_mixed: 0.8, share_always: 0.1, share_never: 0.1}
     fleet: {num_sim_workers: 2, num_infer_servers: 1, run_dir: runs/default}
 
-Types follow the type hints: a bool is never an int, an int is accepted for a float, a list
-for a tuple (stored as a tuple), ``Literal[...]`` lists the choices, and a float written
-``1e-6`` (a string to PyYAML, which wants ``1.0e-6``) is read as a float.
-
-Validation runs in each section's ``__post_init__``, so it also guards direct construction
-and ``dataclasses.replace``; there the key path in an error is relative to the section being
-built (``clip_eps: ...``). The loader builds each section inside its parent's
-``__post_init__`` and every parent prefixes its field name onto an error from below, so the
-loader's messages carry the full path (``learner.grpo.clip_eps: ...``).
+How values are typed and validated, and how errors get their key paths, is the machinery of
+:mod:`rl_service.schema`: types follow the type hints (a bool is never an int, a list is
+stored as a tuple, ``1e-6`` is read as a float), and the checks run in each section's
+``__post_init__``, so they also guard direct construction and ``dataclasses.replace``.
 
 Example:
     >>> cfg = load_config(None, ["learner.grpo.lr=2.0e-6"])
@@ -48,103 +43,13 @@ Example:
 
 from __future__ import annotations
 
-import difflib
-import math
-import operator
-import re
-import textwrap
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields, is_dataclass
-from functools import cache, reduce
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin, get_type_hints
+from typing import Any, Literal
 
-import yaml
-
-
-class ConfigError(ValueError):
-    """A bad config key, value or file; the message starts with the key path.
-
-    Args:
-        key: Dotted key path of the offending entry, or "" for file-level errors.
-        detail: What was expected and what arrived.
-    """
-
-    def __init__(self, key: str, detail: str) -> None:
-        self.key, self.detail = key, detail
-        super().__init__(f"{key}: {detail}" if key else detail)
-
-    def under(self, prefix: str) -> ConfigError:
-        """Return the same error with its key path placed under ``prefix``."""
-        return ConfigError(_join(prefix, self.key), self.detail)
-
-
-def param(
-    default: Any,
-    unit: str,
-    doc: str,
-    *,
-    ge: float | None = None,
-    gt: float | None = None,
-    le: float | None = None,
-    lt: float | None = None,
-    pattern: tuple[str, str] | None = None,
-) -> Any:
-    """Declare a config field with its default, unit, doc and bounds.
-
-    Choices come from a ``Literal[...]`` type hint, not from here.
-
-    Args:
-        default: The default, the paper's value where the paper gives one.
-        unit: Unit of the value: "m", "rad", "deg", "s", "decision steps", "count", "unitless"...
-        doc: One-line description, shown by describe_config and the commented YAML dump.
-        ge: Inclusive lower bound (numbers; each element of a tuple).
-        gt: Exclusive lower bound.
-        le: Inclusive upper bound.
-        lt: Exclusive upper bound.
-        pattern: (regex, meaning): a string (each string of a tuple) must fully match regex;
-            errors name the meaning.
-
-    Returns:
-        A ``dataclasses.field`` whose metadata holds doc, unit, lo/hi, lo_open/hi_open, pattern.
-    """
-    meta = {"unit": unit, "doc": doc, "pattern": pattern}
-    meta.update(lo=gt if gt is not None else ge, lo_open=gt is not None)
-    meta.update(hi=lt if lt is not None else le, hi_open=lt is not None)
-    return field(default=default, metadata=meta)
-
-
-def _section(cls: type, doc: str) -> Any:
-    return field(default_factory=cls, metadata={"unit": "section", "doc": doc})
-
-
-class _Section:
-    """Mixin of every section: type, range and cross-field checks when an instance is made."""
-
-    def __post_init__(self) -> None:
-        hints = _hints(type(self))
-        for f in fields(self):
-            try:
-                value = _coerce(getattr(self, f.name), hints[f.name], f.metadata)
-            except ConfigError as exc:
-                raise exc.under(f.name) from None
-            object.__setattr__(self, f.name, value)  # frozen: lists become tuples, ints floats
-        self._check()
-
-    def _check(self) -> None:
-        """Cross-field checks; raise ConfigError with keys relative to this section."""
-
-
-_OPS = {"<": operator.lt, "<=": operator.le, "==": operator.eq, ">=": operator.ge}
-
-
-def _require(cfg: Any, key: str, op: str, other: str, bound: Any = None) -> None:
-    """Raise ConfigError at ``key`` unless ``key op other`` holds (dotted paths into cfg)."""
-    value = reduce(getattr, key.split("."), cfg)
-    bound = reduce(getattr, other.split("."), cfg) if bound is None else bound
-    if not _OPS[op](value, bound):
-        raise ConfigError(key, f"expected a value {op} {other} ({bound!r}), got {value!r}")
-
+from rl_service import schema
+from rl_service.schema import ConfigError, Section, param, require, section
 
 # (regex, what it means): a string field must fully match the regex; errors show the meaning.
 _ENDPOINT = (r"[a-z0-9]+/\S+", "zenoh endpoints like tcp/127.0.0.1:7447")
@@ -155,7 +60,7 @@ _NO_VALUE = "; the paper gives no value."
 
 
 @dataclass(frozen=True)
-class TransportConfig(_Section):
+class TransportConfig(Section):
     """Zenoh session settings shared by every process (DESIGN section 6)."""
 
     namespace: str = param(  # unitless
@@ -182,7 +87,7 @@ class TransportConfig(_Section):
 
 
 @dataclass(frozen=True)
-class TokensConfig(_Section):
+class TokensConfig(Section):
     """The 5-token decision interface: pointing grid, action and timestamp tokens."""
 
     grid_rows: int = param(8, "count", "Pointing-grid rows H_g" + _NO_VALUE, ge=1)  # count
@@ -197,7 +102,7 @@ class TokensConfig(_Section):
 
 
 @dataclass(frozen=True)
-class RVQConfig(_Section):
+class RVQConfig(Section):
     """Residual vector-quantised action tokenizer over 10-waypoint SE(2) chunks."""
 
     horizon: int = param(10, "count", "Waypoints per action chunk (paper: 10).", ge=1)  # count
@@ -228,7 +133,7 @@ class RVQConfig(_Section):
 
 
 @dataclass(frozen=True)
-class HistoryConfig(_Section):
+class HistoryConfig(Section):
     """Temporally aware history compression (paper eqs. history-sampling, history-pooling).
 
     The paper gives no numbers for these; the defaults suit the small built-in model.
@@ -252,7 +157,7 @@ class HistoryConfig(_Section):
 
 
 @dataclass(frozen=True)
-class SimConfig(_Section):
+class SimConfig(Section):
     """MuJoCo simulation, embodiment and camera randomisation."""
 
     image_width: int = param(  # px
@@ -290,7 +195,7 @@ class SimConfig(_Section):
 
 
 @dataclass(frozen=True)
-class VLNRewardConfig(_Section):
+class VLNRewardConfig(Section):
     """R_VLN = (1 + nDTW) 1[success] + exp(-max(d_T, d_clip)^2 / sigma_d^2) - 0.25 1[timeout]."""
 
     success_radius: float = param(  # metres
@@ -310,11 +215,11 @@ class VLNRewardConfig(_Section):
     )
 
     def _check(self) -> None:
-        _require(self, "d_clip", "<=", "success_radius")
+        require(self, "d_clip", "<=", "success_radius")
 
 
 @dataclass(frozen=True)
-class OBJRewardConfig(_Section):
+class OBJRewardConfig(Section):
     """R_OBJ = (1 + 0.25 PL) 1[success] + 0.25 exp(-max(d_T, d_clip)^2 / sigma_d^2)."""
 
     success_radius: float = param(  # metres
@@ -334,11 +239,11 @@ class OBJRewardConfig(_Section):
     )
 
     def _check(self) -> None:
-        _require(self, "d_clip", "<=", "success_radius")
+        require(self, "d_clip", "<=", "success_radius")
 
 
 @dataclass(frozen=True)
-class EVTRewardConfig(_Section):
+class EVTRewardConfig(Section):
     """R_EVT = 1[success] - 0.5 1[collision] + sum_t (0.7 q_t + 0.3 m_t) / T_norm."""
 
     alpha0: float = param(  # rad
@@ -382,21 +287,21 @@ class EVTRewardConfig(_Section):
     )
 
     def _check(self) -> None:
-        _require(self, "band_low", "<", "band_high")
-        _require(self, "success_min_dist", "<", "success_max_dist")
+        require(self, "band_low", "<", "band_high")
+        require(self, "success_min_dist", "<", "success_max_dist")
 
 
 @dataclass(frozen=True)
-class RewardsConfig(_Section):
+class RewardsConfig(Section):
     """Task-specific terminal rewards (paper section Task-Specific Terminal Rewards)."""
 
-    vln: VLNRewardConfig = _section(VLNRewardConfig, "Instruction following, R_VLN.")
-    obj: OBJRewardConfig = _section(OBJRewardConfig, "Object goal navigation, R_OBJ.")
-    evt: EVTRewardConfig = _section(EVTRewardConfig, "Embodied visual tracking, R_EVT.")
+    vln: VLNRewardConfig = section(VLNRewardConfig, "Instruction following, R_VLN.")
+    obj: OBJRewardConfig = section(OBJRewardConfig, "Object goal navigation, R_OBJ.")
+    evt: EVTRewardConfig = section(EVTRewardConfig, "Embodied visual tracking, R_EVT.")
 
 
 @dataclass(frozen=True)
-class InferenceConfig(_Section):
+class InferenceConfig(Section):
     """Inference server: batching, decoding and the per-episode history cache."""
 
     max_batch: int = param(64, "count", "Most requests decoded in one batch.", ge=1)  # count
@@ -415,7 +320,7 @@ class InferenceConfig(_Section):
 
 
 @dataclass(frozen=True)
-class GRPOConfig(_Section):
+class GRPOConfig(Section):
     """GRPO objective and batch shape (paper section Optimization Details)."""
 
     group_size: int = param(8, "count", "Rollouts G per episode seed (paper: 8).", ge=2)  # count
@@ -444,7 +349,7 @@ class GRPOConfig(_Section):
 
 
 @dataclass(frozen=True)
-class PoolConfig(_Section):
+class PoolConfig(Section):
     """Difficulty-binned episode pool built with K rollouts of the SFT policy per candidate."""
 
     candidates: int = param(  # count
@@ -472,17 +377,17 @@ class PoolConfig(_Section):
 
 
 @dataclass(frozen=True)
-class LearnerConfig(_Section):
+class LearnerConfig(Section):
     """Learner: GRPO, the episode pool and the iteration schedule."""
 
-    grpo: GRPOConfig = _section(GRPOConfig, "GRPO objective and batch shape.")
-    pool: PoolConfig = _section(PoolConfig, "Difficulty-binned episode pool.")
+    grpo: GRPOConfig = section(GRPOConfig, "GRPO objective and batch shape.")
+    pool: PoolConfig = section(PoolConfig, "Difficulty-binned episode pool.")
     iterations: int = param(100, "count", "GRPO iterations to run" + _NO_VALUE, ge=1)  # count
     checkpoint_every: int = param(10, "count", "Iterations between checkpoints.", ge=1)  # count
 
 
 @dataclass(frozen=True)
-class FleetConfig(_Section):
+class FleetConfig(Section):
     """How many processes of each role to launch, and where the run writes."""
 
     num_sim_workers: int = param(2, "count", "Simulator worker processes.", ge=1)  # count
@@ -493,7 +398,7 @@ class FleetConfig(_Section):
 
 
 @dataclass(frozen=True)
-class NavrlConfig(_Section):
+class NavrlConfig(Section):
     """Root of the navrl configuration.
 
     Cross-section checks: tokens.levels and tokens.codebook_size equal rvq's,
@@ -502,131 +407,24 @@ class NavrlConfig(_Section):
     rewards.vln.t0 == sim.max_steps (a timeout is the budget running out).
     """
 
-    transport: TransportConfig = _section(TransportConfig, "Zenoh session settings.")
-    tokens: TokensConfig = _section(TokensConfig, "The 5-token decision interface.")
-    rvq: RVQConfig = _section(RVQConfig, "Residual VQ action tokenizer.")
-    history: HistoryConfig = _section(HistoryConfig, "Visual history compression.")
-    sim: SimConfig = _section(SimConfig, "Simulation and camera randomisation.")
-    rewards: RewardsConfig = _section(RewardsConfig, "Task-specific terminal rewards.")
-    inference: InferenceConfig = _section(InferenceConfig, "Inference server.")
-    learner: LearnerConfig = _section(LearnerConfig, "GRPO learner.")
-    fleet: FleetConfig = _section(FleetConfig, "Processes to launch.")
+    transport: TransportConfig = section(TransportConfig, "Zenoh session settings.")
+    tokens: TokensConfig = section(TokensConfig, "The 5-token decision interface.")
+    rvq: RVQConfig = section(RVQConfig, "Residual VQ action tokenizer.")
+    history: HistoryConfig = section(HistoryConfig, "Visual history compression.")
+    sim: SimConfig = section(SimConfig, "Simulation and camera randomisation.")
+    rewards: RewardsConfig = section(RewardsConfig, "Task-specific terminal rewards.")
+    inference: InferenceConfig = section(InferenceConfig, "Inference server.")
+    learner: LearnerConfig = section(LearnerConfig, "GRPO learner.")
+    fleet: FleetConfig = section(FleetConfig, "Processes to launch.")
 
     def _check(self) -> None:
-        _require(self, "tokens.levels", "==", "rvq.levels")
-        _require(self, "tokens.codebook_size", "==", "rvq.codebook_size")
-        _require(self, "inference.prefix_len", "<=", "rvq.levels")
-        _require(self, "tokens.num_timestamps", ">=", "history.max_frames")
+        require(self, "tokens.levels", "==", "rvq.levels")
+        require(self, "tokens.codebook_size", "==", "rvq.codebook_size")
+        require(self, "inference.prefix_len", "<=", "rvq.levels")
+        require(self, "tokens.num_timestamps", ">=", "history.max_frames")
         chunk_s = self.rvq.horizon * self.rvq.dt
-        _require(self, "sim.decision_period", "<=", "rvq.horizon * rvq.dt", chunk_s)
-        _require(self, "rewards.vln.t0", "==", "sim.max_steps")
-
-
-# --- type-driven coercion ---------------------------------------------------------------------
-
-_BAD = object()
-_NAMES = {
-    bool: ("a bool", "bools"),
-    int: ("an int", "ints"),
-    float: ("a float", "floats"),
-    str: ("a string", "strings"),
-}
-_EXP_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")  # PyYAML reads 1e-6 as a string
-
-
-@cache
-def _hints(cls: type) -> dict[str, Any]:
-    return get_type_hints(cls)
-
-
-def _join(*parts: str) -> str:
-    return ".".join(p for p in parts if p)
-
-
-def _show(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
-
-
-def _coerce(value: Any, hint: Any, meta: Mapping[str, Any]) -> Any:
-    """Return ``value`` checked against ``hint`` and ``meta``, converted; raise ConfigError."""
-    if is_dataclass(hint):
-        if value is None or isinstance(value, Mapping):
-            return _build(hint, value or {})
-        if isinstance(value, hint):
-            return value
-    elif (converted := _convert(value, hint, meta)) is not _BAD:
-        return converted
-    raise ConfigError("", f"expected {_expected(hint, meta)}, got {_show(value)}")
-
-
-def _convert(value: Any, hint: Any, meta: Mapping[str, Any]) -> Any:
-    if get_origin(hint) is tuple:
-        args = get_args(hint)
-        if not isinstance(value, (list, tuple)):
-            return _BAD
-        types = [args[0]] * len(value) if args[1:] == (Ellipsis,) else list(args)
-        if len(types) != len(value):
-            return _BAD
-        items = tuple(_convert(v, t, meta) for v, t in zip(value, types, strict=True))
-        return _BAD if any(item is _BAD for item in items) else items
-    if get_origin(hint) is Literal:  # bool is no int here either: True == 1
-        return value if any(type(value) is type(c) and value == c for c in get_args(hint)) else _BAD
-    if hint is float and isinstance(value, str) and _EXP_FLOAT.fullmatch(value.strip()):
-        value = float(value)
-    if not isinstance(value, hint) and not (hint is float and isinstance(value, int)):
-        return _BAD
-    if isinstance(value, bool) and hint is not bool:
-        return _BAD
-    if hint is float:
-        value = float(value)
-        if not math.isfinite(value):
-            return _BAD
-    if hint is str and meta.get("pattern") and not re.fullmatch(meta["pattern"][0], value):
-        return _BAD
-    return _BAD if hint in (int, float) and not _in_range(value, meta) else value
-
-
-def _in_range(x: float, meta: Mapping[str, Any]) -> bool:
-    lo, hi = meta.get("lo"), meta.get("hi")
-    above = lo is None or x > lo or (x == lo and not meta["lo_open"])
-    below = hi is None or x < hi or (x == hi and not meta["hi_open"])
-    return above and below
-
-
-def _expected(hint: Any, meta: Mapping[str, Any]) -> str:
-    if is_dataclass(hint):
-        return "a mapping (section)"
-    if get_origin(hint) is Literal:
-        return "one of " + ", ".join(repr(c) for c in get_args(hint))
-    if get_origin(hint) is tuple:
-        args = get_args(hint)
-        count = "" if args[1:] == (Ellipsis,) else f"{len(args)} "
-        what = f"a list of {count}{_NAMES[args[0]][1]}"
-    else:
-        what = _NAMES[hint][0]
-    if meta.get("pattern"):
-        return f"{what} ({meta['pattern'][1]})"
-    lo, hi = meta.get("lo"), meta.get("hi")
-    num = "{:g}".format
-    if lo is not None and hi is not None:
-        brackets = "(["[not meta["lo_open"]], ")]"[not meta["hi_open"]]
-        return f"{what} in {brackets[0]}{num(lo)}, {num(hi)}{brackets[1]}"
-    if lo is not None:
-        return f"{what} {'>' if meta['lo_open'] else '>='} {num(lo)}"
-    if hi is not None:
-        return f"{what} {'<' if meta['hi_open'] else '<='} {num(hi)}"
-    return what
-
-
-def _build(cls: type, data: Mapping[str, Any]) -> Any:
-    names = [f.name for f in fields(cls)]
-    for key in data:
-        if key not in names:
-            close = difflib.get_close_matches(str(key), names, n=1)
-            hint = f"did you mean {close[0]!r}?" if close else f"expected one of {', '.join(names)}"
-            raise ConfigError(str(key), f"unknown key, {hint}")
-    return cls(**data)
+        require(self, "sim.decision_period", "<=", "rvq.horizon * rvq.dt", chunk_s)
+        require(self, "rewards.vln.t0", "==", "sim.max_steps")
 
 
 # --- public loading and dumping ---------------------------------------------------------------
@@ -644,20 +442,12 @@ def config_from_dict(data: Mapping[str, Any]) -> NavrlConfig:
     Raises:
         ConfigError: On an unknown key or a bad value, naming its full key path.
     """
-    if not isinstance(data, Mapping):
-        raise ConfigError("", f"expected a mapping at the top level, got {_show(data)}")
-    return _build(NavrlConfig, data)
+    return schema.from_dict(NavrlConfig, data)
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:
     """Return plain nested data (tuples as lists) that config_from_dict turns back into cfg."""
-    return {f.name: _plain(getattr(cfg, f.name)) for f in fields(cfg)}
-
-
-def _plain(value: Any) -> Any:
-    if is_dataclass(value):
-        return config_to_dict(value)
-    return list(value) if isinstance(value, tuple) else value
+    return schema.to_dict(cfg)
 
 
 def load_config(
@@ -678,61 +468,7 @@ def load_config(
         ConfigError: On a missing or unreadable file, a YAML syntax error, a top level that is
             not a mapping, a malformed override, or any bad key or value.
     """
-    data: dict[str, Any] = {}
-    if path is not None:
-        path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ConfigError("", f"config file not found: {path}") from None
-        except OSError as exc:
-            raise ConfigError("", f"cannot read config file {path}: {exc.strerror}") from None
-        try:
-            loaded = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise ConfigError("", f"invalid YAML in {path}: {exc}") from None
-        if not isinstance(loaded, (dict, type(None))):
-            raise ConfigError(
-                "", f"{path}: expected a mapping at the top level, got {_show(loaded)}"
-            )
-        data = loaded or {}
-    for key, value in _parse_overrides(overrides):
-        *parents, leaf = key.split(".")
-        node = data
-        for i, part in enumerate(parents):
-            if node.get(part) is None:
-                node[part] = {}
-            if not isinstance(node[part], dict):
-                raise ConfigError(
-                    _join(*parents[: i + 1]),
-                    f"expected a mapping (section), got {_show(node[part])}",
-                )
-            node = node[part]
-        node[leaf] = _merge(node.get(leaf), value)
-    return config_from_dict(data)
-
-
-def _parse_overrides(overrides: Mapping[str, Any] | Sequence[str]) -> list[tuple[str, Any]]:
-    if isinstance(overrides, Mapping):
-        return [(str(k), v) for k, v in overrides.items()]
-    pairs = []
-    for text in [overrides] if isinstance(overrides, str) else overrides:
-        key, sep, raw = str(text).partition("=")
-        if not sep or not key.strip():
-            raise ConfigError("overrides", f"expected 'dotted.key=value', got {_show(text)}")
-        try:
-            pairs.append((key.strip(), yaml.safe_load(raw)))
-        except yaml.YAMLError:
-            raise ConfigError(
-                key.strip(), f"expected a YAML value after '=', got {raw!r}"
-            ) from None
-    return pairs
-
-
-def _merge(old: Any, new: Any) -> Any:
-    if isinstance(old, dict) and isinstance(new, Mapping):
-        return {**old, **{k: _merge(old.get(k), v) for k, v in new.items()}}
-    return new
+    return schema.load(NavrlConfig, path, overrides)
 
 
 def dump_config(cfg: NavrlConfig, *, comments: bool = False) -> str:
@@ -746,25 +482,7 @@ def dump_config(cfg: NavrlConfig, *, comments: bool = False) -> str:
     Returns:
         The YAML text.
     """
-    if not comments:
-        return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
-    return "\n".join(_commented(cfg, 0)) + "\n"
-
-
-def _commented(obj: Any, depth: int) -> list[str]:
-    pad, lines = "  " * depth, []
-    for f in fields(obj):
-        value, doc = getattr(obj, f.name), f.metadata["doc"]
-        if is_dataclass(value):
-            lines += [""] if depth == 0 else []
-            lines += [f"{pad}{f.name}:  # {doc}", *_commented(value, depth + 1)]
-            continue
-        lines += textwrap.wrap(
-            doc, 96 - len(pad), initial_indent=pad + "# ", subsequent_indent=pad + "# "
-        )
-        flow = yaml.safe_dump([_plain(value)], default_flow_style=True, width=1 << 20)
-        lines.append(f"{pad}{f.name}: {flow.strip()[1:-1]}  # {f.metadata['unit']}")
-    return lines
+    return schema.dump(cfg, comments=comments)
 
 
 def describe_config(cfg: Any, prefix: str = "") -> list[tuple[str, Any, str, str]]:
@@ -777,11 +495,4 @@ def describe_config(cfg: Any, prefix: str = "") -> list[tuple[str, Any, str, str
     Returns:
         Rows such as ``("learner.grpo.clip_eps", 0.2, "unitless", "Clip range ...")``.
     """
-    rows = []
-    for f in fields(cfg):
-        value, key = getattr(cfg, f.name), _join(prefix, f.name)
-        if is_dataclass(value):
-            rows += describe_config(value, key)
-        else:
-            rows.append((key, value, f.metadata["unit"], f.metadata["doc"]))
-    return rows
+    return schema.describe(cfg, prefix)

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from rl_service import messages as m
+from rl_service import wire as wire_module  # the limits are read there
 from rl_service.messages import (
     MESSAGE_TYPES,
     ArraySpec,
@@ -469,7 +470,7 @@ def test_bad_arrays_are_rejected_naming_the_field(cls, name, spec, data):
     shape[free] = limit + 1
     big = {**arr, "shape": shape, "data": bytes(math.prod(shape) * np.dtype(spec.dtype).itemsize)}
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(m, "MAX_ARRAY_BYTES", limit)
+        mp.setattr(wire_module, "MAX_ARRAY_BYTES", limit)
         decode(_pack(wire), cls)  # the limit itself is fine
         assert field_of(big) == name
 
@@ -506,7 +507,7 @@ def test_non_finite_floats_are_rejected(cls, name, spec, bad, data):
 
 def test_payload_over_the_limit_is_rejected(monkeypatch):
     blob = _result().encode()
-    monkeypatch.setattr(m, "MAX_PAYLOAD_BYTES", len(blob) - 1)
+    monkeypatch.setattr(wire_module, "MAX_PAYLOAD_BYTES", len(blob) - 1)
     with pytest.raises(MessageError) as info:
         decode(blob)
     assert info.value.field == "payload"
@@ -664,3 +665,9 @@ def test_message_error_can_be_copied():  # __reduce__, also what multiprocessing
         "X",
         "X.frames.dtype: expected uint8",
     )
+
+
+def test_messages_reexports_the_wire_codec():
+    assert [name for name in m.__all__ if not hasattr(m, name)] == []
+    for name in ("Message", "MessageError", "MESSAGE_TYPES", "encode", "decode", "ArraySpec"):
+        assert getattr(m, name) is getattr(wire_module, name)

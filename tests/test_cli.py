@@ -1,0 +1,48 @@
+"""The navrl command line: config commands, errors, and a small rvq benchmark."""
+
+import json
+
+from rl_service.cli import main
+
+
+def test_config_check_and_show(capsys, tmp_path):
+    assert main(["config", "check", "deploy/configs/default.yaml"]) == 0
+    assert "ok" in capsys.readouterr().out
+    assert main(["config", "show", "--set", "learner.grpo.group_size=4"]) == 0
+    out = capsys.readouterr().out
+    assert "learner.grpo.group_size" in out and "rewards.vln.sigma_d" in out
+
+
+def test_bad_config_is_a_clear_error_with_status_2(capsys, tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("learner:\n  grpo:\n    clip_eps: abc\n")
+    assert main(["config", "check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "learner.grpo.clip_eps: expected a float in (0, 1), got 'abc'" in err
+    assert main(["config", "check", str(tmp_path / "missing.yaml")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_bench_rvq_small(capsys, tmp_path):
+    out = tmp_path / "rvq.json"
+    sets = [
+        "rvq.codebook_size=16",
+        "tokens.codebook_size=16",
+        "rvq.baseline_codebook_size=64",
+        "rvq.kmeans_iters=5",
+        "rvq.refine_rounds=1",
+        "rvq.beam_width=4",
+    ]
+    args = ["bench", "rvq", "--json", "--train", "3000", "--test", "300", "--out", str(out)]
+    for s in sets:
+        args += ["--set", s]
+    assert main(args) == 0
+    report = json.loads(out.read_text())
+    assert report == json.loads(capsys.readouterr().out)
+    prefix = report["rvq"]["prefix"]
+    assert prefix["L1"]["ade_cm"] > prefix["L2"]["ade_cm"] > prefix["L3"]["ade_cm"]
+    assert report["monotone_in_L"] is True
+    assert report["baseline"]["codebook_size"] == 64
+    ratio = prefix["L3"]["ade_cm"] / report["baseline"]["ade_cm"]
+    assert abs(report["ratio_ade_rvq_to_baseline"] - ratio) < 1e-12
+    assert report["rvq"]["encode_traj_per_s"] > 0
