@@ -1,1 +1,9 @@
-"""navrl sim_worker package (filled in by later issues)."""
+"""navrl simulator side: MuJoCo scenes, embodiments, tasks, rewards, metrics, oracle, gym envs.
+
+Importing this package selects offscreen rendering (``MUJOCO_GL=egl`` unless already set)
+before MuJoCo is imported; set ``MUJOCO_GL=osmesa`` beforehand to use OSMesa instead.
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
