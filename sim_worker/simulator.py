@@ -40,6 +40,7 @@ from sim_worker.scenes import GENERATOR_VERSION, SceneSpec, generate_scene  # no
 __all__ = ["ExecOutcome", "MujocoSceneSimulator", "RenderError", "Timings"]
 
 CONTROL_EVERY = 2  # physics steps per follower update
+PLAN_MARGIN = 0.15  # m of clearance beyond the robot radius on the planning grid
 
 
 class RenderError(RuntimeError):
@@ -150,7 +151,7 @@ class MujocoSceneSimulator:
                 "(libosmesa6) and set MUJOCO_GL=osmesa. MUJOCO_GL must be set before mujoco is "
                 "first imported (importing sim_worker first does that)."
             ) from exc
-        grid = NavGrid.from_scene(spec, robot_radius=self.embodiment.radius + 0.05)
+        grid = NavGrid.from_scene(spec, robot_radius=self.embodiment.radius + PLAN_MARGIN)
         digest = hashlib.sha256(f"gen{GENERATOR_VERSION}\n{xml}".encode()).hexdigest()[:16]
         robot_geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "robot_body")
         robot_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "robot")
@@ -313,6 +314,11 @@ class MujocoSceneSimulator:
         mujoco.mj_kinematics(r.model, r.data)
         mujoco.mj_camlight(r.model, r.data)
         return r.data.cam_xpos[0].copy(), r.data.cam_xmat[0].copy(), float(r.model.cam_fovy[0])
+
+    def hfov_deg(self) -> float:
+        """Horizontal field of view (deg) of the egocentric camera."""
+        fovy = np.radians(float(self.resident.model.cam_fovy[0]))
+        return float(np.degrees(2 * np.arctan(np.tan(fovy / 2) * self.width / self.height)))
 
     def line_of_sight(self, target: np.ndarray, target_geoms: set[int] | None = None) -> bool:
         """Whether a ray from the camera reaches ``target`` unobstructed.
