@@ -4,6 +4,9 @@ Subcommands so far:
     navrl config show [FILE] [--set k=v ...]   every setting with its unit and doc
     navrl config check FILE                    validate a config file
     navrl bench rvq [--json] [--out F]         RVQ tokenizer precision and speed
+    navrl bench sim [--json] [--out F]         decisions/s of one resident-scene simulator
+    navrl render-episode --task T --scene S --seed N --out F.png|.gif
+    navrl oracle-eval --task T [--split S] [--episodes N]
 """
 
 from __future__ import annotations
@@ -54,6 +57,26 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from rl_service.bench import rvq
 
         _emit(rvq.run(cfg, train=args.train, test=args.test, seed=args.seed), args)
+    elif args.which == "sim":
+        from rl_service.bench import sim
+
+        _emit(sim.run(episodes_per_scene=args.episodes), args)
+    return 0
+
+
+def _cmd_render_episode(args: argparse.Namespace) -> int:
+    from sim_worker.visualize import render_episode
+
+    print(json.dumps(render_episode(args.task, args.scene, args.seed, args.out), indent=2))
+    return 0
+
+
+def _cmd_oracle_eval(args: argparse.Namespace) -> int:
+    from sim_worker.oracle_eval import evaluate_oracle
+
+    tasks = ["vln", "objectnav", "tracking"] if args.task == "all" else [args.task]
+    out = [evaluate_oracle(t, args.split, args.episodes, args.scenes) for t in tasks]
+    print(json.dumps(out, indent=2))
     return 0
 
 
@@ -69,14 +92,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_config)
 
     p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
-    p.add_argument("which", choices=["rvq"])
+    p.add_argument("which", choices=["rvq", "sim"])
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
     p.add_argument("--train", type=int, default=100_000, help="training chunks (rvq)")
     p.add_argument("--test", type=int, default=10_000, help="held-out chunks (rvq)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=int, default=4, help="episodes per scene (sim)")
     _add_config_args(p)
     p.set_defaults(func=_cmd_bench)
+
+    tasks = ["vln", "objectnav", "tracking"]
+    p = sub.add_parser("render-episode", help="an oracle episode as a PNG sheet or a GIF")
+    p.add_argument("--task", choices=tasks, required=True)
+    p.add_argument("--scene", required=True, help="scene id, e.g. house-val_unseen-0001")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, help="output .png or .gif")
+    p.set_defaults(func=_cmd_render_episode)
+
+    p = sub.add_parser("oracle-eval", help="success rate of the oracle on its own tasks")
+    p.add_argument("--task", choices=[*tasks, "all"], default="all")
+    p.add_argument("--split", default="val_unseen", choices=["train", "val_seen", "val_unseen"])
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--scenes", type=int, default=25, help="scenes the episodes spread over")
+    p.set_defaults(func=_cmd_oracle_eval)
     return parser
 
 
@@ -85,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, FileNotFoundError) as exc:
+    except (ConfigError, FileNotFoundError, ValueError) as exc:
         print(f"navrl: error: {exc}", file=sys.stderr)
         return 2
 

@@ -172,7 +172,7 @@ def pointing_labels(vocab: Vocabulary, chunk: OracleChunk, pose: np.ndarray,
         apos, apos_uv = vocab.reserved("stop"), None
     else:
         wp = chunk.waypoints[-1]
-        if chunk.turn or np.hypot(wp[0], wp[1]) < 0.2:
+        if chunk.turn or np.hypot(wp[0], wp[1]) < 0.1:
             apos, apos_uv = vocab.reserved("turn"), None
         else:
             c, s = np.cos(pose[2]), np.sin(pose[2])

@@ -67,7 +67,7 @@ class TrackingTask(NavTask):
     uses_stop = False
 
     def _route(self, start: np.ndarray) -> np.ndarray:
-        """A walking route from ``start``: one or two geodesic legs to furniture, never doubling back.
+        """A walking route from ``start``: one or two geodesic legs to furniture, no doubling back.
 
         A second leg is kept only if it turns by less than 90 degrees at the junction, so the
         target never walks back into its follower.
@@ -219,5 +219,6 @@ class TrackingTask(NavTask):
         tr = float(np.mean(self.tracked)) if self.tracked else 0.0
         metrics = {"success": float(success), "tr": tr, "cr": float(self.collided),
                    "lost": float(self.lost), "final_range": delta, "steps": float(self.steps),
-                   "collision": float(self.collided), "dt": float(self.variant == "dt")}  # fmt: skip
+                   "collision": float(self.collided),
+                   "dt": float(self.variant == "dt")}  # fmt: skip
         return metrics, terms

@@ -1,0 +1,76 @@
+"""Gymnasium envs: the env checker, determinism, token mode, the oracle solving episodes."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sim_worker  # noqa: F401  (registers the envs)
+from rl_service.motion import synthetic_chunks
+from rl_service.rvq import RVQTokenizer
+from sim_worker.env import ENV_IDS
+
+
+@pytest.mark.parametrize("env_id", ["navrl/VLN-v0", "navrl/ObjectNav-v0", "navrl/Tracking-v0"])
+def test_check_env(env_id):
+    env = gym.make(env_id, num_scenes=2)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+@pytest.mark.parametrize("task", ["vln", "objectnav", "tracking"])
+def test_seeded_resets_are_deterministic(task):
+    env = gym.make(
+        ENV_IDS[task],
+        num_scenes=3,
+        oracle_labels=True,
+    ).unwrapped
+    obs1, info1 = env.reset(seed=5)
+    o = info1["oracle"]
+    step1 = env.step({"waypoints": o["waypoints"], "stop": int(o["stop"])})
+    obs2, info2 = env.reset(seed=5)
+    step2 = env.step(
+        {"waypoints": info2["oracle"]["waypoints"], "stop": int(info2["oracle"]["stop"])}
+    )
+    assert obs1["instruction"] == obs2["instruction"] and np.array_equal(obs1["rgb"], obs2["rgb"])
+    assert np.array_equal(step1[0]["rgb"], step2[0]["rgb"])
+    assert info1["scene_hash"] == info2["scene_hash"]
+    other, _ = env.reset(seed=6)
+    assert not np.array_equal(other["rgb"], obs1["rgb"])
+
+
+@pytest.mark.parametrize("task", ["vln", "objectnav", "tracking"])
+def test_oracle_solves_its_task(task):
+    from sim_worker.env import NavEnv
+
+    env = NavEnv(task=task, split="val_unseen", num_scenes=5)
+    results = []
+    for seed in range(3):
+        env.reset(seed=seed)
+        while True:
+            chunk, labels = env.task.oracle()
+            assert 0 <= labels.apos < env.vocab.pointing_size
+            assert 0 <= labels.opos < env.vocab.pointing_size
+            assert np.all(np.abs(chunk.z[:, 2]) <= env.sim.embodiment.w_max * env.sim.dt + 1e-9)
+            _, reward, term, trunc, info = env.step(
+                {"waypoints": chunk.waypoints, "stop": int(chunk.stop)}
+            )
+            if term or trunc:
+                break
+        assert "metrics" in info and "reward_total" in info["reward_terms"]
+        assert reward == pytest.approx(info["reward_terms"]["reward_total"])
+        results.append(info["metrics"]["success"])
+    assert np.mean(results) == 1.0
+
+
+def test_token_mode_decodes_codes_and_stop():
+    tok = RVQTokenizer.fit(synthetic_chunks(1500), codebook_size=16, iters=3, refine_rounds=0)
+    env = gym.make("navrl/ObjectNav-v0", tokenizer=tok, num_scenes=2, oracle_labels=True).unwrapped
+    _, info = env.reset(seed=1)
+    stop = env.vocab.reserved("stop")
+    codes = info["oracle"]["codes"]
+    _, reward, term, trunc, info = env.step(np.array([stop, 0, *codes]))
+    assert term and info["events"]["stop"]
+    with pytest.raises(ValueError, match="family indices"):
+        env.reset(seed=1)
+        env.step(np.array([999, 0, 0, 0, 0]))
