@@ -18,8 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EMBODIMENTS", "CameraPose", "Embodiment", "TrajectoryFollower", "sample_camera",
-           "wrap_angle"]  # fmt: skip
+__all__ = [
+    "EMBODIMENTS",
+    "CameraPose",
+    "Embodiment",
+    "TrajectoryFollower",
+    "sample_camera",
+    "wrap_angle",
+]
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
@@ -79,8 +85,11 @@ def sample_camera(
     """The paper's camera randomisation; ``rng=None`` gives the embodiment's default camera."""
     if rng is None:
         return CameraPose(embodiment.cam_fovy, embodiment.cam_height, 0.0)
-    return CameraPose(float(rng.uniform(*fov_range)), float(rng.uniform(*height_range)),
-                      float(rng.uniform(*pitch_range)))  # fmt: skip
+    return CameraPose(
+        float(rng.uniform(*fov_range)),
+        float(rng.uniform(*height_range)),
+        float(rng.uniform(*pitch_range)),
+    )
 
 
 class TrajectoryFollower:
@@ -92,8 +101,12 @@ class TrajectoryFollower:
         gains: ``(k_x, k_y, k_theta)`` feedback gains (1/s, 1/m^2-ish, 1/s).
     """
 
-    def __init__(self, embodiment: Embodiment, dt: float = 0.2,
-                 gains: tuple[float, float, float] = (2.0, 6.0, 3.0)) -> None:  # fmt: skip
+    def __init__(
+        self,
+        embodiment: Embodiment,
+        dt: float = 0.2,
+        gains: tuple[float, float, float] = (2.0, 6.0, 3.0),
+    ) -> None:
         self.emb = embodiment
         self.dt = dt
         self.kx, self.ky, self.kth = gains
@@ -140,7 +153,12 @@ class TrajectoryFollower:
                 c * ref_vel[0] + s * ref_vel[1] + 1e-12
             )
             v = np.clip(v_r * np.cos(eth) + self.kx * ex, -0.3 * e.v_max, e.v_max)
-            w = np.clip(ref_vel[2] + v_r * (self.ky * ey + self.kth * np.sin(eth)) + self.kth * eth
-                        * (abs(v_r) < 1e-3), -e.w_max, e.w_max)  # fmt: skip
+            w = np.clip(
+                ref_vel[2]
+                + v_r * (self.ky * ey + self.kth * np.sin(eth))
+                + self.kth * eth * (abs(v_r) < 1e-3),
+                -e.w_max,
+                e.w_max,
+            )
             vy = 0.0
         return np.array([c * v - s * vy, s * v + c * vy, w])

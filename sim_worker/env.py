@@ -28,19 +28,14 @@ import numpy as np
 from gymnasium import spaces
 
 from rl_service.config import NavrlConfig, load_config
+from rl_service.messages import EVENT_NAMES
 from rl_service.rvq import RVQTokenizer
 from rl_service.tokens import Vocabulary
+from sim_worker.episode_sim import TASKS, MujocoEpisodeSim
 from sim_worker.scenes import scene_ids
-from sim_worker.simulator import MujocoSceneSimulator
-from sim_worker.tasks.base import NavTask
-from sim_worker.tasks.objectnav import ObjectNavTask
-from sim_worker.tasks.tracking import TrackingTask
-from sim_worker.tasks.vln import VLNTask
 
-__all__ = ["TASKS", "NavEnv", "register_envs"]
+__all__ = ["ENV_IDS", "TASKS", "NavEnv", "register_envs"]
 
-TASKS: dict[str, type[NavTask]] = {"vln": VLNTask, "objectnav": ObjectNavTask,
-                                   "tracking": TrackingTask}  # fmt: skip
 ENV_IDS = {
     "vln": "navrl/VLN-v0",
     "objectnav": "navrl/ObjectNav-v0",
@@ -67,39 +62,46 @@ class NavEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
 
-    def __init__(self, task: str = "objectnav", split: str = "train", num_scenes: int = 50,
-                 scene_id: str | None = None, embodiment: str | None = None,
-                 tokenizer: RVQTokenizer | str | None = None,
-                 config: NavrlConfig | str | None = None, randomize_camera: bool = True,
-                 oracle_labels: bool = False, render_mode: str | None = "rgb_array") -> None:  # fmt: skip
+    def __init__(
+        self,
+        task: str = "objectnav",
+        split: str = "train",
+        num_scenes: int = 50,
+        scene_id: str | None = None,
+        embodiment: str | None = None,
+        tokenizer: RVQTokenizer | str | None = None,
+        config: NavrlConfig | str | None = None,
+        randomize_camera: bool = True,
+        oracle_labels: bool = False,
+        render_mode: str | None = "rgb_array",
+    ) -> None:
         if task not in TASKS:
             raise ValueError(f"task: expected one of {list(TASKS)}, got {task!r}")
         self.cfg = config if isinstance(config, NavrlConfig) else load_config(config)
         self.vocab = Vocabulary.from_config(self.cfg.tokens)
         self.tokenizer = RVQTokenizer.load(tokenizer) if isinstance(tokenizer, str) else tokenizer
         s = self.cfg.sim
-        self.sim = MujocoSceneSimulator(embodiment or s.embodiment, s.image_width, s.image_height,
-                                        self.cfg.rvq.dt, s.decision_period)  # fmt: skip
-        self.task_name, self.split, self.num_scenes, self.scene_id = (
-            task,
-            split,
-            num_scenes,
-            scene_id,
-        )
-        self.task = TASKS[task](self.sim, self.cfg, self.vocab, randomize_camera)
+        self.episodes = MujocoEpisodeSim(self.cfg, embodiment, randomize_camera=randomize_camera)
+        self.sim = self.episodes.sim  # physics, pixels and the grid, for tools and benchmarks
+        self.task_name, self.split, self.num_scenes = task, split, num_scenes
+        self.scene_id = scene_id
         self.oracle_labels = oracle_labels
         self.render_mode = render_mode
         h, w = s.image_height, s.image_width
-        self.observation_space = spaces.Dict({
-            "rgb": spaces.Box(0, 255, (h, w, 3), np.uint8),
-            "instruction": spaces.Text(max_length=512, min_length=0, charset=CHARSET),
-        })  # fmt: skip
+        self.observation_space = spaces.Dict(
+            {
+                "rgb": spaces.Box(0, 255, (h, w, 3), np.uint8),
+                "instruction": spaces.Text(max_length=512, min_length=0, charset=CHARSET),
+            }
+        )
         horizon = self.cfg.rvq.horizon
         if self.tokenizer is None:
-            self.action_space = spaces.Dict({
-                "waypoints": spaces.Box(-5.0, 5.0, (horizon, 3), np.float32),
-                "stop": spaces.Discrete(2),
-            })  # fmt: skip
+            self.action_space = spaces.Dict(
+                {
+                    "waypoints": spaces.Box(-5.0, 5.0, (horizon, 3), np.float32),
+                    "stop": spaces.Discrete(2),
+                }
+            )
         else:
             p, k = self.vocab.pointing_size, self.tokenizer.codebook_size
             self.action_space = spaces.MultiDiscrete([p, p] + [k] * self.tokenizer.levels)
@@ -119,11 +121,15 @@ class NavEnv(gym.Env):
         scene = options.get("scene_id") or self.scene_id
         if scene is None:
             scene = scene_ids(self.split, self.num_scenes)[episode_seed % self.num_scenes]
-        switched = self.sim.load_scene(scene)
-        instruction = self.task.reset(episode_seed)
-        self._frame = self.sim.render()
-        info = {"scene_id": scene, "scene_hash": self.sim.scene_hash, "scene_switched": switched,
-                "episode_seed": episode_seed, "task": self.task_name}  # fmt: skip
+        switched = self.episodes.load_scene(scene)
+        self._frame, instruction = self.episodes.reset(self.task_name, episode_seed)
+        info = {
+            "scene_id": scene,
+            "scene_hash": self.sim.scene_hash,
+            "scene_switched": switched,
+            "episode_seed": episode_seed,
+            "task": self.task_name,
+        }
         if self.oracle_labels:
             info["oracle"] = self._oracle_info()
         return {"rgb": self._frame, "instruction": instruction}, info
@@ -131,13 +137,23 @@ class NavEnv(gym.Env):
     def step(self, action: Any):
         """Execute one decision; returns ``(obs, reward, terminated, truncated, info)``."""
         waypoints, stop = self._decode(action)
-        report = self.task.step(waypoints, stop)
-        self._frame = self.sim.render()
-        info = dict(report.info)
-        if self.oracle_labels and not (report.terminated or report.truncated):
+        step = self.episodes.execute(waypoints, stop)
+        self._frame = step.frame
+        info: dict[str, Any] = {
+            "events": {name: bool(step.events & bit) for bit, name in EVENT_NAMES.items()},
+            "step": self.task.steps,
+        }
+        if step.done:
+            info["metrics"], info["reward_terms"] = step.metrics, step.reward_terms
+        elif self.oracle_labels:
             info["oracle"] = self._oracle_info()
         obs = {"rgb": self._frame, "instruction": self.task.instruction}
-        return obs, float(report.reward), report.terminated, report.truncated, info
+        return obs, float(step.reward), step.terminated, step.truncated, info
+
+    @property
+    def task(self):
+        """The running task object (episode state, oracle)."""
+        return self.episodes.task
 
     def render(self) -> np.ndarray:
         """The last egocentric frame."""
@@ -159,11 +175,10 @@ class NavEnv(gym.Env):
                 )
             return np.asarray(action["waypoints"], np.float64), bool(int(action.get("stop", 0)))
         a = np.asarray(action, dtype=np.int64).ravel()
-        if a.shape[0] < 3 or not self.action_space.contains(
-            np.pad(a, (0, 5 - len(a)))[: len(self.action_space.nvec)]
-        ):
+        nvec = self.action_space.nvec
+        if a.shape != nvec.shape or (a < 0).any() or (a >= nvec).any():
             raise ValueError(
-                f"action: expected family indices within {self.action_space.nvec.tolist()}, got {a.tolist()}"
+                f"action: expected family indices within {nvec.tolist()}, got {a.tolist()}"
             )
         stop_index = self.vocab.reserved("stop")
         stop = bool(a[0] == stop_index or a[1] == stop_index)
@@ -171,9 +186,15 @@ class NavEnv(gym.Env):
 
     def _oracle_info(self) -> dict[str, Any]:
         chunk, labels = self.task.oracle()
-        out: dict[str, Any] = {"z": chunk.z, "waypoints": chunk.waypoints, "stop": chunk.stop,
-                               "apos": labels.apos, "opos": labels.opos,
-                               "apos_uv": labels.apos_uv, "opos_uv": labels.opos_uv}  # fmt: skip
+        out: dict[str, Any] = {
+            "z": chunk.z,
+            "waypoints": chunk.waypoints,
+            "stop": chunk.stop,
+            "apos": labels.apos,
+            "opos": labels.opos,
+            "apos_uv": labels.apos_uv,
+            "opos_uv": labels.opos_uv,
+        }
         if self.tokenizer is not None:
             out["codes"] = self.tokenizer.encode(chunk.z[None])[0]
         return out

@@ -84,6 +84,10 @@ def scene_xml(spec: SceneSpec, embodiment: Embodiment, width: int = 96, height: 
     <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
     <map znear="0.02" zfar="60"/>
   </visual>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.75 0.82 0.92" rgb2="0.45 0.55 0.7"
+             width="64" height="64"/>
+  </asset>
   <worldbody>
     <light pos="{_f(spec.width / 2, spec.depth / 2, 6)}" dir="0 0 -1" castshadow="false"
            diffuse="0.4 0.4 0.4"/>

@@ -44,8 +44,9 @@ class NavGrid:
         free: ``[H, W]`` bool, navigable cells (inflated by the robot radius, connected).
     """
 
-    def __init__(self, occupied: np.ndarray, res: float, origin: tuple[float, float],
-                 robot_radius: float) -> None:  # fmt: skip
+    def __init__(
+        self, occupied: np.ndarray, res: float, origin: tuple[float, float], robot_radius: float
+    ) -> None:
         self.res = res
         self.origin = origin
         self.occupied = occupied
@@ -113,8 +114,12 @@ class NavGrid:
         pts = a[None] + np.linspace(0.0, 1.0, n)[:, None] * (b - a)[None]
         return bool(np.all(self.is_free(pts)))
 
-    def sample_free(self, rng: np.random.Generator, count: int = 1,
-                    accept: Callable[[np.ndarray], bool] | None = None) -> np.ndarray:  # fmt: skip
+    def sample_free(
+        self,
+        rng: np.random.Generator,
+        count: int = 1,
+        accept: Callable[[np.ndarray], bool] | None = None,
+    ) -> np.ndarray:
         """Uniform navigable points ``[count, 2]`` (cell centres jittered inside the cell)."""
         cells = np.argwhere(self.free)
         out = []
@@ -210,9 +215,14 @@ class NavGrid:
         cells = [cell]
         h, w = field.shape
         while field[cell] > 0:
-            nxt = min(((cell[0] + dy, cell[1] + dx) for dy, dx in _NEIGHBOURS
-                       if 0 <= cell[0] + dy < h and 0 <= cell[1] + dx < w),
-                      key=lambda c: field[c])  # fmt: skip
+            nxt = min(
+                (
+                    (cell[0] + dy, cell[1] + dx)
+                    for dy, dx in _NEIGHBOURS
+                    if 0 <= cell[0] + dy < h and 0 <= cell[1] + dx < w
+                ),
+                key=lambda c: field[c],
+            )
             if field[nxt] >= field[cell]:
                 break
             cell = nxt

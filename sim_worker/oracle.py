@@ -85,8 +85,14 @@ def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray) -> float:
     return float(arc[i] + t[i] * np.linalg.norm(ab[i]))
 
 
-def follow_path(pose: np.ndarray, path: np.ndarray, emb: Embodiment, dt: float,
-                horizon: int = 10, speed: float | None = None) -> OracleChunk:  # fmt: skip
+def follow_path(
+    pose: np.ndarray,
+    path: np.ndarray,
+    emb: Embodiment,
+    dt: float,
+    horizon: int = 10,
+    speed: float | None = None,
+) -> OracleChunk:
     """Pure-pursuit chunk along a world polyline ``[P, 2]`` from ``pose (x, y, theta)``.
 
     Args:
@@ -146,9 +152,15 @@ class Pointing:
     opos_uv: tuple[float, float] | None
 
 
-def pointing_labels(vocab: Vocabulary, chunk: OracleChunk, pose: np.ndarray,
-                    camera: tuple[np.ndarray, np.ndarray, float], size: tuple[int, int],
-                    object_point: np.ndarray | None, object_visible: bool) -> Pointing:  # fmt: skip
+def pointing_labels(
+    vocab: Vocabulary,
+    chunk: OracleChunk,
+    pose: np.ndarray,
+    camera: tuple[np.ndarray, np.ndarray, float],
+    size: tuple[int, int],
+    object_point: np.ndarray | None,
+    object_visible: bool,
+) -> Pointing:
     """Project the affordance and object points into the current view.
 
     Args:

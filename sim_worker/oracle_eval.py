@@ -15,8 +15,13 @@ from sim_worker.env import NavEnv
 from sim_worker.metrics import aggregate
 
 
-def evaluate_oracle(task: str, split: str = "val_unseen", episodes: int = 100,
-                    num_scenes: int = 25, progress: bool = True) -> dict[str, Any]:  # fmt: skip
+def evaluate_oracle(
+    task: str,
+    split: str = "val_unseen",
+    episodes: int = 100,
+    num_scenes: int = 25,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Run the oracle on ``episodes`` episodes (seeds 0..n-1 over ``num_scenes`` scenes)."""
     env = NavEnv(task=task, split=split, num_scenes=num_scenes)
     records = []
@@ -38,5 +43,10 @@ def evaluate_oracle(task: str, split: str = "val_unseen", episodes: int = 100,
     if progress:
         print(file=sys.stderr)
     env.close()
-    return {"task": task, "split": split, "episodes": episodes, "num_scenes": num_scenes,
-            "metrics": aggregate(records)}  # fmt: skip
+    return {
+        "task": task,
+        "split": split,
+        "episodes": episodes,
+        "num_scenes": num_scenes,
+        "metrics": aggregate(records),
+    }

@@ -80,21 +80,49 @@ CATEGORIES: dict[str, Category] = {
         Category("tree", "cylinder", (0.6, 0.6, 2.4), (0.2, 0.45, 0.15, 1), outdoor=True),
     )
 }
-SEEN = ("sofa", "bed", "table", "chair", "tv", "plant", "fridge", "toilet", "bookshelf",
-        "lamp", "cabinet", "bench", "tree")  # fmt: skip
+SEEN = (
+    "sofa",
+    "bed",
+    "table",
+    "chair",
+    "tv",
+    "plant",
+    "fridge",
+    "toilet",
+    "bookshelf",
+    "lamp",
+    "cabinet",
+    "bench",
+    "tree",
+)
 UNSEEN = ("piano", "washing machine", "bathtub", "trash can")
-SYNONYMS = {"couch": "sofa", "television": "tv", "potted plant": "plant",
-            "refrigerator": "fridge", "bookcase": "bookshelf", "cupboard": "cabinet",
-            "dining table": "table", "floor lamp": "lamp"}  # fmt: skip
+SYNONYMS = {
+    "couch": "sofa",
+    "television": "tv",
+    "potted plant": "plant",
+    "refrigerator": "fridge",
+    "bookcase": "bookshelf",
+    "cupboard": "cabinet",
+    "dining table": "table",
+    "floor lamp": "lamp",
+}
 
 ROOM_NAMES = {
     "apartment": ("living room", "bedroom", "kitchen", "bathroom", "study"),
-    "house": ("living room", "bedroom", "kitchen", "bathroom", "dining room", "study",
-              "laundry room", "hallway"),
+    "house": (
+        "living room",
+        "bedroom",
+        "kitchen",
+        "bathroom",
+        "dining room",
+        "study",
+        "laundry room",
+        "hallway",
+    ),
     "commercial": ("lobby", "shop", "cafe", "storage room", "office"),
     "institution": ("classroom", "office", "library", "corridor", "meeting room"),
     "outdoor": ("plaza", "garden", "courtyard", "park"),
-}  # fmt: skip
+}
 ROOM_FURNITURE = {
     "living room": ("sofa", "tv", "table", "chair", "plant", "lamp", "bookshelf", "piano"),
     "bedroom": ("bed", "cabinet", "lamp", "chair", "plant", "bookshelf"),
@@ -113,7 +141,7 @@ ROOM_FURNITURE = {
     "library": ("bookshelf", "table", "chair", "lamp", "sofa"),
     "corridor": ("bench", "plant", "trash can"),
     "meeting room": ("table", "chair", "tv", "plant"),
-}  # fmt: skip
+}
 OUTDOOR_FURNITURE = ("tree", "bench", "lamp", "trash can", "plant", "table", "chair")
 FOOTPRINT = {  # (min, max) side lengths (m)
     "apartment": ((8.0, 11.0), (7.0, 9.0)),
@@ -259,22 +287,31 @@ def _split_rooms(
         door = float(rng.uniform(span[0] + 0.4 + DOOR_WIDTH / 2, span[1] - 0.4 - DOOR_WIDTH / 2))
         t = WALL_THICK / 2
         if vertical:
-            walls += [(cut - t, y0, cut + t, door - DOOR_WIDTH / 2),
-                      (cut - t, door + DOOR_WIDTH / 2, cut + t, y1)]  # fmt: skip
+            walls += [
+                (cut - t, y0, cut + t, door - DOOR_WIDTH / 2),
+                (cut - t, door + DOOR_WIDTH / 2, cut + t, y1),
+            ]
             doors.append((cut, door))
             rooms[0:1] = [(x0, y0, cut, y1), (cut, y0, x1, y1)]
         else:
-            walls += [(x0, cut - t, door - DOOR_WIDTH / 2, cut + t),
-                      (door + DOOR_WIDTH / 2, cut - t, x1, cut + t)]  # fmt: skip
+            walls += [
+                (x0, cut - t, door - DOOR_WIDTH / 2, cut + t),
+                (door + DOOR_WIDTH / 2, cut - t, x1, cut + t),
+            ]
             doors.append((door, cut))
             rooms[0:1] = [(x0, y0, x1, cut), (x0, cut, x1, y1)]
     return rooms, walls, doors
 
 
-def _overlaps(a: tuple[float, float, float, float], b: tuple[float, float, float, float],
-              margin: float) -> bool:  # fmt: skip
-    return not (a[2] + margin <= b[0] or b[2] + margin <= a[0] or
-                a[3] + margin <= b[1] or b[3] + margin <= a[1])  # fmt: skip
+def _overlaps(
+    a: tuple[float, float, float, float], b: tuple[float, float, float, float], margin: float
+) -> bool:
+    return not (
+        a[2] + margin <= b[0]
+        or b[2] + margin <= a[0]
+        or a[3] + margin <= b[1]
+        or b[3] + margin <= a[1]
+    )
 
 
 def generate_scene(scene_id: str) -> SceneSpec:
@@ -289,13 +326,21 @@ def generate_scene(scene_id: str) -> SceneSpec:
     (wlo, whi), (dlo, dhi) = FOOTPRINT[scene_type]
     width, depth = float(rng.uniform(wlo, whi)), float(rng.uniform(dlo, dhi))
     t = WALL_THICK
-    perimeter = [(-t, -t, width + t, 0.0), (-t, depth, width + t, depth + t),
-                 (-t, 0.0, 0.0, depth), (width, 0.0, width + t, depth)]  # fmt: skip
+    perimeter = [
+        (-t, -t, width + t, 0.0),
+        (-t, depth, width + t, depth + t),
+        (-t, 0.0, 0.0, depth),
+        (width, 0.0, width + t, depth),
+    ]
     outdoor = scene_type == "outdoor"
     if outdoor:
         hw, hd = width / 2, depth / 2
-        rects = [(0.0, 0.0, hw, hd), (hw, 0.0, width, hd), (0.0, hd, hw, depth),
-                 (hw, hd, width, depth)]  # fmt: skip
+        rects = [
+            (0.0, 0.0, hw, hd),
+            (hw, 0.0, width, hd),
+            (0.0, hd, hw, depth),
+            (hw, hd, width, depth),
+        ]
         inner, doors = [], []
     else:
         target = {"apartment": 4, "house": 6, "commercial": 4, "institution": 6}[scene_type]
@@ -346,13 +391,25 @@ def generate_scene(scene_id: str) -> SceneSpec:
                 rgba = tuple(
                     float(np.clip(c + j, 0, 1)) for c, j in zip(cat.rgba[:3], jitter, strict=True)
                 )
-                objects.append(ObjectInstance(
-                    uid=f"{name.replace(' ', '_')}_{counts[name]}", category=name, pos=(x, y),
-                    size=(float(sx), float(sy), float(sz)), shape=cat.shape,
-                    rgba=(*rgba, 1.0), room=ri,
-                ))  # fmt: skip
+                objects.append(
+                    ObjectInstance(
+                        uid=f"{name.replace(' ', '_')}_{counts[name]}",
+                        category=name,
+                        pos=(x, y),
+                        size=(float(sx), float(sy), float(sz)),
+                        shape=cat.shape,
+                        rgba=(*rgba, 1.0),
+                        room=ri,
+                    )
+                )
                 break
     return SceneSpec(
-        scene_id=scene_id, scene_type=scene_type, split=split, width=width, depth=depth,
-        walls=tuple(perimeter + inner), rooms=rooms, objects=tuple(objects),
-    )  # fmt: skip
+        scene_id=scene_id,
+        scene_type=scene_type,
+        split=split,
+        width=width,
+        depth=depth,
+        walls=tuple(perimeter + inner),
+        rooms=rooms,
+        objects=tuple(objects),
+    )

@@ -37,7 +37,14 @@ from sim_worker.mjcf import NUM_PEOPLE, TIMESTEP, scene_xml  # noqa: E402
 from sim_worker.navmesh import NavGrid  # noqa: E402
 from sim_worker.scenes import GENERATOR_VERSION, SceneSpec, generate_scene  # noqa: E402
 
-__all__ = ["ExecOutcome", "MujocoSceneSimulator", "RenderError", "Timings"]
+__all__ = [
+    "ExecOutcome",
+    "MujocoSceneSimulator",
+    "RenderError",
+    "SceneAssets",
+    "SceneCache",
+    "Timings",
+]
 
 CONTROL_EVERY = 2  # physics steps per follower update
 PLAN_MARGIN = 0.15  # m of clearance beyond the robot radius on the planning grid
@@ -88,6 +95,37 @@ class ExecOutcome:
         return float(wrap_angle(self.end[2] - self.start[2]))
 
 
+@dataclass(frozen=True)
+class SceneAssets:
+    """CPU-side assets of a scene, shared by every simulator of a worker."""
+
+    spec: SceneSpec
+    xml: str
+    grid: NavGrid
+    scene_hash: str
+
+
+class SceneCache:
+    """Keeps ONE scene's assets resident (layout, MJCF, occupancy grid and its fields)."""
+
+    def __init__(self) -> None:
+        self._assets: SceneAssets | None = None
+        self.builds = 0
+
+    def get(self, scene_id: str, embodiment: Embodiment, width: int, height: int) -> SceneAssets:
+        """The assets of ``scene_id``, built if another scene (or none) is resident."""
+        a = self._assets
+        if a is not None and a.spec.scene_id == scene_id:
+            return a
+        spec = generate_scene(scene_id)
+        xml = scene_xml(spec, embodiment, width, height)
+        grid = NavGrid.from_scene(spec, robot_radius=embodiment.radius + PLAN_MARGIN)
+        digest = hashlib.sha256(f"gen{GENERATOR_VERSION}\n{xml}".encode()).hexdigest()[:16]
+        self._assets = SceneAssets(spec, xml, grid, digest)
+        self.builds += 1
+        return self._assets
+
+
 @dataclass
 class _Resident:
     spec: SceneSpec
@@ -110,10 +148,18 @@ class MujocoSceneSimulator:
         height: Render height (px).
         dt: Seconds between waypoints of a decoded chunk.
         decision_period: Seconds of a chunk executed per decision.
+        cache: Shared scene assets (one per worker); a private one by default.
     """
 
-    def __init__(self, embodiment: str | Embodiment = "wheeled", width: int = 96, height: int = 96,
-                 dt: float = 0.2, decision_period: float = 1.0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        embodiment: str | Embodiment = "wheeled",
+        width: int = 96,
+        height: int = 96,
+        dt: float = 0.2,
+        decision_period: float = 1.0,
+        cache: SceneCache | None = None,
+    ) -> None:
         if isinstance(embodiment, str):
             if embodiment not in EMBODIMENTS:
                 raise ValueError(
@@ -125,19 +171,24 @@ class MujocoSceneSimulator:
         self.dt, self.decision_period = dt, decision_period
         self.follower = TrajectoryFollower(embodiment, dt)
         self.timings = Timings()
+        self.cache = cache if cache is not None else SceneCache()
         self._res: _Resident | None = None
         self._camera = CameraPose(embodiment.cam_fovy, embodiment.cam_height, 0.0)
 
     # --- scene residency -------------------------------------------------------------------
 
     def load_scene(self, scene_id: str) -> bool:
-        """Make ``scene_id`` resident; returns True if it was built (False if already resident)."""
+        """Make ``scene_id`` resident; returns True if it was built (False if already resident).
+
+        The layout, MJCF and occupancy grid (with its cached geodesic fields) come from the
+        shared :class:`SceneCache`, so several simulators of one worker (the G rollouts of a
+        job) build them once; model, data and renderer are this simulator's own.
+        """
         if self._res is not None and self._res.spec.scene_id == scene_id:
             return False
         start = time.perf_counter()
-        spec = generate_scene(scene_id)
-        xml = scene_xml(spec, self.embodiment, self.width, self.height)
-        model = mujoco.MjModel.from_xml_string(xml)
+        assets = self.cache.get(scene_id, self.embodiment, self.width, self.height)
+        model = mujoco.MjModel.from_xml_string(assets.xml)
         data = mujoco.MjData(model)
         if self._res is not None:
             self._res.renderer.close()
@@ -151,17 +202,25 @@ class MujocoSceneSimulator:
                 "(libosmesa6) and set MUJOCO_GL=osmesa. MUJOCO_GL must be set before mujoco is "
                 "first imported (importing sim_worker first does that)."
             ) from exc
-        grid = NavGrid.from_scene(spec, robot_radius=self.embodiment.radius + PLAN_MARGIN)
-        digest = hashlib.sha256(f"gen{GENERATOR_VERSION}\n{xml}".encode()).hexdigest()[:16]
         robot_geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "robot_body")
         robot_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "robot")
         person_geoms = [
-            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"person{i}_{p}")
-             for p in ("torso", "legs", "head")]
+            [
+                mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"person{i}_{p}")
+                for p in ("torso", "legs", "head")
+            ]
             for i in range(NUM_PEOPLE)
-        ]  # fmt: skip
+        ]
         self._res = _Resident(
-            spec, model, data, renderer, grid, digest, robot_geom, robot_body, person_geoms
+            assets.spec,
+            model,
+            data,
+            renderer,
+            assets.grid,
+            assets.scene_hash,
+            robot_geom,
+            robot_body,
+            person_geoms,
         )
         self.timings.build += time.perf_counter() - start
         self.timings.scene_loads += 1
@@ -224,8 +283,13 @@ class MujocoSceneSimulator:
         q = self.resident.data.qpos
         return np.array([q[0], q[1], float(wrap_angle(q[2]))])
 
-    def set_person(self, index: int, xy: np.ndarray | None, yaw: float = 0.0,
-                   shirt: tuple[float, float, float, float] | None = None) -> None:  # fmt: skip
+    def set_person(
+        self,
+        index: int,
+        xy: np.ndarray | None,
+        yaw: float = 0.0,
+        shirt: tuple[float, float, float, float] | None = None,
+    ) -> None:
         """Place person ``index`` at ``xy`` facing ``yaw`` (None parks it out of sight)."""
         r = self.resident
         body = r.model.body(f"person{index}")
@@ -240,8 +304,9 @@ class MujocoSceneSimulator:
 
     # --- execution -----------------------------------------------------------------------
 
-    def execute(self, waypoints: np.ndarray,
-                on_control: Callable[[float], None] | None = None) -> ExecOutcome:  # fmt: skip
+    def execute(
+        self, waypoints: np.ndarray, on_control: Callable[[float], None] | None = None
+    ) -> ExecOutcome:
         """Run the first ``decision_period`` seconds of a chunk through the follower.
 
         Args:

@@ -21,8 +21,9 @@ CYAN, MAGENTA = (0, 230, 255), (255, 0, 220)
 
 def draw_points(frame: np.ndarray, apos_uv, opos_uv, scale: int = 3) -> Image.Image:
     """Upscale a frame and mark the affordance (cyan) and object (magenta) points."""
-    img = Image.fromarray(frame).resize((frame.shape[1] * scale, frame.shape[0] * scale),
-                                        Image.NEAREST)  # fmt: skip
+    img = Image.fromarray(frame).resize(
+        (frame.shape[1] * scale, frame.shape[0] * scale), Image.NEAREST
+    )
     draw = ImageDraw.Draw(img)
     for uv, color in ((apos_uv, CYAN), (opos_uv, MAGENTA)):
         if uv is not None:
@@ -64,8 +65,9 @@ def topdown_map(env: NavEnv, path: np.ndarray, size: int = 288) -> Image.Image:
     return pil
 
 
-def render_episode(task: str, scene_id: str, seed: int, out: str | Path,
-                   max_frames: int = 8, max_steps: int = 120) -> dict:  # fmt: skip
+def render_episode(
+    task: str, scene_id: str, seed: int, out: str | Path, max_frames: int = 8, max_steps: int = 120
+) -> dict:
     """Run an oracle episode and write it to ``out`` (``.png`` sheet or ``.gif``).
 
     Returns:
@@ -79,8 +81,12 @@ def render_episode(task: str, scene_id: str, seed: int, out: str | Path,
     shots = []
     for _ in range(max_steps):
         o = info["oracle"]
-        shots.append((draw_points(obs["rgb"], o["apos_uv"], o["opos_uv"]),
-                      topdown_map(env, np.asarray(env.task.path))))  # fmt: skip
+        shots.append(
+            (
+                draw_points(obs["rgb"], o["apos_uv"], o["opos_uv"]),
+                topdown_map(env, np.asarray(env.task.path)),
+            )
+        )
         obs, _, term, trunc, info = env.step({"waypoints": o["waypoints"], "stop": int(o["stop"])})
         if term or trunc:
             break
@@ -112,5 +118,11 @@ def render_episode(task: str, scene_id: str, seed: int, out: str | Path,
         sheet.save(out)
     metrics = info.get("metrics", {})
     env.close()
-    return {"task": task, "scene_id": scene_id, "seed": seed, "instruction": env.task.instruction,
-            "metrics": metrics, "out": str(out)}  # fmt: skip
+    return {
+        "task": task,
+        "scene_id": scene_id,
+        "seed": seed,
+        "instruction": env.task.instruction,
+        "metrics": metrics,
+        "out": str(out),
+    }

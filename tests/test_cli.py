@@ -2,6 +2,8 @@
 
 import json
 
+import numpy as np
+
 from rl_service.cli import main
 
 
@@ -46,3 +48,26 @@ def test_bench_rvq_small(capsys, tmp_path):
     ratio = prefix["L3"]["ade_cm"] / report["baseline"]["ade_cm"]
     assert abs(report["ratio_ade_rvq_to_baseline"] - ratio) < 1e-12
     assert report["rvq"]["encode_traj_per_s"] > 0
+
+
+def test_render_episode_png_and_gif(tmp_path, capsys):
+    from PIL import Image
+
+    png, gif = tmp_path / "ep.png", tmp_path / "ep.gif"
+    args = ["render-episode", "--task", "objectnav", "--scene", "apartment-val_unseen-0000"]
+    assert main([*args, "--seed", "1", "--out", str(png)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["metrics"]["success"] == 1.0
+    img = np.asarray(Image.open(png).convert("RGB"))
+    assert img.shape[1] > 4 * 96 and img.std() > 20  # frames and a map, not blank
+    assert main([*args, "--seed", "1", "--out", str(gif)]) == 0
+    assert Image.open(gif).n_frames >= 2
+    assert main([*args, "--seed", "1", "--out", str(tmp_path / "ep.jpg")]) == 2
+    assert "expected a .png or .gif" in capsys.readouterr().err
+
+
+def test_oracle_eval_small(capsys):
+    assert main(["oracle-eval", "--task", "tracking", "--episodes", "2", "--scenes", "2"]) == 0
+    (result,) = json.loads(capsys.readouterr().out)
+    assert result["task"] == "tracking" and 0.0 <= result["metrics"]["success"] <= 1.0
+    assert "tr" in result["metrics"] and "cr" in result["metrics"]

@@ -13,8 +13,11 @@ import time
 from typing import Any
 
 
-def run(episodes_per_scene: int = 4, tasks: tuple[str, ...] = ("vln", "objectnav", "tracking"),
-        single_core: bool = True) -> dict[str, Any]:  # fmt: skip
+def run(
+    episodes_per_scene: int = 4,
+    tasks: tuple[str, ...] = ("vln", "objectnav", "tracking"),
+    single_core: bool = True,
+) -> dict[str, Any]:
     """Benchmark the simulator; see the module docstring."""
     if single_core and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
@@ -28,6 +31,7 @@ def run(episodes_per_scene: int = 4, tasks: tuple[str, ...] = ("vln", "objectnav
     for task in tasks:
         env = NavEnv(task=task, split="val_unseen", oracle_labels=False)
         oracle_s = step_s = 0.0
+        parts = {"physics": 0.0, "follower": 0.0, "render": 0.0}
         decisions = 0
         builds = []
         for i, stype in enumerate(SCENE_TYPES):
@@ -40,28 +44,35 @@ def run(episodes_per_scene: int = 4, tasks: tuple[str, ...] = ("vln", "objectnav
                 while True:
                     t0 = time.perf_counter()
                     chunk, _ = env.task.oracle()
+                    before = {k: getattr(env.sim.timings, k) for k in parts}
                     t1 = time.perf_counter()
                     _, _, term, trunc, _ = env.step(
                         {"waypoints": chunk.waypoints, "stop": int(chunk.stop)}
                     )
                     t2 = time.perf_counter()
+                    for k in parts:
+                        parts[k] += getattr(env.sim.timings, k) - before[k]
                     oracle_s += t1 - t0
                     step_s += t2 - t1
                     decisions += 1
                     if term or trunc:
                         break
         t = env.sim.timings
-        task_s = step_s - t.physics - t.follower - t.render
+        task_s = step_s - sum(parts.values())
         report["tasks"][task] = {
             "decisions": decisions,
             "decisions_per_s": decisions / step_s,
             "ms_per_decision": 1e3 * step_s / decisions,
-            "split_ms": {"physics": 1e3 * t.physics / decisions, "follower": 1e3 * t.follower / decisions,
-                         "render": 1e3 * t.render / decisions, "task_logic": 1e3 * task_s / decisions},
+            "split_ms": {
+                "physics": 1e3 * parts["physics"] / decisions,
+                "follower": 1e3 * parts["follower"] / decisions,
+                "render": 1e3 * parts["render"] / decisions,
+                "task_logic": 1e3 * task_s / decisions,
+            },
             "oracle_ms_per_decision": 1e3 * oracle_s / decisions,
             "scene_build_s_mean": float(np.mean(builds)),
             "scene_loads": t.scene_loads,
             "resolution": [env.sim.width, env.sim.height],
-        }  # fmt: skip
+        }
         env.close()
     return report

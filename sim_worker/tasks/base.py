@@ -101,8 +101,13 @@ class NavTask:
 
     name: ClassVar[str] = "base"
 
-    def __init__(self, sim: MujocoSceneSimulator, cfg: NavrlConfig, vocab: Vocabulary,
-                 randomize_camera: bool = True) -> None:  # fmt: skip
+    def __init__(
+        self,
+        sim: MujocoSceneSimulator,
+        cfg: NavrlConfig,
+        vocab: Vocabulary,
+        randomize_camera: bool = True,
+    ) -> None:
         self.sim, self.cfg, self.vocab = sim, cfg, vocab
         self.randomize_camera = randomize_camera
         self.rng = np.random.default_rng(0)
@@ -124,8 +129,9 @@ class NavTask:
         )
         s = self.cfg.sim
         cam_rng = self.rng if self.randomize_camera else None
-        self.sim.set_camera(sample_camera(cam_rng, self.sim.embodiment, s.fov_range, s.height_range,
-                                          s.pitch_range))  # fmt: skip
+        self.sim.set_camera(
+            sample_camera(cam_rng, self.sim.embodiment, s.fov_range, s.height_range, s.pitch_range)
+        )
         self.steps = 0
         self.collided = self.stopped = self.done = False
         pose = self._sample()
@@ -151,8 +157,10 @@ class NavTask:
         terminated, truncated = self._after_step(outcome, plan, bool(stop))
         if not (terminated or truncated) and self.steps >= self.cfg.sim.max_steps:
             truncated = True
-        info: dict[str, Any] = {"events": {n: bool(events & b) for b, n in EVENT_NAMES.items()},
-                                "step": self.steps}  # fmt: skip
+        info: dict[str, Any] = {
+            "events": {n: bool(events & b) for b, n in EVENT_NAMES.items()},
+            "step": self.steps,
+        }
         reward = 0.0
         if terminated or truncated:
             self.done = True
@@ -166,8 +174,15 @@ class NavTask:
         chunk = self._oracle_chunk()
         point, geoms = self._object_point()
         visible = point is not None and self.sim.line_of_sight(point, geoms)
-        labels = pointing_labels(self.vocab, chunk, self.sim.pose(), self.sim.camera_params(),
-                                 (self.sim.width, self.sim.height), point, visible)  # fmt: skip
+        labels = pointing_labels(
+            self.vocab,
+            chunk,
+            self.sim.pose(),
+            self.sim.camera_params(),
+            (self.sim.width, self.sim.height),
+            point,
+            visible,
+        )
         return chunk, labels
 
     @property

@@ -21,8 +21,16 @@ from sim_worker.scenes import ObjectInstance, SceneSpec
 __all__ = ["INSTRUCTION_TYPES", "SECTORS", "make_instruction", "sector_of"]
 
 INSTRUCTION_TYPES = ("base", "direction", "relation", "extremum", "ordinal")
-SECTORS = ("ahead", "front-left", "left", "behind-left", "behind", "behind-right", "right",
-           "front-right")  # fmt: skip
+SECTORS = (
+    "ahead",
+    "front-left",
+    "left",
+    "behind-left",
+    "behind",
+    "behind-right",
+    "right",
+    "front-right",
+)
 TURN_VERB = {
     "ahead": "Go straight ahead",
     "front-left": "Bear left",
@@ -61,9 +69,13 @@ def _phrase(cat: str) -> str:
 
 
 def make_instruction(
-    kind: str, target: ObjectInstance, spec: SceneSpec, pose: np.ndarray,
-    distances: dict[str, float], rng: np.random.Generator,
-) -> str | None:  # fmt: skip
+    kind: str,
+    target: ObjectInstance,
+    spec: SceneSpec,
+    pose: np.ndarray,
+    distances: dict[str, float],
+    rng: np.random.Generator,
+) -> str | None:
     """An instruction of type ``kind`` that picks out ``target`` uniquely, or None if impossible.
 
     Args:
@@ -79,9 +91,11 @@ def make_instruction(
     if kind == "base":
         if sum(o.room == target.room for o in same) != 1:
             return None
-        forms = (f"Walk to the {target.category} in the {room}.",
-                 f"Go into the {room} and stop by the {target.category}.",
-                 f"Head to the {room} and wait next to the {target.category}.")  # fmt: skip
+        forms = (
+            f"Walk to the {target.category} in the {room}.",
+            f"Go into the {room} and stop by the {target.category}.",
+            f"Head to the {room} and wait next to the {target.category}.",
+        )
         return str(rng.choice(forms))
     if kind == "direction":
         sector = sector_of(pose, target.pos)

@@ -25,8 +25,13 @@ from sim_worker.tasks.goals import footprint_distance, object_field, object_poin
 __all__ = ["ObjectNavTask"]
 
 VOCAB_SPLITS = ("seen", "synonym", "unseen")
-TEMPLATES = ("Find the {w}.", "Go to a {w} and stop next to it.", "Search for the {w}.",
-             "Navigate to the {w}.", "Where is the {w}? Go there.")  # fmt: skip
+TEMPLATES = (
+    "Find the {w}.",
+    "Go to a {w} and stop next to it.",
+    "Search for the {w}.",
+    "Navigate to the {w}.",
+    "Where is the {w}? Go there.",
+)
 ORACLE_REACH = 0.5  # m from the footprint where the expert stops (success radius is 1.0 m)
 
 
@@ -105,7 +110,13 @@ class ObjectNavTask(NavTask):
         success = self.stopped and d_final <= self.cfg.rewards.obj.success_radius
         length = self.path_length
         terms = reward_obj(success, self.d0, length, d_final, self.cfg.rewards.obj)
-        metrics = {"success": float(success), "spl": spl(success, self.d0, length),
-                   "d_final": d_final, "d_initial": self.d0, "path_length": length,
-                   "steps": float(self.steps), "collision": float(self.collided)}  # fmt: skip
+        metrics = {
+            "success": float(success),
+            "spl": spl(success, self.d0, length),
+            "d_final": d_final,
+            "d_initial": self.d0,
+            "path_length": length,
+            "steps": float(self.steps),
+            "collision": float(self.collided),
+        }
         return metrics, terms

@@ -56,8 +56,13 @@ YIELD_RANGE = 0.9  # m: a distractor does not step closer than this to the robot
 FINISH_DWELL = 2.0  # s the target stands at its route's end before the episode ends naturally
 LOST_STEPS = 8  # consecutive decisions without sight of the target ...
 LOST_RANGE = 6.0  # m ... while this far away: lost beyond recovery
-SHIRTS = ((0.85, 0.15, 0.15, 1), (0.15, 0.35, 0.85, 1), (0.95, 0.75, 0.1, 1), (0.2, 0.7, 0.3, 1),
-          (0.6, 0.2, 0.7, 1))  # fmt: skip
+SHIRTS = (
+    (0.85, 0.15, 0.15, 1),
+    (0.15, 0.35, 0.85, 1),
+    (0.95, 0.75, 0.1, 1),
+    (0.2, 0.7, 0.3, 1),
+    (0.6, 0.2, 0.7, 1),
+)
 
 
 class TrackingTask(NavTask):
@@ -213,12 +218,22 @@ class TrackingTask(NavTask):
         th = self.target.heading(self.clock)
         behind = float(np.dot(pose[:2] - tgt, (np.cos(th), np.sin(th)))) < 0.0
         early = self.collided or self.lost
-        success = (not early and c.success_min_dist <= delta <= c.success_max_dist and behind
-                   and abs(bearing) <= c.success_max_bearing)  # fmt: skip
+        success = (
+            not early
+            and c.success_min_dist <= delta <= c.success_max_dist
+            and behind
+            and abs(bearing) <= c.success_max_bearing
+        )
         terms = reward_evt(success, self.collided, self.q, self.m, not early, c)
         tr = float(np.mean(self.tracked)) if self.tracked else 0.0
-        metrics = {"success": float(success), "tr": tr, "cr": float(self.collided),
-                   "lost": float(self.lost), "final_range": delta, "steps": float(self.steps),
-                   "collision": float(self.collided),
-                   "dt": float(self.variant == "dt")}  # fmt: skip
+        metrics = {
+            "success": float(success),
+            "tr": tr,
+            "cr": float(self.collided),
+            "lost": float(self.lost),
+            "final_range": delta,
+            "steps": float(self.steps),
+            "collision": float(self.collided),
+            "dt": float(self.variant == "dt"),
+        }
         return metrics, terms

@@ -108,8 +108,15 @@ class VLNTask(NavTask):
         score = ndtw(path, self.reference, threshold=3.0)
         terms = reward_vln(success, score, d_final, timeout, c)
         length = self.path_length
-        metrics = {"success": float(success), "spl": spl(success, self.d0, length),
-                   "ne": d_final, "os": float(oracle_success(self.distances, c.success_radius)),
-                   "ndtw": score, "d_initial": self.d0, "path_length": length,
-                   "steps": float(self.steps), "collision": float(self.collided)}  # fmt: skip
+        metrics = {
+            "success": float(success),
+            "spl": spl(success, self.d0, length),
+            "ne": d_final,
+            "os": float(oracle_success(self.distances, c.success_radius)),
+            "ndtw": score,
+            "d_initial": self.d0,
+            "path_length": length,
+            "steps": float(self.steps),
+            "collision": float(self.collided),
+        }
         return metrics, terms

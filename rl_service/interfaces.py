@@ -1,0 +1,102 @@
+"""The Protocols the processes meet through.
+
+So far: :class:`SceneSimulator`, what a simulator worker drives. MuJoCo is the built-in
+implementation (``sim_worker.episode_sim.MujocoEpisodeSim``); a user with Habitat or another
+simulator implements this protocol and keeps the whole service.
+
+Offers:
+    SceneSimulator, SimStep, ExpertLabel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = ["ExpertLabel", "SceneSimulator", "SimStep"]
+
+
+@dataclass(frozen=True)
+class SimStep:
+    """What one decision produced.
+
+    Attributes:
+        frame: ``[H, W, 3]`` uint8, the new egocentric view.
+        events: Event bitmask (``rl_service.messages.EVENT_*``).
+        terminated: The task ended the episode (stop, success, target lost, collision...).
+        truncated: The decision budget ran out.
+        reward: Terminal reward on the last decision, 0 before.
+        metrics: Task metrics, on the last decision only.
+        reward_terms: The reward's terms (``reward_total``, ``reward_<term>``), last decision.
+    """
+
+    frame: np.ndarray
+    events: int
+    terminated: bool
+    truncated: bool
+    reward: float
+    metrics: dict[str, float] = field(default_factory=dict)
+    reward_terms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def done(self) -> bool:
+        """The episode is over."""
+        return self.terminated or self.truncated
+
+
+@dataclass(frozen=True)
+class ExpertLabel:
+    """The oracle's label for the current state.
+
+    Attributes:
+        z: ``[T, 3]`` expert chunk as relative motions (the RVQ tokenizer's input).
+        waypoints: ``[T, 3]`` the same chunk integrated, robot frame.
+        stop: The expert stops here.
+        apos: Affordance index (grid cell or reserved index).
+        opos: Object index (grid cell or reserved index).
+    """
+
+    z: np.ndarray
+    waypoints: np.ndarray
+    stop: bool
+    apos: int
+    opos: int
+
+
+@runtime_checkable
+class SceneSimulator(Protocol):
+    """A simulator holding one resident scene and running episodes in it.
+
+    Call sequence (one simulator per concurrent episode; a worker's simulators may share
+    the scene's CPU-side assets)::
+
+        sim.load_scene("house-train-0003")          # once per scene; False if resident
+        frame, instruction = sim.reset("vln", 17)    # episode seed within the scene
+        while True:
+            step = sim.execute(waypoints, stop)      # waypoints [T, 3], robot frame
+            if step.done:
+                break                                # step.metrics, step.reward_terms
+    """
+
+    @property
+    def scene_hash(self) -> str:
+        """Hash of the resident scene's content."""
+        ...
+
+    def load_scene(self, scene_id: str) -> bool:
+        """Make a scene resident; True if it had to be built."""
+        ...
+
+    def reset(self, task: str, episode_seed: int) -> tuple[np.ndarray, str]:
+        """Start an episode of ``task``; returns the first frame and the instruction."""
+        ...
+
+    def execute(self, waypoints: np.ndarray, stop: bool) -> SimStep:
+        """Execute one decision."""
+        ...
+
+    def expert(self) -> ExpertLabel:
+        """The oracle's label for the current state."""
+        ...
