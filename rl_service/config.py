@@ -146,13 +146,13 @@ class HistoryConfig(Section):
         8.0, "decision steps", "Decay tau_s of f_s = f_max exp(-dT/tau_s)" + _NO_VALUE, gt=0
     )
     tau_p: float = param(  # decision steps
-        16.0, "decision steps", "tau_p of stride max(1, floor(exp(dT/tau_p)))" + _NO_VALUE, gt=0
+        2.0, "decision steps", "tau_p of stride max(1, floor(exp(dT/tau_p)))" + _NO_VALUE, gt=0
     )
     max_frames: int = param(  # count
-        16, "count", "Most history frames kept besides the current view" + _NO_VALUE, ge=0
+        8, "count", "Most history frames kept besides the current view" + _NO_VALUE, ge=0
     )
     visual_token_budget: int = param(  # tokens
-        1024, "tokens", "Cap on visual tokens per context" + _NO_VALUE, ge=1
+        192, "tokens", "Cap on visual tokens per context (CPU default)" + _NO_VALUE, ge=1
     )
 
 
@@ -377,11 +377,60 @@ class PoolConfig(Section):
 
 
 @dataclass(frozen=True)
+class SFTConfig(Section):
+    """Expert data collection, supervised fine-tuning and DAgger (paper: Navigation Data, SFT)."""
+
+    episodes_per_task: int = param(  # count
+        300, "count", "Oracle episodes collected per task family" + _NO_VALUE, ge=1
+    )
+    train_scenes: int = param(40, "count", "Train scenes the episodes spread over.", ge=1)  # count
+    stop_cap: float = param(  # unitless
+        0.02, "unitless", "Largest share of stop samples in the mixture (paper: 2%).", gt=0, le=1
+    )
+    cluster_cap: float = param(  # unitless
+        0.05, "unitless", "Largest share of one L0 trajectory cluster (paper: 5%).", gt=0, le=1
+    )
+    batch_size: int = param(32, "count", "Samples per optimiser step.", ge=1)  # count
+    pack_len: int = param(  # tokens
+        1024, "tokens", "Length of a packed training row (sequence packing).", ge=64
+    )
+    lr: float = param(3e-4, "1/step", "AdamW learning rate" + _NO_VALUE, gt=0)  # 1/step
+    max_steps: int = param(4000, "count", "Optimiser steps at most.", ge=1)  # count
+    time_budget_min: float = param(  # min
+        25.0, "min", "Wall-clock budget of one SFT run; stops early when spent.", gt=0
+    )
+    pointing: bool = param(  # unitless
+        True, "unitless", "Supervise the pointing tokens; False is the paper's ablation."
+    )
+    dagger_rounds: int = param(0, "count", "DAgger rounds after the first SFT.", ge=0)  # count
+    dagger_episodes: int = param(  # count
+        60, "count", "Policy episodes per task family per DAgger round.", ge=1
+    )
+    seed: int = param(0, "unitless", "Seed of data collection and training.", ge=0)  # unitless
+
+
+@dataclass(frozen=True)
+class PolicyConfig(Section):
+    """The built-in VLM: sizes come from the preset."""
+
+    preset: Literal["tiny", "small"] = param(  # unitless
+        "small", "unitless", "Model size preset: tiny (tests) or small (quickstart)."
+    )
+    max_instruction_bytes: int = param(  # tokens
+        96, "tokens", "Instruction bytes kept (longer ones are cut).", ge=8
+    )
+    dtype: Literal["float32", "bfloat16"] = param(  # unitless
+        "float32", "unitless", "Inference dtype (bfloat16 pays on CPUs with AMX)."
+    )
+
+
+@dataclass(frozen=True)
 class LearnerConfig(Section):
     """Learner: GRPO, the episode pool and the iteration schedule."""
 
     grpo: GRPOConfig = section(GRPOConfig, "GRPO objective and batch shape.")
     pool: PoolConfig = section(PoolConfig, "Difficulty-binned episode pool.")
+    sft: SFTConfig = section(SFTConfig, "Expert data, SFT and DAgger.")
     iterations: int = param(100, "count", "GRPO iterations to run" + _NO_VALUE, ge=1)  # count
     checkpoint_every: int = param(10, "count", "Iterations between checkpoints.", ge=1)  # count
 
@@ -411,6 +460,7 @@ class NavrlConfig(Section):
     tokens: TokensConfig = section(TokensConfig, "The 5-token decision interface.")
     rvq: RVQConfig = section(RVQConfig, "Residual VQ action tokenizer.")
     history: HistoryConfig = section(HistoryConfig, "Visual history compression.")
+    policy: PolicyConfig = section(PolicyConfig, "The built-in policy model.")
     sim: SimConfig = section(SimConfig, "Simulation and camera randomisation.")
     rewards: RewardsConfig = section(RewardsConfig, "Task-specific terminal rewards.")
     inference: InferenceConfig = section(InferenceConfig, "Inference server.")

@@ -235,8 +235,8 @@ def _error(overrides: object) -> str:
         ({"rewards.evtt.alpha0": 0.1}, "rewards.evtt: unknown key, did you mean 'evt'?"),
         (
             {"zzz": 1},
-            "zzz: unknown key, expected one of transport, tokens, rvq, history, sim, rewards,"
-            " inference, learner, fleet",
+            "zzz: unknown key, expected one of transport, tokens, rvq, history, policy, sim,"
+            " rewards, inference, learner, fleet",
         ),
         # Wrong types: a bool is not an int (nor a float), a float is not an int.
         (

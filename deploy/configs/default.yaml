@@ -66,11 +66,19 @@ history:  # Visual history compression.
   # Decay tau_s of f_s = f_max exp(-dT/tau_s); the paper gives no value.
   tau_s: 8.0  # decision steps
   # tau_p of stride max(1, floor(exp(dT/tau_p))); the paper gives no value.
-  tau_p: 16.0  # decision steps
+  tau_p: 2.0  # decision steps
   # Most history frames kept besides the current view; the paper gives no value.
-  max_frames: 16  # count
-  # Cap on visual tokens per context; the paper gives no value.
-  visual_token_budget: 1024  # tokens
+  max_frames: 8  # count
+  # Cap on visual tokens per context (CPU default); the paper gives no value.
+  visual_token_budget: 192  # tokens
+
+policy:  # The built-in policy model.
+  # Model size preset: tiny (tests) or small (quickstart).
+  preset: small  # unitless
+  # Instruction bytes kept (longer ones are cut).
+  max_instruction_bytes: 96  # tokens
+  # Inference dtype (bfloat16 pays on CPUs with AMX).
+  dtype: float32  # unitless
 
 sim:  # Simulation and camera randomisation.
   # Rendered RGB width (CPU default; the paper streams 480).
@@ -184,6 +192,33 @@ learner:  # GRPO learner.
     share_always: 0.1  # unitless
     # Pool share of never-solved episodes.
     share_never: 0.1  # unitless
+  sft:  # Expert data, SFT and DAgger.
+    # Oracle episodes collected per task family; the paper gives no value.
+    episodes_per_task: 300  # count
+    # Train scenes the episodes spread over.
+    train_scenes: 40  # count
+    # Largest share of stop samples in the mixture (paper: 2%).
+    stop_cap: 0.02  # unitless
+    # Largest share of one L0 trajectory cluster (paper: 5%).
+    cluster_cap: 0.05  # unitless
+    # Samples per optimiser step.
+    batch_size: 32  # count
+    # Length of a packed training row (sequence packing).
+    pack_len: 1024  # tokens
+    # AdamW learning rate; the paper gives no value.
+    lr: 0.0003  # 1/step
+    # Optimiser steps at most.
+    max_steps: 4000  # count
+    # Wall-clock budget of one SFT run; stops early when spent.
+    time_budget_min: 25.0  # min
+    # Supervise the pointing tokens; False is the paper's ablation.
+    pointing: true  # unitless
+    # DAgger rounds after the first SFT.
+    dagger_rounds: 0  # count
+    # Policy episodes per task family per DAgger round.
+    dagger_episodes: 60  # count
+    # Seed of data collection and training.
+    seed: 0  # unitless
   # GRPO iterations to run; the paper gives no value.
   iterations: 100  # count
   # Iterations between checkpoints.
