@@ -123,7 +123,12 @@ class NavEnv(gym.Env):
             scene = scene_ids(self.split, self.num_scenes)[episode_seed % self.num_scenes]
         switched = self.episodes.load_scene(scene)
         self._frame, instruction = self.episodes.reset(self.task_name, episode_seed)
+        task = self.task
+        episode_type = getattr(task, "kind", None) or getattr(task, "vocab_split", None)
+        episode_type = episode_type or getattr(task, "variant", "")
         info = {
+            "scene_type": self.sim.spec.scene_type,
+            "episode_type": episode_type,
             "scene_id": scene,
             "scene_hash": self.sim.scene_hash,
             "scene_switched": switched,

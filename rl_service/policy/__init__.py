@@ -1,0 +1,65 @@
+"""Policies behind one protocol, shared by the inference server and the learner.
+
+Call sequence::
+
+    policy = TorchPolicy(model, vocab, cfg.history)          # or load_policy(checkpoint)
+    feats = policy.encode_frames(frames)                      # [N, P, d], cached per episode
+    ctx = policy.context([EpisodeInput(instruction, feats_of_episode), ...])
+    tokens, behaviour_lp = policy.sample(ctx, n_tokens=5)     # constrained decoding
+    new_lp = policy.logprobs(ctx, tokens)                     # teacher forcing (learner)
+
+Offers:
+    PolicyBackend (Protocol), TorchPolicy, EpisodeInput, Context, NavVLM, save_policy,
+    load_policy.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import torch
+
+from rl_service.policy.backend import Context, EpisodeInput, TorchPolicy
+from rl_service.policy.checkpoint import load_policy, save_policy
+from rl_service.policy.model import NavVLM
+from rl_service.tokens import Vocabulary
+
+__all__ = [
+    "Context",
+    "EpisodeInput",
+    "NavVLM",
+    "PolicyBackend",
+    "TorchPolicy",
+    "load_policy",
+    "save_policy",
+]
+
+
+@runtime_checkable
+class PolicyBackend(Protocol):
+    """What the inference server and the learner need from a policy."""
+
+    vocab: Vocabulary
+    policy_version: int
+
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """Encode frames once; the result is reused for every later decision of the episode."""
+        ...
+
+    def context(self, inputs: list[EpisodeInput]) -> Context:
+        """Assemble a batch of contexts (instruction, compressed history, current view)."""
+        ...
+
+    def sample(
+        self,
+        ctx: Context,
+        n_tokens: int = 5,
+        greedy: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Constrained decoding: token ids and their behaviour log-probs, ``[B, n]`` each."""
+        ...
+
+    def logprobs(self, ctx: Context, tokens: torch.Tensor) -> torch.Tensor:
+        """Exact teacher-forced log-probs ``[B, n]`` of given decision tokens."""
+        ...

@@ -1,0 +1,271 @@
+"""The built-in policy backend: contexts, constrained decoding, log-probs.
+
+A context is ``<bos> <instr> bytes... [<frame> <t_age> pooled-frame]... <img> frame <act>``;
+the decision tokens follow. Batches are left-padded so the decision positions line up;
+padded keys are masked and position ids count only real tokens, so a sample's numbers do not
+depend on what it is batched with. Sampling prefills the context once and decodes the 5
+tokens with a KV cache; teacher forcing runs context + tokens in one pass (padded, or packed
+several samples per row with a block-diagonal causal mask for SFT). Both apply the same
+family mask and the same log-softmax, so for an unchanged policy the importance ratio is 1
+to float precision.
+
+Offers:
+    EpisodeInput, Context, TorchPolicy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from rl_service.policy.history import grid_pool, select_history
+from rl_service.policy.model import NavVLM
+from rl_service.tokens import DECISION_FAMILIES, Vocabulary
+
+__all__ = ["Context", "EpisodeInput", "TorchPolicy"]
+
+NEG = -1e9
+
+
+@dataclass
+class EpisodeInput:
+    """One episode's state at a decision.
+
+    Attributes:
+        instruction: The instruction text.
+        frames: Encoded frames by decision index: a ``[T, P, d]`` tensor of decisions
+            ``0..T-1`` or a mapping ``step -> [P, d]``; only the frames the history plan of
+            ``step`` keeps are read (see :meth:`TorchPolicy.needed_steps`).
+        step: The current decision index; default the last row of a tensor.
+    """
+
+    instruction: str
+    frames: torch.Tensor | dict[int, torch.Tensor]
+    step: int | None = None
+
+    @property
+    def current(self) -> int:
+        """The current decision index."""
+        if self.step is not None:
+            return self.step
+        if isinstance(self.frames, dict):
+            return max(self.frames)
+        return self.frames.shape[0] - 1
+
+
+@dataclass
+class Context:
+    """A left-padded batch: embeddings ``[B, L, d]``, ``pos [B, L]``, ``valid [B, L]``."""
+
+    emb: torch.Tensor
+    pos: torch.Tensor
+    valid: torch.Tensor
+
+    @property
+    def batch(self) -> int:
+        """Rows in the batch."""
+        return self.emb.shape[0]
+
+
+def _causal_mask(valid: torch.Tensor) -> torch.Tensor:
+    """``[B, 1, L, L]`` bool: attend to valid keys at or before the query; pads see themselves."""
+    length = valid.shape[1]
+    causal = torch.ones(length, length, dtype=torch.bool, device=valid.device).tril()
+    mask = causal[None] & valid[:, None, :]
+    mask |= torch.eye(length, dtype=torch.bool, device=valid.device)[None]
+    return mask[:, None]
+
+
+class TorchPolicy:
+    """A :class:`NavVLM` with its vocabulary and history settings.
+
+    Args:
+        model: The network.
+        vocab: Token table (families, reserved indices).
+        history: ``HistoryConfig`` (f_max, tau_s, tau_p, max_frames, visual_token_budget).
+        max_instruction_bytes: Instruction bytes kept.
+        policy_version: Version stamped on everything this policy produces.
+    """
+
+    def __init__(
+        self,
+        model: NavVLM,
+        vocab: Vocabulary,
+        history,
+        max_instruction_bytes: int = 96,
+        policy_version: int = 0,
+    ) -> None:
+        if model.spec.vocab_size != vocab.size:
+            raise ValueError(
+                f"model vocab_size {model.spec.vocab_size} != vocabulary size {vocab.size}"
+            )
+        self.model, self.vocab, self.history = model, vocab, history
+        self.max_instruction_bytes = max_instruction_bytes
+        self.policy_version = policy_version
+        masks = torch.from_numpy(vocab.decision_masks())  # [5, V]
+        self._neg_mask = torch.where(masks, 0.0, NEG)  # additive family masks
+        sp = {n: vocab.special(n) for n in ("<bos>", "<instr>", "<frame>", "<img>", "<act>")}
+        self._special = sp
+
+    # --- frames and contexts ---------------------------------------------------------------
+
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """``[N, H, W, 3]`` uint8 -> ``[N, P, d]`` (cacheable per episode)."""
+        return self.model.encode_frames(frames)
+
+    def plan(self, step: int):
+        """The history plan of decision ``step``."""
+        h = self.history
+        return select_history(
+            step,
+            self.model.spec.grid,
+            h.f_max,
+            h.tau_s,
+            h.tau_p,
+            h.max_frames,
+            h.visual_token_budget,
+        )
+
+    def needed_steps(self, step: int) -> list[int]:
+        """Decision indices whose frames the context of ``step`` reads."""
+        return [step - a for a in self.plan(step).ages]
+
+    def _sequence(self, inp: EpisodeInput) -> torch.Tensor:
+        """Embeddings ``[L, d]`` of one context."""
+        tok = self.model.tok
+        step = inp.current
+        plan = self.plan(step)
+        text = list(inp.instruction.encode("utf-8")[: self.max_instruction_bytes])
+        ids = [self._special["<bos>"], self._special["<instr>"], *text]
+        parts = [tok(torch.tensor(ids))]
+        n_ts = self.vocab.num_timestamps
+        grid = self.model.spec.grid
+        for age, stride in zip(plan.ages, plan.strides, strict=True):
+            feats = inp.frames[step - age]  # [P, d]
+            if age == 0:
+                parts.append(tok(torch.tensor([self._special["<img>"]])))
+            else:
+                marker = [
+                    self._special["<frame>"],
+                    self.vocab.token("timestamp", min(age, n_ts - 1)),
+                ]
+                parts.append(tok(torch.tensor(marker)))
+            parts.append(grid_pool(feats, grid, stride))
+        parts.append(tok(torch.tensor([self._special["<act>"]])))
+        return torch.cat(parts)
+
+    def context(self, inputs: list[EpisodeInput]) -> Context:
+        """Left-padded batch of contexts."""
+        seqs = [self._sequence(i) for i in inputs]
+        length = max(s.shape[0] for s in seqs)
+        if length + 5 > self.model.spec.max_len:
+            raise ValueError(
+                f"context of {length} tokens exceeds max_len {self.model.spec.max_len}"
+            )
+        d = seqs[0].shape[1]
+        emb = seqs[0].new_zeros(len(seqs), length, d)
+        valid = torch.zeros(len(seqs), length, dtype=torch.bool)
+        for b, s in enumerate(seqs):
+            emb[b, length - s.shape[0] :] = s
+            valid[b, length - s.shape[0] :] = True
+        pos = (valid.long().cumsum(1) - 1).clamp_min(0)
+        return Context(emb, pos, valid)
+
+    # --- decoding ----------------------------------------------------------------------------
+
+    def _logprobs(self, logits: torch.Tensor, position: int | torch.Tensor) -> torch.Tensor:
+        """Log-softmax of ``logits [..., V]`` under the family mask of decision position(s)."""
+        return torch.log_softmax(logits.float() + self._neg_mask[position], dim=-1)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        ctx: Context,
+        n_tokens: int = 5,
+        greedy: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Constrained decoding of ``n_tokens`` (2 + RVQ prefix length) per row.
+
+        Returns:
+            ``(tokens [B, n] int64 ids, logprobs [B, n] float32)`` under the masked policy.
+        """
+        if not 3 <= n_tokens <= len(DECISION_FAMILIES):
+            raise ValueError(f"n_tokens: expected 3..5 (prefix length 1..3), got {n_tokens}")
+        logits, cache = self.model.prefill(ctx.emb, ctx.pos, _causal_mask(ctx.valid))
+        pos = ctx.pos[:, -1]
+        key_mask = ctx.valid
+        tokens, logps = [], []
+        for p in range(n_tokens):
+            lp = self._logprobs(logits, p)  # [B, V]
+            if greedy:
+                tok = lp.argmax(-1)
+            else:
+                tok = torch.multinomial(lp.exp(), 1, generator=generator)[:, 0]
+            tokens.append(tok)
+            logps.append(lp.gather(1, tok[:, None])[:, 0])
+            if p + 1 < n_tokens:
+                pos = pos + 1
+                key_mask = torch.cat([key_mask, torch.ones_like(key_mask[:, :1])], dim=1)
+                logits, cache = self.model.decode_step(tok, pos, key_mask, cache)
+        return torch.stack(tokens, 1), torch.stack(logps, 1)
+
+    def logprobs(self, ctx: Context, tokens: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced log-probs ``[B, n]`` of given decision tokens (differentiable)."""
+        n = tokens.shape[1]
+        x = torch.cat([ctx.emb, self.model.tok(tokens[:, :-1])], dim=1)
+        valid = torch.cat([ctx.valid, torch.ones_like(tokens[:, :-1], dtype=torch.bool)], dim=1)
+        pos = torch.cat(
+            [ctx.pos, ctx.pos[:, -1:] + torch.arange(1, n, device=tokens.device)], dim=1
+        )
+        logits = self.model(x, pos, _causal_mask(valid))[:, ctx.emb.shape[1] - 1 :]  # [B, n, V]
+        lp = self._logprobs(logits, torch.arange(n))  # [B, n, V]
+        return lp.gather(2, tokens[..., None])[..., 0]
+
+    def packed_logprobs(
+        self, seqs: list[torch.Tensor], tokens: torch.Tensor, pack_len: int
+    ) -> torch.Tensor:
+        """Teacher-forced log-probs with sequence packing (the SFT path).
+
+        Args:
+            seqs: Per-sample context embeddings ``[L_i, d]``.
+            tokens: ``[N, n]`` decision token ids.
+            pack_len: Row length; samples are packed greedily in order.
+
+        Returns:
+            ``[N, n]`` log-probs, equal to :meth:`logprobs` on the same samples.
+        """
+        n = tokens.shape[1]
+        rows: list[list[int]] = [[]]
+        used = 0
+        for i, s in enumerate(seqs):
+            need = s.shape[0] + n - 1
+            if rows[-1] and used + need > pack_len:
+                rows.append([])
+                used = 0
+            rows[-1].append(i)
+            used += need
+        out = torch.empty(len(seqs), n)
+        out_list: list[tuple[int, torch.Tensor]] = []
+        for members in rows:
+            parts, segs, poss, ends = [], [], [], []
+            offset = 0
+            for k, i in enumerate(members):
+                s = torch.cat([seqs[i], self.model.tok(tokens[i, :-1])])
+                parts.append(s)
+                segs.append(torch.full((s.shape[0],), k))
+                poss.append(torch.arange(s.shape[0]))
+                ends.append(offset + seqs[i].shape[0] - 1)
+                offset += s.shape[0]
+            x = torch.cat(parts)[None]
+            seg = torch.cat(segs)
+            length = seg.shape[0]
+            same = seg[:, None] == seg[None, :]
+            mask = (same & torch.ones(length, length, dtype=torch.bool).tril())[None, None]
+            logits = self.model(x, torch.cat(poss)[None], mask)[0]  # [length, V]
+            for k, i in enumerate(members):
+                lp = self._logprobs(logits[ends[k] : ends[k] + n], torch.arange(n))
+                out_list.append((i, lp.gather(1, tokens[i][:, None])[:, 0]))
+        out = torch.stack([lp for _, lp in sorted(out_list, key=lambda t: t[0])])
+        return out

@@ -1,0 +1,126 @@
+"""The built-in policy: history compression, constrained decoding, ratio 1, checkpoints."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rl_service.config import HistoryConfig, load_config
+from rl_service.policy import (
+    EpisodeInput,
+    NavVLM,
+    PolicyBackend,
+    TorchPolicy,
+    load_policy,
+    save_policy,
+)
+from rl_service.policy.checkpoint import CheckpointError
+from rl_service.policy.history import grid_pool, pooling_stride, sampling_rate, select_history
+from rl_service.tokens import DECISION_FAMILIES, Vocabulary
+
+
+def test_sampling_rate_and_stride_formulas():
+    # f_s = f_max exp(-dT / tau_s); s = max(1, floor(exp(dT / tau_p)))
+    assert sampling_rate(0, 1.0, 8.0) == 1.0
+    assert sampling_rate(8, 0.5, 8.0) == pytest.approx(0.5 / math.e)
+    assert pooling_stride(0, 2.0) == 1
+    assert pooling_stride(1, 2.0) == 1  # exp(0.5) = 1.65 -> 1
+    assert pooling_stride(2, 2.0) == 2  # exp(1) = 2.72 -> 2
+    assert pooling_stride(3, 2.0) == 4  # exp(1.5) = 4.48 -> 4
+    assert pooling_stride(13, 2.0) == 665  # exp(6.5) = 665.1
+
+
+def test_history_selection_hand_computed():
+    # f_max 1, tau_s 8: cumulative rates 0.88 (age 1), 1.66 (2), 2.35 (3), 2.96 (4), 3.49 (5),
+    # 3.96 (6), 4.38 (7), 4.75 (8), 5.07 (9), 5.36, 5.61, 5.84, 6.03 (13): an integer is crossed
+    # at ages 2, 3, 5, 7, 9 and 13.
+    plan = select_history(19, 8, 1.0, 8.0, 2.0, max_frames=8, budget=1000)
+    assert plan.ages == (13, 9, 7, 5, 3, 2, 0)
+    # strides exp(age / 2): 665, 90, 33, 12, 4, 2 and 1 for the current view; an 8 x 8 grid
+    # pools to ceil(8 / s)^2 tokens: 1, 1, 1, 1, 4, 16, 64.
+    assert plan.strides == (665, 90, 33, 12, 4, 2, 1)
+    assert plan.tokens == (1, 1, 1, 1, 4, 16, 64)
+    # a budget of 80 tokens drops the oldest frames until 64 + 16 remain
+    assert select_history(19, 8, 1.0, 8.0, 2.0, 8, budget=80).ages == (2, 0)
+    # max_frames keeps the first three found walking back: ages 2, 3, 5
+    assert select_history(19, 8, 1.0, 8.0, 2.0, max_frames=3, budget=1000).ages == (5, 3, 2, 0)
+    assert select_history(0, 8, 1.0, 8.0, 2.0, 8, 1000).ages == (0,)
+
+
+def test_grid_pool_hand_computed():
+    feats = torch.arange(16.0).reshape(1, 16, 1)  # 4 x 4 grid, value = row * 4 + col
+    pooled = grid_pool(feats, 4, 2)[0, :, 0]
+    # 2 x 2 blocks: mean(0,1,4,5) = 2.5, mean(2,3,6,7) = 4.5, mean(8,9,12,13) = 10.5, 12.5
+    assert pooled.tolist() == [2.5, 4.5, 10.5, 12.5]
+    pooled3 = grid_pool(feats, 4, 3)[0, :, 0]
+    # stride 3 with ceil mode: a 3 x 3 block, a 3 x 1 column, a 1 x 3 row, the corner
+    assert pooled3.tolist() == pytest.approx([5.0, 7.0, 13.0, 15.0])
+    assert torch.equal(grid_pool(feats, 4, 1), feats)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    cfg = load_config()
+    vocab = Vocabulary.from_config(cfg.tokens)
+    torch.manual_seed(0)
+    return TorchPolicy(NavVLM.from_preset("tiny", vocab.size).eval(), vocab, cfg.history)
+
+
+def _inputs(policy, steps=(0, 2, 9)):
+    frames = torch.randint(0, 256, (max(steps) + 1, 96, 96, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        feats = policy.encode_frames(frames)
+    return [EpisodeInput(f"go to the chair number {t}", feats[: t + 1]) for t in steps]
+
+
+def test_constrained_decoding_stays_in_family(policy):
+    assert isinstance(policy, PolicyBackend)
+    ctx = policy.context(_inputs(policy))
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(20):
+        tokens, lp = policy.sample(ctx, 5, generator=gen)
+        for row in tokens.tolist():
+            assert [policy.vocab.family_of(t)[0] for t in row] == list(DECISION_FAMILIES)
+        assert (lp <= 0).all()
+    tokens3, _ = policy.sample(ctx, 3, greedy=True)
+    assert tokens3.shape == (3, 3)
+
+
+def test_importance_ratio_is_one_for_an_unchanged_policy(policy):
+    inputs = _inputs(policy)
+    ctx = policy.context(inputs)
+    tokens, behaviour = policy.sample(ctx, 5, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        teacher = policy.logprobs(ctx, tokens)
+        seqs = [policy._sequence(i) for i in inputs]
+        packed = policy.packed_logprobs(seqs, tokens, pack_len=256)
+    assert torch.exp(teacher - behaviour).sub(1).abs().max() < 1e-5
+    assert (packed - teacher).abs().max() < 1e-5
+    # a sample's numbers do not depend on its batch mates (left padding is masked)
+    alone = policy.logprobs(policy.context(inputs[:1]), tokens[:1])
+    assert (alone - teacher[:1]).abs().max() < 1e-5
+
+
+def test_checkpoint_round_trip_and_integrity(policy, tmp_path):
+    path = save_policy(policy, tmp_path / "p.safetensors", rvq_hash="abc")
+    loaded = load_policy(path)
+    assert loaded.meta["rvq_codebook_hash"] == "abc"
+    ctx = policy.context(_inputs(policy))
+    tokens, _ = policy.sample(ctx, 5, greedy=True)
+    with torch.no_grad():
+        assert torch.allclose(loaded.logprobs(ctx, tokens), policy.logprobs(ctx, tokens))
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_policy(path)
+    with pytest.raises(CheckpointError, match="not found"):
+        load_policy(tmp_path / "missing.safetensors")
+
+
+def test_history_config_defaults_keep_contexts_short():
+    h = HistoryConfig()
+    plan = select_history(100, 8, h.f_max, h.tau_s, h.tau_p, h.max_frames, h.visual_token_budget)
+    assert plan.total_tokens <= h.visual_token_budget and plan.ages[-1] == 0
+    assert np.all(np.diff(plan.ages) < 0)
