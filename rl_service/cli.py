@@ -5,8 +5,11 @@ Subcommands so far:
     navrl config check FILE                    validate a config file
     navrl bench rvq [--json] [--out F]         RVQ tokenizer precision and speed
     navrl bench sim [--json] [--out F]         decisions/s of one resident-scene simulator
+    navrl bench infer [--json] [--dtype D]     decisions/s of the policy, FLOP/s vs matmul
     navrl render-episode --task T --scene S --seed N --out F.png|.gif
     navrl oracle-eval --task T [--split S] [--episodes N]
+    navrl collect --out DIR [--tasks vln,objectnav,tracking] [--episodes N] [--seed S]
+    navrl fit-tokenizer --data DIR --out FILE               RVQ tokenizer on the expert data
 """
 
 from __future__ import annotations
@@ -57,6 +60,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from rl_service.bench import rvq
 
         _emit(rvq.run(cfg, train=args.train, test=args.test, seed=args.seed), args)
+    elif args.which == "infer":
+        from rl_service.bench import infer
+
+        _emit(infer.run(cfg, dtype=args.dtype), args)
     elif args.which == "sim":
         from rl_service.bench import sim
 
@@ -80,6 +87,28 @@ def _cmd_oracle_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from learner.collect import collect
+    from learner.data import summarize
+
+    cfg = load_config(args.config, args.overrides)
+    seed = cfg.learner.sft.seed if args.seed is None else args.seed
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    out = collect(cfg, args.out, tasks=tasks, episodes_per_task=args.episodes, seed=seed)
+    print(json.dumps(summarize(out), indent=2))
+    return 0
+
+
+def _cmd_fit_tokenizer(args: argparse.Namespace) -> int:
+    from learner.data import ExpertDataset, fit_tokenizer, tokenizer_summary
+
+    cfg = load_config(args.config, args.overrides)
+    ds = ExpertDataset.load(args.data)
+    tok = fit_tokenizer(ds, cfg, args.out)
+    print(json.dumps({"out": str(args.out), **tokenizer_summary(ds, tok, cfg)}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``navrl`` argument parser (exposed for tests and docs)."""
     parser = argparse.ArgumentParser(prog="navrl", description=__doc__.splitlines()[0])
@@ -92,13 +121,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_config)
 
     p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
-    p.add_argument("which", choices=["rvq", "sim"])
+    p.add_argument("which", choices=["rvq", "sim", "infer"])
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
     p.add_argument("--train", type=int, default=100_000, help="training chunks (rvq)")
     p.add_argument("--test", type=int, default=10_000, help="held-out chunks (rvq)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=4, help="episodes per scene (sim)")
+    p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="(infer)")
     _add_config_args(p)
     p.set_defaults(func=_cmd_bench)
 
@@ -116,6 +146,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--scenes", type=int, default=25, help="scenes the episodes spread over")
     p.set_defaults(func=_cmd_oracle_eval)
+
+    p = sub.add_parser("collect", help="oracle episodes -> quality-controlled expert shards")
+    p.add_argument("--out", type=Path, required=True, help="data directory (shards appended)")
+    p.add_argument("--tasks", default=",".join(tasks), help="comma-separated task families")
+    p.add_argument("--episodes", type=int, default=None, help="per task (default: learner.sft's)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="episode seed offset (default learner.sft.seed)"
+    )
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_collect)
+
+    p = sub.add_parser("fit-tokenizer", help="fit the RVQ tokenizer on expert data")
+    p.add_argument("--data", type=Path, required=True, help="data directory from navrl collect")
+    p.add_argument("--out", type=Path, required=True, help="tokenizer file (.safetensors)")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_fit_tokenizer)
     return parser
 
 

@@ -47,7 +47,7 @@ class ModelSpec:
 
 PRESETS = {
     "tiny": dict(vit_dim=32, vit_layers=1, vit_heads=2, d_model=48, layers=2, heads=2),
-    "small": dict(vit_dim=96, vit_layers=2, vit_heads=4, d_model=160, layers=4, heads=4),
+    "small": dict(vit_dim=128, vit_layers=2, vit_heads=4, d_model=256, layers=4, heads=4),
 }
 
 

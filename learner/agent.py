@@ -1,0 +1,81 @@
+"""A policy acting in a Gymnasium navigation env: frames in, decision tokens and waypoints out.
+
+Keeps the encoded frames of the running episode (each frame through the vision encoder
+once), builds the context, decodes the 5 tokens, and turns the RVQ codes into waypoints.
+Used by evaluation, DAgger rollouts and the benchmarks; the inference server does the same
+per episode id over the network.
+
+Offers:
+    PolicyAgent, random_agent.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from rl_service.policy import EpisodeInput, TorchPolicy
+from rl_service.rvq import RVQTokenizer
+
+__all__ = ["PolicyAgent", "random_agent"]
+
+
+class PolicyAgent:
+    """Acts for one episode at a time.
+
+    Args:
+        policy: The policy backend.
+        tokenizer: Decodes the RVQ codes.
+        greedy: Argmax decoding (evaluation) instead of sampling.
+        prefix_len: RVQ levels to decode (1..3).
+        seed: Seed of the sampler.
+    """
+
+    def __init__(
+        self,
+        policy: TorchPolicy,
+        tokenizer: RVQTokenizer,
+        greedy: bool = True,
+        prefix_len: int = 3,
+        seed: int = 0,
+    ) -> None:
+        self.policy, self.tokenizer = policy, tokenizer
+        self.greedy, self.prefix_len = greedy, prefix_len
+        self.gen = torch.Generator().manual_seed(seed)
+        self.reset("")
+
+    def reset(self, instruction: str) -> None:
+        """Forget the previous episode."""
+        self.instruction = instruction
+        self.frames: dict[int, torch.Tensor] = {}
+        self.step = 0
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, Any]) -> tuple[dict[str, Any], np.ndarray]:
+        """Decision for the newest observation; returns ``(env action, token ids [2 + L])``."""
+        if not self.frames:
+            self.instruction = obs["instruction"]
+        frame = torch.from_numpy(np.ascontiguousarray(obs["rgb"]))[None]
+        self.frames[self.step] = self.policy.encode_frames(frame)[0]
+        keep = set(self.policy.needed_steps(self.step))
+        self.frames = {s: f for s, f in self.frames.items() if s in keep or s > self.step - 64}
+        ctx = self.policy.context([EpisodeInput(self.instruction, self.frames, self.step)])
+        tokens, _ = self.policy.sample(ctx, 2 + self.prefix_len, self.greedy, self.gen)
+        ids = tokens[0].numpy()
+        decision = self.policy.vocab.decode_decision(ids)
+        stop_idx = self.policy.vocab.reserved("stop")
+        stop = decision.apos == stop_idx or decision.opos == stop_idx
+        waypoints = self.tokenizer.decode_waypoints(np.asarray([decision.codes]))[0]
+        self.step += 1
+        return {"waypoints": waypoints.astype(np.float32), "stop": int(stop)}, ids
+
+
+def random_agent(rng: np.random.Generator, tokenizer: RVQTokenizer, vocab) -> dict[str, Any]:
+    """A uniform-random token policy: every decision token uniform within its family."""
+    apos = int(rng.integers(vocab.pointing_size))
+    opos = int(rng.integers(vocab.pointing_size))
+    codes = rng.integers(tokenizer.codebook_size, size=(1, tokenizer.levels))
+    stop = apos == vocab.reserved("stop") or opos == vocab.reserved("stop")
+    return {"waypoints": tokenizer.decode_waypoints(codes)[0].astype(np.float32), "stop": int(stop)}

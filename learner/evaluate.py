@@ -1,0 +1,220 @@
+"""Evaluation harness: run a policy in the simulator and tabulate the paper's metrics.
+
+Tables per task family: VLN (NE, OS, SR, SPL, nDTW), ObjectNav (SR, SPL per seen / synonym /
+unseen vocabulary), Tracking (SR, TR, CR for STT and DT), as markdown and JSON, plus the
+scene-type x instruction-type success matrix of VLN as a PNG heatmap with counts in every
+cell (the paper's INSIGHT-Bench figure). Episodes are seeds ``0..n-1`` of the split's scene
+rotation, so every policy meets the same episodes.
+
+Envs are made from their Gymnasium ids (``sim_worker:navrl/VLN-v0`` ...), so the learner
+depends on no simulator module.
+
+Offers:
+    ENV_IDS, run_episodes, evaluate, write_report, heatmap.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["ENV_IDS", "evaluate", "heatmap", "run_episodes", "write_report"]
+
+ENV_IDS = {
+    "vln": "sim_worker:navrl/VLN-v0",
+    "objectnav": "sim_worker:navrl/ObjectNav-v0",
+    "tracking": "sim_worker:navrl/Tracking-v0",
+}
+SCENE_ORDER = ("apartment", "house", "commercial", "institution", "outdoor")
+INSTR_ORDER = ("base", "direction", "relation", "extremum", "ordinal")
+
+
+def run_episodes(
+    task: str,
+    act: Callable[[dict, dict], dict],
+    begin: Callable[[dict], None],
+    cfg,
+    split: str = "val_unseen",
+    episodes: int = 50,
+    num_scenes: int = 25,
+    seed_offset: int = 0,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run ``episodes`` episodes of one task; returns one record per episode.
+
+    Args:
+        task: ``vln``, ``objectnav`` or ``tracking``.
+        act: ``act(obs, info) -> action`` for the env.
+        begin: Called with the first observation of each episode (agents reset there).
+        cfg: Config passed to the env.
+        split: Scene split.
+        episodes: Episodes (seeds ``seed_offset .. seed_offset + episodes - 1``).
+        num_scenes: Scenes in the rotation.
+        seed_offset: First seed.
+        progress: Progress line on stderr.
+    """
+    env = gym.make(
+        ENV_IDS[task], split=split, num_scenes=num_scenes, config=cfg, randomize_camera=False
+    ).unwrapped
+    records = []
+    for k in range(episodes):
+        obs, info = env.reset(seed=seed_offset + k)
+        begin(obs)
+        meta = {
+            "scene_type": info["scene_type"],
+            "episode_type": info["episode_type"],
+            "scene_id": info["scene_id"],
+            "seed": seed_offset + k,
+        }
+        while True:
+            obs, _, term, trunc, info = env.step(act(obs, info))
+            if term or trunc:
+                break
+        records.append({**meta, **info["metrics"], "reward": info["reward_terms"]["reward_total"]})
+        if progress:
+            sr = np.mean([r["success"] for r in records])
+            print(f"\r{task} {k + 1}/{episodes} SR {sr:.3f}", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    env.close()
+    return records
+
+
+def _mean(records: list[dict], key: str) -> float:
+    vals = [r[key] for r in records if key in r]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
+    """Tables from per-episode records (see :func:`run_episodes`)."""
+    out: dict[str, Any] = {}
+    if "vln" in records_by_task:
+        r = records_by_task["vln"]
+        out["vln"] = {
+            "episodes": len(r),
+            **{k.upper(): _mean(r, k) for k in ("ne", "os")},
+            "SR": _mean(r, "success"),
+            "SPL": _mean(r, "spl"),
+            "nDTW": _mean(r, "ndtw"),
+        }
+        cells = defaultdict(list)
+        for rec in r:
+            cells[(rec["scene_type"], rec["episode_type"])].append(rec["success"])
+        out["vln"]["matrix"] = {
+            f"{s}|{i}": [float(np.sum(v)), len(v)] for (s, i), v in cells.items()
+        }
+    if "objectnav" in records_by_task:
+        r = records_by_task["objectnav"]
+        out["objectnav"] = {"episodes": len(r), "SR": _mean(r, "success"), "SPL": _mean(r, "spl")}
+        for split in ("seen", "synonym", "unseen"):
+            sub = [x for x in r if x["episode_type"] == split]
+            out["objectnav"][split] = {
+                "episodes": len(sub),
+                "SR": _mean(sub, "success"),
+                "SPL": _mean(sub, "spl"),
+            }
+    if "tracking" in records_by_task:
+        r = records_by_task["tracking"]
+        out["tracking"] = {
+            "episodes": len(r),
+            "SR": _mean(r, "success"),
+            "TR": _mean(r, "tr"),
+            "CR": _mean(r, "cr"),
+        }
+        for variant in ("stt", "dt"):
+            sub = [x for x in r if x["episode_type"] == variant]
+            out["tracking"][variant.upper()] = {
+                "episodes": len(sub),
+                "SR": _mean(sub, "success"),
+                "TR": _mean(sub, "tr"),
+                "CR": _mean(sub, "cr"),
+            }
+    out["mean_SR"] = float(np.mean([out[t]["SR"] for t in records_by_task]))
+    return out
+
+
+def _fmt(x: float, pct: bool = True) -> str:
+    return "-" if x != x else (f"{100 * x:.1f}" if pct else f"{x:.2f}")
+
+
+def markdown(tables: dict[str, Any], title: str = "") -> str:
+    """The tables as markdown."""
+    lines = [f"## {title}".rstrip(), ""]
+    if "vln" in tables:
+        t = tables["vln"]
+        lines += [
+            "| VLN | NE (m) | OS | SR | SPL | nDTW |",
+            "|---|---|---|---|---|---|",
+            f"| {t['episodes']} ep | {_fmt(t['NE'], False)} | {_fmt(t['OS'])} | "
+            f"{_fmt(t['SR'])} | {_fmt(t['SPL'])} | {_fmt(t['nDTW'])} |",
+            "",
+        ]
+    if "objectnav" in tables:
+        t = tables["objectnav"]
+        lines += ["| ObjectNav | SR | SPL | episodes |", "|---|---|---|---|"]
+        for split in ("seen", "synonym", "unseen"):
+            u = t[split]
+            lines.append(f"| {split} | {_fmt(u['SR'])} | {_fmt(u['SPL'])} | {u['episodes']} |")
+        lines += [f"| all | {_fmt(t['SR'])} | {_fmt(t['SPL'])} | {t['episodes']} |", ""]
+    if "tracking" in tables:
+        t = tables["tracking"]
+        lines += ["| Tracking | SR | TR | CR | episodes |", "|---|---|---|---|---|"]
+        for v in ("STT", "DT"):
+            u = t[v]
+            lines.append(
+                f"| {v} | {_fmt(u['SR'])} | {_fmt(u['TR'])} | {_fmt(u['CR'])} | {u['episodes']} |"
+            )
+        lines.append("")
+    lines.append(f"Mean SR over task families: {_fmt(tables['mean_SR'])}%")
+    return "\n".join(lines) + "\n"
+
+
+def heatmap(matrix: dict[str, list[float]], path: Path, title: str = "") -> None:
+    """Scene type x instruction type success matrix with ``SR% (k/n)`` in every cell."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sr = np.full((len(SCENE_ORDER), len(INSTR_ORDER)), np.nan)
+    text = [["-"] * len(INSTR_ORDER) for _ in SCENE_ORDER]
+    for key, (k, n) in matrix.items():
+        s, i = key.split("|")
+        if s in SCENE_ORDER and i in INSTR_ORDER and n:
+            r, c = SCENE_ORDER.index(s), INSTR_ORDER.index(i)
+            sr[r, c] = k / n
+            text[r][c] = f"{100 * k / n:.0f}%\n({int(k)}/{int(n)})"
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    im = ax.imshow(sr, cmap="coolwarm_r", vmin=0, vmax=1)
+    ax.set_xticks(range(len(INSTR_ORDER)), INSTR_ORDER)
+    ax.set_yticks(range(len(SCENE_ORDER)), SCENE_ORDER)
+    for r in range(len(SCENE_ORDER)):
+        for c in range(len(INSTR_ORDER)):
+            ax.text(c, r, text[r][c], ha="center", va="center", fontsize=8)
+    fig.colorbar(im, ax=ax, label="SR")
+    ax.set_title(title or "VLN success: scene type x instruction type")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_report(
+    tables: dict[str, Any], records: dict[str, list[dict]], out_dir: str | Path, title: str = ""
+) -> dict[str, Path]:
+    """Write ``eval.md``, ``eval.json`` (tables and records) and ``vln_matrix.png``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"markdown": out / "eval.md", "json": out / "eval.json"}
+    paths["markdown"].write_text(markdown(tables, title))
+    paths["json"].write_text(json.dumps({"tables": tables, "records": records}, indent=2))
+    if "vln" in tables:
+        paths["heatmap"] = out / "vln_matrix.png"
+        heatmap(tables["vln"]["matrix"], paths["heatmap"], title)
+    return paths
