@@ -109,6 +109,60 @@ def _cmd_fit_tokenizer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sft(args: argparse.Namespace) -> int:
+    from learner.sft import run_sft
+
+    cfg = load_config(args.config, args.overrides)
+    out = Path(args.out)
+    if out.with_suffix(".safetensors").exists() and not args.force:
+        print(f"navrl: {out} exists; pass --force to retrain", file=sys.stderr)
+        return 0
+    print(json.dumps(run_sft(cfg, args.data, args.tokenizer, out), indent=2))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from learner.agent import PolicyAgent, random_agent
+    from learner.evaluate import evaluate, run_episodes, write_report
+    from rl_service.policy import load_policy
+    from rl_service.rvq import RVQTokenizer
+
+    cfg = load_config(args.config, args.overrides)
+    tokenizer = RVQTokenizer.load(args.tokenizer)
+    if args.random:
+        import numpy as np
+
+        from rl_service.tokens import Vocabulary
+
+        rng, vocab = np.random.default_rng(0), Vocabulary.from_config(cfg.tokens)
+
+        def act(obs, info):
+            return random_agent(rng, tokenizer, vocab)
+
+        def begin(obs):
+            return None
+
+        title = "uniform-random token policy"
+    else:
+        agent = PolicyAgent(load_policy(args.checkpoint), tokenizer, greedy=True)
+
+        def act(obs, info):
+            return agent.act(obs)[0]
+
+        def begin(obs):
+            agent.reset(obs["instruction"])
+
+        title = str(args.checkpoint)
+    tasks = args.tasks.split(",")
+    records = {
+        t: run_episodes(t, act, begin, cfg, args.split, args.episodes, args.scenes) for t in tasks
+    }
+    tables = evaluate(records)
+    paths = write_report(tables, records, args.out, title)
+    print(paths["markdown"].read_text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``navrl`` argument parser (exposed for tests and docs)."""
     parser = argparse.ArgumentParser(prog="navrl", description=__doc__.splitlines()[0])
@@ -162,6 +216,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="tokenizer file (.safetensors)")
     _add_config_args(p)
     p.set_defaults(func=_cmd_fit_tokenizer)
+    p = sub.add_parser("sft", help="supervised fine-tuning (+ DAgger rounds) of the policy")
+    p.add_argument("--data", type=Path, required=True, help="expert shards (navrl collect)")
+    p.add_argument("--tokenizer", type=Path, required=True, help="RVQ tokenizer (fit-tokenizer)")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
+    p.add_argument("--force", action="store_true", help="retrain even if the checkpoint exists")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_sft)
+
+    p = sub.add_parser("eval", help="run a policy on a split and tabulate the metrics")
+    p.add_argument("--checkpoint", type=Path, help="policy checkpoint")
+    p.add_argument("--tokenizer", type=Path, required=True)
+    p.add_argument("--random", action="store_true", help="the uniform-random token baseline")
+    p.add_argument("--split", default="val_unseen", choices=["train", "val_seen", "val_unseen"])
+    p.add_argument("--tasks", default="vln,objectnav,tracking")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per task family")
+    p.add_argument("--scenes", type=int, default=25)
+    p.add_argument("--out", type=Path, required=True, help="report folder")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_eval)
     return parser
 
 

@@ -1,0 +1,260 @@
+"""Supervised fine-tuning with the unified autoregressive objective, and DAgger rounds.
+
+Every sample is the same sequence: context (instruction, compressed history, current view)
+then ``<apos> <opos> <act_L0> <act_L1> <act_L2>``; the loss is the cross-entropy summed over
+those 5 positions (paper "Unified Autoregressive Objective"), computed on packed rows.
+Samples are drawn with the capped weights of :func:`learner.data.build_index` (stop <= 2%,
+one L0 cluster <= 5%, tasks balanced). With ``learner.sft.pointing = False`` (the paper's
+ablation) the pointing tokens carry no spatial label: apos is only "stop" or "turn" (a stop
+bit) and opos is always "not visible".
+
+Offers:
+    decision_tokens, train_sft, SFTResult.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rl_service.config import NavrlConfig
+from rl_service.policy import EpisodeInput, NavVLM, TorchPolicy, save_policy
+from rl_service.rvq import RVQTokenizer
+from rl_service.tokens import Decision, Vocabulary
+
+__all__ = ["SFTResult", "decision_tokens", "train_sft"]
+
+
+@dataclass(frozen=True)
+class SFTResult:
+    """Where the checkpoint went and how training went."""
+
+    checkpoint: Path
+    steps: int
+    seconds: float
+    final_loss: float
+    samples_seen: int
+
+
+def decision_tokens(
+    vocab: Vocabulary,
+    apos: np.ndarray,
+    opos: np.ndarray,
+    stop: np.ndarray,
+    codes: np.ndarray,
+    pointing: bool = True,
+) -> np.ndarray:
+    """Target token ids ``[N, 5]`` of expert samples.
+
+    Args:
+        vocab: Token table.
+        apos: ``[N]`` affordance indices.
+        opos: ``[N]`` object indices.
+        stop: ``[N]`` expert stop flags.
+        codes: ``[N, 3]`` RVQ codes of the expert chunks.
+        pointing: False for the ablation without pointing supervision.
+    """
+    out = np.empty((len(apos), 2 + codes.shape[1]), dtype=np.int64)
+    turn, stop_i, nv = vocab.reserved("turn"), vocab.reserved("stop"), vocab.reserved("nv")
+    for i in range(len(apos)):
+        a, o = int(apos[i]), int(opos[i])
+        if stop[i]:
+            a = stop_i
+        if not pointing:
+            a, o = (stop_i if stop[i] else turn), nv
+        out[i] = vocab.encode_decision(Decision(a, o, tuple(int(c) for c in codes[i])))
+    return out
+
+
+def _lr(step: int, progress: float, base: float, warmup: int = 50) -> float:
+    """Linear warm-up, then cosine decay over the run's progress (steps or time, further one)."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    return base * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _batch_inputs(
+    policy: TorchPolicy, ds, idx: np.ndarray
+) -> tuple[list[EpisodeInput], torch.Tensor]:
+    """Episode inputs of a batch with every needed frame encoded once (with gradients)."""
+    needed: dict[int, None] = {}
+    plans = []
+    for i in idx:
+        hist = ds.history(int(i))  # global indices of steps 0..step of the episode
+        step = len(hist) - 1
+        rows = {s: int(hist[s]) for s in policy.needed_steps(step)}
+        plans.append((step, rows))
+        needed.update(dict.fromkeys(rows.values()))
+    order = list(needed)
+    frames = torch.from_numpy(np.ascontiguousarray(ds.frames[order]))
+    feats = policy.encode_frames(frames)  # [F, P, d]
+    where = {g: k for k, g in enumerate(order)}
+    inputs = []
+    for i, (step, rows) in zip(idx, plans, strict=True):
+        instr = ds.instruction_of(int(i))
+        inputs.append(EpisodeInput(instr, {s: feats[where[g]] for s, g in rows.items()}, step))
+    return inputs, feats
+
+
+def train_sft(
+    cfg: NavrlConfig,
+    ds,
+    tokenizer: RVQTokenizer,
+    out: str | Path,
+    init: TorchPolicy | None = None,
+    weights: np.ndarray | None = None,
+    progress: bool = True,
+) -> tuple[TorchPolicy, SFTResult]:
+    """Train (or continue training) the built-in policy on an expert dataset.
+
+    Args:
+        cfg: ``learner.sft`` (batch size, lr, steps, time budget, packing, pointing) and the
+            model / history / token settings.
+        ds: A :class:`learner.data.ExpertDataset`.
+        tokenizer: RVQ tokenizer that turns expert chunks into codes.
+        out: Checkpoint path (``.safetensors``; a ``.json`` sidecar is written beside it).
+        init: Continue from this policy (DAgger); a fresh model otherwise.
+        weights: Sampling weights ``[N]`` (default: :func:`learner.data.build_index`).
+        progress: A progress line on stderr.
+
+    Returns:
+        The trained policy and a summary.
+    """
+    from learner.data import build_index
+
+    s = cfg.learner.sft
+    torch.manual_seed(s.seed)
+    rng = np.random.default_rng(s.seed)
+    vocab = Vocabulary.from_config(cfg.tokens)
+    codes = tokenizer.encode(ds.z.astype(np.float64))
+    targets = torch.from_numpy(decision_tokens(vocab, ds.apos, ds.opos, ds.stop, codes, s.pointing))
+    if weights is None:
+        weights = build_index(ds, codes[:, 0], s.stop_cap, s.cluster_cap, s.seed)
+    if init is None:
+        model = NavVLM.from_preset(cfg.policy.preset, vocab.size)
+        policy = TorchPolicy(model, vocab, cfg.history, cfg.policy.max_instruction_bytes)
+    else:
+        policy = init
+    model = policy.model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=s.lr, weight_decay=0.01)
+    start = time.perf_counter()
+    budget = 60.0 * s.time_budget_min
+    loss_ema, step = float("nan"), 0
+    for step in range(s.max_steps):
+        if time.perf_counter() - start > budget:
+            break
+        idx = rng.choice(len(weights), size=s.batch_size, p=weights)
+        inputs, _ = _batch_inputs(policy, ds, idx)
+        seqs = [policy._sequence(i) for i in inputs]  # noqa: SLF001 (same assembly as context())
+        lp = policy.packed_logprobs(seqs, targets[idx], s.pack_len)  # [B, 5]
+        loss = -lp.sum(1).mean()
+        done = max(step / s.max_steps, (time.perf_counter() - start) / budget)
+        for group in opt.param_groups:
+            group["lr"] = _lr(step, done, s.lr)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        value = loss.item()
+        loss_ema = value if math.isnan(loss_ema) else 0.98 * loss_ema + 0.02 * value
+        if progress and (step % 10 == 0):
+            el = time.perf_counter() - start
+            print(
+                f"\rsft step {step + 1}/{s.max_steps} loss {loss_ema:.3f} {el:.0f}s/{budget:.0f}s",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+    if progress:
+        print(file=sys.stderr)
+    model.eval()
+    policy.policy_version = 0
+    path = save_policy(
+        policy,
+        out,
+        tokenizer.codebook_hash,
+        extra={"sft_steps": step + 1, "pointing": s.pointing, "train_loss": loss_ema},
+    )
+    seconds = time.perf_counter() - start
+    return policy, SFTResult(path, step + 1, seconds, loss_ema, (step + 1) * s.batch_size)
+
+
+def dagger_actor(policy: TorchPolicy, tokenizer: RVQTokenizer, seed: int = 0):
+    """A ``policy(obs, info, env) -> action`` callable for :func:`learner.collect.collect`.
+
+    The learner's policy acts (sampling, so visited states vary); the oracle still labels.
+    A new episode is recognised by the reset ``info`` (it carries ``episode_seed``).
+    """
+    from learner.agent import PolicyAgent
+
+    agent = PolicyAgent(policy, tokenizer, greedy=False, seed=seed)
+
+    def act(obs, info, env):  # noqa: ARG001 - the env is not needed
+        if "episode_seed" in info:
+            agent.reset(obs["instruction"])
+        action, _ = agent.act(obs)
+        return action
+
+    return act
+
+
+def run_sft(
+    cfg: NavrlConfig,
+    data_dir: str | Path,
+    tokenizer_path: str | Path,
+    out: str | Path,
+    progress: bool = True,
+) -> dict:
+    """SFT, then ``learner.sft.dagger_rounds`` DAgger rounds; returns a JSON-ready summary.
+
+    Round ``r < dagger_rounds`` writes ``<out>_r<r>``, the last round writes ``out``. Each
+    DAgger round rolls out the current policy on ``dagger_episodes`` new train episodes
+    per task family, labels every visited state with the oracle, adds the shards to
+    ``data_dir`` and continues training on the aggregate.
+    """
+    from learner.collect import collect
+    from learner.data import ExpertDataset
+
+    tokenizer = RVQTokenizer.load(tokenizer_path)
+    ds = ExpertDataset.load(data_dir)
+    out = Path(out)
+    s = cfg.learner.sft
+    first = out if s.dagger_rounds == 0 else out.with_name(f"{out.stem}_r0{out.suffix}")
+    policy, result = train_sft(cfg, ds, tokenizer, first, progress=progress)
+    rounds = [
+        {
+            "round": 0,
+            "samples": len(ds.z),
+            "steps": result.steps,
+            "loss": result.final_loss,
+            "seconds": result.seconds,
+        }
+    ]
+    s = cfg.learner.sft
+    for r in range(1, s.dagger_rounds + 1):
+        collect(
+            cfg,
+            data_dir,
+            episodes_per_task=s.dagger_episodes,
+            seed=s.seed + 100_000 * r,
+            policy=dagger_actor(policy, tokenizer, seed=r),
+            progress=progress,
+        )
+        ds = ExpertDataset.load(data_dir)
+        policy, result = train_sft(cfg, ds, tokenizer, out, init=policy, progress=progress)
+        rounds.append(
+            {
+                "round": r,
+                "samples": len(ds.z),
+                "steps": result.steps,
+                "loss": result.final_loss,
+                "seconds": result.seconds,
+            }
+        )
+    return {"checkpoint": str(result.checkpoint), "pointing": s.pointing, "rounds": rounds}

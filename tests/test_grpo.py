@@ -1,0 +1,73 @@
+"""GRPO advantages, event-stratified sampling and the clipped surrogate, against hand values."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from learner.grpo import group_advantages, grpo_loss, stratified_decisions
+
+
+def test_group_advantages_hand_computed():
+    # group [1, 0, 0, 1]: mean 0.5, population std 0.5 -> A = +-0.5 / (0.5 + 1e-6)
+    a = group_advantages(np.array([[1.0, 0.0, 0.0, 1.0], [2.0, 2.0, 2.0, 2.0]]))
+    assert a[0] == pytest.approx([1.0, -1.0, -1.0, 1.0], abs=1e-5)
+    assert a[0, 0] == pytest.approx(0.5 / (0.5 + 1e-6))
+    assert np.all(a[1] == 0.0)  # no variance, no gradient
+    # [0, 3]: mean 1.5, std 1.5 -> (-1, +1) up to the 1e-6
+    assert group_advantages(np.array([[0.0, 3.0]]))[0] == pytest.approx([-1, 1], abs=1e-5)
+    with pytest.raises(ValueError, match="NaN"):
+        group_advantages(np.array([[np.nan, 1.0]]))
+
+
+def test_stratified_keeps_first_last_events_and_neighbours():
+    rng = np.random.default_rng(0)
+    events = np.zeros(40, dtype=np.uint8)
+    events[[10, 25]] = 4  # two collisions
+    kept = stratified_decisions(events, cap=12, rng=rng)
+    assert len(kept) == 12 and list(kept) == sorted(set(kept))
+    assert {0, 39, 9, 10, 11, 24, 25, 26} <= set(kept.tolist())
+    # the 4 remaining picks spread over the timeline, not bunched
+    rest = sorted(set(kept.tolist()) - {0, 39, 9, 10, 11, 24, 25, 26})
+    assert len(rest) == 4 and np.diff(rest).min() >= 4
+    assert list(stratified_decisions(events[:5], cap=12, rng=rng)) == [0, 1, 2, 3, 4]
+    # too many events for the cap: first and last stay, events thinned evenly
+    busy = np.ones(30, dtype=np.uint8)
+    kept = stratified_decisions(busy, cap=6, rng=rng)
+    assert len(kept) == 6 and kept[0] == 0 and kept[-1] == 29
+
+
+def test_grpo_loss_hand_computed():
+    # two decisions, one token each emitted (mask), eps 0.2, beta 0.01
+    old = torch.log(torch.tensor([[0.5], [0.5]]))
+    new = torch.log(torch.tensor([[0.75], [0.25]])).requires_grad_()
+    ref = torch.log(torch.tensor([[0.5], [0.5]]))
+    adv = torch.tensor([1.0, 1.0])
+    pad = torch.zeros(2, 4)
+    loss, stats = grpo_loss(
+        torch.cat([new, pad], 1),
+        torch.cat([old, pad], 1),
+        torch.cat([ref, pad], 1),
+        adv,
+        torch.tensor([[1.0, 0, 0, 0, 0], [1.0, 0, 0, 0, 0]]),
+    )
+    # ratios 1.5 and 0.5; clipped to 1.2 and 0.8; with A = 1: min(1.5, 1.2) = 1.2,
+    # min(0.5, 0.8) = 0.5 -> surrogate mean 0.85
+    assert stats.surrogate == pytest.approx(0.85)
+    # KL estimator exp(d) - d - 1 with d = ref - new: d1 = log(0.5/0.75), d2 = log(2)
+    d1, d2 = math.log(0.5 / 0.75), math.log(2.0)
+    kl = ((math.exp(d1) - d1 - 1) + (math.exp(d2) - d2 - 1)) / 2
+    assert stats.kl == pytest.approx(kl)
+    assert stats.loss == pytest.approx(-0.85 + 0.01 * kl)
+    assert stats.clip_fraction == pytest.approx(1.0)
+    loss.backward()
+    # the clipped first token gives no surrogate gradient, only the KL's
+    assert new.grad is not None
+
+
+def test_unchanged_policy_has_ratio_one_and_zero_kl():
+    lp = torch.log(torch.rand(6, 5)).requires_grad_()
+    loss, stats = grpo_loss(lp, lp.detach(), lp.detach(), torch.randn(6), torch.ones(6, 5))
+    assert stats.ratio_mean == pytest.approx(1.0) and stats.kl == pytest.approx(0.0)
+    assert stats.clip_fraction == 0.0 and set(stats.by_group) == {"pointing", "L0", "L1", "L2"}

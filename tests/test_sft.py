@@ -1,0 +1,121 @@
+"""SFT on a tiny model, the no-pointing ablation labels, and the evaluation harness."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from learner.agent import PolicyAgent, random_agent
+from learner.collect import collect
+from learner.data import ExpertDataset
+from learner.evaluate import evaluate, markdown, run_episodes, write_report
+from learner.sft import decision_tokens, train_sft
+from rl_service.config import load_config
+from rl_service.policy import load_policy
+from rl_service.rvq import RVQTokenizer
+from rl_service.tokens import Vocabulary
+
+SETS = [
+    "learner.sft.train_scenes=2",
+    "policy.preset=tiny",
+    "rvq.codebook_size=16",
+    "tokens.codebook_size=16",
+    "learner.sft.batch_size=8",
+    "learner.sft.lr=0.003",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    cfg = load_config(None, SETS)
+    data = tmp_path_factory.mktemp("data")
+    collect(cfg, data, episodes_per_task=2, progress=False)
+    ds = ExpertDataset.load(data)
+    tok = RVQTokenizer.fit(ds.z.astype(np.float64), codebook_size=16, iters=3, refine_rounds=0)
+    return cfg, ds, tok, tmp_path_factory.mktemp("ckpt")
+
+
+def test_decision_tokens_and_the_no_pointing_ablation():
+    vocab = Vocabulary()
+    apos, opos = np.array([5, 70, 9]), np.array([12, 66, 3])
+    stop = np.array([0, 0, 1])
+    codes = np.array([[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+    full = decision_tokens(vocab, apos, opos, stop, codes)
+    assert vocab.decode_decision(full[0]).apos == 5 and vocab.decode_decision(full[0]).opos == 12
+    assert vocab.decode_decision(full[2]).apos == vocab.reserved("stop")  # a stop is <apos_stop>
+    ablated = decision_tokens(vocab, apos, opos, stop, codes, pointing=False)
+    decoded = [vocab.decode_decision(t) for t in ablated]
+    assert [d.apos for d in decoded] == [vocab.reserved("turn")] * 2 + [vocab.reserved("stop")]
+    assert {d.opos for d in decoded} == {vocab.reserved("nv")}
+    assert decoded[1].codes == (4, 5, 6)
+
+
+def test_sft_lowers_the_loss_and_writes_a_loadable_checkpoint(tiny):
+    cfg, ds, tok, out = tiny
+    codes = tok.encode(ds.z.astype(np.float64))
+    targets = torch.from_numpy(
+        decision_tokens(Vocabulary.from_config(cfg.tokens), ds.apos, ds.opos, ds.stop, codes)
+    )
+    # a fixed small batch, so the loss of the same samples can be compared before and after
+    idx = np.flatnonzero(ds.keep)[:8]
+    weights = np.zeros(len(ds.z))
+    weights[idx] = 1.0 / len(idx)
+    quick = load_config(None, [*SETS, "learner.sft.max_steps=1"])
+    policy, _ = train_sft(quick, ds, tok, out / "p0.safetensors", weights=weights, progress=False)
+    from learner.sft import _batch_inputs
+
+    def loss_of(p):
+        with torch.no_grad():
+            inputs, _ = _batch_inputs(p, ds, idx)
+            return float(-p.logprobs(p.context(inputs), targets[idx]).sum(1).mean())
+
+    before = loss_of(policy)
+    cfg40 = load_config(None, [*SETS, "learner.sft.max_steps=40"])
+    policy, result = train_sft(
+        cfg40, ds, tok, out / "p.safetensors", init=policy, weights=weights, progress=False
+    )
+    assert result.steps == 40
+    assert loss_of(policy) < 0.7 * before
+    loaded = load_policy(result.checkpoint)
+    assert loaded.meta["rvq_codebook_hash"] == tok.codebook_hash
+    assert loaded.meta["pointing"] is True and loaded.meta["sft_steps"] == 40
+
+
+def test_eval_harness_on_a_tiny_model(tiny, tmp_path):
+    cfg, _, tok, out = tiny
+    policy = load_policy(out / "p.safetensors")
+    agent = PolicyAgent(policy, tok, greedy=True)
+    records = {
+        t: run_episodes(
+            t,
+            lambda o, i: agent.act(o)[0],
+            lambda o: agent.reset(o["instruction"]),
+            cfg,
+            "val_unseen",
+            episodes=1,
+            num_scenes=2,
+            progress=False,
+        )
+        for t in ("vln", "objectnav", "tracking")
+    }
+    tables = evaluate(records)
+    paths = write_report(tables, records, tmp_path, "tiny")
+    assert {"NE", "OS", "SR", "SPL", "nDTW"} <= set(tables["vln"])
+    assert {"seen", "synonym", "unseen"} <= set(tables["objectnav"])
+    assert {"STT", "DT"} <= set(tables["tracking"])
+    assert paths["heatmap"].stat().st_size > 1000
+    assert json.loads(paths["json"].read_text())["tables"]["mean_SR"] == tables["mean_SR"]
+    assert "| VLN |" in markdown(tables)
+
+
+def test_random_agent_emits_valid_actions():
+    vocab = Vocabulary(codebook_size=16)
+    from rl_service.motion import synthetic_chunks
+
+    tok = RVQTokenizer.fit(synthetic_chunks(500), codebook_size=16, iters=2, refine_rounds=0)
+    rng = np.random.default_rng(0)
+    actions = [random_agent(rng, tok, vocab) for _ in range(200)]
+    assert all(a["waypoints"].shape == (10, 3) for a in actions)
+    stops = np.mean([a["stop"] for a in actions])
+    assert 0 < stops < 0.1  # two chances in 67 per decision
