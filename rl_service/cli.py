@@ -163,6 +163,104 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from rl_service.transport import open_session
+
+    cfg = load_config(args.config, args.overrides)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    listen = args.listen or list(cfg.transport.listen) or ["tcp/127.0.0.1:7447"]
+    with open_session(cfg.transport, mode="router", listen=listen, connect=args.connect):
+        print(f"navrl router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
+        stop.wait()
+    return 0
+
+
+def _cmd_sim_worker(args: argparse.Namespace) -> int:
+    from sim_worker.worker import WorkerArgs
+    from sim_worker.worker import main as worker_main
+
+    cfg = load_config(args.config, args.overrides)
+    return worker_main(cfg, WorkerArgs(args.id, str(args.tokenizer), tuple(args.connect)))
+
+
+def _cmd_infer_server(args: argparse.Namespace) -> int:
+    from inference_server.server import ServerArgs
+    from inference_server.server import main as server_main
+
+    cfg = load_config(args.config, args.overrides)
+    return server_main(cfg, ServerArgs(args.id, str(args.checkpoint), tuple(args.connect)))
+
+
+def _cmd_learner(args: argparse.Namespace) -> int:
+    from learner.process import LearnerArgs
+    from learner.process import main as learner_main
+
+    cfg = load_config(args.config, args.overrides)
+    return learner_main(
+        cfg,
+        LearnerArgs(
+            args.id,
+            str(args.run_dir),
+            str(args.checkpoint),
+            str(args.pool),
+            tuple(args.connect),
+            args.iterations,
+        ),
+    )
+
+
+def _cmd_pool(args: argparse.Namespace) -> int:
+    from learner.poolbuild import build_from_checkpoint
+
+    cfg = load_config(args.config, args.overrides)
+    print(
+        json.dumps(
+            build_from_checkpoint(
+                cfg, args.checkpoint, args.tokenizer, args.out, args.candidates, args.k
+            ),
+            indent=2,
+        )
+    )
+    return 0
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from rl_service.launch import up
+
+    cfg = load_config(args.config_file, args.overrides)
+    path = up(cfg, args.config_file, args.iterations)
+    print(f"fleet started: {path} (logs in {path.parent / 'logs'}; stop: navrl down {path.parent})")
+    return 0
+
+
+def _cmd_down(args: argparse.Namespace) -> int:
+    from rl_service.launch import down
+
+    down(args.run)
+    print(f"fleet of {args.run} stopped")
+    return 0
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    from rl_service.status import follow
+
+    cfg = load_config(args.config, args.overrides)
+    return follow(cfg, tuple(args.connect), args.follow, args.seconds)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from rl_service.status import plot_run
+
+    for path in plot_run(args.run):
+        print(path)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``navrl`` argument parser (exposed for tests and docs)."""
     parser = argparse.ArgumentParser(prog="navrl", description=__doc__.splitlines()[0])
@@ -235,6 +333,71 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="report folder")
     _add_config_args(p)
     p.set_defaults(func=_cmd_eval)
+
+    def endpoints(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--connect",
+            action="append",
+            default=[],
+            metavar="ENDPOINT",
+            help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+        )
+        _add_config_args(p)
+
+    p = sub.add_parser("router", help="a zenoh router (PyPI's zenoh has no zenohd)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    endpoints(p)
+    p.set_defaults(func=_cmd_router)
+
+    p = sub.add_parser("sim-worker", help="a simulator worker process")
+    p.add_argument("--id", required=True)
+    p.add_argument("--tokenizer", type=Path, required=True)
+    endpoints(p)
+    p.set_defaults(func=_cmd_sim_worker)
+
+    p = sub.add_parser("infer-server", help="an inference server process")
+    p.add_argument("--id", required=True)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    endpoints(p)
+    p.set_defaults(func=_cmd_infer_server)
+
+    p = sub.add_parser("learner", help="the GRPO learner process")
+    p.add_argument("--id", default="learner0")
+    p.add_argument("--run-dir", type=Path, required=True)
+    p.add_argument("--checkpoint", type=Path, required=True, help="SFT checkpoint (reference)")
+    p.add_argument("--pool", type=Path, required=True)
+    p.add_argument("--iterations", type=int, default=None)
+    endpoints(p)
+    p.set_defaults(func=_cmd_learner)
+
+    p = sub.add_parser("pool", help="build the difficulty-binned episode pool")
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--tokenizer", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--candidates", type=int, default=None)
+    p.add_argument("--k", type=int, default=None, help="rollouts per candidate")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_pool)
+
+    p = sub.add_parser("up", help="start a fleet under supervisord from a config")
+    p.add_argument("config_file", type=Path, metavar="CONFIG")
+    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.set_defaults(func=_cmd_up)
+
+    p = sub.add_parser("down", help="stop the fleet of a run folder")
+    p.add_argument("run", type=Path, metavar="RUN")
+    p.set_defaults(func=_cmd_down)
+
+    p = sub.add_parser("status", help="live fleet / learner table from the status topic")
+    p.add_argument("--follow", action="store_true", help="keep refreshing")
+    p.add_argument("--seconds", type=float, default=3.0, help="listen this long (no --follow)")
+    endpoints(p)
+    p.set_defaults(func=_cmd_status)
+
+    p = sub.add_parser("plot", help="reward / success / KL curves of a run as PNG")
+    p.add_argument("run", type=Path, metavar="RUN")
+    p.set_defaults(func=_cmd_plot)
     return parser
 
 

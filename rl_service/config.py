@@ -444,6 +444,14 @@ class FleetConfig(Section):
     run_dir: str = param(  # unitless
         "runs/default", "unitless", "Run folder: checkpoints, metrics, plots.", pattern=_NON_EMPTY
     )
+    router: str = param(  # unitless
+        "tcp/127.0.0.1:7447", "unitless", "Endpoint this host's navrl router listens on."
+    )
+    sft_checkpoint: str = param(  # unitless
+        "", "unitless", "SFT policy checkpoint served first and used as the KL reference."
+    )
+    tokenizer: str = param("", "unitless", "RVQ tokenizer file for the workers.")  # unitless
+    pool: str = param("", "unitless", "Episode pool file (navrl pool).")  # unitless
 
 
 @dataclass(frozen=True)

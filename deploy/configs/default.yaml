@@ -231,3 +231,11 @@ fleet:  # Processes to launch.
   num_infer_servers: 1  # count
   # Run folder: checkpoints, metrics, plots.
   run_dir: runs/default  # unitless
+  # Endpoint this host's navrl router listens on.
+  router: 'tcp/127.0.0.1:7447'  # unitless
+  # SFT policy checkpoint served first and used as the KL reference.
+  sft_checkpoint: ''  # unitless
+  # RVQ tokenizer file for the workers.
+  tokenizer: ''  # unitless
+  # Episode pool file (navrl pool).
+  pool: ''  # unitless

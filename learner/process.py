@@ -1,0 +1,263 @@
+"""``navrl learner``: online GRPO over the fleet, with checkpoints a restart resumes from.
+
+Per iteration: draw B pool entries with pairwise-distinct scenes, send one job (G rollouts)
+per seed to the worker that owns its scene hash, wait until every group member is back
+(re-dispatching the jobs of workers that vanish or time out, ignoring duplicates), run one
+GRPO update, publish the new weights (signed chunks), append the metrics to
+``metrics.jsonl``, publish them on the status topic, and checkpoint (policy safetensors,
+optimiser state safetensors, a JSON state with iteration, version, RNG and pool path).
+
+Offers:
+    main, LearnerArgs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learner.dispatcher import Dispatcher
+from learner.pool import bin_counts, load_pool, sample_seeds
+from learner.trainer import GRPOTrainer, iteration_metrics
+from rl_service.config import NavrlConfig
+from rl_service.keys import ROLE_LEARNER, ROLE_SIM_WORKER, Keys
+from rl_service.messages import (
+    MessageError,
+    RolloutJob,
+    RolloutResult,
+    StatusRecord,
+    decode,
+    split_weights,
+)
+from rl_service.policy import load_policy, save_policy
+from rl_service.transport import open_session, put_message
+
+__all__ = ["LearnerArgs", "main"]
+
+
+@dataclass(frozen=True)
+class LearnerArgs:
+    """Process arguments."""
+
+    learner_id: str
+    run_dir: str
+    sft_checkpoint: str
+    pool: str
+    connect: tuple[str, ...] = ()
+    iterations: int | None = None
+    job_timeout_s: float = 300.0
+
+
+def _weights_payload(policy) -> bytes:
+    from safetensors.torch import save
+
+    return save({k: v.detach().contiguous() for k, v in policy.model.state_dict().items()})
+
+
+def _save_state(
+    run: Path,
+    trainer: GRPOTrainer,
+    iteration: int,
+    version: int,
+    rng: np.random.Generator,
+    pool_path: str,
+) -> None:
+    from safetensors.torch import save_file
+
+    save_policy(trainer.policy, run / "policy_latest.safetensors")
+    opt = {}
+    for i, p in enumerate(trainer.policy.model.parameters()):
+        st = trainer.opt.state.get(p, {})
+        for k in ("exp_avg", "exp_avg_sq"):
+            if k in st:
+                opt[f"{i}.{k}"] = st[k].contiguous()
+        if "step" in st:
+            opt[f"{i}.step"] = torch.as_tensor(st["step"], dtype=torch.float32).reshape(1)
+    save_file(opt, str(run / "optimizer.safetensors"))
+    state = {
+        "iteration": iteration,
+        "policy_version": version,
+        "pool": pool_path,
+        "rng": rng.bit_generator.state,
+        "saved": time.time(),
+    }
+    tmp = run / "learner_state.json.tmp"
+    tmp.write_text(json.dumps(state))
+    tmp.replace(run / "learner_state.json")
+
+
+def _load_optimizer(run: Path, trainer: GRPOTrainer) -> None:
+    from safetensors.torch import load_file
+
+    path = run / "optimizer.safetensors"
+    if not path.is_file():
+        return
+    saved = load_file(str(path))
+    for i, p in enumerate(trainer.policy.model.parameters()):
+        if f"{i}.exp_avg" in saved:
+            trainer.opt.state[p] = {
+                "exp_avg": saved[f"{i}.exp_avg"],
+                "exp_avg_sq": saved[f"{i}.exp_avg_sq"],
+                "step": saved[f"{i}.step"][0].clone(),
+            }
+
+
+def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = None) -> int:
+    """Run GRPO iterations; resumes from ``run_dir`` if a state file is there."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    key = os.environ.get(cfg.transport.shared_key_env, "").encode()
+    if not key:
+        raise RuntimeError(
+            f"environment variable {cfg.transport.shared_key_env} (fleet HMAC key) "
+            "is not set: weights cannot be signed"
+        )
+    run = Path(args.run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    state_path = run / "learner_state.json"
+    g = cfg.learner.grpo
+    rng = np.random.default_rng(cfg.learner.sft.seed)
+    start_it, version, pool_path = 0, 0, args.pool
+    latest = args.sft_checkpoint
+    if state_path.is_file():  # resume
+        state = json.loads(state_path.read_text())
+        start_it, version, pool_path = state["iteration"], state["policy_version"], state["pool"]
+        rng.bit_generator.state = state["rng"]
+        latest = str(run / "policy_latest.safetensors")
+    pool = load_pool(pool_path)
+    policy, reference = load_policy(latest), load_policy(args.sft_checkpoint)
+    policy.policy_version = version
+    trainer = GRPOTrainer(policy, reference, g, seed=cfg.learner.sft.seed + start_it)
+    if state_path.is_file():
+        _load_optimizer(run, trainer)
+    total = args.iterations if args.iterations is not None else cfg.learner.iterations
+    keys = Keys(cfg.transport.namespace)
+    events: queue.Queue = queue.Queue()
+    results: queue.Queue = queue.Queue()
+    connect = args.connect or cfg.transport.connect
+    metrics_file = run / "metrics.jsonl"
+    with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
+        session.liveliness().declare_subscriber(
+            keys.alive_all(ROLE_SIM_WORKER),
+            lambda s: events.put((s.kind.name, keys.parse_alive(str(s.key_expr))[1])),
+            history=True,
+        )
+        session.declare_subscriber(
+            keys.results(), lambda s: results.put(bytes(s.payload.to_bytes()))
+        )
+        token = session.liveliness().declare_token(keys.alive(ROLE_LEARNER, args.learner_id))
+        live: set[str] = set()
+
+        def publish_weights() -> None:
+            for chunk in split_weights(_weights_payload(policy), version, key):
+                put_message(session, keys.weights(), chunk)
+
+        publish_weights()
+        it = start_it
+        while it < total and not stop.is_set():
+            t_start = time.perf_counter()
+            entries = sample_seeds(
+                pool,
+                g.batch_seeds,
+                {
+                    "mixed": cfg.learner.pool.share_mixed,
+                    "always": cfg.learner.pool.share_always,
+                    "never": cfg.learner.pool.share_never,
+                },
+                rng,
+            )
+            jobs = [
+                RolloutJob(
+                    job_id=f"it{it}-{k}-{e.seed}",
+                    iteration=it,
+                    seed=e.seed,
+                    task=e.task,
+                    scene_id=e.scene_id,
+                    scene_hash=e.scene_hash,
+                    group_size=g.group_size,
+                    group_indices=tuple(range(g.group_size)),
+                    policy_version=version,
+                    prefix_len=cfg.inference.prefix_len,
+                    sample=True,
+                )
+                for k, e in enumerate(entries)
+            ]
+            disp = Dispatcher(args.job_timeout_s)
+            pending = list(disp.submit(jobs))
+            got: list[RolloutResult] = []
+            while disp.outstanding and not stop.is_set():
+                while True:  # membership first, so assignments go to live workers
+                    try:
+                        kind, wid = events.get_nowait()
+                    except queue.Empty:
+                        break
+                    if kind == "PUT":
+                        live.add(wid)
+                        pending += disp.worker_joined(wid)
+                    else:
+                        live.discard(wid)
+                        pending += disp.worker_lost(wid)
+                for w in live - disp.workers:
+                    pending += disp.worker_joined(w)
+                for a in [a for a in pending if a.worker]:
+                    put_message(session, keys.jobs(a.worker), a.job)
+                pending = [a for a in pending if not a.worker]
+                try:
+                    data = results.get(timeout=0.2)
+                    r = decode(data, RolloutResult)
+                    if r.iteration == it and disp.on_result(r):
+                        got.append(r)
+                except queue.Empty:
+                    pass
+                except MessageError:
+                    pass  # a malformed result is dropped; its job times out and runs again
+                pending += disp.check_timeouts()
+            if stop.is_set():
+                break
+            rollout_s = time.perf_counter() - t_start
+            stats = trainer.update(got)
+            version += 1
+            policy.policy_version = version
+            publish_weights()
+            it += 1
+            record = {
+                "iteration": it,
+                "policy_version": version,
+                "rollout_s": rollout_s,
+                "update_s": time.perf_counter() - t_start - rollout_s,
+                "episodes": len(got),
+                "redispatches": disp.redispatches,
+                "duplicates": disp.duplicates,
+                "version_lag": float(version - 1 - min(int(r.policy_versions.min()) for r in got)),
+                **iteration_metrics(got),
+                **stats,
+                **{f"pool/{b}": float(n) for b, n in bin_counts(pool).items()},
+            }
+            with metrics_file.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            put_message(
+                session,
+                keys.status(ROLE_LEARNER, args.learner_id),
+                StatusRecord(
+                    role=ROLE_LEARNER,
+                    process_id=args.learner_id,
+                    seq=it,
+                    time=time.time(),
+                    metrics={k: v for k, v in record.items() if isinstance(v, int | float)},
+                ),
+            )
+            if it % cfg.learner.checkpoint_every == 0 or it == total:
+                _save_state(run, trainer, it, version, rng, pool_path)
+        token.undeclare()
+    return 0

@@ -1,0 +1,116 @@
+"""``navrl status`` (live table from the status topic) and ``navrl plot`` (curves from a run).
+
+Offers:
+    follow, format_table, plot_run.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import sys
+import time
+from pathlib import Path
+
+from rl_service.config import NavrlConfig
+from rl_service.keys import Keys
+from rl_service.messages import MessageError, StatusRecord, decode
+from rl_service.transport import open_session
+
+__all__ = ["follow", "format_table", "plot_run"]
+
+COLUMNS = {
+    "sim_worker": ("jobs", "episodes", "decisions", "scene_switches", "resident_scene", "errors"),
+    "infer_server": (
+        "policy_version",
+        "decisions",
+        "mean_batch",
+        "cached_episodes",
+        "errors",
+        "weight_rejections",
+    ),
+    "learner": (
+        "iteration",
+        "policy_version",
+        "reward_mean",
+        "sr",
+        "kl",
+        "clip_fraction",
+        "version_lag",
+    ),
+}
+
+
+def format_table(latest: dict[tuple[str, str], StatusRecord]) -> str:
+    """One block per role, one row per process, the role's main columns."""
+    lines = []
+    for role, cols in COLUMNS.items():
+        rows = [r for (ro, _), r in sorted(latest.items()) if ro == role]
+        if not rows:
+            continue
+        lines.append(f"{role:<14}" + "".join(f"{c:>16}" for c in cols))
+        for r in rows:
+            cells = []
+            for c in cols:
+                v = r.metrics.get(c, "")
+                cells.append(f"{v:>16.4g}" if isinstance(v, float) else f"{str(v)[:15]:>16}")
+            lines.append(f"  {r.process_id:<12}" + "".join(cells))
+    return "\n".join(lines) or "(no status yet)"
+
+
+def follow(
+    cfg: NavrlConfig, connect: tuple[str, ...] = (), keep: bool = False, seconds: float = 3.0
+) -> int:
+    """Print the fleet table (once after ``seconds``, or refreshing with ``keep``)."""
+    keys = Keys(cfg.transport.namespace)
+    q: queue.Queue = queue.Queue()
+    latest: dict[tuple[str, str], StatusRecord] = {}
+    with open_session(
+        cfg.transport, mode="client", connect=connect or cfg.transport.connect, listen=[]
+    ) as session:
+        session.declare_subscriber(keys.status_all(), lambda s: q.put(bytes(s.payload.to_bytes())))
+        end = time.monotonic() + seconds
+        try:
+            while keep or time.monotonic() < end:
+                try:
+                    rec = decode(q.get(timeout=0.5), StatusRecord)
+                    latest[(rec.role, rec.process_id)] = rec
+                except (queue.Empty, MessageError):
+                    pass
+                if keep:
+                    sys.stdout.write("\x1b[2J\x1b[H" + format_table(latest) + "\n")
+                    sys.stdout.flush()
+        except KeyboardInterrupt:
+            pass
+    print(format_table(latest))
+    return 0
+
+
+def plot_run(run: str | Path) -> list[Path]:
+    """Write reward, success and KL curves of ``run/metrics.jsonl`` as PNGs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = Path(run)
+    path = run / "metrics.jsonl"
+    if not path.is_file():
+        raise FileNotFoundError(f"no metrics.jsonl in {run}")
+    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    it = [r["iteration"] for r in recs]
+    out = []
+    for name, prefix in (("reward", "reward_mean"), ("success", "sr"), ("kl", "kl")):
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        keys = sorted({k for r in recs for k in r if k == prefix or k.startswith(prefix + "/")})
+        for k in keys:
+            ax.plot(it, [r.get(k, float("nan")) for r in recs], label=k, marker="o", ms=3)
+        ax.set_xlabel("GRPO iteration")
+        ax.set_title(f"{name} ({run.name})")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = run / f"{name}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        out.append(p)
+    return out
