@@ -57,6 +57,13 @@ class LearnerArgs:
     job_timeout_s: float = 300.0
 
 
+def _kind(sample) -> str:
+    """``"PUT"`` for a liveliness token that appeared, ``"DELETE"`` for one that vanished."""
+    import zenoh
+
+    return "PUT" if sample.kind == zenoh.SampleKind.PUT else "DELETE"
+
+
 def _weights_payload(policy) -> bytes:
     from safetensors.torch import save
 
@@ -150,7 +157,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
         session.liveliness().declare_subscriber(
             keys.alive_all(ROLE_SIM_WORKER),
-            lambda s: events.put((s.kind.name, keys.parse_alive(str(s.key_expr))[1])),
+            lambda s: events.put((_kind(s), keys.parse_alive(str(s.key_expr))[1])),
             history=True,
         )
         session.declare_subscriber(

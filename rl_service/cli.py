@@ -261,10 +261,22 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_quickstart(args: argparse.Namespace) -> int:
+    from rl_service.quickstart import run_quickstart
+
+    print(json.dumps(run_quickstart(args.config, args.overrides, args.eval_episodes), indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``navrl`` argument parser (exposed for tests and docs)."""
     parser = argparse.ArgumentParser(prog="navrl", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("quickstart", help="the embedded default end to end on one machine")
+    p.add_argument("--eval-episodes", type=int, default=30, help="per task family, each eval")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_quickstart)
 
     p = sub.add_parser("config", help="show or check a config")
     p.add_argument("action", choices=["show", "check"])

@@ -22,6 +22,7 @@ import uuid
 from dataclasses import dataclass
 
 import numpy as np
+import zenoh
 
 from rl_service.config import NavrlConfig
 from rl_service.keys import ROLE_INFER, ROLE_SIM_WORKER, Keys
@@ -80,7 +81,7 @@ def run_job(
     members = list(job.group_indices)
     while len(sims) < len(members):
         sims.append(MujocoEpisodeSim(sims[0].cfg, cache=sims[0].sim.cache))
-    if any(s.load_scene(job.scene_id) for s in sims[: len(members)]):
+    if any([s.load_scene(job.scene_id) for s in sims[: len(members)]]):  # load every one
         stats.scene_switches += 1
         stats.scene = job.scene_id
     tag = uuid.uuid4().hex[:8]
@@ -181,7 +182,7 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
 
     def on_server(sample) -> None:
         _, sid = keys.parse_alive(str(sample.key_expr))
-        if sample.kind.name == "PUT":
+        if sample.kind == zenoh.SampleKind.PUT:
             servers.add(sid)
         else:
             servers.discard(sid)

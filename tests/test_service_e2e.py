@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -219,3 +220,143 @@ def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(ass
     for chunk in split_weights(state, 7, KEY.encode(), chunk_bytes=50_000):
         service.offer_weights(chunk)
     assert service.apply_pending_weights() and service.policy.policy_version == 7
+
+
+class Fleet:
+    """Router + inference server + workers as real processes; stopped with SIGINT."""
+
+    def __init__(self, assets: Path, tmp: Path, workers=("w0", "w1"), extra_sets=()):
+        self.port = free_port()
+        self.ep = f"tcp/127.0.0.1:{self.port}"
+        self.tmp, self.assets = tmp, assets
+        self.sets = _sets() + [x for s in extra_sets for x in ("--set", s)]
+        self.env = {
+            **os.environ,
+            "NAVRL_FLEET_KEY": KEY,
+            "MUJOCO_GL": "egl",
+            "PYTHONUNBUFFERED": "1",
+        }
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.start("router", ["router", "--listen", self.ep, *self.sets])
+        _wait_port(self.port)
+        self.start(
+            "infer",
+            [
+                "infer-server",
+                "--id",
+                "s0",
+                "--checkpoint",
+                str(assets / "sft.safetensors"),
+                "--connect",
+                self.ep,
+                *self.sets,
+            ],
+        )
+        for w in workers:
+            self.start(
+                w,
+                [
+                    "sim-worker",
+                    "--id",
+                    w,
+                    "--tokenizer",
+                    str(assets / "rvq.safetensors"),
+                    "--connect",
+                    self.ep,
+                    *self.sets,
+                ],
+            )
+
+    def start(self, name: str, args: list[str]) -> subprocess.Popen:
+        log = open(self.tmp / f"{name}.log", "a")
+        self.procs[name] = _spawn(args, self.env, log)
+        return self.procs[name]
+
+    def learner(self, run: Path, iterations: int) -> subprocess.Popen:
+        return self.start(
+            "learner",
+            [
+                "learner",
+                "--run-dir",
+                str(run),
+                "--checkpoint",
+                str(self.assets / "sft.safetensors"),
+                "--pool",
+                str(self.assets / "pool.json"),
+                "--iterations",
+                str(iterations),
+                "--connect",
+                self.ep,
+                *self.sets,
+            ],
+        )
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text()[-3000:]
+
+    def stop(self) -> dict[str, int | str]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        codes = {}
+        for name, p in self.procs.items():
+            try:
+                codes[name] = p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes[name] = "killed"
+        return codes
+
+
+def _worker_busy(fleet: "Fleet") -> bool:
+    """Whether w0 is using CPU (running rollouts), read from /proc."""
+    try:
+        fields = Path(f"/proc/{fleet.procs['w0'].pid}/stat").read_text().split()
+    except FileNotFoundError:
+        return False
+    ticks = int(fields[13]) + int(fields[14])
+    prev = getattr(fleet, "_ticks", None)
+    fleet._ticks = ticks
+    return prev is not None and ticks - prev > 5
+
+
+def test_kill_9_of_a_worker_mid_iteration_still_yields_every_group_once(assets, tmp_path):
+    fleet = Fleet(assets, tmp_path, extra_sets=["sim.max_steps=20", "rewards.vln.t0=20"])
+    try:
+        run = tmp_path / "run"
+        learner = fleet.learner(run, 1)
+        # kill w0 once the learner has dispatched (its metrics file does not exist yet)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (run / "metrics.jsonl").exists():
+            if _worker_busy(fleet):
+                break
+            time.sleep(0.1)  # polling the worker's CPU use; there is no event for "busy"
+        fleet.procs["w0"].kill()
+        assert learner.wait(timeout=150) == 0, fleet.log("learner")
+        rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
+        assert rec["episodes"] == 4  # B x G = 2 x 2, each exactly once
+    finally:
+        codes = fleet.stop()
+    assert {k: v for k, v in codes.items() if k != "w0"} == {
+        "router": 0,
+        "infer": 0,
+        "w1": 0,
+        "learner": 0,
+    }
+
+
+def test_learner_killed_and_restarted_resumes_at_the_same_iteration(assets, tmp_path):
+    fleet = Fleet(assets, tmp_path)
+    try:
+        run = tmp_path / "run"
+        assert fleet.learner(run, 1).wait(timeout=150) == 0, fleet.log("learner")
+        state = json.loads((run / "learner_state.json").read_text())
+        assert state["iteration"] == 1
+        learner = fleet.learner(run, 2)  # restarted: continues from iteration 1 to 2
+        assert learner.wait(timeout=150) == 0, fleet.log("learner")
+        lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        assert [r["iteration"] for r in lines] == [1, 2]
+        assert lines[1]["policy_version"] == 2
+        assert json.loads((run / "learner_state.json").read_text())["pool"] == state["pool"]
+    finally:
+        fleet.stop()

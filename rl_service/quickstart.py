@@ -1,0 +1,129 @@
+"""``navrl quickstart``: the embedded default end to end on one machine.
+
+Stages (each skipped when its output already exists in the run folder): collect expert data,
+fit the RVQ tokenizer, SFT (+ DAgger), build the difficulty-binned pool, evaluate the SFT
+policy on val-unseen, run ``learner.iterations`` GRPO iterations with the distributed
+service under supervisord (router, inference server, simulator workers, learner), evaluate
+the RL policy, print the curve and the before / after table, stop the fleet.
+
+Offers:
+    run_quickstart.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from rl_service.config import NavrlConfig, dump_config, load_config
+
+__all__ = ["run_quickstart"]
+
+
+def _log(msg: str) -> None:
+    print(f"[quickstart] {msg}", file=sys.stderr, flush=True)
+
+
+def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> dict:
+    from learner.agent import PolicyAgent
+    from learner.evaluate import evaluate, run_episodes, write_report
+    from rl_service.policy import load_policy
+    from rl_service.rvq import RVQTokenizer
+
+    if (out / "eval.json").is_file():
+        return json.loads((out / "eval.json").read_text())["tables"]
+    agent = PolicyAgent(load_policy(checkpoint), RVQTokenizer.load(tokenizer), greedy=True)
+    records = {
+        t: run_episodes(
+            t,
+            lambda o, i: agent.act(o)[0],
+            lambda o: agent.reset(o["instruction"]),
+            cfg,
+            "val_unseen",
+            episodes,
+        )
+        for t in ("vln", "objectnav", "tracking")
+    }
+    tables = evaluate(records)
+    write_report(tables, records, out, str(checkpoint))
+    return tables
+
+
+def run_quickstart(
+    config_path: str | Path | None = None, overrides=(), eval_episodes: int = 30
+) -> dict:
+    """Run every stage; returns the before / after summary."""
+    from learner.collect import collect
+    from learner.data import ExpertDataset, fit_tokenizer
+    from learner.poolbuild import build_from_checkpoint
+    from learner.sft import run_sft
+    from rl_service.launch import down, up
+    from rl_service.status import plot_run
+
+    cfg: NavrlConfig = load_config(config_path, overrides)
+    run = Path(cfg.fleet.run_dir)
+    data, tok = run / "data", run / "data" / "rvq.safetensors"
+    sft, pool = run / "sft.safetensors", run / "pool.json"
+    run.mkdir(parents=True, exist_ok=True)
+    if not any(data.glob("shard_*.safetensors")):
+        _log("collecting expert data")
+        collect(cfg, data)
+    if not tok.is_file():
+        _log("fitting the RVQ tokenizer")
+        fit_tokenizer(ExpertDataset.load(data), cfg, tok)
+    if not sft.is_file():
+        _log("supervised fine-tuning")
+        run_sft(cfg, data, tok, sft)
+    if not pool.is_file():
+        _log("building the episode pool")
+        build_from_checkpoint(cfg, sft, tok, pool)
+    _log("evaluating the SFT policy on val-unseen")
+    before = _eval(cfg, sft, tok, run / "eval_sft", eval_episodes)
+    fleet = replace(cfg.fleet, sft_checkpoint=str(sft), tokenizer=str(tok), pool=str(pool))
+    cfg = replace(cfg, fleet=fleet)
+    cfg_path = run / "quickstart_resolved.yaml"
+    cfg_path.write_text(f"# navrl up {cfg_path}\n" + dump_config(cfg))
+    state = run / "learner_state.json"
+    done = json.loads(state.read_text())["iteration"] if state.is_file() else 0
+    if done < cfg.learner.iterations:
+        _log(f"starting the fleet for {cfg.learner.iterations} GRPO iterations")
+        up(cfg, cfg_path)
+        try:
+            while True:
+                time.sleep(5)  # the learner exits when done; supervisord reports it EXITED
+                status = subprocess.run(
+                    [
+                        sys.executable,
+                        "-m",
+                        "supervisor.supervisorctl",
+                        "-c",
+                        str(run.resolve() / "supervisord.conf"),
+                        "status",
+                        "learner",
+                    ],
+                    capture_output=True,
+                    text=True,
+                ).stdout
+                if "EXITED" in status or "FATAL" in status:
+                    break
+                if state.is_file():
+                    _log(f"iteration {json.loads(state.read_text())['iteration']}")
+        finally:
+            down(run)
+    rl_ckpt = run / "policy_latest.safetensors"
+    _log("evaluating the RL policy on val-unseen")
+    after = _eval(cfg, rl_ckpt, tok, run / "eval_rl", eval_episodes)
+    plots = plot_run(run)
+    summary = {
+        "before_sr": {t: before[t]["SR"] for t in ("vln", "objectnav", "tracking")},
+        "after_sr": {t: after[t]["SR"] for t in ("vln", "objectnav", "tracking")},
+        "before_mean_sr": before["mean_SR"],
+        "after_mean_sr": after["mean_SR"],
+        "plots": [str(p) for p in plots],
+    }
+    (run / "quickstart.json").write_text(json.dumps(summary, indent=2))
+    return summary
