@@ -18,6 +18,7 @@ import secrets
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 from string import Template
 
@@ -134,11 +135,25 @@ def up(cfg: NavrlConfig, config_path: str | Path, iterations: int | None = None)
     return path
 
 
-def down(run_dir: str | Path) -> None:
-    """Stop the fleet of a run folder (SIGINT to every program, then supervisord exits)."""
+def down(run_dir: str | Path, timeout_s: float = 60.0) -> None:
+    """Stop the fleet of a run folder and wait until supervisord has exited.
+
+    Every program gets SIGINT (and stops cleanly); supervisord exits after them.
+    """
     path = Path(run_dir).resolve() / "supervisord.conf"
     if not path.is_file():
         raise FileNotFoundError(f"no supervisord.conf in {run_dir}: was the fleet started there?")
+    pid_file = path.parent / "supervisord.pid"
+    pid = int(pid_file.read_text()) if pid_file.is_file() else None
     subprocess.run(
         [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(path), "shutdown"], check=True
     )
+    deadline = time.monotonic() + timeout_s
+    while pid is not None and time.monotonic() < deadline:  # shutdown returns before it is done
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    if pid is not None:
+        raise TimeoutError(f"supervisord (pid {pid}) still running {timeout_s} s after shutdown")

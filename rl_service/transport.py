@@ -28,12 +28,19 @@ def zenoh_config(
     mode: str | None = None,
     listen: Sequence[str] | None = None,
     connect: Sequence[str] | None = None,
+    connect_timeout_s: float = 60.0,
 ) -> zenoh.Config:
-    """A zenoh config: mode, explicit endpoints, scouting off unless asked for."""
+    """A zenoh config: mode, explicit endpoints, scouting off unless asked for.
+
+    A client keeps trying its endpoints for ``connect_timeout_s`` before giving up, so a
+    fleet's processes may start before their router listens.
+    """
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode or t.mode))
     c.insert_json5("connect/endpoints", json.dumps(list(t.connect if connect is None else connect)))
     c.insert_json5("listen/endpoints", json.dumps(list(t.listen if listen is None else listen)))
+    if (mode or t.mode) == "client":  # wait for a router that is still starting up
+        c.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_s * 1000)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(t.multicast_scouting)))
     c.insert_json5("scouting/gossip/enabled", json.dumps(bool(t.multicast_scouting)))
     return c

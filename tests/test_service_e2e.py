@@ -11,7 +11,6 @@ import hashlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -41,16 +40,57 @@ SETS = [
     "learner.checkpoint_every=1",
 ]
 KEY = "test-fleet-key"
+SCENES = ["apartment-train-0000", "house-train-0000"]
 
 
-def _wait_port(port: int, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"router port {port} never opened")
+def _scene_hash(scene_id: str) -> str:
+    return hashlib.sha256(scene_id.encode()).hexdigest()[:16]
+
+
+def _start_router(ep: str, env: dict, log) -> subprocess.Popen:
+    """Start a router and block until it says it listens (its first stderr line)."""
+    p = subprocess.Popen(
+        [sys.executable, "-m", "rl_service.cli", "router", "--listen", ep, *_sets()],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    line = p.stdout.readline()
+    assert "listening" in line, line
+    log.write(line)
+    return p
+
+
+class StatusWatch:
+    """The test's own zenoh session on the status topic: wait for a matching record."""
+
+    def __init__(self, ep: str) -> None:
+        import queue as _queue
+
+        from rl_service.transport import open_session
+
+        self.q: _queue.Queue = _queue.Queue()
+        cfg = load_config(None, SETS)
+        self.session = open_session(cfg.transport, mode="client", connect=[ep], listen=[])
+        self.sub = self.session.declare_subscriber(
+            "navrl/status/**", lambda smp: self.q.put(bytes(smp.payload.to_bytes()))
+        )
+
+    def wait(self, pred, timeout: float):
+        from rl_service.messages import StatusRecord, decode
+
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError("no matching status record")
+            rec = decode(self.q.get(timeout=left), StatusRecord)
+            if pred(rec):
+                return rec
+
+    def close(self) -> None:
+        self.session.close()
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +140,8 @@ def test_one_iteration_over_real_processes_and_clean_shutdown(assets, tmp_path):
     ep = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "NAVRL_FLEET_KEY": KEY, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("router", "infer", "w0", "w1", "learner")}
-    procs = {"router": _spawn(["router", "--listen", ep, *_sets()], env, logs["router"])}
+    procs = {"router": _start_router(ep, env, logs["router"])}
     try:
-        _wait_port(port)
         conn = ["--connect", ep, *_sets()]
         procs["infer"] = _spawn(
             ["infer-server", "--id", "s0", "--checkpoint", str(assets / "sft.safetensors"), *conn],
@@ -237,8 +276,8 @@ class Fleet:
             "PYTHONUNBUFFERED": "1",
         }
         self.procs: dict[str, subprocess.Popen] = {}
-        self.start("router", ["router", "--listen", self.ep, *self.sets])
-        _wait_port(self.port)
+        with open(self.tmp / "router.log", "a") as log:
+            self.procs["router"] = _start_router(self.ep, self.env, log)
         self.start(
             "infer",
             [
@@ -308,41 +347,27 @@ class Fleet:
         return codes
 
 
-def _worker_busy(fleet: "Fleet") -> bool:
-    """Whether w0 is using CPU (running rollouts), read from /proc."""
-    try:
-        fields = Path(f"/proc/{fleet.procs['w0'].pid}/stat").read_text().split()
-    except FileNotFoundError:
-        return False
-    ticks = int(fields[13]) + int(fields[14])
-    prev = getattr(fleet, "_ticks", None)
-    fleet._ticks = ticks
-    return prev is not None and ticks - prev > 5
-
-
 def test_kill_9_of_a_worker_mid_iteration_still_yields_every_group_once(assets, tmp_path):
     fleet = Fleet(assets, tmp_path, extra_sets=["sim.max_steps=20", "rewards.vln.t0=20"])
     try:
         run = tmp_path / "run"
+        watch = StatusWatch(fleet.ep)
         learner = fleet.learner(run, 1)
-        # kill w0 once the learner has dispatched (its metrics file does not exist yet)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (run / "metrics.jsonl").exists():
-            if _worker_busy(fleet):
-                break
-            time.sleep(0.1)  # polling the worker's CPU use; there is no event for "busy"
-        fleet.procs["w0"].kill()
+        # both pool scenes are drawn (B = 2); kill the worker that owns the first one as soon
+        # as the inference server reports served decisions: the rollouts are under way
+        from learner.dispatcher import rendezvous_owner
+
+        victim = rendezvous_owner(_scene_hash(SCENES[0]), {"w0", "w1"})
+        watch.wait(lambda r: r.role == "infer_server" and r.metrics["decisions"] > 0, 120)
+        watch.close()
+        fleet.procs[victim].kill()
         assert learner.wait(timeout=150) == 0, fleet.log("learner")
         rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
         assert rec["episodes"] == 4  # B x G = 2 x 2, each exactly once
     finally:
         codes = fleet.stop()
-    assert {k: v for k, v in codes.items() if k != "w0"} == {
-        "router": 0,
-        "infer": 0,
-        "w1": 0,
-        "learner": 0,
-    }
+    survivors = {k: v for k, v in codes.items() if k != victim}
+    assert set(survivors.values()) == {0}, survivors
 
 
 def test_learner_killed_and_restarted_resumes_at_the_same_iteration(assets, tmp_path):
@@ -360,3 +385,51 @@ def test_learner_killed_and_restarted_resumes_at_the_same_iteration(assets, tmp_
         assert json.loads((run / "learner_state.json").read_text())["pool"] == state["pool"]
     finally:
         fleet.stop()
+
+
+def test_navrl_up_runs_one_iteration_and_down_stops_cleanly(assets, tmp_path):
+    import yaml
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    run = tmp_path / "run"
+    data = yaml.safe_load(Path("deploy/configs/fleet_tiny.yaml").read_text())
+    data["fleet"].update(
+        run_dir=str(run),
+        router=ep,
+        sft_checkpoint=str(assets / "sft.safetensors"),
+        tokenizer=str(assets / "rvq.safetensors"),
+        pool=str(assets / "pool.json"),
+    )
+    cfg_file = tmp_path / "fleet.yaml"
+    cfg_file.write_text(yaml.safe_dump(data))
+    env = {**os.environ, "NAVRL_FLEET_KEY": KEY}
+    up = subprocess.run(
+        [sys.executable, "-m", "rl_service.cli", "up", str(cfg_file), "--iterations", "1"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert up.returncode == 0, up.stderr
+    try:
+        conf = (run / "supervisord.conf").read_text()
+        for program in ("router", "infer0", "worker0", "worker1", "learner"):
+            assert f"[program:{program}]" in conf
+        assert "autorestart=true" in conf and "stopsignal=INT" in conf
+        watch = StatusWatch(ep)
+        rec = watch.wait(lambda r: r.role == "learner" and r.metrics.get("iteration") == 1, 150)
+        watch.close()
+        assert rec.metrics["episodes"] == 4
+    finally:
+        down = subprocess.run(
+            [sys.executable, "-m", "rl_service.cli", "down", str(run)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert down.returncode == 0, down.stderr
+    log = (run / "logs" / "supervisord.log").read_text()
+    for program in ("router", "infer0", "worker0", "worker1"):
+        assert f"stopped: {program} (exit status 0)" in log, log[-2000:]
+    assert "exited: learner (exit status 0; expected)" in log, log[-2000:]
