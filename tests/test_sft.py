@@ -23,6 +23,8 @@ SETS = [
     "tokens.codebook_size=16",
     "learner.sft.batch_size=8",
     "learner.sft.lr=0.003",
+    "sim.max_steps=10",
+    "rewards.vln.t0=10",
 ]
 
 
@@ -38,7 +40,7 @@ def tiny(tmp_path_factory):
 
 def test_decision_tokens_and_the_no_pointing_ablation():
     vocab = Vocabulary()
-    apos, opos = np.array([5, 70, 9]), np.array([12, 66, 3])
+    apos, opos = np.array([5, 64, 9]), np.array([12, 66, 3])
     stop = np.array([0, 0, 1])
     codes = np.array([[1, 2, 3], [4, 5, 6], [7, 8, 9]])
     full = decision_tokens(vocab, apos, opos, stop, codes)
