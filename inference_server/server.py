@@ -135,6 +135,8 @@ def _status(service: InferenceService, server_id: str, seq: int) -> StatusRecord
             "weight_updates": s.weight_updates,
             "weight_rejections": s.weight_rejections,
             "mean_batch": float(sum(sizes) / len(sizes)) if sizes else 0.0,
+            "p50_batch": float(sorted(sizes)[len(sizes) // 2]) if sizes else 0.0,
+            "max_batch": float(max(sizes)) if sizes else 0.0,
             "cached_episodes": len(service.cache.entries),
             "last_error": s.last_error,
         },

@@ -64,6 +64,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from rl_service.bench import infer
 
         _emit(infer.run(cfg, dtype=args.dtype), args)
+    elif args.which == "e2e":
+        from rl_service.bench import e2e
+
+        _emit(e2e.run(cfg, list(args.overrides)), args)
     elif args.which == "sim":
         from rl_service.bench import sim
 
@@ -285,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_config)
 
     p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
-    p.add_argument("which", choices=["rvq", "sim", "infer"])
+    p.add_argument("which", choices=["rvq", "sim", "infer", "e2e"])
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
     p.add_argument("--train", type=int, default=100_000, help="training chunks (rvq)")
