@@ -253,6 +253,8 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
             }
             with metrics_file.open("a") as f:
                 f.write(json.dumps(record) + "\n")
+            if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced
+                _save_state(run, trainer, it, version, rng, pool_path)
             put_message(
                 session,
                 keys.status(ROLE_LEARNER, args.learner_id),
@@ -264,7 +266,8 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                     metrics={k: v for k, v in record.items() if isinstance(v, int | float)},
                 ),
             )
-            if it % cfg.learner.checkpoint_every == 0 or it == total:
-                _save_state(run, trainer, it, version, rng, pool_path)
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):  # shutting down already: a late
+                signal.signal(sig, signal.SIG_IGN)  # stop request must not kill the exit
         token.undeclare()
     return 0

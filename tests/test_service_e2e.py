@@ -432,4 +432,8 @@ def test_navrl_up_runs_one_iteration_and_down_stops_cleanly(assets, tmp_path):
     log = (run / "logs" / "supervisord.log").read_text()
     for program in ("router", "infer0", "worker0", "worker1"):
         assert f"stopped: {program} (exit status 0)" in log, log[-2000:]
-    assert "exited: learner (exit status 0; expected)" in log, log[-2000:]
+    # the learner exits by itself after its iterations, or is stopped cleanly by down
+    assert (
+        "exited: learner (exit status 0; expected)" in log
+        or "stopped: learner (exit status 0)" in log
+    ), log[-2000:]
