@@ -67,10 +67,14 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
             except queue.Empty:
                 first = None
             if first is not None:
+                # Batch window: wait (up to max_wait) for the other workers whose episodes are
+                # under way, so their requests share one forward pass.
                 window = [first]
                 episodes = _episodes(first)
+                expected = service.expected_workers()
+                expected.discard(service.worker_of(_payload(first)))
                 deadline = time.monotonic() + max_wait
-                while episodes < cfg.inference.max_batch:
+                while episodes < cfg.inference.max_batch and expected:
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
@@ -80,9 +84,15 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
                         break
                     window.append(q)
                     episodes += _episodes(q)
-                payloads = [
-                    bytes(q.payload.to_bytes()) if q.payload is not None else b"" for q in window
-                ]
+                    expected.discard(service.worker_of(_payload(q)))
+                while episodes < cfg.inference.max_batch:  # and whatever else is waiting
+                    try:
+                        q = queries.get_nowait()
+                    except queue.Empty:
+                        break
+                    window.append(q)
+                    episodes += _episodes(q)
+                payloads = [_payload(q) for q in window]
                 for q, reply in zip(window, service.handle(payloads), strict=True):
                     with q:
                         q.reply(q.key_expr, reply)
@@ -97,6 +107,10 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
                 )
         token.undeclare()
     return 0
+
+
+def _payload(query) -> bytes:
+    return bytes(query.payload.to_bytes()) if query.payload is not None else b""
 
 
 def _episodes(query) -> int:

@@ -36,6 +36,7 @@ __all__ = ["EpisodeCache", "InferenceService", "ServiceStats"]
 
 @dataclass
 class _Entry:
+    worker: str
     instruction: str
     frames: dict[int, torch.Tensor] = field(default_factory=dict)
     last_used: float = 0.0
@@ -48,9 +49,9 @@ class EpisodeCache:
         self.timeout_s, self.keep = timeout_s, keep
         self.entries: dict[str, _Entry] = {}
 
-    def start(self, episode_id: str, instruction: str, now: float) -> _Entry:
+    def start(self, episode_id: str, worker: str, instruction: str, now: float) -> _Entry:
         """A new episode (step 0): replaces any stale entry of the same id."""
-        entry = _Entry(instruction, {}, now)
+        entry = _Entry(worker, instruction, {}, now)
         self.entries[episode_id] = entry
         return entry
 
@@ -128,7 +129,7 @@ class InferenceService:
             try:
                 for i, reply in self._decode_batch(work, now):
                     replies[i] = encode(reply)
-            except (RuntimeError, ValueError) as exc:  # a model failure fails this window only
+            except Exception as exc:  # noqa: BLE001 - any failure fails this window only
                 for i, req in work:
                     replies[i] = self._error(req.request_id, f"inference failed: {exc}")
         return [r if r is not None else self._error("", "internal error") for r in replies]
@@ -161,7 +162,7 @@ class InferenceService:
                 zip(req.episode_ids, req.step_index.tolist(), strict=True)
             ):
                 entry = (
-                    self.cache.start(ep, req.instructions[b], now)
+                    self.cache.start(ep, req.worker_id, req.instructions[b], now)
                     if step == 0
                     else self.cache.get(ep, now)
                 )
@@ -220,6 +221,22 @@ class InferenceService:
             rid = obj.get("request_id", "") if isinstance(obj, dict) else ""
             return rid if isinstance(rid, str) and rid.isprintable() and len(rid) < 128 else ""
         except Exception:  # noqa: BLE001 - garbage is expected here
+            return ""
+
+    def expected_workers(self, within_s: float = 1.0) -> set[str]:
+        """Workers with episodes under way (served within ``within_s``).
+
+        Their next request is coming, so a batch window may wait for it.
+        """
+        now = time.monotonic()
+        return {e.worker for e in self.cache.entries.values() if now - e.last_used <= within_s}
+
+    @staticmethod
+    def worker_of(data: bytes) -> str:
+        """The worker id of a request ("" if it does not decode)."""
+        try:
+            return decode(data, InferenceRequest).worker_id
+        except MessageError:
             return ""
 
     # --- weights ---------------------------------------------------------------------------

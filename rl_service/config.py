@@ -304,9 +304,9 @@ class RewardsConfig(Section):
 class InferenceConfig(Section):
     """Inference server: batching, decoding and the per-episode history cache."""
 
-    max_batch: int = param(64, "count", "Most requests decoded in one batch.", ge=1)  # count
+    max_batch: int = param(64, "count", "Most episodes decoded in one batch.", ge=1)  # count
     max_wait_ms: float = param(  # ms
-        5.0, "ms", "Longest the first request waits for a batch to fill.", ge=0
+        50.0, "ms", "Longest a batch waits for workers whose episodes are under way.", ge=0
     )
     cache_timeout_s: float = param(  # s
         120.0, "s", "Idle episode history caches are dropped after this.", gt=0

@@ -103,7 +103,7 @@ def test_other_briefed_defaults() -> None:
     assert (cfg.tokens.grid_rows, cfg.tokens.grid_cols, cfg.tokens.num_timestamps) == (8, 8, 64)
     assert (cfg.sim.image_width, cfg.sim.image_height, cfg.sim.embodiment) == (96, 96, "wheeled")
     assert (cfg.rvq.dt, cfg.rvq.seed) == (0.2, 0)
-    assert (cfg.inference.max_batch, cfg.inference.max_wait_ms) == (64, 5.0)
+    assert (cfg.inference.max_batch, cfg.inference.max_wait_ms) == (64, 50.0)
     assert (cfg.inference.cache_timeout_s, cfg.inference.prefix_len) == (120.0, 3)
     assert cfg.inference.temperature == 1.0
     pool = cfg.learner.pool

@@ -150,10 +150,10 @@ rewards:  # Task-specific terminal rewards.
     success_max_bearing: 0.52  # rad
 
 inference:  # Inference server.
-  # Most requests decoded in one batch.
+  # Most episodes decoded in one batch.
   max_batch: 64  # count
-  # Longest the first request waits for a batch to fill.
-  max_wait_ms: 5.0  # ms
+  # Longest a batch waits for workers whose episodes are under way.
+  max_wait_ms: 50.0  # ms
   # Idle episode history caches are dropped after this.
   cache_timeout_s: 120.0  # s
   # Default RVQ tokens decoded per step, L in {1, 2, 3}.

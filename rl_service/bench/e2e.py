@@ -128,26 +128,39 @@ def _fleet(cfg, sets, ckpt, tok, jobs_n: int, group: int, task: str, d: Path) ->
             from learner.dispatcher import rendezvous_owner
 
             workers = {"w0", "w1"}
-            jobs = [
-                RolloutJob(
+            # one resident scene per worker, as scene-hash routing gives a long-running fleet
+            mine = {
+                w: next(sc for sc in SCENES if rendezvous_owner(sc, workers) == w)
+                for w in sorted(workers)
+            }
+            scenes = [mine["w0"], mine["w1"]]
+
+            def job(k: int) -> RolloutJob:
+                sc = scenes[k % 2]
+                return RolloutJob(
                     job_id=f"b{k}",
                     iteration=0,
                     seed=100 + k,
                     task=task,
-                    scene_id=SCENES[k % len(SCENES)],
-                    scene_hash=SCENES[k % len(SCENES)],
+                    scene_id=sc,
+                    scene_hash=sc,
                     group_size=group,
                     group_indices=tuple(range(group)),
                     policy_version=0,
                     prefix_len=3,
                     sample=True,
                 )
-                for k in range(jobs_n)
-            ]
+
+            def run_jobs(ks: list[int]) -> list[RolloutResult]:
+                for k in ks:
+                    put_message(s, keys.jobs(rendezvous_owner(scenes[k % 2], workers)), job(k))
+                return [
+                    decode(results.get(timeout=600), RolloutResult) for _ in range(len(ks) * group)
+                ]
+
+            run_jobs([-2, -1])  # warm-up, not timed: scene builds, first model calls
             t0 = time.perf_counter()
-            for job in jobs:
-                put_message(s, keys.jobs(rendezvous_owner(job.scene_hash, workers)), job)
-            got = [decode(results.get(timeout=600), RolloutResult) for _ in range(jobs_n * group)]
+            got = run_jobs(list(range(jobs_n)))
             wall = time.perf_counter() - t0
             time.sleep(2.5)  # one status period, so the server's last counters arrive
     finally:
@@ -163,6 +176,7 @@ def _fleet(cfg, sets, ckpt, tok, jobs_n: int, group: int, task: str, d: Path) ->
         "wall_s": wall,
         "decisions_per_s": decisions / wall,
         "episodes": len(got),
+        "scenes": scenes,
         "server_batch": {
             k: server.metrics.get(k) for k in ("mean_batch", "p50_batch", "max_batch", "batches")
         }
@@ -179,7 +193,9 @@ def _keep_status(store: dict, sample) -> None:
         pass
 
 
-def _baseline(cfg, ckpt, tok_path, n_envs: int, task: str, decisions: int) -> dict[str, Any]:
+def _baseline(
+    cfg, ckpt, tok_path, n_envs: int, task: str, decisions: int, scenes: list[str]
+) -> dict[str, Any]:
     import gymnasium as gym
 
     from learner.evaluate import ENV_IDS
@@ -292,7 +308,7 @@ def run(
         d = Path(tmp)
         ckpt, tok = _assets(cfg, d)
         fleet = _fleet(cfg, sets, ckpt, tok, jobs, group, task, d)
-        base = _baseline(cfg, ckpt, tok, 2 * group, task, fleet["decisions"])
+        base = _baseline(cfg, ckpt, tok, 2 * group, task, fleet["decisions"], fleet["scenes"])
         alone = _alone(cfg, ckpt, tok, group, task)
     cores = os.cpu_count() or 1
     per = alone["sim_s"] + alone["infer_s"] + alone["transport_s"]
