@@ -70,9 +70,10 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
                 # Batch window: wait (up to max_wait) for the other workers whose episodes are
                 # under way, so their requests share one forward pass.
                 window = [first]
+                parsed = [service.parse(_payload(first))]  # each request decoded once
                 episodes = _episodes(first)
                 expected = service.expected_workers()
-                expected.discard(service.worker_of(_payload(first)))
+                expected.discard(parsed[0].worker_id)
                 deadline = time.monotonic() + max_wait
                 while episodes < cfg.inference.max_batch and expected:
                     left = deadline - time.monotonic()
@@ -83,17 +84,18 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
                     except queue.Empty:
                         break
                     window.append(q)
+                    parsed.append(service.parse(_payload(q)))
                     episodes += _episodes(q)
-                    expected.discard(service.worker_of(_payload(q)))
+                    expected.discard(parsed[-1].worker_id)
                 while episodes < cfg.inference.max_batch:  # and whatever else is waiting
                     try:
                         q = queries.get_nowait()
                     except queue.Empty:
                         break
                     window.append(q)
+                    parsed.append(service.parse(_payload(q)))
                     episodes += _episodes(q)
-                payloads = [_payload(q) for q in window]
-                for q, reply in zip(window, service.handle(payloads), strict=True):
+                for q, reply in zip(window, service.handle(parsed), strict=True):
                     with q:
                         q.reply(q.key_expr, reply)
             now = time.monotonic()

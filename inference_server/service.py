@@ -112,19 +112,46 @@ class InferenceService:
 
     # --- requests --------------------------------------------------------------------------
 
-    def handle(self, payloads: list[bytes]) -> list[bytes]:
-        """Serve one batch window: one encoded :class:`InferenceReply` per payload."""
+    @dataclass(frozen=True)
+    class Parsed:
+        """A request decoded once: the request, or the error and the raw bytes it came from."""
+
+        request: InferenceRequest | None
+        error: MessageError | None
+        data: bytes
+
+        @property
+        def worker_id(self) -> str:
+            """The requesting worker ("" for an undecodable request)."""
+            return self.request.worker_id if self.request is not None else ""
+
+    @classmethod
+    def parse(cls, data: bytes) -> InferenceService.Parsed:
+        """Decode and validate a request once (the batch window and :meth:`handle` share it)."""
+        try:
+            return cls.Parsed(decode(data, InferenceRequest), None, data)
+        except MessageError as exc:
+            return cls.Parsed(None, exc, data)
+
+    def handle(self, payloads: list[bytes | InferenceService.Parsed]) -> list[bytes]:
+        """Serve one batch window: one encoded :class:`InferenceReply` per request.
+
+        Requests come as raw bytes or already :meth:`parse`-d.
+        """
         now = time.monotonic()
         replies: list[bytes | None] = [None] * len(payloads)
         work: list[tuple[int, InferenceRequest]] = []
-        for i, data in enumerate(payloads):
+        for i, item in enumerate(payloads):
             self.stats.requests += 1
+            parsed = item if isinstance(item, InferenceService.Parsed) else self.parse(item)
             try:
-                req = decode(data, InferenceRequest)
-                self._check_episodes(req, now)
-                work.append((i, req))
+                if parsed.error is not None:
+                    raise parsed.error
+                self._check_episodes(parsed.request, now)
+                work.append((i, parsed.request))
             except MessageError as exc:
-                replies[i] = self._error(self._request_id(data), str(exc))
+                rid = parsed.request.request_id if parsed.request else self._request_id(parsed.data)
+                replies[i] = self._error(rid, str(exc))
         if work:
             try:
                 for i, reply in self._decode_batch(work, now):
@@ -230,14 +257,6 @@ class InferenceService:
         """
         now = time.monotonic()
         return {e.worker for e in self.cache.entries.values() if now - e.last_used <= within_s}
-
-    @staticmethod
-    def worker_of(data: bytes) -> str:
-        """The worker id of a request ("" if it does not decode)."""
-        try:
-            return decode(data, InferenceRequest).worker_id
-        except MessageError:
-            return ""
 
     # --- weights ---------------------------------------------------------------------------
 
