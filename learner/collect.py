@@ -30,6 +30,7 @@ import numpy as np
 
 from learner.data import FORMAT, shard_paths, write_shard
 from rl_service.config import NavrlConfig
+from rl_service.interfaces import EpisodeSamplingError
 
 __all__ = [
     "SEED_STRIDE",
@@ -211,6 +212,7 @@ class _ShardWriter:
             "dropped_failed": 0,
             "dropped_unseen": 0,
             "dropped_empty": 0,
+            "unsampleable": 0,
             "last_dropped": 0,
             "decisions": 0,
             "elapsed_s": 0.0,
@@ -233,6 +235,11 @@ class _ShardWriter:
             self.episodes.append(kept)
         if len(self.episodes) >= self.per_shard:
             self.flush()
+
+    def skip(self, why: str) -> None:
+        """A seed whose episode could not be sampled: counted, warned about, not run."""
+        self.qc["unsampleable"] += 1
+        print(f"\ncollect {self.task}: skipped a seed: {why}", file=sys.stderr)
 
     def flush(self) -> None:
         if not self.episodes:
@@ -365,7 +372,12 @@ def collect(
         try:
             for i in _scene_order(task, seed, n, cfg.learner.sft.train_scenes):
                 t0 = time.perf_counter()
-                raw = _run_episode(env, episode_seed(task, seed, i), policy)
+                try:
+                    raw = _run_episode(env, episode_seed(task, seed, i), policy)
+                except EpisodeSamplingError as exc:
+                    writer.skip(str(exc))
+                    done += 1
+                    continue
                 kept, reason = quality_control(raw, task, num_cells, expert=policy is None)
                 writer.add(raw, kept, reason, time.perf_counter() - t0)
                 done += 1

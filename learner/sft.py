@@ -80,26 +80,44 @@ def _lr(step: int, progress: float, base: float, warmup: int = 50) -> float:
 
 
 def _batch_inputs(
-    policy: TorchPolicy, ds, idx: np.ndarray
-) -> tuple[list[EpisodeInput], torch.Tensor]:
-    """Episode inputs of a batch with every needed frame encoded once (with gradients)."""
-    needed: dict[int, None] = {}
+    policy: TorchPolicy, ds, idx: np.ndarray, history_grad: bool = True
+) -> list[EpisodeInput]:
+    """Episode inputs of a batch with every needed frame encoded once.
+
+    The current view of each sample is encoded with gradients. With ``history_grad=False``
+    the history frames (those that are no sample's current view) go through the vision
+    encoder without gradients: the encoder still learns from every current view, and the
+    backward pass skips most of the frames (a sample reads up to ``max_frames + 1``).
+    """
+    current: dict[int, None] = {}
+    history: dict[int, None] = {}
     plans = []
     for i in idx:
         hist = ds.history(int(i))  # global indices of steps 0..step of the episode
         step = len(hist) - 1
         rows = {s: int(hist[s]) for s in policy.needed_steps(step)}
         plans.append((step, rows))
-        needed.update(dict.fromkeys(rows.values()))
-    order = list(needed)
-    frames = torch.from_numpy(np.ascontiguousarray(ds.frames[order]))
-    feats = policy.encode_frames(frames)  # [F, P, d]
-    where = {g: k for k, g in enumerate(order)}
+        current[rows[step]] = None
+        history.update(dict.fromkeys(g for s, g in rows.items() if s != step))
+    if history_grad:
+        grad_rows, free_rows = list({**current, **history}), []
+    else:
+        grad_rows, free_rows = list(current), [g for g in history if g not in current]
+    feats = policy.encode_frames(_frames(ds, grad_rows))  # [F, P, d]
+    if free_rows:
+        with torch.no_grad():
+            feats = torch.cat([feats, policy.encode_frames(_frames(ds, free_rows))])
+    where = {g: k for k, g in enumerate(grad_rows + free_rows)}
     inputs = []
     for i, (step, rows) in zip(idx, plans, strict=True):
         instr = ds.instruction_of(int(i))
         inputs.append(EpisodeInput(instr, {s: feats[where[g]] for s, g in rows.items()}, step))
-    return inputs, feats
+    return inputs
+
+
+def _frames(ds, rows: list[int]) -> torch.Tensor:
+    """``[len(rows), H, W, 3]`` uint8 frames of dataset rows."""
+    return torch.from_numpy(np.ascontiguousarray(ds.frames[rows]))
 
 
 def train_sft(
@@ -150,7 +168,7 @@ def train_sft(
         if time.perf_counter() - start > budget:
             break
         idx = rng.choice(len(weights), size=s.batch_size, p=weights)
-        inputs, _ = _batch_inputs(policy, ds, idx)
+        inputs = _batch_inputs(policy, ds, idx, s.history_grad)
         seqs = [policy._sequence(i) for i in inputs]  # noqa: SLF001 (same assembly as context())
         lp = policy.packed_logprobs(seqs, targets[idx], s.pack_len)  # [B, 5]
         loss = -lp.sum(1).mean()

@@ -21,6 +21,13 @@ from pathlib import Path
 
 from rl_service.config import ConfigError, describe_config, load_config
 
+SPLITS = ("train", "val_seen", "val_unseen")
+
+
+def _split(value: str) -> str:
+    """A scene split; ``val-unseen`` and ``val_unseen`` both name the same split."""
+    return value.replace("-", "_")
+
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="YAML config (default: built-in)")
@@ -310,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("oracle-eval", help="success rate of the oracle on its own tasks")
     p.add_argument("--task", choices=[*tasks, "all"], default="all")
-    p.add_argument("--split", default="val_unseen", choices=["train", "val_seen", "val_unseen"])
+    p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--scenes", type=int, default=25, help="scenes the episodes spread over")
     p.set_defaults(func=_cmd_oracle_eval)
@@ -342,7 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, help="policy checkpoint")
     p.add_argument("--tokenizer", type=Path, required=True)
     p.add_argument("--random", action="store_true", help="the uniform-random token baseline")
-    p.add_argument("--split", default="val_unseen", choices=["train", "val_seen", "val_unseen"])
+    p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS)
     p.add_argument("--tasks", default="vln,objectnav,tracking")
     p.add_argument("--episodes", type=int, default=50, help="episodes per task family")
     p.add_argument("--scenes", type=int, default=25)

@@ -394,6 +394,12 @@ class SFTConfig(Section):
     pack_len: int = param(  # tokens
         1024, "tokens", "Length of a packed training row (sequence packing).", ge=64
     )
+    history_grad: bool = param(  # unitless
+        True,
+        "unitless",
+        "Backpropagate into the vision encoder through history frames too; False encodes"
+        " them without gradients (every current view still trains the encoder).",
+    )
     lr: float = param(3e-4, "1/step", "AdamW learning rate" + _NO_VALUE, gt=0)  # 1/step
     max_steps: int = param(4000, "count", "Optimiser steps at most.", ge=1)  # count
     time_budget_min: float = param(  # min
@@ -413,8 +419,8 @@ class SFTConfig(Section):
 class PolicyConfig(Section):
     """The built-in VLM: sizes come from the preset."""
 
-    preset: Literal["tiny", "small"] = param(  # unitless
-        "small", "unitless", "Model size preset: tiny (tests) or small (quickstart)."
+    preset: Literal["tiny", "compact", "small"] = param(  # unitless
+        "small", "unitless", "Model size preset: tiny (tests), compact, small."
     )
     max_instruction_bytes: int = param(  # tokens
         96, "tokens", "Instruction bytes kept (longer ones are cut).", ge=8

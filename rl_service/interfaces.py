@@ -15,7 +15,15 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["ExpertLabel", "SceneSimulator", "SimStep"]
+__all__ = ["EpisodeSamplingError", "ExpertLabel", "SceneSimulator", "SimStep"]
+
+
+class EpisodeSamplingError(RuntimeError):
+    """A task could not sample an episode of a seed in a scene (no valid goal or route).
+
+    Callers that run many seeds (collection, evaluation, pool building) skip that seed and
+    count it; the message names the scene and the task.
+    """
 
 
 @dataclass(frozen=True)

@@ -151,6 +151,25 @@ def test_collect_refuses_a_reused_seed_and_appends_new_shards(collected, tmp_pat
     assert episode_seed("vln", 2, 0) in [e["seed"] for e in ds.episodes]
 
 
+def test_collect_skips_an_unsampleable_seed_and_counts_it(tmp_path, monkeypatch):
+    import learner.collect as lc
+    from rl_service.interfaces import EpisodeSamplingError
+
+    real = lc._run_episode
+    bad = episode_seed("vln", 0, 0)
+
+    def run(env, seed, policy):
+        if seed == bad:
+            raise EpisodeSamplingError("outdoor-train-0001: could not make a VLN episode")
+        return real(env, seed, policy)
+
+    monkeypatch.setattr(lc, "_run_episode", run)
+    collect(load_config(None, SMALL), tmp_path, ("vln",), 2, progress=False)
+    meta = json.loads((tmp_path / "shard_vln_0.json").read_text())
+    assert meta["qc"]["unsampleable"] == 1
+    assert [e["seed"] for e in meta["episodes"]] == [episode_seed("vln", 0, 1)]
+
+
 def test_dagger_labels_are_the_oracles(tmp_path):
     """A policy that always drives forward acts; the stored labels are the oracle's."""
     from sim_worker.env import NavEnv

@@ -69,7 +69,7 @@ def test_sft_lowers_the_loss_and_writes_a_loadable_checkpoint(tiny):
 
     def loss_of(p):
         with torch.no_grad():
-            inputs, _ = _batch_inputs(p, ds, idx)
+            inputs = _batch_inputs(p, ds, idx)
             return float(-p.logprobs(p.context(inputs), targets[idx]).sum(1).mean())
 
     before = loss_of(policy)

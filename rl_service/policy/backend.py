@@ -2,12 +2,13 @@
 
 A context is ``<bos> <instr> bytes... [<frame> <t_age> pooled-frame]... <img> frame <act>``;
 the decision tokens follow. Batches are left-padded so the decision positions line up;
-padded keys are masked and position ids count only real tokens, so a sample's numbers do not
-depend on what it is batched with. Sampling prefills the context once and decodes the 5
-tokens with a KV cache; teacher forcing runs context + tokens in one pass (padded, or packed
-several samples per row with a block-diagonal causal mask for SFT). Both apply the same
-family mask and the same log-softmax, so for an unchanged policy the importance ratio is 1
-to float precision.
+padded keys are masked and position ids are anchored at the end of the context (``<act>`` is
+always at ``max_len - 5``), so a sample's numbers do not depend on what it is batched with
+and the current view sits at the same positions whatever the instruction length. Sampling
+prefills the context once and decodes the 5 tokens with a KV cache; teacher forcing runs
+context + tokens in one pass (padded, or packed several samples per row with a
+block-diagonal causal mask for SFT). Both apply the same family mask and the same
+log-softmax, so for an unchanged policy the importance ratio is 1 to float precision.
 
 Offers:
     EpisodeInput, Context, TorchPolicy.
@@ -169,8 +170,19 @@ class TorchPolicy:
         for b, s in enumerate(seqs):
             emb[b, length - s.shape[0] :] = s
             valid[b, length - s.shape[0] :] = True
-        pos = (valid.long().cumsum(1) - 1).clamp_min(0)
+        pos = self._positions(length).expand(len(seqs), length)
         return Context(emb, pos, valid)
+
+    def _positions(self, length: int) -> torch.Tensor:
+        """Position ids of a context of ``length`` tokens, anchored at its end.
+
+        The ``<act>`` token is always at ``max_len - 5`` and the decision tokens follow it,
+        so the current view and the decision keep the same positions whatever the lengths
+        of the instruction and the history before them. (Left padding takes the ids before
+        the first real token; pads are masked.)
+        """
+        anchor = self.model.spec.max_len - 5
+        return (torch.arange(length) + (anchor - length + 1)).clamp_min(0)
 
     # --- decoding ----------------------------------------------------------------------------
 
@@ -255,7 +267,8 @@ class TorchPolicy:
                 s = torch.cat([seqs[i], self.model.tok(tokens[i, :-1])])
                 parts.append(s)
                 segs.append(torch.full((s.shape[0],), k))
-                poss.append(torch.arange(s.shape[0]))
+                ctx_pos = self._positions(seqs[i].shape[0])
+                poss.append(torch.cat([ctx_pos, ctx_pos[-1] + torch.arange(1, n)]))
                 ends.append(offset + seqs[i].shape[0] - 1)
                 offset += s.shape[0]
             x = torch.cat(parts)[None]

@@ -34,6 +34,7 @@ class ModelSpec:
     layers: int = 4
     heads: int = 4
     max_len: int = 512  # tokens
+    stem: int = 0  # channels of a convolutional patch stem; 0 = one linear patch projection
 
     @property
     def grid(self) -> int:
@@ -48,7 +49,30 @@ class ModelSpec:
 PRESETS = {
     "tiny": dict(vit_dim=32, vit_layers=1, vit_heads=2, d_model=48, layers=2, heads=2),
     "small": dict(vit_dim=128, vit_layers=2, vit_heads=4, d_model=256, layers=4, heads=4),
+    "compact": dict(vit_dim=64, vit_layers=1, vit_heads=2, d_model=128, layers=3, heads=4),
 }
+
+
+def _patch_embedding(spec: ModelSpec) -> nn.Module:
+    """Frame -> ``[N, vit_dim, grid, grid]``.
+
+    ``stem = 0``: one ``patch x patch`` linear projection per patch (the plain ViT).
+    ``stem = c``: two stride-2 3x3 convolutions (``c``, ``2c`` channels) and a final
+    ``patch/4`` projection to the same grid, the "early convolutions" stem that makes a ViT
+    trained from scratch on little data converge much faster (Xiao et al., 2021).
+    """
+    if spec.stem == 0:
+        return nn.Conv2d(3, spec.vit_dim, spec.patch, spec.patch)
+    if spec.patch % 4:
+        raise ValueError(f"a conv stem needs patch divisible by 4, got {spec.patch}")
+    c = spec.stem
+    return nn.Sequential(
+        nn.Conv2d(3, c, 3, 2, 1),
+        nn.GELU(),
+        nn.Conv2d(c, 2 * c, 3, 2, 1),
+        nn.GELU(),
+        nn.Conv2d(2 * c, spec.vit_dim, spec.patch // 4, spec.patch // 4),
+    )
 
 
 class VisionEncoder(nn.Module):
@@ -57,7 +81,7 @@ class VisionEncoder(nn.Module):
     def __init__(self, spec: ModelSpec) -> None:
         super().__init__()
         self.spec = spec
-        self.patch = nn.Conv2d(3, spec.vit_dim, spec.patch, spec.patch)
+        self.patch = _patch_embedding(spec)
         self.pos = nn.Parameter(torch.zeros(spec.grid * spec.grid, spec.vit_dim))
         layer = nn.TransformerEncoderLayer(
             spec.vit_dim,
@@ -185,10 +209,14 @@ def flops_per_decision(
     """
     p = spec.grid * spec.grid
     dv, d = spec.vit_dim, spec.d_model
+    if spec.stem:
+        c, half, quarter = spec.stem, spec.image // 2, spec.image // 4
+        embed = 2 * (half**2 * 27 * c + quarter**2 * 9 * c * 2 * c)
+        embed += 2 * p * (spec.patch // 4) ** 2 * 2 * c * dv
+    else:
+        embed = 2 * p * (3 * spec.patch**2) * dv
     vit = new_frames * (
-        2 * p * (3 * spec.patch**2) * dv
-        + spec.vit_layers * (2 * p * 12 * dv * dv + 4 * p * p * dv)
-        + 2 * p * dv * d
+        embed + spec.vit_layers * (2 * p * 12 * dv * dv + 4 * p * p * dv) + 2 * p * dv * d
     )
     per_token = spec.layers * 2 * 12 * d * d + 2 * d * spec.vocab_size
     prefill = context_len * per_token + spec.layers * 4 * context_len**2 * d

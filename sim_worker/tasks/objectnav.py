@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rl_service.interfaces import EpisodeSamplingError
 from sim_worker.embodiment import wrap_angle
 from sim_worker.metrics import spl
 from sim_worker.oracle import OracleChunk, follow_path, turn_chunk, zero_chunk
@@ -67,7 +68,7 @@ class ObjectNavTask(NavTask):
             )[0]
             break
         else:
-            raise RuntimeError(f"{spec.scene_id}: no reachable object goal")
+            raise EpisodeSamplingError(f"{spec.scene_id}: no reachable object goal")
         self.category, self.word, self.vocab_split = cat, word, mode
         self.goals = goals
         self.field = field

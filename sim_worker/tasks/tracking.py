@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rl_service.interfaces import EpisodeSamplingError
 from sim_worker.embodiment import wrap_angle
 from sim_worker.oracle import (
     OracleChunk,
@@ -100,7 +101,7 @@ class TrackingTask(NavTask):
             if len(route) > 1 and 6.0 <= _arc(route)[-1] <= 30.0:
                 break
         else:
-            raise RuntimeError(f"{self.sim.spec.scene_id}: no tracking route")
+            raise EpisodeSamplingError(f"{self.sim.spec.scene_id}: no tracking route")
         shirt = SHIRTS[int(self.rng.integers(len(SHIRTS)))]
         speed = float(self.rng.uniform(0.4, 0.6))
         self.target = Walker(route, speed, FOLLOW_GAP + 0.3)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rl_service.interfaces import EpisodeSamplingError
 from sim_worker.embodiment import wrap_angle
 from sim_worker.metrics import ndtw, oracle_success, spl
 from sim_worker.oracle import OracleChunk, follow_path, turn_chunk, zero_chunk
@@ -66,7 +67,7 @@ class VLNTask(NavTask):
             if text is not None:
                 break
         else:
-            raise RuntimeError(f"{spec.scene_id}: could not make a VLN episode")
+            raise EpisodeSamplingError(f"{spec.scene_id}: could not make a VLN episode")
         self.target, self.kind, self.field, self.d0 = target, kind, field, d0
         self.instruction = text
         self.reference = _resample(grid.shortest_path(field, start))
