@@ -39,6 +39,7 @@ __all__ = [
     "Episode",
     "Policy",
     "collect",
+    "collect_parallel",
     "episode_seed",
     "pack_shard",
     "quality_control",
@@ -396,4 +397,69 @@ def collect(
             env.close()
     if progress:
         print(file=sys.stderr)
+    return out_dir
+
+
+def collect_parallel(
+    cfg: NavrlConfig,
+    out_dir: str | Path,
+    tasks: Sequence[str] = TASK_ORDER,
+    episodes_per_task: int | None = None,
+    seed: int = 0,
+    workers: int = 1,
+    progress: bool = True,
+) -> Path:
+    """:func:`collect` with the task families in up to ``workers`` processes at once.
+
+    Each worker is a ``navrl collect --tasks <task>`` subprocess reading the same config
+    (written as YAML into ``out_dir``); they write disjoint shard names. A failing worker
+    fails the call with its exit status and the tail of its stderr; the shards the others
+    wrote stay. ``workers <= 1`` (or one task) runs :func:`collect` in this process.
+    """
+    import os
+    import subprocess
+    import tempfile
+
+    from rl_service.config import dump_config
+
+    if workers <= 1 or len(tasks) <= 1:
+        return collect(cfg, out_dir, tasks, episodes_per_task, seed=seed, progress=progress)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", suffix=".yaml", dir=out_dir, delete=False) as f:
+        f.write(dump_config(cfg))
+    config = Path(f.name)
+    pending, running, failed = list(tasks), [], []
+    try:
+        while pending or running:
+            while pending and len(running) < workers:
+                task = pending.pop(0)
+                argv = [sys.executable, "-m", "rl_service.cli", "collect", "--out", str(out_dir)]
+                argv += ["--tasks", task, "--seed", str(seed), "--config", str(config)]
+                if episodes_per_task is not None:
+                    argv += ["--episodes", str(episodes_per_task)]
+                log = tempfile.TemporaryFile("w+")
+                proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=log)
+                running.append((task, proc, log))
+                if progress:
+                    print(f"collect {task}: started (pid {proc.pid})", file=sys.stderr)
+            time.sleep(0.5)
+            for item in list(running):
+                task, proc, log = item
+                if proc.poll() is None:
+                    continue
+                running.remove(item)
+                log.seek(0)
+                tail = log.read()[-2000:].replace("\r", "\n").strip().splitlines()[-5:]
+                log.close()
+                if proc.returncode:
+                    failed.append(f"{task} (exit {proc.returncode}): " + " | ".join(tail))
+                elif progress:
+                    print(f"collect {task}: done", file=sys.stderr)
+    finally:
+        for _, proc, _ in running:
+            proc.kill()
+        os.unlink(config)
+    if failed:
+        raise RuntimeError("collect: workers failed: " + "; ".join(failed))
     return out_dir

@@ -99,13 +99,13 @@ def _cmd_oracle_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
-    from learner.collect import collect
+    from learner.collect import collect_parallel
     from learner.data import summarize
 
     cfg = load_config(args.config, args.overrides)
     seed = cfg.learner.sft.seed if args.seed is None else args.seed
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    out = collect(cfg, args.out, tasks=tasks, episodes_per_task=args.episodes, seed=seed)
+    out = collect_parallel(cfg, args.out, tasks, args.episodes, seed, args.workers)
     print(json.dumps(summarize(out), indent=2))
     return 0
 
@@ -328,6 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=None, help="per task (default: learner.sft's)")
     p.add_argument(
         "--seed", type=int, default=None, help="episode seed offset (default learner.sft.seed)"
+    )
+    p.add_argument(
+        "--workers", type=int, default=1, help="task families collected in parallel processes"
     )
     _add_config_args(p)
     p.set_defaults(func=_cmd_collect)

@@ -13,6 +13,7 @@ Offers:
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -57,7 +58,7 @@ def run_quickstart(
     config_path: str | Path | None = None, overrides=(), eval_episodes: int = 30
 ) -> dict:
     """Run every stage; returns the before / after summary."""
-    from learner.collect import collect
+    from learner.collect import collect_parallel
     from learner.data import ExpertDataset, fit_tokenizer
     from learner.poolbuild import build_from_checkpoint
     from learner.sft import run_sft
@@ -71,7 +72,7 @@ def run_quickstart(
     run.mkdir(parents=True, exist_ok=True)
     if not any(data.glob("shard_*.safetensors")):
         _log("collecting expert data")
-        collect(cfg, data)
+        collect_parallel(cfg, data, workers=os.cpu_count() or 1)
     if not tok.is_file():
         _log("fitting the RVQ tokenizer")
         fit_tokenizer(ExpertDataset.load(data), cfg, tok)

@@ -170,6 +170,19 @@ def test_collect_skips_an_unsampleable_seed_and_counts_it(tmp_path, monkeypatch)
     assert [e["seed"] for e in meta["episodes"]] == [episode_seed("vln", 0, 1)]
 
 
+def test_collect_parallel_runs_tasks_in_processes_and_reports_a_failed_worker(tmp_path):
+    from learner.collect import collect_parallel
+
+    cfg = load_config(None, SMALL)
+    collect_parallel(cfg, tmp_path, ("vln", "objectnav"), 1, seed=0, workers=2, progress=False)
+    ds = ExpertDataset.load(tmp_path)
+    assert sorted(ds.tasks) == ["objectnav", "vln"]
+    assert not list(tmp_path.glob("*.yaml"))  # the shared config file is cleaned up
+    with pytest.raises(RuntimeError, match=r"objectnav \(exit 1\).*overlap"):  # seed reused
+        collect_parallel(cfg, tmp_path, ("tracking", "objectnav"), 1, seed=0, workers=2)
+    assert (tmp_path / "shard_tracking_0.json").is_file()  # the other worker's shard stays
+
+
 def test_dagger_labels_are_the_oracles(tmp_path):
     """A policy that always drives forward acts; the stored labels are the oracle's."""
     from sim_worker.env import NavEnv

@@ -124,3 +124,34 @@ def test_history_config_defaults_keep_contexts_short():
     plan = select_history(100, 8, h.f_max, h.tau_s, h.tau_p, h.max_frames, h.visual_token_budget)
     assert plan.total_tokens <= h.visual_token_budget and plan.ages[-1] == 0
     assert np.all(np.diff(plan.ages) < 0)
+
+
+def test_positions_are_anchored_at_the_end_of_the_context(policy):
+    short, long = _inputs(policy, steps=(0, 9))
+    long.instruction = "walk " * 12 + "to the chair"
+    ctx = policy.context([short, long])
+    anchor = policy.model.spec.max_len - 5
+    assert ctx.pos[:, -1].tolist() == [anchor, anchor]  # <act> at the same position
+    n_short = policy._sequence(short).shape[0]
+    first = ctx.pos.shape[1] - n_short  # the short row's first real token
+    assert ctx.pos[0, first].item() == anchor - n_short + 1
+    assert not ctx.valid[0, :first].any() and ctx.valid[1].all()
+
+
+@pytest.mark.parametrize("preset", ["compact", "small"])
+def test_presets_and_conv_stem_encode_to_the_patch_grid(preset):
+    from rl_service.policy.model import flops_per_decision
+
+    vocab = Vocabulary()
+    frames = torch.randint(0, 256, (2, 96, 96, 3), dtype=torch.uint8)
+    plain = NavVLM.from_preset(preset, vocab.size)
+    stem = NavVLM.from_preset(preset, vocab.size, stem=16)
+    for model in (plain, stem):
+        assert model.encode_frames(frames).shape == (2, 64, model.spec.d_model)
+    extra = flops_per_decision(stem.spec, 160) - flops_per_decision(plain.spec, 160)
+    # the stem's three convolutions minus the plain 12x12 projection, by hand
+    dv = plain.spec.vit_dim
+    hand = 2 * (48**2 * 27 * 16 + 24**2 * 9 * 16 * 32 + 64 * 9 * 32 * dv) - 2 * 64 * 432 * dv
+    assert extra == pytest.approx(hand)
+    with pytest.raises(ValueError, match="divisible by 4"):
+        NavVLM.from_preset(preset, vocab.size, stem=16, patch=6, image=96)

@@ -1,13 +1,41 @@
-# navrl sft --config deploy/configs/quickstart.yaml --data runs/quickstart/data --tokenizer runs/quickstart/data/rvq.safetensors --out runs/quickstart/policy.safetensors
+# navrl quickstart --config deploy/configs/quickstart.yaml
 #
-# The embedded CPU default: the small policy preset, ~300 oracle episodes per task family,
-# SFT for 13 minutes, then one DAgger round (40 policy episodes per task, relabelled by the
-# oracle) and 13 more minutes of training on the aggregate. Everything else at its default.
+# The embedded CPU default, stage by stage:
+#   navrl collect --config deploy/configs/quickstart.yaml --out runs/quickstart/data --workers 2
+#   navrl fit-tokenizer --config deploy/configs/quickstart.yaml --data runs/quickstart/data --out runs/quickstart/data/rvq.safetensors
+#   navrl sft --config deploy/configs/quickstart.yaml --data runs/quickstart/data --tokenizer runs/quickstart/data/rvq.safetensors --out runs/quickstart/sft.safetensors
+#   navrl eval --config deploy/configs/quickstart.yaml --checkpoint runs/quickstart/sft.safetensors --tokenizer runs/quickstart/data/rvq.safetensors --split val-unseen --out runs/quickstart/eval_sft
+#
+# 900 oracle episodes per task family over 300 train scenes (~39k samples, ~6 min with 3
+# workers on 2 cores), then 28 minutes of SFT of the compact policy (1.1 M parameters: on
+# a 2-core CPU it sees ~3x the samples of the small preset in the same time, which is what
+# moved the held-out loss in side-by-side 6-minute runs). History frames are encoded without
+# gradients (the current view still trains the encoder); rows pack two samples.
+#
+# GRPO on CPU: a 24-candidate pool (K = 4 rollouts each), then 12 iterations of 8 seeds x 4
+# rollouts over 2 simulator workers and one inference server; a 60-decision budget (oracle
+# episodes take 11-20) and a learning rate for a 1 M-parameter model (the paper's 1e-6 is
+# for a large VLM and moves a model this small by nothing measurable in 12 iterations).
 policy:
-  preset: small
+  preset: compact
+sim:
+  max_steps: 60
+rewards:
+  vln: {t0: 60}
+history:
+  max_frames: 4
 learner:
   sft:
-    episodes_per_task: 300
-    time_budget_min: 13.0
-    dagger_rounds: 1
-    dagger_episodes: 40
+    episodes_per_task: 900
+    train_scenes: 300
+    time_budget_min: 28.0
+    lr: 1.0e-3
+    history_grad: false
+    pack_len: 320
+    dagger_rounds: 0
+  iterations: 12
+  checkpoint_every: 4
+  grpo: {group_size: 4, batch_seeds: 8, lr: 2.0e-5, decisions_per_episode: 16}
+  pool: {candidates: 24, rollouts_per_candidate: 4}
+fleet:
+  run_dir: runs/quickstart
