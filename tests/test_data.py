@@ -178,7 +178,7 @@ def test_collect_parallel_runs_tasks_in_processes_and_reports_a_failed_worker(tm
     ds = ExpertDataset.load(tmp_path)
     assert sorted(ds.tasks) == ["objectnav", "vln"]
     assert not list(tmp_path.glob("*.yaml"))  # the shared config file is cleaned up
-    with pytest.raises(RuntimeError, match=r"objectnav \(exit 1\).*overlap"):  # seed reused
+    with pytest.raises(RuntimeError, match=r"objectnav \(exit 2\).*overlap"):  # seed reused
         collect_parallel(cfg, tmp_path, ("tracking", "objectnav"), 1, seed=0, workers=2)
     assert (tmp_path / "shard_tracking_0.json").is_file()  # the other worker's shard stays
 
