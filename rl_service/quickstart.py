@@ -29,6 +29,10 @@ def _log(msg: str) -> None:
     print(f"[quickstart] {msg}", file=sys.stderr, flush=True)
 
 
+QUICKSTART_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "configs" / "quickstart.yaml"
+"""The quickstart preset (CPU sizes of the paper's pipeline), used when no config is given."""
+
+
 def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> dict:
     from learner.agent import PolicyAgent
     from learner.evaluate import evaluate, run_episodes, write_report
@@ -57,7 +61,10 @@ def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> d
 def run_quickstart(
     config_path: str | Path | None = None, overrides=(), eval_episodes: int = 30
 ) -> dict:
-    """Run every stage; returns the before / after summary."""
+    """Run every stage; returns the before / after summary.
+
+    Without ``config_path`` the quickstart preset ``deploy/configs/quickstart.yaml`` is used.
+    """
     from learner.collect import collect_parallel
     from learner.data import ExpertDataset, fit_tokenizer
     from learner.poolbuild import build_from_checkpoint
@@ -65,6 +72,13 @@ def run_quickstart(
     from rl_service.launch import down, up
     from rl_service.status import plot_run
 
+    if config_path is None:
+        config_path = QUICKSTART_CONFIG
+        if not config_path.is_file():
+            raise FileNotFoundError(
+                f"the quickstart preset {config_path} is missing (it ships with the source "
+                "tree); pass --config"
+            )
     cfg: NavrlConfig = load_config(config_path, overrides)
     run = Path(cfg.fleet.run_dir)
     data, tok = run / "data", run / "data" / "rvq.safetensors"

@@ -403,3 +403,15 @@ def test_post_init_validates_replace_and_direct_construction() -> None:
     # A nested mapping given to a constructor is built and checked with its path.
     with pytest.raises(ConfigError, match=r"^learner\.grpo\.lr: expected a float > 0, got 0$"):
         NavrlConfig(learner={"grpo": {"lr": 0}})  # type: ignore[arg-type]
+
+
+def test_every_example_config_loads_and_starts_with_its_command():
+    from rl_service.quickstart import QUICKSTART_CONFIG
+
+    configs = sorted(DEFAULT_YAML.parent.glob("*.yaml"))
+    assert QUICKSTART_CONFIG in configs  # `navrl quickstart` without --config uses it
+    for path in configs:
+        load_config(path)
+        assert path.read_text().startswith("# navrl "), path.name
+    quick = load_config(QUICKSTART_CONFIG)
+    assert quick.policy.preset == "compact" and quick.learner.sft.time_budget_min <= 30
