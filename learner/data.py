@@ -28,9 +28,6 @@ Offers:
     DatasetError: a missing or malformed shard; the message names the file and the key.
     write_shard / read_shard / shard_paths: one shard to and from disk.
     ExpertDataset: every shard of a directory, concatenated, with ``history(i)``.
-    build_index: sampling weights with task balance, the stop cap and the cluster cap.
-    cap_masses: the water-filling step of ``build_index`` on group masses.
-    fit_tokenizer / tokenizer_summary: the RVQ tokenizer fitted on the non-stop chunks.
     summarize: counts per task from the JSON files and the label tensors only.
 """
 
@@ -39,7 +36,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,22 +43,15 @@ from typing import Any
 
 import numpy as np
 
-from rl_service.config import NavrlConfig
-from rl_service.rvq import RVQTokenizer, ade
-
 __all__ = [
     "EPISODE_KEYS",
     "FORMAT",
     "TENSORS",
     "DatasetError",
     "ExpertDataset",
-    "build_index",
-    "cap_masses",
-    "fit_tokenizer",
     "read_shard",
     "shard_paths",
     "summarize",
-    "tokenizer_summary",
     "write_shard",
 ]
 
@@ -369,221 +358,6 @@ def _warn_duplicate_seeds(episodes: list[dict[str, Any]]) -> None:
         seen[key] = ep["shard"]
 
 
-# --- the balanced index ---------------------------------------------------------------------
-
-
-def cap_masses(mass: np.ndarray, caps: np.ndarray) -> np.ndarray:
-    """Cap group masses, keeping the uncapped groups' proportions (water-filling).
-
-    A set ``C`` of capped groups gets exactly its caps; the others share ``1 - sum_C cap``
-    in proportion to their masses. ``C`` starts empty and grows by every group whose share
-    exceeds its cap until none does; capping a group only raises the others' shares, so no
-    group ever leaves ``C`` and this is the fixed point of "scale the over-represented groups
-    down and renormalise", reached in at most ``G`` rounds.
-
-    Args:
-        mass: ``[G]`` non-negative masses summing to 1.
-        caps: ``[G]`` largest share of each group; ``sum(caps) >= 1`` (feasible).
-
-    Returns:
-        ``[G]`` capped masses, summing to 1.
-    """
-    mass, caps = np.asarray(mass, np.float64), np.asarray(caps, np.float64)
-    capped = np.zeros(len(mass), dtype=bool)
-    out = mass.copy()
-    for _ in range(len(mass) + 1):
-        free = ~capped & (mass > 0)
-        rest = 1.0 - caps[capped].sum()
-        out = np.where(capped, caps, 0.0)
-        if free.any():
-            out[free] = mass[free] * rest / mass[free].sum()
-        over = free & (out > caps * (1 + 1e-9))
-        if not over.any():
-            break
-        capped |= over
-    return out
-
-
-def build_index(
-    ds: ExpertDataset,
-    codes_l0: np.ndarray | None = None,
-    stop_cap: float = 0.02,
-    cluster_cap: float = 0.05,
-    seed: int = 0,
-) -> np.ndarray:
-    """Sampling weights over the samples: task balance, then the stop and cluster caps.
-
-    1. Only training samples (``keep == 1``) get weight.
-    2. Task balance: each task family present gets mass ``1 / n_tasks``, spread uniformly
-       over its training samples.
-    3. Caps: the training samples form groups, the stop samples (cap ``stop_cap``) and, among
-       the non-stop samples, one group per L0 code (cap ``cluster_cap``; without codes all
-       non-stop samples are one uncapped group). :func:`cap_masses` rescales the groups so
-       that a capped group holds exactly its cap and the others keep their proportions;
-       within a group the relative weights of step 2 are kept, so the task balance holds
-       inside each group but the totals per task may move.
-    4. Infeasible caps (``G * cluster_cap + stop_cap < 1``, too few clusters): a warning,
-       and the cluster cap is raised to the least feasible value ``(1 - s) / G``, ``s`` the
-       stop mass (``min(stop_cap, its step-2 mass)``), so the clusters end equal and the stop
-       cap still holds. With no non-stop sample the stop cap cannot hold: a warning.
-
-    Example: one task, 100 samples, 10 stop, 50 in cluster 0, 40 in clusters 1..40 (one each).
-    Step 2 gives masses 0.10, 0.50 and 0.01 each; stop and cluster 0 are capped at 0.02 and
-    0.05 and the 40 others share 0.93, i.e. 0.02325 each.
-
-    Args:
-        ds: The dataset (``stop``, ``keep``, ``task_of_sample`` are used).
-        codes_l0: ``[N]`` first-level RVQ code of every sample's chunk (entries of stop
-            samples are ignored), or None for no cluster cap.
-        stop_cap: Largest share of stop samples (paper: 0.02).
-        cluster_cap: Largest share of one L0 cluster (paper: 0.05).
-        seed: Unused: the weights are deterministic (kept for a stable signature).
-
-    Returns:
-        ``[N]`` float64 weights summing to 1 (0 for ``keep == 0``).
-    """
-    del seed  # deterministic; no tie-breaking needed
-    n = len(ds.stop)
-    train = ds.keep.astype(bool)
-    if not train.any():
-        raise ValueError("build_index: the dataset has no training sample (keep == 1)")
-    w = np.zeros(n)
-    tasks = np.unique(ds.task_of_sample[train])
-    for task in tasks:
-        members = train & (ds.task_of_sample == task)
-        w[members] = 1.0 / (len(tasks) * members.sum())
-    stop = train & (ds.stop == 1)
-    # group id: 0 for stop, 1 + cluster rank for non-stop (1 for all non-stop without codes)
-    group = np.full(n, -1)
-    group[stop] = 0
-    nonstop = train & ~stop
-    if codes_l0 is None:
-        group[nonstop] = 1
-        n_clusters = 0
-    else:
-        codes_l0 = np.asarray(codes_l0)
-        if codes_l0.shape != (n,):
-            raise ValueError(f"codes_l0: expected shape [{n}], got {list(codes_l0.shape)}")
-        _, rank = np.unique(codes_l0[nonstop], return_inverse=True)
-        group[nonstop] = 1 + rank
-        n_clusters = int(rank.max()) + 1 if rank.size else 0
-    n_groups = int(group.max()) + 1
-    mass = np.bincount(group[train], weights=w[train], minlength=n_groups)  # [G]
-    caps = np.ones(n_groups)
-    caps[0] = stop_cap
-    if not nonstop.any() and stop.any():
-        warnings.warn("build_index: only stop samples; the stop cap cannot hold", stacklevel=2)
-        return w / w.sum()
-    if n_clusters:
-        s = min(stop_cap, mass[0])
-        if n_clusters * cluster_cap + s < 1 - 1e-12:
-            least = (1 - s) / n_clusters
-            warnings.warn(
-                f"build_index: cluster_cap {cluster_cap} infeasible with {n_clusters} L0 "
-                f"clusters (needs at least {int(np.ceil((1 - s) / cluster_cap))}); "
-                f"capping at {least:.4f} instead",
-                stacklevel=2,
-            )
-            cluster_cap = least
-        caps[1:] = cluster_cap
-    new = cap_masses(mass, caps)  # [G]
-    scale = np.divide(new, mass, out=np.zeros_like(new), where=mass > 0)
-    w[train] *= scale[group[train]]
-    return w / w.sum()
-
-
-# --- the tokenizer --------------------------------------------------------------------------
-
-
-def _tokenizer_chunks(ds: ExpertDataset, cfg: NavrlConfig, holdout: float):
-    z = ds.z[(ds.stop == 0) & (ds.keep == 1)].astype(np.float64)  # [M, T, 3]
-    if z.shape[1] != cfg.rvq.horizon:
-        raise ValueError(f"z: expected horizon rvq.horizon={cfg.rvq.horizon}, got {z.shape[1]}")
-    perm = np.random.default_rng(cfg.rvq.seed).permutation(len(z))
-    n_test = int(round(holdout * len(z)))
-    return z[perm[n_test:]], z[perm[:n_test]]
-
-
-def tokenizer_summary(
-    ds: ExpertDataset, tok: RVQTokenizer, cfg: NavrlConfig, holdout: float = 0.1
-) -> dict[str, Any]:
-    """Mean ADE (m) per code prefix on the held-out non-stop chunks that ``fit_tokenizer`` left.
-
-    Returns:
-        ``{"train_chunks", "test_chunks", "codebook_size", "levels", "ade_per_level": [...]}``
-        where entry ``L - 1`` is the ADE of decoding the first ``L`` codes.
-    """
-    train, test = _tokenizer_chunks(ds, cfg, holdout)
-    codes = tok.encode(test) if len(test) else np.zeros((0, tok.levels), np.int64)
-    per_level = [
-        float(ade(test, tok.decode(codes[:, : lvl + 1])).mean()) if len(test) else float("nan")
-        for lvl in range(tok.levels)
-    ]
-    return {
-        "train_chunks": len(train),
-        "test_chunks": len(test),
-        "codebook_size": tok.codebook_size,
-        "levels": tok.levels,
-        "ade_per_level": per_level,
-    }
-
-
-def fit_tokenizer(
-    ds: ExpertDataset,
-    cfg: NavrlConfig,
-    out_path: str | Path,
-    holdout: float = 0.1,
-    progress: bool = True,
-) -> RVQTokenizer:
-    """Fit the RVQ tokenizer on the training, non-stop chunks and save it (safetensors).
-
-    A ``holdout`` share of the chunks (permuted with ``cfg.rvq.seed``) is left out of the
-    fit; the ADE of each code prefix on it goes to stderr (see :func:`tokenizer_summary`).
-
-    Args:
-        ds: The expert dataset.
-        cfg: ``cfg.rvq`` gives levels, codebook size, lam, iterations, refinement, beam, IRLS
-            and seed.
-        out_path: Where the tokenizer is written.
-        holdout: Share of chunks held out for the ADE report.
-        progress: Print the fit's stages and the report to stderr.
-
-    Returns:
-        The fitted tokenizer (as saved).
-    """
-    r = cfg.rvq
-    train, _ = _tokenizer_chunks(ds, cfg, holdout)
-    if len(train) < r.codebook_size:
-        raise ValueError(
-            f"fit_tokenizer: {len(train)} training chunks, fewer than rvq.codebook_size="
-            f"{r.codebook_size}; collect more episodes or lower rvq.codebook_size"
-        )
-    tok = RVQTokenizer.fit(
-        train,
-        levels=r.levels,
-        codebook_size=r.codebook_size,
-        seed=r.seed,
-        lam=r.lam,
-        iters=r.kmeans_iters,
-        refine_rounds=r.refine_rounds,
-        irls=r.irls,
-        beam=r.beam_width,
-        progress=progress,
-    )
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tok.save(out_path)
-    if progress:
-        rep = tokenizer_summary(ds, tok, cfg, holdout)
-        levels = " ".join(f"L{i + 1} {v:.4f}" for i, v in enumerate(rep["ade_per_level"]))
-        print(
-            f"rvq held-out ADE (m, {rep['test_chunks']} chunks): {levels}",
-            file=sys.stderr,
-            flush=True,
-        )
-    return tok
-
-
 # --- summary --------------------------------------------------------------------------------
 
 
@@ -594,7 +368,7 @@ def summarize(data_dir: str | Path) -> dict[str, Any]:
         ``{"dir", "samples", "train_samples", "stop_share", "samples_per_s", "tasks": {task:
         {"episodes", "samples", "train_samples", "stop_samples", "stop_share",
         "episodes_run", "oracle_sr", "dropped_failed", "dropped_unseen", "dropped_empty",
-        "last_dropped"}}}``;
+        "unsampleable", "last_dropped"}}}``;
         ``stop_share`` is over training samples before any weighting, ``oracle_sr`` the
         success rate of the oracle-driven episodes run (None if there were none).
     """
@@ -611,7 +385,7 @@ def summarize(data_dir: str | Path) -> dict[str, Any]:
             dict.fromkeys(
                 ["episodes", "samples", "train_samples", "stop_samples", "episodes_run"]
                 + ["oracle_runs", "oracle_successes", "dropped_failed", "dropped_unseen"]
-                + ["dropped_empty", "last_dropped"],
+                + ["dropped_empty", "unsampleable", "last_dropped"],
                 0,
             ),
         )
@@ -620,7 +394,13 @@ def summarize(data_dir: str | Path) -> dict[str, Any]:
         t["samples"] += len(stop)
         t["train_samples"] += int(keep.sum())
         t["stop_samples"] += int((stop & keep).sum())
-        for key in ("episodes_run", "dropped_failed", "dropped_unseen", "dropped_empty"):
+        for key in (
+            "episodes_run",
+            "dropped_failed",
+            "dropped_unseen",
+            "dropped_empty",
+            "unsampleable",
+        ):
             t[key] += int(qc.get(key, 0))
         t["last_dropped"] += int(qc.get("last_dropped", 0))
         if qc.get("actor") == "oracle":

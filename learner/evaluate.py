@@ -112,13 +112,19 @@ def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
         }
     if "objectnav" in records_by_task:
         r = records_by_task["objectnav"]
-        out["objectnav"] = {"episodes": len(r), "SR": _mean(r, "success"), "SPL": _mean(r, "spl")}
+        out["objectnav"] = {
+            "episodes": len(r),
+            "SR": _mean(r, "success"),
+            "SPL": _mean(r, "spl"),
+            "OS": _mean(r, "os"),
+        }
         for split in ("seen", "synonym", "unseen"):
             sub = [x for x in r if x["episode_type"] == split]
             out["objectnav"][split] = {
                 "episodes": len(sub),
                 "SR": _mean(sub, "success"),
                 "SPL": _mean(sub, "spl"),
+                "OS": _mean(sub, "os"),
             }
     if "tracking" in records_by_task:
         r = records_by_task["tracking"]
@@ -158,11 +164,11 @@ def markdown(tables: dict[str, Any], title: str = "") -> str:
         ]
     if "objectnav" in tables:
         t = tables["objectnav"]
-        lines += ["| ObjectNav | SR | SPL | episodes |", "|---|---|---|---|"]
-        for split in ("seen", "synonym", "unseen"):
-            u = t[split]
-            lines.append(f"| {split} | {_fmt(u['SR'])} | {_fmt(u['SPL'])} | {u['episodes']} |")
-        lines += [f"| all | {_fmt(t['SR'])} | {_fmt(t['SPL'])} | {t['episodes']} |", ""]
+        lines += ["| ObjectNav | SR | SPL | OS | episodes |", "|---|---|---|---|---|"]
+        for split, u in [*((k, t[k]) for k in ("seen", "synonym", "unseen")), ("all", t)]:
+            cells = " | ".join(_fmt(u[k]) for k in ("SR", "SPL", "OS"))
+            lines.append(f"| {split} | {cells} | {u['episodes']} |")
+        lines.append("")
     if "tracking" in tables:
         t = tables["tracking"]
         lines += ["| Tracking | SR | TR | CR | episodes |", "|---|---|---|---|---|"]

@@ -3,7 +3,7 @@
 Every sample is the same sequence: context (instruction, compressed history, current view)
 then ``<apos> <opos> <act_L0> <act_L1> <act_L2>``; the loss is the cross-entropy summed over
 those 5 positions (paper "Unified Autoregressive Objective"), computed on packed rows.
-Samples are drawn with the capped weights of :func:`learner.data.build_index` (stop <= 2%,
+Samples are drawn with the capped weights of :func:`learner.index.build_index` (stop <= 2%,
 one L0 cluster <= 5%, tasks balanced). With ``learner.sft.pointing = False`` (the paper's
 ablation) the pointing tokens carry no spatial label: apos is only "stop" or "turn" (a stop
 bit) and opos is always "not visible".
@@ -138,13 +138,13 @@ def train_sft(
         tokenizer: RVQ tokenizer that turns expert chunks into codes.
         out: Checkpoint path (``.safetensors``; a ``.json`` sidecar is written beside it).
         init: Continue from this policy (DAgger); a fresh model otherwise.
-        weights: Sampling weights ``[N]`` (default: :func:`learner.data.build_index`).
+        weights: Sampling weights ``[N]`` (default: :func:`learner.index.build_index`).
         progress: A progress line on stderr.
 
     Returns:
         The trained policy and a summary.
     """
-    from learner.data import build_index
+    from learner.index import build_index
 
     s = cfg.learner.sft
     torch.manual_seed(s.seed)

@@ -111,7 +111,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_fit_tokenizer(args: argparse.Namespace) -> int:
-    from learner.data import ExpertDataset, fit_tokenizer, tokenizer_summary
+    from learner.data import ExpertDataset
+    from learner.tokenizer_fit import fit_tokenizer, tokenizer_summary
 
     cfg = load_config(args.config, args.overrides)
     ds = ExpertDataset.load(args.data)

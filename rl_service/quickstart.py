@@ -66,9 +66,10 @@ def run_quickstart(
     Without ``config_path`` the quickstart preset ``deploy/configs/quickstart.yaml`` is used.
     """
     from learner.collect import collect_parallel
-    from learner.data import ExpertDataset, fit_tokenizer
+    from learner.data import ExpertDataset
     from learner.poolbuild import build_from_checkpoint
     from learner.sft import run_sft
+    from learner.tokenizer_fit import fit_tokenizer
     from rl_service.launch import down, up
     from rl_service.status import plot_run
 

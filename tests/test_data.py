@@ -10,16 +10,9 @@ import numpy as np
 import pytest
 
 from learner.collect import Episode, collect, episode_seed, pack_shard, quality_control
-from learner.data import (
-    DatasetError,
-    ExpertDataset,
-    build_index,
-    cap_masses,
-    fit_tokenizer,
-    summarize,
-    tokenizer_summary,
-    write_shard,
-)
+from learner.data import DatasetError, ExpertDataset, summarize, write_shard
+from learner.index import build_index, cap_masses
+from learner.tokenizer_fit import fit_tokenizer, tokenizer_summary
 from rl_service.cli import main
 from rl_service.config import load_config
 from rl_service.rvq import RVQTokenizer

@@ -60,7 +60,27 @@ def test_oracle_solves_its_task(task):
         assert "metrics" in info and "reward_total" in info["reward_terms"]
         assert reward == pytest.approx(info["reward_terms"]["reward_total"])
         results.append(info["metrics"]["success"])
+        if "os" in info["metrics"]:  # came within the radius before stopping there
+            assert info["metrics"]["os"] >= info["metrics"]["success"]
     assert np.mean(results) == 1.0
+
+
+def test_objectnav_oracle_success_counts_a_pass_without_a_stop():
+    from rl_service.config import load_config
+    from sim_worker.env import NavEnv
+
+    cfg = load_config(None, ["sim.max_steps=40", "rewards.vln.t0=40"])
+    env = NavEnv(task="objectnav", split="val_unseen", num_scenes=5, config=cfg)
+    env.reset(seed=0)
+    for _ in range(41):  # the oracle's motion, but never its stop: reaches, never succeeds
+        chunk, _ = env.task.oracle()
+        _, _, term, trunc, info = env.step({"waypoints": chunk.waypoints, "stop": 0})
+        if term or trunc:
+            break
+    assert trunc and info["metrics"]["success"] == 0.0 and info["metrics"]["os"] == 1.0
+    env.reset(seed=0)
+    _, _, term, _, info = env.step({"waypoints": np.zeros((10, 3)), "stop": 1})  # stop at once
+    assert term and info["metrics"]["os"] == float(info["metrics"]["d_initial"] <= 1.0)
 
 
 def test_token_mode_decodes_codes_and_stop():

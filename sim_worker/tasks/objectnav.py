@@ -74,6 +74,7 @@ class ObjectNavTask(NavTask):
         self.field = field
         self.near = object_field(grid, goals, ORACLE_REACH)
         self.d0 = grid.distance_at(field, start)
+        self.d_min = self.d0
         self.instruction = TEMPLATES[int(self.rng.integers(len(TEMPLATES)))].format(w=word)
         return np.array([start[0], start[1], self.rng.uniform(-np.pi, np.pi)])
 
@@ -103,6 +104,7 @@ class ObjectNavTask(NavTask):
         return object_point(goal), geoms
 
     def _after_step(self, outcome: ExecOutcome, plan: np.ndarray, stop: bool) -> tuple[bool, bool]:
+        self.d_min = min(self.d_min, self._goal_distance())
         return stop, False
 
     def _finish(self, truncated: bool) -> tuple[dict[str, float], RewardTerms]:
@@ -114,6 +116,8 @@ class ObjectNavTask(NavTask):
         metrics = {
             "success": float(success),
             "spl": spl(success, self.d0, length),
+            # came within the success radius at some decision (stopping there would succeed)
+            "os": float(self.d_min <= self.cfg.rewards.obj.success_radius),
             "d_final": d_final,
             "d_initial": self.d0,
             "path_length": length,
