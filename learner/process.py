@@ -134,7 +134,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     run.mkdir(parents=True, exist_ok=True)
     state_path = run / "learner_state.json"
     g = cfg.learner.grpo
-    rng = np.random.default_rng(cfg.learner.sft.seed)
+    rng = np.random.default_rng(cfg.learner.seed)
     start_it, version, pool_path = 0, 0, args.pool
     latest = args.sft_checkpoint
     if state_path.is_file():  # resume
@@ -145,7 +145,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     pool = load_pool(pool_path)
     policy, reference = load_policy(latest), load_policy(args.sft_checkpoint)
     policy.policy_version = version
-    trainer = GRPOTrainer(policy, reference, g, seed=cfg.learner.sft.seed + start_it)
+    trainer = GRPOTrainer(policy, reference, g, seed=cfg.learner.seed + start_it)
     if state_path.is_file():
         _load_optimizer(run, trainer)
     total = args.iterations if args.iterations is not None else cfg.learner.iterations

@@ -439,6 +439,9 @@ class LearnerConfig(Section):
     sft: SFTConfig = section(SFTConfig, "Expert data, SFT and DAgger.")
     iterations: int = param(100, "count", "GRPO iterations to run" + _NO_VALUE, ge=1)  # count
     checkpoint_every: int = param(10, "count", "Iterations between checkpoints.", ge=1)  # count
+    seed: int = param(  # unitless
+        0, "unitless", "Seed of the GRPO run: pool sampling and the decision subsets.", ge=0
+    )
 
 
 @dataclass(frozen=True)
