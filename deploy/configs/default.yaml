@@ -10,6 +10,7 @@
 #   python -c "import rl_service.config as c; print(c.dump_config(c.NavrlConfig(), comments=True))"
 
 
+
 transport:  # Zenoh session settings.
   # Root of every key: <ns>/alive/..., <ns>/status/...
   namespace: navrl  # unitless
@@ -73,7 +74,7 @@ history:  # Visual history compression.
   visual_token_budget: 192  # tokens
 
 policy:  # The built-in policy model.
-  # Model size preset: tiny (tests) or small (quickstart).
+  # Model size preset: tiny (tests), compact, small.
   preset: small  # unitless
   # Instruction bytes kept (longer ones are cut).
   max_instruction_bytes: 96  # tokens
@@ -205,6 +206,9 @@ learner:  # GRPO learner.
     batch_size: 32  # count
     # Length of a packed training row (sequence packing).
     pack_len: 1024  # tokens
+    # Backpropagate into the vision encoder through history frames too; False encodes them
+    # without gradients (every current view still trains the encoder).
+    history_grad: true  # unitless
     # AdamW learning rate; the paper gives no value.
     lr: 0.0003  # 1/step
     # Optimiser steps at most.
@@ -223,6 +227,8 @@ learner:  # GRPO learner.
   iterations: 100  # count
   # Iterations between checkpoints.
   checkpoint_every: 10  # count
+  # Seed of the GRPO run: pool sampling and the decision subsets.
+  seed: 0  # unitless
 
 fleet:  # Processes to launch.
   # Simulator worker processes.
