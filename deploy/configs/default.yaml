@@ -10,7 +10,6 @@
 #   python -c "import rl_service.config as c; print(c.dump_config(c.NavrlConfig(), comments=True))"
 
 
-
 transport:  # Zenoh session settings.
   # Root of every key: <ns>/alive/..., <ns>/status/...
   namespace: navrl  # unitless
