@@ -156,7 +156,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
         title = "uniform-random token policy"
     else:
-        agent = PolicyAgent(load_policy(args.checkpoint), tokenizer, greedy=True)
+        greedy = not args.sample
+        agent = PolicyAgent(load_policy(args.checkpoint), tokenizer, greedy, seed=args.seed)
 
         def act(obs, info):
             return agent.act(obs)[0]
@@ -164,7 +165,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         def begin(obs):
             agent.reset(obs["instruction"])
 
-        title = str(args.checkpoint)
+        title = str(args.checkpoint) + ("" if greedy else f" (sampled, seed {args.seed})")
     tasks = args.tasks.split(",")
     records = {
         t: run_episodes(t, act, begin, cfg, args.split, args.episodes, args.scenes) for t in tasks
@@ -358,6 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=50, help="episodes per task family")
     p.add_argument("--scenes", type=int, default=25)
     p.add_argument("--out", type=Path, required=True, help="report folder")
+    p.add_argument(
+        "--sample", action="store_true", help="sample the decision tokens instead of argmax"
+    )
+    p.add_argument("--seed", type=int, default=0, help="sampler seed (with --sample)")
     _add_config_args(p)
     p.set_defaults(func=_cmd_eval)
 

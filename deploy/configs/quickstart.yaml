@@ -12,10 +12,10 @@
 # moved the held-out loss in side-by-side 6-minute runs). History frames are encoded without
 # gradients (the current view still trains the encoder); rows pack two samples.
 #
-# GRPO on CPU: a 24-candidate pool (K = 4 rollouts each), then 12 iterations of 8 seeds x 4
+# GRPO on CPU: a 24-candidate pool (K = 4 rollouts each), then 20 iterations of 8 seeds x 4
 # rollouts over 2 simulator workers and one inference server; a 60-decision budget (oracle
 # episodes take 11-20) and a learning rate for a 1 M-parameter model (the paper's 1e-6 is
-# for a large VLM and moves a model this small by nothing measurable in 12 iterations).
+# for a large VLM and moves a model this small by nothing measurable in 20 iterations).
 policy:
   preset: compact
 sim:
@@ -33,9 +33,9 @@ learner:
     history_grad: false
     pack_len: 320
     dagger_rounds: 0
-  iterations: 12
-  checkpoint_every: 4
-  grpo: {group_size: 4, batch_seeds: 8, lr: 2.0e-5, decisions_per_episode: 16}
+  iterations: 20
+  checkpoint_every: 5
+  grpo: {group_size: 4, batch_seeds: 8, lr: 5.0e-5, decisions_per_episode: 16}
   pool: {candidates: 24, rollouts_per_candidate: 4}
 fleet:
   run_dir: runs/quickstart
