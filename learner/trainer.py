@@ -7,7 +7,7 @@ assembly the inference server used), reference log-probs under the frozen SFT po
 log-probs from the rollout. Loss: :func:`learner.grpo.grpo_loss`.
 
 Offers:
-    GRPOTrainer, iteration_metrics.
+    GRPOTrainer, iteration_metrics, behaviour_entropy.
 """
 
 from __future__ import annotations
@@ -17,11 +17,11 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from learner.grpo import group_advantages, grpo_loss, stratified_decisions
+from learner.grpo import TOKEN_GROUPS, group_advantages, grpo_loss, stratified_decisions
 from rl_service.messages import RolloutResult
 from rl_service.policy import EpisodeInput, TorchPolicy
 
-__all__ = ["GRPOTrainer", "iteration_metrics"]
+__all__ = ["GRPOTrainer", "behaviour_entropy", "iteration_metrics"]
 
 
 class GRPOTrainer:
@@ -137,7 +137,32 @@ def iteration_metrics(results: list[RolloutResult]) -> dict[str, float]:
         spl = [r.metrics["spl"] for r in rs if "spl" in r.metrics]
         if spl:
             out[f"spl/{task}"] = float(np.mean(spl))
+    out.update(behaviour_entropy(results))
     out["reward_mean"] = float(np.mean([r.reward for r in results]))
     out["sr"] = float(np.mean([r.success for r in results]))
     out["decisions"] = float(sum(len(r.events) for r in results))
+    return out
+
+
+def behaviour_entropy(results: list[RolloutResult]) -> dict[str, float]:
+    """Entropy (nats per token) of the policy that sampled the rollouts, per token group.
+
+    ``E_{a ~ pi}[-log pi(a)] = H(pi)``: the mean of ``-log pi(a)`` over the sampled tokens is an
+    unbiased estimate of the (family-masked) policy entropy at the visited states, with no
+    extra forward pass. With ``inference.temperature != 1`` it is the entropy of the
+    sampling distribution; greedy rollouts give 0.
+
+    Returns:
+        ``{"entropy": mean over every emitted token, "entropy/<group>": per group of
+        learner.grpo.TOKEN_GROUPS}`` (groups with no emitted token are left out).
+    """
+    lp = np.concatenate([r.logprobs for r in results])  # [D, 5]
+    emitted = np.concatenate([r.tokens for r in results]) >= 0  # [D, 5]
+    if not emitted.any():
+        return {}
+    out = {"entropy": float(-lp[emitted].mean())}
+    for name, cols in TOKEN_GROUPS.items():
+        m = emitted[:, list(cols)]
+        if m.any():
+            out[f"entropy/{name}"] = float(-lp[:, list(cols)][m].mean())
     return out

@@ -36,6 +36,7 @@ COLUMNS = {
         "sr",
         "kl",
         "clip_fraction",
+        "entropy",
         "version_lag",
     ),
 }

@@ -71,3 +71,22 @@ def test_unchanged_policy_has_ratio_one_and_zero_kl():
     loss, stats = grpo_loss(lp, lp.detach(), lp.detach(), torch.randn(6), torch.ones(6, 5))
     assert stats.ratio_mean == pytest.approx(1.0) and stats.kl == pytest.approx(0.0)
     assert stats.clip_fraction == 0.0 and set(stats.by_group) == {"pointing", "L0", "L1", "L2"}
+
+
+def test_behaviour_entropy_is_the_mean_negative_logprob_per_group():
+    from types import SimpleNamespace
+
+    from learner.trainer import behaviour_entropy
+
+    a = SimpleNamespace(
+        tokens=np.array([[1, 2, 3, 4, 5], [1, 2, 3, -1, -1]]),  # second decision: prefix L=1
+        logprobs=np.array([[-1.0, -2.0, -0.5, -3.0, -4.0], [-3.0, -1.0, -1.5, 0.0, 0.0]]),
+    )
+    b = SimpleNamespace(tokens=np.array([[1, 2, 3, 4, 5]]), logprobs=np.full((1, 5), -0.2))
+    out = behaviour_entropy([a, b])
+    # by hand: 13 emitted tokens (5 + 3 + 5) summing to -(10.5 + 5.5 + 1.0) = -17.0
+    assert out["entropy"] == pytest.approx(17.0 / 13)
+    assert out["entropy/pointing"] == pytest.approx((1 + 2 + 3 + 1 + 0.4) / 6)
+    assert out["entropy/L0"] == pytest.approx((0.5 + 1.5 + 0.2) / 3)
+    assert out["entropy/L1"] == pytest.approx((3.0 + 0.2) / 2)  # the padded token is skipped
+    assert out["entropy/L2"] == pytest.approx((4.0 + 0.2) / 2)
