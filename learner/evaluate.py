@@ -10,7 +10,7 @@ Envs are made from their Gymnasium ids (``sim_worker:navrl/VLN-v0`` ...), so the
 depends on no simulator module.
 
 Offers:
-    ENV_IDS, run_episodes, evaluate, write_report, heatmap.
+    ENV_IDS, run_episodes, run_agent, evaluate, write_report, heatmap.
 """
 
 from __future__ import annotations
@@ -85,6 +85,31 @@ def run_episodes(
         print(file=sys.stderr)
     env.close()
     return records
+
+
+def run_agent(
+    agent,
+    cfg,
+    tasks=("vln", "objectnav", "tracking"),
+    split: str = "val_unseen",
+    episodes: int = 50,
+    num_scenes: int = 25,
+    progress: bool = True,
+) -> dict[str, list[dict[str, Any]]]:
+    """:func:`run_episodes` of a :class:`learner.agent.PolicyAgent` on each task, by task."""
+    return {
+        t: run_episodes(
+            t,
+            lambda obs, info: agent.act(obs)[0],
+            lambda obs: agent.reset(obs["instruction"]),
+            cfg,
+            split,
+            episodes,
+            num_scenes,
+            progress=progress,
+        )
+        for t in tasks
+    }
 
 
 def _mean(records: list[dict], key: str) -> float:

@@ -135,41 +135,37 @@ def _cmd_sft(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from learner.agent import PolicyAgent, random_agent
-    from learner.evaluate import evaluate, run_episodes, write_report
+    from learner.evaluate import evaluate, run_agent, run_episodes, write_report
     from rl_service.policy import load_policy
     from rl_service.rvq import RVQTokenizer
 
     cfg = load_config(args.config, args.overrides)
     tokenizer = RVQTokenizer.load(args.tokenizer)
+    tasks = args.tasks.split(",")
     if args.random:
         import numpy as np
 
         from rl_service.tokens import Vocabulary
 
         rng, vocab = np.random.default_rng(0), Vocabulary.from_config(cfg.tokens)
-
-        def act(obs, info):
-            return random_agent(rng, tokenizer, vocab)
-
-        def begin(obs):
-            return None
-
+        records = {
+            t: run_episodes(
+                t,
+                lambda obs, info: random_agent(rng, tokenizer, vocab),
+                lambda obs: None,
+                cfg,
+                args.split,
+                args.episodes,
+                args.scenes,
+            )
+            for t in tasks
+        }
         title = "uniform-random token policy"
     else:
         greedy = not args.sample
         agent = PolicyAgent(load_policy(args.checkpoint), tokenizer, greedy, seed=args.seed)
-
-        def act(obs, info):
-            return agent.act(obs)[0]
-
-        def begin(obs):
-            agent.reset(obs["instruction"])
-
+        records = run_agent(agent, cfg, tasks, args.split, args.episodes, args.scenes)
         title = str(args.checkpoint) + ("" if greedy else f" (sampled, seed {args.seed})")
-    tasks = args.tasks.split(",")
-    records = {
-        t: run_episodes(t, act, begin, cfg, args.split, args.episodes, args.scenes) for t in tasks
-    }
     tables = evaluate(records)
     paths = write_report(tables, records, args.out, title)
     print(paths["markdown"].read_text())

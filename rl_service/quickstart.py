@@ -35,24 +35,14 @@ QUICKSTART_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "configs" /
 
 def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> dict:
     from learner.agent import PolicyAgent
-    from learner.evaluate import evaluate, run_episodes, write_report
+    from learner.evaluate import evaluate, run_agent, write_report
     from rl_service.policy import load_policy
     from rl_service.rvq import RVQTokenizer
 
     if (out / "eval.json").is_file():
         return json.loads((out / "eval.json").read_text())["tables"]
     agent = PolicyAgent(load_policy(checkpoint), RVQTokenizer.load(tokenizer), greedy=True)
-    records = {
-        t: run_episodes(
-            t,
-            lambda o, i: agent.act(o)[0],
-            lambda o: agent.reset(o["instruction"]),
-            cfg,
-            "val_unseen",
-            episodes,
-        )
-        for t in ("vln", "objectnav", "tracking")
-    }
+    records = run_agent(agent, cfg, episodes=episodes)
     tables = evaluate(records)
     write_report(tables, records, out, str(checkpoint))
     return tables

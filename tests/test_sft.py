@@ -9,7 +9,7 @@ import torch
 from learner.agent import PolicyAgent, random_agent
 from learner.collect import collect
 from learner.data import ExpertDataset
-from learner.evaluate import evaluate, markdown, run_episodes, write_report
+from learner.evaluate import evaluate, markdown, run_agent, write_report
 from learner.sft import decision_tokens, train_sft
 from rl_service.config import load_config
 from rl_service.policy import load_policy
@@ -88,19 +88,7 @@ def test_eval_harness_on_a_tiny_model(tiny, tmp_path):
     cfg, _, tok, out = tiny
     policy = load_policy(out / "p.safetensors")
     agent = PolicyAgent(policy, tok, greedy=True)
-    records = {
-        t: run_episodes(
-            t,
-            lambda o, i: agent.act(o)[0],
-            lambda o: agent.reset(o["instruction"]),
-            cfg,
-            "val_unseen",
-            episodes=1,
-            num_scenes=2,
-            progress=False,
-        )
-        for t in ("vln", "objectnav", "tracking")
-    }
+    records = run_agent(agent, cfg, episodes=1, num_scenes=2, progress=False)
     tables = evaluate(records)
     paths = write_report(tables, records, tmp_path, "tiny")
     assert {"NE", "OS", "SR", "SPL", "nDTW"} <= set(tables["vln"])
@@ -121,3 +109,24 @@ def test_random_agent_emits_valid_actions():
     assert all(a["waypoints"].shape == (10, 3) for a in actions)
     stops = np.mean([a["stop"] for a in actions])
     assert 0 < stops < 0.1  # two chances in 67 per decision
+
+
+def test_eval_cli_policy_sampled_and_random(tiny, tmp_path):
+    import contextlib
+    import io
+
+    from rl_service.cli import main
+
+    _, _, tok, out = tiny
+    tok.save(tmp_path / "rvq.safetensors")
+    common = ["--tokenizer", str(tmp_path / "rvq.safetensors"), "--split", "val-unseen"]
+    common += ["--tasks", "vln,tracking", "--episodes", "1", "--scenes", "2"]
+    common += [a for s in SETS for a in ("--set", s)]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        ckpt = ["--checkpoint", str(out / "p.safetensors"), "--sample", "--seed", "3"]
+        assert main(["eval", *ckpt, "--out", str(tmp_path / "pol"), *common]) == 0
+        assert main(["eval", "--random", "--out", str(tmp_path / "rnd"), *common]) == 0
+    pol = json.loads((tmp_path / "pol" / "eval.json").read_text())
+    assert set(pol["records"]) == {"vln", "tracking"} and len(pol["records"]["vln"]) == 1
+    assert "(sampled, seed 3)" in (tmp_path / "pol" / "eval.md").read_text()
+    assert "uniform-random" in (tmp_path / "rnd" / "eval.md").read_text()
