@@ -8,8 +8,14 @@ one L0 cluster <= 5%, tasks balanced). With ``learner.sft.pointing = False`` (th
 ablation) the pointing tokens carry no spatial label: apos is only "stop" or "turn" (a stop
 bit) and opos is always "not visible".
 
+The stop cap trains the policy under a stop prior of 2% while episodes end far more often
+(one stop per episode of ~15 decisions). With ``learner.sft.stop_prior = "natural"`` the saved
+policy has its stop logit shifted by the log-odds of the uncapped over the trained stop share
+(logit adjustment for a known prior shift): a fixed bias in the LM head, so sampling, teacher
+forcing and the RL reference all see the same policy.
+
 Offers:
-    decision_tokens, train_sft, SFTResult.
+    decision_tokens, train_sft, SFTResult, stop_logit_shift, shift_stop_logit.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from rl_service.policy import EpisodeInput, NavVLM, TorchPolicy, save_policy
 from rl_service.rvq import RVQTokenizer
 from rl_service.tokens import Decision, Vocabulary
 
-__all__ = ["SFTResult", "decision_tokens", "train_sft"]
+__all__ = ["SFTResult", "decision_tokens", "shift_stop_logit", "stop_logit_shift", "train_sft"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +46,32 @@ class SFTResult:
     seconds: float
     final_loss: float
     samples_seen: int
+    stop_shift: float = 0.0
+
+
+def _logit(p: float) -> float:
+    return math.log(p) - math.log1p(-p)
+
+
+def stop_logit_shift(natural: float, trained: float) -> float:
+    """Log-odds shift of the stop logit from a trained to a natural stop share.
+
+    ``logit(natural) - logit(trained)``: with a softmax policy trained where stops make
+    ``trained`` of the samples, adding it to the stop logit gives the policy of a mixture where
+    stops make ``natural`` (the other tokens keep their ratios). 0 when either share is 0 or 1.
+
+    Example: natural 0.04, trained 0.02 -> log(0.04/0.96) - log(0.02/0.98) = 0.7133.
+    """
+    if not (0.0 < natural < 1.0 and 0.0 < trained < 1.0):
+        return 0.0
+    return _logit(natural) - _logit(trained)
+
+
+def shift_stop_logit(policy: TorchPolicy, shift: float) -> None:
+    """Add ``shift`` to the LM-head bias of the stop token (in place)."""
+    stop = policy.vocab.reserved("stop")
+    with torch.no_grad():
+        policy.model.head.bias[stop] += shift
 
 
 def decision_tokens(
@@ -193,14 +225,28 @@ def train_sft(
         print(file=sys.stderr)
     model.eval()
     policy.policy_version = 0
+    stops = ds.stop.astype(bool)
+    trained = float(weights[stops].sum())
+    natural = trained
+    if s.stop_prior == "natural":
+        uncapped = build_index(ds, codes[:, 0], 1.0, s.cluster_cap, s.seed)
+        natural = float(uncapped[stops].sum())
+    shift = stop_logit_shift(natural, trained)
+    shift_stop_logit(policy, shift)
     path = save_policy(
         policy,
         out,
         tokenizer.codebook_hash,
-        extra={"sft_steps": step + 1, "pointing": s.pointing, "train_loss": loss_ema},
+        extra={
+            "sft_steps": step + 1,
+            "pointing": s.pointing,
+            "train_loss": loss_ema,
+            "stop_prior": {"trained": trained, "natural": natural, "logit_shift": shift},
+        },
     )
     seconds = time.perf_counter() - start
-    return policy, SFTResult(path, step + 1, seconds, loss_ema, (step + 1) * s.batch_size)
+    result = SFTResult(path, step + 1, seconds, loss_ema, (step + 1) * s.batch_size, shift)
+    return policy, result
 
 
 def dagger_actor(policy: TorchPolicy, tokenizer: RVQTokenizer, seed: int = 0):
@@ -252,6 +298,7 @@ def run_sft(
             "steps": result.steps,
             "loss": result.final_loss,
             "seconds": result.seconds,
+            "stop_logit_shift": result.stop_shift,
         }
     ]
     s = cfg.learner.sft
@@ -265,6 +312,7 @@ def run_sft(
             progress=progress,
         )
         ds = ExpertDataset.load(data_dir)
+        shift_stop_logit(policy, -result.stop_shift)  # train on, from the trained prior
         policy, result = train_sft(cfg, ds, tokenizer, out, init=policy, progress=progress)
         rounds.append(
             {
@@ -273,6 +321,7 @@ def run_sft(
                 "steps": result.steps,
                 "loss": result.final_loss,
                 "seconds": result.seconds,
+                "stop_logit_shift": result.stop_shift,
             }
         )
     return {"checkpoint": str(result.checkpoint), "pointing": s.pointing, "rounds": rounds}

@@ -10,7 +10,7 @@ from learner.agent import PolicyAgent, random_agent
 from learner.collect import collect
 from learner.data import ExpertDataset
 from learner.evaluate import evaluate, markdown, run_agent, write_report
-from learner.sft import decision_tokens, train_sft
+from learner.sft import decision_tokens, shift_stop_logit, stop_logit_shift, train_sft
 from rl_service.config import load_config
 from rl_service.policy import load_policy
 from rl_service.rvq import RVQTokenizer
@@ -82,6 +82,37 @@ def test_sft_lowers_the_loss_and_writes_a_loadable_checkpoint(tiny):
     loaded = load_policy(result.checkpoint)
     assert loaded.meta["rvq_codebook_hash"] == tok.codebook_hash
     assert loaded.meta["pointing"] is True and loaded.meta["sft_steps"] == 40
+
+
+def test_stop_logit_shift_by_hand():
+    # logit(0.04) - logit(0.02) = log(0.04/0.96) - log(0.02/0.98) = -3.178054 + 3.891820
+    assert stop_logit_shift(0.04, 0.02) == pytest.approx(0.713766, abs=1e-6)
+    assert stop_logit_shift(0.02, 0.02) == 0.0
+    assert stop_logit_shift(0.05, 0.0) == 0.0  # nothing trained on stops: nothing to shift
+
+
+def test_sft_saves_the_natural_stop_prior(tiny):
+    cfg, ds, tok, out = tiny
+    one = load_config(None, [*SETS, "learner.sft.max_steps=1", "learner.sft.stop_cap=0.02"])
+    policy, result = train_sft(one, ds, tok, out / "stop.safetensors", progress=False)
+    prior = load_policy(result.checkpoint).meta["stop_prior"]
+    # the tiny data ends an episode every ~10 decisions: far above the 2% cap
+    assert prior["trained"] == pytest.approx(0.02)
+    assert prior["natural"] > 0.05
+    assert prior["logit_shift"] == pytest.approx(
+        stop_logit_shift(prior["natural"], prior["trained"])
+    )
+    assert result.stop_shift == pytest.approx(prior["logit_shift"])
+    capped = load_config(None, [*SETS, "learner.sft.max_steps=1", "learner.sft.stop_prior=capped"])
+    _, kept = train_sft(capped, ds, tok, out / "capped.safetensors", progress=False)
+    assert kept.stop_shift == 0.0
+    # the shift multiplies the stop odds against every other apos token by exp(shift)
+    vocab, stop, cell = policy.vocab, policy.vocab.reserved("stop"), 5
+    before = policy.model.head.bias.detach().clone()
+    shift_stop_logit(policy, 1.5)
+    after = policy.model.head.bias.detach()
+    assert after[stop] - before[stop] == pytest.approx(1.5)
+    assert torch.equal(after[cell], before[cell]) and vocab.size == len(after)
 
 
 def test_eval_harness_on_a_tiny_model(tiny, tmp_path):

@@ -216,6 +216,10 @@ learner:  # GRPO learner.
     time_budget_min: 25.0  # min
     # Supervise the pointing tokens; False is the paper's ablation.
     pointing: true  # unitless
+    # Stop prior of the saved policy: 'capped' keeps the stop logit as trained on the capped
+    # mixture; 'natural' shifts it by the log-odds of the uncapped stop share over the
+    # trained share (logit adjustment), so decoding sees the stop as often as episodes end.
+    stop_prior: natural  # unitless
     # DAgger rounds after the first SFT.
     dagger_rounds: 0  # count
     # Policy episodes per task family per DAgger round.
