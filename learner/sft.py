@@ -15,7 +15,7 @@ policy has its stop logit shifted by the log-odds of the uncapped over the train
 forcing and the RL reference all see the same policy.
 
 Offers:
-    decision_tokens, train_sft, SFTResult, stop_logit_shift, shift_stop_logit.
+    decision_tokens, train_sft, SFTResult, stop_shares, stop_logit_shift, shift_stop_logit.
 """
 
 from __future__ import annotations
@@ -34,7 +34,14 @@ from rl_service.policy import EpisodeInput, NavVLM, TorchPolicy, save_policy
 from rl_service.rvq import RVQTokenizer
 from rl_service.tokens import Decision, Vocabulary
 
-__all__ = ["SFTResult", "decision_tokens", "shift_stop_logit", "stop_logit_shift", "train_sft"]
+__all__ = [
+    "SFTResult",
+    "decision_tokens",
+    "shift_stop_logit",
+    "stop_logit_shift",
+    "stop_shares",
+    "train_sft",
+]
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,19 @@ def stop_logit_shift(natural: float, trained: float) -> float:
     if not (0.0 < natural < 1.0 and 0.0 < trained < 1.0):
         return 0.0
     return _logit(natural) - _logit(trained)
+
+
+def stop_shares(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> tuple[float, float]:
+    """The ``(trained, natural)`` stop shares of a dataset.
+
+    ``trained`` is the stop mass under ``weights``, ``natural`` under the same mixture without
+    the stop cap (:func:`learner.index.build_index` with ``stop_cap = 1``).
+    """
+    from learner.index import build_index
+
+    stops = ds.stop.astype(bool)
+    uncapped = build_index(ds, codes_l0, 1.0, s.cluster_cap, s.seed)
+    return float(weights[stops].sum()), float(uncapped[stops].sum())
 
 
 def shift_stop_logit(policy: TorchPolicy, shift: float) -> None:
@@ -225,13 +245,8 @@ def train_sft(
         print(file=sys.stderr)
     model.eval()
     policy.policy_version = 0
-    stops = ds.stop.astype(bool)
-    trained = float(weights[stops].sum())
-    natural = trained
-    if s.stop_prior == "natural":
-        uncapped = build_index(ds, codes[:, 0], 1.0, s.cluster_cap, s.seed)
-        natural = float(uncapped[stops].sum())
-    shift = stop_logit_shift(natural, trained)
+    trained, natural = stop_shares(ds, codes[:, 0], weights, s)
+    shift = stop_logit_shift(natural, trained) if s.stop_prior == "natural" else 0.0
     shift_stop_logit(policy, shift)
     path = save_policy(
         policy,
