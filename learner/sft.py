@@ -88,8 +88,8 @@ def stop_shares(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> tuple[float
 
 
 def shift_stop_logit(policy: TorchPolicy, shift: float) -> None:
-    """Add ``shift`` to the LM-head bias of the stop token (in place)."""
-    stop = policy.vocab.reserved("stop")
+    """Add ``shift`` to the LM-head bias of the ``<apos_stop>`` token (in place)."""
+    stop = policy.vocab.token("apos", policy.vocab.reserved("stop"))
     with torch.no_grad():
         policy.model.head.bias[stop] += shift
 

@@ -14,7 +14,7 @@ from learner.sft import decision_tokens, shift_stop_logit, stop_logit_shift, tra
 from rl_service.config import load_config
 from rl_service.policy import load_policy
 from rl_service.rvq import RVQTokenizer
-from rl_service.tokens import Vocabulary
+from rl_service.tokens import Decision, Vocabulary
 
 SETS = [
     "learner.sft.train_scenes=2",
@@ -106,13 +106,24 @@ def test_sft_saves_the_natural_stop_prior(tiny):
     capped = load_config(None, [*SETS, "learner.sft.max_steps=1", "learner.sft.stop_prior=capped"])
     _, kept = train_sft(capped, ds, tok, out / "capped.safetensors", progress=False)
     assert kept.stop_shift == 0.0
-    # the shift multiplies the stop odds against every other apos token by exp(shift)
-    vocab, stop, cell = policy.vocab, policy.vocab.reserved("stop"), 5
-    before = policy.model.head.bias.detach().clone()
+    # the shift multiplies the odds of <apos_stop> against any other apos token by exp(shift)
+    from learner.sft import _batch_inputs
+
+    vocab = policy.vocab
+    i = int(np.flatnonzero(ds.keep)[0])
+    inputs = _batch_inputs(policy, ds, np.array([i, i]))
+    rows = np.zeros((2, 5), dtype=np.int64)
+    rows[0] = vocab.encode_decision(Decision(vocab.reserved("stop"), 3, (1, 2, 3)))
+    rows[1] = vocab.encode_decision(Decision(5, 3, (1, 2, 3)))
+
+    def log_odds() -> float:
+        with torch.no_grad():
+            lp = policy.logprobs(policy.context(inputs), torch.from_numpy(rows))
+        return float(lp[0, 0] - lp[1, 0])
+
+    before = log_odds()
     shift_stop_logit(policy, 1.5)
-    after = policy.model.head.bias.detach()
-    assert after[stop] - before[stop] == pytest.approx(1.5)
-    assert torch.equal(after[cell], before[cell]) and vocab.size == len(after)
+    assert log_odds() - before == pytest.approx(1.5, abs=1e-4)
 
 
 def test_eval_harness_on_a_tiny_model(tiny, tmp_path):
