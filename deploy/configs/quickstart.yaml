@@ -11,8 +11,11 @@
 # a 2-core CPU it sees ~3x the samples of the small preset in the same time, which is what
 # moved the held-out loss in side-by-side 6-minute runs). History frames are encoded without
 # gradients (the current view still trains the encoder); rows pack two samples.
+# The saved policy's stop logit is shifted from the 2%-capped stop prior to the natural
+# one (learner.sft.stop_prior: natural; +0.98 on this data): greedy val-unseen mean SR 1.1%
+# with the capped prior, 7.8% with the natural one (VLN 0 -> 16.7%).
 #
-# GRPO on CPU: a 24-candidate pool (K = 4 rollouts each), then 20 iterations of 8 seeds x 4
+# GRPO on CPU: a 64-candidate pool (K = 4 rollouts each), then 20 iterations of 8 seeds x 4
 # rollouts over 2 simulator workers and one inference server; a 60-decision budget (oracle
 # episodes take 11-20) and a learning rate for a 1 M-parameter model (the paper's 1e-6 is
 # for a large VLM and moves a model this small by nothing measurable in 20 iterations).
@@ -36,6 +39,6 @@ learner:
   iterations: 20
   checkpoint_every: 5
   grpo: {group_size: 4, batch_seeds: 8, lr: 5.0e-5, decisions_per_episode: 16}
-  pool: {candidates: 24, rollouts_per_candidate: 4}
+  pool: {candidates: 64, rollouts_per_candidate: 4}
 fleet:
   run_dir: runs/quickstart
