@@ -15,7 +15,8 @@ policy has its stop logit shifted by the log-odds of the uncapped over the train
 forcing and the RL reference all see the same policy.
 
 Offers:
-    decision_tokens, train_sft, SFTResult, stop_shares, stop_logit_shift, shift_stop_logit.
+    decision_tokens, train_sft, SFTResult, stop_shares, stop_logit_shift, shift_stop_logit,
+    set_stop_prior.
 """
 
 from __future__ import annotations
@@ -262,6 +263,47 @@ def train_sft(
     seconds = time.perf_counter() - start
     result = SFTResult(path, step + 1, seconds, loss_ema, (step + 1) * s.batch_size, shift)
     return policy, result
+
+
+def set_stop_prior(
+    cfg: NavrlConfig,
+    checkpoint: str | Path,
+    data_dir: str | Path,
+    tokenizer_path: str | Path,
+    out: str | Path,
+) -> dict:
+    """Rewrite a checkpoint with the stop prior ``cfg.learner.sft.stop_prior`` of its data.
+
+    The shift already recorded in the sidecar (``stop_prior.logit_shift``, 0 for a checkpoint
+    written before the option existed) is undone first, so applying it twice changes nothing.
+    The shares come from ``data_dir`` with the config's caps, as at the end of :func:`train_sft`.
+
+    Returns:
+        ``{"checkpoint", "trained", "natural", "logit_shift"}``.
+    """
+    from learner.data import ExpertDataset
+    from learner.index import build_index
+    from rl_service.policy import load_policy
+
+    s = cfg.learner.sft
+    policy = load_policy(checkpoint)
+    tokenizer = RVQTokenizer.load(tokenizer_path)
+    if policy.meta.get("rvq_codebook_hash") != tokenizer.codebook_hash:
+        raise ValueError(
+            f"{tokenizer_path}: codebook hash {tokenizer.codebook_hash[:12]} is not the one "
+            f"{checkpoint} was trained with ({str(policy.meta.get('rvq_codebook_hash'))[:12]})"
+        )
+    ds = ExpertDataset.load(data_dir)
+    codes_l0 = tokenizer.encode(ds.z.astype(np.float64))[:, 0]
+    weights = build_index(ds, codes_l0, s.stop_cap, s.cluster_cap, s.seed)
+    trained, natural = stop_shares(ds, codes_l0, weights, s)
+    shift = stop_logit_shift(natural, trained) if s.stop_prior == "natural" else 0.0
+    old = float(policy.meta.get("stop_prior", {}).get("logit_shift", 0.0))
+    shift_stop_logit(policy, shift - old)
+    keep = {k: v for k, v in policy.meta.items() if k in ("sft_steps", "pointing", "train_loss")}
+    prior = {"trained": trained, "natural": natural, "logit_shift": shift}
+    path = save_policy(policy, out, tokenizer.codebook_hash, extra={**keep, "stop_prior": prior})
+    return {"checkpoint": str(path), **prior}
 
 
 def dagger_actor(policy: TorchPolicy, tokenizer: RVQTokenizer, seed: int = 0):

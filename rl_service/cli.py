@@ -133,6 +133,15 @@ def _cmd_sft(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_stop_prior(args: argparse.Namespace) -> int:
+    from learner.sft import set_stop_prior
+
+    cfg = load_config(args.config, args.overrides)
+    result = set_stop_prior(cfg, args.checkpoint, args.data, args.tokenizer, args.out)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from learner.agent import PolicyAgent, random_agent
     from learner.evaluate import evaluate, run_agent, run_episodes, write_report
@@ -345,6 +354,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="retrain even if the checkpoint exists")
     _add_config_args(p)
     p.set_defaults(func=_cmd_sft)
+
+    p = sub.add_parser(
+        "stop-prior", help="rewrite an SFT checkpoint with learner.sft.stop_prior of its data"
+    )
+    p.add_argument("--checkpoint", type=Path, required=True, help="SFT checkpoint")
+    p.add_argument("--data", type=Path, required=True, help="the shards it was trained on")
+    p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_stop_prior)
 
     p = sub.add_parser("eval", help="run a policy on a split and tabulate the metrics")
     p.add_argument("--checkpoint", type=Path, help="policy checkpoint")

@@ -26,6 +26,7 @@ SETS = [
     "sim.max_steps=10",
     "rewards.vln.t0=10",
 ]
+OVERRIDES = [x for kv in SETS for x in ("--set", kv)]  # the same, as CLI arguments
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +127,37 @@ def test_sft_saves_the_natural_stop_prior(tiny):
     assert log_odds() - before == pytest.approx(1.5, abs=1e-4)
 
 
+def test_stop_prior_cli_rewrites_a_checkpoint_once(tiny, tmp_path):
+    from rl_service.cli import main
+
+    cfg, ds, tok, out = tiny
+    capped = load_config(None, [*SETS, "learner.sft.max_steps=1", "learner.sft.stop_prior=capped"])
+    _, result = train_sft(capped, ds, tok, tmp_path / "c.safetensors", progress=False)
+    tok.save(tmp_path / "rvq.safetensors")
+    data = ds.shards[0].parent
+    vocab = Vocabulary.from_config(cfg.tokens)
+    stop = vocab.token("apos", 65)  # <apos_stop> of the 8 x 8 grid: cells 0..63, turn, stop
+    assert vocab.reserved("stop") == 65
+
+    def run(src, dst) -> float:
+        args = ["stop-prior", "--checkpoint", str(src), "--data", str(data)]
+        args += ["--tokenizer", str(tmp_path / "rvq.safetensors"), "--out", str(dst)]
+        assert main([*args, *OVERRIDES]) == 0
+        return float(load_policy(dst).model.head.bias[stop])
+
+    base = float(load_policy(result.checkpoint).model.head.bias[stop])
+    once = run(result.checkpoint, tmp_path / "n1.safetensors")
+    twice = run(tmp_path / "n1.safetensors", tmp_path / "n2.safetensors")
+    prior = load_policy(tmp_path / "n2.safetensors").meta["stop_prior"]
+    assert once - base == pytest.approx(prior["logit_shift"], abs=1e-5)
+    assert prior["logit_shift"] > 0.5 and twice == pytest.approx(once, abs=1e-6)
+    other = RVQTokenizer.fit(ds.z.astype(np.float64), codebook_size=16, iters=1, refine_rounds=0)
+    other.save(tmp_path / "rvq.safetensors")
+    args = ["stop-prior", "--checkpoint", str(result.checkpoint), "--data", str(data)]
+    args += ["--tokenizer", str(tmp_path / "rvq.safetensors"), "--out", str(tmp_path / "x")]
+    assert main([*args, *OVERRIDES]) != 0  # another codebook: refused
+
+
 def test_eval_harness_on_a_tiny_model(tiny, tmp_path):
     cfg, _, tok, out = tiny
     policy = load_policy(out / "p.safetensors")
@@ -163,7 +195,7 @@ def test_eval_cli_policy_sampled_and_random(tiny, tmp_path):
     tok.save(tmp_path / "rvq.safetensors")
     common = ["--tokenizer", str(tmp_path / "rvq.safetensors"), "--split", "val-unseen"]
     common += ["--tasks", "vln,tracking", "--episodes", "1", "--scenes", "2"]
-    common += [a for s in SETS for a in ("--set", s)]
+    common += OVERRIDES
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         ckpt = ["--checkpoint", str(out / "p.safetensors"), "--sample", "--seed", "3"]
         assert main(["eval", *ckpt, "--out", str(tmp_path / "pol"), *common]) == 0
