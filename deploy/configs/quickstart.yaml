@@ -15,10 +15,12 @@
 # one (learner.sft.stop_prior: natural; +0.98 on this data): greedy val-unseen mean SR 1.1%
 # with the capped prior, 7.8% with the natural one (VLN 0 -> 16.7%).
 #
-# GRPO on CPU: a 64-candidate pool (K = 4 rollouts each), then 20 iterations of 8 seeds x 4
+# GRPO on CPU: a 64-candidate pool (K = 4 rollouts each), then 30 iterations of 8 seeds x 4
 # rollouts over 2 simulator workers and one inference server; a 60-decision budget (oracle
-# episodes take 11-20) and a learning rate for a 1 M-parameter model (the paper's 1e-6 is
-# for a large VLM and moves a model this small by nothing measurable in 20 iterations).
+# episodes take 11-20). lr 1e-5 (paper: 1e-6, for a large VLM): with one AdamW step per
+# 32-episode iteration, 5e-5 drove the KL to the SFT policy to 0.23 in 20 iterations and
+# greedy mean SR from 7.8% to 1.1%; 1e-5 keeps the KL under 0.05 (SR 7.8% -> 5.6%, mean of
+# 3 seeds: GRPO at this batch size does not yet improve on SFT here).
 policy:
   preset: compact
 sim:
@@ -36,9 +38,9 @@ learner:
     history_grad: false
     pack_len: 320
     dagger_rounds: 0
-  iterations: 20
+  iterations: 30
   checkpoint_every: 5
-  grpo: {group_size: 4, batch_seeds: 8, lr: 5.0e-5, decisions_per_episode: 16}
+  grpo: {group_size: 4, batch_seeds: 8, lr: 1.0e-5, decisions_per_episode: 16}
   pool: {candidates: 64, rollouts_per_candidate: 4}
 fleet:
   run_dir: runs/quickstart
