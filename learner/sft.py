@@ -38,6 +38,7 @@ from rl_service.tokens import Decision, Vocabulary
 __all__ = [
     "SFTResult",
     "decision_tokens",
+    "set_stop_prior",
     "shift_stop_logit",
     "stop_logit_shift",
     "stop_shares",
