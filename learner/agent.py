@@ -6,7 +6,7 @@ Used by evaluation, DAgger rollouts and the benchmarks; the inference server doe
 per episode id over the network.
 
 Offers:
-    PolicyAgent, random_agent.
+    PolicyAgent, RandomAgent, random_agent.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import torch
 from rl_service.policy import EpisodeInput, TorchPolicy
 from rl_service.rvq import RVQTokenizer
 
-__all__ = ["PolicyAgent", "random_agent"]
+__all__ = ["PolicyAgent", "RandomAgent", "random_agent"]
 
 
 class PolicyAgent:
@@ -67,9 +67,13 @@ class PolicyAgent:
         decision = self.policy.vocab.decode_decision(ids)
         stop_idx = self.policy.vocab.reserved("stop")
         stop = decision.apos == stop_idx or decision.opos == stop_idx
-        waypoints = self.tokenizer.decode_waypoints(np.asarray([decision.codes]))[0]
         self.step += 1
-        return {"waypoints": waypoints.astype(np.float32), "stop": int(stop)}, ids
+        return _action(self.tokenizer, stop, np.asarray([decision.codes])), ids
+
+
+def _action(tokenizer: RVQTokenizer, stop: bool, codes: np.ndarray) -> dict[str, Any]:
+    """The env action of a decision: its decoded waypoints and the stop flag."""
+    return {"waypoints": tokenizer.decode_waypoints(codes)[0].astype(np.float32), "stop": int(stop)}
 
 
 def random_agent(rng: np.random.Generator, tokenizer: RVQTokenizer, vocab) -> dict[str, Any]:
@@ -78,4 +82,19 @@ def random_agent(rng: np.random.Generator, tokenizer: RVQTokenizer, vocab) -> di
     opos = int(rng.integers(vocab.pointing_size))
     codes = rng.integers(tokenizer.codebook_size, size=(1, tokenizer.levels))
     stop = apos == vocab.reserved("stop") or opos == vocab.reserved("stop")
-    return {"waypoints": tokenizer.decode_waypoints(codes)[0].astype(np.float32), "stop": int(stop)}
+    return _action(tokenizer, stop, codes)
+
+
+class RandomAgent:
+    """:func:`random_agent` behind the :class:`PolicyAgent` interface (``reset`` / ``act``)."""
+
+    def __init__(self, tokenizer: RVQTokenizer, vocab, seed: int = 0) -> None:
+        self.tokenizer, self.vocab = tokenizer, vocab
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, instruction: str) -> None:  # noqa: ARG002 - no memory to forget
+        """Nothing to forget."""
+
+    def act(self, obs: dict[str, Any]) -> tuple[dict[str, Any], None]:  # noqa: ARG002
+        """A uniform-random decision; no token ids."""
+        return random_agent(self.rng, self.tokenizer, self.vocab), None

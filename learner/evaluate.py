@@ -96,7 +96,11 @@ def run_agent(
     num_scenes: int = 25,
     progress: bool = True,
 ) -> dict[str, list[dict[str, Any]]]:
-    """:func:`run_episodes` of a :class:`learner.agent.PolicyAgent` on each task, by task."""
+    """:func:`run_episodes` of an agent on each task, by task.
+
+    The agent is a :class:`learner.agent.PolicyAgent` or :class:`learner.agent.RandomAgent`:
+    ``reset(instruction)`` at each episode start, ``act(obs) -> (action, ids)`` per decision.
+    """
     return {
         t: run_episodes(
             t,

@@ -15,7 +15,7 @@ policy has its stop logit shifted by the log-odds of the uncapped over the train
 forcing and the RL reference all see the same policy.
 
 Offers:
-    decision_tokens, train_sft, SFTResult, stop_shares, stop_logit_shift, shift_stop_logit,
+    decision_tokens, train_sft, SFTResult, stop_prior, stop_logit_shift, shift_stop_logit,
     set_stop_prior.
 """
 
@@ -41,7 +41,7 @@ __all__ = [
     "set_stop_prior",
     "shift_stop_logit",
     "stop_logit_shift",
-    "stop_shares",
+    "stop_prior",
     "train_sft",
 ]
 
@@ -76,17 +76,21 @@ def stop_logit_shift(natural: float, trained: float) -> float:
     return _logit(natural) - _logit(trained)
 
 
-def stop_shares(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> tuple[float, float]:
-    """The ``(trained, natural)`` stop shares of a dataset.
+def stop_prior(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> dict[str, float]:
+    """The stop shares of a dataset and the shift ``learner.sft.stop_prior`` gives them.
 
     ``trained`` is the stop mass under ``weights``, ``natural`` under the same mixture without
-    the stop cap (:func:`learner.index.build_index` with ``stop_cap = 1``).
+    the stop cap (:func:`learner.index.build_index` with ``stop_cap = 1``); ``logit_shift`` is
+    :func:`stop_logit_shift` of the two with ``s.stop_prior = "natural"``, 0 with ``"capped"``.
+    This dict is what the checkpoint sidecar records as ``stop_prior``.
     """
     from learner.index import build_index
 
     stops = ds.stop.astype(bool)
-    uncapped = build_index(ds, codes_l0, 1.0, s.cluster_cap, s.seed)
-    return float(weights[stops].sum()), float(uncapped[stops].sum())
+    trained = float(weights[stops].sum())
+    natural = float(build_index(ds, codes_l0, 1.0, s.cluster_cap, s.seed)[stops].sum())
+    shift = stop_logit_shift(natural, trained) if s.stop_prior == "natural" else 0.0
+    return {"trained": trained, "natural": natural, "logit_shift": shift}
 
 
 def shift_stop_logit(policy: TorchPolicy, shift: float) -> None:
@@ -247,9 +251,8 @@ def train_sft(
         print(file=sys.stderr)
     model.eval()
     policy.policy_version = 0
-    trained, natural = stop_shares(ds, codes[:, 0], weights, s)
-    shift = stop_logit_shift(natural, trained) if s.stop_prior == "natural" else 0.0
-    shift_stop_logit(policy, shift)
+    prior = stop_prior(ds, codes[:, 0], weights, s)
+    shift_stop_logit(policy, prior["logit_shift"])
     path = save_policy(
         policy,
         out,
@@ -258,10 +261,11 @@ def train_sft(
             "sft_steps": step + 1,
             "pointing": s.pointing,
             "train_loss": loss_ema,
-            "stop_prior": {"trained": trained, "natural": natural, "logit_shift": shift},
+            "stop_prior": prior,
         },
     )
     seconds = time.perf_counter() - start
+    shift = prior["logit_shift"]
     result = SFTResult(path, step + 1, seconds, loss_ema, (step + 1) * s.batch_size, shift)
     return policy, result
 
@@ -297,12 +301,10 @@ def set_stop_prior(
     ds = ExpertDataset.load(data_dir)
     codes_l0 = tokenizer.encode(ds.z.astype(np.float64))[:, 0]
     weights = build_index(ds, codes_l0, s.stop_cap, s.cluster_cap, s.seed)
-    trained, natural = stop_shares(ds, codes_l0, weights, s)
-    shift = stop_logit_shift(natural, trained) if s.stop_prior == "natural" else 0.0
+    prior = stop_prior(ds, codes_l0, weights, s)
     old = float(policy.meta.get("stop_prior", {}).get("logit_shift", 0.0))
-    shift_stop_logit(policy, shift - old)
+    shift_stop_logit(policy, prior["logit_shift"] - old)
     keep = {k: v for k, v in policy.meta.items() if k in ("sft_steps", "pointing", "train_loss")}
-    prior = {"trained": trained, "natural": natural, "logit_shift": shift}
     path = save_policy(policy, out, tokenizer.codebook_hash, extra={**keep, "stop_prior": prior})
     return {"checkpoint": str(path), **prior}
 
@@ -324,6 +326,17 @@ def dagger_actor(policy: TorchPolicy, tokenizer: RVQTokenizer, seed: int = 0):
         return action
 
     return act
+
+
+def _round_summary(r: int, samples: int, result: SFTResult) -> dict:
+    return {
+        "round": r,
+        "samples": samples,
+        "steps": result.steps,
+        "loss": result.final_loss,
+        "seconds": result.seconds,
+        "stop_logit_shift": result.stop_shift,
+    }
 
 
 def run_sft(
@@ -349,17 +362,7 @@ def run_sft(
     s = cfg.learner.sft
     first = out if s.dagger_rounds == 0 else out.with_name(f"{out.stem}_r0{out.suffix}")
     policy, result = train_sft(cfg, ds, tokenizer, first, progress=progress)
-    rounds = [
-        {
-            "round": 0,
-            "samples": len(ds.z),
-            "steps": result.steps,
-            "loss": result.final_loss,
-            "seconds": result.seconds,
-            "stop_logit_shift": result.stop_shift,
-        }
-    ]
-    s = cfg.learner.sft
+    rounds = [_round_summary(0, len(ds.z), result)]
     for r in range(1, s.dagger_rounds + 1):
         collect(
             cfg,
@@ -372,14 +375,5 @@ def run_sft(
         ds = ExpertDataset.load(data_dir)
         shift_stop_logit(policy, -result.stop_shift)  # train on, from the trained prior
         policy, result = train_sft(cfg, ds, tokenizer, out, init=policy, progress=progress)
-        rounds.append(
-            {
-                "round": r,
-                "samples": len(ds.z),
-                "steps": result.steps,
-                "loss": result.final_loss,
-                "seconds": result.seconds,
-                "stop_logit_shift": result.stop_shift,
-            }
-        )
+        rounds.append(_round_summary(r, len(ds.z), result))
     return {"checkpoint": str(result.checkpoint), "pointing": s.pointing, "rounds": rounds}

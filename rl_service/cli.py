@@ -143,8 +143,8 @@ def _cmd_stop_prior(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from learner.agent import PolicyAgent, random_agent
-    from learner.evaluate import evaluate, run_agent, run_episodes, write_report
+    from learner.agent import PolicyAgent, RandomAgent
+    from learner.evaluate import evaluate, run_agent, write_report
     from rl_service.policy import load_policy
     from rl_service.rvq import RVQTokenizer
 
@@ -152,29 +152,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     tokenizer = RVQTokenizer.load(args.tokenizer)
     tasks = args.tasks.split(",")
     if args.random:
-        import numpy as np
-
         from rl_service.tokens import Vocabulary
 
-        rng, vocab = np.random.default_rng(0), Vocabulary.from_config(cfg.tokens)
-        records = {
-            t: run_episodes(
-                t,
-                lambda obs, info: random_agent(rng, tokenizer, vocab),
-                lambda obs: None,
-                cfg,
-                args.split,
-                args.episodes,
-                args.scenes,
-            )
-            for t in tasks
-        }
+        agent = RandomAgent(tokenizer, Vocabulary.from_config(cfg.tokens))
         title = "uniform-random token policy"
     else:
         greedy = not args.sample
         agent = PolicyAgent(load_policy(args.checkpoint), tokenizer, greedy, seed=args.seed)
-        records = run_agent(agent, cfg, tasks, args.split, args.episodes, args.scenes)
         title = str(args.checkpoint) + ("" if greedy else f" (sampled, seed {args.seed})")
+    records = run_agent(agent, cfg, tasks, args.split, args.episodes, args.scenes)
     tables = evaluate(records)
     paths = write_report(tables, records, args.out, title)
     print(paths["markdown"].read_text())

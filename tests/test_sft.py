@@ -158,6 +158,26 @@ def test_stop_prior_cli_rewrites_a_checkpoint_once(tiny, tmp_path):
     assert main([*args, *OVERRIDES]) != 0  # another codebook: refused
 
 
+def test_run_sft_with_a_dagger_round(tiny, tmp_path):
+    import shutil
+
+    from learner.sft import run_sft
+
+    cfg, ds, tok, _ = tiny
+    data = tmp_path / "data"
+    shutil.copytree(ds.shards[0].parent, data)  # DAgger appends shards: work on a copy
+    tok.save(tmp_path / "rvq.safetensors")
+    sets = ["learner.sft.max_steps=2", "learner.sft.dagger_rounds=1"]
+    dagger = load_config(None, [*SETS, *sets, "learner.sft.dagger_episodes=1"])
+    out = run_sft(dagger, data, tmp_path / "rvq.safetensors", tmp_path / "p.safetensors", False)
+    first, second = out["rounds"]
+    assert (first["round"], second["round"]) == (0, 1)
+    assert second["samples"] > first["samples"]  # the policy's labelled states were added
+    assert (tmp_path / "p_r0.safetensors").is_file() and out["checkpoint"].endswith("p.safetensors")
+    prior = load_policy(out["checkpoint"]).meta["stop_prior"]
+    assert second["stop_logit_shift"] == pytest.approx(prior["logit_shift"])
+
+
 def test_eval_harness_on_a_tiny_model(tiny, tmp_path):
     cfg, _, tok, out = tiny
     policy = load_policy(out / "p.safetensors")
