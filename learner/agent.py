@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_service.policy import EpisodeInput, TorchPolicy
+from rl_service.policy import EpisodeInput, TorchPolicy, check_codebook
 from rl_service.rvq import RVQTokenizer
 
 __all__ = ["PolicyAgent", "RandomAgent", "random_agent"]
@@ -31,6 +31,9 @@ class PolicyAgent:
         greedy: Argmax decoding (evaluation) instead of sampling.
         prefix_len: RVQ levels to decode (1..3).
         seed: Seed of the sampler.
+
+    Raises:
+        CheckpointError: ``tokenizer`` is not the one the loaded checkpoint was trained with.
     """
 
     def __init__(
@@ -41,6 +44,7 @@ class PolicyAgent:
         prefix_len: int = 3,
         seed: int = 0,
     ) -> None:
+        check_codebook(policy, tokenizer)
         self.policy, self.tokenizer = policy, tokenizer
         self.greedy, self.prefix_len = greedy, prefix_len
         self.gen = torch.Generator().manual_seed(seed)

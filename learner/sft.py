@@ -288,16 +288,12 @@ def set_stop_prior(
     """
     from learner.data import ExpertDataset
     from learner.index import build_index
-    from rl_service.policy import load_policy
+    from rl_service.policy import check_codebook, load_policy
 
     s = cfg.learner.sft
     policy = load_policy(checkpoint)
     tokenizer = RVQTokenizer.load(tokenizer_path)
-    if policy.meta.get("rvq_codebook_hash") != tokenizer.codebook_hash:
-        raise ValueError(
-            f"{tokenizer_path}: codebook hash {tokenizer.codebook_hash[:12]} is not the one "
-            f"{checkpoint} was trained with ({str(policy.meta.get('rvq_codebook_hash'))[:12]})"
-        )
+    check_codebook(policy, tokenizer, tokenizer_path)
     ds = ExpertDataset.load(data_dir)
     codes_l0 = tokenizer.encode(ds.z.astype(np.float64))[:, 0]
     weights = build_index(ds, codes_l0, s.stop_cap, s.cluster_cap, s.seed)

@@ -224,3 +224,29 @@ def test_eval_cli_policy_sampled_and_random(tiny, tmp_path):
     assert set(pol["records"]) == {"vln", "tracking"} and len(pol["records"]["vln"]) == 1
     assert "(sampled, seed 3)" in (tmp_path / "pol" / "eval.md").read_text()
     assert "uniform-random" in (tmp_path / "rnd" / "eval.md").read_text()
+
+
+def test_a_tokenizer_with_other_codebooks_is_refused(tiny, tmp_path):
+    import contextlib
+    import io
+
+    from rl_service.cli import main
+    from rl_service.policy.checkpoint import CheckpointError
+
+    _, ds, tok, _ = tiny
+    one_step = load_config(None, [*SETS, "learner.sft.max_steps=1"])
+    _, result = train_sft(one_step, ds, tok, tmp_path / "p.safetensors", progress=False)
+    policy = load_policy(result.checkpoint)
+    PolicyAgent(policy, tok)  # the tokenizer it was trained with
+    other = RVQTokenizer.fit(ds.z.astype(np.float64), codebook_size=16, iters=1, refine_rounds=0)
+    assert other.codebook_hash != tok.codebook_hash
+    with pytest.raises(CheckpointError, match="codebook hash"):
+        PolicyAgent(policy, other)
+    other.save(tmp_path / "other.safetensors")
+    args = ["eval", "--checkpoint", str(result.checkpoint), "--split", "val-unseen"]
+    args += ["--tokenizer", str(tmp_path / "other.safetensors"), "--out", str(tmp_path / "e")]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        assert main([*args, "--episodes", "1", "--scenes", "2", *OVERRIDES]) != 0
+    assert "other.safetensors" in err.getvalue() and "codebook hash" in err.getvalue()
+    assert not (tmp_path / "e").exists()  # refused before any episode ran

@@ -5,7 +5,7 @@ layout, the history settings, the RVQ codebook hash, the policy version and the 
 weights file (checked on load).
 
 Offers:
-    save_policy, load_policy, CheckpointError.
+    save_policy, load_policy, check_codebook, CheckpointError.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from rl_service.config import HistoryConfig
 from rl_service.policy.model import ModelSpec, NavVLM
 from rl_service.tokens import Vocabulary
 
-__all__ = ["CheckpointError", "load_policy", "save_policy"]
+__all__ = ["CheckpointError", "check_codebook", "load_policy", "save_policy"]
 
 FORMAT = "navrl-policy-v1"
 
@@ -100,3 +100,21 @@ def load_policy(path: str | Path):
     )
     policy.meta = meta
     return policy
+
+
+def check_codebook(policy, tokenizer, tokenizer_path: str | Path = "the tokenizer") -> None:
+    """Refuse an RVQ tokenizer other than the one the checkpoint was trained with.
+
+    A policy emits code indices; decoding them with other codebooks gives other waypoints,
+    silently. Policies that record no hash (built in code, not loaded) pass.
+
+    Raises:
+        CheckpointError: The checkpoint records a codebook hash and ``tokenizer`` has another.
+    """
+    meta = getattr(policy, "meta", None) or {}
+    want = meta.get("rvq_codebook_hash") or ""
+    if want and want != tokenizer.codebook_hash:
+        raise CheckpointError(
+            f"{tokenizer_path}: RVQ codebook hash {tokenizer.codebook_hash[:12]} is not the one "
+            f"the checkpoint was trained with ({want[:12]}); pass the tokenizer of its data"
+        )
