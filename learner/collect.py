@@ -416,50 +416,18 @@ def collect_parallel(
     fails the call with its exit status and the tail of its stderr; the shards the others
     wrote stay. ``workers <= 1`` (or one task) runs :func:`collect` in this process.
     """
-    import os
-    import subprocess
-    import tempfile
-
-    from rl_service.config import dump_config
+    from rl_service.parallel import run_per_task
 
     if workers <= 1 or len(tasks) <= 1:
         return collect(cfg, out_dir, tasks, episodes_per_task, seed=seed, progress=progress)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", dir=out_dir, delete=False) as f:
-        f.write(dump_config(cfg))
-    config = Path(f.name)
-    pending, running, failed = list(tasks), [], []
-    try:
-        while pending or running:
-            while pending and len(running) < workers:
-                task = pending.pop(0)
-                argv = [sys.executable, "-m", "rl_service.cli", "collect", "--out", str(out_dir)]
-                argv += ["--tasks", task, "--seed", str(seed), "--config", str(config)]
-                if episodes_per_task is not None:
-                    argv += ["--episodes", str(episodes_per_task)]
-                log = tempfile.TemporaryFile("w+")
-                proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=log)
-                running.append((task, proc, log))
-                if progress:
-                    print(f"collect {task}: started (pid {proc.pid})", file=sys.stderr)
-            time.sleep(0.5)
-            for item in list(running):
-                task, proc, log = item
-                if proc.poll() is None:
-                    continue
-                running.remove(item)
-                log.seek(0)
-                tail = log.read()[-2000:].replace("\r", "\n").strip().splitlines()[-5:]
-                log.close()
-                if proc.returncode:
-                    failed.append(f"{task} (exit {proc.returncode}): " + " | ".join(tail))
-                elif progress:
-                    print(f"collect {task}: done", file=sys.stderr)
-    finally:
-        for _, proc, _ in running:
-            proc.kill()
-        os.unlink(config)
-    if failed:
-        raise RuntimeError("collect: workers failed: " + "; ".join(failed))
+
+    def argv_of(task: str, config: Path) -> list[str]:
+        argv = ["collect", "--out", str(out_dir), "--tasks", task, "--seed", str(seed)]
+        argv += ["--config", str(config)]
+        if episodes_per_task is not None:
+            argv += ["--episodes", str(episodes_per_task)]
+        return argv
+
+    run_per_task(cfg, out_dir, tasks, argv_of, workers, "collect", progress)
     return out_dir

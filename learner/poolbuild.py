@@ -1,7 +1,9 @@
 """``navrl pool``: K sampled rollouts per candidate with the SFT checkpoint, in-process.
 
 Candidates are train-split episodes spread over the three task families (seeds ``0..n-1``
-per family); envs are made by their Gymnasium ids.
+per family); envs are made by their Gymnasium ids. ``workers > 1`` builds each family in
+its own ``navrl pool --tasks <family>`` process and joins the parts in family order (the
+same candidates; each process samples with its own generators).
 
 Offers:
     build_from_checkpoint.
@@ -15,11 +17,13 @@ import gymnasium as gym
 
 from learner.agent import PolicyAgent
 from learner.evaluate import ENV_IDS
-from learner.pool import bin_counts, build_pool, save_pool
+from learner.pool import bin_counts, build_pool, load_pool, save_pool
 from rl_service.policy import load_policy
 from rl_service.rvq import RVQTokenizer
 
 __all__ = ["build_from_checkpoint"]
+
+TASKS = ("vln", "objectnav", "tracking")
 
 
 def build_from_checkpoint(
@@ -29,14 +33,35 @@ def build_from_checkpoint(
     out,
     candidates: int | None = None,
     k: int | None = None,
-    tasks=("vln", "objectnav", "tracking"),
-    num_scenes: int | None = None,
+    tasks=TASKS,
+    workers: int = 1,
 ) -> dict:
-    """Build and save the pool; returns a summary."""
+    """Build and save the pool; returns a summary.
+
+    Args:
+        cfg: The resolved config (episode budget, pool defaults, train scenes).
+        checkpoint: The SFT policy that scores the candidates (sampling).
+        tokenizer: Its RVQ tokenizer file.
+        out: The pool file to write (JSON).
+        candidates: Candidates over all ``tasks`` (``n // len(tasks)`` each); default the
+            config's ``learner.pool.candidates``.
+        k: Rollouts per candidate; default ``learner.pool.rollouts_per_candidate``.
+        tasks: Task families to draw candidates from, in this order.
+        workers: Processes at once, one task family each.
+
+    Raises:
+        ValueError: An unknown task family.
+        RuntimeError: A worker process failed (named, with the tail of its stderr).
+    """
+    unknown = [t for t in tasks if t not in ENV_IDS]
+    if unknown:
+        raise ValueError(f"pool: unknown task families {unknown}; expected some of {TASKS}")
     n = candidates if candidates is not None else cfg.learner.pool.candidates
     k = k if k is not None else cfg.learner.pool.rollouts_per_candidate
+    if workers > 1 and len(tasks) > 1:
+        return _build_parallel(cfg, checkpoint, tokenizer, Path(out), n, k, tasks, workers)
     policy, tok = load_policy(checkpoint), RVQTokenizer.load(tokenizer)
-    scenes = num_scenes or cfg.learner.sft.train_scenes
+    scenes = cfg.learner.sft.train_scenes
     envs = {
         t: gym.make(ENV_IDS[t], split="train", num_scenes=scenes, config=cfg).unwrapped
         for t in tasks
@@ -61,4 +86,23 @@ def build_from_checkpoint(
     save_pool(pool, out)
     for env in envs.values():
         env.close()
+    return {"pool": str(out), "entries": len(pool), "bins": bin_counts(pool), "k": k}
+
+
+def _build_parallel(cfg, checkpoint, tokenizer, out: Path, n, k, tasks, workers) -> dict:
+    from rl_service.parallel import run_per_task
+
+    per_task = max(1, n // len(tasks))
+    part = {t: out.with_name(f"{out.stem}.{t}.part.json") for t in tasks}
+
+    def argv_of(task: str, config: Path) -> list[str]:
+        argv = ["pool", "--checkpoint", str(checkpoint), "--tokenizer", str(tokenizer)]
+        argv += ["--out", str(part[task]), "--tasks", task, "--candidates", str(per_task)]
+        return argv + ["--k", str(k), "--config", str(config)]
+
+    run_per_task(cfg, out.parent, tasks, argv_of, workers, "pool")
+    pool = [e for t in tasks for e in load_pool(part[t])]
+    save_pool(pool, out)
+    for p in part.values():
+        p.unlink()
     return {"pool": str(out), "entries": len(pool), "bins": bin_counts(pool), "k": k}

@@ -227,7 +227,14 @@ def _cmd_pool(args: argparse.Namespace) -> int:
     print(
         json.dumps(
             build_from_checkpoint(
-                cfg, args.checkpoint, args.tokenizer, args.out, args.candidates, args.k
+                cfg,
+                args.checkpoint,
+                args.tokenizer,
+                args.out,
+                args.candidates,
+                args.k,
+                tuple(args.tasks.split(",")),
+                workers=args.workers,
             ),
             indent=2,
         )
@@ -411,6 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--candidates", type=int, default=None)
     p.add_argument("--k", type=int, default=None, help="rollouts per candidate")
+    p.add_argument("--tasks", default="vln,objectnav,tracking", help="comma-separated families")
+    p.add_argument("--workers", type=int, default=1, help="processes, one family each")
     _add_config_args(p)
     p.set_defaults(func=_cmd_pool)
 

@@ -86,7 +86,7 @@ def run_quickstart(
         run_sft(cfg, data, tok, sft)
     if not pool.is_file():
         _log("building the episode pool")
-        build_from_checkpoint(cfg, sft, tok, pool)
+        build_from_checkpoint(cfg, sft, tok, pool, workers=os.cpu_count() or 1)
     _log("evaluating the SFT policy on val-unseen")
     before = _eval(cfg, sft, tok, run / "eval_sft", eval_episodes)
     fleet = replace(cfg.fleet, sft_checkpoint=str(sft), tokenizer=str(tok), pool=str(pool))

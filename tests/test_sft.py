@@ -250,3 +250,31 @@ def test_a_tokenizer_with_other_codebooks_is_refused(tiny, tmp_path):
         assert main([*args, "--episodes", "1", "--scenes", "2", *OVERRIDES]) != 0
     assert "other.safetensors" in err.getvalue() and "codebook hash" in err.getvalue()
     assert not (tmp_path / "e").exists()  # refused before any episode ran
+
+
+def test_pool_cli_builds_the_same_candidates_in_one_process_or_one_per_family(tiny, tmp_path):
+    import contextlib
+    import io
+
+    from learner.pool import load_pool
+    from rl_service.cli import main
+
+    _, ds, tok, _ = tiny
+    one_step = load_config(None, [*SETS, "learner.sft.max_steps=1"])
+    _, result = train_sft(one_step, ds, tok, tmp_path / "p.safetensors", progress=False)
+    tok.save(tmp_path / "rvq.safetensors")
+    args = ["pool", "--checkpoint", str(result.checkpoint), "--candidates", "4", "--k", "2"]
+    args += ["--tokenizer", str(tmp_path / "rvq.safetensors"), "--tasks", "vln,tracking"]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert main([*args, "--out", str(tmp_path / "seq.json"), *OVERRIDES]) == 0
+        assert main([*args, "--out", str(tmp_path / "par.json"), "--workers", "2", *OVERRIDES]) == 0
+    seq, par = load_pool(tmp_path / "seq.json"), load_pool(tmp_path / "par.json")
+    key = [(e.task, e.seed, e.scene_hash, e.rollouts) for e in seq]
+    assert key == [(e.task, e.seed, e.scene_hash, e.rollouts) for e in par]
+    assert [e.task for e in par] == ["vln", "vln", "tracking", "tracking"]
+    assert sorted(p.name for p in tmp_path.glob("*.json")) == ["p.json", "par.json", "seq.json"]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        bad = [*args[:-1], "vln,swimming", "--out", str(tmp_path / "x.json"), *OVERRIDES]
+        assert main(bad) != 0
+    assert "swimming" in err.getvalue()
