@@ -25,6 +25,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from rl_service.interfaces import EpisodeSamplingError
+
 __all__ = ["ENV_IDS", "evaluate", "heatmap", "run_episodes", "write_report"]
 
 ENV_IDS = {
@@ -55,7 +57,9 @@ def run_episodes(
         begin: Called with the first observation of each episode (agents reset there).
         cfg: Config passed to the env.
         split: Scene split.
-        episodes: Episodes (seeds ``seed_offset .. seed_offset + episodes - 1``).
+        episodes: Episodes (seeds ``seed_offset .. seed_offset + episodes - 1``); a seed that
+            makes no valid episode in its scene is skipped (named on stderr), so fewer
+            records may come back.
         num_scenes: Scenes in the rotation.
         seed_offset: First seed.
         progress: Progress line on stderr.
@@ -63,9 +67,13 @@ def run_episodes(
     env = gym.make(
         ENV_IDS[task], split=split, num_scenes=num_scenes, config=cfg, randomize_camera=False
     ).unwrapped
-    records = []
+    records, skipped = [], []
     for k in range(episodes):
-        obs, info = env.reset(seed=seed_offset + k)
+        try:
+            obs, info = env.reset(seed=seed_offset + k)
+        except EpisodeSamplingError as exc:  # the same seeds for every agent: comparable
+            skipped.append(f"seed {seed_offset + k} ({exc})")
+            continue
         begin(obs)
         meta = {
             "scene_type": info["scene_type"],
@@ -83,6 +91,8 @@ def run_episodes(
             print(f"\r{task} {k + 1}/{episodes} SR {sr:.3f}", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
+    if skipped:
+        print(f"{task}: skipped unsampleable {', '.join(skipped)}", file=sys.stderr)
     env.close()
     return records
 

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rl_service.interfaces import EpisodeSamplingError
+
 __all__ = [
     "BINS",
     "PoolEntry",
@@ -61,19 +63,28 @@ def build_pool(
         candidates: ``(task, seed)`` pairs.
         k: Rollouts per candidate.
         progress: Progress line on stderr.
+
+    A candidate whose seed makes no valid episode (``EpisodeSamplingError``, e.g. no route
+    of the required length in that scene) is left out and named on stderr; the rest of the
+    build goes on.
     """
-    pool = []
+    pool, skipped = [], []
     for n, (task, seed) in enumerate(candidates):
         wins, scene, digest = 0, "", ""
-        for r in range(k):
-            scene, digest, ok = run_episode(task, seed, r)
-            wins += int(ok)
-        pool.append(PoolEntry(task, scene, digest, int(seed), wins, k))
+        try:
+            for r in range(k):
+                scene, digest, ok = run_episode(task, seed, r)
+                wins += int(ok)
+            pool.append(PoolEntry(task, scene, digest, int(seed), wins, k))
+        except EpisodeSamplingError as exc:  # the seed makes no valid episode: not a candidate
+            skipped.append(f"{task} seed {seed}: {exc}")
         if progress:
-            counts = bin_counts(pool)
-            print(f"\rpool {n + 1}/{len(candidates)} {counts}", end="", file=sys.stderr, flush=True)
+            counts = {**bin_counts(pool), "unsampleable": len(skipped)}
+            print(f"\rpool {n + 1}/{len(candidates)} {counts}", end="", file=sys.stderr)
     if progress:
         print(file=sys.stderr)
+        for line in skipped:
+            print(f"pool: skipped {line}", file=sys.stderr)
     return pool
 
 

@@ -278,3 +278,23 @@ def test_pool_cli_builds_the_same_candidates_in_one_process_or_one_per_family(ti
         bad = [*args[:-1], "vln,swimming", "--out", str(tmp_path / "x.json"), *OVERRIDES]
         assert main(bad) != 0
     assert "swimming" in err.getvalue()
+
+
+def test_eval_skips_a_seed_that_makes_no_episode(tiny, monkeypatch):
+    from learner.agent import RandomAgent
+    from rl_service.interfaces import EpisodeSamplingError
+    from sim_worker.env import NavEnv
+
+    cfg, _, tok, _ = tiny
+    real_reset = NavEnv.reset
+
+    def reset(self, *, seed=None, options=None):
+        if seed == 1:
+            raise EpisodeSamplingError("scene-x: could not make a VLN episode")
+        return real_reset(self, seed=seed, options=options)
+
+    monkeypatch.setattr(NavEnv, "reset", reset)
+    agent = RandomAgent(tok, Vocabulary.from_config(cfg.tokens))
+    records = run_agent(agent, cfg, ("vln",), episodes=3, num_scenes=2, progress=False)
+    assert [r["seed"] for r in records["vln"]] == [0, 2]
+    assert evaluate(records)["vln"]["episodes"] == 2
