@@ -51,7 +51,7 @@ def build_from_checkpoint(
 
     Raises:
         ValueError: An unknown task family.
-        RuntimeError: A worker process failed (named, with the tail of its stderr).
+        WorkerFailed: A worker process failed (named, with the tail of its stderr).
     """
     unknown = [t for t in tasks if t not in ENV_IDS]
     if unknown:

@@ -5,7 +5,7 @@ each family is a ``python -m rl_service.cli <command> --tasks <family> ...`` sub
 reading one shared config file, at most ``workers`` at a time.
 
 Offers:
-    run_per_task.
+    run_per_task, WorkerFailed.
 """
 
 from __future__ import annotations
@@ -18,7 +18,11 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-__all__ = ["run_per_task"]
+__all__ = ["WorkerFailed", "run_per_task"]
+
+
+class WorkerFailed(RuntimeError):
+    """Some per-task subprocess exited with an error (``navrl`` reports it, exit 2)."""
 
 
 def run_per_task(
@@ -43,7 +47,7 @@ def run_per_task(
         progress: One line per start and finish on stderr.
 
     Raises:
-        RuntimeError: Some subprocess failed; names each, with its exit status and the tail
+        WorkerFailed: Some subprocess failed; names each, with its exit status and the tail
             of its stderr. The others ran to the end and their outputs stay.
     """
     from rl_service.config import dump_config
@@ -82,4 +86,4 @@ def run_per_task(
             proc.kill()
         os.unlink(config)
     if failed:
-        raise RuntimeError(f"{what}: workers failed: " + "; ".join(failed))
+        raise WorkerFailed(f"{what}: workers failed: " + "; ".join(failed))
