@@ -15,12 +15,15 @@
 # one (learner.sft.stop_prior: natural; +0.98 on this data): greedy val-unseen mean SR 1.1%
 # with the capped prior, 7.8% with the natural one (VLN 0 -> 16.7%).
 #
-# GRPO on CPU: a 64-candidate pool (K = 4 rollouts each), then 30 iterations of 8 seeds x 4
-# rollouts over 2 simulator workers and one inference server; a 60-decision budget (oracle
-# episodes take 11-20). lr 1e-5 (paper: 1e-6, for a large VLM): with one AdamW step per
-# 32-episode iteration, 5e-5 drove the KL to the SFT policy to 0.23 in 20 iterations and
-# greedy mean SR from 7.8% to 1.1%; 1e-5 keeps the KL under 0.05 (SR 7.8% -> 5.6%, mean of
-# 3 seeds: GRPO at this batch size does not yet improve on SFT here).
+# GRPO on CPU: a 900-candidate pool (300 per family, one per train scene; K = 4 rollouts
+# each, ~15 min with one process per core; 100 mixed episodes over 88 scenes), then 30
+# iterations of 8 seeds x 4 rollouts over 2 simulator workers and one inference server; a
+# 60-decision budget (oracle episodes take 11-20). lr 1e-5 (paper: 1e-6, for a large VLM):
+# with one AdamW step per 32-episode iteration, 5e-5 drove the KL to the SFT policy to 0.23
+# in 20 iterations and greedy mean SR from 7.8% to 1.1%. A 64-candidate pool (9 mixed
+# episodes, each revisited ~20 times) gave 7.8% -> 5.6% (30 episodes per family, mean of 3
+# seeds), this pool 7.8% -> 8.5%, but on 60 episodes per family 6.7% -> 5.9%: GRPO at this
+# batch size does not yet improve on SFT here (VLN loses most).
 policy:
   preset: compact
 sim:
@@ -41,6 +44,6 @@ learner:
   iterations: 30
   checkpoint_every: 5
   grpo: {group_size: 4, batch_seeds: 8, lr: 1.0e-5, decisions_per_episode: 16}
-  pool: {candidates: 64, rollouts_per_candidate: 4}
+  pool: {candidates: 900, rollouts_per_candidate: 4}
 fleet:
   run_dir: runs/quickstart
