@@ -5,6 +5,8 @@
 #   navrl fit-tokenizer --config deploy/configs/quickstart.yaml --data runs/quickstart/data --out runs/quickstart/data/rvq.safetensors
 #   navrl sft --config deploy/configs/quickstart.yaml --data runs/quickstart/data --tokenizer runs/quickstart/data/rvq.safetensors --out runs/quickstart/sft.safetensors
 #   navrl eval --config deploy/configs/quickstart.yaml --checkpoint runs/quickstart/sft.safetensors --tokenizer runs/quickstart/data/rvq.safetensors --split val-unseen --out runs/quickstart/eval_sft
+#   navrl pool --config deploy/configs/quickstart.yaml --checkpoint runs/quickstart/sft.safetensors --tokenizer runs/quickstart/data/rvq.safetensors --out runs/quickstart/pool.json --workers 2
+#   navrl quickstart --config deploy/configs/quickstart.yaml   # the fleet, GRPO, eval before / after (reuses the above)
 #
 # 900 oracle episodes per task family over 300 train scenes (~39k samples, ~6 min with 3
 # workers on 2 cores), then 28 minutes of SFT of the compact policy (1.1 M parameters: on
