@@ -80,7 +80,7 @@ def build_pool(
             skipped.append(f"{task} seed {seed}: {exc}")
         if progress:
             counts = {**bin_counts(pool), "unsampleable": len(skipped)}
-            print(f"\rpool {n + 1}/{len(candidates)} {counts}", end="", file=sys.stderr)
+            print(f"\rpool {n + 1}/{len(candidates)} {counts}", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
         for line in skipped:

@@ -58,8 +58,10 @@ def build_from_checkpoint(
         raise ValueError(f"pool: unknown task families {unknown}; expected some of {TASKS}")
     n = candidates if candidates is not None else cfg.learner.pool.candidates
     k = k if k is not None else cfg.learner.pool.rollouts_per_candidate
+    per_task, out = max(1, n // len(tasks)), Path(out)
     if workers > 1 and len(tasks) > 1:
-        return _build_parallel(cfg, checkpoint, tokenizer, Path(out), n, k, tasks, workers)
+        pool = _build_parallel(cfg, checkpoint, tokenizer, out, per_task, k, tasks, workers)
+        return _summary(pool, out, k)
     policy, tok = load_policy(checkpoint), RVQTokenizer.load(tokenizer)
     scenes = cfg.learner.sft.train_scenes
     envs = {
@@ -78,21 +80,23 @@ def build_from_checkpoint(
             if term or trunc:
                 return scene, digest, bool(info["metrics"]["success"])
 
-    per_task = max(1, n // len(tasks))
     cands = [(t, 1_000_000 + s) for t in tasks for s in range(per_task)]  # apart from SFT seeds
     pool = build_pool(run_episode, cands, k)
-    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_pool(pool, out)
     for env in envs.values():
         env.close()
+    return _summary(pool, out, k)
+
+
+def _summary(pool, out: Path, k: int) -> dict:
     return {"pool": str(out), "entries": len(pool), "bins": bin_counts(pool), "k": k}
 
 
-def _build_parallel(cfg, checkpoint, tokenizer, out: Path, n, k, tasks, workers) -> dict:
+def _build_parallel(cfg, checkpoint, tokenizer, out: Path, per_task, k, tasks, workers) -> list:
+    """The families in ``navrl pool --tasks <family>`` processes; returns the joined pool."""
     from rl_service.parallel import run_per_task
 
-    per_task = max(1, n // len(tasks))
     part = {t: out.with_name(f"{out.stem}.{t}.part.json") for t in tasks}
 
     def argv_of(task: str, config: Path) -> list[str]:
@@ -105,4 +109,4 @@ def _build_parallel(cfg, checkpoint, tokenizer, out: Path, n, k, tasks, workers)
     save_pool(pool, out)
     for p in part.values():
         p.unlink()
-    return {"pool": str(out), "entries": len(pool), "bins": bin_counts(pool), "k": k}
+    return pool

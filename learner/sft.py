@@ -293,7 +293,7 @@ def set_stop_prior(
     s = cfg.learner.sft
     policy = load_policy(checkpoint)
     tokenizer = RVQTokenizer.load(tokenizer_path)
-    check_codebook(policy, tokenizer, tokenizer_path)
+    check_codebook(policy, tokenizer)
     ds = ExpertDataset.load(data_dir)
     codes_l0 = tokenizer.encode(ds.z.astype(np.float64))[:, 0]
     weights = build_index(ds, codes_l0, s.stop_cap, s.cluster_cap, s.seed)

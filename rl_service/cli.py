@@ -145,7 +145,7 @@ def _cmd_stop_prior(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from learner.agent import PolicyAgent, RandomAgent
     from learner.evaluate import evaluate, run_agent, write_report
-    from rl_service.policy import check_codebook, load_policy
+    from rl_service.policy import load_policy
     from rl_service.rvq import RVQTokenizer
 
     cfg = load_config(args.config, args.overrides)
@@ -158,9 +158,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         title = "uniform-random token policy"
     else:
         greedy = not args.sample
-        policy = load_policy(args.checkpoint)
-        check_codebook(policy, tokenizer, args.tokenizer)  # an error that names the file
-        agent = PolicyAgent(policy, tokenizer, greedy, seed=args.seed)
+        agent = PolicyAgent(load_policy(args.checkpoint), tokenizer, greedy, seed=args.seed)
         title = str(args.checkpoint) + ("" if greedy else f" (sampled, seed {args.seed})")
     records = run_agent(agent, cfg, tasks, args.split, args.episodes, args.scenes)
     tables = evaluate(records)

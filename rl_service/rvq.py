@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -268,12 +268,14 @@ class RVQTokenizer:
             training chunk).
         lam: Heading weight of ``d_traj`` and of the fitting metric (m/rad).
         beam: Beam width of the joint level search in ``encode``.
+        source: The file it was loaded from ("" when fitted in code), for error messages.
     """
 
     codebooks: np.ndarray
     metric_ref: np.ndarray
     lam: float = 0.3
     beam: int = 8
+    source: str = field(default="", compare=False)
 
     @property
     def levels(self) -> int:
@@ -479,9 +481,8 @@ class RVQTokenizer:
             )
         if not (np.isfinite(books).all() and np.isfinite(ref).all()):
             raise ValueError(f"{path}: codebooks or metric_ref contain NaN or inf")
-        return cls(
-            books, ref, float(json.loads(meta.get("lam", "0.3"))), int(meta.get("beam", "8"))
-        )
+        lam, beam = float(json.loads(meta.get("lam", "0.3"))), int(meta.get("beam", "8"))
+        return cls(books, ref, lam, beam, source=str(path))
 
     def _check_chunks(self, z: np.ndarray) -> np.ndarray:
         z = np.asarray(z, dtype=np.float64)

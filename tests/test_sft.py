@@ -39,6 +39,15 @@ def tiny(tmp_path_factory):
     return cfg, ds, tok, tmp_path_factory.mktemp("ckpt")
 
 
+@pytest.fixture(scope="module")
+def one_step(tiny, tmp_path_factory):
+    """A checkpoint after one SFT step on the tiny data (its sidecar records tok's hash)."""
+    _, ds, tok, _ = tiny
+    cfg = load_config(None, [*SETS, "learner.sft.max_steps=1"])
+    out = tmp_path_factory.mktemp("one_step") / "p.safetensors"
+    return train_sft(cfg, ds, tok, out, progress=False)[1].checkpoint
+
+
 def test_decision_tokens_and_the_no_pointing_ablation():
     vocab = Vocabulary()
     apos, opos = np.array([5, 64, 9]), np.array([12, 66, 3])
@@ -226,7 +235,7 @@ def test_eval_cli_policy_sampled_and_random(tiny, tmp_path):
     assert "uniform-random" in (tmp_path / "rnd" / "eval.md").read_text()
 
 
-def test_a_tokenizer_with_other_codebooks_is_refused(tiny, tmp_path):
+def test_a_tokenizer_with_other_codebooks_is_refused(tiny, one_step, tmp_path):
     import contextlib
     import io
 
@@ -234,16 +243,14 @@ def test_a_tokenizer_with_other_codebooks_is_refused(tiny, tmp_path):
     from rl_service.policy.checkpoint import CheckpointError
 
     _, ds, tok, _ = tiny
-    one_step = load_config(None, [*SETS, "learner.sft.max_steps=1"])
-    _, result = train_sft(one_step, ds, tok, tmp_path / "p.safetensors", progress=False)
-    policy = load_policy(result.checkpoint)
+    policy = load_policy(one_step)
     PolicyAgent(policy, tok)  # the tokenizer it was trained with
     other = RVQTokenizer.fit(ds.z.astype(np.float64), codebook_size=16, iters=1, refine_rounds=0)
     assert other.codebook_hash != tok.codebook_hash
     with pytest.raises(CheckpointError, match="codebook hash"):
         PolicyAgent(policy, other)
     other.save(tmp_path / "other.safetensors")
-    args = ["eval", "--checkpoint", str(result.checkpoint), "--split", "val-unseen"]
+    args = ["eval", "--checkpoint", str(one_step), "--split", "val-unseen"]
     args += ["--tokenizer", str(tmp_path / "other.safetensors"), "--out", str(tmp_path / "e")]
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
@@ -252,18 +259,18 @@ def test_a_tokenizer_with_other_codebooks_is_refused(tiny, tmp_path):
     assert not (tmp_path / "e").exists()  # refused before any episode ran
 
 
-def test_pool_cli_builds_the_same_candidates_in_one_process_or_one_per_family(tiny, tmp_path):
+def test_pool_cli_builds_the_same_candidates_in_one_process_or_one_per_family(
+    tiny, one_step, tmp_path
+):
     import contextlib
     import io
 
     from learner.pool import load_pool
     from rl_service.cli import main
 
-    _, ds, tok, _ = tiny
-    one_step = load_config(None, [*SETS, "learner.sft.max_steps=1"])
-    _, result = train_sft(one_step, ds, tok, tmp_path / "p.safetensors", progress=False)
+    _, _, tok, _ = tiny
     tok.save(tmp_path / "rvq.safetensors")
-    args = ["pool", "--checkpoint", str(result.checkpoint), "--candidates", "4", "--k", "2"]
+    args = ["pool", "--checkpoint", str(one_step), "--candidates", "4", "--k", "2"]
     args += ["--tokenizer", str(tmp_path / "rvq.safetensors"), "--tasks", "vln,tracking"]
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         assert main([*args, "--out", str(tmp_path / "seq.json"), *OVERRIDES]) == 0
@@ -272,7 +279,7 @@ def test_pool_cli_builds_the_same_candidates_in_one_process_or_one_per_family(ti
     key = [(e.task, e.seed, e.scene_hash, e.rollouts) for e in seq]
     assert key == [(e.task, e.seed, e.scene_hash, e.rollouts) for e in par]
     assert [e.task for e in par] == ["vln", "vln", "tracking", "tracking"]
-    assert sorted(p.name for p in tmp_path.glob("*.json")) == ["p.json", "par.json", "seq.json"]
+    assert sorted(p.name for p in tmp_path.glob("*.json")) == ["par.json", "seq.json"]
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         bad = [*args[:-1], "vln,swimming", "--out", str(tmp_path / "x.json"), *OVERRIDES]

@@ -102,11 +102,12 @@ def load_policy(path: str | Path):
     return policy
 
 
-def check_codebook(policy, tokenizer, tokenizer_path: str | Path = "the tokenizer") -> None:
+def check_codebook(policy, tokenizer) -> None:
     """Refuse an RVQ tokenizer other than the one the checkpoint was trained with.
 
     A policy emits code indices; decoding them with other codebooks gives other waypoints,
-    silently. Policies that record no hash (built in code, not loaded) pass.
+    silently. Policies that record no hash (built in code, not loaded) pass. The error names
+    the tokenizer's file (``RVQTokenizer.source``).
 
     Raises:
         CheckpointError: The checkpoint records a codebook hash and ``tokenizer`` has another.
@@ -114,7 +115,8 @@ def check_codebook(policy, tokenizer, tokenizer_path: str | Path = "the tokenize
     meta = getattr(policy, "meta", None) or {}
     want = meta.get("rvq_codebook_hash") or ""
     if want and want != tokenizer.codebook_hash:
+        where, got = tokenizer.source or "the tokenizer", tokenizer.codebook_hash[:12]
         raise CheckpointError(
-            f"{tokenizer_path}: RVQ codebook hash {tokenizer.codebook_hash[:12]} is not the one "
-            f"the checkpoint was trained with ({want[:12]}); pass the tokenizer of its data"
+            f"{where}: RVQ codebook hash {got} is not the one the checkpoint was trained with "
+            f"({want[:12]}); pass the tokenizer of its data"
         )
