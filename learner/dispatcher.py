@@ -5,10 +5,14 @@ highest ``sha256(worker | scene)``: all G rollouts of a seed go to the worker ho
 scene, and losing a worker moves only the scenes it held. The dispatcher tracks every
 outstanding group member; a job whose worker's liveliness token vanishes, or that times out,
 is re-dispatched (only its missing group members); a duplicate result (same iteration, seed
-and group index) is ignored. Pure bookkeeping: the learner process wires it to zenoh.
+and group index) is ignored. A job a worker reports as failed (:class:`JobFailure`), or
+that times out, goes to another live worker if there is one (the next in rendezvous order);
+after ``max_attempts`` such failed attempts it is dropped, with the reason, so a job that
+always fails cannot stall the iteration. A worker that vanishes does not count against the
+job. Pure bookkeeping: the learner process wires it to zenoh.
 
 Offers:
-    rendezvous_owner, Dispatcher, Assignment.
+    rendezvous_owner, Dispatcher, Assignment, DroppedJob.
 """
 
 from __future__ import annotations
@@ -17,9 +21,9 @@ import hashlib
 import time
 from dataclasses import dataclass, replace
 
-from rl_service.messages import RolloutJob, RolloutResult
+from rl_service.messages import JobFailure, RolloutJob, RolloutResult
 
-__all__ = ["Assignment", "Dispatcher", "rendezvous_owner"]
+__all__ = ["Assignment", "Dispatcher", "DroppedJob", "rendezvous_owner"]
 
 
 def _weight(worker: str, scene_hash: str) -> int:
@@ -41,30 +45,57 @@ class Assignment:
     job: RolloutJob
 
 
+@dataclass(frozen=True)
+class DroppedJob:
+    """A job given up after ``max_attempts`` failed attempts; its missing members never run.
+
+    ``reported`` is True when at least one attempt failed with a worker's report (the job
+    itself is bad, so its seed should not be drawn again) rather than only by timeouts (the
+    fleet may just have been slow).
+    """
+
+    job: RolloutJob
+    reason: str
+    reported: bool
+
+
 class Dispatcher:
     """Outstanding jobs of the current iteration.
 
     Args:
         timeout_s: A job not finished this long after dispatch is sent again.
         clock: Time source (injectable for tests).
+        max_attempts: Failed attempts (reported failures and timeouts) after which a job is
+            dropped.
     """
 
-    def __init__(self, timeout_s: float = 120.0, clock=time.monotonic) -> None:
-        self.timeout_s, self.clock = timeout_s, clock
+    def __init__(self, timeout_s: float = 120.0, clock=time.monotonic, max_attempts: int = 3):
+        if max_attempts < 1:
+            raise ValueError(f"max_attempts: expected >= 1, got {max_attempts}")
+        self.timeout_s, self.clock, self.max_attempts = timeout_s, clock, max_attempts
         self.workers: set[str] = set()
         self._jobs: dict[str, RolloutJob] = {}  # job id -> job (with its missing members)
         self._owner: dict[str, str] = {}
         self._sent_at: dict[str, float] = {}
         self._done: set[tuple[int, int, int]] = set()
         self._attempt: dict[str, int] = {}
+        self._failed: dict[str, list[str]] = {}  # job id -> why each failed attempt failed
+        self._reported: set[str] = set()  # jobs with at least one worker-reported failure
+        self._avoid: dict[str, set[str]] = {}  # job id -> workers it failed on
+        self.dropped: dict[str, DroppedJob] = {}
         self.redispatches = 0
         self.duplicates = 0
+        self.failures = 0
 
     # --- membership ------------------------------------------------------------------------
 
-    def worker_joined(self, worker: str) -> list[Assignment]:
-        """A liveliness token appeared; jobs waiting for any worker are sent now."""
-        self.workers.add(worker)
+    def worker_joined(self, *workers: str) -> list[Assignment]:
+        """Liveliness tokens appeared; jobs waiting for any worker are sent now.
+
+        Pass every worker that appeared together in one call: the waiting jobs are routed
+        over all of them, not all sent to the first.
+        """
+        self.workers.update(workers)
         waiting = [j for j, w in self._owner.items() if w == ""]
         return [self._send(self._jobs[j]) for j in waiting]
 
@@ -84,6 +115,7 @@ class Dispatcher:
                 raise ValueError(f"job_id: {job.job_id!r} already submitted")
             self._jobs[job.job_id] = job
             self._attempt[job.job_id] = 0
+            self._failed[job.job_id], self._avoid[job.job_id] = [], set()
             out.append(self._send(job))
         return out
 
@@ -102,15 +134,31 @@ class Dispatcher:
         if missing:
             self._jobs[job.job_id] = replace(job, group_indices=missing)
         else:
-            for table in (self._jobs, self._owner, self._sent_at):
-                table.pop(job.job_id, None)
+            self._forget(job.job_id)
         return True
 
+    def on_failure(self, failure: JobFailure) -> list[Assignment]:
+        """A worker could not run a job: send it elsewhere, or drop it after max_attempts.
+
+        A report about a job that is finished, dropped, or now assigned to another worker
+        (a stale attempt) changes nothing.
+        """
+        j = failure.job_id
+        if j not in self._jobs or self._owner.get(j) != failure.worker_id:
+            return []
+        self.failures += 1
+        self._reported.add(j)
+        return self._failed_attempt(j, f"{failure.worker_id}: {failure.error}")
+
     def check_timeouts(self) -> list[Assignment]:
-        """Re-dispatch jobs older than the timeout."""
+        """Re-dispatch jobs older than the timeout (each counts as a failed attempt)."""
         now = self.clock()
         late = [j for j, t in self._sent_at.items() if now - t > self.timeout_s]
-        return [self._send(self._jobs[j], again=True) for j in late]
+        out = []
+        for j in late:
+            worker = self._owner[j] or "no worker"
+            out += self._failed_attempt(j, f"{worker}: no result within {self.timeout_s:g} s")
+        return out
 
     @property
     def outstanding(self) -> int:
@@ -121,11 +169,34 @@ class Dispatcher:
         """The worker a job is assigned to ("" while no worker is alive)."""
         return self._owner[job_id]
 
+    def _failed_attempt(self, job_id: str, why: str) -> list[Assignment]:
+        self._failed[job_id].append(why)
+        if self._owner[job_id]:
+            self._avoid[job_id].add(self._owner[job_id])
+        if len(self._failed[job_id]) < self.max_attempts:
+            return [self._send(self._jobs[job_id], again=True)]
+        n = len(self._failed[job_id])
+        self.dropped[job_id] = DroppedJob(
+            self._jobs[job_id],
+            f"{n} failed attempt{'s' * (n > 1)}: " + "; ".join(self._failed[job_id]),
+            job_id in self._reported,
+        )
+        self._forget(job_id)
+        return []
+
+    def _forget(self, job_id: str) -> None:
+        for table in (self._jobs, self._owner, self._sent_at):
+            table.pop(job_id, None)
+
     def _send(self, job: RolloutJob, again: bool = False) -> Assignment:
         if again:
             self.redispatches += 1
             self._attempt[job.job_id] += 1
-        worker = rendezvous_owner(job.scene_hash, self.workers) if self.workers else ""
+        # the scene's owner, unless the job failed there: then the next live worker in
+        # rendezvous order (a fresh start on another scene beats a third failure)
+        fresh = self.workers - self._avoid.get(job.job_id, set())
+        pick = fresh or self.workers
+        worker = rendezvous_owner(job.scene_hash, pick) if pick else ""
         self._owner[job.job_id] = worker
         self._sent_at[job.job_id] = self.clock()
         return Assignment(worker, job)

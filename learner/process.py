@@ -2,8 +2,10 @@
 
 Per iteration: draw B pool entries with pairwise-distinct scenes, send one job (G rollouts)
 per seed to the worker that owns its scene hash, wait until every group member is back
-(re-dispatching the jobs of workers that vanish or time out, ignoring duplicates), run one
-GRPO update, publish the new weights (signed chunks), append the metrics to
+(re-dispatching the jobs of workers that vanish, time out or report a failure, ignoring
+duplicates; a job that keeps failing is dropped with its group, and a seed dropped after a
+reported failure is quarantined: never drawn again, also after a restart), run one GRPO
+update, publish the new weights (signed chunks), append the metrics to
 ``metrics.jsonl``, publish them on the status topic, and checkpoint (policy safetensors,
 optimiser state safetensors, a JSON state with iteration, version, RNG and pool path).
 
@@ -17,6 +19,7 @@ import json
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -31,6 +34,7 @@ from learner.trainer import GRPOTrainer, iteration_metrics
 from rl_service.config import NavrlConfig
 from rl_service.keys import ROLE_LEARNER, ROLE_SIM_WORKER, Keys
 from rl_service.messages import (
+    JobFailure,
     MessageError,
     RolloutJob,
     RolloutResult,
@@ -54,7 +58,6 @@ class LearnerArgs:
     pool: str
     connect: tuple[str, ...] = ()
     iterations: int | None = None
-    job_timeout_s: float = 300.0
 
 
 def _kind(sample) -> str:
@@ -77,6 +80,7 @@ def _save_state(
     version: int,
     rng: np.random.Generator,
     pool_path: str,
+    quarantined: list[str],
 ) -> None:
     from safetensors.torch import save_file
 
@@ -95,6 +99,7 @@ def _save_state(
         "policy_version": version,
         "pool": pool_path,
         "rng": rng.bit_generator.state,
+        "quarantined": quarantined,
         "saved": time.time(),
     }
     tmp = run / "learner_state.json.tmp"
@@ -118,6 +123,37 @@ def _load_optimizer(run: Path, trainer: GRPOTrainer) -> None:
             }
 
 
+def _entry_key(entry) -> str:
+    """A pool entry's (or job's) identity across restarts: ``task/scene_id/seed``."""
+    return f"{entry.task}/{entry.scene_id}/{entry.seed}"
+
+
+def _version_lag(got: list[RolloutResult], version: int) -> float:
+    """Versions between the policy that was updated and the oldest one that acted."""
+    if not got:
+        return 0.0
+    return float(version - 1 - min(int(r.policy_versions.min()) for r in got))
+
+
+def _report_dropped(disp: Dispatcher, it: int, quarantined: list[str]) -> list[str]:
+    """Warn about the jobs the dispatcher gave up on; quarantine seeds that failed for good."""
+    out = []
+    for d in disp.dropped.values():
+        key = _entry_key(d.job)
+        out.append(f"{key}: {d.reason}"[:1000])
+        note = ""
+        if d.reported and key not in quarantined:
+            quarantined.append(key)
+            note = " (quarantined: not drawn again)"
+        print(
+            f"navrl learner: iteration {it}: dropped job {d.job.job_id} ({key}) after "
+            f"{d.reason}{note}",
+            file=sys.stderr,
+            flush=True,
+        )
+    return out
+
+
 def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = None) -> int:
     """Run GRPO iterations; resumes from ``run_dir`` if a state file is there."""
     stop = stop or threading.Event()
@@ -137,13 +173,16 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     rng = np.random.default_rng(cfg.learner.seed)
     start_it, version, pool_path = 0, 0, args.pool
     latest = args.sft_checkpoint
+    quarantined: list[str] = []  # pool entries (_entry_key) whose job failed for good
     if state_path.is_file():  # resume
         state = json.loads(state_path.read_text())
         start_it, version, pool_path = state["iteration"], state["policy_version"], state["pool"]
         rng.bit_generator.state = state["rng"]
+        quarantined = list(state.get("quarantined", []))
         latest = str(run / "policy_latest.safetensors")
     pool = load_pool(pool_path)
     policy, reference = load_policy(latest), load_policy(args.sft_checkpoint)
+    codebook = (reference.meta or {}).get("rvq_codebook_hash") or ""
     policy.policy_version = version
     trainer = GRPOTrainer(policy, reference, g, seed=cfg.learner.seed + start_it)
     if state_path.is_file():
@@ -151,7 +190,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     total = args.iterations if args.iterations is not None else cfg.learner.iterations
     keys = Keys(cfg.transport.namespace)
     events: queue.Queue = queue.Queue()
-    results: queue.Queue = queue.Queue()
+    results: queue.Queue = queue.Queue()  # (message class, payload) from the fleet
     connect = args.connect or cfg.transport.connect
     metrics_file = run / "metrics.jsonl"
     with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
@@ -160,9 +199,10 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
             lambda s: events.put((_kind(s), keys.parse_alive(str(s.key_expr))[1])),
             history=True,
         )
-        session.declare_subscriber(
-            keys.results(), lambda s: results.put(bytes(s.payload.to_bytes()))
-        )
+        for topic, cls in ((keys.results(), RolloutResult), (keys.failures(), JobFailure)):
+            session.declare_subscriber(
+                topic, lambda s, cls=cls: results.put((cls, bytes(s.payload.to_bytes())))
+            )
         token = session.liveliness().declare_token(keys.alive(ROLE_LEARNER, args.learner_id))
         live: set[str] = set()
 
@@ -174,8 +214,9 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
         it = start_it
         while it < total and not stop.is_set():
             t_start = time.perf_counter()
+            drawable = [e for e in pool if _entry_key(e) not in quarantined]
             entries = sample_seeds(
-                pool,
+                drawable,
                 g.batch_seeds,
                 {
                     "mixed": cfg.learner.pool.share_mixed,
@@ -197,10 +238,11 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                     policy_version=version,
                     prefix_len=cfg.inference.prefix_len,
                     sample=True,
+                    codebook_hash=codebook,
                 )
                 for k, e in enumerate(entries)
             ]
-            disp = Dispatcher(args.job_timeout_s)
+            disp = Dispatcher(cfg.learner.job_timeout_s, max_attempts=cfg.learner.max_job_attempts)
             pending = list(disp.submit(jobs))
             got: list[RolloutResult] = []
             while disp.outstanding and not stop.is_set():
@@ -211,32 +253,40 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                         break
                     if kind == "PUT":
                         live.add(wid)
-                        pending += disp.worker_joined(wid)
-                    else:
+                    else:  # at once: a worker restarted under its id has lost its queue
                         live.discard(wid)
                         pending += disp.worker_lost(wid)
-                for w in live - disp.workers:
-                    pending += disp.worker_joined(w)
+                if live - disp.workers:  # all newcomers at once: waiting jobs meet their owner
+                    pending += disp.worker_joined(*sorted(live - disp.workers))
                 for a in [a for a in pending if a.worker]:
                     put_message(session, keys.jobs(a.worker), a.job)
                 pending = [a for a in pending if not a.worker]
                 try:
-                    data = results.get(timeout=0.2)
-                    r = decode(data, RolloutResult)
-                    if r.iteration == it and disp.on_result(r):
-                        got.append(r)
+                    cls, data = results.get(timeout=0.2)
+                    msg = decode(data, cls)
+                    if msg.iteration != it:
+                        pass  # a late message of an earlier iteration
+                    elif isinstance(msg, JobFailure):
+                        pending += disp.on_failure(msg)
+                    elif disp.on_result(msg):
+                        got.append(msg)
                 except queue.Empty:
                     pass
                 except MessageError:
-                    pass  # a malformed result is dropped; its job times out and runs again
+                    pass  # a malformed message is dropped; its job times out and runs again
                 pending += disp.check_timeouts()
             if stop.is_set():
                 break
             rollout_s = time.perf_counter() - t_start
-            stats = trainer.update(got)
-            version += 1
-            policy.policy_version = version
-            publish_weights()
+            dropped = _report_dropped(disp, it, quarantined)
+            got = [r for r in got if r.job_id not in disp.dropped]  # no partial groups
+            if got:
+                stats = trainer.update(got)
+                version += 1
+                policy.policy_version = version
+                publish_weights()
+            else:  # every job of the iteration failed: nothing to learn from
+                stats = {}
             it += 1
             record = {
                 "iteration": it,
@@ -246,15 +296,19 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                 "episodes": len(got),
                 "redispatches": disp.redispatches,
                 "duplicates": disp.duplicates,
-                "version_lag": float(version - 1 - min(int(r.policy_versions.min()) for r in got)),
-                **iteration_metrics(got),
+                "job_failures": disp.failures,
+                "dropped_jobs": len(dropped),
+                "quarantined": len(quarantined),
+                "version_lag": _version_lag(got, version),
+                **(iteration_metrics(got) if got else {}),
                 **stats,
                 **{f"pool/{b}": float(n) for b, n in bin_counts(pool).items()},
+                **({"dropped": dropped} if dropped else {}),
             }
             with metrics_file.open("a") as f:
                 f.write(json.dumps(record) + "\n")
             if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced
-                _save_state(run, trainer, it, version, rng, pool_path)
+                _save_state(run, trainer, it, version, rng, pool_path, quarantined)
             put_message(
                 session,
                 keys.status(ROLE_LEARNER, args.learner_id),

@@ -450,6 +450,16 @@ class LearnerConfig(Section):
     seed: int = param(  # unitless
         0, "unitless", "Seed of the GRPO run: pool sampling and the decision subsets.", ge=0
     )
+    job_timeout_s: float = param(  # s
+        300.0, "s", "A rollout job not back this long after dispatch is sent again.", gt=0
+    )
+    max_job_attempts: int = param(  # count
+        3,
+        "count",
+        "Failed attempts (a worker's failure report or a timeout) after which a job is dropped "
+        "from its iteration; a seed dropped after a reported failure is not drawn again.",
+        ge=1,
+    )
 
 
 @dataclass(frozen=True)

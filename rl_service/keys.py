@@ -132,6 +132,10 @@ class Keys:
         """
         return self._key("results")
 
+    def failures(self) -> str:
+        """Jobs a worker could not run: ``<ns>/failures``, carrying JobFailure."""
+        return self._key("failures")
+
     # Inference
 
     def infer(self, server_id: str) -> str:

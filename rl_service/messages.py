@@ -13,8 +13,8 @@ alone. The size limits are read in :mod:`rl_service.wire`: patch them there, not
 Offers:
     EVENT_STOP, EVENT_STUCK, EVENT_COLLISION, EVENT_LARGE_TURN, EVENT_NAMES, EVENT_MASK: the
         event bits of ``RolloutResult.events``.
-    RolloutJob, RolloutResult, InferenceRequest, InferenceReply, WeightChunk, StatusRecord:
-        the messages, registered in MESSAGE_TYPES.
+    RolloutJob, RolloutResult, JobFailure, InferenceRequest, InferenceReply, WeightChunk,
+        StatusRecord: the messages, registered in MESSAGE_TYPES.
     WeightVerificationError: the error that weights failing verification raise.
     sign_weights, split_weights, WeightAssembler: signed, chunked transfer of weights.
     Re-exported from rl_service.wire: SCHEMA_VERSION, MAX_ARRAY_BYTES, MAX_PAYLOAD_BYTES,
@@ -89,6 +89,7 @@ __all__ = [
     "InferenceReply",
     "InferenceRequest",
     "IntSpec",
+    "JobFailure",
     "M",
     "MapSpec",
     "Message",
@@ -172,6 +173,10 @@ class RolloutJob(Message, kind="rollout_job"):
     policy_version: int = int_field(low=0)  # the version the learner expects to be served
     prefix_len: int = int_field(choices=_PREFIX_LEN)  # RVQ levels decoded, L
     sample: bool = bool_field()  # sample tokens (True) or decode greedily
+    # sha256 of the RVQ codebooks the served policy was trained with ("" = unchecked): a
+    # worker whose tokenizer has another refuses the job (JobFailure) instead of decoding
+    # the policy's codes to other waypoints
+    codebook_hash: str = str_field(pattern=f"(?:{_HEX64})?", default="")
 
     def _check(self) -> None:
         g = self.group_indices
@@ -216,6 +221,22 @@ class RolloutResult(Message, kind="rollout_result"):
         if self.tokens.shape[0] < 1:
             raise MessageError("tokens.shape", "expected T >= 1 decisions, got 0")
         _check_decisions(self.tokens, self.logprobs)
+
+
+@dataclasses.dataclass(frozen=True, eq=False, repr=False)
+class JobFailure(Message, kind="job_failure"):
+    """Simulator worker -> learner: a job that could not be run, and why.
+
+    The dispatcher sends the job to another worker, and drops it after
+    ``learner.max_job_attempts`` failed attempts, so a job that always fails (an unknown
+    scene, a tokenizer mismatch, a simulator error) cannot stall an iteration.
+    """
+
+    job_id: str = id_field()
+    iteration: int = int_field(low=0)
+    seed: int = int_field()
+    worker_id: str = id_field()
+    error: str = str_field(min_len=1)  # what went wrong, for the learner's log and status
 
 
 @dataclasses.dataclass(frozen=True, eq=False, repr=False)

@@ -38,7 +38,7 @@ from typing import Any, ClassVar, TypeVar, overload
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: RolloutJob.codebook_hash, JobFailure
 MAX_ARRAY_BYTES = 64 * 2**20  # default limit of one array or bytes field
 MAX_PAYLOAD_BYTES = 256 * 2**20  # limit of one encoded message
 MAX_STR_LEN = 2**16  # default limit of one str field, in characters

@@ -5,8 +5,10 @@ its jobs key, makes the job's scene resident (a scene switch is counted), resets
 episodes of the seed, and steps them in lockstep: each step sends ONE batched
 :class:`InferenceRequest` (the newest frame of every running episode; the instruction only
 on step 0) to an inference server, decodes the returned RVQ codes to waypoints, executes
-them, and finally publishes one :class:`RolloutResult` per episode. Callbacks only
-enqueue; SIGINT / SIGTERM stop it between jobs.
+them, and finally publishes one :class:`RolloutResult` per episode. A job it cannot run (an
+unknown scene, a codebook other than its tokenizer's, a simulator or inference error) is
+answered with a :class:`JobFailure` naming the cause, and the worker takes the next job.
+Callbacks only enqueue; SIGINT / SIGTERM stop it between jobs.
 
 Offers:
     main, WorkerArgs, run_job.
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import queue
 import signal
+import sys
 import threading
 import time
 import uuid
@@ -28,6 +31,7 @@ from rl_service.config import NavrlConfig
 from rl_service.keys import ROLE_INFER, ROLE_SIM_WORKER, Keys
 from rl_service.messages import (
     InferenceRequest,
+    JobFailure,
     MessageError,
     RolloutJob,
     RolloutResult,
@@ -78,6 +82,12 @@ def run_job(
 ) -> list[RolloutResult]:
     """Run the job's group members in lockstep; ``infer(request) -> InferenceReply``."""
     stats = stats or _Stats()
+    if job.codebook_hash and job.codebook_hash != tokenizer.codebook_hash:
+        raise ValueError(
+            f"{worker_id}: tokenizer {tokenizer.source or '(in memory)'} has RVQ codebook hash "
+            f"{tokenizer.codebook_hash[:12]}, the served policy was trained with "
+            f"{job.codebook_hash[:12]}; start the worker with that policy's tokenizer"
+        )
     members = list(job.group_indices)
     while len(sims) < len(members):
         sims.append(MujocoEpisodeSim(sims[0].cfg, cache=sims[0].sim.cache))
@@ -212,15 +222,31 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
                 data = None
             if data is not None:
                 t0 = time.perf_counter()
+                job = None
                 try:
                     job = decode(data, RolloutJob)
                     for result in run_job(
                         job, sims, infer_rv, tokenizer, vocab, args.worker_id, stats
                     ):
                         put_message(session, keys.results(), result)
-                except (MessageError, RuntimeError, TimeoutError, ValueError) as exc:
-                    stats.errors += 1
-                    stats.last_error = str(exc)[:300]
+                except Exception as exc:  # noqa: BLE001 - report the job, keep serving
+                    why = (
+                        str(exc)
+                        if isinstance(exc, MessageError)
+                        else f"{type(exc).__name__}: {exc}"
+                    )
+                    stats.errors, stats.last_error = stats.errors + 1, why[:300]
+                    what = f"job {job.job_id}" if job is not None else "a malformed job"
+                    print(
+                        f"navrl sim-worker {args.worker_id}: {what} failed: {why}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    if job is not None:
+                        failure = JobFailure(
+                            job.job_id, job.iteration, job.seed, args.worker_id, why[:2000]
+                        )
+                        put_message(session, keys.failures(), failure)
                 stats.busy_s += time.perf_counter() - t0
             now = time.monotonic()
             if now - last >= args.status_every_s:

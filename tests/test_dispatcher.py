@@ -1,9 +1,10 @@
-"""Scene-hash routing, re-dispatch on worker loss or timeout, duplicate suppression."""
+"""Scene-hash routing, re-dispatch on worker loss, timeout or failure, duplicate suppression."""
 
 import numpy as np
+import pytest
 
 from learner.dispatcher import Dispatcher, rendezvous_owner
-from rl_service.messages import RolloutJob, RolloutResult
+from rl_service.messages import JobFailure, RolloutJob, RolloutResult
 
 
 def _job(seed: int, scene: str, g: int = 4, it: int = 0) -> RolloutJob:
@@ -98,3 +99,78 @@ def test_timeouts_and_no_worker_at_all():
     for g in range(4):
         d.on_result(_result(late[0].job, g))
     assert d.outstanding == 0 and d.check_timeouts() == []
+
+
+def _failure(job: RolloutJob, worker: str, error: str = "boom") -> JobFailure:
+    return JobFailure(job.job_id, job.iteration, job.seed, worker, error)
+
+
+def test_a_failed_job_moves_to_another_worker_and_is_dropped_after_max_attempts():
+    d = Dispatcher(max_attempts=3)
+    for w in ("w0", "w1", "w2"):
+        d.worker_joined(w)
+    job, other = _job(1, "a"), _job(2, "b")
+    d.submit([job, other])
+    first = d.owner_of(job.job_id)
+    d.on_result(_result(job, 0, first))
+    again = d.on_failure(_failure(job, first, "scene 'a': unknown"))
+    assert len(again) == 1 and again[0].worker != first
+    assert again[0].job.group_indices == (1, 2, 3)  # only the members still missing
+    assert d.on_failure(_failure(job, first, "late copy")) == []  # stale attempt: ignored
+    second = again[0].worker
+    third = d.on_failure(_failure(job, second, "tokenizer mismatch"))
+    assert [a.worker for a in third] == list({"w0", "w1", "w2"} - {first, second})
+    assert d.on_failure(_failure(job, third[0].worker, "boom")) == []  # third failure: dropped
+    drop = d.dropped[job.job_id]
+    assert drop.reported and drop.job.group_indices == (1, 2, 3)
+    assert "3 failed attempts" in drop.reason and "tokenizer mismatch" in drop.reason
+    assert first in drop.reason and "scene 'a': unknown" in drop.reason
+    assert d.failures == 3 and d.outstanding == 4  # only the other job is left
+    assert d.on_failure(_failure(job, third[0].worker)) == []  # dropped: nothing to do
+    assert d.on_result(_result(job, 1, "w0")) is False  # a result of a dropped job is ignored
+
+
+def test_one_worker_gets_the_retry_itself_and_timeouts_count_as_failed_attempts():
+    now = [0.0]
+    d = Dispatcher(timeout_s=10.0, clock=lambda: now[0], max_attempts=2)
+    d.worker_joined("w0")
+    job = _job(1, "a")
+    d.submit([job])
+    assert [a.worker for a in d.on_failure(_failure(job, "w0"))] == ["w0"]  # nobody else
+    now[0] = 11.0
+    assert d.check_timeouts() == []  # second failed attempt: dropped
+    drop = d.dropped[job.job_id]
+    assert drop.reported and "no result within 10 s" in drop.reason
+    assert d.outstanding == 0
+
+    d = Dispatcher(timeout_s=10.0, clock=lambda: now[0], max_attempts=2)
+    d.worker_joined("w0")
+    d.submit([job])
+    now[0] = 22.0
+    assert len(d.check_timeouts()) == 1
+    now[0] = 33.0
+    assert d.check_timeouts() == [] and d.dropped[job.job_id].reported is False
+
+
+def test_a_vanished_worker_does_not_count_against_the_job():
+    d = Dispatcher(max_attempts=1)
+    for w in ("w0", "w1", "w2"):
+        d.worker_joined(w)
+    job = _job(1, "a")
+    d.submit([job])
+    for _ in range(2):
+        assert len(d.worker_lost(d.owner_of(job.job_id))) == 1
+    assert not d.dropped and d.outstanding == 4
+    with pytest.raises(ValueError, match="max_attempts"):
+        Dispatcher(max_attempts=0)
+
+
+def test_waiting_jobs_are_routed_over_every_worker_that_joins_together():
+    d = Dispatcher()
+    jobs = [_job(s, f"sc{s}") for s in range(8)]
+    assert {a.worker for a in d.submit(jobs)} == {""}  # nobody alive yet
+    sent = d.worker_joined("w0", "w1")
+    assert {a.job.job_id: a.worker for a in sent} == {
+        j.job_id: rendezvous_owner(j.scene_hash, {"w0", "w1"}) for j in jobs
+    }
+    assert {a.worker for a in sent} == {"w0", "w1"}

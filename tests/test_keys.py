@@ -28,6 +28,7 @@ def test_keys_in_the_default_namespace():
     assert k.status_all() == "navrl/status/**"
     assert k.jobs("w3") == "navrl/jobs/w3"
     assert k.results() == "navrl/results"
+    assert k.failures() == "navrl/failures"
     assert k.infer("s1") == "navrl/infer/s1"
     assert k.infer_all() == "navrl/infer/*"
     assert k.weights() == "navrl/weights"
@@ -117,6 +118,7 @@ def _all_keys(k):
         k.status(ROLE_LEARNER, "l0"),
         k.jobs("w0"),
         k.results(),
+        k.failures(),
         k.infer("s0"),
         k.weights(),
     ]

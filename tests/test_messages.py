@@ -174,6 +174,7 @@ def test_registry_covers_every_message_class():
     assert set(MESSAGE_TYPES) == {
         "rollout_job",
         "rollout_result",
+        "job_failure",
         "inference_request",
         "inference_reply",
         "weight_chunk",
@@ -299,6 +300,11 @@ def test_event_names_cover_the_mask():
         (lambda: InferenceReply.failure("r", ""), "tokens.shape"),
         (lambda: RolloutJob("j", 0, 1, "vln", "s", "h", 4, (1, 4), 0, 3, True), "group_indices"),
         (lambda: RolloutJob("j", 0, 1, "vln", "s", "h", 4, (), 0, 3, True), "group_indices"),
+        (
+            lambda: RolloutJob("j", 0, 1, "vln", "s", "h", 4, (0,), 0, 3, True, "ab" * 31),
+            "codebook_hash",
+        ),
+        (lambda: m.JobFailure("j", 0, 1, "w0", ""), "error"),
         (lambda: WeightChunk(1, 2, 2, 10, "0" * 64, "", b""), "chunk_index"),
         (lambda: WeightChunk(1, 0, 2, 1, "0" * 64, "", b"ab"), "data"),
         (lambda: WeightChunk(1, 0, 1, 0, "0" * 63, "", b""), "sha256"),
@@ -393,8 +399,9 @@ def test_envelope_errors_name_their_field(cls, data):
             decode(_pack(obj), expected)
         return info.value.field
 
-    assert field_of({**wire, "schema": 2}) == "schema"
-    assert field_of({**wire, "schema": "1"}) == "schema"
+    assert field_of({**wire, "schema": m.SCHEMA_VERSION + 1}) == "schema"
+    assert field_of({**wire, "schema": m.SCHEMA_VERSION - 1}) == "schema"
+    assert field_of({**wire, "schema": str(m.SCHEMA_VERSION)}) == "schema"
     assert field_of({**wire, "schema": True}) == "schema"
     assert field_of({k: v for k, v in wire.items() if k != "schema"}) == "schema"
     assert field_of({**wire, "kind": "no_such_kind"}) == "kind"

@@ -4,7 +4,8 @@ A router, one inference server, two simulator workers and a learner run as separ
 processes for one GRPO iteration of a tiny config with a randomly initialised tiny policy;
 then the fleet is stopped with SIGINT and must exit cleanly. Also: the inference server
 answers garbage / wrong-version / oversized requests with error replies and keeps serving,
-and rejects an unsigned weight update.
+and rejects an unsigned weight update; a worker with the wrong tokenizer refuses its jobs,
+which run elsewhere, and a job that always fails is dropped and its seed quarantined.
 """
 
 import hashlib
@@ -264,7 +265,9 @@ def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(ass
 class Fleet:
     """Router + inference server + workers as real processes; stopped with SIGINT."""
 
-    def __init__(self, assets: Path, tmp: Path, workers=("w0", "w1"), extra_sets=()):
+    def __init__(
+        self, assets: Path, tmp: Path, workers=("w0", "w1"), extra_sets=(), tokenizers=None
+    ):
         self.port = free_port()
         self.ep = f"tcp/127.0.0.1:{self.port}"
         self.tmp, self.assets = tmp, assets
@@ -299,7 +302,7 @@ class Fleet:
                     "--id",
                     w,
                     "--tokenizer",
-                    str(assets / "rvq.safetensors"),
+                    str((tokenizers or {}).get(w, assets / "rvq.safetensors")),
                     "--connect",
                     self.ep,
                     *self.sets,
@@ -311,7 +314,7 @@ class Fleet:
         self.procs[name] = _spawn(args, self.env, log)
         return self.procs[name]
 
-    def learner(self, run: Path, iterations: int) -> subprocess.Popen:
+    def learner(self, run: Path, iterations: int, pool=None, sets=()) -> subprocess.Popen:
         return self.start(
             "learner",
             [
@@ -321,12 +324,13 @@ class Fleet:
                 "--checkpoint",
                 str(self.assets / "sft.safetensors"),
                 "--pool",
-                str(self.assets / "pool.json"),
+                str(pool or self.assets / "pool.json"),
                 "--iterations",
                 str(iterations),
                 "--connect",
                 self.ep,
                 *self.sets,
+                *[x for s in sets for x in ("--set", s)],
             ],
         )
 
@@ -385,6 +389,54 @@ def test_learner_killed_and_restarted_resumes_at_the_same_iteration(assets, tmp_
         assert json.loads((run / "learner_state.json").read_text())["pool"] == state["pool"]
     finally:
         fleet.stop()
+
+
+def test_refused_and_failing_jobs_neither_stall_nor_poison_the_run(assets, tmp_path):
+    """The owner of a good scene has the wrong tokenizer: it refuses, the other worker runs
+    the job. A job for a scene that cannot exist fails everywhere: after
+    learner.max_job_attempts it is dropped with its group, and its seed is never drawn again,
+    also not by a restarted learner."""
+    from learner.dispatcher import rendezvous_owner
+
+    good = ["apartment-train-0000", "house-train-0000"]
+    wrong_owner = rendezvous_owner(_scene_hash(good[0]), {"w0", "w1"})
+    other = RVQTokenizer.fit(synthetic_chunks(1000, seed=5), codebook_size=16, iters=2)
+    other.save(tmp_path / "other_rvq.safetensors")
+    entries = [
+        PoolEntry("objectnav", s, _scene_hash(s), 7 + i, 1, 2)
+        for i, s in enumerate([*good, "nowhere-train-0000"])
+    ]
+    save_pool(entries, tmp_path / "pool.json")
+    fleet = Fleet(assets, tmp_path, tokenizers={wrong_owner: tmp_path / "other_rvq.safetensors"})
+    try:
+        seen: set[str] = set()  # both workers alive first, so the good job meets its owner
+        watch = StatusWatch(fleet.ep)
+        watch.wait(
+            lambda r: r.role == "sim_worker" and not seen.add(r.process_id) and len(seen) == 2, 120
+        )
+        watch.close()
+        run = tmp_path / "run"
+        three = ["learner.grpo.batch_seeds=3"]  # all three entries in iteration 1
+        learner = fleet.learner(run, 1, pool=tmp_path / "pool.json", sets=three)
+        assert learner.wait(timeout=150) == 0, fleet.log("learner")
+        rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
+        assert rec["episodes"] == 4 and rec["dropped_jobs"] == 1, rec  # 2 good groups x G 2
+        (dropped,) = rec["dropped"]
+        assert dropped.startswith("objectnav/nowhere-train-0000/9: 3 failed attempts")
+        assert "scene id: expected" in dropped and "w0" in dropped and "w1" in dropped
+        assert rec["job_failures"] >= 4  # 3 for the bad scene, >= 1 refusal of the good one
+        assert "RVQ codebook hash" in fleet.log(wrong_owner)  # the worker says why it refused
+        state = json.loads((run / "learner_state.json").read_text())
+        assert state["quarantined"] == ["objectnav/nowhere-train-0000/9"]
+        assert "quarantined: not drawn again" in fleet.log("learner")
+        # restarted with B = 2: only the two good seeds are left to draw, every time
+        learner = fleet.learner(run, 2, pool=tmp_path / "pool.json")
+        assert learner.wait(timeout=150) == 0, fleet.log("learner")
+        rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[1])
+        assert rec["iteration"] == 2 and rec["dropped_jobs"] == 0 and rec["episodes"] == 4
+    finally:
+        codes = fleet.stop()
+    assert set(codes.values()) == {0}, codes
 
 
 def test_navrl_up_runs_one_iteration_and_down_stops_cleanly(assets, tmp_path):

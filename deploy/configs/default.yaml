@@ -232,6 +232,11 @@ learner:  # GRPO learner.
   checkpoint_every: 10  # count
   # Seed of the GRPO run: pool sampling and the decision subsets.
   seed: 0  # unitless
+  # A rollout job not back this long after dispatch is sent again.
+  job_timeout_s: 300.0  # s
+  # Failed attempts (a worker's failure report or a timeout) after which a job is dropped
+  # from its iteration; a seed dropped after a reported failure is not drawn again.
+  max_job_attempts: 3  # count
 
 fleet:  # Processes to launch.
   # Simulator worker processes.
