@@ -221,7 +221,11 @@ def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(ass
         finished_episodes=(),
     )
     raw = encode(good)
-    wrong_version = raw.replace(b"\xa6schema\x01", b"\xa6schema\x63")
+    from rl_service.messages import SCHEMA_VERSION
+
+    here = b"\xa6schema" + bytes([SCHEMA_VERSION])  # msgpack: "schema", positive fixint
+    assert raw.count(here) == 1
+    wrong_version = raw.replace(here, b"\xa6schema\x63")
     big = encode(
         InferenceRequest(
             request_id="r3",
