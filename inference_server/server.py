@@ -45,7 +45,12 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     key = os.environ.get(cfg.transport.shared_key_env, "").encode() or None
-    service = InferenceService(load_policy(args.checkpoint), key, cfg.inference.cache_timeout_s)
+    service = InferenceService(
+        load_policy(args.checkpoint),
+        key,
+        cfg.inference.cache_timeout_s,
+        temperature=cfg.inference.temperature,
+    )
     keys = Keys(cfg.transport.namespace)
     queries: queue.Queue = queue.Queue()
     chunks: queue.Queue = queue.Queue()

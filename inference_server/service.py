@@ -92,8 +92,10 @@ class InferenceService:
         policy: The policy (its ``policy_version`` is stamped on replies).
         weight_key: Shared HMAC key for weight updates (None: updates are rejected).
         cache_timeout_s: Episode cache timeout.
-        sample: Default sampling (True) vs greedy, when a request does not ask.
         seed: Seed of the sampler.
+        temperature: Sampling temperature of requests that sample (``inference.temperature``;
+            0 decodes every request greedily); behaviour log-probs are those of the tempered
+            distribution.
     """
 
     def __init__(
@@ -102,8 +104,11 @@ class InferenceService:
         weight_key: bytes | None = None,
         cache_timeout_s: float = 120.0,
         seed: int = 0,
+        temperature: float = 1.0,
     ) -> None:
-        self.policy = policy
+        if not temperature >= 0:
+            raise ValueError(f"temperature: expected >= 0, got {temperature}")
+        self.policy, self.temperature = policy, temperature
         self.cache = EpisodeCache(cache_timeout_s)
         self.stats = ServiceStats()
         self.gen = torch.Generator().manual_seed(seed)
@@ -212,7 +217,9 @@ class InferenceService:
                     continue
                 with torch.no_grad():
                     ctx = self.policy.context([x[3] for x in group])
-                    tokens, lp = self.policy.sample(ctx, 2 + prefix, greedy, self.gen)
+                    tokens, lp = self.policy.sample(
+                        ctx, 2 + prefix, greedy, self.gen, self.temperature
+                    )
                 for (i, b, _, _), t, p in zip(group, tokens.numpy(), lp.numpy(), strict=True):
                     out_tokens[i][b, : 2 + prefix] = t
                     out_lp[i][b, : 2 + prefix] = p

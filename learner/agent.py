@@ -31,6 +31,7 @@ class PolicyAgent:
         greedy: Argmax decoding (evaluation) instead of sampling.
         prefix_len: RVQ levels to decode (1..3).
         seed: Seed of the sampler.
+        temperature: Sampling temperature (``inference.temperature``; unused when greedy).
 
     Raises:
         CheckpointError: ``tokenizer`` is not the one the loaded checkpoint was trained with.
@@ -43,9 +44,10 @@ class PolicyAgent:
         greedy: bool = True,
         prefix_len: int = 3,
         seed: int = 0,
+        temperature: float = 1.0,
     ) -> None:
         check_codebook(policy, tokenizer)
-        self.policy, self.tokenizer = policy, tokenizer
+        self.policy, self.tokenizer, self.temperature = policy, tokenizer, temperature
         self.greedy, self.prefix_len = greedy, prefix_len
         self.gen = torch.Generator().manual_seed(seed)
         self.reset("")
@@ -66,7 +68,9 @@ class PolicyAgent:
         keep = set(self.policy.needed_steps(self.step))
         self.frames = {s: f for s, f in self.frames.items() if s in keep or s > self.step - 64}
         ctx = self.policy.context([EpisodeInput(self.instruction, self.frames, self.step)])
-        tokens, _ = self.policy.sample(ctx, 2 + self.prefix_len, self.greedy, self.gen)
+        tokens, _ = self.policy.sample(
+            ctx, 2 + self.prefix_len, self.greedy, self.gen, self.temperature
+        )
         ids = tokens[0].numpy()
         decision = self.policy.vocab.decode_decision(ids)
         stop_idx = self.policy.vocab.reserved("stop")

@@ -68,7 +68,8 @@ def build_from_checkpoint(
         t: gym.make(ENV_IDS[t], split="train", num_scenes=scenes, config=cfg).unwrapped
         for t in tasks
     }
-    agents = {r: PolicyAgent(policy, tok, greedy=False, seed=r) for r in range(k)}
+    temp = cfg.inference.temperature  # bins are about the policy the fleet samples
+    agents = {r: PolicyAgent(policy, tok, False, seed=r, temperature=temp) for r in range(k)}
 
     def run_episode(task: str, seed: int, r: int):
         env, agent = envs[task], agents[r]

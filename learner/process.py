@@ -184,7 +184,9 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     policy, reference = load_policy(latest), load_policy(args.sft_checkpoint)
     codebook = (reference.meta or {}).get("rvq_codebook_hash") or ""
     policy.policy_version = version
-    trainer = GRPOTrainer(policy, reference, g, seed=cfg.learner.seed + start_it)
+    trainer = GRPOTrainer(
+        policy, reference, g, cfg.learner.seed + start_it, cfg.inference.temperature
+    )
     if state_path.is_file():
         _load_optimizer(run, trainer)
     total = args.iterations if args.iterations is not None else cfg.learner.iterations

@@ -33,10 +33,26 @@ class GRPOTrainer:
         grpo: ``learner.grpo`` config (clip_eps, kl_beta, lr, adv_eps, decisions_per_episode,
             epochs, max_grad_norm).
         seed: Seed of the stratified sampling.
+        temperature: The inference servers' ``inference.temperature``: new, old and reference
+            log-probs are all of the tempered distributions, so the ratio of an unchanged
+            policy is 1. Must be > 0: greedy rollouts have no policy gradient.
     """
 
-    def __init__(self, policy: TorchPolicy, reference: TorchPolicy, grpo, seed: int = 0) -> None:
+    def __init__(
+        self,
+        policy: TorchPolicy,
+        reference: TorchPolicy,
+        grpo,
+        seed: int = 0,
+        temperature: float = 1.0,
+    ) -> None:
+        if not temperature > 0:
+            raise ValueError(
+                f"inference.temperature: expected > 0 for GRPO (0 decodes greedily, and greedy "
+                f"rollouts carry no policy gradient), got {temperature}"
+            )
         self.policy, self.reference, self.cfg = policy, reference, grpo
+        self.temperature = temperature
         for p in reference.model.parameters():
             p.requires_grad_(False)
         self.opt = torch.optim.AdamW(policy.model.parameters(), lr=grpo.lr, weight_decay=0.0)
@@ -86,10 +102,10 @@ class GRPOTrainer:
                 width_used = int(mask.sum(1).max())
                 safe, mask_u = safe[:, :width_used], mask[:, :width_used]
                 ctx = self.policy.context(self._inputs(self.policy, r, steps, grad=True))
-                new_lp = self.policy.logprobs(ctx, safe)
+                new_lp = self.policy.logprobs(ctx, safe, self.temperature)
                 with torch.no_grad():
                     rctx = self.reference.context(self._inputs(self.reference, r, steps, False))
-                    ref_lp = self.reference.logprobs(rctx, safe)
+                    ref_lp = self.reference.logprobs(rctx, safe, self.temperature)
                 old = torch.from_numpy(r.logprobs[steps][:, :width_used])
                 pad = 5 - width_used
                 if pad:

@@ -158,8 +158,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         title = "uniform-random token policy"
     else:
         greedy = not args.sample
-        agent = PolicyAgent(load_policy(args.checkpoint), tokenizer, greedy, seed=args.seed)
-        title = str(args.checkpoint) + ("" if greedy else f" (sampled, seed {args.seed})")
+        temp = cfg.inference.temperature
+        policy = load_policy(args.checkpoint)
+        agent = PolicyAgent(policy, tokenizer, greedy, seed=args.seed, temperature=temp)
+        title = str(args.checkpoint) + (
+            "" if greedy else f" (sampled at T {temp:g}, seed {args.seed})"
+        )
     records = run_agent(agent, cfg, tasks, args.split, args.episodes, args.scenes)
     tables = evaluate(records)
     paths = write_report(tables, records, args.out, title)

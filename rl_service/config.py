@@ -315,7 +315,11 @@ class InferenceConfig(Section):
         3, "count", "Default RVQ tokens decoded per step, L in {1, 2, 3}.", ge=1, le=3
     )
     temperature: float = param(  # unitless
-        1.0, "unitless", "Sampling temperature; 0 decodes greedily.", ge=0
+        1.0,
+        "unitless",
+        "Sampling temperature of the fleet, the pool build and `eval --sample`; 0 decodes "
+        "greedily. The learner scores rollouts at the same temperature.",
+        ge=0,
     )
 
 

@@ -90,3 +90,60 @@ def test_behaviour_entropy_is_the_mean_negative_logprob_per_group():
     assert out["entropy/L0"] == pytest.approx((0.5 + 1.5 + 0.2) / 3)
     assert out["entropy/L1"] == pytest.approx((3.0 + 0.2) / 2)  # the padded token is skipped
     assert out["entropy/L2"] == pytest.approx((4.0 + 0.2) / 2)
+
+
+def _rollouts(policy, temperature: float, seeds=(0, 1), g: int = 2, t: int = 3):
+    """Episodes sampled from ``policy`` at ``temperature`` with the trainer's context assembly."""
+    from rl_service.messages import RolloutResult
+    from rl_service.policy import EpisodeInput
+
+    gen = torch.Generator().manual_seed(0)
+    out = []
+    for seed in seeds:
+        for k in range(g):
+            frames = torch.randint(0, 256, (t, 96, 96, 3), dtype=torch.uint8, generator=gen)
+            with torch.no_grad():
+                feats = policy.encode_frames(frames)
+            inputs = [
+                EpisodeInput("go", {s: feats[s] for s in policy.needed_steps(i)}, i)
+                for i in range(t)
+            ]
+            tokens, lp = policy.sample(policy.context(inputs), 5, False, gen, temperature)
+            out.append(
+                RolloutResult(
+                    job_id=f"j{seed}", iteration=0, seed=seed, group_index=k, worker_id="w",
+                    task="vln", scene_hash="h", instruction="go",
+                    tokens=tokens.numpy().astype(np.int32), logprobs=lp.numpy(),
+                    policy_versions=np.zeros(t, np.int64), events=np.zeros(t, np.uint8),
+                    frames=frames.numpy(), metrics={}, reward=float(k + seed), reward_terms={},
+                    success=False,
+                )
+            )  # fmt: skip
+    return out
+
+
+def test_trainer_scores_rollouts_at_the_servers_temperature():
+    from learner.trainer import GRPOTrainer
+    from rl_service.config import load_config
+    from rl_service.policy import NavVLM, TorchPolicy
+    from rl_service.tokens import Vocabulary
+
+    cfg = load_config(None, ["learner.grpo.decisions_per_episode=3"])
+    vocab = Vocabulary.from_config(cfg.tokens)
+    torch.manual_seed(0)
+
+    def tiny():
+        torch.manual_seed(0)
+        model = NavVLM.from_preset("tiny", vocab.size).eval()
+        with torch.no_grad():
+            model.head.weight.mul_(20.0)  # peaked, as a trained policy: T matters
+        return TorchPolicy(model, vocab, cfg.history)
+
+    policy = tiny()
+    results = _rollouts(policy, 0.5)
+    stats = GRPOTrainer(tiny(), tiny(), cfg.learner.grpo, temperature=0.5).update(results)
+    assert stats["ratio_mean"] == pytest.approx(1.0, abs=1e-4) and stats["kl"] < 1e-6
+    wrong = GRPOTrainer(tiny(), tiny(), cfg.learner.grpo, temperature=1.0).update(results)
+    assert abs(wrong["ratio_mean"] - 1.0) > 1e-2  # scored at another temperature: not 1
+    with pytest.raises(ValueError, match="inference.temperature"):
+        GRPOTrainer(tiny(), tiny(), cfg.learner.grpo, temperature=0.0)

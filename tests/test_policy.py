@@ -102,6 +102,32 @@ def test_importance_ratio_is_one_for_an_unchanged_policy(policy):
     assert (alone - teacher[:1]).abs().max() < 1e-5
 
 
+def test_sampling_temperature_is_the_tempered_softmax_and_keeps_ratio_one(policy):
+    ctx = policy.context(_inputs(policy))
+    gen = torch.Generator().manual_seed(3)
+    tokens, behaviour = policy.sample(ctx, 5, generator=gen, temperature=0.5)
+    with torch.no_grad():
+        assert torch.exp(policy.logprobs(ctx, tokens, 0.5) - behaviour).sub(1).abs().max() < 1e-5
+        # log softmax(z / T)_a - log softmax(z)_a / T = LSE(z) / T - LSE(z / T): the same for
+        # every token a of a position, so two tokens of the first position give one number
+        other = tokens.clone()
+        other[:, 0] = policy.sample(ctx, 5, greedy=True)[0][:, 0]
+        other[:, 0] = torch.where(other[:, 0] == tokens[:, 0], other[:, 0] + 1, other[:, 0])
+        assert [policy.vocab.family_of(t)[0] for t in other[:, 0].tolist()] == ["apos"] * 3
+        gap = [
+            policy.logprobs(ctx, t, 0.5)[:, 0] - policy.logprobs(ctx, t)[:, 0] / 0.5
+            for t in (tokens, other)
+        ]
+        assert (gap[0] - gap[1]).abs().max() < 1e-4
+        assert (policy.logprobs(ctx, other, 0.5)[:, 0] != policy.logprobs(ctx, other)[:, 0]).all()
+    greedy, _ = policy.sample(ctx, 5, greedy=True)
+    assert torch.equal(policy.sample(ctx, 5, temperature=0.0)[0], greedy)  # T 0: greedy
+    with pytest.raises(ValueError, match="temperature"):
+        policy.sample(ctx, 5, temperature=-1.0)
+    with pytest.raises(ValueError, match="temperature"):
+        policy.logprobs(ctx, tokens, 0.0)
+
+
 def test_checkpoint_round_trip_and_integrity(policy, tmp_path):
     path = save_policy(policy, tmp_path / "p.safetensors", rvq_hash="abc")
     loaded = load_policy(path)

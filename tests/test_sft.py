@@ -231,7 +231,7 @@ def test_eval_cli_policy_sampled_and_random(tiny, tmp_path):
         assert main(["eval", "--random", "--out", str(tmp_path / "rnd"), *common]) == 0
     pol = json.loads((tmp_path / "pol" / "eval.json").read_text())
     assert set(pol["records"]) == {"vln", "tracking"} and len(pol["records"]["vln"]) == 1
-    assert "(sampled, seed 3)" in (tmp_path / "pol" / "eval.md").read_text()
+    assert "(sampled at T 1, seed 3)" in (tmp_path / "pol" / "eval.md").read_text()
     assert "uniform-random" in (tmp_path / "rnd" / "eval.md").read_text()
 
 

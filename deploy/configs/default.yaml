@@ -158,7 +158,8 @@ inference:  # Inference server.
   cache_timeout_s: 120.0  # s
   # Default RVQ tokens decoded per step, L in {1, 2, 3}.
   prefix_len: 3  # count
-  # Sampling temperature; 0 decodes greedily.
+  # Sampling temperature of the fleet, the pool build and `eval --sample`; 0 decodes
+  # greedily. The learner scores rollouts at the same temperature.
   temperature: 1.0  # unitless
 
 learner:  # GRPO learner.

@@ -57,10 +57,16 @@ class PolicyBackend(Protocol):
         n_tokens: int = 5,
         greedy: bool = False,
         generator: torch.Generator | None = None,
+        temperature: float = 1.0,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Constrained decoding: token ids and their behaviour log-probs, ``[B, n]`` each."""
+        """Constrained decoding: token ids and their behaviour log-probs, ``[B, n]`` each.
+
+        Sampling draws from ``softmax(logits / temperature)`` (0: greedy).
+        """
         ...
 
-    def logprobs(self, ctx: Context, tokens: torch.Tensor) -> torch.Tensor:
-        """Exact teacher-forced log-probs ``[B, n]`` of given decision tokens."""
+    def logprobs(
+        self, ctx: Context, tokens: torch.Tensor, temperature: float = 1.0
+    ) -> torch.Tensor:
+        """Exact teacher-forced log-probs ``[B, n]`` of given decision tokens at ``temperature``."""
         ...

@@ -186,8 +186,12 @@ class TorchPolicy:
 
     # --- decoding ----------------------------------------------------------------------------
 
-    def _logprobs(self, logits: torch.Tensor, position: int | torch.Tensor) -> torch.Tensor:
-        """Log-softmax of ``logits [..., V]`` under the family mask of decision position(s)."""
+    def _logprobs(
+        self, logits: torch.Tensor, position: int | torch.Tensor, temperature: float = 1.0
+    ) -> torch.Tensor:
+        """Log-softmax of ``logits / temperature [..., V]`` under the family mask of position(s)."""
+        if temperature != 1.0:
+            logits = logits.float() / temperature
         return torch.log_softmax(logits.float() + self._neg_mask[position], dim=-1)
 
     @torch.no_grad()
@@ -197,20 +201,29 @@ class TorchPolicy:
         n_tokens: int = 5,
         greedy: bool = False,
         generator: torch.Generator | None = None,
+        temperature: float = 1.0,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Constrained decoding of ``n_tokens`` (2 + RVQ prefix length) per row.
+
+        Sampling draws from ``softmax(logits / temperature)`` (0: greedy) and reports the
+        log-probs of that distribution, which :meth:`logprobs` at the same temperature
+        reproduces.
 
         Returns:
             ``(tokens [B, n] int64 ids, logprobs [B, n] float32)`` under the masked policy.
         """
         if not 3 <= n_tokens <= len(DECISION_FAMILIES):
             raise ValueError(f"n_tokens: expected 3..5 (prefix length 1..3), got {n_tokens}")
+        if not temperature >= 0:
+            raise ValueError(f"temperature: expected >= 0, got {temperature}")
+        greedy = greedy or temperature == 0
+        temperature = temperature or 1.0
         logits, cache = self.model.prefill(ctx.emb, ctx.pos, _causal_mask(ctx.valid))
         pos = ctx.pos[:, -1]
         key_mask = ctx.valid
         tokens, logps = [], []
         for p in range(n_tokens):
-            lp = self._logprobs(logits, p)  # [B, V]
+            lp = self._logprobs(logits, p, temperature)  # [B, V]
             if greedy:
                 tok = lp.argmax(-1)
             else:
@@ -223,8 +236,15 @@ class TorchPolicy:
                 logits, cache = self.model.decode_step(tok, pos, key_mask, cache)
         return torch.stack(tokens, 1), torch.stack(logps, 1)
 
-    def logprobs(self, ctx: Context, tokens: torch.Tensor) -> torch.Tensor:
-        """Teacher-forced log-probs ``[B, n]`` of given decision tokens (differentiable)."""
+    def logprobs(
+        self, ctx: Context, tokens: torch.Tensor, temperature: float = 1.0
+    ) -> torch.Tensor:
+        """Teacher-forced log-probs ``[B, n]`` of given decision tokens (differentiable).
+
+        They are of ``softmax(logits / temperature)``, the distribution :meth:`sample` drew from.
+        """
+        if not temperature > 0:
+            raise ValueError(f"temperature: expected > 0, got {temperature}")
         n = tokens.shape[1]
         x = torch.cat([ctx.emb, self.model.tok(tokens[:, :-1])], dim=1)
         valid = torch.cat([ctx.valid, torch.ones_like(tokens[:, :-1], dtype=torch.bool)], dim=1)
@@ -232,7 +252,7 @@ class TorchPolicy:
             [ctx.pos, ctx.pos[:, -1:] + torch.arange(1, n, device=tokens.device)], dim=1
         )
         logits = self.model(x, pos, _causal_mask(valid))[:, ctx.emb.shape[1] - 1 :]  # [B, n, V]
-        lp = self._logprobs(logits, torch.arange(n))  # [B, n, V]
+        lp = self._logprobs(logits, torch.arange(n), temperature)  # [B, n, V]
         return lp.gather(2, tokens[..., None])[..., 0]
 
     def packed_logprobs(
