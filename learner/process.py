@@ -135,6 +135,23 @@ def _version_lag(got: list[RolloutResult], version: int) -> float:
     return float(version - 1 - min(int(r.policy_versions.min()) for r in got))
 
 
+def _check_ratio(record: dict, epochs: int, it: int) -> None:
+    """Warn when rollouts of the current policy do not score an importance ratio of 1.
+
+    Then the fleet samples another distribution than the learner scores: an inference
+    server at another ``inference.temperature``, or serving other weights.
+    """
+    ratio = record.get("ratio_mean")
+    if epochs == 1 and record["version_lag"] == 0 and ratio is not None and abs(ratio - 1) > 0.05:
+        print(
+            f"navrl learner: iteration {it}: mean importance ratio {ratio:.3f} on rollouts of "
+            "the current policy (expected 1): do the inference servers run the learner's "
+            "inference.temperature and weights?",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
 def _report_dropped(disp: Dispatcher, it: int, quarantined: list[str]) -> list[str]:
     """Warn about the jobs the dispatcher gave up on; quarantine seeds that failed for good."""
     out = []
@@ -307,6 +324,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                 **{f"pool/{b}": float(n) for b, n in bin_counts(pool).items()},
                 **({"dropped": dropped} if dropped else {}),
             }
+            _check_ratio(record, g.epochs, it)
             with metrics_file.open("a") as f:
                 f.write(json.dumps(record) + "\n")
             if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced

@@ -147,3 +147,14 @@ def test_trainer_scores_rollouts_at_the_servers_temperature():
     assert abs(wrong["ratio_mean"] - 1.0) > 1e-2  # scored at another temperature: not 1
     with pytest.raises(ValueError, match="inference.temperature"):
         GRPOTrainer(tiny(), tiny(), cfg.learner.grpo, temperature=0.0)
+
+
+def test_learner_warns_when_rollouts_of_the_current_policy_score_another_ratio(capsys):
+    from learner.process import _check_ratio
+
+    _check_ratio({"ratio_mean": 1.01, "version_lag": 0.0}, 1, 3)
+    _check_ratio({"ratio_mean": 1.4, "version_lag": 2.0}, 1, 3)  # stale rollouts may differ
+    _check_ratio({"ratio_mean": 1.4, "version_lag": 0.0}, 2, 3)  # later epochs moved it
+    assert capsys.readouterr().err == ""
+    _check_ratio({"ratio_mean": 1.4, "version_lag": 0.0}, 1, 3)
+    assert "iteration 3: mean importance ratio 1.400" in capsys.readouterr().err
