@@ -78,7 +78,6 @@ class Dispatcher:
         self._owner: dict[str, str] = {}
         self._sent_at: dict[str, float] = {}
         self._done: set[tuple[int, int, int]] = set()
-        self._attempt: dict[str, int] = {}
         self._failed: dict[str, list[str]] = {}  # job id -> why each failed attempt failed
         self._reported: set[str] = set()  # jobs with at least one worker-reported failure
         self._avoid: dict[str, set[str]] = {}  # job id -> workers it failed on
@@ -114,7 +113,6 @@ class Dispatcher:
             if job.job_id in self._jobs:
                 raise ValueError(f"job_id: {job.job_id!r} already submitted")
             self._jobs[job.job_id] = job
-            self._attempt[job.job_id] = 0
             self._failed[job.job_id], self._avoid[job.job_id] = [], set()
             out.append(self._send(job))
         return out
@@ -191,7 +189,6 @@ class Dispatcher:
     def _send(self, job: RolloutJob, again: bool = False) -> Assignment:
         if again:
             self.redispatches += 1
-            self._attempt[job.job_id] += 1
         # the scene's owner, unless the job failed there: then the next live worker in
         # rendezvous order (a fresh start on another scene beats a third failure)
         fresh = self.workers - self._avoid.get(job.job_id, set())
