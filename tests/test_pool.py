@@ -64,3 +64,16 @@ def test_pool_file_round_trip_and_errors(tmp_path):
         load_pool(tmp_path / "bad.json")
     with pytest.raises(FileNotFoundError, match="missing.json"):
         load_pool(tmp_path / "missing.json")
+
+
+def test_per_family_processes_get_their_share_of_the_cores(monkeypatch):
+    from rl_service import parallel
+
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 8)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    env = parallel.worker_env(3)
+    assert env["OMP_NUM_THREADS"] == env["MKL_NUM_THREADS"] == "2"  # 8 // 3
+    assert parallel.worker_env(16)["OMP_NUM_THREADS"] == "1"  # never 0
+    monkeypatch.setenv("OMP_NUM_THREADS", "5")
+    assert parallel.worker_env(3)["OMP_NUM_THREADS"] == "5"  # the user's choice is kept
