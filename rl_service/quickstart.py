@@ -13,7 +13,6 @@ Offers:
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -77,7 +76,7 @@ def run_quickstart(
     run.mkdir(parents=True, exist_ok=True)
     if not any(data.glob("shard_*.safetensors")):
         _log("collecting expert data")
-        collect_parallel(cfg, data, workers=os.cpu_count() or 1)
+        collect_parallel(cfg, data, workers=3)  # one per family, cores // 3 threads each
     if not tok.is_file():
         _log("fitting the RVQ tokenizer")
         fit_tokenizer(ExpertDataset.load(data), cfg, tok)
@@ -86,7 +85,7 @@ def run_quickstart(
         run_sft(cfg, data, tok, sft)
     if not pool.is_file():
         _log("building the episode pool")
-        build_from_checkpoint(cfg, sft, tok, pool, workers=os.cpu_count() or 1)
+        build_from_checkpoint(cfg, sft, tok, pool, workers=3)
     _log("evaluating the SFT policy on val-unseen")
     before = _eval(cfg, sft, tok, run / "eval_sft", eval_episodes)
     fleet = replace(cfg.fleet, sft_checkpoint=str(sft), tokenizer=str(tok), pool=str(pool))

@@ -18,7 +18,7 @@
 # with the capped prior, 7.8% with the natural one (VLN 0 -> 16.7%).
 #
 # GRPO on CPU: a 900-candidate pool (300 per family, one per train scene; K = 4 rollouts
-# each, ~15 min with one process per core; 100 mixed episodes over 88 scenes), then 30
+# each, ~14 min in one process per family; 89-100 mixed episodes), then 30
 # iterations of 8 seeds x 4 rollouts over 2 simulator workers and one inference server; a
 # 60-decision budget (oracle episodes take 11-20). lr 1e-5 (paper: 1e-6, for a large VLM):
 # with one AdamW step per 32-episode iteration, 5e-5 drove the KL to the SFT policy to 0.23
