@@ -25,7 +25,9 @@
 # in 20 iterations and greedy mean SR from 7.8% to 1.1%. A 64-candidate pool (9 mixed
 # episodes, each revisited ~20 times) gave 7.8% -> 5.6% (30 episodes per family, mean of 3
 # seeds), this pool 7.8% -> 8.5%, but on 60 episodes per family 6.7% -> 5.9%: GRPO at this
-# batch size does not yet improve on SFT here (VLN loses most).
+# batch size does not yet improve on SFT here (VLN loses most). Sampling the rollouts at
+# inference.temperature 0.5 (G 8, 16 iterations; another SFT checkpoint, 4.4% on 60
+# episodes) did not either: 2.8 / 2.8 / 3.9% over 3 seeds, with more tracking collisions.
 policy:
   preset: compact
 sim:
