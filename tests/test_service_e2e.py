@@ -266,6 +266,56 @@ def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(ass
     assert service.apply_pending_weights() and service.policy.policy_version == 7
 
 
+def test_inference_server_samples_at_its_temperature(assets):
+    from inference_server.service import InferenceService
+    from rl_service.messages import InferenceReply, InferenceRequest, decode, encode
+    from rl_service.policy import load_policy
+
+    frames = np.random.default_rng(0).integers(0, 256, (1, 96, 96, 3), dtype=np.uint8)
+
+    def ask(service, episode: str, sample: bool) -> InferenceReply:
+        req = InferenceRequest(
+            request_id=episode,
+            worker_id="w",
+            episode_ids=(episode,),
+            step_index=np.zeros(1, np.int32),
+            frames=frames,
+            instructions=("go",),
+            prefix_len=3,
+            sample=sample,
+            finished_episodes=(),
+        )
+        (reply,) = [decode(r, InferenceReply) for r in service.handle([encode(req)])]
+        return reply
+
+    policy = load_policy(assets / "sft.safetensors")
+    greedy = ask(InferenceService(policy), "g", sample=False)
+    cold = InferenceService(policy, temperature=0.0)  # T 0: every request decodes greedily
+    assert np.array_equal(ask(cold, "c", sample=True).tokens, greedy.tokens)
+    warm = InferenceService(policy, temperature=0.5, seed=1)
+    reply = ask(warm, "w", sample=True)
+    ctx = policy.context([policy_input(policy, frames, "go")])  # the server's, for step 0
+    import torch
+
+    with torch.no_grad():
+        want = policy.logprobs(ctx, torch.from_numpy(reply.tokens.astype(np.int64)), 0.5)
+        at_one = policy.logprobs(ctx, torch.from_numpy(reply.tokens.astype(np.int64)))
+    assert np.allclose(reply.logprobs, want.numpy(), atol=1e-5)  # the tempered log-probs
+    assert not np.allclose(reply.logprobs, at_one.numpy(), atol=1e-3)  # not those at T 1
+    with pytest.raises(ValueError, match="temperature"):
+        InferenceService(policy, temperature=-1.0)
+
+
+def policy_input(policy, frames: np.ndarray, instruction: str):
+    import torch
+
+    from rl_service.policy import EpisodeInput
+
+    with torch.no_grad():
+        feats = policy.encode_frames(torch.from_numpy(frames))
+    return EpisodeInput(instruction, {0: feats[0]}, 0)
+
+
 class Fleet:
     """Router + inference server + workers as real processes; stopped with SIGINT."""
 
