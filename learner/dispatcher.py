@@ -183,7 +183,7 @@ class Dispatcher:
         return []
 
     def _forget(self, job_id: str) -> None:
-        for table in (self._jobs, self._owner, self._sent_at):
+        for table in (self._jobs, self._owner, self._sent_at, self._failed, self._avoid):
             table.pop(job_id, None)
 
     def _send(self, job: RolloutJob, again: bool = False) -> Assignment:
@@ -191,7 +191,7 @@ class Dispatcher:
             self.redispatches += 1
         # the scene's owner, unless the job failed there: then the next live worker in
         # rendezvous order (a fresh start on another scene beats a third failure)
-        fresh = self.workers - self._avoid.get(job.job_id, set())
+        fresh = self.workers - self._avoid[job.job_id]
         pick = fresh or self.workers
         worker = rendezvous_owner(job.scene_hash, pick) if pick else ""
         self._owner[job.job_id] = worker

@@ -42,7 +42,7 @@ from rl_service.messages import (
     decode,
     split_weights,
 )
-from rl_service.policy import load_policy, save_policy
+from rl_service.policy import codebook_hash, load_policy, save_policy
 from rl_service.transport import open_session, put_message
 
 __all__ = ["LearnerArgs", "main"]
@@ -199,7 +199,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
         latest = str(run / "policy_latest.safetensors")
     pool = load_pool(pool_path)
     policy, reference = load_policy(latest), load_policy(args.sft_checkpoint)
-    codebook = (reference.meta or {}).get("rvq_codebook_hash") or ""
+    codebook = codebook_hash(reference)
     policy.policy_version = version
     trainer = GRPOTrainer(
         policy, reference, g, cfg.learner.seed + start_it, cfg.inference.temperature

@@ -38,6 +38,7 @@ from rl_service.messages import (
     StatusRecord,
     decode,
 )
+from rl_service.policy import check_codebook
 from rl_service.rvq import RVQTokenizer
 from rl_service.tokens import Vocabulary
 from rl_service.transport import open_session, put_message, query_message
@@ -82,12 +83,7 @@ def run_job(
 ) -> list[RolloutResult]:
     """Run the job's group members in lockstep; ``infer(request) -> InferenceReply``."""
     stats = stats or _Stats()
-    if job.codebook_hash and job.codebook_hash != tokenizer.codebook_hash:
-        raise ValueError(
-            f"{worker_id}: tokenizer {tokenizer.source or '(in memory)'} has RVQ codebook hash "
-            f"{tokenizer.codebook_hash[:12]}, the served policy was trained with "
-            f"{job.codebook_hash[:12]}; start the worker with that policy's tokenizer"
-        )
+    check_codebook(job.codebook_hash, tokenizer, "the served policy")
     members = list(job.group_indices)
     while len(sims) < len(members):
         sims.append(MujocoEpisodeSim(sims[0].cfg, cache=sims[0].sim.cache))

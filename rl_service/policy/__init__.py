@@ -10,7 +10,7 @@ Call sequence::
 
 Offers:
     PolicyBackend (Protocol), TorchPolicy, EpisodeInput, Context, NavVLM, save_policy,
-    load_policy, check_codebook.
+    load_policy, check_codebook, codebook_hash.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Protocol, runtime_checkable
 import torch
 
 from rl_service.policy.backend import Context, EpisodeInput, TorchPolicy
-from rl_service.policy.checkpoint import check_codebook, load_policy, save_policy
+from rl_service.policy.checkpoint import check_codebook, codebook_hash, load_policy, save_policy
 from rl_service.policy.model import NavVLM
 from rl_service.tokens import Vocabulary
 
@@ -31,6 +31,7 @@ __all__ = [
     "PolicyBackend",
     "TorchPolicy",
     "check_codebook",
+    "codebook_hash",
     "load_policy",
     "save_policy",
 ]

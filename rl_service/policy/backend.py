@@ -190,9 +190,10 @@ class TorchPolicy:
         self, logits: torch.Tensor, position: int | torch.Tensor, temperature: float = 1.0
     ) -> torch.Tensor:
         """Log-softmax of ``logits / temperature [..., V]`` under the family mask of position(s)."""
+        logits = logits.float()
         if temperature != 1.0:
-            logits = logits.float() / temperature
-        return torch.log_softmax(logits.float() + self._neg_mask[position], dim=-1)
+            logits = logits / temperature
+        return torch.log_softmax(logits + self._neg_mask[position], dim=-1)
 
     @torch.no_grad()
     def sample(

@@ -5,7 +5,7 @@ layout, the history settings, the RVQ codebook hash, the policy version and the 
 weights file (checked on load).
 
 Offers:
-    save_policy, load_policy, check_codebook, CheckpointError.
+    save_policy, load_policy, check_codebook, codebook_hash, CheckpointError.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from rl_service.config import HistoryConfig
 from rl_service.policy.model import ModelSpec, NavVLM
 from rl_service.tokens import Vocabulary
 
-__all__ = ["CheckpointError", "check_codebook", "load_policy", "save_policy"]
+__all__ = ["CheckpointError", "check_codebook", "codebook_hash", "load_policy", "save_policy"]
 
 FORMAT = "navrl-policy-v1"
 
@@ -102,21 +102,26 @@ def load_policy(path: str | Path):
     return policy
 
 
-def check_codebook(policy, tokenizer) -> None:
+def codebook_hash(policy) -> str:
+    """The RVQ codebook hash a loaded checkpoint was trained with ("" when none is recorded)."""
+    return (getattr(policy, "meta", None) or {}).get("rvq_codebook_hash") or ""
+
+
+def check_codebook(policy, tokenizer, trained: str = "the checkpoint") -> None:
     """Refuse an RVQ tokenizer other than the one the checkpoint was trained with.
 
     A policy emits code indices; decoding them with other codebooks gives other waypoints,
-    silently. Policies that record no hash (built in code, not loaded) pass. The error names
-    the tokenizer's file (``RVQTokenizer.source``).
+    silently. ``policy`` is a loaded policy or its :func:`codebook_hash` (as a sim worker
+    gets it in a job); an empty hash (a policy built in code, not loaded) passes. The error
+    names the tokenizer's file (``RVQTokenizer.source``) and ``trained``, what the policy is.
 
     Raises:
-        CheckpointError: The checkpoint records a codebook hash and ``tokenizer`` has another.
+        CheckpointError: The policy records a codebook hash and ``tokenizer`` has another.
     """
-    meta = getattr(policy, "meta", None) or {}
-    want = meta.get("rvq_codebook_hash") or ""
+    want = policy if isinstance(policy, str) else codebook_hash(policy)
     if want and want != tokenizer.codebook_hash:
         where, got = tokenizer.source or "the tokenizer", tokenizer.codebook_hash[:12]
         raise CheckpointError(
-            f"{where}: RVQ codebook hash {got} is not the one the checkpoint was trained with "
+            f"{where}: RVQ codebook hash {got} is not the one {trained} was trained with "
             f"({want[:12]}); pass the tokenizer of its data"
         )
