@@ -6,8 +6,12 @@ is re-scored: new log-probs by teacher forcing from the episode's frames (the sa
 assembly the inference server used), reference log-probs under the frozen SFT policy, old
 log-probs from the rollout. Loss: :func:`learner.grpo.grpo_loss`.
 
+Each update also measures the signal and the noise of its policy gradient from the
+gradients of its groups (:class:`GradientNoise`): how many groups per update it takes for
+the signal to outweigh the sampling noise.
+
 Offers:
-    GRPOTrainer, iteration_metrics, behaviour_entropy.
+    GRPOTrainer, GradientNoise, iteration_metrics, behaviour_entropy, noise_scale.
 """
 
 from __future__ import annotations
@@ -21,7 +25,13 @@ from learner.grpo import TOKEN_GROUPS, group_advantages, grpo_loss, stratified_d
 from rl_service.messages import RolloutResult
 from rl_service.policy import EpisodeInput, TorchPolicy
 
-__all__ = ["GRPOTrainer", "behaviour_entropy", "iteration_metrics"]
+__all__ = [
+    "GRPOTrainer",
+    "GradientNoise",
+    "behaviour_entropy",
+    "iteration_metrics",
+    "noise_scale",
+]
 
 
 class GRPOTrainer:
@@ -85,17 +95,24 @@ class GRPOTrainer:
             n = len(groups[s])
             adv[i, :n] = group_advantages(rewards[i : i + 1, :n], self.cfg.adv_eps)[0]
         self.policy.model.train()
+        params = [p for p in self.policy.model.parameters() if p.requires_grad]
         stats_acc: dict[str, list[float]] = defaultdict(list)
-        for _ in range(self.cfg.epochs):
+        noise = GradientNoise()
+        for epoch in range(self.cfg.epochs):
             self.opt.zero_grad(set_to_none=True)
             total_tokens = 0
             parts = []
+            group_tokens: dict[int, int] = defaultdict(int)
             for i, s in enumerate(seeds):
                 for j, r in enumerate(sorted(groups[s], key=lambda x: x.group_index)):
                     steps = stratified_decisions(r.events, self.cfg.decisions_per_episode, self.rng)
-                    parts.append((r, steps, adv[i, j]))
+                    parts.append((r, steps, adv[i, j], i))
                     total_tokens += len(steps)
-            for r, steps, a in parts:
+                    group_tokens[i] += len(steps)
+            before = None  # the accumulated gradient before the current group (first epoch)
+            for n, (r, steps, a, i) in enumerate(parts):
+                if epoch == 0 and n == 0:
+                    before = _flat_grad(params)
                 tokens = torch.from_numpy(r.tokens[steps].astype(np.int64))  # [n, 5]
                 mask = tokens >= 0
                 safe = torch.where(mask, tokens, torch.zeros_like(tokens))
@@ -128,15 +145,82 @@ class GRPOTrainer:
                 for g, d in st.by_group.items():
                     for k, v in d.items():
                         stats_acc[f"{k}/{g}"].append(w * v)
+                if epoch == 0 and (n == len(parts) - 1 or parts[n + 1][3] != i):
+                    now = _flat_grad(params)  # group i's token-mean gradient:
+                    noise.add((now - before) * (total_tokens / group_tokens[i]))
+                    before = now
             torch.nn.utils.clip_grad_norm_(self.policy.model.parameters(), self.cfg.max_grad_norm)
             self.opt.step()
         self.policy.model.eval()
         n_ep = self.cfg.epochs
         out = {k: float(np.sum(v)) / n_ep for k, v in stats_acc.items()}
+        out.update(noise.result())
         out["groups_with_variance"] = float(
             np.mean([np.nanstd(rewards[i]) > 0 for i in range(len(seeds))])
         )
         return out
+
+
+def _flat_grad(params: list[torch.Tensor]) -> torch.Tensor:
+    flat = [(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in params]
+    return torch.cat(flat).detach().double()
+
+
+class GradientNoise:
+    """Signal and noise of the policy gradient from the gradients of an update's groups.
+
+    Each group (the G rollouts of a seed) gives its own mean gradient ``g_i``: the true
+    gradient ``G`` plus noise of covariance ``Sigma`` (the seeds are independent draws, so
+    ``Sigma`` holds both the sampling noise of the rollouts and the spread between seeds).
+    Over ``n`` groups, with ``S = sum g_i`` and ``Q = sum |g_i|^2``,
+
+        |G|^2    ~ (|S|^2 - Q) / (n (n - 1))      (the mean of g_i . g_j over pairs i != j)
+        tr Sigma ~ (Q - |S|^2 / n) / (n - 1)      (the sample variance of the g_i)
+
+    are unbiased. ``tr(Sigma) / |G|^2`` is the gradient noise scale (McCandlish et al. 2018,
+    "An Empirical Model of Large-Batch Training"): the number of groups per update at which
+    the update's noise is as large as its signal. ``grad_snr = n |G|^2 / tr(Sigma)`` is the
+    signal-to-noise ratio of an update of ``n`` groups: well below 1, the step is mostly noise.
+    One update's estimate is noisy (``grad_signal`` may be negative); average ``grad_signal``
+    and ``grad_noise`` over iterations before taking their ratio (:func:`noise_scale`).
+    Only the running sum and one scalar are kept, whatever ``n``.
+    """
+
+    def __init__(self) -> None:
+        self.n, self.q, self.s = 0, 0.0, None
+
+    def add(self, g: torch.Tensor) -> None:
+        """One group's mean gradient (flat)."""
+        self.n += 1
+        self.q += float(g @ g)
+        self.s = g.clone() if self.s is None else self.s + g
+
+    def result(self) -> dict[str, float]:
+        """``grad_signal`` (|G|^2), ``grad_noise`` (tr Sigma), ``grad_snr``; {} below 2 groups."""
+        if self.n < 2:
+            return {}
+        n, s2 = self.n, float(self.s @ self.s)
+        signal = (s2 - self.q) / (n * (n - 1))
+        noise = (self.q - s2 / n) / (n - 1)
+        return {
+            "grad_signal": signal,
+            "grad_noise": noise,
+            "grad_snr": n * signal / noise if noise > 0 else float("inf"),
+        }
+
+
+def noise_scale(rows: list[dict]) -> float | None:
+    """Gradient noise scale in groups: mean ``grad_noise`` over mean ``grad_signal``.
+
+    ``rows`` are per-iteration metrics (``metrics.jsonl``); rows without the two keys are
+    skipped. None when there are none or the mean signal is not positive (the gradient is
+    then indistinguishable from noise at this many iterations).
+    """
+    pairs = [(r["grad_signal"], r["grad_noise"]) for r in rows if "grad_signal" in r]
+    if not pairs:
+        return None
+    signal = float(np.mean([p[0] for p in pairs]))
+    return float(np.mean([p[1] for p in pairs])) / signal if signal > 0 else None
 
 
 def iteration_metrics(results: list[RolloutResult]) -> dict[str, float]:

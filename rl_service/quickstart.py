@@ -59,6 +59,7 @@ def run_quickstart(
     from learner.poolbuild import build_from_checkpoint
     from learner.sft import run_sft
     from learner.tokenizer_fit import fit_tokenizer
+    from learner.trainer import noise_scale
     from rl_service.launch import down, up
     from rl_service.status import plot_run
 
@@ -123,12 +124,18 @@ def run_quickstart(
     _log("evaluating the RL policy on val-unseen")
     after = _eval(cfg, rl_ckpt, tok, run / "eval_rl", eval_episodes)
     plots = plot_run(run)
+    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
+    scale = noise_scale(records)
     summary = {
         "before_sr": {t: before[t]["SR"] for t in ("vln", "objectnav", "tracking")},
         "after_sr": {t: after[t]["SR"] for t in ("vln", "objectnav", "tracking")},
         "before_mean_sr": before["mean_SR"],
         "after_mean_sr": after["mean_SR"],
         "plots": [str(p) for p in plots],
+        # groups per update at which the policy gradient's signal equals its noise; far
+        # above batch_seeds, updates are mostly noise (learner.trainer.gradient_noise)
+        "grad_noise_scale_groups": scale,
+        "batch_seeds": cfg.learner.grpo.batch_seeds,
     }
     (run / "quickstart.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -88,7 +88,12 @@ def follow(
 
 
 def plot_run(run: str | Path) -> list[Path]:
-    """Write reward, success and KL curves of ``run/metrics.jsonl`` as PNGs."""
+    """Write reward, success, KL and gradient-cosine curves of ``run/metrics.jsonl`` as PNGs.
+
+    ``grad_snr`` is the signal-to-noise ratio of each update's policy gradient
+    (:class:`learner.trainer.GradientNoise`): well below 1, the update is mostly noise.
+    A curve whose key no iteration has is left out.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -101,7 +106,14 @@ def plot_run(run: str | Path) -> list[Path]:
     recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     it = [r["iteration"] for r in recs]
     out = []
-    for name, prefix in (("reward", "reward_mean"), ("success", "sr"), ("kl", "kl")):
+    for name, prefix in (
+        ("reward", "reward_mean"),
+        ("success", "sr"),
+        ("kl", "kl"),
+        ("grad_snr", "grad_snr"),
+    ):
+        if not any(prefix in r for r in recs):  # runs before the gradient noise metrics
+            continue
         fig, ax = plt.subplots(figsize=(6, 3.5))
         keys = sorted({k for r in recs for k in r if k == prefix or k.startswith(prefix + "/")})
         for k in keys:

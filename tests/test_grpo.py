@@ -149,6 +149,66 @@ def test_trainer_scores_rollouts_at_the_servers_temperature():
         GRPOTrainer(tiny(), tiny(), cfg.learner.grpo, temperature=0.0)
 
 
+def _tiny_policy(cfg):
+    from rl_service.policy import NavVLM, TorchPolicy
+    from rl_service.tokens import Vocabulary
+
+    torch.manual_seed(0)
+    model = NavVLM.from_preset("tiny", Vocabulary.from_config(cfg.tokens).size).eval()
+    return TorchPolicy(model, Vocabulary.from_config(cfg.tokens), cfg.history)
+
+
+def test_gradient_noise_hand_computed():
+    from learner.trainer import GradientNoise, noise_scale
+
+    acc = GradientNoise()
+    assert acc.result() == {}
+    for g in ([1.0, 2.0], [3.0, 0.0], [2.0, 1.0]):
+        acc.add(torch.tensor(g, dtype=torch.float64))
+    # S = [6, 3], |S|^2 = 45, Q = 5 + 9 + 5 = 19; signal (45 - 19) / 6, noise (19 - 15) / 2:
+    # the mean [2, 1] has |mean|^2 = 5 = signal + noise / n
+    got = acc.result()
+    assert got["grad_signal"] == pytest.approx(26 / 6)
+    assert got["grad_noise"] == pytest.approx(2.0)
+    assert got["grad_snr"] == pytest.approx(3 * (26 / 6) / 2.0)
+    rows = [{"grad_signal": 1.0, "grad_noise": 4.0}, {"grad_signal": 3.0, "grad_noise": 8.0}, {}]
+    assert noise_scale(rows) == pytest.approx(6.0 / 2.0)  # ratio of the means, not of rows
+    assert noise_scale([{"grad_signal": -1.0, "grad_noise": 4.0}]) is None
+    assert noise_scale([{"kl": 0.1}]) is None
+
+
+def test_trainer_measures_each_groups_gradient():
+    import dataclasses
+
+    from learner.trainer import GRPOTrainer
+    from rl_service.config import load_config
+
+    cfg = load_config(None, ["learner.grpo.decisions_per_episode=3"])
+    same = _rollouts(_tiny_policy(cfg), 1.0, seeds=(0,))
+    twins = same + [dataclasses.replace(r, seed=1, job_id="j1") for r in same]  # group again
+    st = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo).update(twins)
+    assert st["grad_noise"] == pytest.approx(0.0, abs=1e-9 * st["grad_signal"])  # no spread
+    assert st["grad_signal"] > 0 and st["grad_snr"] > 1e6
+    # each group's gradient alone: the signal of the pair is their dot product
+    one = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo)
+    other = _rollouts(_tiny_policy(cfg), 1.0, seeds=(0, 1))
+    st = one.update(other)
+    grads = []
+    for seed in (0, 1):
+        t = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo)
+        t.opt.step = lambda: None  # keep the gradient, skip the step
+        t.cfg = dataclasses.replace(cfg.learner.grpo, max_grad_norm=1e12)
+        t.update([r for r in other if r.seed == seed])
+        grads.append(torch.cat([p.grad.reshape(-1) for p in t.policy.model.parameters()]))
+    dot = float(grads[0].double() @ grads[1].double())
+    assert st["grad_signal"] == pytest.approx(dot, rel=1e-4)
+    assert st["grad_noise"] == pytest.approx(
+        float((grads[0] - grads[1]).double().square().sum()) / 2, rel=1e-4
+    )
+    alone = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo).update(same)
+    assert "grad_signal" not in alone  # one group: no spread to measure
+
+
 def test_learner_warns_when_rollouts_of_the_current_policy_score_another_ratio(capsys):
     from learner.process import _check_ratio
 
