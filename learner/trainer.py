@@ -202,11 +202,10 @@ class GradientNoise:
         n, s2 = self.n, float(self.s @ self.s)
         signal = (s2 - self.q) / (n * (n - 1))
         noise = (self.q - s2 / n) / (n - 1)
-        return {
-            "grad_signal": signal,
-            "grad_noise": noise,
-            "grad_snr": n * signal / noise if noise > 0 else float("inf"),
-        }
+        out = {"grad_signal": signal, "grad_noise": noise}
+        if noise > 0:  # identical groups have none: no finite ratio to report
+            out["grad_snr"] = n * signal / noise
+        return out
 
 
 def noise_scale(rows: list[dict]) -> float | None:

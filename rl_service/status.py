@@ -37,6 +37,7 @@ COLUMNS = {
         "kl",
         "clip_fraction",
         "entropy",
+        "grad_snr",
         "version_lag",
     ),
 }

@@ -1,4 +1,4 @@
-"""``navrl plot``: the curves of a run's metrics.jsonl."""
+"""`navrl plot` (the curves of a run's metrics.jsonl) and the `navrl status` table."""
 
 from __future__ import annotations
 
@@ -37,3 +37,25 @@ def test_plot_of_a_folder_without_metrics_names_it(tmp_path):
 
     with pytest.raises(FileNotFoundError, match="no metrics.jsonl"):
         plot_run(tmp_path)
+
+
+def test_status_table_shows_each_roles_columns():
+    from rl_service.messages import StatusRecord
+    from rl_service.status import format_table
+
+    learner = StatusRecord(
+        role="learner", process_id="l0", seq=3, time=0.0,
+        metrics={"iteration": 3, "reward_mean": 0.25, "grad_snr": 0.125, "kl": 0.002},
+    )  # fmt: skip
+    worker = StatusRecord(
+        role="sim_worker", process_id="w1", seq=1, time=0.0, metrics={"jobs": 4, "errors": 0}
+    )
+    text = format_table({("learner", "l0"): learner, ("sim_worker", "w1"): worker})
+    lines = text.splitlines()
+    head = next(line for line in lines if line.startswith("learner"))
+    row = lines[lines.index(head) + 1]
+    cell = lambda line, k: line[14 + 16 * k : 30 + 16 * k].strip()  # noqa: E731 - fixed width
+    values = {cell(head, k): cell(row, k) for k in range((len(head) - 14) // 16)}
+    assert values["grad_snr"] == "0.125" and values["reward_mean"] == "0.25"
+    assert values["iteration"] == "3" and values["clip_fraction"] == ""  # not reported: blank
+    assert "w1" in text and format_table({}) == "(no status yet)"
