@@ -163,7 +163,7 @@ class GRPOTrainer:
 
 def _flat_grad(params: list[torch.Tensor]) -> torch.Tensor:
     flat = [(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in params]
-    return torch.cat(flat).detach().double()
+    return torch.cat(flat).detach().float()
 
 
 class GradientNoise:
@@ -183,7 +183,8 @@ class GradientNoise:
     signal-to-noise ratio of an update of ``n`` groups: well below 1, the step is mostly noise.
     One update's estimate is noisy (``grad_signal`` may be negative); average ``grad_signal``
     and ``grad_noise`` over iterations before taking their ratio (:func:`noise_scale`).
-    Only the running sum and one scalar are kept, whatever ``n``.
+    Only the running sum and one scalar are kept, whatever ``n``: with the trainer's
+    snapshot of the accumulated gradient, the cost is two float32 copies of the gradient.
     """
 
     def __init__(self) -> None:

@@ -187,7 +187,7 @@ def test_trainer_measures_each_groups_gradient():
     same = _rollouts(_tiny_policy(cfg), 1.0, seeds=(0,))
     twins = same + [dataclasses.replace(r, seed=1, job_id="j1") for r in same]  # group again
     st = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo).update(twins)
-    assert st["grad_noise"] == pytest.approx(0.0, abs=1e-9 * st["grad_signal"])  # no spread
+    assert st["grad_noise"] == pytest.approx(0.0, abs=1e-6 * st["grad_signal"])  # no spread (fp32)
     assert st["grad_signal"] > 0 and st.get("grad_snr", float("inf")) > 1e6
     # each group's gradient alone: the signal of the pair is their dot product
     one = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo)
