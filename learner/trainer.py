@@ -146,7 +146,7 @@ class GRPOTrainer:
                     for k, v in d.items():
                         stats_acc[f"{k}/{g}"].append(w * v)
                 if epoch == 0 and (n == len(parts) - 1 or parts[n + 1][3] != i):
-                    now = _flat_grad(params)  # group i's token-mean gradient:
+                    now = _flat_grad(params)  # scaled to group i's token-mean gradient
                     noise.add((now - before) * (total_tokens / group_tokens[i]))
                     before = now
             torch.nn.utils.clip_grad_norm_(self.policy.model.parameters(), self.cfg.max_grad_norm)

@@ -41,6 +41,7 @@ learner:
     episodes_per_task: 900
     train_scenes: 300
     time_budget_min: 28.0
+    max_steps: 20000  # the time budget ends training (~6000 steps on 2 cores), not this cap
     lr: 1.0e-3
     history_grad: false
     pack_len: 320
