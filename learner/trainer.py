@@ -183,6 +183,11 @@ class GradientNoise:
     signal-to-noise ratio of an update of ``n`` groups: well below 1, the step is mostly noise.
     One update's estimate is noisy (``grad_signal`` may be negative); average ``grad_signal``
     and ``grad_noise`` over iterations before taking their ratio (:func:`noise_scale`).
+    The learner draws an iteration's seeds without replacement from a finite pool (distinct
+    scenes, mostly its N mixed entries), which makes two groups' expected gradients slightly
+    anti-correlated: ``grad_signal`` then estimates ``|G|^2 - tr(Sigma_seeds) / (N - 1)``,
+    where ``Sigma_seeds`` is the spread of the per-seed expected gradients. A mean signal
+    below 0 says the gradient common to the pool is smaller than that spread allows to see.
     Only the running sum and one scalar are kept, whatever ``n``: with the trainer's
     snapshot of the accumulated gradient, the cost is two float32 copies of the gradient.
     """
@@ -209,18 +214,29 @@ class GradientNoise:
         return out
 
 
-def noise_scale(rows: list[dict]) -> float | None:
-    """Gradient noise scale in groups: mean ``grad_noise`` over mean ``grad_signal``.
+def noise_scale(rows: list[dict]) -> dict[str, float | int | None]:
+    """The gradient noise scale of a run: mean ``grad_noise`` over mean ``grad_signal``.
 
     ``rows`` are per-iteration metrics (``metrics.jsonl``); rows without the two keys are
-    skipped. None when there are none or the mean signal is not positive (the gradient is
-    then indistinguishable from noise at this many iterations).
+    skipped.
+
+    Returns:
+        ``iterations`` (rows used), ``signal_mean``, ``noise_mean`` (None without rows) and
+        ``groups``: the noise scale in groups, None when the mean signal is not positive
+        (the gradient common to the pool is then too small to be seen over this many
+        iterations: the noise scale is larger than any value the data could show).
     """
     pairs = [(r["grad_signal"], r["grad_noise"]) for r in rows if "grad_signal" in r]
     if not pairs:
-        return None
+        return {"iterations": 0, "signal_mean": None, "noise_mean": None, "groups": None}
     signal = float(np.mean([p[0] for p in pairs]))
-    return float(np.mean([p[1] for p in pairs])) / signal if signal > 0 else None
+    noise = float(np.mean([p[1] for p in pairs]))
+    return {
+        "iterations": len(pairs),
+        "signal_mean": signal,
+        "noise_mean": noise,
+        "groups": noise / signal if signal > 0 else None,
+    }
 
 
 def iteration_metrics(results: list[RolloutResult]) -> dict[str, float]:

@@ -449,12 +449,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``navrl``; returns the exit status (2 for a bad config or argument)."""
+    from rl_service.launch import FleetError
     from rl_service.parallel import WorkerFailed
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, FileNotFoundError, ValueError, WorkerFailed) as exc:
+    except (ConfigError, FileNotFoundError, ValueError, WorkerFailed, FleetError) as exc:
         print(f"navrl: error: {exc}", file=sys.stderr)
         return 2
 

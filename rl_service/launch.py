@@ -8,7 +8,7 @@ taken from ``$NAVRL_FLEET_KEY`` or generated into ``<run_dir>/fleet.key`` (mode 
 ``down`` shuts supervisord down (each process stops cleanly on SIGINT).
 
 Offers:
-    render_supervisord, up, down.
+    render_supervisord, up, down, FleetError.
 """
 
 from __future__ import annotations
@@ -24,7 +24,12 @@ from string import Template
 
 from rl_service.config import NavrlConfig
 
-__all__ = ["down", "render_supervisord", "up"]
+__all__ = ["FleetError", "down", "render_supervisord", "up"]
+
+
+class FleetError(RuntimeError):
+    """supervisord could not start or stop the fleet (the message says which and why)."""
+
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "deploy" / "supervisor"
 
@@ -139,15 +144,29 @@ def down(run_dir: str | Path, timeout_s: float = 60.0) -> None:
     """Stop the fleet of a run folder and wait until supervisord has exited.
 
     Every program gets SIGINT (and stops cleanly); supervisord exits after them.
+    supervisorctl's own words go to stderr: the stdout of ``navrl quickstart`` is its JSON
+    report.
+
+    Raises:
+        FileNotFoundError: No fleet was started in ``run_dir``.
+        FleetError: supervisorctl could not shut it down (its message is in the error), or
+            supervisord still runs ``timeout_s`` after the shutdown.
     """
     path = Path(run_dir).resolve() / "supervisord.conf"
     if not path.is_file():
         raise FileNotFoundError(f"no supervisord.conf in {run_dir}: was the fleet started there?")
     pid_file = path.parent / "supervisord.pid"
     pid = int(pid_file.read_text()) if pid_file.is_file() else None
-    subprocess.run(
-        [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(path), "shutdown"], check=True
+    done = subprocess.run(
+        [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(path), "shutdown"],
+        capture_output=True,
+        text=True,
     )
+    said = (done.stdout + done.stderr).strip()
+    if done.returncode:
+        raise FleetError(f"supervisorctl shutdown for {path} failed ({done.returncode}): {said}")
+    if said:  # supervisorctl's "Shut down": to stderr, so stdout stays the command's report
+        print(f"navrl down: {said}", file=sys.stderr)
     deadline = time.monotonic() + timeout_s
     while pid is not None and time.monotonic() < deadline:  # shutdown returns before it is done
         try:
@@ -156,4 +175,4 @@ def down(run_dir: str | Path, timeout_s: float = 60.0) -> None:
             return
         time.sleep(0.1)
     if pid is not None:
-        raise TimeoutError(f"supervisord (pid {pid}) still running {timeout_s} s after shutdown")
+        raise FleetError(f"supervisord (pid {pid}) still running {timeout_s} s after shutdown")

@@ -133,9 +133,8 @@ def run_quickstart(
         "after_mean_sr": after["mean_SR"],
         "plots": [str(p) for p in plots],
         # groups per update at which the policy gradient's signal equals its noise; far
-        # above batch_seeds, updates are mostly noise (learner.trainer.gradient_noise)
-        "grad_noise_scale_groups": scale,
-        "batch_seeds": cfg.learner.grpo.batch_seeds,
+        # above batch_seeds, updates are mostly noise (learner.trainer.GradientNoise)
+        "gradient_noise": {**scale, "batch_seeds": cfg.learner.grpo.batch_seeds},
     }
     (run / "quickstart.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -25,6 +25,16 @@ def test_bad_config_is_a_clear_error_with_status_2(capsys, tmp_path):
     assert "not found" in capsys.readouterr().err
 
 
+def test_down_of_a_fleet_that_is_not_running_is_a_clear_error(capsys, tmp_path):
+    assert main(["down", str(tmp_path)]) == 2  # never started here
+    assert "no supervisord.conf" in capsys.readouterr().err
+    sock = tmp_path / "gone.sock"
+    (tmp_path / "supervisord.conf").write_text(f"[supervisorctl]\nserverurl=unix://{sock}\n")
+    assert main(["down", str(tmp_path)]) == 2  # started once, supervisord gone since
+    out, err = capsys.readouterr()
+    assert "supervisorctl shutdown" in err and str(sock) in err and out == ""
+
+
 def test_bench_rvq_small(capsys, tmp_path):
     out = tmp_path / "rvq.json"
     sets = [

@@ -172,9 +172,13 @@ def test_gradient_noise_hand_computed():
     assert got["grad_noise"] == pytest.approx(2.0)
     assert got["grad_snr"] == pytest.approx(3 * (26 / 6) / 2.0)
     rows = [{"grad_signal": 1.0, "grad_noise": 4.0}, {"grad_signal": 3.0, "grad_noise": 8.0}, {}]
-    assert noise_scale(rows) == pytest.approx(6.0 / 2.0)  # ratio of the means, not of rows
-    assert noise_scale([{"grad_signal": -1.0, "grad_noise": 4.0}]) is None
-    assert noise_scale([{"kl": 0.1}]) is None
+    got = noise_scale(rows)
+    assert got["groups"] == pytest.approx(6.0 / 2.0)  # ratio of the means, not of rows
+    assert got["iterations"] == 2 and got["signal_mean"] == 2.0 and got["noise_mean"] == 6.0
+    assert noise_scale([{"grad_signal": -1.0, "grad_noise": 4.0}])["groups"] is None
+    assert noise_scale([{"kl": 0.1}]) == {
+        "iterations": 0, "signal_mean": None, "noise_mean": None, "groups": None
+    }  # fmt: skip
 
 
 def test_trainer_measures_each_groups_gradient():

@@ -11,7 +11,8 @@
 # 900 oracle episodes per task family over 300 train scenes (~39k samples, ~6 min with 3
 # workers on 2 cores), then 28 minutes of SFT of the compact policy (1.1 M parameters: on
 # a 2-core CPU it sees ~3x the samples of the small preset in the same time, which is what
-# moved the held-out loss in side-by-side 6-minute runs). History frames are encoded without
+# moved the held-out loss in side-by-side 6-minute runs; max_steps is raised so the budget,
+# not the step cap, ends it). History frames are encoded without
 # gradients (the current view still trains the encoder); rows pack two samples.
 # The saved policy's stop logit is shifted from the 2%-capped stop prior to the natural
 # one (learner.sft.stop_prior: natural; +0.98 on this data): greedy val-unseen mean SR 1.1%
@@ -28,6 +29,10 @@
 # batch size does not yet improve on SFT here (VLN loses most). Sampling the rollouts at
 # inference.temperature 0.5 (G 8, 16 iterations; another SFT checkpoint, 4.4% on 60
 # episodes) did not either: 2.8 / 2.8 / 3.9% over 3 seeds, with more tracking collisions.
+# Why (measured with the learner's grad_signal / grad_noise, see README "Is the batch big
+# enough?"): the gradient the groups share is not distinguishable from zero at 8 or at 32
+# seeds per update (noise ~10 per group; noise scale >= ~90 groups), so each update is
+# mostly noise; the paper's B 32 x G 8 (12 iterations) gave 4.4% -> 2.8% too.
 policy:
   preset: compact
 sim:
