@@ -441,7 +441,7 @@ def build_parser() -> argparse.ArgumentParser:
     endpoints(p)
     p.set_defaults(func=_cmd_status)
 
-    p = sub.add_parser("plot", help="reward / success / KL curves of a run as PNG")
+    p = sub.add_parser("plot", help="reward / success / KL / grad_snr curves of a run as PNG")
     p.add_argument("run", type=Path, metavar="RUN")
     p.set_defaults(func=_cmd_plot)
     return parser

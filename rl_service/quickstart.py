@@ -125,7 +125,7 @@ def run_quickstart(
     after = _eval(cfg, rl_ckpt, tok, run / "eval_rl", eval_episodes)
     plots = plot_run(run)
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
-    scale = noise_scale(records)
+    noise = noise_scale(records)
     summary = {
         "before_sr": {t: before[t]["SR"] for t in ("vln", "objectnav", "tracking")},
         "after_sr": {t: after[t]["SR"] for t in ("vln", "objectnav", "tracking")},
@@ -134,7 +134,7 @@ def run_quickstart(
         "plots": [str(p) for p in plots],
         # groups per update at which the policy gradient's signal equals its noise; far
         # above batch_seeds, updates are mostly noise (learner.trainer.GradientNoise)
-        "gradient_noise": {**scale, "batch_seeds": cfg.learner.grpo.batch_seeds},
+        "gradient_noise": {**noise, "batch_seeds": cfg.learner.grpo.batch_seeds},
     }
     (run / "quickstart.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -89,7 +89,7 @@ def follow(
 
 
 def plot_run(run: str | Path) -> list[Path]:
-    """Write reward, success, KL and gradient-cosine curves of ``run/metrics.jsonl`` as PNGs.
+    """Write the reward, success, KL and grad_snr curves of ``run/metrics.jsonl`` as PNGs.
 
     ``grad_snr`` is the signal-to-noise ratio of each update's policy gradient
     (:class:`learner.trainer.GradientNoise`): well below 1, the update is mostly noise.
