@@ -244,6 +244,28 @@ def _cmd_pool(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_probe_grad(args: argparse.Namespace) -> int:
+    from learner.probe import probe_gradient
+
+    cfg = load_config(args.config, args.overrides)
+    report = probe_gradient(
+        cfg,
+        args.checkpoint,
+        args.tokenizer,
+        args.pool,
+        args.iterations,
+        tuple(args.bins.split(",")),
+        args.lr,
+        args.seed,
+    )
+    text = json.dumps(report, indent=2)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    print(json.dumps(report["summary"], indent=2) if args.out is not None else text)
+    return 0
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     from rl_service.launch import up
 
@@ -424,6 +446,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="processes, one family each")
     _add_config_args(p)
     p.set_defaults(func=_cmd_pool)
+
+    p = sub.add_parser(
+        "probe-grad",
+        help="GRPO gradient signal and noise of a policy on fixed seeds, in one process",
+    )
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--tokenizer", type=Path, required=True)
+    p.add_argument("--pool", type=Path, required=True)
+    p.add_argument("--iterations", type=int, default=8)
+    p.add_argument("--bins", default="mixed", help="comma-separated pool bins to draw from")
+    p.add_argument("--lr", type=float, default=0.0, help="0: measure without training")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="write the full report here")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_probe_grad)
 
     p = sub.add_parser("up", help="start a fleet under supervisord from a config")
     p.add_argument("config_file", type=Path, metavar="CONFIG")

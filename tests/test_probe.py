@@ -1,0 +1,90 @@
+"""``navrl probe-grad``: the GRPO gradient's signal and noise on fixed seeds, in one process."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import pytest
+import torch
+
+from learner.pool import PoolEntry, save_pool
+from rl_service.cli import main
+from rl_service.config import load_config
+from rl_service.motion import synthetic_chunks
+from rl_service.policy import NavVLM, TorchPolicy, save_policy
+from rl_service.rvq import RVQTokenizer
+from rl_service.tokens import Vocabulary
+
+SETS = [
+    "policy.preset=tiny",
+    "rvq.codebook_size=16",
+    "tokens.codebook_size=16",
+    "sim.max_steps=4",
+    "rewards.vln.t0=4",
+    "learner.grpo.group_size=2",
+    "learner.grpo.batch_seeds=2",
+    "learner.grpo.decisions_per_episode=4",
+]
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    d = tmp_path_factory.mktemp("probe")
+    cfg = load_config(None, SETS)
+    tok = RVQTokenizer.fit(synthetic_chunks(500), codebook_size=16, iters=2, refine_rounds=0)
+    tok.save(d / "rvq.safetensors")
+    vocab = Vocabulary.from_config(cfg.tokens)
+    torch.manual_seed(0)
+    policy = TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history)
+    save_policy(policy, d / "sft.safetensors", tok.codebook_hash)
+    scenes = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
+    entries = [
+        PoolEntry("objectnav", s, hashlib.sha256(s.encode()).hexdigest()[:16], 7 + i, won, 2)
+        for i, (s, won) in enumerate(zip(scenes, (1, 1, 0), strict=True))
+    ]  # two mixed entries, one never-solved
+    save_pool(entries, d / "pool.json")
+    other = RVQTokenizer.fit(synthetic_chunks(500, seed=1), codebook_size=16, iters=2)
+    other.save(d / "other.safetensors")
+    return d
+
+
+def _args(d, *extra):
+    argv = [
+        "probe-grad",
+        "--checkpoint",
+        str(d / "sft.safetensors"),
+        "--pool",
+        str(d / "pool.json"),
+    ]
+    for s in SETS:
+        argv += ["--set", s]
+    return argv + list(extra)
+
+
+def test_probe_measures_each_iteration_without_changing_the_policy(assets, tmp_path, capsys):
+    out = tmp_path / "probe.json"
+    argv = _args(assets, "--tokenizer", str(assets / "rvq.safetensors"), "--iterations", "2")
+    assert main([*argv, "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert json.loads(capsys.readouterr().out) == report["summary"]
+    assert sorted(s["seed"] for s in report["seeds"]) == [7, 8]  # the mixed bin only
+    rows = report["rows"]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    for r in rows:
+        assert r["kl"] == pytest.approx(0.0, abs=1e-9)  # lr 0: still the reference policy
+        assert r["ratio_mean"] == pytest.approx(1.0, abs=1e-4)
+        assert r["grad_noise"] > 0 and "grad_signal" in r and r["decisions"] >= 4  # 2 x 2 eps
+    summary = report["summary"]
+    assert summary["iterations"] == 2 and summary["batch_seeds"] == 2 and summary["lr"] == 0.0
+    mean = sum(r["grad_signal"] for r in rows) / 2
+    assert summary["signal_mean"] == pytest.approx(mean)
+
+
+def test_probe_refuses_an_unknown_bin_and_another_tokenizer(assets, capsys):
+    tok = ["--tokenizer", str(assets / "rvq.safetensors"), "--iterations", "1"]
+    assert main(_args(assets, *tok, "--bins", "mixed,sometimes")) == 2
+    assert "unknown bins ['sometimes']" in capsys.readouterr().err
+    other = ["--tokenizer", str(assets / "other.safetensors"), "--iterations", "1"]
+    assert main(_args(assets, *other)) == 2
+    assert "other.safetensors" in capsys.readouterr().err
