@@ -6,7 +6,7 @@ draw B seeds with pairwise-distinct scenes, mixed ones dominating and a small co
 share of each extreme.
 
 Offers:
-    PoolEntry, build_pool, save_pool, load_pool, sample_seeds, bin_counts.
+    PoolEntry, build_pool, save_pool, load_pool, sample_seeds, bin_counts, group_jobs.
 """
 
 from __future__ import annotations
@@ -19,12 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from rl_service.interfaces import EpisodeSamplingError
+from rl_service.messages import RolloutJob
 
 __all__ = [
     "BINS",
     "PoolEntry",
     "bin_counts",
     "build_pool",
+    "group_jobs",
     "load_pool",
     "sample_seeds",
     "save_pool",
@@ -138,3 +140,41 @@ def sample_seeds(
         used.add(entry.scene_id)
         out.append(entry)
     return out
+
+
+def group_jobs(
+    entries: list[PoolEntry],
+    iteration: int,
+    cfg,
+    version: int,
+    codebook: str,
+    tag: str = "it",
+) -> list[RolloutJob]:
+    """One sampling job of all G rollouts per drawn entry (``learner.grpo.group_size``).
+
+    Args:
+        entries: The iteration's seeds (:func:`sample_seeds`).
+        iteration: Learner iteration the jobs belong to.
+        cfg: The run's config (G, ``inference.prefix_len``).
+        version: The policy version the learner expects to be served.
+        codebook: The served policy's RVQ codebook hash (workers refuse another tokenizer).
+        tag: Job id prefix: ``<tag><iteration>-<k>-<seed>``.
+    """
+    g = cfg.learner.grpo.group_size
+    return [
+        RolloutJob(
+            job_id=f"{tag}{iteration}-{k}-{e.seed}",
+            iteration=iteration,
+            seed=e.seed,
+            task=e.task,
+            scene_id=e.scene_id,
+            scene_hash=e.scene_hash,
+            group_size=g,
+            group_indices=tuple(range(g)),
+            policy_version=version,
+            prefix_len=cfg.inference.prefix_len,
+            sample=True,
+            codebook_hash=codebook,
+        )
+        for k, e in enumerate(entries)
+    ]

@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.pool import BINS, load_pool, sample_seeds
+from learner.pool import BINS, group_jobs, load_pool, sample_seeds
 from learner.trainer import GRPOTrainer, iteration_metrics, noise_scale
 from rl_service.config import NavrlConfig
-from rl_service.messages import InferenceReply, RolloutJob, decode, encode
+from rl_service.messages import InferenceReply, decode, encode
 from rl_service.policy import check_codebook, codebook_hash, load_policy
 from rl_service.rvq import RVQTokenizer
 from rl_service.tokens import Vocabulary
@@ -102,21 +102,7 @@ def probe_gradient(
     for it in range(iterations):
         t0 = time.perf_counter()
         results = []
-        for k, e in enumerate(draw):
-            job = RolloutJob(
-                job_id=f"probe{it}-{k}",
-                iteration=it,
-                seed=e.seed,
-                task=e.task,
-                scene_id=e.scene_id,
-                scene_hash=e.scene_hash,
-                group_size=g.group_size,
-                group_indices=tuple(range(g.group_size)),
-                policy_version=0,
-                prefix_len=cfg.inference.prefix_len,
-                sample=True,
-                codebook_hash=digest,
-            )
+        for job in group_jobs(draw, it, cfg, 0, digest, tag="probe"):
             results += run_job(job, sims, infer, tok, vocab, "probe")
         t1 = time.perf_counter()
         stats = trainer.update(results)

@@ -29,14 +29,13 @@ import numpy as np
 import torch
 
 from learner.dispatcher import Dispatcher
-from learner.pool import bin_counts, load_pool, sample_seeds
+from learner.pool import bin_counts, group_jobs, load_pool, sample_seeds
 from learner.trainer import GRPOTrainer, iteration_metrics
 from rl_service.config import NavrlConfig
 from rl_service.keys import ROLE_LEARNER, ROLE_SIM_WORKER, Keys
 from rl_service.messages import (
     JobFailure,
     MessageError,
-    RolloutJob,
     RolloutResult,
     StatusRecord,
     decode,
@@ -244,23 +243,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                 },
                 rng,
             )
-            jobs = [
-                RolloutJob(
-                    job_id=f"it{it}-{k}-{e.seed}",
-                    iteration=it,
-                    seed=e.seed,
-                    task=e.task,
-                    scene_id=e.scene_id,
-                    scene_hash=e.scene_hash,
-                    group_size=g.group_size,
-                    group_indices=tuple(range(g.group_size)),
-                    policy_version=version,
-                    prefix_len=cfg.inference.prefix_len,
-                    sample=True,
-                    codebook_hash=codebook,
-                )
-                for k, e in enumerate(entries)
-            ]
+            jobs = group_jobs(entries, it, cfg, version, codebook)
             disp = Dispatcher(cfg.learner.job_timeout_s, max_attempts=cfg.learner.max_job_attempts)
             pending = list(disp.submit(jobs))
             got: list[RolloutResult] = []
