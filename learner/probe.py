@@ -123,10 +123,13 @@ def probe_gradient(
                 file=sys.stderr,
                 flush=True,
             )
-    summary = {**noise_scale(rows), "batch_seeds": g.batch_seeds, "group_size": g.group_size}
-    summary["lr"] = lr
     return {
         "seeds": [{"task": e.task, "scene_id": e.scene_id, "seed": e.seed} for e in draw],
         "rows": rows,
-        "summary": summary,
+        "summary": {
+            **noise_scale(rows),
+            "batch_seeds": g.batch_seeds,
+            "group_size": g.group_size,
+            "lr": lr,
+        },
     }

@@ -111,8 +111,6 @@ class GRPOTrainer:
                     group_tokens[i] += len(steps)
             before = None  # the accumulated gradient before the current group (first epoch)
             for n, (r, steps, a, i) in enumerate(parts):
-                if epoch == 0 and n == 0:
-                    before = _flat_grad(params)
                 tokens = torch.from_numpy(r.tokens[steps].astype(np.int64))  # [n, 5]
                 mask = tokens >= 0
                 safe = torch.where(mask, tokens, torch.zeros_like(tokens))
@@ -147,7 +145,8 @@ class GRPOTrainer:
                         stats_acc[f"{k}/{g}"].append(w * v)
                 if epoch == 0 and (n == len(parts) - 1 or parts[n + 1][3] != i):
                     now = _flat_grad(params)  # scaled to group i's token-mean gradient
-                    noise.add((now - before) * (total_tokens / group_tokens[i]))
+                    own = now if before is None else now - before
+                    noise.add(own * (total_tokens / group_tokens[i]))
                     before = now
             torch.nn.utils.clip_grad_norm_(self.policy.model.parameters(), self.cfg.max_grad_norm)
             self.opt.step()

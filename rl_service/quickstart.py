@@ -61,7 +61,7 @@ def run_quickstart(
     from learner.tokenizer_fit import fit_tokenizer
     from learner.trainer import noise_scale
     from rl_service.launch import down, up
-    from rl_service.status import plot_run
+    from rl_service.status import plot_run, read_metrics
 
     if config_path is None:
         config_path = QUICKSTART_CONFIG
@@ -124,8 +124,7 @@ def run_quickstart(
     _log("evaluating the RL policy on val-unseen")
     after = _eval(cfg, rl_ckpt, tok, run / "eval_rl", eval_episodes)
     plots = plot_run(run)
-    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
-    noise = noise_scale(records)
+    noise = noise_scale(read_metrics(run))
     summary = {
         "before_sr": {t: before[t]["SR"] for t in ("vln", "objectnav", "tracking")},
         "after_sr": {t: after[t]["SR"] for t in ("vln", "objectnav", "tracking")},

@@ -1,7 +1,7 @@
 """``navrl status`` (live table from the status topic) and ``navrl plot`` (curves from a run).
 
 Offers:
-    follow, format_table, plot_run.
+    follow, format_table, plot_run, read_metrics.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from rl_service.keys import Keys
 from rl_service.messages import MessageError, StatusRecord, decode
 from rl_service.transport import open_session
 
-__all__ = ["follow", "format_table", "plot_run"]
+__all__ = ["follow", "format_table", "plot_run", "read_metrics"]
 
 COLUMNS = {
     "sim_worker": ("jobs", "episodes", "decisions", "scene_switches", "resident_scene", "errors"),
@@ -88,6 +88,18 @@ def follow(
     return 0
 
 
+def read_metrics(run: str | Path) -> list[dict]:
+    """The learner's per-iteration records of a run (``run/metrics.jsonl``), in order.
+
+    Raises:
+        FileNotFoundError: The run folder has no ``metrics.jsonl``.
+    """
+    path = Path(run) / "metrics.jsonl"
+    if not path.is_file():
+        raise FileNotFoundError(f"no metrics.jsonl in {run}")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
 def plot_run(run: str | Path) -> list[Path]:
     """Write the reward, success, KL and grad_snr curves of ``run/metrics.jsonl`` as PNGs.
 
@@ -101,10 +113,7 @@ def plot_run(run: str | Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     run = Path(run)
-    path = run / "metrics.jsonl"
-    if not path.is_file():
-        raise FileNotFoundError(f"no metrics.jsonl in {run}")
-    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    recs = read_metrics(run)
     it = [r["iteration"] for r in recs]
     out = []
     for name, prefix in (
