@@ -252,7 +252,8 @@ class TorchPolicy:
         pos = torch.cat(
             [ctx.pos, ctx.pos[:, -1:] + torch.arange(1, n, device=tokens.device)], dim=1
         )
-        logits = self.model(x, pos, _causal_mask(valid))[:, ctx.emb.shape[1] - 1 :]  # [B, n, V]
+        h = self.model.hidden(x, pos, _causal_mask(valid))[:, ctx.emb.shape[1] - 1 :]
+        logits = self.model.head(h)  # [B, n, V]
         lp = self._logprobs(logits, torch.arange(n), temperature)  # [B, n, V]
         return lp.gather(2, tokens[..., None])[..., 0]
 
@@ -260,6 +261,11 @@ class TorchPolicy:
         self, seqs: list[torch.Tensor], tokens: torch.Tensor, pack_len: int
     ) -> torch.Tensor:
         """Teacher-forced log-probs with sequence packing (the SFT path).
+
+        Samples are packed greedily, in order, into rows of about ``pack_len`` tokens with a
+        block-diagonal causal mask; all rows go through the transformer as one batch (rows
+        shorter than the longest are padded at the end, and the pads are masked), and the LM
+        head is applied at the decision positions only.
 
         Args:
             seqs: Per-sample context embeddings ``[L_i, d]``.
@@ -279,27 +285,35 @@ class TorchPolicy:
                 used = 0
             rows[-1].append(i)
             used += need
-        out = torch.empty(len(seqs), n)
-        out_list: list[tuple[int, torch.Tensor]] = []
-        for members in rows:
-            parts, segs, poss, ends = [], [], [], []
-            offset = 0
+        parts, segs, poss, ends = [], [], [], []  # per row; ends = (row, offset, sample)
+        for r, members in enumerate(rows):
+            row_parts, row_segs, row_pos, offset = [], [], [], 0
             for k, i in enumerate(members):
                 s = torch.cat([seqs[i], self.model.tok(tokens[i, :-1])])
-                parts.append(s)
-                segs.append(torch.full((s.shape[0],), k))
+                row_parts.append(s)
+                row_segs.append(torch.full((s.shape[0],), k))
                 ctx_pos = self._positions(seqs[i].shape[0])
-                poss.append(torch.cat([ctx_pos, ctx_pos[-1] + torch.arange(1, n)]))
-                ends.append(offset + seqs[i].shape[0] - 1)
+                row_pos.append(torch.cat([ctx_pos, ctx_pos[-1] + torch.arange(1, n)]))
+                ends.append((r, offset + seqs[i].shape[0] - 1, i))
                 offset += s.shape[0]
-            x = torch.cat(parts)[None]
-            seg = torch.cat(segs)
-            length = seg.shape[0]
-            same = seg[:, None] == seg[None, :]
-            mask = (same & torch.ones(length, length, dtype=torch.bool).tril())[None, None]
-            logits = self.model(x, torch.cat(poss)[None], mask)[0]  # [length, V]
-            for k, i in enumerate(members):
-                lp = self._logprobs(logits[ends[k] : ends[k] + n], torch.arange(n))
-                out_list.append((i, lp.gather(1, tokens[i][:, None])[:, 0]))
-        out = torch.stack([lp for _, lp in sorted(out_list, key=lambda t: t[0])])
-        return out
+            parts.append(torch.cat(row_parts))
+            segs.append(torch.cat(row_segs))
+            poss.append(torch.cat(row_pos))
+        length = max(p.shape[0] for p in parts)
+        d = parts[0].shape[1]
+        x = parts[0].new_zeros(len(rows), length, d)
+        pos = torch.zeros(len(rows), length, dtype=torch.long)
+        seg = torch.full((len(rows), length), -1)  # -1: padding at a row's end
+        for r in range(len(rows)):
+            m = parts[r].shape[0]
+            x[r, :m], pos[r, :m], seg[r, :m] = parts[r], poss[r], segs[r]
+        causal = torch.ones(length, length, dtype=torch.bool).tril()
+        mask = (seg[:, :, None] == seg[:, None, :]) & causal  # pads attend to pads before them
+        h = self.model.hidden(x, pos, mask[:, None])  # [R, length, d]
+        row = torch.tensor([r for r, _, _ in ends]).repeat_interleave(n)
+        at = torch.cat([torch.arange(e, e + n) for _, e, _ in ends])
+        logits = self.model.head(h[row, at]).view(len(ends), n, -1)  # decision positions only
+        lp = self._logprobs(logits, torch.arange(n))  # [N, n, V]
+        order = torch.tensor([i for _, _, i in ends])
+        picked = lp.gather(2, tokens[order][..., None])[..., 0]
+        return picked[torch.argsort(order)]

@@ -167,10 +167,18 @@ class NavVLM(nn.Module):
             pos: ``[B, L]`` position ids.
             mask: ``[B, 1, L, L]`` bool attention mask (True = attend).
         """
+        return self.head(self.hidden(x, pos, mask))
+
+    def hidden(self, x: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Final normalised hidden states ``[B, L, d]``; ``head`` of them is :meth:`forward`.
+
+        Teacher forcing reads logits at a few decision positions only: applying the LM head
+        there instead of at every context position saves its ``L x d x V`` matmul.
+        """
         h = x + self.pos(pos)
         for blk in self.blocks:
             h, _ = blk(h, mask)
-        return self.head(self.ln_f(h))
+        return self.ln_f(h)
 
     def prefill(
         self, x: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor
