@@ -1,7 +1,10 @@
 """Evaluation harness: run a policy in the simulator and tabulate the paper's metrics.
 
 Tables per task family: VLN (NE, OS, SR, SPL, nDTW), ObjectNav (SR, SPL per seen / synonym /
-unseen vocabulary), Tracking (SR, TR, CR for STT and DT), as markdown and JSON, plus the
+unseen vocabulary), Tracking (SR, TR, CR for STT and DT, with the share of episodes that ended
+on contact with a person and on losing the target), as markdown and JSON. VLN and ObjectNav
+also split SR by whether the goal can be seen from the episode's start spot at some heading
+(``visible``) or not (``hidden``: finding it needs exploration). Plus the
 scene-type x instruction-type success matrix of VLN as a PNG heatmap with counts in every
 cell (the paper's INSIGHT-Bench figure). Episodes are seeds ``0..n-1`` of the split's scene
 rotation, so every policy meets the same episodes.
@@ -131,6 +134,19 @@ def _mean(records: list[dict], key: str) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
+def _goal_split(records: list[dict]) -> dict[str, Any]:
+    """SR of the episodes whose goal is in view from the start spot (``visible``) and the rest.
+
+    Episodes whose goal cannot be seen from where they start (at any heading) need
+    exploration; the split tells perception-and-approach failures from search failures.
+    """
+    out: dict[str, Any] = {}
+    for name, flag in (("visible", 1.0), ("hidden", 0.0)):
+        sub = [x for x in records if x.get("goal_from_start") == flag]
+        out[name] = {"episodes": len(sub), "SR": _mean(sub, "success"), "OS": _mean(sub, "os")}
+    return out
+
+
 def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
     """Tables from per-episode records (see :func:`run_episodes`)."""
     out: dict[str, Any] = {}
@@ -143,6 +159,7 @@ def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
             "SPL": _mean(r, "spl"),
             "nDTW": _mean(r, "ndtw"),
         }
+        out["vln"]["goal_from_start"] = _goal_split(r)
         cells = defaultdict(list)
         for rec in r:
             cells[(rec["scene_type"], rec["episode_type"])].append(rec["success"])
@@ -156,6 +173,7 @@ def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
             "SR": _mean(r, "success"),
             "SPL": _mean(r, "spl"),
             "OS": _mean(r, "os"),
+            "goal_from_start": _goal_split(r),
         }
         for split in ("seen", "synonym", "unseen"):
             sub = [x for x in r if x["episode_type"] == split]
@@ -172,6 +190,8 @@ def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
             "SR": _mean(r, "success"),
             "TR": _mean(r, "tr"),
             "CR": _mean(r, "cr"),
+            "CR_person": _mean(r, "collision_person"),
+            "lost": _mean(r, "lost"),
         }
         for variant in ("stt", "dt"):
             sub = [x for x in r if x["episode_type"] == variant]
@@ -180,6 +200,8 @@ def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
                 "SR": _mean(sub, "success"),
                 "TR": _mean(sub, "tr"),
                 "CR": _mean(sub, "cr"),
+                "CR_person": _mean(sub, "collision_person"),
+                "lost": _mean(sub, "lost"),
             }
     out["mean_SR"] = float(np.mean([out[t]["SR"] for t in records_by_task]))
     return out
@@ -187,6 +209,21 @@ def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
 
 def _fmt(x: float, pct: bool = True) -> str:
     return "-" if x != x else (f"{100 * x:.1f}" if pct else f"{x:.2f}")
+
+
+_TRACK_COLS = ("SR", "TR", "CR", "CR_person", "lost")
+
+
+def _goal_lines(name: str, table: dict[str, Any]) -> list[str]:
+    """Markdown rows of the goal-from-start split (none for tables without it)."""
+    split = table.get("goal_from_start")
+    if not split:
+        return []
+    lines = [f"| {name}: goal from the start spot | SR | OS | episodes |", "|---|---|---|---|"]
+    for k, label in (("visible", "in view at some heading"), ("hidden", "not in view")):
+        u = split[k]
+        lines.append(f"| {label} | {_fmt(u['SR'])} | {_fmt(u['OS'])} | {u['episodes']} |")
+    return [*lines, ""]
 
 
 def markdown(tables: dict[str, Any], title: str = "") -> str:
@@ -200,6 +237,7 @@ def markdown(tables: dict[str, Any], title: str = "") -> str:
             f"| {t['episodes']} ep | {_fmt(t['NE'], False)} | {_fmt(t['OS'])} | "
             f"{_fmt(t['SR'])} | {_fmt(t['SPL'])} | {_fmt(t['nDTW'])} |",
             "",
+            *_goal_lines("VLN", t),
         ]
     if "objectnav" in tables:
         t = tables["objectnav"]
@@ -207,15 +245,17 @@ def markdown(tables: dict[str, Any], title: str = "") -> str:
         for split, u in [*((k, t[k]) for k in ("seen", "synonym", "unseen")), ("all", t)]:
             cells = " | ".join(_fmt(u[k]) for k in ("SR", "SPL", "OS"))
             lines.append(f"| {split} | {cells} | {u['episodes']} |")
-        lines.append("")
+        lines += ["", *_goal_lines("ObjectNav", t)]
     if "tracking" in tables:
         t = tables["tracking"]
-        lines += ["| Tracking | SR | TR | CR | episodes |", "|---|---|---|---|---|"]
+        lines += [
+            "| Tracking | SR | TR | CR | CR (person) | lost | episodes |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for v in ("STT", "DT"):
             u = t[v]
-            lines.append(
-                f"| {v} | {_fmt(u['SR'])} | {_fmt(u['TR'])} | {_fmt(u['CR'])} | {u['episodes']} |"
-            )
+            cells = " | ".join(_fmt(u.get(k, float("nan"))) for k in _TRACK_COLS)
+            lines.append(f"| {v} | {cells} | {u['episodes']} |")
         lines.append("")
     lines.append(f"Mean SR over task families: {_fmt(tables['mean_SR'])}%")
     return "\n".join(lines) + "\n"

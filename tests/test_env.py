@@ -94,3 +94,41 @@ def test_token_mode_decodes_codes_and_stop():
     with pytest.raises(ValueError, match="family indices"):
         env.reset(seed=1)
         env.step(np.array([999, 0, 0, 0, 0]))
+
+
+@pytest.mark.parametrize("task", ["vln", "objectnav"])
+def test_goal_visibility_at_start_agrees_with_the_oracle_labels(task):
+    """The start flags: the first view is the oracle's opos label; the spot check turns back."""
+    from sim_worker.env import NavEnv
+
+    env = NavEnv(task=task, split="val_unseen", num_scenes=5, oracle_labels=True)
+    cells = env.vocab.grid_rows * env.vocab.grid_cols
+    kinds = set()
+    for seed in range(12):
+        _, info = env.reset(seed=seed)
+        first, from_spot = env.task.goal_at_start
+        assert first == (info["oracle"]["opos"] < cells)  # same projection and occlusion test
+        assert from_spot or not first
+        kinds.add((first, from_spot))
+        pose = env.sim.pose()
+        assert env.task.goal_visibility() == (first, from_spot)
+        assert np.array_equal(env.sim.pose(), pose)  # the spot check puts the robot back
+        if from_spot and not first:  # seen only at another heading: turn there, then it is in view
+            for k in range(1, 12):
+                env.sim.set_pose(pose + np.array([0.0, 0.0, 2 * np.pi * k / 12]))
+                if env.task.goal_in_view():
+                    break
+            else:
+                pytest.fail("goal_visibility saw the goal at a heading where goal_in_view does not")
+    assert (False, True) in kinds  # 12 seeds include a goal seen only after turning
+
+
+def test_goal_flags_reach_the_episode_metrics():
+    from sim_worker.env import NavEnv
+
+    env = NavEnv(task="vln", split="val_unseen", num_scenes=2)
+    env.reset(seed=0)
+    flags = env.task.goal_at_start
+    _, _, _, _, info = env.step({"waypoints": np.zeros((10, 3)), "stop": 1})
+    assert info["metrics"]["goal_first_view"] == float(flags[0])
+    assert info["metrics"]["goal_from_start"] == float(flags[1])

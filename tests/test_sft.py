@@ -202,6 +202,35 @@ def test_eval_harness_on_a_tiny_model(tiny, tmp_path):
     assert "| VLN |" in markdown(tables)
 
 
+def test_eval_splits_success_by_goal_visibility_from_the_start():
+    """SR / OS per goal-from-start split and the tracking end causes, computed by hand."""
+    base = {"scene_type": "house", "episode_type": "base", "ne": 1.0, "spl": 0.0, "ndtw": 0.0}
+    vln = [
+        {**base, "success": 1.0, "os": 1.0, "goal_from_start": 1.0},
+        {**base, "success": 0.0, "os": 1.0, "goal_from_start": 1.0},
+        {**base, "success": 0.0, "os": 0.0, "goal_from_start": 1.0},
+        {**base, "success": 0.0, "os": 1.0, "goal_from_start": 0.0},
+    ]
+    track = [
+        {"episode_type": "stt", "success": 0.0, "tr": 0.5, "cr": 1.0, "collision_person": 1.0,
+         "lost": 0.0},
+        {"episode_type": "stt", "success": 0.0, "tr": 0.1, "cr": 0.0, "collision_person": 0.0,
+         "lost": 1.0},
+        {"episode_type": "dt", "success": 1.0, "tr": 0.9, "cr": 0.0, "collision_person": 0.0,
+         "lost": 0.0},
+    ]
+    tables = evaluate({"vln": vln, "tracking": track})
+    split = tables["vln"]["goal_from_start"]
+    assert split["visible"] == {"episodes": 3, "SR": pytest.approx(1 / 3), "OS": 2 / 3}
+    assert split["hidden"] == {"episodes": 1, "SR": 0.0, "OS": 1.0}
+    stt = tables["tracking"]["STT"]
+    assert (stt["CR_person"], stt["lost"]) == (0.5, 0.5)
+    assert tables["tracking"]["lost"] == pytest.approx(1 / 3)
+    text = markdown(tables)
+    assert "| in view at some heading | 33.3 | 66.7 | 3 |" in text
+    assert "| STT | 0.0 | 30.0 | 50.0 | 50.0 | 50.0 | 2 |" in text
+
+
 def test_random_agent_emits_valid_actions():
     vocab = Vocabulary(codebook_size=16)
     from rl_service.motion import synthetic_chunks

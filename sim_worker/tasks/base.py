@@ -35,6 +35,7 @@ from rl_service.messages import (
     EVENT_STOP,
     EVENT_STUCK,
 )
+from rl_service.pointing import project_points
 from rl_service.tokens import Vocabulary
 from sim_worker.embodiment import sample_camera
 from sim_worker.oracle import OracleChunk, Pointing, pointing_labels
@@ -46,6 +47,7 @@ __all__ = ["LARGE_TURN", "NavTask", "StepReport", "events_of"]
 LARGE_TURN = np.pi / 4  # rad, executed or commanded heading change that counts as a large turn
 STUCK_MOVED = 0.05  # m: moved less than this ...
 STUCK_COMMANDED = 0.2  # m: ... while the executed part of the plan asked for more
+GOAL_HEADINGS = 12  # headings (30 deg apart) at which the start spot is checked for the goal
 
 
 def events_of(outcome: ExecOutcome, commanded: np.ndarray, stop: bool) -> int:
@@ -118,6 +120,7 @@ class NavTask:
         self.stopped = False
         self.done = False
         self.seed = 0
+        self.goal_at_start = (False, False)  # goal in the first view / from the start spot
 
     # --- episode -------------------------------------------------------------------------
 
@@ -137,7 +140,36 @@ class NavTask:
         pose = self._sample()
         self.sim.set_pose(pose)
         self.path = [pose[:2].copy()]
+        self.goal_at_start = self.goal_visibility() if self.uses_stop else (False, False)
         return self.instruction
+
+    def goal_in_view(self) -> bool:
+        """Whether the goal point is inside the current view and not occluded."""
+        point, geoms = self._object_point()
+        if point is None or not self.sim.line_of_sight(point, geoms):
+            return False
+        pos, xmat, fovy = self.sim.camera_params()
+        _, vis = project_points(point, pos, xmat, fovy, self.sim.width, self.sim.height)
+        return bool(vis[0])
+
+    def goal_visibility(self, headings: int = GOAL_HEADINGS) -> tuple[bool, bool]:
+        """``(in the current view, in view from this spot at some heading)`` for the goal.
+
+        The second looks from the robot's position at ``headings`` evenly spaced headings (the
+        robot is turned and put back; nothing else of the episode changes). An episode whose
+        goal cannot be seen from its start spot needs exploration, which an expert that reads
+        the goal off the map never shows (see ``navrl eval``'s visible / hidden split).
+        """
+        pose = self.sim.pose()
+        now = self.goal_in_view()
+        seen = now
+        for k in range(1, headings):
+            if seen:
+                break
+            self.sim.set_pose(np.array([pose[0], pose[1], pose[2] + 2 * np.pi * k / headings]))
+            seen = self.goal_in_view()
+        self.sim.set_pose(pose)
+        return now, seen
 
     def step(self, waypoints: np.ndarray, stop: bool) -> StepReport:
         """Execute one decision: ``waypoints [T, 3]`` in the robot frame, or a stop."""

@@ -123,5 +123,8 @@ class ObjectNavTask(NavTask):
             "path_length": length,
             "steps": float(self.steps),
             "collision": float(self.collided),
+            # the goal in the first view / in view from the start spot at some heading
+            "goal_first_view": float(self.goal_at_start[0]),
+            "goal_from_start": float(self.goal_at_start[1]),
         }
         return metrics, terms

@@ -131,6 +131,7 @@ class TrackingTask(NavTask):
         self.tracked: list[bool] = []
         self.unseen = 0
         self.lost = False
+        self.hit_person = False
         self.instruction = "Follow the person in front of you."
         heading = np.arctan2(*(self.target.position(0.0) - start)[::-1])
         return np.array([start[0], start[1], heading])
@@ -199,6 +200,7 @@ class TrackingTask(NavTask):
         return super().step(waypoints, stop)
 
     def _after_step(self, outcome: ExecOutcome, plan: np.ndarray, stop: bool) -> tuple[bool, bool]:
+        self.hit_person |= outcome.hit_person
         self.clock += self.sim.decision_period
         self._last_t = 0.0
         visible, bearing, delta = self._observe()
@@ -235,6 +237,7 @@ class TrackingTask(NavTask):
             "final_range": delta,
             "steps": float(self.steps),
             "collision": float(self.collided),
+            "collision_person": float(self.hit_person),  # the contact was with a person
             "dt": float(self.variant == "dt"),
         }
         return metrics, terms
