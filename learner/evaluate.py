@@ -13,7 +13,8 @@ Envs are made from their Gymnasium ids (``sim_worker:navrl/VLN-v0`` ...), so the
 depends on no simulator module.
 
 Offers:
-    ENV_IDS, run_episodes, run_agent, evaluate, write_report, heatmap.
+    ENV_IDS, run_episodes, run_agent, run_parallel (one process per family) with eval_argv,
+    evaluate, write_report, heatmap.
 """
 
 from __future__ import annotations
@@ -30,7 +31,15 @@ import numpy as np
 
 from rl_service.interfaces import EpisodeSamplingError
 
-__all__ = ["ENV_IDS", "evaluate", "heatmap", "run_episodes", "write_report"]
+__all__ = [
+    "ENV_IDS",
+    "eval_argv",
+    "evaluate",
+    "heatmap",
+    "run_episodes",
+    "run_parallel",
+    "write_report",
+]
 
 ENV_IDS = {
     "vln": "sim_worker:navrl/VLN-v0",
@@ -127,6 +136,75 @@ def run_agent(
         )
         for t in tasks
     }
+
+
+def eval_argv(
+    tokenizer: str | Path,
+    checkpoint: str | Path | None = None,
+    split: str = "val_unseen",
+    episodes: int = 50,
+    scenes: int = 25,
+    sample: bool = False,
+    seed: int = 0,
+) -> Callable[[str, Path, Path], list[str]]:
+    """The ``argv_of`` of :func:`run_parallel`: one family's ``navrl eval`` arguments.
+
+    ``checkpoint`` None evaluates the uniform-random token baseline.
+    """
+
+    def argv_of(task: str, config: Path, out: Path) -> list[str]:
+        argv = ["eval", "--tasks", task, "--out", str(out), "--config", str(config)]
+        argv += ["--tokenizer", str(tokenizer), "--split", split]
+        argv += ["--episodes", str(episodes), "--scenes", str(scenes)]
+        if checkpoint is None:
+            return [*argv, "--random"]
+        argv += ["--checkpoint", str(checkpoint), "--seed", str(seed)]
+        return [*argv, "--sample"] if sample else argv
+
+    return argv_of
+
+
+def run_parallel(
+    cfg,
+    out: str | Path,
+    tasks,
+    argv_of: Callable[[str, Path, Path], list[str]],
+    workers: int,
+    progress: bool = True,
+) -> dict[str, list[dict[str, Any]]]:
+    """The records of each task family from its own ``navrl eval --tasks <family>`` process.
+
+    The families are independent (their own envs and seeds), so they run side by side, at
+    most ``workers`` at a time with the cores shared between them
+    (:func:`rl_service.parallel.run_per_task`); the records are those a single process
+    gives. Each process writes its report into a part folder under ``out``, removed once read.
+
+    Args:
+        cfg: The resolved config (handed to every process).
+        out: The report folder.
+        tasks: Task families.
+        argv_of: ``argv_of(task, config_path, part_folder)``: the ``navrl eval`` arguments
+            of one family.
+        workers: Processes at once.
+        progress: A line per process start and finish.
+
+    Raises:
+        rl_service.parallel.WorkerFailed: A family's process failed (named, with its stderr).
+    """
+    import shutil
+
+    from rl_service.parallel import run_per_task
+
+    out = Path(out)
+    part = {t: out / f".part-{t}" for t in tasks}
+    run_per_task(
+        cfg, out, tasks, lambda t, config: argv_of(t, config, part[t]), workers, "eval", progress
+    )
+    records = {}
+    for t in tasks:
+        records[t] = json.loads((part[t] / "eval.json").read_text())["records"][t]
+        shutil.rmtree(part[t])
+    return records
 
 
 def _mean(records: list[dict], key: str) -> float:

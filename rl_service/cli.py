@@ -144,7 +144,7 @@ def _cmd_stop_prior(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from learner.agent import PolicyAgent, RandomAgent
-    from learner.evaluate import evaluate, run_agent, write_report
+    from learner.evaluate import eval_argv, evaluate, run_agent, run_parallel, write_report
     from rl_service.policy import load_policy
     from rl_service.rvq import RVQTokenizer
 
@@ -164,7 +164,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         title = str(args.checkpoint) + (
             "" if greedy else f" (sampled at T {temp:g}, seed {args.seed})"
         )
-    records = run_agent(agent, cfg, tasks, args.split, args.episodes, args.scenes)
+    if args.workers > 1 and len(tasks) > 1:
+        ckpt = None if args.random else args.checkpoint
+        argv_of = eval_argv(
+            args.tokenizer, ckpt, args.split, args.episodes, args.scenes, args.sample, args.seed
+        )
+        records = run_parallel(cfg, args.out, tasks, argv_of, args.workers)
+    else:
+        records = run_agent(agent, cfg, tasks, args.split, args.episodes, args.scenes)
     tables = evaluate(records)
     paths = write_report(tables, records, args.out, title)
     print(paths["markdown"].read_text())
@@ -397,6 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--sample", action="store_true", help="sample the decision tokens instead of argmax"
     )
     p.add_argument("--seed", type=int, default=0, help="sampler seed (with --sample)")
+    p.add_argument(
+        "--workers", type=int, default=1, help="processes, one task family each (same records)"
+    )
     _add_config_args(p)
     p.set_defaults(func=_cmd_eval)
 

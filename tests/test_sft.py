@@ -212,12 +212,30 @@ def test_eval_splits_success_by_goal_visibility_from_the_start():
         {**base, "success": 0.0, "os": 1.0, "goal_from_start": 0.0},
     ]
     track = [
-        {"episode_type": "stt", "success": 0.0, "tr": 0.5, "cr": 1.0, "collision_person": 1.0,
-         "lost": 0.0},
-        {"episode_type": "stt", "success": 0.0, "tr": 0.1, "cr": 0.0, "collision_person": 0.0,
-         "lost": 1.0},
-        {"episode_type": "dt", "success": 1.0, "tr": 0.9, "cr": 0.0, "collision_person": 0.0,
-         "lost": 0.0},
+        {
+            "episode_type": "stt",
+            "success": 0.0,
+            "tr": 0.5,
+            "cr": 1.0,
+            "collision_person": 1.0,
+            "lost": 0.0,
+        },
+        {
+            "episode_type": "stt",
+            "success": 0.0,
+            "tr": 0.1,
+            "cr": 0.0,
+            "collision_person": 0.0,
+            "lost": 1.0,
+        },
+        {
+            "episode_type": "dt",
+            "success": 1.0,
+            "tr": 0.9,
+            "cr": 0.0,
+            "collision_person": 0.0,
+            "lost": 0.0,
+        },
     ]
     tables = evaluate({"vln": vln, "tracking": track})
     split = tables["vln"]["goal_from_start"]
@@ -262,6 +280,50 @@ def test_eval_cli_policy_sampled_and_random(tiny, tmp_path):
     assert set(pol["records"]) == {"vln", "tracking"} and len(pol["records"]["vln"]) == 1
     assert "(sampled at T 1, seed 3)" in (tmp_path / "pol" / "eval.md").read_text()
     assert "uniform-random" in (tmp_path / "rnd" / "eval.md").read_text()
+
+
+def test_eval_workers_give_the_records_of_one_process(tiny, one_step, tmp_path):
+    """``--workers 2``: one process per family, the same records and tables, no part left."""
+    import contextlib
+    import io
+
+    from rl_service.cli import main
+
+    _, _, tok, _ = tiny
+    tok.save(tmp_path / "rvq.safetensors")
+    common = ["--tokenizer", str(tmp_path / "rvq.safetensors"), "--checkpoint", str(one_step)]
+    common += ["--tasks", "vln,tracking", "--episodes", "2", "--scenes", "2", *OVERRIDES]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert main(["eval", "--out", str(tmp_path / "one"), *common]) == 0
+        assert main(["eval", "--workers", "2", "--out", str(tmp_path / "two"), *common]) == 0
+    one = json.loads((tmp_path / "one" / "eval.json").read_text())
+    two = json.loads((tmp_path / "two" / "eval.json").read_text())
+    # the same episodes and outcomes (floats to rounding: the processes may use other thread
+    # counts than this one, so matmul reductions can differ in the last bits)
+    assert len(two["records"]["tracking"]) == 2
+    for task, recs in one["records"].items():
+        assert [r["seed"] for r in two["records"][task]] == [r["seed"] for r in recs]
+        for a, b in zip(two["records"][task], recs, strict=True):
+            assert a.keys() == b.keys()
+            assert a == {k: pytest.approx(v) if isinstance(v, float) else v for k, v in b.items()}
+    assert two["tables"]["mean_SR"] == pytest.approx(one["tables"]["mean_SR"])
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == [
+        "eval.json",
+        "eval.md",
+        "vln_matrix.png",
+    ]
+
+
+def test_a_failed_eval_worker_is_named(tiny, tmp_path):
+    """A family whose process fails (here: a checkpoint that is not there) is a clear error."""
+    from learner.evaluate import eval_argv, run_parallel
+    from rl_service.parallel import WorkerFailed
+
+    cfg, _, tok, _ = tiny
+    tok.save(tmp_path / "rvq.safetensors")
+    argv_of = eval_argv(tmp_path / "rvq.safetensors", tmp_path / "missing.safetensors", episodes=1)
+    with pytest.raises(WorkerFailed, match="tracking.*missing.safetensors"):
+        run_parallel(cfg, tmp_path / "out", ["tracking"], argv_of, 1, progress=False)
 
 
 def test_a_tokenizer_with_other_codebooks_is_refused(tiny, one_step, tmp_path):
