@@ -95,8 +95,11 @@ def test_importance_ratio_is_one_for_an_unchanged_policy(policy):
         teacher = policy.logprobs(ctx, tokens)
         seqs = [policy._sequence(i) for i in inputs]
         packed = policy.packed_logprobs(seqs, tokens, pack_len=256)
+        one_per_row = policy.packed_logprobs(seqs, tokens, pack_len=1)  # padded rows, one batch
+    assert len({s.shape[0] for s in seqs}) > 1  # rows of different lengths get end padding
     assert torch.exp(teacher - behaviour).sub(1).abs().max() < 1e-5
     assert (packed - teacher).abs().max() < 1e-5
+    assert (one_per_row - teacher).abs().max() < 1e-5
     # a sample's numbers do not depend on its batch mates (left padding is masked)
     alone = policy.logprobs(policy.context(inputs[:1]), tokens[:1])
     assert (alone - teacher[:1]).abs().max() < 1e-5

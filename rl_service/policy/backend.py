@@ -285,7 +285,7 @@ class TorchPolicy:
                 used = 0
             rows[-1].append(i)
             used += need
-        parts, segs, poss, ends = [], [], [], []  # per row; ends = (row, offset, sample)
+        parts, segs, poss, ends = [], [], [], []  # per row; ends = (row, offset), sample order
         for r, members in enumerate(rows):
             row_parts, row_segs, row_pos, offset = [], [], [], 0
             for k, i in enumerate(members):
@@ -294,7 +294,7 @@ class TorchPolicy:
                 row_segs.append(torch.full((s.shape[0],), k))
                 ctx_pos = self._positions(seqs[i].shape[0])
                 row_pos.append(torch.cat([ctx_pos, ctx_pos[-1] + torch.arange(1, n)]))
-                ends.append((r, offset + seqs[i].shape[0] - 1, i))
+                ends.append((r, offset + seqs[i].shape[0] - 1))
                 offset += s.shape[0]
             parts.append(torch.cat(row_parts))
             segs.append(torch.cat(row_segs))
@@ -310,10 +310,8 @@ class TorchPolicy:
         causal = torch.ones(length, length, dtype=torch.bool).tril()
         mask = (seg[:, :, None] == seg[:, None, :]) & causal  # pads attend to pads before them
         h = self.model.hidden(x, pos, mask[:, None])  # [R, length, d]
-        row = torch.tensor([r for r, _, _ in ends]).repeat_interleave(n)
-        at = torch.cat([torch.arange(e, e + n) for _, e, _ in ends])
+        row = torch.tensor([r for r, _ in ends]).repeat_interleave(n)
+        at = torch.cat([torch.arange(e, e + n) for _, e in ends])
         logits = self.model.head(h[row, at]).view(len(ends), n, -1)  # decision positions only
         lp = self._logprobs(logits, torch.arange(n))  # [N, n, V]
-        order = torch.tensor([i for _, _, i in ends])
-        picked = lp.gather(2, tokens[order][..., None])[..., 0]
-        return picked[torch.argsort(order)]
+        return lp.gather(2, tokens[..., None])[..., 0]
