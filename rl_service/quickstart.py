@@ -54,6 +54,20 @@ def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> d
     return tables
 
 
+def _log_new_iterations(run: Path, shown: int, total: int) -> int:
+    """One progress line per GRPO iteration the learner appended since ``shown``."""
+    from rl_service.status import read_metrics
+
+    try:
+        rows = read_metrics(run)
+    except (FileNotFoundError, ValueError):  # not written yet, or a line half-written
+        return shown
+    for row in rows[shown:]:
+        reward, kl = row.get("reward_mean", float("nan")), row.get("kl", float("nan"))
+        _log(f"iteration {row['iteration']}/{total}: reward {reward:.3f}, KL {kl:.4f}")
+    return max(shown, len(rows))
+
+
 def run_quickstart(
     config_path: str | Path | None = None, overrides=(), eval_episodes: int = 30
 ) -> dict:
@@ -105,6 +119,7 @@ def run_quickstart(
     if done < cfg.learner.iterations:
         _log(f"starting the fleet for {cfg.learner.iterations} GRPO iterations")
         up(cfg, cfg_path)
+        shown = done
         try:
             while True:
                 time.sleep(5)  # the learner exits when done; supervisord reports it EXITED
@@ -121,10 +136,9 @@ def run_quickstart(
                     capture_output=True,
                     text=True,
                 ).stdout
+                shown = _log_new_iterations(run, shown, cfg.learner.iterations)
                 if "EXITED" in status or "FATAL" in status:
                     break
-                if state.is_file():
-                    _log(f"iteration {json.loads(state.read_text())['iteration']}")
         finally:
             down(run)
     rl_ckpt = run / "policy_latest.safetensors"

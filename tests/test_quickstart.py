@@ -36,6 +36,10 @@ def test_tiny_quickstart_runs_every_stage_and_reports(tmp_path):
         assert (run / stage).is_file(), stage  # fmt: skip
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1] and rows[0]["episodes"] == 4  # 2 seeds x 2
+    progress = [x for x in done.stderr.splitlines() if "] iteration " in x]
+    assert progress == [
+        f"[quickstart] iteration 1/1: reward {rows[0]['reward_mean']:.3f}, KL {rows[0]['kl']:.4f}"
+    ]  # one line per iteration, when it lands
     noise = summary["gradient_noise"]  # two groups: one pair of group gradients
     assert noise["iterations"] == 1 and noise["batch_seeds"] == 2
     assert noise["signal_mean"] == rows[0]["grad_signal"] and noise["noise_mean"] > 0
