@@ -16,7 +16,11 @@
 # gradients (the current view still trains the encoder); rows pack two samples.
 # The saved policy's stop logit is shifted from the 2%-capped stop prior to the natural
 # one (learner.sft.stop_prior: natural; +0.98 on this data): greedy val-unseen mean SR 1.1%
-# with the capped prior, 7.8% with the natural one (VLN 0 -> 16.7%).
+# with the capped prior, 7.8% with the natural one (VLN 0 -> 16.7%). Where it fails (navrl
+# eval's split, a 5052-step checkpoint, 3.9% on 60 episodes per family): 2/3 of VLN and
+# ObjectNav goals cannot be seen from the start spot (SR 2.5% / 0% there, 15% / 9% where
+# they can); half the tracking episodes end on a collision with furniture, a third lose
+# the target.
 #
 # GRPO on CPU: a 900-candidate pool (300 per family, one per train scene; K = 4 rollouts
 # each, ~14 min in one process per family; 89-100 mixed episodes), then 30
@@ -32,7 +36,8 @@
 # Why (measured with the learner's grad_signal / grad_noise, see README "Is the batch big
 # enough?"): the gradient the groups share is not distinguishable from zero at 8 or at 32
 # seeds per update (noise ~10 per group; noise scale >= ~90 groups), so each update is
-# mostly noise; the paper's B 32 x G 8 (12 iterations) gave 4.4% -> 2.8% too.
+# mostly noise; the paper's B 32 x G 8 (12 iterations) gave 4.4% -> 2.8% too, and the
+# 5052-step checkpoint with a 300-candidate pool 3.9% -> 2.2 / 5.0 / 2.8% (60 episodes).
 policy:
   preset: compact
 sim:
