@@ -14,7 +14,7 @@ depends on no simulator module.
 
 Offers:
     ENV_IDS, run_episodes, run_agent, run_parallel (one process per family) with eval_argv,
-    evaluate, write_report, heatmap.
+    run_families (either), evaluate, write_report, heatmap.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ __all__ = [
     "evaluate",
     "heatmap",
     "run_episodes",
+    "run_families",
     "run_parallel",
     "write_report",
 ]
@@ -207,6 +208,33 @@ def run_parallel(
     return records
 
 
+def run_families(
+    agent,
+    cfg,
+    tokenizer: str | Path,
+    checkpoint: str | Path | None,
+    out: str | Path,
+    workers: int = 1,
+    tasks=("vln", "objectnav", "tracking"),
+    split: str = "val_unseen",
+    episodes: int = 50,
+    num_scenes: int = 25,
+    sample: bool = False,
+    seed: int = 0,
+) -> dict[str, list[dict[str, Any]]]:
+    """The records of ``navrl eval``, in this process or one process per family.
+
+    :func:`run_agent` here, or with ``workers > 1`` and several families
+    :func:`run_parallel` (the same records). ``agent`` is the in-process agent of
+    ``checkpoint`` at ``tokenizer`` (None: the random baseline); the processes load the same
+    files with the same ``sample`` and ``seed``.
+    """
+    if workers > 1 and len(tasks) > 1:
+        argv_of = eval_argv(tokenizer, checkpoint, split, episodes, num_scenes, sample, seed)
+        return run_parallel(cfg, out, tasks, argv_of, workers)
+    return run_agent(agent, cfg, tasks, split, episodes, num_scenes)
+
+
 def _mean(records: list[dict], key: str) -> float:
     vals = [r[key] for r in records if key in r]
     return float(np.mean(vals)) if vals else float("nan")
@@ -293,10 +321,8 @@ _TRACK_COLS = ("SR", "TR", "CR", "CR_person", "lost")
 
 
 def _goal_lines(name: str, table: dict[str, Any]) -> list[str]:
-    """Markdown rows of the goal-from-start split (none for tables without it)."""
-    split = table.get("goal_from_start")
-    if not split:
-        return []
+    """Markdown rows of a VLN / ObjectNav table's goal-from-start split."""
+    split = table["goal_from_start"]
     lines = [f"| {name}: goal from the start spot | SR | OS | episodes |", "|---|---|---|---|"]
     for k, label in (("visible", "in view at some heading"), ("hidden", "not in view")):
         u = split[k]
@@ -332,7 +358,7 @@ def markdown(tables: dict[str, Any], title: str = "") -> str:
         ]
         for v in ("STT", "DT"):
             u = t[v]
-            cells = " | ".join(_fmt(u.get(k, float("nan"))) for k in _TRACK_COLS)
+            cells = " | ".join(_fmt(u[k]) for k in _TRACK_COLS)
             lines.append(f"| {v} | {cells} | {u['episodes']} |")
         lines.append("")
     lines.append(f"Mean SR over task families: {_fmt(tables['mean_SR'])}%")

@@ -144,7 +144,7 @@ def _cmd_stop_prior(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from learner.agent import PolicyAgent, RandomAgent
-    from learner.evaluate import eval_argv, evaluate, run_agent, run_parallel, write_report
+    from learner.evaluate import evaluate, run_families, write_report
     from rl_service.policy import load_policy
     from rl_service.rvq import RVQTokenizer
 
@@ -164,14 +164,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         title = str(args.checkpoint) + (
             "" if greedy else f" (sampled at T {temp:g}, seed {args.seed})"
         )
-    if args.workers > 1 and len(tasks) > 1:
-        ckpt = None if args.random else args.checkpoint
-        argv_of = eval_argv(
-            args.tokenizer, ckpt, args.split, args.episodes, args.scenes, args.sample, args.seed
-        )
-        records = run_parallel(cfg, args.out, tasks, argv_of, args.workers)
-    else:
-        records = run_agent(agent, cfg, tasks, args.split, args.episodes, args.scenes)
+    ckpt = None if args.random else args.checkpoint
+    records = run_families(
+        agent, cfg, args.tokenizer, ckpt, args.out, args.workers, tasks,
+        args.split, args.episodes, args.scenes, args.sample, args.seed,
+    )  # fmt: skip
     tables = evaluate(records)
     paths = write_report(tables, records, args.out, title)
     print(paths["markdown"].read_text())

@@ -36,19 +36,15 @@ QUICKSTART_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "configs" /
 def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> dict:
     from learner.agent import PolicyAgent
     from learner.collect import TASK_ORDER
-    from learner.evaluate import eval_argv, evaluate, run_agent, run_parallel, write_report
+    from learner.evaluate import evaluate, run_families, write_report
     from rl_service.policy import load_policy
     from rl_service.rvq import RVQTokenizer
 
     if (out / "eval.json").is_file():
         return json.loads((out / "eval.json").read_text())["tables"]
     agent = PolicyAgent(load_policy(checkpoint), RVQTokenizer.load(tokenizer), greedy=True)
-    workers = min(len(TASK_ORDER), os.cpu_count() or 1)
-    if workers > 1:  # the families side by side, the same records as one process
-        argv_of = eval_argv(tokenizer, checkpoint, episodes=episodes)
-        records = run_parallel(cfg, out, TASK_ORDER, argv_of, workers)
-    else:
-        records = run_agent(agent, cfg, episodes=episodes)
+    workers = min(len(TASK_ORDER), os.cpu_count() or 1)  # the families side by side
+    records = run_families(agent, cfg, tokenizer, checkpoint, out, workers, episodes=episodes)
     tables = evaluate(records)
     write_report(tables, records, out, str(checkpoint))
     return tables

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch.nn.utils.rnn import pad_sequence
 
 from rl_service.policy.history import grid_pool, select_history
 from rl_service.policy.model import NavVLM
@@ -299,14 +300,10 @@ class TorchPolicy:
             parts.append(torch.cat(row_parts))
             segs.append(torch.cat(row_segs))
             poss.append(torch.cat(row_pos))
-        length = max(p.shape[0] for p in parts)
-        d = parts[0].shape[1]
-        x = parts[0].new_zeros(len(rows), length, d)
-        pos = torch.zeros(len(rows), length, dtype=torch.long)
-        seg = torch.full((len(rows), length), -1)  # -1: padding at a row's end
-        for r in range(len(rows)):
-            m = parts[r].shape[0]
-            x[r, :m], pos[r, :m], seg[r, :m] = parts[r], poss[r], segs[r]
+        x = pad_sequence(parts, batch_first=True)  # rows end-padded to the longest
+        pos = pad_sequence(poss, batch_first=True)
+        seg = pad_sequence(segs, batch_first=True, padding_value=-1)  # -1: a row's padding
+        length = x.shape[1]
         causal = torch.ones(length, length, dtype=torch.bool).tril()
         mask = (seg[:, :, None] == seg[:, None, :]) & causal  # pads attend to pads before them
         h = self.model.hidden(x, pos, mask[:, None])  # [R, length, d]

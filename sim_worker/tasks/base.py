@@ -160,16 +160,17 @@ class NavTask:
         goal cannot be seen from its start spot needs exploration, which an expert that reads
         the goal off the map never shows (see ``navrl eval``'s visible / hidden split).
         """
+        if self.goal_in_view():
+            return True, True
         pose = self.sim.pose()
-        now = self.goal_in_view()
-        seen = now
+        seen = False
         for k in range(1, headings):
-            if seen:
-                break
             self.sim.set_pose(np.array([pose[0], pose[1], pose[2] + 2 * np.pi * k / headings]))
-            seen = self.goal_in_view()
+            if self.goal_in_view():
+                seen = True
+                break
         self.sim.set_pose(pose)
-        return now, seen
+        return False, seen
 
     def step(self, waypoints: np.ndarray, stop: bool) -> StepReport:
         """Execute one decision: ``waypoints [T, 3]`` in the robot frame, or a stop."""
