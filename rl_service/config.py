@@ -184,6 +184,13 @@ class SimConfig(Section):
     max_steps: int = param(  # decision steps
         300, "decision steps", "Episode budget T0 (paper: 300).", ge=1
     )
+    vln_start_headings: int = param(  # count
+        4,
+        "count",
+        "VLN starts where the target is in view at one of this many evenly spaced headings"
+        " (paper, INSIGHT-Bench: 4 inventory views); 0 = any start.",
+        ge=0,
+    )
 
     def _check(self) -> None:
         for name in ("fov_range", "height_range", "pitch_range"):

@@ -132,3 +132,24 @@ def test_goal_flags_reach_the_episode_metrics():
     _, _, _, _, info = env.step({"waypoints": np.zeros((10, 3)), "stop": 1})
     assert info["metrics"]["goal_first_view"] == float(flags[0])
     assert info["metrics"]["goal_from_start"] == float(flags[1])
+
+
+def test_vln_starts_where_the_target_is_in_view_at_one_of_4_headings():
+    """INSIGHT-Bench's start constraint (``sim.vln_start_headings``), and 0 switches it off."""
+    from rl_service.config import load_config
+    from sim_worker.env import NavEnv
+
+    def flags(headings: int) -> list[tuple[bool, bool]]:
+        cfg = load_config(None, [f"sim.vln_start_headings={headings}"])
+        env = NavEnv(task="vln", split="val_unseen", num_scenes=6, config=cfg)
+        out = []
+        for seed in range(18):
+            env.reset(seed=seed)
+            out.append((env.task.goal_in_view(), env.task.goal_visibility(4)[1]))
+        env.close()
+        return out
+
+    constrained = flags(4)
+    assert all(spot for _, spot in constrained)
+    assert not all(first for first, _ in constrained)  # the start heading stays random
+    assert not all(spot for _, spot in flags(0))  # unconstrained starts include hidden targets

@@ -97,6 +97,9 @@ sim:  # Simulation and camera randomisation.
   pitch_range: [-15.0, 15.0]  # deg
   # Episode budget T0 (paper: 300).
   max_steps: 300  # decision steps
+  # VLN starts where the target is in view at one of this many evenly spaced headings (paper,
+  # INSIGHT-Bench: 4 inventory views); 0 = any start.
+  vln_start_headings: 4  # count
 
 rewards:  # Task-specific terminal rewards.
   vln:  # Instruction following, R_VLN.

@@ -1,7 +1,9 @@
 """Instruction following (VLN) with rule-template instructions (INSIGHT-Bench style).
 
 The goal location is the free space next to a landmark object, described by an instruction
-of one of five types (:mod:`sim_worker.tasks.instructions`). ``d_T`` is the geodesic
+of one of five types (:mod:`sim_worker.tasks.instructions`). As INSIGHT-Bench, the start spot
+sees the landmark at one of ``sim.vln_start_headings`` (4) headings; the start heading is
+random. ``d_T`` is the geodesic
 distance from the final position to that location; success is a stop with
 ``d_T <= rewards.vln.success_radius`` (3.0 m). The reference path is the geodesic shortest
 path from the start.
@@ -27,6 +29,7 @@ from sim_worker.tasks.instructions import INSTRUCTION_TYPES, make_instruction
 __all__ = ["VLNTask"]
 
 GOAL_REACH = 0.6  # m from the landmark's footprint: the goal location
+MAX_ATTEMPTS = 150  # (target, start) draws before giving up on a seed
 
 
 def _resample(path: np.ndarray, step: float = 0.25) -> np.ndarray:
@@ -48,10 +51,14 @@ class VLNTask(NavTask):
         spec, grid = self.sim.spec, self.sim.grid
         preferred = INSTRUCTION_TYPES[self.seed % len(INSTRUCTION_TYPES)]
         objects = list(spec.objects)
-        for attempt in range(60):
-            kind = preferred if attempt < 40 else "base"
+        headings = self.cfg.sim.vln_start_headings
+        fields: dict[str, np.ndarray] = {}  # distance field per landmark, computed once
+        for attempt in range(MAX_ATTEMPTS):
+            kind = preferred if attempt < MAX_ATTEMPTS * 2 // 3 else "base"
             target = objects[int(self.rng.integers(len(objects)))]
-            field = object_field(grid, [target], GOAL_REACH)
+            if target.uid not in fields:
+                fields[target.uid] = object_field(grid, [target], GOAL_REACH)
+            field = fields[target.uid]
             if not np.isfinite(field).any():
                 continue
             start = grid.sample_free(self.rng, 1)[0]
@@ -59,10 +66,13 @@ class VLNTask(NavTask):
             if not 3.0 <= d0 <= 20.0:
                 continue
             pose = np.array([start[0], start[1], self.rng.uniform(-np.pi, np.pi)])
+            if headings and not self._target_visible_from(target, pose, headings):
+                continue
             same = [o for o in objects if o.category == target.category]
-            dists = {
-                o.uid: grid.distance_at(object_field(grid, [o], GOAL_REACH), start) for o in same
-            }
+            for o in same:
+                if o.uid not in fields:
+                    fields[o.uid] = object_field(grid, [o], GOAL_REACH)
+            dists = {o.uid: grid.distance_at(fields[o.uid], start) for o in same}
             text = make_instruction(kind, target, spec, pose, dists, self.rng)
             if text is not None:
                 break
@@ -73,6 +83,17 @@ class VLNTask(NavTask):
         self.reference = _resample(grid.shortest_path(field, start))
         self.distances = [d0]
         return pose
+
+    def _target_visible_from(self, target, pose: np.ndarray, headings: int) -> bool:
+        """Whether ``target`` is in view from ``pose``'s spot at one of ``headings`` headings.
+
+        INSIGHT-Bench draws "a start pose from which [the target] is visible in at least one
+        offline inventory view" (4 headings); the policy still starts at a random heading,
+        so the target need not be in its first view.
+        """
+        self.target = target  # what _object_point looks at
+        self.sim.set_pose(pose)
+        return self.goal_visibility(headings)[1]
 
     def _goal_distance(self) -> float:
         d = self.sim.grid.distance_at(self.field, self.sim.pose()[:2])
