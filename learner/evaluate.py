@@ -4,7 +4,8 @@ Tables per task family: VLN (NE, OS, SR, SPL, nDTW), ObjectNav (SR, SPL per seen
 unseen vocabulary), Tracking (SR, TR, CR for STT and DT, with the share of episodes that ended
 on contact with a person and on losing the target), as markdown and JSON. VLN and ObjectNav
 also split SR by whether the goal can be seen from the episode's start spot at some heading
-(``visible``) or not (``hidden``: finding it needs exploration). Plus the
+(``visible``) or not (``hidden``: finding it needs exploration), and by the geodesic
+start-to-goal distance (``near``: under 5 m, a few metres from the success radius). Plus the
 scene-type x instruction-type success matrix of VLN as a PNG heatmap with counts in every
 cell (the paper's INSIGHT-Bench figure). Episodes are seeds ``0..n-1`` of the split's scene
 rotation, so every policy meets the same episodes.
@@ -49,6 +50,7 @@ ENV_IDS = {
 }
 SCENE_ORDER = ("apartment", "house", "commercial", "institution", "outdoor")
 INSTR_ORDER = ("base", "direction", "relation", "extremum", "ordinal")
+NEAR_START = 5.0  # m: start-to-goal distance under which an episode is "near" (R2R: >= 5 m)
 
 
 def run_episodes(
@@ -240,17 +242,43 @@ def _mean(records: list[dict], key: str) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
+def _subsets(records: list[dict], keep: dict[str, Callable[[dict], bool]]) -> dict[str, Any]:
+    """Episodes, SR and OS of each named subset of the records."""
+    out: dict[str, Any] = {}
+    for name, test in keep.items():
+        sub = [x for x in records if test(x)]
+        out[name] = {"episodes": len(sub), "SR": _mean(sub, "success"), "OS": _mean(sub, "os")}
+    return out
+
+
 def _goal_split(records: list[dict]) -> dict[str, Any]:
     """SR of the episodes whose goal is in view from the start spot (``visible``) and the rest.
 
     Episodes whose goal cannot be seen from where they start (at any heading) need
     exploration; the split tells perception-and-approach failures from search failures.
     """
-    out: dict[str, Any] = {}
-    for name, flag in (("visible", 1.0), ("hidden", 0.0)):
-        sub = [x for x in records if x.get("goal_from_start") == flag]
-        out[name] = {"episodes": len(sub), "SR": _mean(sub, "success"), "OS": _mean(sub, "os")}
-    return out
+    return _subsets(
+        records,
+        {
+            "visible": lambda x: x.get("goal_from_start") == 1.0,
+            "hidden": lambda x: x.get("goal_from_start") == 0.0,
+        },
+    )
+
+
+def _distance_split(records: list[dict]) -> dict[str, Any]:
+    """SR of the episodes that start less than :data:`NEAR_START` from the goal, and the rest.
+
+    Near episodes are within a few metres of the success radius: a policy that wanders and
+    stops solves some of them (compare the uniform-random baseline's ``near`` SR).
+    """
+    return _subsets(
+        records,
+        {
+            "near": lambda x: x.get("d_initial", np.inf) < NEAR_START,
+            "far": lambda x: x.get("d_initial", -np.inf) >= NEAR_START,
+        },
+    )
 
 
 def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
@@ -266,6 +294,7 @@ def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
             "nDTW": _mean(r, "ndtw"),
         }
         out["vln"]["goal_from_start"] = _goal_split(r)
+        out["vln"]["start_distance"] = _distance_split(r)
         cells = defaultdict(list)
         for rec in r:
             cells[(rec["scene_type"], rec["episode_type"])].append(rec["success"])
@@ -280,6 +309,7 @@ def evaluate(records_by_task: dict[str, list[dict]]) -> dict[str, Any]:
             "SPL": _mean(r, "spl"),
             "OS": _mean(r, "os"),
             "goal_from_start": _goal_split(r),
+            "start_distance": _distance_split(r),
         }
         for split in ("seen", "synonym", "unseen"):
             sub = [x for x in r if x["episode_type"] == split]
@@ -321,13 +351,27 @@ _TRACK_COLS = ("SR", "TR", "CR", "CR_person", "lost")
 
 
 def _goal_lines(name: str, table: dict[str, Any]) -> list[str]:
-    """Markdown rows of a VLN / ObjectNav table's goal-from-start split."""
-    split = table["goal_from_start"]
-    lines = [f"| {name}: goal from the start spot | SR | OS | episodes |", "|---|---|---|---|"]
-    for k, label in (("visible", "in view at some heading"), ("hidden", "not in view")):
-        u = split[k]
-        lines.append(f"| {label} | {_fmt(u['SR'])} | {_fmt(u['OS'])} | {u['episodes']} |")
-    return [*lines, ""]
+    """Markdown rows of a VLN / ObjectNav table's goal-from-start and start-distance splits."""
+    lines: list[str] = []
+    for key, header, labels in (
+        (
+            "goal_from_start",
+            "goal from the start spot",
+            (("visible", "in view at some heading"), ("hidden", "not in view")),
+        ),
+        (
+            "start_distance",
+            "start-to-goal distance",
+            (("near", f"< {NEAR_START:g} m"), ("far", f">= {NEAR_START:g} m")),
+        ),
+    ):
+        split = table[key]
+        lines += [f"| {name}: {header} | SR | OS | episodes |", "|---|---|---|---|"]
+        for k, label in labels:
+            u = split[k]
+            lines.append(f"| {label} | {_fmt(u['SR'])} | {_fmt(u['OS'])} | {u['episodes']} |")
+        lines.append("")
+    return lines
 
 
 def markdown(tables: dict[str, Any], title: str = "") -> str:

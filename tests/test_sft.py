@@ -203,13 +203,13 @@ def test_eval_harness_on_a_tiny_model(tiny, tmp_path):
 
 
 def test_eval_splits_success_by_goal_visibility_from_the_start():
-    """SR / OS per goal-from-start split and the tracking end causes, computed by hand."""
+    """SR / OS per goal-from-start and start-distance split, tracking end causes, by hand."""
     base = {"scene_type": "house", "episode_type": "base", "ne": 1.0, "spl": 0.0, "ndtw": 0.0}
     vln = [
-        {**base, "success": 1.0, "os": 1.0, "goal_from_start": 1.0},
-        {**base, "success": 0.0, "os": 1.0, "goal_from_start": 1.0},
-        {**base, "success": 0.0, "os": 0.0, "goal_from_start": 1.0},
-        {**base, "success": 0.0, "os": 1.0, "goal_from_start": 0.0},
+        {**base, "success": 1.0, "os": 1.0, "goal_from_start": 1.0, "d_initial": 3.2},
+        {**base, "success": 0.0, "os": 1.0, "goal_from_start": 1.0, "d_initial": 5.0},
+        {**base, "success": 0.0, "os": 0.0, "goal_from_start": 1.0, "d_initial": 12.0},
+        {**base, "success": 0.0, "os": 1.0, "goal_from_start": 0.0, "d_initial": 4.9},
     ]
     track = [
         {
@@ -241,11 +241,15 @@ def test_eval_splits_success_by_goal_visibility_from_the_start():
     split = tables["vln"]["goal_from_start"]
     assert split["visible"] == {"episodes": 3, "SR": pytest.approx(1 / 3), "OS": 2 / 3}
     assert split["hidden"] == {"episodes": 1, "SR": 0.0, "OS": 1.0}
+    near, far = (tables["vln"]["start_distance"][k] for k in ("near", "far"))
+    assert near == {"episodes": 2, "SR": 0.5, "OS": 1.0}  # 3.2 m and 4.9 m; 5.0 m is far
+    assert far == {"episodes": 2, "SR": 0.0, "OS": 0.5}
     stt = tables["tracking"]["STT"]
     assert (stt["CR_person"], stt["lost"]) == (0.5, 0.5)
     assert tables["tracking"]["lost"] == pytest.approx(1 / 3)
     text = markdown(tables)
     assert "| in view at some heading | 33.3 | 66.7 | 3 |" in text
+    assert "| < 5 m | 50.0 | 100.0 | 2 |" in text and "| >= 5 m | 0.0 | 50.0 | 2 |" in text
     assert "| STT | 0.0 | 30.0 | 50.0 | 50.0 | 50.0 | 2 |" in text
 
 
