@@ -8,7 +8,7 @@
 #   navrl pool --config deploy/configs/quickstart.yaml --checkpoint runs/quickstart/sft.safetensors --tokenizer runs/quickstart/data/rvq.safetensors --out runs/quickstart/pool.json --workers 2
 #   navrl quickstart --config deploy/configs/quickstart.yaml   # the fleet, GRPO, eval before / after (reuses the above)
 #
-# 900 oracle episodes per task family over 300 train scenes (~39k samples, ~6 min with 3
+# 900 oracle episodes per task family over 300 train scenes (~36k samples, ~6 min with 3
 # workers on 2 cores), then 28 minutes of SFT of the compact policy (1.1 M parameters: on
 # a 2-core CPU it sees ~3x the samples of the small preset in the same time, which is what
 # moved the held-out loss in side-by-side 6-minute runs; max_steps is raised so the budget,
@@ -16,11 +16,12 @@
 # gradients (the current view still trains the encoder); rows pack two samples.
 # The saved policy's stop logit is shifted from the 2%-capped stop prior to the natural
 # one (learner.sft.stop_prior: natural; +0.98 on this data): greedy val-unseen mean SR 1.1%
-# with the capped prior, 7.8% with the natural one (VLN 0 -> 16.7%). Where it fails (navrl
-# eval's split, a 5052-step checkpoint, 3.9% on 60 episodes per family): 2/3 of VLN and
-# ObjectNav goals cannot be seen from the start spot (SR 2.5% / 0% there, 15% / 9% where
-# they can); half the tracking episodes end on a collision with furniture, a third lose
-# the target.
+# with the capped prior, 7.8% with the natural one (VLN 0 -> 16.7%; episodes drawn before
+# VLN starts had to see the landmark). With INSIGHT-Bench's VLN starts (the landmark in view
+# at one of 4 headings; 4904 steps, 60 episodes per family): VLN 20.0% (33% / 7% starting
+# under / over 5 m from the goal; uniform-random tokens 10%), ObjectNav 5.0% (seen 13%,
+# synonym and unseen 0%; 2/3 of its goals cannot be seen from the start spot), tracking 0%
+# (half the episodes end on a collision with furniture, a quarter lose the target).
 #
 # GRPO on CPU: a 900-candidate pool (300 per family, one per train scene; K = 4 rollouts
 # each, ~14 min in one process per family; 89-100 mixed episodes), then 30
@@ -38,6 +39,7 @@
 # seeds per update (noise ~10 per group; noise scale >= ~90 groups), so each update is
 # mostly noise; the paper's B 32 x G 8 (12 iterations) gave 4.4% -> 2.8% too, and the
 # 5052-step checkpoint with a 300-candidate pool 3.9% -> 2.2 / 5.0 / 2.8% (60 episodes).
+# With INSIGHT-Bench's VLN starts (300-candidate pool, 57 mixed): 8.3% -> 6.1 / 7.8 / 6.1%.
 policy:
   preset: compact
 sim:
