@@ -3,10 +3,9 @@
 The goal location is the free space next to a landmark object, described by an instruction
 of one of five types (:mod:`sim_worker.tasks.instructions`). As INSIGHT-Bench, the start spot
 sees the landmark at one of ``sim.vln_start_headings`` (4) headings; the start heading is
-random. ``d_T`` is the geodesic
-distance from the final position to that location; success is a stop with
-``d_T <= rewards.vln.success_radius`` (3.0 m). The reference path is the geodesic shortest
-path from the start.
+random. ``d_T`` is the geodesic distance from the final position to that location; success
+is a stop with ``d_T <= rewards.vln.success_radius`` (3.0 m). The reference path is the
+geodesic shortest path from the start.
 
 Metrics: NE, OS, SR, SPL, nDTW (threshold 3.0 m), with the instruction and scene types for
 the success matrix. Reward: ``reward_vln`` (paper eq. reward-vln).
@@ -21,6 +20,7 @@ from sim_worker.embodiment import wrap_angle
 from sim_worker.metrics import ndtw, oracle_success, spl
 from sim_worker.oracle import OracleChunk, follow_path, turn_chunk, zero_chunk
 from sim_worker.rewards import RewardTerms, reward_vln
+from sim_worker.scenes import ObjectInstance
 from sim_worker.simulator import ExecOutcome
 from sim_worker.tasks.base import NavTask
 from sim_worker.tasks.goals import object_field
@@ -84,7 +84,7 @@ class VLNTask(NavTask):
         self.distances = [d0]
         return pose
 
-    def _target_visible_from(self, target, pose: np.ndarray, headings: int) -> bool:
+    def _target_visible_from(self, target: ObjectInstance, pose: np.ndarray, headings: int) -> bool:
         """Whether ``target`` is in view from ``pose``'s spot at one of ``headings`` headings.
 
         INSIGHT-Bench draws "a start pose from which [the target] is visible in at least one
