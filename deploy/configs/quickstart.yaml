@@ -21,7 +21,8 @@
 # at one of 4 headings; 4904 steps, 60 episodes per family): VLN 20.0% (33% / 7% starting
 # under / over 5 m from the goal; uniform-random tokens 10%), ObjectNav 5.0% (seen 13%,
 # synonym and unseen 0%; 2/3 of its goals cannot be seen from the start spot), tracking 0%
-# (half the episodes end on a collision with furniture, a quarter lose the target).
+# (half the episodes end on a collision with furniture, a quarter lose the target). Mean
+# 8.3%; trained without pointing tokens 5.0% (VLN 13.3, ObjectNav 1.7, tracking 0).
 #
 # GRPO on CPU: a 900-candidate pool (300 per family, one per train scene; K = 4 rollouts
 # each, ~14 min in one process per family; 89-100 mixed episodes), then 30
