@@ -211,7 +211,7 @@ def run_parallel(
 
 
 def run_families(
-    agent,
+    make_agent: Callable[[], Any],
     cfg,
     tokenizer: str | Path,
     checkpoint: str | Path | None,
@@ -227,14 +227,14 @@ def run_families(
     """The records of ``navrl eval``, in this process or one process per family.
 
     :func:`run_agent` here, or with ``workers > 1`` and several families
-    :func:`run_parallel` (the same records). ``agent`` is the in-process agent of
-    ``checkpoint`` at ``tokenizer`` (None: the random baseline); the processes load the same
-    files with the same ``sample`` and ``seed``.
+    :func:`run_parallel` (the same records). ``make_agent()`` builds the in-process agent of
+    ``checkpoint`` at ``tokenizer`` (None: the random baseline), only when it runs here; the
+    processes load the same files with the same ``sample`` and ``seed``.
     """
     if workers > 1 and len(tasks) > 1:
         argv_of = eval_argv(tokenizer, checkpoint, split, episodes, num_scenes, sample, seed)
         return run_parallel(cfg, out, tasks, argv_of, workers)
-    return run_agent(agent, cfg, tasks, split, episodes, num_scenes)
+    return run_agent(make_agent(), cfg, tasks, split, episodes, num_scenes)
 
 
 def _mean(records: list[dict], key: str) -> float:

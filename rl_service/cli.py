@@ -149,24 +149,27 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from rl_service.rvq import RVQTokenizer
 
     cfg = load_config(args.config, args.overrides)
-    tokenizer = RVQTokenizer.load(args.tokenizer)
     tasks = args.tasks.split(",")
-    if args.random:
-        from rl_service.tokens import Vocabulary
+    greedy, temp = not args.sample, cfg.inference.temperature
 
-        agent = RandomAgent(tokenizer, Vocabulary.from_config(cfg.tokens))
+    def make_agent():  # built only when the families run in this process
+        tokenizer = RVQTokenizer.load(args.tokenizer)
+        if args.random:
+            from rl_service.tokens import Vocabulary
+
+            return RandomAgent(tokenizer, Vocabulary.from_config(cfg.tokens))
+        policy = load_policy(args.checkpoint)
+        return PolicyAgent(policy, tokenizer, greedy, seed=args.seed, temperature=temp)
+
+    if args.random:
         title = "uniform-random token policy"
     else:
-        greedy = not args.sample
-        temp = cfg.inference.temperature
-        policy = load_policy(args.checkpoint)
-        agent = PolicyAgent(policy, tokenizer, greedy, seed=args.seed, temperature=temp)
         title = str(args.checkpoint) + (
             "" if greedy else f" (sampled at T {temp:g}, seed {args.seed})"
         )
     ckpt = None if args.random else args.checkpoint
     records = run_families(
-        agent, cfg, args.tokenizer, ckpt, args.out, args.workers, tasks,
+        make_agent, cfg, args.tokenizer, ckpt, args.out, args.workers, tasks,
         args.split, args.episodes, args.scenes, args.sample, args.seed,
     )  # fmt: skip
     tables = evaluate(records)

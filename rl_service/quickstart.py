@@ -42,9 +42,12 @@ def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> d
 
     if (out / "eval.json").is_file():
         return json.loads((out / "eval.json").read_text())["tables"]
-    agent = PolicyAgent(load_policy(checkpoint), RVQTokenizer.load(tokenizer), greedy=True)
+
+    def make_agent() -> PolicyAgent:
+        return PolicyAgent(load_policy(checkpoint), RVQTokenizer.load(tokenizer), greedy=True)
+
     workers = min(len(TASK_ORDER), os.cpu_count() or 1)  # the families side by side
-    records = run_families(agent, cfg, tokenizer, checkpoint, out, workers, episodes=episodes)
+    records = run_families(make_agent, cfg, tokenizer, checkpoint, out, workers, episodes=episodes)
     tables = evaluate(records)
     write_report(tables, records, out, str(checkpoint))
     return tables

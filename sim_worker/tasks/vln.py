@@ -52,13 +52,10 @@ class VLNTask(NavTask):
         preferred = INSTRUCTION_TYPES[self.seed % len(INSTRUCTION_TYPES)]
         objects = list(spec.objects)
         headings = self.cfg.sim.vln_start_headings
-        fields: dict[str, np.ndarray] = {}  # distance field per landmark, computed once
         for attempt in range(MAX_ATTEMPTS):
             kind = preferred if attempt < MAX_ATTEMPTS * 2 // 3 else "base"
             target = objects[int(self.rng.integers(len(objects)))]
-            if target.uid not in fields:
-                fields[target.uid] = object_field(grid, [target], GOAL_REACH)
-            field = fields[target.uid]
+            field = object_field(grid, [target], GOAL_REACH)  # cached on the scene's grid
             if not np.isfinite(field).any():
                 continue
             start = grid.sample_free(self.rng, 1)[0]
@@ -69,10 +66,9 @@ class VLNTask(NavTask):
             if headings and not self._target_visible_from(target, pose, headings):
                 continue
             same = [o for o in objects if o.category == target.category]
-            for o in same:
-                if o.uid not in fields:
-                    fields[o.uid] = object_field(grid, [o], GOAL_REACH)
-            dists = {o.uid: grid.distance_at(fields[o.uid], start) for o in same}
+            dists = {
+                o.uid: grid.distance_at(object_field(grid, [o], GOAL_REACH), start) for o in same
+            }
             text = make_instruction(kind, target, spec, pose, dists, self.rng)
             if text is not None:
                 break
