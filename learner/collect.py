@@ -408,6 +408,7 @@ def collect_parallel(
     seed: int = 0,
     workers: int = 1,
     progress: bool = True,
+    policy: tuple[str | Path, str | Path] | None = None,
 ) -> Path:
     """:func:`collect` with the task families in up to ``workers`` processes at once.
 
@@ -415,11 +416,26 @@ def collect_parallel(
     (written as YAML into ``out_dir``); they write disjoint shard names. A failing worker
     fails the call with its exit status and the tail of its stderr; the shards the others
     wrote stay. ``workers <= 1`` (or one task) runs :func:`collect` in this process.
+
+    Args:
+        cfg: Config, as :func:`collect`.
+        out_dir: Data directory (shards appended).
+        tasks: Task families, one subprocess each.
+        episodes_per_task: Episodes per task (default ``learner.sft.episodes_per_task``).
+        seed: Episode seed offset, as :func:`collect`.
+        progress: Progress lines on stderr.
+        workers: Subprocesses at once (one task family each).
+        policy: ``(checkpoint, tokenizer)``: DAgger mode, the checkpoint acts
+            (:func:`learner.sft.dagger_actor` with ``learner.sft.dagger_greedy``, sampler
+            seeded by ``seed``) and the oracle labels; None: the oracle acts.
     """
     from rl_service.parallel import run_per_task
 
     if workers <= 1 or len(tasks) <= 1:
-        return collect(cfg, out_dir, tasks, episodes_per_task, seed=seed, progress=progress)
+        actor = None if policy is None else _actor_from(cfg, *policy, seed)
+        return collect(
+            cfg, out_dir, tasks, episodes_per_task, seed=seed, policy=actor, progress=progress
+        )
     out_dir = Path(out_dir)
 
     def argv_of(task: str, config: Path) -> list[str]:
@@ -427,7 +443,25 @@ def collect_parallel(
         argv += ["--config", str(config)]
         if episodes_per_task is not None:
             argv += ["--episodes", str(episodes_per_task)]
+        if policy is not None:
+            argv += ["--policy", str(policy[0]), "--tokenizer", str(policy[1])]
         return argv
 
     run_per_task(cfg, out_dir, tasks, argv_of, workers, "collect", progress)
     return out_dir
+
+
+def _actor_from(cfg: NavrlConfig, checkpoint: str | Path, tokenizer: str | Path, seed: int):
+    from learner.sft import dagger_actor
+    from rl_service.policy import load_policy
+    from rl_service.rvq import RVQTokenizer
+
+    s, inf = cfg.learner.sft, cfg.inference
+    return dagger_actor(
+        load_policy(checkpoint),
+        RVQTokenizer.load(tokenizer),
+        seed=seed,
+        greedy=s.dagger_greedy,
+        greedy_l0=inf.greedy_l0,
+        temperature=inf.temperature,
+    )

@@ -186,6 +186,8 @@ def train_sft(
     init: TorchPolicy | None = None,
     weights: np.ndarray | None = None,
     progress: bool = True,
+    budget_min: float | None = None,
+    lr: float | None = None,
 ) -> tuple[TorchPolicy, SFTResult]:
     """Train (or continue training) the built-in policy on an expert dataset.
 
@@ -198,6 +200,8 @@ def train_sft(
         init: Continue from this policy (DAgger); a fresh model otherwise.
         weights: Sampling weights ``[N]`` (default: :func:`learner.index.build_index`).
         progress: A progress line on stderr.
+        budget_min: Wall-clock budget (default ``learner.sft.time_budget_min``).
+        lr: Peak learning rate (default ``learner.sft.lr``).
 
     Returns:
         The trained policy and a summary.
@@ -218,9 +222,10 @@ def train_sft(
     else:
         policy = init
     model = policy.model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=s.lr, weight_decay=0.01)
+    base_lr = s.lr if lr is None else lr
+    opt = torch.optim.AdamW(model.parameters(), lr=base_lr, weight_decay=0.01)
     start = time.perf_counter()
-    budget = 60.0 * s.time_budget_min
+    budget = 60.0 * (s.time_budget_min if budget_min is None else budget_min)
     loss_ema, step = float("nan"), 0
     for step in range(s.max_steps):
         if time.perf_counter() - start > budget:
@@ -232,7 +237,7 @@ def train_sft(
         loss = -lp.sum(1).mean()
         done = max(step / s.max_steps, (time.perf_counter() - start) / budget)
         for group in opt.param_groups:
-            group["lr"] = _lr(step, done, s.lr)
+            group["lr"] = _lr(step, done, base_lr)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -305,15 +310,25 @@ def set_stop_prior(
     return {"checkpoint": str(path), **prior}
 
 
-def dagger_actor(policy: TorchPolicy, tokenizer: RVQTokenizer, seed: int = 0):
+def dagger_actor(
+    policy: TorchPolicy,
+    tokenizer: RVQTokenizer,
+    seed: int = 0,
+    greedy: bool = True,
+    greedy_l0: str = "argmax",
+    temperature: float = 1.0,
+):
     """A ``policy(obs, info, env) -> action`` callable for :func:`learner.collect.collect`.
 
-    The learner's policy acts (sampling, so visited states vary); the oracle still labels.
-    A new episode is recognised by the reset ``info`` (it carries ``episode_seed``).
+    The learner's policy acts (greedily as in evaluation, so the visited states are those
+    the evaluated policy meets, or sampling); the oracle still labels. A new episode is
+    recognised by the reset ``info`` (it carries ``episode_seed``).
     """
     from learner.agent import PolicyAgent
 
-    agent = PolicyAgent(policy, tokenizer, greedy=False, seed=seed)
+    agent = PolicyAgent(
+        policy, tokenizer, greedy, seed=seed, temperature=temperature, greedy_l0=greedy_l0
+    )
 
     def act(obs, info, env):  # noqa: ARG001 - the env is not needed
         if "episode_seed" in info:
@@ -341,35 +356,69 @@ def run_sft(
     tokenizer_path: str | Path,
     out: str | Path,
     progress: bool = True,
+    init: str | Path | None = None,
+    workers: int = 1,
 ) -> dict:
     """SFT, then ``learner.sft.dagger_rounds`` DAgger rounds; returns a JSON-ready summary.
 
     Round ``r < dagger_rounds`` writes ``<out>_r<r>``, the last round writes ``out``. Each
     DAgger round rolls out the current policy on ``dagger_episodes`` new train episodes
     per task family, labels every visited state with the oracle, adds the shards to
-    ``data_dir`` and continues training on the aggregate.
+    ``data_dir`` and trains on the aggregate for ``dagger_budget_min`` at ``dagger_lr``.
+    With ``init`` (a checkpoint trained with this tokenizer) the first SFT is skipped and
+    the rounds start from it. The rollouts of a round run the task families in ``workers``
+    processes, each loading the round's starting checkpoint.
     """
-    from learner.collect import collect
+    from learner.collect import collect_parallel
     from learner.data import ExpertDataset
+    from rl_service.policy import check_codebook, load_policy
 
     tokenizer = RVQTokenizer.load(tokenizer_path)
     ds = ExpertDataset.load(data_dir)
     out = Path(out)
     s = cfg.learner.sft
-    first = out if s.dagger_rounds == 0 else out.with_name(f"{out.stem}_r0{out.suffix}")
-    policy, result = train_sft(cfg, ds, tokenizer, first, progress=progress)
+    if init is not None:
+        if s.dagger_rounds == 0:
+            raise ValueError(
+                "init: continuing from a checkpoint needs learner.sft.dagger_rounds >= 1"
+            )
+        policy = load_policy(init)
+        check_codebook(policy, tokenizer)
+        shift = float(policy.meta.get("stop_prior", {}).get("logit_shift", 0.0))
+        meta = policy.meta
+        result = SFTResult(
+            Path(init),
+            int(meta.get("sft_steps", 0)),
+            0.0,
+            float(meta.get("train_loss", float("nan"))),
+            0,
+            shift,
+        )
+    else:
+        first = out if s.dagger_rounds == 0 else out.with_name(f"{out.stem}_r0{out.suffix}")
+        policy, result = train_sft(cfg, ds, tokenizer, first, progress=progress)
     rounds = [_round_summary(0, len(ds.z), result)]
     for r in range(1, s.dagger_rounds + 1):
-        collect(
+        collect_parallel(
             cfg,
             data_dir,
             episodes_per_task=s.dagger_episodes,
             seed=s.seed + 100_000 * r,
-            policy=dagger_actor(policy, tokenizer, seed=r),
+            workers=workers,
             progress=progress,
+            policy=(result.checkpoint, tokenizer_path),
         )
         ds = ExpertDataset.load(data_dir)
         shift_stop_logit(policy, -result.stop_shift)  # train on, from the trained prior
-        policy, result = train_sft(cfg, ds, tokenizer, out, init=policy, progress=progress)
+        policy, result = train_sft(
+            cfg,
+            ds,
+            tokenizer,
+            out if r == s.dagger_rounds else out.with_name(f"{out.stem}_r{r}{out.suffix}"),
+            init=policy,
+            progress=progress,
+            budget_min=s.dagger_budget_min,
+            lr=s.dagger_lr,
+        )
         rounds.append(_round_summary(r, len(ds.z), result))
     return {"checkpoint": str(result.checkpoint), "pointing": s.pointing, "rounds": rounds}

@@ -105,7 +105,11 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
     seed = cfg.learner.sft.seed if args.seed is None else args.seed
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    out = collect_parallel(cfg, args.out, tasks, args.episodes, seed, args.workers)
+    if (args.policy is None) != (args.tokenizer is None):
+        print("navrl: collect: --policy and --tokenizer go together (DAgger)", file=sys.stderr)
+        return 2
+    policy = None if args.policy is None else (args.policy, args.tokenizer)
+    out = collect_parallel(cfg, args.out, tasks, args.episodes, seed, args.workers, policy=policy)
     print(json.dumps(summarize(out), indent=2))
     return 0
 
@@ -129,7 +133,8 @@ def _cmd_sft(args: argparse.Namespace) -> int:
     if out.with_suffix(".safetensors").exists() and not args.force:
         print(f"navrl: {out} exists; pass --force to retrain", file=sys.stderr)
         return 0
-    print(json.dumps(run_sft(cfg, args.data, args.tokenizer, out), indent=2))
+    summary = run_sft(cfg, args.data, args.tokenizer, out, init=args.init, workers=args.workers)
+    print(json.dumps(summary, indent=2))
     return 0
 
 
@@ -369,6 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--workers", type=int, default=1, help="task families collected in parallel processes"
     )
+    p.add_argument("--policy", type=Path, help="DAgger: this checkpoint acts, the oracle labels")
+    p.add_argument("--tokenizer", type=Path, help="the RVQ tokenizer of --policy")
     _add_config_args(p)
     p.set_defaults(func=_cmd_collect)
 
@@ -382,6 +389,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tokenizer", type=Path, required=True, help="RVQ tokenizer (fit-tokenizer)")
     p.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
     p.add_argument("--force", action="store_true", help="retrain even if the checkpoint exists")
+    p.add_argument(
+        "--init", type=Path, help="start the DAgger rounds from this checkpoint (no first SFT)"
+    )
+    p.add_argument(
+        "--workers", type=int, default=1, help="DAgger rollouts: task families in parallel"
+    )
     _add_config_args(p)
     p.set_defaults(func=_cmd_sft)
 

@@ -436,6 +436,13 @@ class SFTConfig(Section):
     dagger_episodes: int = param(  # count
         60, "count", "Policy episodes per task family per DAgger round.", ge=1
     )
+    dagger_budget_min: float = param(  # min
+        8.0, "min", "Wall-clock budget of the training of one DAgger round.", gt=0
+    )
+    dagger_lr: float = param(3e-4, "1/step", "Peak learning rate of a DAgger round.", gt=0)
+    dagger_greedy: bool = param(  # unitless
+        True, "unitless", "DAgger rollouts decode greedily as evaluation does; False samples."
+    )
     seed: int = param(0, "unitless", "Seed of data collection and training.", ge=0)  # unitless
 
 

@@ -187,6 +187,54 @@ def test_run_sft_with_a_dagger_round(tiny, tmp_path):
     assert second["stop_logit_shift"] == pytest.approx(prior["logit_shift"])
 
 
+def test_dagger_rounds_from_a_checkpoint(tiny, one_step, tmp_path):
+    import shutil
+
+    from learner.sft import run_sft
+    from rl_service.cli import main
+
+    cfg, ds, tok, _ = tiny
+    data = tmp_path / "data"
+    shutil.copytree(ds.shards[0].parent, data)
+    tok.save(tmp_path / "rvq.safetensors")
+    rvq, out = tmp_path / "rvq.safetensors", tmp_path / "d.safetensors"
+    with pytest.raises(ValueError, match="dagger_rounds"):  # nothing to do from a checkpoint
+        run_sft(load_config(None, SETS), data, rvq, out, False, init=one_step)
+    sets = [*SETS, "learner.sft.max_steps=3", "learner.sft.dagger_rounds=1"]
+    sets += ["learner.sft.dagger_episodes=1", "learner.sft.dagger_greedy=false"]
+    summary = run_sft(load_config(None, sets), data, rvq, out, False, init=one_step)
+    first, second = summary["rounds"]
+    assert first["steps"] == 1 and first["seconds"] == 0.0  # the checkpoint's, not retrained
+    assert second["steps"] == 3 and second["samples"] > first["samples"]
+    assert not (tmp_path / "d_r0.safetensors").exists()
+    start, after = load_policy(one_step).model, load_policy(out).model
+    moved = [
+        not torch.equal(a, b) for a, b in zip(start.parameters(), after.parameters(), strict=True)
+    ]
+    assert any(moved)
+    # the CLI spelling; another tokenizer's checkpoint is refused before anything runs
+    other = RVQTokenizer.fit(ds.z.astype(np.float64), codebook_size=16, iters=1, seed=5)
+    other.save(tmp_path / "other.safetensors")
+    args = ["sft", "--data", str(data), "--tokenizer", str(tmp_path / "other.safetensors")]
+    args += ["--out", str(tmp_path / "e"), "--init", str(one_step)]
+    assert main([*args, *OVERRIDES, "--set", "learner.sft.dagger_rounds=1"]) != 0
+
+
+def test_collect_cli_with_a_policy_acting_in_worker_processes(tiny, one_step, tmp_path):
+    from rl_service.cli import main
+
+    _, _, tok, _ = tiny
+    tok.save(tmp_path / "rvq.safetensors")
+    base = ["collect", "--out", str(tmp_path / "d"), "--episodes", "1", *OVERRIDES]
+    assert main([*base, "--policy", str(one_step)]) == 2  # no tokenizer: refused
+    rvq = ["--tokenizer", str(tmp_path / "rvq.safetensors")]
+    dagger = ["--policy", str(one_step), *rvq, "--tasks", "vln,tracking", "--workers", "2"]
+    assert main([*base, *dagger]) == 0
+    ds = ExpertDataset.load(tmp_path / "d")
+    assert sorted(e["task"] for e in ds.episodes) == ["tracking", "vln"]
+    assert all(e["actor"] == "policy" for e in ds.episodes)
+
+
 def test_eval_harness_on_a_tiny_model(tiny, tmp_path):
     cfg, _, tok, out = tiny
     policy = load_policy(out / "p.safetensors")
