@@ -104,7 +104,7 @@ def run_quickstart(
         fit_tokenizer(ExpertDataset.load(data), cfg, tok)
     if not sft.is_file():
         _log("supervised fine-tuning")
-        run_sft(cfg, data, tok, sft)
+        run_sft(cfg, data, tok, sft, workers=3)  # DAgger rollouts: one process per family
     if not pool.is_file():
         _log("building the episode pool")
         build_from_checkpoint(cfg, sft, tok, pool, workers=3)

@@ -232,6 +232,12 @@ learner:  # GRPO learner.
     dagger_rounds: 0  # count
     # Policy episodes per task family per DAgger round.
     dagger_episodes: 60  # count
+    # Wall-clock budget of the training of one DAgger round.
+    dagger_budget_min: 8.0  # min
+    # Peak learning rate of a DAgger round.
+    dagger_lr: 0.0003  # 1/step
+    # DAgger rollouts decode greedily as evaluation does; False samples.
+    dagger_greedy: true  # unitless
     # Seed of data collection and training.
     seed: 0  # unitless
   # GRPO iterations to run; the paper gives no value.

@@ -3,7 +3,7 @@
 # The embedded CPU default, stage by stage:
 #   navrl collect --config deploy/configs/quickstart.yaml --out runs/quickstart/data --workers 2
 #   navrl fit-tokenizer --config deploy/configs/quickstart.yaml --data runs/quickstart/data --out runs/quickstart/data/rvq.safetensors
-#   navrl sft --config deploy/configs/quickstart.yaml --data runs/quickstart/data --tokenizer runs/quickstart/data/rvq.safetensors --out runs/quickstart/sft.safetensors
+#   navrl sft --config deploy/configs/quickstart.yaml --data runs/quickstart/data --tokenizer runs/quickstart/data/rvq.safetensors --out runs/quickstart/sft.safetensors --workers 3  # SFT + 1 DAgger round
 #   navrl eval --config deploy/configs/quickstart.yaml --checkpoint runs/quickstart/sft.safetensors --tokenizer runs/quickstart/data/rvq.safetensors --split val-unseen --out runs/quickstart/eval_sft
 #   navrl pool --config deploy/configs/quickstart.yaml --checkpoint runs/quickstart/sft.safetensors --tokenizer runs/quickstart/data/rvq.safetensors --out runs/quickstart/pool.json --workers 2
 #   navrl quickstart --config deploy/configs/quickstart.yaml   # the fleet, GRPO, eval before / after (reuses the above)
@@ -27,6 +27,11 @@
 # expert whose speed reads the visible gap, not the target's walking speed (5506 steps):
 # VLN 20.0, ObjectNav 3.3, tracking 3.3% (mean 8.9%; uniform-random 8.3 / 1.7 / 0);
 # with --set inference.greedy_l0=mbr 16.7 / 1.7 / 13.3% (mean 10.6%).
+# One DAgger round after it (the policy drives 150 new train episodes per family greedily,
+# the oracle labels every state it visits, +6.2k samples; 8 more minutes of training at
+# lr 3e-4): VLN 28.3, ObjectNav 5.0, tracking 8.3% (mean 13.9%; collisions 47 -> 35%).
+# That is 36 minutes of training in all. Fitting 30 (18 min SFT + two 6-minute rounds) gave
+# 4.4%: the shorter first SFT is the weaker start.
 #
 # GRPO on CPU: a 900-candidate pool (300 per family, one per train scene; K = 4 rollouts
 # each, ~14 min in one process per family; 89-100 mixed episodes), then 30
@@ -64,7 +69,10 @@ learner:
     lr: 1.0e-3
     history_grad: false
     pack_len: 320
-    dagger_rounds: 0
+    dagger_rounds: 1
+    dagger_episodes: 150
+    dagger_budget_min: 8.0
+    dagger_lr: 3.0e-4
   iterations: 30
   checkpoint_every: 5
   grpo: {group_size: 4, batch_seeds: 8, lr: 1.0e-5, decisions_per_episode: 16}
