@@ -40,6 +40,7 @@ __all__ = [
     "Policy",
     "collect",
     "collect_parallel",
+    "free_seed_offset",
     "episode_seed",
     "pack_shard",
     "quality_control",
@@ -297,6 +298,25 @@ def _used_seed_ranges(out_dir: Path, task: str) -> list[tuple[int, int, str]]:
             lo, hi = meta["qc"]["seed_range"]
             out.append((int(lo), int(hi), p.name))
     return out
+
+
+def free_seed_offset(
+    out_dir: str | Path, tasks: Sequence[str], n: int, start: int, step: int = 100_000
+) -> int:
+    """The first seed offset ``start + k * step`` that no shard in ``out_dir`` has used.
+
+    Free means: for none of ``tasks`` do its ``n`` episode seeds overlap a recorded range.
+    DAgger rounds pick their offsets so, and a rerun on the same folder appends.
+    """
+    used = [
+        (task, lo, hi) for task in tasks for lo, hi, _ in _used_seed_ranges(Path(out_dir), task)
+    ]
+    offset = start
+    while any(
+        episode_seed(t, offset, 0) < hi and lo < episode_seed(t, offset, n) for t, lo, hi in used
+    ):
+        offset += step
+    return offset
 
 
 def collect(

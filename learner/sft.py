@@ -369,7 +369,7 @@ def run_sft(
     the rounds start from it. The rollouts of a round run the task families in ``workers``
     processes, each loading the round's starting checkpoint.
     """
-    from learner.collect import collect_parallel
+    from learner.collect import TASK_ORDER, collect_parallel, free_seed_offset
     from learner.data import ExpertDataset
     from rl_service.policy import check_codebook, load_policy
 
@@ -403,7 +403,7 @@ def run_sft(
             cfg,
             data_dir,
             episodes_per_task=s.dagger_episodes,
-            seed=s.seed + 100_000 * r,
+            seed=free_seed_offset(data_dir, TASK_ORDER, s.dagger_episodes, s.seed + 100_000 * r),
             workers=workers,
             progress=progress,
             policy=(result.checkpoint, tokenizer_path),

@@ -9,7 +9,14 @@ import warnings
 import numpy as np
 import pytest
 
-from learner.collect import Episode, collect, episode_seed, pack_shard, quality_control
+from learner.collect import (
+    Episode,
+    collect,
+    episode_seed,
+    free_seed_offset,
+    pack_shard,
+    quality_control,
+)
 from learner.data import DatasetError, ExpertDataset, summarize, write_shard
 from learner.index import build_index, cap_masses
 from learner.tokenizer_fit import fit_tokenizer, tokenizer_summary
@@ -142,6 +149,11 @@ def test_collect_refuses_a_reused_seed_and_appends_new_shards(collected, tmp_pat
         warnings.simplefilter("error")  # no duplicate-seed warning
         ds = ExpertDataset.load(d)
     assert episode_seed("vln", 2, 0) in [e["seed"] for e in ds.episodes]
+    # vln seeds 0, 1 (fixture) and 2 are taken: the first free offset for one episode is 3
+    assert free_seed_offset(d, ("vln",), 1, start=0, step=1) == 3
+    # two episodes from offset 1 would reuse vln seed 1 and 2: the next step, 11, is free
+    assert free_seed_offset(d, ("vln", "objectnav"), 2, start=1, step=10) == 11
+    assert free_seed_offset(d, ("tracking",), 2, start=5) == 5
 
 
 def test_collect_skips_an_unsampleable_seed_and_counts_it(tmp_path, monkeypatch):
