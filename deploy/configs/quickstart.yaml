@@ -51,7 +51,8 @@
 # 5052-step checkpoint with a 300-candidate pool 3.9% -> 2.2 / 5.0 / 2.8% (60 episodes).
 # With INSIGHT-Bench's VLN starts (300-candidate pool, 57 mixed): 8.3% -> 6.1 / 7.8 / 6.1%.
 # With the tracking change above (pool 64 mixed): 8.9% -> 10.0 / 6.1 / 7.2% greedy, and
-# 10.6% -> 11.1 / 11.1 / 9.4% with greedy_l0=mbr.
+# 10.6% -> 11.1 / 11.1 / 9.4% with greedy_l0=mbr. From the DAgger checkpoint (pool 72
+# mixed): 13.9% -> 11.7 / 11.1 / 10.6% (tracking +1-2 episodes of 60, VLN -3 to -6).
 policy:
   preset: compact
 sim:
