@@ -97,11 +97,13 @@ def quality_control(
        visited state. VLN and ObjectNav episodes that never see their target are removed.
     2. With the oracle acting (``expert``), failed episodes are removed: expert data are
        successes. In DAgger mode every episode is kept (the labels are the oracle's).
-    3. Stop supervision only at the final frame and only with the target visible: an oracle
-       stop label before the last decision (DAgger data only) is cleared and the state kept
-       as history only (``keep = 0``); a stop label on the last decision whose ``opos`` is not
-       a grid cell drops that last sample (``last_dropped``). Applied to every task (the
-       tracking oracle never stops, so there it changes nothing).
+    3. Stop supervision only with the target visible, and in expert data only at the final
+       frame: a stop label on the last decision whose ``opos`` is not a grid cell drops that
+       last sample (``last_dropped``). An oracle stop label before the last decision (DAgger
+       data only: the policy drove on where the oracle would stop) stays a stop sample when
+       the target is visible there, the correction DAgger is for; without it the state is
+       kept as history only (``keep = 0``). Applied to every task (the tracking oracle never
+       stops, so there it changes nothing).
 
     Args:
         ep: The recorded episode (not modified).
@@ -122,6 +124,8 @@ def quality_control(
     stop, keep = ep.stop.astype(np.uint8).copy(), ep.keep.astype(np.uint8).copy()
     n = len(ep)
     early = np.flatnonzero(stop[: n - 1])
+    if not expert:  # the oracle's stop where the policy drove on: kept where it can point
+        early = early[ep.opos[early] >= num_cells]
     stop[early], keep[early] = 0, 0
     cut = n
     if n and stop[-1] and ep.opos[-1] >= num_cells:

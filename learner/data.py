@@ -17,7 +17,8 @@ per shard (``navrl-shard-v1``)::
 Samples of an episode are contiguous and their ``step`` runs 0, 1, 2, ... (the last decision
 may be missing: quality control drops a stop whose target is not visible). ``keep = 0`` marks
 a state that stays for the history of later samples but is not itself supervised (an oracle
-stop label before the final decision, which only DAgger data has). Each episode entry holds
+stop label before the final decision without the target in view, which only DAgger data
+has; with it in view DAgger data keep it as a stop sample). Each episode entry holds
 ``scene_id``, ``scene_type``, ``seed``, ``instruction``, ``instruction_type``, ``success``,
 ``num_steps`` (decisions in the episode), ``num_samples`` (stored), ``target_seen``,
 ``last_dropped`` and ``actor`` (``"oracle"`` or ``"policy"``); ``qc`` counts what the
@@ -234,7 +235,8 @@ class ExpertDataset:
         z: ``[N, T, 3]`` float32 oracle chunks.
         apos: ``[N]`` int32 affordance pointing labels.
         opos: ``[N]`` int32 object pointing labels.
-        stop: ``[N]`` uint8 stop labels (only ever on an episode's last sample).
+        stop: ``[N]`` uint8 stop labels (on an expert episode's last sample only; in DAgger
+            data also where the policy drove on past the oracle's stop).
         keep: ``[N]`` uint8, 0 for history-only states.
         episode_id: ``[N]`` int32 global episode index (into ``episodes``).
         step: ``[N]`` int32 decision index within the episode.

@@ -221,9 +221,11 @@ def test_dagger_labels_are_the_oracles(tmp_path):
     env.close()
     np.testing.assert_allclose(ds.z[idx], np.stack(replay_z), atol=1e-6)
     assert not np.allclose(ds.z[idx][:, :, 2], 0.0)  # the oracle turns; the actor never does
-    # the stop rule still holds: an oracle stop before the last step is history only
+    # an oracle stop before the last step is a stop sample where the target is in view
     early = np.asarray(replay_stop[:-1], bool)
-    assert (ds.keep[idx][:-1][early] == 0).all() and (ds.stop[idx][:-1] == 0).all()
+    seen = ds.opos[idx][:-1] < CELLS
+    assert (ds.stop[idx][:-1] == (early & seen)).all()
+    assert (ds.keep[idx][:-1][early & ~seen] == 0).all()
 
 
 # --- quality control (synthetic) ------------------------------------------------------------
@@ -245,9 +247,11 @@ def test_quality_control_rules():
     kept, _ = quality_control(_episode(5, [3, 3, 3, 3, NV], stop_at=[4]), "vln", CELLS)
     assert len(kept) == 4 and kept.meta["last_dropped"] and not kept.stop.any()
     assert kept.meta["num_samples"] == 4 and kept.meta["num_steps"] == 5
-    # an oracle stop label before the end (DAgger): cleared, the state is history only
-    kept, _ = quality_control(_episode(5, 3, stop_at=[1, 4]), "objectnav", CELLS, expert=False)
-    assert kept.stop.tolist() == [0, 0, 0, 0, 1] and kept.keep.tolist() == [1, 0, 1, 1, 1]
+    # an oracle stop label before the end (DAgger: the policy drove on) with the target in
+    # view stays a stop sample; without it in view the state is history only
+    ep = _episode(6, [3, 3, NV, 3, 3, 3], stop_at=[1, 2, 5])
+    kept, _ = quality_control(ep, "objectnav", CELLS, expert=False)
+    assert kept.stop.tolist() == [0, 1, 0, 0, 0, 1] and kept.keep.tolist() == [1, 1, 0, 1, 1, 1]
     # a one-decision episode whose only sample is dropped leaves nothing
     assert quality_control(_episode(1, NV, stop_at=[0]), "tracking", CELLS)[1] == "empty"
 
