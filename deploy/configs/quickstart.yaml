@@ -29,9 +29,10 @@
 # with --set inference.greedy_l0=mbr 16.7 / 1.7 / 13.3% (mean 10.6%).
 # One DAgger round after it (the policy drives 150 new train episodes per family greedily,
 # the oracle labels every state it visits, +6.2k samples; 8 more minutes of training at
-# lr 3e-4): VLN 28.3, ObjectNav 5.0, tracking 8.3% (mean 13.9%; collisions 47 -> 35%).
-# That is 36 minutes of training in all. Fitting 30 (18 min SFT + two 6-minute rounds) gave
-# 4.4%: the shorter first SFT is the weaker start.
+# lr 3e-4): VLN 26.7, ObjectNav 5.0, tracking 8.3% (mean 13.3%; collisions 47 -> 33%).
+# That is 36 minutes of training in all. (Before DAgger data kept the oracle's stop labels
+# where the policy drove on: 28.3 / 5.0 / 8.3%, mean 13.9%; and 18 min of SFT, 11.1%, then
+# two 6-minute rounds, 4.4 / 4.4%, the policy stopping less each round.)
 #
 # GRPO on CPU: a 900-candidate pool (300 per family, one per train scene; K = 4 rollouts
 # each, ~14 min in one process per family; 89-100 mixed episodes), then 30
@@ -51,8 +52,8 @@
 # 5052-step checkpoint with a 300-candidate pool 3.9% -> 2.2 / 5.0 / 2.8% (60 episodes).
 # With INSIGHT-Bench's VLN starts (300-candidate pool, 57 mixed): 8.3% -> 6.1 / 7.8 / 6.1%.
 # With the tracking change above (pool 64 mixed): 8.9% -> 10.0 / 6.1 / 7.2% greedy, and
-# 10.6% -> 11.1 / 11.1 / 9.4% with greedy_l0=mbr. From the DAgger checkpoint (pool 72
-# mixed): 13.9% -> 11.7 / 11.1 / 10.6% (tracking +1-2 episodes of 60, VLN -3 to -6).
+# 10.6% -> 11.1 / 11.1 / 9.4% with greedy_l0=mbr. From the 13.9% DAgger checkpoint (pool
+# 72 mixed): 11.7 / 11.1 / 10.6% (tracking +1-2 episodes of 60, VLN -3 to -6).
 policy:
   preset: compact
 sim:
