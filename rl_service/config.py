@@ -439,7 +439,9 @@ class SFTConfig(Section):
     dagger_budget_min: float = param(  # min
         8.0, "min", "Wall-clock budget of the training of one DAgger round.", gt=0
     )
-    dagger_lr: float = param(3e-4, "1/step", "Peak learning rate of a DAgger round.", gt=0)
+    dagger_lr: float = param(  # 1/step
+        3e-4, "1/step", "Peak learning rate of a DAgger round.", gt=0
+    )
     dagger_greedy: bool = param(  # unitless
         True, "unitless", "DAgger rollouts decode greedily as evaluation does; False samples."
     )

@@ -310,7 +310,8 @@ def test_build_index_caps_hand_computed(tmp_path):
 def test_build_index_balances_tasks_and_skips_history_only(tmp_path):
     # task vln: 3 episodes x 10 = 30 samples; tracking: 1 x 10 = 10; no stop, no codes
     _write(tmp_path, "vln", [_episode(10, 3, seed=s) for s in range(3)])
-    _write(tmp_path, "tracking", [_episode(10, 3, stop_at=[2], seed=9)])  # one early stop
+    blind = [3, 3, NV, 3, 3, 3, 3, 3, 3, 3]  # one early stop, the target out of view there
+    _write(tmp_path, "tracking", [_episode(10, blind, stop_at=[2], seed=9)])
     ds = ExpertDataset.load(tmp_path)
     w = build_index(ds)
     vln, trk = ds.task_of_sample == "vln", ds.task_of_sample == "tracking"
