@@ -32,7 +32,9 @@
 # lr 3e-4): VLN 26.7, ObjectNav 5.0, tracking 8.3% (mean 13.3%; collisions 47 -> 33%).
 # That is 36 minutes of training in all. (Before DAgger data kept the oracle's stop labels
 # where the policy drove on: 28.3 / 5.0 / 8.3%, mean 13.9%; and 18 min of SFT, 11.1%, then
-# two 6-minute rounds, 4.4 / 4.4%, the policy stopping less each round.)
+# two 6-minute rounds, 4.4 / 4.4%, the policy stopping less each round.) A second 8-minute
+# round with the fix: 11.1% (VLN 26.7 -> 20.0, tracking 8.3 -> 10.0): the aggregate's stop
+# share falls each round, so the preset keeps one.
 #
 # GRPO on CPU: a 900-candidate pool (300 per family, one per train scene; K = 4 rollouts
 # each, ~14 min in one process per family; 89-100 mixed episodes), then 30
