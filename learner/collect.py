@@ -312,15 +312,18 @@ def free_seed_offset(
     Free means: for none of ``tasks`` do its ``n`` episode seeds overlap a recorded range.
     DAgger rounds pick their offsets so, and a rerun on the same folder appends.
     """
-    used = [
-        (task, lo, hi) for task in tasks for lo, hi, _ in _used_seed_ranges(Path(out_dir), task)
-    ]
     offset = start
-    while any(
-        episode_seed(t, offset, 0) < hi and lo < episode_seed(t, offset, n) for t, lo, hi in used
-    ):
+    while any(_overlap(Path(out_dir), t, offset, n) for t in tasks):
         offset += step
     return offset
+
+
+def _overlap(out_dir: Path, task: str, seed: int, n: int) -> tuple[int, int, str] | None:
+    """The first recorded seed range of ``task`` that episodes ``seed .. seed + n`` reuse."""
+    a, b = episode_seed(task, seed, 0), episode_seed(task, seed, n)
+    return next(
+        ((lo, hi, f) for lo, hi, f in _used_seed_ranges(out_dir, task) if a < hi and lo < b), None
+    )
 
 
 def collect(
@@ -374,13 +377,13 @@ def collect(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     for task in tasks:
-        for lo, hi, name in _used_seed_ranges(out_dir, task):
+        if (hit := _overlap(out_dir, task, seed, n)) is not None:
+            lo, hi, name = hit
             a, b = episode_seed(task, seed, 0), episode_seed(task, seed, n)
-            if a < hi and lo < b:
-                raise ValueError(
-                    f"seed: {task} episode seeds [{a}, {b}) overlap [{lo}, {hi}) of {name}; "
-                    f"pass another seed offset (e.g. {hi - episode_seed(task, 0, 0)})"
-                )
+            raise ValueError(
+                f"seed: {task} episode seeds [{a}, {b}) overlap [{lo}, {hi}) of {name}; "
+                f"pass another seed offset (e.g. {hi - episode_seed(task, 0, 0)})"
+            )
     num_cells = cfg.tokens.grid_rows * cfg.tokens.grid_cols
     actor = "oracle" if policy is None else "policy"
     total, done, samples, t_start = n * len(tasks), 0, 0, time.perf_counter()

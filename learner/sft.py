@@ -303,11 +303,15 @@ def set_stop_prior(
     codes_l0 = tokenizer.encode(ds.z.astype(np.float64))[:, 0]
     weights = build_index(ds, codes_l0, s.stop_cap, s.cluster_cap, s.seed)
     prior = stop_prior(ds, codes_l0, weights, s)
-    old = float(policy.meta.get("stop_prior", {}).get("logit_shift", 0.0))
-    shift_stop_logit(policy, prior["logit_shift"] - old)
+    shift_stop_logit(policy, prior["logit_shift"] - _recorded_shift(policy))
     keep = {k: v for k, v in policy.meta.items() if k in ("sft_steps", "pointing", "train_loss")}
     path = save_policy(policy, out, tokenizer.codebook_hash, extra={**keep, "stop_prior": prior})
     return {"checkpoint": str(path), **prior}
+
+
+def _recorded_shift(policy: TorchPolicy) -> float:
+    """The stop-logit shift a checkpoint's sidecar records (0 before the option existed)."""
+    return float(policy.meta.get("stop_prior", {}).get("logit_shift", 0.0))
 
 
 def dagger_actor(
@@ -384,16 +388,9 @@ def run_sft(
             )
         policy = load_policy(init)
         check_codebook(policy, tokenizer)
-        shift = float(policy.meta.get("stop_prior", {}).get("logit_shift", 0.0))
         meta = policy.meta
-        result = SFTResult(
-            Path(init),
-            int(meta.get("sft_steps", 0)),
-            0.0,
-            float(meta.get("train_loss", float("nan"))),
-            0,
-            shift,
-        )
+        steps, loss = int(meta.get("sft_steps", 0)), float(meta.get("train_loss", float("nan")))
+        result = SFTResult(Path(init), steps, 0.0, loss, 0, _recorded_shift(policy))
     else:
         first = out if s.dagger_rounds == 0 else out.with_name(f"{out.stem}_r0{out.suffix}")
         policy, result = train_sft(cfg, ds, tokenizer, first, progress=progress)
