@@ -3,7 +3,9 @@
 Offers:
     NavrlConfig: the root, one frozen section per component (TransportConfig, TokensConfig,
         RVQConfig, HistoryConfig, SimConfig, RewardsConfig with VLN/OBJ/EVTRewardConfig,
-        InferenceConfig, LearnerConfig with GRPOConfig and PoolConfig, FleetConfig).
+        InferenceConfig, PolicyConfig, LearnerConfig with GRPOConfig, PoolConfig and
+        SFTConfig (in :mod:`rl_service.learner_config`),
+        FleetConfig).
     load_config: a YAML file (or nothing) plus dotted overrides into a NavrlConfig.
     config_from_dict / config_to_dict / dump_config: round trips through plain data and YAML.
     describe_config: (key path, value, unit, doc) rows for ``navrl config show``.
@@ -49,6 +51,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from rl_service import schema
+from rl_service.learner_config import LearnerConfig
+from rl_service.schema import NO_VALUE as _NO_VALUE
 from rl_service.schema import ConfigError, Section, param, require, section
 
 # (regex, what it means): a string field must fully match the regex; errors show the meaning.
@@ -56,7 +60,6 @@ _ENDPOINT = (r"[a-z0-9]+/\S+", "zenoh endpoints like tcp/127.0.0.1:7447")
 _KEY_EXPR = (r"[^/*$#?\s]+(/[^/*$#?\s]+)*", "zenoh key chunks without wildcards, e.g. navrl")
 _ENV_NAME = (r"[A-Za-z_][A-Za-z0-9_]*", "an environment variable name")
 _NON_EMPTY = (r"\S.*", "a non-empty path")
-_NO_VALUE = "; the paper gives no value."
 
 
 @dataclass(frozen=True)
@@ -336,119 +339,6 @@ class InferenceConfig(Section):
 
 
 @dataclass(frozen=True)
-class GRPOConfig(Section):
-    """GRPO objective and batch shape (paper section Optimization Details)."""
-
-    group_size: int = param(8, "count", "Rollouts G per episode seed (paper: 8).", ge=2)  # count
-    batch_seeds: int = param(  # count
-        32, "count", "Seeds B per iteration, distinct scenes (paper: 32).", ge=1
-    )
-    clip_eps: float = param(  # unitless
-        0.2, "unitless", "Clip range epsilon of the surrogate (paper: 0.2).", gt=0, lt=1
-    )
-    kl_beta: float = param(  # unitless
-        0.01, "unitless", "KL weight beta to the frozen SFT policy (paper: 0.01).", ge=0
-    )
-    lr: float = param(1e-6, "unitless", "Learning rate (paper: 1e-6).", gt=0)  # unitless
-    adv_eps: float = param(  # unitless
-        1e-6, "unitless", "eps of A = (R - mean) / (std + eps) (paper: 1e-6).", gt=0
-    )
-    decisions_per_episode: int = param(  # decision steps
-        32, "decision steps", "Cap of event-stratified decisions per episode.", ge=2
-    )
-    epochs: int = param(  # count
-        1, "count", "Optimisation passes over each iteration's samples.", ge=1
-    )
-    max_grad_norm: float = param(  # unitless
-        1.0, "unitless", "Gradient-norm clip" + _NO_VALUE, gt=0
-    )
-
-
-@dataclass(frozen=True)
-class PoolConfig(Section):
-    """Difficulty-binned episode pool built with K rollouts of the SFT policy per candidate."""
-
-    candidates: int = param(  # count
-        256, "count", "Candidate episodes scored to build the pool.", ge=1
-    )
-    rollouts_per_candidate: int = param(  # count
-        8, "count", "Rollouts K per candidate; successes pick the bin.", ge=2
-    )
-    share_mixed: float = param(  # unitless
-        0.8, "unitless", "Pool share of mixed episodes (they dominate).", ge=0, le=1
-    )
-    share_always: float = param(  # unitless
-        0.1, "unitless", "Pool share of always-solved episodes.", ge=0, le=1
-    )
-    share_never: float = param(  # unitless
-        0.1, "unitless", "Pool share of never-solved episodes.", ge=0, le=1
-    )
-
-    def _check(self) -> None:
-        total = self.share_mixed + self.share_always + self.share_never
-        if abs(total - 1.0) > 1e-6:
-            raise ConfigError(
-                "", f"expected share_mixed + share_always + share_never == 1, got {total:g}"
-            )
-
-
-@dataclass(frozen=True)
-class SFTConfig(Section):
-    """Expert data collection, supervised fine-tuning and DAgger (paper: Navigation Data, SFT)."""
-
-    episodes_per_task: int = param(  # count
-        300, "count", "Oracle episodes collected per task family" + _NO_VALUE, ge=1
-    )
-    train_scenes: int = param(40, "count", "Train scenes the episodes spread over.", ge=1)  # count
-    stop_cap: float = param(  # unitless
-        0.02, "unitless", "Largest share of stop samples in the mixture (paper: 2%).", gt=0, le=1
-    )
-    cluster_cap: float = param(  # unitless
-        0.05, "unitless", "Largest share of one L0 trajectory cluster (paper: 5%).", gt=0, le=1
-    )
-    batch_size: int = param(32, "count", "Samples per optimiser step.", ge=1)  # count
-    pack_len: int = param(  # tokens
-        1024, "tokens", "Length of a packed training row (sequence packing).", ge=64
-    )
-    history_grad: bool = param(  # unitless
-        True,
-        "unitless",
-        "Backpropagate into the vision encoder through history frames too; False encodes"
-        " them without gradients (every current view still trains the encoder).",
-    )
-    lr: float = param(3e-4, "1/step", "AdamW learning rate" + _NO_VALUE, gt=0)  # 1/step
-    max_steps: int = param(4000, "count", "Optimiser steps at most.", ge=1)  # count
-    time_budget_min: float = param(  # min
-        25.0, "min", "Wall-clock budget of one SFT run; stops early when spent.", gt=0
-    )
-    pointing: bool = param(  # unitless
-        True, "unitless", "Supervise the pointing tokens; False is the paper's ablation."
-    )
-    stop_prior: Literal["capped", "natural"] = param(  # unitless
-        "natural",
-        "unitless",
-        "Stop prior of the saved policy: 'capped' keeps the stop logit as trained on the"
-        " capped mixture; 'natural' shifts it by the log-odds of the uncapped stop share over"
-        " the trained share (logit adjustment), so decoding sees the stop as often as"
-        " episodes end.",
-    )
-    dagger_rounds: int = param(0, "count", "DAgger rounds after the first SFT.", ge=0)  # count
-    dagger_episodes: int = param(  # count
-        60, "count", "Policy episodes per task family per DAgger round.", ge=1
-    )
-    dagger_budget_min: float = param(  # min
-        8.0, "min", "Wall-clock budget of the training of one DAgger round.", gt=0
-    )
-    dagger_lr: float = param(  # 1/step
-        3e-4, "1/step", "Peak learning rate of a DAgger round.", gt=0
-    )
-    dagger_greedy: bool = param(  # unitless
-        True, "unitless", "DAgger rollouts decode greedily as evaluation does; False samples."
-    )
-    seed: int = param(0, "unitless", "Seed of data collection and training.", ge=0)  # unitless
-
-
-@dataclass(frozen=True)
 class PolicyConfig(Section):
     """The built-in VLM: sizes come from the preset."""
 
@@ -460,30 +350,6 @@ class PolicyConfig(Section):
     )
     dtype: Literal["float32", "bfloat16"] = param(  # unitless
         "float32", "unitless", "Inference dtype (bfloat16 pays on CPUs with AMX)."
-    )
-
-
-@dataclass(frozen=True)
-class LearnerConfig(Section):
-    """Learner: GRPO, the episode pool and the iteration schedule."""
-
-    grpo: GRPOConfig = section(GRPOConfig, "GRPO objective and batch shape.")
-    pool: PoolConfig = section(PoolConfig, "Difficulty-binned episode pool.")
-    sft: SFTConfig = section(SFTConfig, "Expert data, SFT and DAgger.")
-    iterations: int = param(100, "count", "GRPO iterations to run" + _NO_VALUE, ge=1)  # count
-    checkpoint_every: int = param(10, "count", "Iterations between checkpoints.", ge=1)  # count
-    seed: int = param(  # unitless
-        0, "unitless", "Seed of the GRPO run: pool sampling and the decision subsets.", ge=0
-    )
-    job_timeout_s: float = param(  # s
-        300.0, "s", "A rollout job not back this long after dispatch is sent again.", gt=0
-    )
-    max_job_attempts: int = param(  # count
-        3,
-        "count",
-        "Failed attempts (a worker's failure report or a timeout) after which a job is dropped "
-        "from its iteration; a seed dropped after a reported failure is not drawn again.",
-        ge=1,
     )
 
 

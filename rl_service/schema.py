@@ -2,7 +2,8 @@
 
 A config is a tree of frozen dataclasses deriving from :class:`Section`, each field declared
 with :func:`param` (default, unit, doc, bounds) or :func:`section` (a nested section). The
-concrete navrl sections live in :mod:`rl_service.config`; nothing here knows them.
+concrete navrl sections live in :mod:`rl_service.config` and
+:mod:`rl_service.learner_config`; nothing here knows them.
 
 Types follow the type hints: a bool is never an int, an int is accepted for a float, a list
 for a tuple (stored as a tuple), ``Literal[...]`` lists the choices, and a float written
@@ -25,6 +26,7 @@ Offers:
     load: a YAML file (or nothing) plus dotted overrides into a root section.
     dump: a section as YAML, optionally with each field's doc and unit as comments.
     describe: (key path, value, unit, doc) rows, one per leaf field.
+    NO_VALUE: the doc suffix of a default that is a design choice, not the paper's.
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 import yaml
 
 S = TypeVar("S")  # a root section class
+
+NO_VALUE = "; the paper gives no value."  # appended to the doc of a default the paper lacks
 
 
 class ConfigError(ValueError):

@@ -13,9 +13,7 @@ import yaml
 
 from rl_service.config import (
     ConfigError,
-    GRPOConfig,
     NavrlConfig,
-    PoolConfig,
     SimConfig,
     config_from_dict,
     config_to_dict,
@@ -23,6 +21,7 @@ from rl_service.config import (
     dump_config,
     load_config,
 )
+from rl_service.learner_config import GRPOConfig, PoolConfig
 
 DEFAULT_YAML = Path(__file__).resolve().parents[1] / "deploy" / "configs" / "default.yaml"
 
