@@ -12,7 +12,9 @@ The stop cap trains the policy under a stop prior of 2% while episodes end far m
 (one stop per episode of ~15 decisions). With ``learner.sft.stop_prior = "natural"`` the saved
 policy has its stop logit shifted by the log-odds of the uncapped over the trained stop share
 (logit adjustment for a known prior shift): a fixed bias in the LM head, so sampling, teacher
-forcing and the RL reference all see the same policy.
+forcing and the RL reference all see the same policy. ``"expert"`` takes the uncapped
+share of the oracle's own episodes instead: DAgger episodes are the policy's, long and mostly
+driving, so each round lowers the aggregate's natural share (and the saved policy stops less).
 
 Offers:
     decision_tokens, train_sft, SFTResult, stop_prior, stop_logit_shift, shift_stop_logit,
@@ -24,7 +26,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -80,17 +82,23 @@ def stop_prior(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> dict[str, fl
     """The stop shares of a dataset and the shift ``learner.sft.stop_prior`` gives them.
 
     ``trained`` is the stop mass under ``weights``, ``natural`` under the same mixture without
-    the stop cap (:func:`learner.index.build_index` with ``stop_cap = 1``); ``logit_shift`` is
-    :func:`stop_logit_shift` of the two with ``s.stop_prior = "natural"``, 0 with ``"capped"``.
-    This dict is what the checkpoint sidecar records as ``stop_prior``.
+    the stop cap (:func:`learner.index.build_index` with ``stop_cap = 1``) and ``expert`` under
+    that uncapped mixture of the oracle's own episodes alone (DAgger episodes, driven by the
+    policy, left out; equal to ``natural`` on expert data). ``logit_shift`` is
+    :func:`stop_logit_shift` from ``trained`` to the share ``s.stop_prior`` names, 0 with
+    ``"capped"``. This dict is what the checkpoint sidecar records as ``stop_prior``.
     """
     from learner.index import build_index
 
     stops = ds.stop.astype(bool)
     trained = float(weights[stops].sum())
     natural = float(build_index(ds, codes_l0, 1.0, s.cluster_cap, s.seed)[stops].sum())
-    shift = stop_logit_shift(natural, trained) if s.stop_prior == "natural" else 0.0
-    return {"trained": trained, "natural": natural, "logit_shift": shift}
+    oracle = np.array([ep.get("actor", "oracle") == "oracle" for ep in ds.episodes], dtype=bool)
+    only = replace(ds, keep=ds.keep.astype(bool) & oracle[ds.episode_id])  # [N]
+    expert = float(build_index(only, codes_l0, 1.0, s.cluster_cap, s.seed)[stops].sum())
+    target = {"natural": natural, "expert": expert}.get(s.stop_prior)
+    shift = 0.0 if target is None else stop_logit_shift(target, trained)
+    return {"trained": trained, "natural": natural, "expert": expert, "logit_shift": shift}
 
 
 def shift_stop_logit(policy: TorchPolicy, shift: float) -> None:

@@ -108,13 +108,14 @@ class SFTConfig(Section):
     pointing: bool = param(  # unitless
         True, "unitless", "Supervise the pointing tokens; False is the paper's ablation."
     )
-    stop_prior: Literal["capped", "natural"] = param(  # unitless
+    stop_prior: Literal["capped", "natural", "expert"] = param(  # unitless
         "natural",
         "unitless",
         "Stop prior of the saved policy: 'capped' keeps the stop logit as trained on the"
         " capped mixture; 'natural' shifts it by the log-odds of the uncapped stop share over"
         " the trained share (logit adjustment), so decoding sees the stop as often as"
-        " episodes end.",
+        " episodes end; 'expert' takes the uncapped share of the oracle's episodes alone"
+        " (DAgger episodes left out; the same as 'natural' on expert data).",
     )
     dagger_rounds: int = param(0, "count", "DAgger rounds after the first SFT.", ge=0)  # count
     dagger_episodes: int = param(  # count

@@ -321,6 +321,35 @@ def test_build_index_balances_tasks_and_skips_history_only(tmp_path):
     np.testing.assert_allclose(w[trk & (ds.keep == 1)], 0.5 / 9)
 
 
+def test_stop_prior_shares_hand_computed(tmp_path):
+    from learner.sft import stop_prior
+
+    # 4 oracle episodes of 5 decisions, each ending in a visible stop (20 samples, 4 stops),
+    # and 2 DAgger episodes the policy drove for 20 decisions without a stop (40 samples)
+    oracle = [_episode(5, 3, stop_at=[4], seed=s) for s in range(4)]
+    driven = [_episode(20, 3, success=False, seed=10 + s) for s in range(2)]
+    for e in driven:
+        e.meta["actor"] = "policy"
+    _write(tmp_path, "vln", oracle + driven)
+    ds = ExpertDataset.load(tmp_path)
+    assert (len(ds), int(ds.stop.sum())) == (60, 4)
+    codes = np.arange(len(ds))  # one L0 cluster per sample: the 5% cap never binds
+    weights = build_index(ds, codes, stop_cap=0.02, cluster_cap=0.05)
+
+    def sft(prior):
+        return load_config(None, [f"learner.sft.stop_prior={prior}"]).learner.sft
+
+    got = stop_prior(ds, codes, weights, sft("expert"))
+    assert got["trained"] == pytest.approx(0.02)
+    assert got["natural"] == pytest.approx(4 / 60)  # the uncapped aggregate
+    assert got["expert"] == pytest.approx(4 / 20)  # the oracle's episodes alone
+    # logit(0.2) - logit(0.02) = ln(0.25) - ln(0.02 / 0.98) = 2.5055
+    assert got["logit_shift"] == pytest.approx(2.505526, abs=1e-6)
+    natural = stop_prior(ds, codes, weights, sft("natural"))["logit_shift"]
+    assert natural == pytest.approx(np.log((4 / 60) / (56 / 60)) - np.log(0.02 / 0.98))
+    assert stop_prior(ds, codes, weights, sft("capped"))["logit_shift"] == 0.0
+
+
 def test_build_index_infeasible_cluster_cap_warns(tmp_path):
     ds, codes = _index_dataset(tmp_path)
     codes = np.where(ds.stop == 1, -1, np.arange(len(ds)) % 3)  # only 3 clusters
