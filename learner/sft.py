@@ -84,7 +84,8 @@ def stop_prior(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> dict[str, fl
     ``trained`` is the stop mass under ``weights``, ``natural`` under the same mixture without
     the stop cap (:func:`learner.index.build_index` with ``stop_cap = 1``) and ``expert`` under
     that uncapped mixture of the oracle's own episodes alone (DAgger episodes, driven by the
-    policy, left out; equal to ``natural`` on expert data). ``logit_shift`` is
+    policy, left out; equal to ``natural`` on expert data; None without oracle episodes, and
+    then ``"expert"`` is a ValueError). ``logit_shift`` is
     :func:`stop_logit_shift` from ``trained`` to the share ``s.stop_prior`` names, 0 with
     ``"capped"``. This dict is what the checkpoint sidecar records as ``stop_prior``.
     """
@@ -94,8 +95,16 @@ def stop_prior(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> dict[str, fl
     trained = float(weights[stops].sum())
     natural = float(build_index(ds, codes_l0, 1.0, s.cluster_cap, s.seed)[stops].sum())
     oracle = np.array([ep.get("actor", "oracle") == "oracle" for ep in ds.episodes], dtype=bool)
-    only = replace(ds, keep=ds.keep.astype(bool) & oracle[ds.episode_id])  # [N]
-    expert = float(build_index(only, codes_l0, 1.0, s.cluster_cap, s.seed)[stops].sum())
+    only = ds.keep.astype(bool) & oracle[ds.episode_id]  # [N]
+    expert = None  # no oracle episode among the training samples: no expert share
+    if only.any():
+        w_exp = build_index(replace(ds, keep=only), codes_l0, 1.0, s.cluster_cap, s.seed)
+        expert = float(w_exp[stops].sum())
+    elif s.stop_prior == "expert":
+        raise ValueError(
+            "learner.sft.stop_prior=expert: the data hold no oracle episode (every shard is "
+            "DAgger rollouts, actor 'policy'); use 'natural' or add expert shards"
+        )
     target = {"natural": natural, "expert": expert}.get(s.stop_prior)
     shift = 0.0 if target is None else stop_logit_shift(target, trained)
     return {"trained": trained, "natural": natural, "expert": expert, "logit_shift": shift}

@@ -348,6 +348,18 @@ def test_stop_prior_shares_hand_computed(tmp_path):
     natural = stop_prior(ds, codes, weights, sft("natural"))["logit_shift"]
     assert natural == pytest.approx(np.log((4 / 60) / (56 / 60)) - np.log(0.02 / 0.98))
     assert stop_prior(ds, codes, weights, sft("capped"))["logit_shift"] == 0.0
+    # DAgger shards alone: no expert share; "natural" still works, "expert" names the problem
+    policy_only = tmp_path / "policy_only"
+    policy_only.mkdir()
+    stopped = _episode(5, 3, stop_at=[4], seed=20)
+    stopped.meta["actor"] = "policy"
+    _write(policy_only, "vln", [*driven, stopped])
+    ds2 = ExpertDataset.load(policy_only)
+    codes2 = np.arange(len(ds2))
+    w2 = build_index(ds2, codes2, stop_cap=0.02, cluster_cap=0.05)
+    assert stop_prior(ds2, codes2, w2, sft("natural"))["expert"] is None
+    with pytest.raises(ValueError, match="stop_prior=expert: the data hold no oracle episode"):
+        stop_prior(ds2, codes2, w2, sft("expert"))
 
 
 def test_build_index_infeasible_cluster_cap_warns(tmp_path):
