@@ -34,7 +34,11 @@
 # where the policy drove on: 28.3 / 5.0 / 8.3%, mean 13.9%; and 18 min of SFT, 11.1%, then
 # two 6-minute rounds, 4.4 / 4.4%, the policy stopping less each round.) A second 8-minute
 # round with the fix: 11.1% (VLN 26.7 -> 20.0, tracking 8.3 -> 10.0): the aggregate's stop
-# share falls each round, so the preset keeps one.
+# share falls each round, so the preset keeps one. (Shifting the stop logit to the oracle
+# episodes' own stop share, learner.sft.stop_prior=expert: 12.2% after one round, 11.1% after
+# two.) Within 30 minutes, the same expert data: 22 min of SFT 11.7% (VLN 20.0, ObjectNav 6.7,
+# tracking 8.3), then one 8-minute round 8.3% (VLN 13.3): one round moved the mean by -3.4
+# and +4.4 points in two runs; SFT here varies by several points from run to run.
 #
 # GRPO on CPU: a 900-candidate pool (300 per family, one per train scene; K = 4 rollouts
 # each, ~14 min in one process per family; 89-100 mixed episodes), then 30
@@ -55,7 +59,11 @@
 # With INSIGHT-Bench's VLN starts (300-candidate pool, 57 mixed): 8.3% -> 6.1 / 7.8 / 6.1%.
 # With the tracking change above (pool 64 mixed): 8.9% -> 10.0 / 6.1 / 7.2% greedy, and
 # 10.6% -> 11.1 / 11.1 / 9.4% with greedy_l0=mbr. From the 13.9% DAgger checkpoint (pool
-# 72 mixed): 11.7 / 11.1 / 10.6% (tracking +1-2 episodes of 60, VLN -3 to -6).
+# 72 mixed): 11.7 / 11.1 / 10.6% (tracking +1-2 episodes of 60, VLN -3 to -6). From this
+# preset's checkpoint (13.3%, pool 61 mixed): 12.8 / 12.2 / 7.8% (mean 10.9%); measured noise
+# scale 164 groups in seed 0 (signal not above 0 in seeds 1 and 2), so 8 groups per update
+# give a signal-to-noise ratio near 0.05. One seed of 180 iterations at lr 5e-6: 12.2%
+# (its sampled pool reward 0.43 -> 0.65; noise scale over the run ~3000 groups).
 policy:
   preset: compact
 sim:
