@@ -85,9 +85,9 @@ def stop_prior(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> dict[str, fl
     the stop cap (:func:`learner.index.build_index` with ``stop_cap = 1``) and ``expert`` under
     that uncapped mixture of the oracle's own episodes alone (DAgger episodes, driven by the
     policy, left out; equal to ``natural`` on expert data; None without oracle episodes, and
-    then ``"expert"`` is a ValueError). ``logit_shift`` is
-    :func:`stop_logit_shift` from ``trained`` to the share ``s.stop_prior`` names, 0 with
-    ``"capped"``. This dict is what the checkpoint sidecar records as ``stop_prior``.
+    then ``"expert"`` is a ValueError). ``logit_shift`` is :func:`stop_logit_shift` from
+    ``trained`` to the share ``s.stop_prior`` names, 0 with ``"capped"``. This dict is what
+    the checkpoint sidecar records as ``stop_prior``.
     """
     from learner.index import build_index
 
