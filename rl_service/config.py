@@ -175,6 +175,12 @@ class SimConfig(Section):
     embodiment: Literal["wheeled", "legged"] = param(  # unitless
         "wheeled", "unitless", "Base: differential-drive wheeled or holonomic legged-like."
     )
+    simulator: Literal["mujoco", "probe"] = param(  # unitless
+        "mujoco",
+        "unitless",
+        "SceneSimulator of the sim workers: 'mujoco' (the three tasks) or 'probe' (the"
+        " known-answer probe task of navrl bench learn: the frame fixes the correct turn).",
+    )
     fov_range: tuple[float, float] = param(  # deg
         (90.0, 130.0), "deg", "Horizontal FOV sampled per episode (paper: 90-130).", gt=0, lt=180
     )

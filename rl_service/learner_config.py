@@ -46,6 +46,49 @@ class GRPOConfig(Section):
     max_grad_norm: float = param(  # unitless
         1.0, "unitless", "Gradient-norm clip" + _NO_VALUE, gt=0
     )
+    decision_weights: Literal["inverse_inclusion", "none"] = param(  # unitless
+        "inverse_inclusion",
+        "unitless",
+        "Weight of a kept decision in the loss: 'inverse_inclusion' (1 / P(kept), so the"
+        " capped subset is an unbiased estimate of the whole episode) or 'none' (the"
+        " paper's plain subset: an episode contributes min(T, cap) / T of its score).",
+    )
+    stop_mask: bool = param(  # unitless
+        True,
+        "unitless",
+        "Mask the RVQ tokens of a stop decision (the simulator ignores them) out of the"
+        " surrogate, ratio and KL; False credits all 5 tokens as the paper.",
+    )
+    token_weights: tuple[float, float, float, float] = param(  # unitless
+        (1.0, 1.0, 1.0, 1.0),
+        "unitless",
+        "Weights of the token groups (pointing, L0, L1, L2) in the surrogate (the KL term"
+        " keeps every token); all 1 is the paper's token-level mean.",
+        ge=0,
+    )
+    advantage_norm: Literal["std", "none"] = param(  # unitless
+        "std",
+        "unitless",
+        "A = (R - mean) / (std + eps) ('std', the paper) or R - mean ('none', Dr. GRPO).",
+    )
+    refill: bool = param(  # unitless
+        False,
+        "unitless",
+        "Dynamic sampling (DAPO): groups whose rewards are all equal are replaced by more"
+        " seeds from the pool until the update has batch_seeds informative groups.",
+    )
+    refill_max_factor: float = param(  # unitless
+        3.0,
+        "unitless",
+        "Refill bound: at most this many times batch_seeds seeds rolled out per iteration.",
+        ge=1,
+    )
+    placebo: bool = param(  # unitless
+        False,
+        "unitless",
+        "Control arm: permute the advantages at random within each group (the same noise"
+        " and KL drift as GRPO, no signal). Never for real training.",
+    )
 
 
 @dataclass(frozen=True)
