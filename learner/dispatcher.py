@@ -4,11 +4,12 @@ Rendezvous (highest-random-weight) hashing maps a scene hash to the live worker 
 highest ``sha256(worker | scene)``: all G rollouts of a seed go to the worker holding that
 scene, and losing a worker moves only the scenes it held. The dispatcher tracks every
 outstanding group member; a job whose worker's liveliness token vanishes, or that times out,
-is re-dispatched (only its missing group members); a duplicate result (same iteration, seed
-and group index) is ignored. A job a worker reports as failed (:class:`JobFailure`), or
-that times out, goes to another live worker if there is one (the next in rendezvous order);
-after ``max_attempts`` such failed attempts it is dropped, with the reason, so a job that
-always fails cannot stall the iteration. A worker that vanishes does not count against the
+is re-dispatched (only its missing group members); a duplicate result (same job id, which
+names the iteration, and group index; seed numbers repeat across task families) is ignored.
+A job a worker reports as failed (:class:`JobFailure`), or that times out, goes to another
+live worker if there is one (the next in rendezvous order); after ``max_attempts`` such
+failed attempts it is dropped, with the reason, so a job that always fails cannot stall the
+iteration. A worker that vanishes does not count against the
 job. Pure bookkeeping: the learner process wires it to zenoh.
 
 Offers:
@@ -77,7 +78,7 @@ class Dispatcher:
         self._jobs: dict[str, RolloutJob] = {}  # job id -> job (with its missing members)
         self._owner: dict[str, str] = {}
         self._sent_at: dict[str, float] = {}
-        self._done: set[tuple[int, int, int]] = set()
+        self._done: set[tuple[str, int]] = set()
         self._failed: dict[str, list[str]] = {}  # job id -> why each failed attempt failed
         self._reported: set[str] = set()  # jobs with at least one worker-reported failure
         self._avoid: dict[str, set[str]] = {}  # job id -> workers it failed on
@@ -119,7 +120,7 @@ class Dispatcher:
 
     def on_result(self, result: RolloutResult) -> bool:
         """Record a result; False for a duplicate (ignored) or a result of no known job."""
-        key = (result.iteration, result.seed, result.group_index)
+        key = (result.job_id, result.group_index)  # seeds repeat across task families
         if key in self._done:
             self.duplicates += 1
             return False

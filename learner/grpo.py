@@ -19,7 +19,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["GRPOStats", "group_advantages", "grpo_loss", "stratified_decisions"]
+__all__ = [
+    "GRPOStats",
+    "column_weights",
+    "group_advantages",
+    "grpo_loss",
+    "stratified_decisions",
+    "token_credit",
+]
 
 TOKEN_GROUPS = {"pointing": (0, 1), "L0": (2,), "L1": (3,), "L2": (4,)}
 
@@ -41,37 +48,64 @@ def group_advantages(rewards: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     return (r - mean) / (std + eps)
 
 
-def stratified_decisions(events: np.ndarray, cap: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices of the decisions of one episode kept for the update (sorted).
+def stratified_decisions(
+    events: np.ndarray, cap: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The decisions of one episode kept for the update, with inverse-inclusion weights.
 
-    Priority: the first and last decisions; every decision with an event and its immediate
-    neighbours; then the remaining quota spread uniformly over the timeline (evenly spaced
-    among the not yet chosen decisions, with a random phase). If the must-keep set alone
-    exceeds ``cap``, the first and last are kept and the event decisions are thinned evenly.
+    Strata, in the paper's priority: the first and last decisions (always kept); every event
+    decision with its immediate neighbours (``around``); the rest of the timeline. Within a
+    stratum every decision has the same inclusion probability ``P = n_h / N_h``:
+
+    - ``around`` fits the cap with a slot to spare: all of it is kept (P = 1) and the
+      remaining quota spreads uniformly over the rest (systematic sampling with a random
+      phase: evenly spaced, each decision kept with probability quota / N_rest).
+    - Otherwise ``around`` is thinned by a uniform random subset (not a fixed pattern), and
+      one slot stays with the rest, so every decision of the episode has a non-zero chance
+      to be kept.
+
+    ``sum(w[k] * f(indices[k]))`` is then an unbiased estimate of ``sum_t f(t)`` over the
+    whole episode, for any per-decision ``f`` (Horvitz-Thompson).
 
     Args:
         events: ``[T]`` event bitmask per decision.
-        cap: Most decisions kept (>= 2 unless T < 2).
-        rng: For the phase of the uniform spread.
+        cap: Most decisions kept (>= 4 when T > cap: the two ends, one of each other stratum).
+        rng: For the random subsets and the phase of the uniform spread.
+
+    Returns:
+        ``(indices, weights)``: ``[n]`` sorted kept decisions and ``[n]`` float64 weights
+        ``1 / P(kept)`` (all 1 when ``T <= cap``).
+
+    Raises:
+        ValueError: ``cap < 4`` for an episode longer than the cap.
     """
     t = len(events)
     if t <= cap:
-        return np.arange(t)
-    must = {0, t - 1}
+        return np.arange(t), np.ones(t)
+    if cap < 4:
+        raise ValueError(f"cap: expected >= 4 for an episode of {t} decisions, got {cap}")
+    ends = {0, t - 1}
     hits = np.flatnonzero(np.asarray(events) != 0)
-    around = sorted({j for i in hits for j in (i - 1, i, i + 1) if 0 <= j < t} - must)
-    if len(must) + len(around) > cap:
-        room = cap - len(must)
-        pick = np.linspace(0, len(around) - 1, room).round().astype(int) if room > 0 else []
-        return np.array(sorted(must | {around[i] for i in pick}))
-    chosen = must | set(around)
-    rest = np.array(sorted(set(range(t)) - chosen))
-    quota = cap - len(chosen)
-    if quota > 0 and len(rest):
-        step = len(rest) / quota
-        offsets = (rng.uniform(0, step) + step * np.arange(quota)).astype(int)
-        chosen |= set(rest[np.clip(offsets, 0, len(rest) - 1)].tolist())
-    return np.array(sorted(chosen))
+    around = np.array(
+        sorted({j for i in hits for j in (i - 1, i, i + 1) if 0 <= j < t} - ends), dtype=int
+    )
+    rest = np.array(sorted(set(range(t)) - ends - set(around.tolist())), dtype=int)
+    room = cap - len(ends)
+    if len(around) + min(1, len(rest)) <= room:
+        n_around, n_rest = len(around), min(room - len(around), len(rest))
+    else:  # one slot stays with the rest, so none of it has a zero chance
+        n_rest = min(1, len(rest))
+        n_around = room - n_rest
+    kept = [np.array(sorted(ends)), np.sort(rng.choice(around, n_around, replace=False))]
+    weights = [np.ones(len(ends)), np.full(n_around, len(around) / max(n_around, 1))]
+    if n_rest:
+        step = len(rest) / n_rest  # >= 1: each rest decision is hit with probability 1 / step
+        offsets = (rng.uniform(0, step) + step * np.arange(n_rest)).astype(int)
+        kept.append(rest[offsets])
+        weights.append(np.full(n_rest, step))
+    idx, w = np.concatenate(kept).astype(int), np.concatenate(weights)
+    order = np.argsort(idx)
+    return idx[order], w[order]
 
 
 @dataclass(frozen=True)
@@ -94,22 +128,38 @@ def grpo_loss(
     mask: torch.Tensor,
     clip_eps: float = 0.2,
     kl_beta: float = 0.01,
+    weights: torch.Tensor | None = None,
+    token_weights: torch.Tensor | None = None,
+    normalizer: float | None = None,
 ) -> tuple[torch.Tensor, GRPOStats]:
     """Token-level clipped surrogate with KL to the reference policy.
+
+        L = sum_{d, k} w_d m_dk (-c_k min(rho A, clip(rho) A) + beta KL_dk) / normalizer
 
     Args:
         new_lp: ``[N, 5]`` log-probs under the policy being trained (with gradients).
         old_lp: ``[N, 5]`` behaviour log-probs (from the rollout).
         ref_lp: ``[N, 5]`` log-probs under the frozen SFT reference.
         advantages: ``[N]`` the episode's group advantage, one per decision.
-        mask: ``[N, 5]`` 1 for emitted tokens (an RVQ prefix shorter than 3 leaves zeros).
+        mask: ``[N, 5]`` 1 for credited tokens (an RVQ prefix shorter than 3, or the RVQ
+            tokens of a stop decision, leave zeros): out of the surrogate, ratio and KL.
         clip_eps: The clip range (paper 0.2).
         kl_beta: KL coefficient (paper 0.01).
+        weights: ``[N]`` decision weights ``w_d`` (inverse inclusion probabilities of the
+            stratified subset); default 1.
+        token_weights: ``[5]`` surrogate weight ``c_k`` per token column (the KL keeps
+            weight 1); default 1.
+        normalizer: The token count the sum is divided by; default ``sum(w_d m_dk)`` (the
+            token mean of these decisions). A batch passes the count of credited tokens of
+            all its episodes' decisions, kept or not, so that the weighted sum estimates the
+            paper's token mean over the whole batch.
 
     Returns:
-        ``(loss, stats)``; the loss averages over emitted tokens.
+        ``(loss, stats)``; stats are weighted means over credited tokens.
     """
     mask = mask.to(new_lp.dtype)
+    w = mask if weights is None else mask * weights[:, None].to(new_lp.dtype)  # [N, 5]
+    c = torch.ones(5, dtype=new_lp.dtype) if token_weights is None else token_weights
     ratio = torch.exp(new_lp - old_lp)  # [N, 5]
     adv = advantages[:, None].to(new_lp.dtype)  # [N, 1]
     unclipped = ratio * adv
@@ -117,26 +167,55 @@ def grpo_loss(
     surrogate = torch.minimum(unclipped, clipped)  # [N, 5]
     diff = ref_lp - new_lp
     kl = torch.exp(diff) - diff - 1  # [N, 5], >= 0
-    per_token = -surrogate + kl_beta * kl
-    n = mask.sum().clamp_min(1)
-    loss = (per_token * mask).sum() / n
+    per_token = -c.to(new_lp.dtype) * surrogate + kl_beta * kl  # [N, 5]
+    total = w.sum().clamp_min(1e-12)
+    norm = total if normalizer is None else max(float(normalizer), 1e-12)
+    loss = (per_token * w).sum() / norm
     with torch.no_grad():
-        was_clipped = ((ratio - 1).abs() > clip_eps).to(mask.dtype) * mask
+        was_clipped = ((ratio - 1).abs() > clip_eps).to(w.dtype)
         groups = {}
         for name, cols in TOKEN_GROUPS.items():
-            m = mask[:, list(cols)]
-            k = m.sum().clamp_min(1)
+            m = w[:, list(cols)]
+            k = m.sum().clamp_min(1e-12)
             groups[name] = {
                 "logprob": float((new_lp[:, list(cols)] * m).sum() / k),
                 "kl": float((kl[:, list(cols)] * m).sum() / k),
-                "clip_fraction": float((was_clipped[:, list(cols)]).sum() / k),
+                "clip_fraction": float((was_clipped[:, list(cols)] * m).sum() / k),
             }
         stats = GRPOStats(
             float(loss),
-            float((surrogate * mask).sum() / n),
-            float((kl * mask).sum() / n),
-            float(was_clipped.sum() / n),
-            float((ratio * mask).sum() / n),
+            float((surrogate * w).sum() / total),
+            float((kl * w).sum() / total),
+            float((was_clipped * w).sum() / total),
+            float((ratio * w).sum() / total),
             groups,
         )
     return loss, stats
+
+
+def token_credit(
+    tokens: np.ndarray, stop_tokens: tuple[int, int], stop_mask: bool = True
+) -> np.ndarray:
+    """Which tokens of each decision carry credit: ``[N, 5]`` token ids -> ``[N, 5]`` bool.
+
+    Emitted tokens (id >= 0) do; with ``stop_mask`` the three RVQ tokens of a stop decision
+    (either pointing channel at its reserved stop token, as the sim worker reads it: the
+    simulator then ignores the trajectory) do not.
+
+    Args:
+        tokens: ``[N, 5]`` decision token ids, -1 where not emitted.
+        stop_tokens: The token ids of ``<apos_stop>`` and ``<opos_stop>``.
+        stop_mask: Mask a stop decision's RVQ tokens.
+    """
+    tokens = np.asarray(tokens)
+    credit = tokens >= 0  # [N, 5]
+    if stop_mask:
+        stop = (tokens[:, 0] == stop_tokens[0]) | (tokens[:, 1] == stop_tokens[1])  # [N]
+        credit[stop, 2:] = False
+    return credit
+
+
+def column_weights(token_weights) -> torch.Tensor:
+    """``(pointing, L0, L1, L2)`` group weights as the ``[5]`` per-column weights."""
+    p, l0, l1, l2 = (float(x) for x in token_weights)
+    return torch.tensor([p, p, l0, l1, l2])

@@ -21,7 +21,14 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from learner.grpo import TOKEN_GROUPS, group_advantages, grpo_loss, stratified_decisions
+from learner.grpo import (
+    TOKEN_GROUPS,
+    column_weights,
+    group_advantages,
+    grpo_loss,
+    stratified_decisions,
+    token_credit,
+)
 from rl_service.messages import RolloutResult
 from rl_service.policy import EpisodeInput, TorchPolicy
 
@@ -40,9 +47,11 @@ class GRPOTrainer:
     Args:
         policy: Trained in place.
         reference: Frozen SFT policy (never updated).
-        grpo: ``learner.grpo`` config (clip_eps, kl_beta, lr, adv_eps, decisions_per_episode,
+        grpo: ``learner.grpo`` config (clip_eps, kl_beta, lr, adv_eps, advantage_norm,
+            decisions_per_episode, decision_weights, stop_mask, token_weights, placebo,
             epochs, max_grad_norm).
-        seed: Seed of the stratified sampling.
+        seed: Seed of the stratified sampling and the placebo's permutations (its state is
+            ``trainer.rng``, which a checkpoint saves).
         temperature: The inference servers' ``inference.temperature``: new, old and reference
             log-probs are all of the tempered distributions, so the ratio of an unchanged
             policy is 1. Must be > 0: greedy rollouts have no policy gradient.
@@ -67,6 +76,12 @@ class GRPOTrainer:
             p.requires_grad_(False)
         self.opt = torch.optim.AdamW(policy.model.parameters(), lr=grpo.lr, weight_decay=0.0)
         self.rng = np.random.default_rng(seed)
+        v = policy.vocab
+        self.stop_tokens = (
+            v.token("apos", v.reserved("stop")),
+            v.token("opos", v.reserved("stop")),
+        )
+        self.columns = column_weights(grpo.token_weights)  # [5]
 
     def _inputs(self, pol: TorchPolicy, r: RolloutResult, steps: np.ndarray, grad: bool):
         needed = sorted({s for t in steps for s in pol.needed_steps(int(t))})
@@ -79,74 +94,90 @@ class GRPOTrainer:
             for t in steps
         ]
 
+    def advantages(self, groups: list[list[RolloutResult]]) -> list[np.ndarray]:
+        """Each group's advantages (``learner.grpo.advantage_norm``; placebo-permuted)."""
+        out = []
+        for members in groups:
+            r = np.array([[m.reward for m in members]])  # [1, G]
+            if self.cfg.advantage_norm == "std":
+                a = group_advantages(r, self.cfg.adv_eps)[0]
+            else:
+                a = (r - r.mean())[0]
+            out.append(self.rng.permutation(a) if self.cfg.placebo else a)
+        return out
+
+    def _episode_loss(self, r: RolloutResult, steps, w, credit, a: float, norm: float):
+        """The loss of one episode's kept decisions (its share of the batch's token mean)."""
+        tokens = torch.from_numpy(r.tokens[steps].astype(np.int64))  # [n, 5]
+        mask = torch.from_numpy(credit[steps])  # [n, 5]
+        safe = torch.where(tokens >= 0, tokens, torch.zeros_like(tokens))
+        width = int((tokens >= 0).sum(1).max())  # the RVQ prefix length decoded
+        ctx = self.policy.context(self._inputs(self.policy, r, steps, grad=True))
+        new_lp = self.policy.logprobs(ctx, safe[:, :width], self.temperature)  # [n, width]
+        with torch.no_grad():
+            rctx = self.reference.context(self._inputs(self.reference, r, steps, False))
+            ref_lp = self.reference.logprobs(rctx, safe[:, :width], self.temperature)
+        old = torch.from_numpy(r.logprobs[steps][:, :width])
+        if width < 5:
+            z = torch.zeros(len(steps), 5 - width)
+            new_lp, ref_lp, old = (torch.cat([x, z], 1) for x in (new_lp, ref_lp, old))
+        return grpo_loss(
+            new_lp,
+            old,
+            ref_lp,
+            torch.full((len(steps),), float(a)),
+            mask,
+            self.cfg.clip_eps,
+            self.cfg.kl_beta,
+            weights=torch.from_numpy(w),
+            token_weights=self.columns,
+            normalizer=norm,
+        )
+
     def update(self, results: list[RolloutResult]) -> dict[str, float]:
-        """One update; returns the loss statistics."""
-        groups: dict[int, list[RolloutResult]] = defaultdict(list)
+        """One update from the iteration's results (grouped by job); returns its statistics.
+
+        Per episode: the kept decisions (:func:`stratified_decisions`) with their weights
+        (``decision_weights``), the credited tokens (:func:`token_credit`), and the episode's
+        part of the batch loss: the weighted sum over its kept tokens divided by the batch's
+        token count (every decision's credited tokens with ``inverse_inclusion``, the kept
+        ones' with ``none``), so the gradient is the gradient of the paper's token mean.
+        """
+        by_job: dict[str, list[RolloutResult]] = defaultdict(list)
         for r in results:
-            groups[r.seed].append(r)
-        seeds = sorted(groups)
-        width = max(len(groups[s]) for s in seeds)
-        rewards = np.full((len(seeds), width), np.nan)
-        for i, s in enumerate(seeds):
-            for j, r in enumerate(sorted(groups[s], key=lambda x: x.group_index)):
-                rewards[i, j] = r.reward
-        adv = np.zeros_like(rewards)
-        for i, s in enumerate(seeds):  # groups may differ in size if G varies; standardise each
-            n = len(groups[s])
-            adv[i, :n] = group_advantages(rewards[i : i + 1, :n], self.cfg.adv_eps)[0]
+            by_job[r.job_id].append(r)
+        groups = [sorted(by_job[j], key=lambda x: x.group_index) for j in sorted(by_job)]
+        adv = self.advantages(groups)
+        reweight = self.cfg.decision_weights == "inverse_inclusion"
+        parts, norm = [], 0.0  # (episode, kept steps, weights, credit, advantage, group)
+        for i, members in enumerate(groups):
+            for r, a in zip(members, adv[i], strict=True):
+                credit = token_credit(r.tokens, self.stop_tokens, self.cfg.stop_mask)  # [T, 5]
+                steps, w = stratified_decisions(r.events, self.cfg.decisions_per_episode, self.rng)
+                if not reweight:
+                    w = np.ones_like(w)
+                norm += float(credit.sum() if reweight else credit[steps].sum())
+                parts.append((r, steps, w, credit, float(a), i))
         self.policy.model.train()
         params = [p for p in self.policy.model.parameters() if p.requires_grad]
         stats_acc: dict[str, list[float]] = defaultdict(list)
         noise = GradientNoise()
         for epoch in range(self.cfg.epochs):
             self.opt.zero_grad(set_to_none=True)
-            total_tokens = 0
-            parts = []
-            group_tokens: dict[int, int] = defaultdict(int)
-            for i, s in enumerate(seeds):
-                for j, r in enumerate(sorted(groups[s], key=lambda x: x.group_index)):
-                    steps = stratified_decisions(r.events, self.cfg.decisions_per_episode, self.rng)
-                    parts.append((r, steps, adv[i, j], i))
-                    total_tokens += len(steps)
-                    group_tokens[i] += len(steps)
             before = None  # the accumulated gradient before the current group (first epoch)
-            for n, (r, steps, a, i) in enumerate(parts):
-                tokens = torch.from_numpy(r.tokens[steps].astype(np.int64))  # [n, 5]
-                mask = tokens >= 0
-                safe = torch.where(mask, tokens, torch.zeros_like(tokens))
-                width_used = int(mask.sum(1).max())
-                safe, mask_u = safe[:, :width_used], mask[:, :width_used]
-                ctx = self.policy.context(self._inputs(self.policy, r, steps, grad=True))
-                new_lp = self.policy.logprobs(ctx, safe, self.temperature)
-                with torch.no_grad():
-                    rctx = self.reference.context(self._inputs(self.reference, r, steps, False))
-                    ref_lp = self.reference.logprobs(rctx, safe, self.temperature)
-                old = torch.from_numpy(r.logprobs[steps][:, :width_used])
-                pad = 5 - width_used
-                if pad:
-                    z = torch.zeros(len(steps), pad)
-                    new_lp, ref_lp, old = (torch.cat([x, z], 1) for x in (new_lp, ref_lp, old))
-                    mask_u = torch.cat([mask_u, torch.zeros(len(steps), pad, dtype=torch.bool)], 1)
-                loss, st = grpo_loss(
-                    new_lp,
-                    old,
-                    ref_lp,
-                    torch.full((len(steps),), float(a)),
-                    mask_u,
-                    self.cfg.clip_eps,
-                    self.cfg.kl_beta,
-                )
-                (loss * len(steps) / total_tokens).backward()
-                w = len(steps) / total_tokens
+            for n, (r, steps, w, credit, a, i) in enumerate(parts):
+                loss, st = self._episode_loss(r, steps, w, credit, a, norm)
+                loss.backward()
+                share = float((w[:, None] * credit[steps]).sum()) / max(norm, 1e-12)
                 for k in ("loss", "surrogate", "kl", "clip_fraction", "ratio_mean"):
-                    stats_acc[k].append(w * getattr(st, k))
+                    stats_acc[k].append(st.loss if k == "loss" else share * getattr(st, k))
                 for g, d in st.by_group.items():
                     for k, v in d.items():
-                        stats_acc[f"{k}/{g}"].append(w * v)
-                if epoch == 0 and (n == len(parts) - 1 or parts[n + 1][3] != i):
-                    now = _flat_grad(params)  # scaled to group i's token-mean gradient
-                    own = now if before is None else now - before
-                    noise.add(own * (total_tokens / group_tokens[i]))
+                        stats_acc[f"{k}/{g}"].append(share * v)
+                if epoch == 0 and (n == len(parts) - 1 or parts[n + 1][5] != i):
+                    now = _flat_grad(params)
+                    own = now if before is None else now - before  # group i's part of the update
+                    noise.add(own * len(groups))  # the update's gradient is the mean of these
                     before = now
             torch.nn.utils.clip_grad_norm_(self.policy.model.parameters(), self.cfg.max_grad_norm)
             self.opt.step()
@@ -154,10 +185,20 @@ class GRPOTrainer:
         n_ep = self.cfg.epochs
         out = {k: float(np.sum(v)) / n_ep for k, v in stats_acc.items()}
         out.update(noise.result())
-        out["groups_with_variance"] = float(
-            np.mean([np.nanstd(rewards[i]) > 0 for i in range(len(seeds))])
-        )
+        out.update(group_shares(groups))
         return out
+
+
+def group_shares(groups: list[list[RolloutResult]]) -> dict[str, float]:
+    """Share of groups whose rewards differ (they carry a gradient) and whose successes do."""
+    if not groups:
+        return {}
+    return {
+        "groups_with_variance": float(np.mean([np.ptp([m.reward for m in g]) > 0 for g in groups])),
+        "groups_success_mixed": float(
+            np.mean([len({bool(m.success) for m in g}) > 1 for g in groups])
+        ),
+    }
 
 
 def _flat_grad(params: list[torch.Tensor]) -> torch.Tensor:
@@ -168,10 +209,13 @@ def _flat_grad(params: list[torch.Tensor]) -> torch.Tensor:
 class GradientNoise:
     """Signal and noise of the policy gradient from the gradients of an update's groups.
 
-    Each group (the G rollouts of a seed) gives its own mean gradient ``g_i``: the true
-    gradient ``G`` plus noise of covariance ``Sigma`` (the seeds are independent draws, so
-    ``Sigma`` holds both the sampling noise of the rollouts and the spread between seeds).
-    Over ``n`` groups, with ``S = sum g_i`` and ``Q = sum |g_i|^2``,
+    The update's gradient is the sum of its groups' parts ``c_i`` (each group's episodes'
+    share of the batch's token mean). ``g_i = n c_i`` is then one group's estimate of the
+    update's gradient, weighted exactly as the update weights it: their mean is the
+    update's gradient. Each ``g_i`` is the expected gradient ``G`` plus noise of covariance
+    ``Sigma`` (the seeds are independent draws, so ``Sigma`` holds both the sampling noise of
+    the rollouts and the spread between seeds). Over ``n`` groups, with ``S = sum g_i`` and
+    ``Q = sum |g_i|^2``,
 
         |G|^2    ~ (|S|^2 - Q) / (n (n - 1))      (the mean of g_i . g_j over pairs i != j)
         tr Sigma ~ (Q - |S|^2 / n) / (n - 1)      (the sample variance of the g_i)
@@ -181,21 +225,20 @@ class GradientNoise:
     the update's noise is as large as its signal. ``grad_snr = n |G|^2 / tr(Sigma)`` is the
     signal-to-noise ratio of an update of ``n`` groups: well below 1, the step is mostly noise.
     One update's estimate is noisy (``grad_signal`` may be negative); average ``grad_signal``
-    and ``grad_noise`` over iterations before taking their ratio (:func:`noise_scale`).
-    The learner draws an iteration's seeds without replacement from a finite pool (distinct
-    scenes, mostly its N mixed entries), which makes two groups' expected gradients slightly
-    anti-correlated: ``grad_signal`` then estimates ``|G|^2 - tr(Sigma_seeds) / (N - 1)``,
-    where ``Sigma_seeds`` is the spread of the per-seed expected gradients. A mean signal
-    below 0 says the gradient common to the pool is smaller than that spread allows to see.
-    Only the running sum and one scalar are kept, whatever ``n``: with the trainer's
-    snapshot of the accumulated gradient, the cost is two float32 copies of the gradient.
+    and ``grad_noise`` over iterations before taking their ratio (:func:`noise_scale`, with
+    jackknife standard errors). Seeds drawn without replacement from a finite pool make two
+    groups' expected gradients slightly anti-correlated: ``grad_signal`` then estimates
+    ``|G|^2 - tr(Sigma_seeds) / (N - 1)`` for a pool of N entries, ``Sigma_seeds`` the
+    spread of the per-seed expected gradients. Only the running sum and one scalar are kept,
+    whatever ``n``: with the trainer's snapshot of the accumulated gradient, the cost is two
+    float32 copies of the gradient.
     """
 
     def __init__(self) -> None:
         self.n, self.q, self.s = 0, 0.0, None
 
     def add(self, g: torch.Tensor) -> None:
-        """One group's mean gradient (flat)."""
+        """One group's estimate of the update's gradient (flat)."""
         self.n += 1
         self.q += float(g @ g)
         self.s = g.clone() if self.s is None else self.s + g
@@ -207,35 +250,56 @@ class GradientNoise:
         n, s2 = self.n, float(self.s @ self.s)
         signal = (s2 - self.q) / (n * (n - 1))
         noise = (self.q - s2 / n) / (n - 1)
-        out = {"grad_signal": signal, "grad_noise": noise}
+        out = {"grad_signal": signal, "grad_noise": noise, "grad_groups": float(n)}
         if noise > 0:  # identical groups have none: no finite ratio to report
             out["grad_snr"] = n * signal / noise
         return out
+
+
+def _jackknife(values: np.ndarray, stat) -> tuple[float, float]:
+    """``(stat(values), jackknife standard error)`` over the rows of ``values``."""
+    full = stat(values)
+    n = len(values)
+    if n < 2:
+        return full, float("nan")
+    loo = np.array([stat(np.delete(values, i, axis=0)) for i in range(n)])
+    return full, float(np.sqrt((n - 1) / n * np.sum((loo - loo.mean()) ** 2)))
 
 
 def noise_scale(rows: list[dict]) -> dict[str, float | int | None]:
     """The gradient noise scale of a run: mean ``grad_noise`` over mean ``grad_signal``.
 
     ``rows`` are per-iteration metrics (``metrics.jsonl``); rows without the two keys are
-    skipped.
+    skipped. Standard errors are jackknife estimates over iterations (leave one out), which
+    treats the iterations as independent draws (they are, at lr 0 with fresh seeds; a
+    training run's policy drifts slowly).
 
     Returns:
-        ``iterations`` (rows used), ``signal_mean``, ``noise_mean`` (None without rows) and
-        ``groups``: the noise scale in groups, None when the mean signal is not positive
-        (the gradient common to the pool is then too small to be seen over this many
-        iterations: the noise scale is larger than any value the data could show).
+        ``iterations`` (rows used), ``signal_mean`` / ``signal_se``, ``noise_mean`` /
+        ``noise_se`` (None without rows), ``groups`` (the noise scale in groups) and
+        ``groups_se``, None when the mean signal is not positive, and ``groups_low``: a
+        lower bound of the noise scale, ``noise_mean / (signal_mean + 2 signal_se)``, that
+        stays defined when the signal is not distinguishable from 0 (a batch of fewer groups
+        than this has an update whose noise exceeds its signal, at ~2 sigma).
     """
-    pairs = [(r["grad_signal"], r["grad_noise"]) for r in rows if "grad_signal" in r]
-    if not pairs:
-        return {"iterations": 0, "signal_mean": None, "noise_mean": None, "groups": None}
-    signal = float(np.mean([p[0] for p in pairs]))
-    noise = float(np.mean([p[1] for p in pairs]))
-    return {
-        "iterations": len(pairs),
-        "signal_mean": signal,
-        "noise_mean": noise,
-        "groups": noise / signal if signal > 0 else None,
-    }
+    pairs = np.array(
+        [(r["grad_signal"], r["grad_noise"]) for r in rows if "grad_signal" in r], float
+    ).reshape(-1, 2)
+    out: dict[str, float | int | None] = {"iterations": len(pairs)}
+    if not len(pairs):
+        keys = ("signal_mean", "signal_se", "noise_mean", "noise_se", "groups", "groups_se")
+        return {**out, **dict.fromkeys(keys), "groups_low": None}
+    signal, signal_se = _jackknife(pairs[:, 0], np.mean)
+    noise, noise_se = _jackknife(pairs[:, 1], np.mean)
+    out.update(signal_mean=signal, signal_se=signal_se, noise_mean=noise, noise_se=noise_se)
+    if signal > 0:
+        groups, groups_se = _jackknife(pairs, lambda p: p[:, 1].mean() / p[:, 0].mean())
+        out.update(groups=groups, groups_se=groups_se)
+    else:
+        out.update(groups=None, groups_se=None)
+    upper = signal + 2 * (signal_se if np.isfinite(signal_se) else 0.0)
+    out["groups_low"] = noise / upper if upper > 0 else None
+    return out
 
 
 def iteration_metrics(results: list[RolloutResult]) -> dict[str, float]:

@@ -16,7 +16,8 @@ Offers:
     RolloutJob, RolloutResult, JobFailure, InferenceRequest, InferenceReply, WeightChunk,
         StatusRecord: the messages, registered in MESSAGE_TYPES.
     WeightVerificationError: the error that weights failing verification raise.
-    sign_weights, split_weights, WeightAssembler: signed, chunked transfer of weights.
+    sign_weights, sign_chunk, split_weights, WeightAssembler: signed, chunked transfer of
+        weights, each chunk verified on its own as it arrives.
     Re-exported from rl_service.wire: SCHEMA_VERSION, MAX_ARRAY_BYTES, MAX_PAYLOAD_BYTES,
         MAX_STR_LEN, MAX_ITEMS, INT64_MIN, INT64_MAX, MessageError, Message, MESSAGE_TYPES,
         encode, decode, the specs (IntSpec ... ArraySpec) and the field helpers
@@ -28,6 +29,7 @@ import hashlib
 import hmac
 import math
 
+import msgpack
 import numpy as np
 
 from rl_service.wire import (
@@ -113,6 +115,7 @@ __all__ = [
     "id_field",
     "int_field",
     "map_field",
+    "sign_chunk",
     "sign_weights",
     "split_weights",
     "str_field",
@@ -195,7 +198,7 @@ class RolloutResult(Message, kind="rollout_result"):
     (``apos opos act_L0 act_L1 act_L2``; with prefix length L < 3 the unused trailing action
     slots are -1 with log-prob 0), their behaviour log-probs, the policy version that produced
     them, the events, and the observed frame, from which the learner recomputes log-probs.
-    Duplicates are recognised by (iteration, seed, group_index). ``frames`` dominates the
+    Duplicates are recognised by (job_id, group_index). ``frames`` dominates the
     size: 300 decisions of 224x224 RGB are 45 MB, within MAX_ARRAY_BYTES.
     """
 
@@ -310,8 +313,9 @@ class InferenceReply(Message, kind="inference_reply"):
 class WeightChunk(Message, kind="weight_chunk"):
     """Learner -> inference servers: one chunk of a versioned, signed weights payload.
 
-    ``sha256`` and ``hmac`` are those of the whole payload (see :func:`sign_weights`) and are
-    repeated in every chunk; :class:`WeightAssembler` joins and verifies the chunks.
+    ``sha256`` is that of the whole payload, repeated in every chunk; ``hmac`` is the chunk's
+    own (see :func:`sign_chunk`), so each chunk is verified as it arrives;
+    :class:`WeightAssembler` verifies and joins them.
     """
 
     version: int = int_field(low=0)  # policy version of these weights
@@ -346,12 +350,15 @@ class StatusRecord(Message, kind="status_record"):
 
 # ----------------------------------------------------------------------------- weights
 
+_CHUNK_MAC_TAG = b"navrl weight chunk v1"  # domain separation of the chunk MAC
+
 
 def sign_weights(payload: bytes, version: int, key: bytes) -> tuple[str, str]:
     """Returns (sha256 hex of payload, HMAC-SHA256 hex of version + digest under ``key``).
 
     The HMAC covers ``version.to_bytes(8, "big") + sha256(payload).digest()``, so a payload
-    cannot be replayed under another version.
+    cannot be replayed under another version. Chunks carry their own MAC instead (see
+    :func:`sign_chunk`); this one signs a whole payload kept in one piece.
     """
     if not key:
         raise ValueError("expected a non-empty HMAC key, got b''")
@@ -362,73 +369,150 @@ def sign_weights(payload: bytes, version: int, key: bytes) -> tuple[str, str]:
     return digest.hex(), mac.hexdigest()
 
 
+def sign_chunk(chunk: WeightChunk, key: bytes) -> str:
+    """Returns the HMAC-SHA256 hex of one chunk under ``key``; its ``hmac`` field is not read.
+
+    The MAC covers every other field of :class:`WeightChunk` (version, chunk index, chunk
+    count, total size, the whole payload's sha256, and any field added later) and the
+    sha256 of the chunk's ``data``, so each chunk is verified on its own as it arrives and
+    cannot be moved to another version, position or payload.
+    """
+    if not key:
+        raise ValueError("expected a non-empty HMAC key, got b''")
+    header = [[n, getattr(chunk, n)] for n in field_specs(WeightChunk) if n not in ("hmac", "data")]
+    signed = msgpack.packb(
+        [_CHUNK_MAC_TAG, header, hashlib.sha256(chunk.data).digest()], use_bin_type=True
+    )
+    return hmac.new(key, signed, hashlib.sha256).hexdigest()
+
+
 def split_weights(
     payload: bytes, version: int, key: bytes, chunk_bytes: int = 4 * 2**20
 ) -> list[WeightChunk]:
-    """Signs ``payload`` and splits it into chunks of at most ``chunk_bytes`` bytes."""
+    """Splits ``payload`` into chunks of at most ``chunk_bytes`` bytes, each signed.
+
+    Every chunk carries the payload's sha256 and its own MAC (:func:`sign_chunk`).
+    """
     if chunk_bytes < 1:
         raise ValueError(f"expected chunk_bytes >= 1, got {chunk_bytes}")
-    sha, mac = sign_weights(payload, version, key)
+    if not key:
+        raise ValueError("expected a non-empty HMAC key, got b''")
+    sha = hashlib.sha256(payload).hexdigest()
     n = max(1, math.ceil(len(payload) / chunk_bytes))
     view = memoryview(payload)
-    return [
-        WeightChunk(
-            version, i, n, len(payload), sha, mac, view[i * chunk_bytes : (i + 1) * chunk_bytes]
+    chunks = []
+    for i in range(n):
+        unsigned = WeightChunk(
+            version, i, n, len(payload), sha, "", view[i * chunk_bytes : (i + 1) * chunk_bytes]
         )
-        for i in range(n)
-    ]
+        chunks.append(dataclasses.replace(unsigned, hmac=sign_chunk(unsigned, key)))
+    return chunks
 
 
 @dataclasses.dataclass
 class _Partial:
-    """The chunks of one version received so far."""
+    """The verified chunks of one version (one payload) received so far."""
 
     head: WeightChunk  # the first chunk received; later ones must agree with it
     chunks: dict[int, bytes]
     received: int = 0  # bytes held in chunks
+    last: int = 0  # the assembler's tick when this version last gained a chunk
 
 
 class WeightAssembler:
-    """Joins weight chunks into verified payloads, one version at a time.
+    """Verifies weight chunks one by one as they arrive and joins them into payloads.
 
-    Feed every received chunk to :meth:`add`; it returns the payload when the last chunk of a
-    version arrives and the payload's sha256 and HMAC match. Chunks of a version not newer
-    than the last completed one are ignored. Versions may interleave; completing one drops
-    the older unfinished ones. At most ``max_pending`` versions and ``max_total_bytes`` of
-    declared payload are held: an older unfinished version makes room for a newer one,
-    never the other way round (such an older chunk is ignored). Not thread-safe: feed it
-    from one thread, or under a lock.
+    Feed every received chunk to :meth:`add`. A chunk is checked against its own MAC (and
+    the size bound) before anything is kept, so only verified bytes are ever buffered; it
+    returns the payload when the last chunk of a version arrives and the joined bytes match
+    the payload's sha256. Chunks of a version not newer than the last completed one are
+    ignored; completing a version drops the unfinished older ones.
+
+    Bounds: at most ``max_pending`` unfinished versions and ``max_chunks`` chunks declared
+    by them (so a version once started can always finish); a version needing more is
+    refused. A new version that does not fit evicts the unfinished version that gained a
+    chunk least recently, whatever its number: a stalled version (a replayed partial, a
+    far-future version that never completes) cannot block a version whose chunks keep
+    arriving. Unfinished versions are told apart by (version, sha256), so two signed
+    payloads under one number do not corrupt each other. Not thread-safe: feed it from one
+    thread, or under a lock.
+
+    Args:
+        key: The shared HMAC key.
+        max_chunk_bytes: Most ``data`` bytes of one chunk.
+        max_chunks: Most chunks held for unfinished versions (declared ``num_chunks``).
+        max_pending: Most unfinished versions assembled at once.
     """
 
-    def __init__(self, key: bytes, max_total_bytes: int = 2 * 2**30, max_pending: int = 4):
+    def __init__(
+        self,
+        key: bytes,
+        max_chunk_bytes: int = 8 * 2**20,
+        max_chunks: int = 512,
+        max_pending: int = 2,
+    ) -> None:
         """Creates an assembler verifying with the shared HMAC ``key``."""
         if not key:
             raise ValueError("expected a non-empty HMAC key, got b''")
+        for name, value in (
+            ("max_chunk_bytes", max_chunk_bytes),
+            ("max_chunks", max_chunks),
+            ("max_pending", max_pending),
+        ):
+            if value < 1:
+                raise ValueError(f"{name}: expected >= 1, got {value}")
         self._key = key
-        self._max_total_bytes = max_total_bytes
-        self._max_pending = max_pending
-        self._pending: dict[int, _Partial] = {}
+        self.max_chunk_bytes, self.max_chunks, self.max_pending = (
+            max_chunk_bytes,
+            max_chunks,
+            max_pending,
+        )
+        self._pending: dict[tuple[int, str], _Partial] = {}
+        self._tick = 0
         self.version: int | None = None  # the last completed version
+        self.evicted = 0  # unfinished versions dropped to make room for another
+
+    @property
+    def held_bytes(self) -> int:
+        """Verified bytes held for unfinished versions."""
+        return sum(p.received for p in self._pending.values())
+
+    @property
+    def pending(self) -> list[tuple[int, int, int]]:
+        """(version, chunks received, chunks declared) of each unfinished version."""
+        return [(v, len(p.chunks), p.head.num_chunks) for (v, _), p in self._pending.items()]
 
     def add(self, chunk: WeightChunk) -> bytes | None:
-        """Adds a chunk; returns the verified payload when its version is complete.
+        """Verifies and adds a chunk; returns the payload when its version is complete.
 
         Raises:
-            WeightVerificationError: The chunks of a version disagree, or the joined payload
-                does not match its sha256 or HMAC; that version is dropped.
-            MessageError: A version's ``total_bytes`` exceeds ``max_total_bytes`` (field
-                ``total_bytes``).
+            MessageError: The chunk exceeds a bound: ``data`` over ``max_chunk_bytes``,
+                ``num_chunks`` over ``max_chunks``, or ``total_bytes`` more than its chunks
+                can hold. Nothing of it is kept.
+            WeightVerificationError: The chunk is unsigned or its MAC does not match (it is
+                dropped, nothing else changes); or signed chunks of one payload disagree or
+                join to bytes that do not match its sha256 (that version is dropped).
         """
+        if len(chunk.data) > self.max_chunk_bytes:
+            raise MessageError(
+                "data", f"expected at most {self.max_chunk_bytes} bytes, got {len(chunk.data)}"
+            )
+        if not chunk.hmac:
+            raise WeightVerificationError("hmac", "expected a signed chunk, got no HMAC")
+        if not hmac.compare_digest(sign_chunk(chunk, self._key), chunk.hmac):
+            raise WeightVerificationError(
+                "hmac",
+                f"expected an HMAC made with our key, got another (version {chunk.version}, "
+                f"chunk {chunk.chunk_index} of {chunk.num_chunks})",
+            )
         v = chunk.version
         if self.version is not None and v <= self.version:
             return None
-        part = self._pending.get(v) or self._start(chunk)
-        if part is None:
-            return None
-        for name in ("num_chunks", "total_bytes", "sha256", "hmac"):
+        part = self._pending.get((v, chunk.sha256)) or self._start(chunk)
+        for name in ("num_chunks", "total_bytes"):
             want, got = getattr(part.head, name), getattr(chunk, name)
             if want != got:
-                del self._pending[v]
+                del self._pending[(v, chunk.sha256)]
                 raise WeightVerificationError(
                     name, f"expected {want!r} as in the other chunks of version {v}, got {got!r}"
                 )
@@ -436,52 +520,48 @@ class WeightAssembler:
             return None
         part.received += len(chunk.data)
         if part.received > part.head.total_bytes:
-            del self._pending[v]
+            del self._pending[(v, chunk.sha256)]
             raise WeightVerificationError(
                 "data", f"expected {part.head.total_bytes} bytes in all, got {part.received}"
             )
         part.chunks[chunk.chunk_index] = chunk.data
+        self._tick += 1
+        part.last = self._tick
         if len(part.chunks) < part.head.num_chunks:
             return None
-        del self._pending[v]
+        del self._pending[(v, chunk.sha256)]
         payload = b"".join(part.chunks[i] for i in range(part.head.num_chunks))
-        self._verify(payload, part.head)
+        if len(payload) != part.head.total_bytes:
+            raise WeightVerificationError(
+                "total_bytes", f"expected {part.head.total_bytes} bytes, got {len(payload)}"
+            )
+        sha = hashlib.sha256(payload).hexdigest()
+        if not hmac.compare_digest(sha, part.head.sha256):
+            raise WeightVerificationError("sha256", f"expected {part.head.sha256}, got {sha}")
         self.version = v
-        self._pending = {k: p for k, p in self._pending.items() if k > v}
+        self._pending = {k: p for k, p in self._pending.items() if k[0] > v}
         return payload
 
-    def _start(self, chunk: WeightChunk) -> _Partial | None:
-        if chunk.total_bytes > self._max_total_bytes:
+    def _start(self, chunk: WeightChunk) -> _Partial:
+        """Makes room for a new version (evicting the least recently progressed) and starts it."""
+        n = chunk.num_chunks
+        if n > self.max_chunks:
+            raise MessageError(
+                "num_chunks", f"expected at most {self.max_chunks} chunks in flight, got {n}"
+            )
+        if chunk.total_bytes > n * self.max_chunk_bytes:
             raise MessageError(
                 "total_bytes",
-                f"expected at most {self._max_total_bytes} bytes, got {chunk.total_bytes}",
+                f"expected at most {n} x {self.max_chunk_bytes} bytes in {n} chunks, "
+                f"got {chunk.total_bytes}",
             )
 
         def fits() -> bool:
-            held = sum(p.head.total_bytes for p in self._pending.values())
-            return (
-                held + chunk.total_bytes <= self._max_total_bytes
-                and len(self._pending) < self._max_pending
-            )
+            declared = sum(p.head.num_chunks for p in self._pending.values())
+            return len(self._pending) < self.max_pending and declared + n <= self.max_chunks
 
-        for old in sorted(k for k in self._pending if k < chunk.version):
-            if fits():
-                break
-            del self._pending[old]
-        if not fits():
-            return None
-        part = self._pending[chunk.version] = _Partial(chunk, {})
+        while not fits():
+            del self._pending[min(self._pending, key=lambda k: self._pending[k].last)]
+            self.evicted += 1
+        part = self._pending[(chunk.version, chunk.sha256)] = _Partial(chunk, {})
         return part
-
-    def _verify(self, payload: bytes, head: WeightChunk) -> None:
-        if len(payload) != head.total_bytes:
-            raise WeightVerificationError(
-                "total_bytes", f"expected {head.total_bytes} bytes, got {len(payload)}"
-            )
-        if not head.hmac:
-            raise WeightVerificationError("hmac", "expected signed weights, got no HMAC")
-        sha, mac = sign_weights(payload, head.version, self._key)
-        if not hmac.compare_digest(sha, head.sha256):
-            raise WeightVerificationError("sha256", f"expected {head.sha256}, got {sha}")
-        if not hmac.compare_digest(mac, head.hmac):
-            raise WeightVerificationError("hmac", "expected an HMAC made with our key, got another")
