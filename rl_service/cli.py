@@ -253,6 +253,7 @@ def _cmd_pool(args: argparse.Namespace) -> int:
                 args.k,
                 tuple(args.tasks.split(",")),
                 workers=args.workers,
+                part_only=args.part_only,
             ),
             indent=2,
         )
@@ -471,6 +472,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=None, help="rollouts per candidate")
     p.add_argument("--tasks", default="vln,objectnav,tracking", help="comma-separated families")
     p.add_argument("--workers", type=int, default=1, help="processes, one family each")
+    p.add_argument(
+        "--part-only",
+        action="store_true",
+        help="fill the families' resumable part files beside --out and stop (the per-family "
+        "processes of --workers run this); a rerun without it writes --out",
+    )
     _add_config_args(p)
     p.set_defaults(func=_cmd_pool)
 

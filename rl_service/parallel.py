@@ -2,7 +2,8 @@
 
 ``navrl collect --workers N`` and ``navrl pool --workers N`` split their work by task family:
 each family is a ``python -m rl_service.cli <command> --tasks <family> ...`` subprocess
-reading one shared config file, at most ``workers`` at a time.
+reading one shared config file, at most ``workers`` at a time. Optionally the parent shows
+each subprocess's latest progress line (the last text it wrote to stderr) every few seconds.
 
 Offers:
     run_per_task, WorkerFailed, worker_env (each subprocess gets its share of the cores).
@@ -52,6 +53,7 @@ def run_per_task(
     workers: int,
     what: str,
     progress: bool = True,
+    status_every_s: float | None = None,
 ) -> None:
     """Run ``navrl <argv_of(task, config_path)>`` for each task, ``workers`` at a time.
 
@@ -64,6 +66,10 @@ def run_per_task(
         workers: Subprocesses at once.
         what: Name in progress lines and errors, e.g. ``"collect"``.
         progress: One line per start and finish on stderr.
+        status_every_s: With ``progress``: at most this often (seconds), each running
+            subprocess's latest progress line (the last line of its stderr, lines ending at
+            a carriage return or a newline), shown as it is when it changed, and its last
+            one when it ends. None: no such lines.
 
     Raises:
         WorkerFailed: Some subprocess failed; names each, with its exit status and the tail
@@ -78,6 +84,16 @@ def run_per_task(
     config = Path(f.name)
     env = worker_env(min(max(1, workers), len(tasks)))
     pending, running, failed = list(tasks), [], []
+    shown: dict[str, str] = {}
+    last_status = time.monotonic()
+
+    def show(task: str, log) -> None:
+        line = _last_line(log)
+        if line and shown.get(task) != line:
+            shown[task] = line
+            print(line, file=sys.stderr, flush=True)
+
+    live = progress and status_every_s is not None
     try:
         while pending or running:
             while pending and len(running) < max(1, workers):
@@ -89,11 +105,17 @@ def run_per_task(
                 if progress:
                     print(f"{what} {task}: started (pid {proc.pid})", file=sys.stderr)
             time.sleep(0.1)
+            if live and time.monotonic() - last_status >= status_every_s:
+                last_status = time.monotonic()
+                for task, _, log in running:
+                    show(task, log)
             for item in list(running):
                 task, proc, log = item
                 if proc.poll() is None:
                     continue
                 running.remove(item)
+                if live and not proc.returncode:
+                    show(task, log)
                 log.seek(0)
                 tail = log.read()[-2000:].replace("\r", "\n").strip().splitlines()[-5:]
                 log.close()
@@ -107,3 +129,17 @@ def run_per_task(
         os.unlink(config)
     if failed:
         raise WorkerFailed(f"{what}: workers failed: " + "; ".join(failed))
+
+
+def _last_line(log, tail: int = 4096) -> str:
+    """The last non-empty line (carriage returns end lines too) of a subprocess's stderr log.
+
+    Reads with ``pread``, which leaves the file offset alone: the subprocess writes through
+    the same open file.
+    """
+    fd = log.fileno()
+    size = os.fstat(fd).st_size
+    start = max(0, size - tail)
+    text = os.pread(fd, size - start, start).decode(errors="replace")
+    lines = [ln.strip() for ln in text.replace("\r", "\n").split("\n")]
+    return next((ln for ln in reversed(lines) if ln), "")
