@@ -1,16 +1,22 @@
 """``navrl infer-server``: the inference service on a zenoh queryable.
 
 Zenoh callbacks only enqueue; the main loop takes the first waiting query, keeps collecting
-until ``inference.max_batch`` episodes or ``inference.max_wait_ms`` have passed, serves the
-window in one batch, replies to every query (and drops it), applies verified weights between
-batches, and publishes status. SIGINT / SIGTERM stop it cleanly.
+until ``inference.max_batch`` episodes or ``inference.max_wait_ms`` have passed (a request
+that would take the window past ``max_batch`` waits for the next one), serves the window
+(:meth:`InferenceService.handle` admits each request on its own and retries a failed batch
+request by request), replies to every query (and drops it), applies verified weights
+between batches, and publishes status. Weight chunks go from the subscriber through an
+inbox bounded in bytes (a chunk over ``inference.max_weight_chunk_bytes`` is dropped at
+once; a full inbox holds the publisher back, then drops) to a verifier thread that checks
+each chunk's MAC as it arrives. SIGINT / SIGTERM stop it cleanly.
 
 Offers:
-    main, ServerArgs.
+    main, ServerArgs, WeightInbox.
 """
 
 from __future__ import annotations
 
+import collections
 import os
 import queue
 import signal
@@ -18,14 +24,17 @@ import threading
 import time
 from dataclasses import dataclass
 
-from inference_server.service import InferenceService
+from inference_server.service import InferenceService, ServiceLimits
 from rl_service.config import NavrlConfig
 from rl_service.keys import ROLE_INFER, Keys
 from rl_service.messages import MessageError, StatusRecord, WeightChunk, decode
 from rl_service.policy import load_policy
 from rl_service.transport import open_session, put_message
 
-__all__ = ["ServerArgs", "main"]
+__all__ = ["ServerArgs", "WeightInbox", "main"]
+
+
+_CHUNK_SLACK = 2**20  # bytes a weight chunk's message may carry beyond its data
 
 
 @dataclass(frozen=True)
@@ -38,6 +47,62 @@ class ServerArgs:
     status_every_s: float = 2.0
 
 
+class WeightInbox:
+    """Raw weight-chunk payloads on their way to verification, bounded in bytes.
+
+    :meth:`put` (the subscriber callback) refuses a payload larger than ``max_item_bytes``
+    at once, waits up to ``wait_s`` for room when the inbox holds ``max_bytes`` (holding a
+    publisher with congestion control BLOCK back), and drops the payload after that; the
+    verifier thread takes payloads with :meth:`get`. Thread-safe.
+
+    Args:
+        max_bytes: Most unverified bytes held.
+        max_item_bytes: Largest payload taken.
+        wait_s: Longest :meth:`put` waits for room, seconds.
+    """
+
+    def __init__(self, max_bytes: int, max_item_bytes: int, wait_s: float = 2.0) -> None:
+        self.max_bytes, self.max_item_bytes, self.wait_s = max_bytes, max_item_bytes, wait_s
+        self._items: collections.deque[bytes] = collections.deque()
+        self._held = 0
+        self._cond = threading.Condition()
+        self.oversize = 0  # payloads refused for their size
+        self.dropped = 0  # payloads dropped because the inbox stayed full
+
+    @property
+    def held_bytes(self) -> int:
+        """Unverified bytes waiting."""
+        with self._cond:
+            return self._held
+
+    def put(self, data: bytes) -> bool:
+        """Queue a payload; False if it was refused (too large) or dropped (inbox full)."""
+        if len(data) > self.max_item_bytes:
+            with self._cond:
+                self.oversize += 1
+            return False
+        with self._cond:
+            if not self._cond.wait_for(
+                lambda: self._held + len(data) <= self.max_bytes, timeout=self.wait_s
+            ):
+                self.dropped += 1
+                return False
+            self._items.append(data)
+            self._held += len(data)
+            self._cond.notify_all()
+            return True
+
+    def get(self, timeout: float) -> bytes | None:
+        """The oldest payload, or None after ``timeout`` seconds with none."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: bool(self._items), timeout=timeout):
+                return None
+            data = self._items.popleft()
+            self._held -= len(data)
+            self._cond.notify_all()
+            return data
+
+
 def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None) -> int:
     """Serve until SIGINT / SIGTERM (or ``stop`` is set); returns the exit status."""
     stop = stop or threading.Event()
@@ -45,62 +110,64 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     key = os.environ.get(cfg.transport.shared_key_env, "").encode() or None
+    limits = ServiceLimits.from_config(cfg.inference)
     service = InferenceService(
         load_policy(args.checkpoint),
         key,
         cfg.inference.cache_timeout_s,
         temperature=cfg.inference.temperature,
+        limits=limits,
     )
-    keys = Keys(cfg.transport.namespace)
     queries: queue.Queue = queue.Queue()
-    chunks: queue.Queue = queue.Queue()
+    item_bytes = limits.max_weight_chunk_bytes + _CHUNK_SLACK
+    inbox = WeightInbox(4 * item_bytes, item_bytes)
+    done = threading.Event()  # the verifier thread's own stop: set however main ends
+    verifier = threading.Thread(
+        target=_verify_chunks, args=(service, inbox, done), name="weights", daemon=True
+    )
+    verifier.start()
+    try:
+        _serve(cfg, args, service, inbox, queries, stop)
+    finally:
+        done.set()
+        verifier.join(timeout=5.0)
+    return 0
+
+
+def _serve(
+    cfg: NavrlConfig,
+    args: ServerArgs,
+    service: InferenceService,
+    inbox: WeightInbox,
+    queries: queue.Queue,
+    stop: threading.Event,
+) -> None:
+    """The session and the batch loop of :func:`main`, until ``stop`` is set."""
+    keys = Keys(cfg.transport.namespace)
     connect = args.connect or cfg.transport.connect
     with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
         session.declare_queryable(keys.infer(args.server_id), queries.put)
-        session.declare_subscriber(
-            keys.weights(), lambda s: chunks.put(bytes(s.payload.to_bytes()))
-        )
+        session.declare_subscriber(keys.weights(), lambda s: inbox.put(bytes(s.payload.to_bytes())))
         token = session.liveliness().declare_token(keys.alive(ROLE_INFER, args.server_id))
         seq, last_status = 0, 0.0
         max_wait = cfg.inference.max_wait_ms / 1000.0
+        max_batch = cfg.inference.max_batch
+        held: tuple | None = None  # (query, parsed) left for the next window
         while not stop.is_set():
-            _take_weights(service, chunks)
             if service.apply_pending_weights():
                 last_status = 0.0  # report the new version at once
-            try:
-                first = queries.get(timeout=0.2)
-            except queue.Empty:
-                first = None
+            if held is not None:
+                first, held = held, None
+            else:
+                try:
+                    q = queries.get(timeout=0.2)
+                    first = (q, service.parse(_payload(q)))  # each request decoded once
+                except queue.Empty:
+                    first = None
             if first is not None:
-                # Batch window: wait (up to max_wait) for the other workers whose episodes are
-                # under way, so their requests share one forward pass.
-                window = [first]
-                parsed = [service.parse(_payload(first))]  # each request decoded once
-                episodes = _episodes(first)
-                expected = service.expected_workers()
-                expected.discard(parsed[0].worker_id)
-                deadline = time.monotonic() + max_wait
-                while episodes < cfg.inference.max_batch and expected:
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        break
-                    try:
-                        q = queries.get(timeout=left)
-                    except queue.Empty:
-                        break
-                    window.append(q)
-                    parsed.append(service.parse(_payload(q)))
-                    episodes += _episodes(q)
-                    expected.discard(parsed[-1].worker_id)
-                while episodes < cfg.inference.max_batch:  # and whatever else is waiting
-                    try:
-                        q = queries.get_nowait()
-                    except queue.Empty:
-                        break
-                    window.append(q)
-                    parsed.append(service.parse(_payload(q)))
-                    episodes += _episodes(q)
-                for q, reply in zip(window, service.handle(parsed), strict=True):
+                window, held = _collect(first, queries, service, max_batch, max_wait)
+                replies = service.handle([p for _, p in window])
+                for (q, _), reply in zip(window, replies, strict=True):
                     with q:
                         q.reply(q.key_expr, reply)
             now = time.monotonic()
@@ -110,36 +177,66 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
                 put_message(
                     session,
                     keys.status(ROLE_INFER, args.server_id),
-                    _status(service, args.server_id, seq),
+                    _status(service, inbox, args.server_id, seq),
                 )
         token.undeclare()
-    return 0
+        if held is not None:  # a query left for a window that never came
+            with held[0] as q:
+                q.reply(q.key_expr, service.handle([held[1]])[0])
+
+
+def _collect(
+    first, queries: queue.Queue, service: InferenceService, max_batch: int, max_wait: float
+):
+    """One batch window from its first (query, parsed): returns (window, held or None).
+
+    Waits up to ``max_wait`` s for the workers whose episodes are under way (so their
+    requests share one forward pass), then takes whatever else is waiting, up to
+    ``max_batch`` episodes; a request that would overfill the window is held for the next.
+    """
+    window = [first]
+    episodes = first[1].episodes
+    expected = service.expected_workers()
+    expected.discard(first[1].worker_id)
+    deadline = time.monotonic() + max_wait
+    while episodes < max_batch:
+        left = deadline - time.monotonic()
+        try:
+            q = queries.get(timeout=left) if expected and left > 0 else queries.get_nowait()
+        except queue.Empty:
+            if expected and left > 0:
+                continue
+            break
+        item = (q, service.parse(_payload(q)))  # each request decoded once
+        if episodes + item[1].episodes > max_batch:
+            return window, item  # would overfill this window: the first of the next
+        window.append(item)
+        episodes += item[1].episodes
+        expected.discard(item[1].worker_id)
+    return window, None
 
 
 def _payload(query) -> bytes:
     return bytes(query.payload.to_bytes()) if query.payload is not None else b""
 
 
-def _episodes(query) -> int:
-    """Rough episode count of a waiting query (payload bytes / a 96x96 frame), at least 1."""
-    n = len(query.payload.to_bytes()) if query.payload is not None else 0
-    return max(1, n // (96 * 96 * 3))
-
-
-def _take_weights(service: InferenceService, chunks: queue.Queue) -> None:
-    while True:
+def _verify_chunks(service: InferenceService, inbox: WeightInbox, stop: threading.Event) -> None:
+    """The verifier thread: decode each waiting chunk and offer it (its MAC is checked there)."""
+    while not stop.is_set():
+        data = inbox.get(timeout=0.2)
+        if data is None:
+            continue
         try:
-            data = chunks.get_nowait()
-        except queue.Empty:
-            return
-        try:
-            service.offer_weights(decode(data, WeightChunk))
+            chunk = decode(data, WeightChunk)
         except MessageError as exc:
-            service.stats.weight_rejections += 1
-            service.stats.last_error = f"bad weight chunk: {exc}"
+            service.reject_weights(f"bad weight chunk: {exc}")
+            continue
+        service.offer_weights(chunk)
 
 
-def _status(service: InferenceService, server_id: str, seq: int) -> StatusRecord:
+def _status(
+    service: InferenceService, inbox: WeightInbox, server_id: str, seq: int
+) -> StatusRecord:
     s = service.stats
     sizes = s.batch_sizes[-200:]
     return StatusRecord(
@@ -153,8 +250,13 @@ def _status(service: InferenceService, server_id: str, seq: int) -> StatusRecord
             "decisions": s.decisions,
             "batches": s.batches,
             "errors": s.errors,
+            "refused": s.refused,
+            "batch_retries": s.batch_retries,
             "weight_updates": s.weight_updates,
-            "weight_rejections": s.weight_rejections,
+            "weight_rejections": s.weight_rejections + inbox.oversize,
+            "weight_load_errors": s.weight_load_errors,
+            "weight_drops": inbox.dropped,
+            "weight_evictions": service.weight_evictions,
             "mean_batch": float(sum(sizes) / len(sizes)) if sizes else 0.0,
             "p50_batch": float(sorted(sizes)[len(sizes) // 2]) if sizes else 0.0,
             "max_batch": float(max(sizes)) if sizes else 0.0,

@@ -1,25 +1,37 @@
 """The inference service: batched constrained decoding across workers, without the network.
 
 ``InferenceService.handle(payloads)`` takes the raw request bytes of one batch window and
-returns one reply per request: it validates each request (a bad one gets an error reply, the
-others are served), keeps the per-episode frame cache (each frame through the vision encoder
-once; entries evicted at episode end or after a timeout), groups episodes by RVQ prefix
-length, runs the policy's constrained decoding, and stamps the policy version. Weight
-updates are verified (sha256 + HMAC) by :meth:`offer_weights` and applied by
-:meth:`apply_pending_weights`, which the server calls between batches.
+returns one reply per request. Each request is admitted on its own before anything is
+batched: schema, episode count (at most ``inference.max_batch``), frame shape and dtype of
+the served policy, instruction sizes, prefix length, and the step order of each episode
+against the per-episode history cache (room for its new episodes included). A request that
+fails gets an error reply naming what was wrong and never reaches the batch. The admitted
+requests are decoded in one batch; if that fails, each is retried alone, so only the
+request at fault gets an error. The cache is changed only by a decode that succeeded.
+
+The cache holds the encoded frames of each episode (each frame through the vision encoder
+once), at most ``inference.max_cached_episodes`` episodes, dropped at episode end
+(``finished_episodes``) or after ``inference.cache_timeout_s`` unused. Weight updates are
+verified chunk by chunk by :meth:`InferenceService.offer_weights` and applied by
+:meth:`InferenceService.apply_pending_weights`, which the server calls between batches; a
+signed payload that does not load into the served model is counted and the old weights
+stay.
 
 Offers:
-    InferenceService, EpisodeCache, ServiceStats.
+    InferenceService, ServiceLimits, EpisodeCache, ServiceStats.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from rl_service.config import InferenceConfig
 from rl_service.messages import (
     InferenceReply,
     InferenceRequest,
@@ -31,7 +43,31 @@ from rl_service.messages import (
 )
 from rl_service.policy import EpisodeInput, TorchPolicy
 
-__all__ = ["EpisodeCache", "InferenceService", "ServiceStats"]
+__all__ = ["EpisodeCache", "InferenceService", "ServiceLimits", "ServiceStats"]
+
+
+@dataclass(frozen=True)
+class ServiceLimits:
+    """The bounds a server enforces (``inference.*`` keys of the same names)."""
+
+    max_batch: int  # episodes per request, and per batch window
+    max_cached_episodes: int  # episodes in the history cache
+    max_instruction_bytes: int  # UTF-8 bytes of one instruction
+    max_weight_chunk_bytes: int  # data bytes of one weight chunk
+    max_weight_chunks_in_flight: int  # chunks held for unfinished weight versions
+    max_weight_versions_in_flight: int  # unfinished weight versions
+
+    @classmethod
+    def from_config(cls, inference: InferenceConfig) -> ServiceLimits:
+        """The limits of an ``inference`` config section."""
+        return cls(
+            max_batch=inference.max_batch,
+            max_cached_episodes=inference.max_cached_episodes,
+            max_instruction_bytes=inference.max_instruction_bytes,
+            max_weight_chunk_bytes=inference.max_weight_chunk_bytes,
+            max_weight_chunks_in_flight=inference.max_weight_chunks_in_flight,
+            max_weight_versions_in_flight=inference.max_weight_versions_in_flight,
+        )
 
 
 @dataclass
@@ -40,13 +76,20 @@ class _Entry:
     instruction: str
     frames: dict[int, torch.Tensor] = field(default_factory=dict)
     last_used: float = 0.0
+    last_step: int = 0  # the newest decision served
 
 
 class EpisodeCache:
-    """Encoded frames per episode id; evicted on request or after ``timeout_s`` unused."""
+    """Encoded frames per episode id; evicted on request or after ``timeout_s`` unused.
 
-    def __init__(self, timeout_s: float = 120.0, keep: int = 64) -> None:
-        self.timeout_s, self.keep = timeout_s, keep
+    Args:
+        timeout_s: An entry unused this long is dropped by :meth:`evict` and :meth:`sweep`.
+        keep: Recent frames kept beyond those the history plan needs, decisions.
+        capacity: Most entries; :meth:`room` says whether more fit.
+    """
+
+    def __init__(self, timeout_s: float = 120.0, keep: int = 64, capacity: int = 4096) -> None:
+        self.timeout_s, self.keep, self.capacity = timeout_s, keep, capacity
         self.entries: dict[str, _Entry] = {}
 
     def start(self, episode_id: str, worker: str, instruction: str, now: float) -> _Entry:
@@ -62,13 +105,24 @@ class EpisodeCache:
             entry.last_used = now
         return entry
 
-    def evict(self, episode_ids, now: float) -> int:
-        """Drop finished episodes and those unused for ``timeout_s``; returns how many went."""
-        gone = [e for e in episode_ids if self.entries.pop(e, None) is not None]
+    def sweep(self, now: float) -> int:
+        """Drop the entries unused for ``timeout_s``; returns how many went."""
         stale = [k for k, v in self.entries.items() if now - v.last_used > self.timeout_s]
         for k in stale:
             del self.entries[k]
-        return len(gone) + len(stale)
+        return len(stale)
+
+    def evict(self, episode_ids, now: float) -> int:
+        """Drop finished episodes and those unused for ``timeout_s``; returns how many went."""
+        gone = [e for e in episode_ids if self.entries.pop(e, None) is not None]
+        return len(gone) + self.sweep(now)
+
+    def room(self, new: int, now: float) -> bool:
+        """Whether ``new`` more entries fit (stale ones are swept first when they do not)."""
+        if len(self.entries) + new <= self.capacity:
+            return True
+        self.sweep(now)
+        return len(self.entries) + new <= self.capacity
 
 
 @dataclass
@@ -78,11 +132,31 @@ class ServiceStats:
     requests: int = 0
     decisions: int = 0
     batches: int = 0
-    errors: int = 0
+    errors: int = 0  # error replies
+    refused: int = 0  # requests refused before batching (bad or over a bound)
+    batch_retries: int = 0  # batches that failed and were retried request by request
     weight_updates: int = 0
-    weight_rejections: int = 0
+    weight_rejections: int = 0  # chunks that failed verification or a bound
+    weight_load_errors: int = 0  # signed payloads that did not load into the model
     last_error: str = ""
     batch_sizes: list[int] = field(default_factory=list)
+
+
+def _refused(field: str, detail: str) -> MessageError:
+    """The error of a request that fails admission, named like a decoding error."""
+    return MessageError(field, detail, "InferenceRequest")
+
+
+@dataclass
+class _Row:
+    """One episode of an admitted request, ready to decode."""
+
+    request: int  # index into the window
+    b: int  # row in the request
+    episode: str
+    step: int
+    instruction: str
+    history: dict[int, torch.Tensor]  # the cached frames the context of ``step`` reads
 
 
 class InferenceService:
@@ -96,6 +170,9 @@ class InferenceService:
         temperature: Sampling temperature of requests that sample (``inference.temperature``;
             0 decodes every request greedily); behaviour log-probs are those of the tempered
             distribution.
+        limits: The bounds on requests, the cache and weight chunks (default: those of the
+            default ``inference`` config).
+        clock: Seconds of a monotonic clock (the cache's timeouts; tests pass their own).
     """
 
     def __init__(
@@ -105,15 +182,28 @@ class InferenceService:
         cache_timeout_s: float = 120.0,
         seed: int = 0,
         temperature: float = 1.0,
+        limits: ServiceLimits | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if not temperature >= 0:
             raise ValueError(f"temperature: expected >= 0, got {temperature}")
-        self.policy, self.temperature = policy, temperature
-        self.cache = EpisodeCache(cache_timeout_s)
+        self.policy, self.temperature, self.clock = policy, temperature, clock
+        self.limits = limits or ServiceLimits.from_config(InferenceConfig())
+        self.cache = EpisodeCache(cache_timeout_s, capacity=self.limits.max_cached_episodes)
         self.stats = ServiceStats()
         self.gen = torch.Generator().manual_seed(seed)
-        self._assembler = WeightAssembler(weight_key) if weight_key else None
+        self._assembler = (
+            WeightAssembler(
+                weight_key,
+                max_chunk_bytes=self.limits.max_weight_chunk_bytes,
+                max_chunks=self.limits.max_weight_chunks_in_flight,
+                max_pending=self.limits.max_weight_versions_in_flight,
+            )
+            if weight_key
+            else None
+        )
         self._pending: tuple[int, bytes] | None = None
+        self._weights_lock = threading.Lock()  # chunks may be offered from another thread
 
     # --- requests --------------------------------------------------------------------------
 
@@ -130,6 +220,11 @@ class InferenceService:
             """The requesting worker ("" for an undecodable request)."""
             return self.request.worker_id if self.request is not None else ""
 
+        @property
+        def episodes(self) -> int:
+            """Episodes the request asks for (1 for an undecodable one)."""
+            return len(self.request.episode_ids) if self.request is not None else 1
+
     @classmethod
     def parse(cls, data: bytes) -> InferenceService.Parsed:
         """Decode and validate a request once (the batch window and :meth:`handle` share it)."""
@@ -138,96 +233,193 @@ class InferenceService:
         except MessageError as exc:
             return cls.Parsed(None, exc, data)
 
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """``(H, W, 3)`` of the frames the served policy's vision encoder takes."""
+        side = self.policy.model.spec.image
+        return (side, side, 3)
+
     def handle(self, payloads: list[bytes | InferenceService.Parsed]) -> list[bytes]:
         """Serve one batch window: one encoded :class:`InferenceReply` per request.
 
-        Requests come as raw bytes or already :meth:`parse`-d.
+        Requests come as raw bytes or already :meth:`parse`-d. Each is admitted on its own
+        (a refused one gets its error reply), the admitted ones are decoded together, and a
+        failed batch is retried request by request.
         """
-        now = time.monotonic()
+        now = self.clock()
         replies: list[bytes | None] = [None] * len(payloads)
         work: list[tuple[int, InferenceRequest]] = []
+        claimed: set[str] = set()  # episodes of the requests admitted so far in this window
+        new_episodes = 0  # cache entries they will add
         for i, item in enumerate(payloads):
             self.stats.requests += 1
             parsed = item if isinstance(item, InferenceService.Parsed) else self.parse(item)
+            req = parsed.request
             try:
                 if parsed.error is not None:
                     raise parsed.error
-                self._check_episodes(parsed.request, now)
-                work.append((i, parsed.request))
-            except MessageError as exc:
-                rid = parsed.request.request_id if parsed.request else self._request_id(parsed.data)
-                replies[i] = self._error(rid, str(exc))
+                new_episodes += self._admit(req, now, claimed, new_episodes)
+                claimed.update(req.episode_ids)
+                work.append((i, req))
+            except Exception as exc:  # noqa: BLE001 - a bad request fails alone
+                self.stats.refused += 1
+                rid = req.request_id if req is not None else self._request_id(parsed.data)
+                text = str(exc) if isinstance(exc, MessageError) else f"request refused: {exc!r}"
+                replies[i] = self._error(rid, text)
         if work:
             try:
-                for i, reply in self._decode_batch(work, now):
+                for i, reply in self._decode(work, now):
                     replies[i] = encode(reply)
-            except Exception as exc:  # noqa: BLE001 - any failure fails this window only
+            except Exception:  # noqa: BLE001 - retried one by one below
+                self.stats.batch_retries += 1
                 for i, req in work:
-                    replies[i] = self._error(req.request_id, f"inference failed: {exc}")
+                    try:
+                        ((_, reply),) = self._decode([(i, req)], now)
+                        replies[i] = encode(reply)
+                    except Exception as exc:  # noqa: BLE001 - this request alone fails
+                        replies[i] = self._error(
+                            req.request_id, f"inference failed: {type(exc).__name__}: {exc}"
+                        )
         return [r if r is not None else self._error("", "internal error") for r in replies]
 
-    def _check_episodes(self, req: InferenceRequest, now: float) -> None:
+    def _admit(self, req: InferenceRequest, now: float, claimed: set[str], pending: int) -> int:
+        """Checks a request against the served policy and the cache; returns its new episodes.
+
+        Raises:
+            MessageError: naming the field that is wrong, what was expected and what arrived.
+        """
+        lim = self.limits
+        n = len(req.episode_ids)
+        if n > lim.max_batch:
+            raise _refused(
+                "episode_ids",
+                f"expected at most inference.max_batch = {lim.max_batch} episodes per request, "
+                f"got {n}",
+            )
+        if req.frames.dtype != np.uint8 or req.frames.shape[1:] != self.frame_shape:
+            raise _refused(
+                "frames",
+                f"expected uint8 frames of shape [B, {', '.join(map(str, self.frame_shape))}] "
+                f"(the served policy's input), got {req.frames.dtype} "
+                f"{list(req.frames.shape)}",
+            )
+        levels = self.policy.vocab.levels
+        if not 1 <= req.prefix_len <= levels:
+            raise _refused(
+                "prefix_len",
+                f"expected 1 to {levels} (the policy's RVQ levels), got {req.prefix_len}",
+            )
+        for b, text in enumerate(req.instructions):
+            size = len(text.encode("utf-8"))
+            if size > lim.max_instruction_bytes:
+                raise _refused(
+                    f"instructions.{b}",
+                    f"expected at most inference.max_instruction_bytes = "
+                    f"{lim.max_instruction_bytes} UTF-8 bytes, got {size}",
+                )
+        new = 0
         for ep, step in zip(req.episode_ids, req.step_index.tolist(), strict=True):
+            if ep in claimed:
+                raise _refused(
+                    "episode_ids", f"episode {ep!r} is also in another request of this batch"
+                )
+            entry = self.cache.entries.get(ep)
             if step == 0:
+                new += entry is None
                 continue
-            entry = self.cache.get(ep, now)
             if entry is None:
-                raise MessageError(
+                raise _refused(
                     "episode_ids",
                     f"episode {ep!r} at step {step} is not cached "
                     "(never started with step 0, or evicted); restart it",
                 )
-            if step - 1 not in entry.frames and step not in entry.frames:
-                raise MessageError(
-                    "step_index",
-                    f"episode {ep!r}: expected step {max(entry.frames) + 1}, got {step}",
+            if entry.worker != req.worker_id:
+                raise _refused(
+                    "worker_id",
+                    f"episode {ep!r} belongs to worker {entry.worker!r}, got a request of "
+                    f"{req.worker_id!r}",
                 )
+            if step not in (entry.last_step, entry.last_step + 1):
+                raise _refused(
+                    "step_index",
+                    f"episode {ep!r}: expected step {entry.last_step + 1} "
+                    f"(or {entry.last_step} again), got {step}",
+                )
+            missing = [
+                s for s in self.policy.needed_steps(step) if s != step and s not in entry.frames
+            ]
+            if missing:
+                raise _refused(
+                    "step_index",
+                    f"episode {ep!r} at step {step}: history frames {missing[:4]} are no longer "
+                    "cached; restart it",
+                )
+        if new and not self.cache.room(pending + new, now):
+            raise _refused(
+                "episode_ids",
+                f"expected room for {new} new episodes in the frame cache, but it holds "
+                f"{len(self.cache.entries)} of inference.max_cached_episodes = "
+                f"{self.cache.capacity} (finish episodes with finished_episodes, or wait "
+                f"{self.cache.timeout_s:g} s for idle ones to expire)",
+            )
+        return new
 
-    def _decode_batch(self, work: list[tuple[int, InferenceRequest]], now: float):
-        frames = torch.from_numpy(np.concatenate([r.frames for _, r in work]))
+    def _decode(self, work: list[tuple[int, InferenceRequest]], now: float):
+        """Decodes admitted requests together; returns [(window index, reply)].
+
+        Nothing in the cache changes unless every forward pass succeeded.
+        """
+        frames = torch.from_numpy(np.concatenate([r.frames for _, r in work]))  # [N, H, W, 3]
         with torch.no_grad():
-            feats = self.policy.encode_frames(frames)  # [sum B, P, d], newest frames only
-        k = 0
-        rows: list[tuple[int, int, int, EpisodeInput]] = []  # (request, row, prefix, input)
+            feats = self.policy.encode_frames(frames)  # [N, P, d], newest frames only
+        if feats.shape[0] != frames.shape[0]:
+            raise RuntimeError(f"encoder returned {feats.shape[0]} rows for {frames.shape[0]}")
+        rows: list[_Row] = []
         for i, req in work:
             for b, (ep, step) in enumerate(
                 zip(req.episode_ids, req.step_index.tolist(), strict=True)
             ):
-                entry = (
-                    self.cache.start(ep, req.worker_id, req.instructions[b], now)
-                    if step == 0
-                    else self.cache.get(ep, now)
-                )
-                entry.frames[step] = feats[k]
-                k += 1
-                keep = set(self.policy.needed_steps(step))
-                for s in [s for s in entry.frames if s not in keep and s < step - self.cache.keep]:
-                    del entry.frames[s]
-                rows.append(
-                    (i, b, req.prefix_len, EpisodeInput(entry.instruction, entry.frames, step))
-                )
-            self.cache.evict(req.finished_episodes, now)
+                if step == 0:
+                    instruction, history = req.instructions[b], {}
+                else:
+                    entry = self.cache.entries[ep]
+                    instruction = entry.instruction
+                    needed = self.policy.needed_steps(step)
+                    history = {s: entry.frames[s] for s in needed if s != step}
+                rows.append(_Row(i, b, ep, step, instruction, history))
+        feat_of = {id(r): feats[k] for k, r in enumerate(rows)}
         out_tokens = {i: np.full((len(r.episode_ids), 5), -1, np.int32) for i, r in work}
         out_lp = {i: np.zeros((len(r.episode_ids), 5), np.float32) for i, r in work}
-        sample = {i: r.sample for i, r in work}
-        for prefix in sorted({p for _, _, p, _ in rows}):
+        req_of = dict(work)
+        sizes = []
+        for prefix in sorted({r.prefix_len for _, r in work}):
             for greedy in (False, True):
-                group = [x for x in rows if x[2] == prefix and (not sample[x[0]]) == greedy]
+                group = [
+                    x
+                    for x in rows
+                    if req_of[x.request].prefix_len == prefix
+                    and (not req_of[x.request].sample) == greedy
+                ]
                 if not group:
                     continue
+                inputs = [
+                    EpisodeInput(x.instruction, {**x.history, x.step: feat_of[id(x)]}, x.step)
+                    for x in group
+                ]
                 with torch.no_grad():
-                    ctx = self.policy.context([x[3] for x in group])
+                    ctx = self.policy.context(inputs)
                     tokens, lp = self.policy.sample(
                         ctx, 2 + prefix, greedy, self.gen, self.temperature
                     )
-                for (i, b, _, _), t, p in zip(group, tokens.numpy(), lp.numpy(), strict=True):
-                    out_tokens[i][b, : 2 + prefix] = t
-                    out_lp[i][b, : 2 + prefix] = p
-                self.stats.batch_sizes.append(len(group))
-        self.stats.batches += 1
-        for i, req in work:
-            self.stats.decisions += len(req.episode_ids)
-            yield (
+                tokens, lp = tokens.numpy(), lp.numpy()  # [G, 2 + L]
+                if not np.isfinite(lp).all():
+                    raise FloatingPointError("non-finite log-probs from the policy")
+                for x, t, p in zip(group, tokens, lp, strict=True):
+                    out_tokens[x.request][x.b, : 2 + prefix] = t
+                    out_lp[x.request][x.b, : 2 + prefix] = p
+                sizes.append(len(group))
+        replies = [
+            (
                 i,
                 InferenceReply(
                     request_id=req.request_id,
@@ -237,6 +429,29 @@ class InferenceService:
                     error="",
                 ),
             )
+            for i, req in work
+        ]  # built (and validated) before the cache changes
+        self._commit(rows, feat_of, work, now)
+        self.stats.batch_sizes.extend(sizes)
+        self.stats.batches += 1
+        self.stats.decisions += len(rows)
+        return replies
+
+    def _commit(self, rows: list[_Row], feat_of, work, now: float) -> None:
+        """Stores the newest frames of a decoded batch and drops finished episodes."""
+        worker = {i: req.worker_id for i, req in work}
+        for x in rows:
+            entry = self.cache.entries.get(x.episode) if x.step else None
+            if entry is None:  # step 0, or an entry another request of the batch finished
+                entry = self.cache.start(x.episode, worker[x.request], x.instruction, now)
+                entry.frames.update(x.history)
+            entry.frames[x.step] = feat_of[id(x)]
+            entry.last_step, entry.last_used = x.step, now
+            keep = set(self.policy.needed_steps(x.step))
+            for s in [s for s in entry.frames if s not in keep and s < x.step - self.cache.keep]:
+                del entry.frames[s]
+        for _, req in work:
+            self.cache.evict(req.finished_episodes, now)
 
     def _error(self, request_id: str, text: str) -> bytes:
         self.stats.errors += 1
@@ -262,46 +477,92 @@ class InferenceService:
 
         Their next request is coming, so a batch window may wait for it.
         """
-        now = time.monotonic()
+        now = self.clock()
         return {e.worker for e in self.cache.entries.values() if now - e.last_used <= within_s}
 
     # --- weights ---------------------------------------------------------------------------
 
+    @property
+    def weight_evictions(self) -> int:
+        """Unfinished weight versions dropped to make room for another."""
+        return self._assembler.evicted if self._assembler is not None else 0
+
+    def reject_weights(self, reason: str) -> None:
+        """Count a weight chunk refused before it reached :meth:`offer_weights` (undecodable)."""
+        with self._weights_lock:
+            self.stats.weight_rejections += 1
+            self.stats.last_error = f"weight update rejected: {reason}"[:300]
+
     def offer_weights(self, chunk: WeightChunk) -> bool:
         """Feed a weight chunk; True when a complete, verified version is pending.
 
-        A chunk that fails verification is counted as a rejection (and reported on status).
+        Each chunk is verified on arrival; one that fails verification or a bound is
+        counted as a rejection (and reported on status), and nothing of it is kept.
+        Thread-safe with :meth:`apply_pending_weights`.
         """
         if self._assembler is None:
-            self.stats.weight_rejections += 1
-            self.stats.last_error = "weight update rejected: this server has no fleet key"
+            self.reject_weights("this server has no fleet key")
             return False
-        try:
-            payload = self._assembler.add(chunk)
-        except MessageError as exc:
-            self.stats.weight_rejections += 1
-            self.stats.last_error = f"weight update rejected: {exc}"
-            return False
-        if payload is None:
-            return False
-        self._pending = (chunk.version, payload)
-        return True
+        with self._weights_lock:
+            try:
+                payload = self._assembler.add(chunk)
+            except MessageError as exc:
+                self.stats.weight_rejections += 1
+                self.stats.last_error = f"weight update rejected: {exc}"[:300]
+                return False
+            if payload is None:
+                return False
+            self._pending = (chunk.version, payload)
+            return True
 
     def apply_pending_weights(self) -> bool:
-        """Swap in verified weights (call between batches); True if the version changed."""
-        if self._pending is None:
-            return False
-        from safetensors.torch import load as load_tensors
+        """Swap in verified weights (call between batches); True if the version changed.
 
-        version, payload = self._pending
-        self._pending = None
+        The payload must be safetensors holding exactly the served model's tensors (names,
+        shapes, dtypes), all finite; anything else (not safetensors, a truncated file, other
+        tensors) is counted in ``weight_load_errors`` and the old weights keep serving.
+        """
+        with self._weights_lock:
+            if self._pending is None:
+                return False
+            version, payload = self._pending
+            self._pending = None
         try:
-            state = load_tensors(payload)
+            state = self._loadable(payload)
             self.policy.model.load_state_dict(state, strict=True)
-        except (RuntimeError, ValueError) as exc:
-            self.stats.weight_rejections += 1
-            self.stats.last_error = f"weight update v{version} not loadable: {exc}"
+        except Exception as exc:  # noqa: BLE001 - SafetensorError and every other load error
+            self.stats.weight_load_errors += 1
+            self.stats.last_error = (
+                f"weight update v{version} not loadable: {type(exc).__name__}: {exc}"
+            )[:300]
             return False
         self.policy.policy_version = version
         self.stats.weight_updates += 1
         return True
+
+    def _loadable(self, payload: bytes) -> dict[str, torch.Tensor]:
+        """The tensors of ``payload``, checked against the served model before any is copied.
+
+        Raises:
+            ValueError: other names, shapes or dtypes than the model's, or non-finite values.
+            Exception: whatever safetensors raises on bytes that are not safetensors.
+        """
+        from safetensors.torch import load as load_tensors
+
+        state = load_tensors(payload)
+        want = self.policy.model.state_dict()
+        if set(state) != set(want):
+            extra, lacking = sorted(set(state) - set(want)), sorted(set(want) - set(state))
+            raise ValueError(
+                f"expected the served model's {len(want)} tensors, got {len(state)} "
+                f"(unexpected {extra[:3]}, missing {lacking[:3]})"
+            )
+        for name, t in state.items():
+            w = want[name]
+            if t.shape != w.shape or t.dtype != w.dtype:
+                raise ValueError(
+                    f"{name}: expected {w.dtype} {list(w.shape)}, got {t.dtype} {list(t.shape)}"
+                )
+            if t.is_floating_point() and not torch.isfinite(t).all():
+                raise ValueError(f"{name}: expected finite values, got NaN or inf")
+        return state

@@ -342,6 +342,26 @@ class InferenceConfig(Section):
         "picks the coarse RVQ token: argmax, or mbr, the L0 code of least expected trajectory "
         "distance d_traj under the policy's L0 distribution (minimum Bayes risk).",
     )  # fmt: skip
+    max_cached_episodes: int = param(  # count
+        4096, "count", "Most episodes whose frame history one server caches; a request that "
+        "starts more is refused (episodes idle past cache_timeout_s are dropped first).", ge=1,
+    )  # fmt: skip
+    max_instruction_bytes: int = param(  # bytes
+        1024, "bytes", "Longest instruction (UTF-8) a request may carry; the policy reads its "
+        "first policy.max_instruction_bytes.", ge=1,
+    )  # fmt: skip
+    max_weight_chunk_bytes: int = param(  # bytes
+        8 * 2**20, "bytes", "Largest weight chunk a server accepts (the learner sends 4 MiB).",
+        ge=1,
+    )  # fmt: skip
+    max_weight_chunks_in_flight: int = param(  # count
+        512, "count", "Verified weight chunks a server holds for unfinished versions (memory "
+        "at most this x max_weight_chunk_bytes); a version of more chunks is refused.", ge=1,
+    )  # fmt: skip
+    max_weight_versions_in_flight: int = param(  # count
+        2, "count", "Unfinished weight versions a server assembles at once; a new one evicts "
+        "the one that gained a chunk least recently.", ge=1,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

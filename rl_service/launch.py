@@ -7,31 +7,69 @@ SIGINT as stop signal, one log per program; then starts supervisord. The fleet's
 taken from ``$NAVRL_FLEET_KEY`` or generated into ``<run_dir>/fleet.key`` (mode 0600).
 ``down`` shuts supervisord down (each process stops cleanly on SIGINT).
 
+The key never enters supervisord.conf: supervisord's ``environment=`` strips quote
+characters at the ends of values, cuts them at ``;`` / ``#`` comments and expands ``%``, so
+no quoting carries every key. ``up`` writes it byte for byte into
+``<run_dir>/supervised.key`` (mode 0600), and each program's command runs through
+``python -m rl_service.launch ENV_NAME KEY_FILE -- COMMAND...`` (:func:`exec_with_key`),
+which puts the file's bytes into the environment variable and execs the program, so the
+key arrives unchanged whatever its bytes. A key that no environment variable can carry (a
+NUL byte), that is not UTF-8 (the programs encode it so) or that is empty is an error at
+``up``. Paths and commands written into the config have ``%`` escaped (the run folder,
+part of log paths that supervisord expands twice, must have none) and are refused when
+supervisord would misread them (a newline, or a ``;`` / ``#`` after whitespace).
+
 Offers:
-    render_supervisord, up, down, FleetError.
+    render_supervisord, render_programs, fleet_programs, check_fleet_key, exec_with_key,
+    start_programs, up, down, FleetError, Program.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import secrets
 import shlex
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from string import Template
+from typing import NamedTuple, NoReturn
 
 from rl_service.config import NavrlConfig
 
-__all__ = ["FleetError", "down", "render_supervisord", "up"]
+__all__ = [
+    "FleetError",
+    "Program",
+    "check_fleet_key",
+    "down",
+    "exec_with_key",
+    "fleet_programs",
+    "render_programs",
+    "render_supervisord",
+    "start_programs",
+    "up",
+]
 
 
 class FleetError(RuntimeError):
     """supervisord could not start or stop the fleet (the message says which and why)."""
 
 
+class Program(NamedTuple):
+    """One supervised program: its name, argv, start priority and autorestart value."""
+
+    name: str
+    argv: list[str]
+    priority: int
+    autorestart: str  # supervisord's: true, false or unexpected
+
+
 TEMPLATES = Path(__file__).resolve().parent.parent / "deploy" / "supervisor"
+KEY_FILE = "supervised.key"  # in the run folder: the key exactly as the programs get it
+_MISREAD = re.compile(r"[\n\r\x00]|\s[;#]")  # what supervisord's ini parser would misread
 
 
 def _fleet_key(run: Path, env_name: str) -> str:
@@ -40,15 +78,63 @@ def _fleet_key(run: Path, env_name: str) -> str:
         return key
     path = run / "fleet.key"
     if not path.exists():
-        path.write_text(secrets.token_hex(32))
-        path.chmod(0o600)
+        _write_private(path, secrets.token_hex(32).encode())
     return path.read_text().strip()
 
 
-def render_supervisord(
-    cfg: NavrlConfig, config_path: str | Path, key: str, iterations: int | None = None
-) -> str:
-    """The supervisord config text for the fleet of ``cfg``."""
+def _write_private(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` readable by its owner alone (mode 0600 from creation)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # an existing file keeps its mode through O_CREAT
+        os.write(fd, data)
+    finally:
+        os.close(fd)
+
+
+def check_fleet_key(key: str, env_name: str = "NAVRL_FLEET_KEY") -> bytes:
+    """The bytes of a fleet key that the supervised programs can be given unchanged.
+
+    Raises:
+        ValueError: The key is empty, holds a NUL byte (no environment variable can carry
+            one), or is not valid UTF-8 (the programs read it as UTF-8 text).
+    """
+    if not key:
+        raise ValueError(f"fleet key (${env_name}): expected a non-empty key, got ''")
+    if "\x00" in key:
+        raise ValueError(
+            f"fleet key (${env_name}): expected no NUL byte (an environment variable cannot "
+            f"hold one), got one at position {key.index(chr(0))}"
+        )
+    try:
+        return key.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise ValueError(
+            f"fleet key (${env_name}): expected UTF-8 text, got undecodable bytes at "
+            f"position {exc.start}"
+        ) from None
+
+
+def _conf_value(value: str, what: str, percent: bool = True) -> str:
+    """``value`` escaped for supervisord (``%`` doubled); refused where it would be misread.
+
+    ``percent=False`` refuses ``%`` instead: supervisord expands log file paths twice, so no
+    escape of the run folder (part of every log path) holds in all the places it appears.
+    """
+    if value != value.strip() or _MISREAD.search(value):
+        raise ValueError(
+            f"{what}: expected a value supervisord reads back unchanged (no newline or NUL, no "
+            f"';' or '#' after whitespace, no space at either end), got {value!r}"
+        )
+    if not percent and "%" in value:
+        raise ValueError(f"{what}: expected no '%' (supervisord expands it), got {value!r}")
+    return value.replace("%", "%%")
+
+
+def fleet_programs(
+    cfg: NavrlConfig, config_path: str | Path, iterations: int | None = None
+) -> list[Program]:
+    """The programs of the fleet of ``cfg``: router, inference servers, workers, learner."""
     f = cfg.fleet
     missing = [k for k in ("sft_checkpoint", "tokenizer", "pool") if not getattr(f, k)]
     if missing:
@@ -57,85 +143,101 @@ def render_supervisord(
     base = [sys.executable, "-m", "rl_service.cli"]
     conf = ["--config", str(Path(config_path).resolve())]
     conn = ["--connect", f.router]
-    env = f'{cfg.transport.shared_key_env}="{key}",MUJOCO_GL="egl",PYTHONUNBUFFERED="1"'
-    progs = [("router", [*base, "router", "--listen", f.router, *conf], 1, "true")]
+    sft = str(Path(f.sft_checkpoint).resolve())
+    progs = [Program("router", [*base, "router", "--listen", f.router, *conf], 1, "true")]
     for i in range(f.num_infer_servers):
-        progs.append(
-            (
-                f"infer{i}",
-                [
-                    *base,
-                    "infer-server",
-                    "--id",
-                    f"infer{i}",
-                    "--checkpoint",
-                    str(Path(f.sft_checkpoint).resolve()),
-                    *conn,
-                    *conf,
-                ],
-                10,
-                "true",
-            )
-        )
+        argv = [*base, "infer-server", "--id", f"infer{i}", "--checkpoint", sft, *conn, *conf]
+        progs.append(Program(f"infer{i}", argv, 10, "true"))
+    tokenizer = str(Path(f.tokenizer).resolve())
     for i in range(f.num_sim_workers):
-        progs.append(
-            (
-                f"worker{i}",
-                [
-                    *base,
-                    "sim-worker",
-                    "--id",
-                    f"worker{i}",
-                    "--tokenizer",
-                    str(Path(f.tokenizer).resolve()),
-                    *conn,
-                    *conf,
-                ],
-                20,
-                "true",
-            )
-        )
-    learner = [
-        *base,
-        "learner",
-        "--run-dir",
-        str(run),
-        "--checkpoint",
-        str(Path(f.sft_checkpoint).resolve()),
-        "--pool",
-        str(Path(f.pool).resolve()),
-        *conn,
-        *conf,
-    ]
+        argv = [*base, "sim-worker", "--id", f"worker{i}", "--tokenizer", tokenizer, *conn, *conf]
+        progs.append(Program(f"worker{i}", argv, 20, "true"))
+    learner = [*base, "learner", "--run-dir", str(run), "--checkpoint", sft]
+    learner += ["--pool", str(Path(f.pool).resolve()), *conn, *conf]
     if iterations is not None:
         learner += ["--iterations", str(iterations)]
-    progs.append(("learner", learner, 30, "unexpected"))
+    progs.append(Program("learner", learner, 30, "unexpected"))
+    return progs
+
+
+def render_programs(
+    run: str | Path,
+    programs: Sequence[Program],
+    key_env: str,
+    key_file: str | Path,
+    cwd: str | Path | None = None,
+) -> str:
+    """The supervisord config text running ``programs``, each given the key of ``key_file``.
+
+    Every command runs through :func:`exec_with_key`, which sets ``$key_env`` to the bytes
+    of ``key_file`` and execs the program; the key itself is not in the text.
+
+    Raises:
+        ValueError: A path or argument supervisord would misread (see :func:`_conf_value`).
+    """
+    run = Path(run).resolve()
+    shim = [sys.executable, "-m", "rl_service.launch", key_env, str(Path(key_file).resolve()), "--"]
     program = Template((TEMPLATES / "program.tmpl").read_text())
+    rundir = _conf_value(str(run), "fleet.run_dir", percent=False)
     blocks = [
         program.substitute(
-            name=n,
-            command=shlex.join(c),
-            cwd=str(Path.cwd()),
-            environment=env,
-            autorestart=a,
-            priority=p,
-            run=str(run),
+            name=_conf_value(p.name, "program name"),
+            command=_conf_value(shlex.join([*shim, *p.argv]), f"command of {p.name}"),
+            cwd=_conf_value(str(Path(cwd or Path.cwd()).resolve()), "working directory"),
+            environment='MUJOCO_GL="egl",PYTHONUNBUFFERED="1"',
+            autorestart=p.autorestart,
+            priority=p.priority,
+            run=rundir,
         )
-        for n, c, p, a in progs
+        for p in programs
     ]
     return Template((TEMPLATES / "fleet.conf.tmpl").read_text()).substitute(
-        run=str(run), programs="\n".join(blocks)
+        run=rundir, programs="\n".join(blocks)
+    )
+
+
+def render_supervisord(
+    cfg: NavrlConfig, config_path: str | Path, key_file: str | Path, iterations: int | None = None
+) -> str:
+    """The supervisord config text for the fleet of ``cfg``, its key read from ``key_file``."""
+    return render_programs(
+        cfg.fleet.run_dir,
+        fleet_programs(cfg, config_path, iterations),
+        cfg.transport.shared_key_env,
+        key_file,
     )
 
 
 def up(cfg: NavrlConfig, config_path: str | Path, iterations: int | None = None) -> Path:
-    """Render the config into the run folder and start supervisord; returns the conf path."""
+    """Render the config into the run folder and start supervisord; returns the conf path.
+
+    Raises:
+        ValueError: A fleet key that cannot be passed unchanged (:func:`check_fleet_key`),
+            or a path supervisord would misread; nothing is started.
+    """
     run = Path(cfg.fleet.run_dir).resolve()
     (run / "logs").mkdir(parents=True, exist_ok=True)
-    key = _fleet_key(run, cfg.transport.shared_key_env)
+    env_name = cfg.transport.shared_key_env
+    programs = fleet_programs(cfg, config_path, iterations)
+    return start_programs(run, programs, env_name, _fleet_key(run, env_name))
+
+
+def start_programs(run: str | Path, programs: Sequence[Program], key_env: str, key: str) -> Path:
+    """Write ``<run>/supervised.key`` and ``<run>/supervisord.conf`` and start supervisord.
+
+    What ``up`` does once it knows the programs; returns the conf path.
+
+    Raises:
+        ValueError: The key or a path cannot be passed unchanged; nothing is written.
+        subprocess.CalledProcessError: supervisord did not start.
+    """
+    run = Path(run).resolve()
+    data = check_fleet_key(key, key_env)
+    text = render_programs(run, programs, key_env, run / KEY_FILE)
+    (run / "logs").mkdir(parents=True, exist_ok=True)
+    _write_private(run / KEY_FILE, data)
     path = run / "supervisord.conf"
-    path.write_text(render_supervisord(cfg, config_path, key, iterations))
-    path.chmod(0o600)  # it holds the fleet key
+    path.write_text(text)
     subprocess.run([sys.executable, "-m", "supervisor.supervisord", "-c", str(path)], check=True)
     return path
 
@@ -176,3 +278,29 @@ def down(run_dir: str | Path, timeout_s: float = 60.0) -> None:
         time.sleep(0.1)
     if pid is not None:
         raise FleetError(f"supervisord (pid {pid}) still running {timeout_s} s after shutdown")
+
+
+def exec_with_key(argv: Sequence[str]) -> NoReturn:
+    """Run ``COMMAND...`` with ``$ENV_NAME`` set to the bytes of ``KEY_FILE``.
+
+    ``argv`` is ``[ENV_NAME, KEY_FILE, "--", COMMAND...]``: the command line that
+    :func:`render_programs` writes; not a user command. The process is replaced (exec), so
+    supervisord's signals reach the program itself.
+
+    Raises:
+        SystemExit: ``argv`` is not of that form (exit status 2).
+    """
+    if len(argv) < 4 or argv[2] != "--":
+        print(
+            f"usage: python -m rl_service.launch ENV_NAME KEY_FILE -- COMMAND...; got {list(argv)}",
+            file=sys.stderr,
+        )
+        raise SystemExit(2)
+    name, key_file, _, *command = argv
+    env = dict(os.environb)
+    env[os.fsencode(name)] = Path(key_file).read_bytes()
+    os.execve(command[0], command, env)
+
+
+if __name__ == "__main__":
+    exec_with_key(sys.argv[1:])

@@ -1,10 +1,16 @@
-"""Signed weight updates: HMAC signing, chunking, reassembly and every way a bad update fails."""
+"""Signed weight updates: per-chunk MACs, chunking, reassembly and every way a bad one fails.
+
+Each chunk carries its own HMAC (over every other field and the sha256 of its data), so the
+assembler verifies chunks one by one as they arrive and keeps only verified bytes; the
+joined payload must then match the sha256 every chunk names.
+"""
 
 import dataclasses
 import hashlib
 import hmac
 import random
 
+import msgpack
 import pytest
 
 from rl_service.messages import (
@@ -13,6 +19,7 @@ from rl_service.messages import (
     WeightChunk,
     WeightVerificationError,
     decode,
+    sign_chunk,
     sign_weights,
     split_weights,
 )
@@ -25,14 +32,37 @@ def _chunks(payload=PAYLOAD, version=3, key=KEY, chunk_bytes=1000):
     return split_weights(payload, version, key, chunk_bytes=chunk_bytes)
 
 
-def test_sign_weights_matches_hmac_computed_directly():
-    sha, mac = sign_weights(PAYLOAD, 7, KEY)
-    digest = hashlib.sha256(PAYLOAD).digest()
-    assert sha == digest.hex()
-    assert mac == hmac.new(KEY, (7).to_bytes(8, "big") + digest, hashlib.sha256).hexdigest()
-    assert sign_weights(PAYLOAD, 8, KEY)[1] != mac
-    chunks = _chunks(version=7)
-    assert {(c.sha256, c.hmac) for c in chunks} == {(sha, mac)}
+def _resigned(chunk, key=KEY, **changes):
+    """``chunk`` with ``changes``, signed again: what a signer with a bug would send."""
+    changed = dataclasses.replace(chunk, **changes)
+    return dataclasses.replace(changed, hmac=sign_chunk(changed, key))
+
+
+def _add_all(asm, chunks):
+    out = None
+    for c in chunks:
+        out = asm.add(c)
+    return out
+
+
+def test_chunk_mac_matches_hmac_computed_directly():
+    # The MAC input is msgpack([tag, [[field, value] for every field but hmac and data],
+    # sha256(data)]) under HMAC-SHA256 with the fleet key.
+    chunk = _chunks(version=7)[4]
+    header = [
+        ["version", 7],
+        ["chunk_index", 4],
+        ["num_chunks", 11],
+        ["total_bytes", len(PAYLOAD)],
+        ["sha256", hashlib.sha256(PAYLOAD).hexdigest()],
+    ]
+    signed = msgpack.packb(
+        [b"navrl weight chunk v1", header, hashlib.sha256(PAYLOAD[4000:5000]).digest()],
+        use_bin_type=True,
+    )
+    assert chunk.hmac == hmac.new(KEY, signed, hashlib.sha256).hexdigest()
+    assert chunk.sha256 == sign_weights(PAYLOAD, 7, KEY)[0]
+    assert len({c.hmac for c in _chunks(version=7)}) == 11  # one MAC per chunk
 
 
 def test_split_and_assemble_out_of_order_over_the_wire():
@@ -43,7 +73,7 @@ def test_split_and_assemble_out_of_order_over_the_wire():
     asm = WeightAssembler(KEY)
     out = [asm.add(decode(c.encode(), WeightChunk)) for c in chunks]
     assert out[:-1] == [None] * 10 and out[-1] == PAYLOAD
-    assert asm.version == 3
+    assert asm.version == 3 and asm.held_bytes == 0
     assert all(asm.add(c) is None for c in chunks)  # a completed version again: ignored
 
 
@@ -52,58 +82,74 @@ def test_empty_payload_is_one_chunk():
     assert WeightAssembler(KEY).add(chunk) == b""
 
 
-def _add_all(asm, chunks):
-    out = None
-    for c in chunks:
-        out = asm.add(c)
-    return out
-
-
-def test_tampered_chunk_is_rejected():
+def test_a_tampered_chunk_is_rejected_on_arrival_and_never_kept():
     chunks = _chunks()
+    asm = WeightAssembler(KEY)
+    asm.add(chunks[0])
     bad = bytes([chunks[4].data[0] ^ 1]) + chunks[4].data[1:]
-    chunks[4] = dataclasses.replace(chunks[4], data=bad)
+    with pytest.raises(WeightVerificationError) as info:
+        asm.add(dataclasses.replace(chunks[4], data=bad))
+    assert info.value.field == "hmac" and "chunk 4 of 11" in str(info.value)
+    assert asm.held_bytes == len(chunks[0].data)  # only the verified chunk is held
+    assert _add_all(asm, chunks[1:]) == PAYLOAD  # the version still completes
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{"version": 4}, {"chunk_index": 5}, {"num_chunks": 12}, {"total_bytes": len(PAYLOAD) + 1}],
+    ids=lambda c: next(iter(c)),
+)
+def test_the_mac_binds_every_header_field(change):
+    with pytest.raises(WeightVerificationError) as info:
+        WeightAssembler(KEY).add(dataclasses.replace(_chunks()[4], **change))
+    assert info.value.field == "hmac"
+
+
+def test_wrong_key_is_rejected():
+    with pytest.raises(WeightVerificationError) as info:
+        WeightAssembler(b"another key").add(_chunks()[0])
+    assert info.value.field == "hmac"
+
+
+def test_unsigned_weights_are_rejected():
+    with pytest.raises(WeightVerificationError, match="signed") as info:
+        WeightAssembler(KEY).add(dataclasses.replace(_chunks()[0], hmac=""))
+    assert info.value.field == "hmac"
+
+
+def test_signed_chunks_that_disagree_are_rejected():
+    chunks = _chunks()
+    asm = WeightAssembler(KEY)
+    asm.add(chunks[0])
+    with pytest.raises(WeightVerificationError) as info:
+        asm.add(_resigned(chunks[1], total_bytes=len(PAYLOAD) + 1))
+    assert info.value.field == "total_bytes" and asm.pending == []
+
+
+def test_signed_chunks_whose_join_does_not_match_the_sha256_are_rejected():
+    chunks = _chunks()
+    chunks[4] = _resigned(chunks[4], data=bytes(len(chunks[4].data)))
     with pytest.raises(WeightVerificationError) as info:
         _add_all(WeightAssembler(KEY), chunks)
     assert info.value.field == "sha256"
 
 
-def test_wrong_key_is_rejected():
-    with pytest.raises(WeightVerificationError) as info:
-        _add_all(WeightAssembler(b"another key"), _chunks())
-    assert info.value.field == "hmac"
-
-
-def test_unsigned_weights_are_rejected():
-    chunks = [dataclasses.replace(c, hmac="") for c in _chunks()]
-    with pytest.raises(WeightVerificationError, match="signed") as info:
-        _add_all(WeightAssembler(KEY), chunks)
-    assert info.value.field == "hmac"
-
-
-def test_signature_is_bound_to_the_version():
-    chunks = [dataclasses.replace(c, version=4) for c in _chunks(version=3)]
-    with pytest.raises(WeightVerificationError) as info:
-        _add_all(WeightAssembler(KEY), chunks)
-    assert info.value.field == "hmac"
-
-
-def test_disagreeing_chunks_are_rejected():
-    chunks = _chunks()
-    asm = WeightAssembler(KEY)
-    asm.add(chunks[0])
-    with pytest.raises(WeightVerificationError) as info:
-        asm.add(dataclasses.replace(chunks[1], total_bytes=len(PAYLOAD) + 1))
-    assert info.value.field == "total_bytes"
-
-
 def test_more_data_than_declared_is_rejected():
     chunks = _chunks(chunk_bytes=6000)  # 2 chunks
     asm = WeightAssembler(KEY)
-    asm.add(dataclasses.replace(chunks[0], num_chunks=3))
+    asm.add(_resigned(chunks[0], num_chunks=3))
     with pytest.raises(WeightVerificationError) as info:
-        asm.add(dataclasses.replace(chunks[1], num_chunks=3, chunk_index=2, data=chunks[0].data))
+        asm.add(_resigned(chunks[1], num_chunks=3, chunk_index=2, data=chunks[0].data))
     assert info.value.field == "data"
+
+
+def test_two_signed_payloads_under_one_version_do_not_mix():
+    a, b = _chunks(PAYLOAD), _chunks(PAYLOAD[::-1])
+    asm = WeightAssembler(KEY)
+    for x, y in zip(a[:-1], b[:-1], strict=True):
+        assert asm.add(x) is None and asm.add(y) is None
+    assert asm.add(b[-1]) == PAYLOAD[::-1]  # the first complete one is applied
+    assert asm.add(a[-1]) is None and asm.pending == []  # the other is of a done version
 
 
 def test_stale_and_interleaved_versions():
@@ -111,26 +157,54 @@ def test_stale_and_interleaved_versions():
     asm = WeightAssembler(KEY)
     for a, b in zip(v1[:-1], v2[:-1], strict=True):  # interleaved
         assert asm.add(a) is None and asm.add(b) is None
-    assert asm.add(v2[-1]) == PAYLOAD + bytes([2])
+    assert asm.add(v2[-1]) == PAYLOAD + bytes([2])  # the newer complete version wins
+    assert asm.pending == []  # and the older unfinished one is dropped
     assert asm.add(v1[-1]) is None  # older than the completed version: ignored
     assert asm.version == 2
     assert _add_all(asm, v3) == PAYLOAD + bytes([3])
 
 
-def test_memory_is_bounded():
-    asm = WeightAssembler(KEY, max_total_bytes=len(PAYLOAD) + 10)
+def test_bounds_on_chunk_size_and_chunks_in_flight():
+    asm = WeightAssembler(KEY, max_chunk_bytes=1000, max_chunks=11)
     with pytest.raises(MessageError) as info:
-        asm.add(_chunks(PAYLOAD * 2)[0])
+        asm.add(_chunks(chunk_bytes=1001)[0])
+    assert info.value.field == "data" and "at most 1000 bytes, got 1001" in str(info.value)
+    with pytest.raises(MessageError) as info:
+        asm.add(_chunks(PAYLOAD + bytes(600))[0])  # 12 chunks
+    assert info.value.field == "num_chunks" and "at most 11 chunks" in str(info.value)
+    with pytest.raises(MessageError) as info:  # more bytes than its chunks can hold
+        asm.add(_resigned(_chunks()[0], num_chunks=2))
     assert info.value.field == "total_bytes"
-    old, new = _chunks(version=1), _chunks(PAYLOAD[:-1], version=2)
-    asm.add(old[0])
-    asm.add(new[0])  # no room for both: the older unfinished version is dropped
-    assert _add_all(asm, old[1:]) is None  # and an older one never evicts the newer
-    assert _add_all(asm, new[1:]) == PAYLOAD[:-1]
+    assert asm.pending == [] and _add_all(asm, _chunks()) == PAYLOAD
 
 
-def test_empty_keys_are_refused():
+def test_a_stalled_far_future_version_cannot_block_a_legit_one():
+    # A replayed, signed partial of a far-future version fills every slot and never
+    # completes; the legit version's chunks keep arriving, so the stalled one goes.
+    asm = WeightAssembler(KEY, max_chunks=11, max_pending=2)
+    far1, far2 = _chunks(version=10**9), _chunks(PAYLOAD[:-1], version=10**9 + 1)
+    asm.add(far1[0])
+    assert asm.add(far2[0]) is None and len(asm.pending) == 1  # 11 + 11 > 11 chunks: evicts
+    legit = _chunks(PAYLOAD[:-2], version=4)
+    assert _add_all(asm, legit) == PAYLOAD[:-2]
+    assert asm.version == 4 and asm.evicted == 2
+    # with room for several, a version that keeps gaining chunks is never the one evicted
+    asm = WeightAssembler(KEY, max_chunks=33, max_pending=2)
+    v5, v6 = _chunks(version=5), _chunks(PAYLOAD[:-1], version=6)
+    asm.add(far1[0])
+    for a, b in zip(v5[:-1], v6[:-1], strict=True):
+        asm.add(a)
+        asm.add(b)
+    assert [v for v, *_ in asm.pending] == [5, 6]  # the stalled far-future one went
+    assert asm.add(v6[-1]) == PAYLOAD[:-1]
+
+
+def test_empty_keys_and_bounds_are_refused():
     with pytest.raises(ValueError):
         WeightAssembler(b"")
+    with pytest.raises(ValueError, match="max_chunks"):
+        WeightAssembler(KEY, max_chunks=0)
     with pytest.raises(ValueError):
         sign_weights(b"x", 1, b"")
+    with pytest.raises(ValueError):
+        split_weights(b"x", 1, b"")
