@@ -1,16 +1,18 @@
 """``navrl learner``: online GRPO over the fleet, with checkpoints a restart resumes from.
 
-Per iteration: draw B pool entries with pairwise-distinct scenes, send one job (G rollouts)
+Per iteration: draw B pool entries with pairwise-distinct scenes (without replacement across
+iterations; with ``learner.grpo.refill`` more until B groups differ), send one job (G rollouts)
 per seed to the worker that owns its scene hash, wait until every group member is back
 (re-dispatching the jobs of workers that vanish, time out or report a failure, ignoring
 duplicates; a job that keeps failing is dropped with its group, and a seed dropped after a
 reported failure is quarantined: never drawn again, also after a restart), run one GRPO
 update, publish the new weights (signed chunks), append the metrics to
 ``metrics.jsonl``, publish them on the status topic, and checkpoint (policy safetensors,
-optimiser state safetensors, a JSON state with iteration, version, RNG and pool path).
+optimiser state safetensors, a JSON state with iteration, version, the pool sampler's and the
+trainer's RNG states and the pool path).
 
 Offers:
-    main, LearnerArgs.
+    main, LearnerArgs, read_iteration, collect_iteration (with the refill), Rolled.
 """
 
 from __future__ import annotations
@@ -29,8 +31,8 @@ import numpy as np
 import torch
 
 from learner.dispatcher import Dispatcher
-from learner.pool import bin_counts, group_jobs, load_pool, sample_seeds
-from learner.trainer import GRPOTrainer, iteration_metrics
+from learner.pool import PoolSampler, bin_counts, group_jobs, load_pool
+from learner.trainer import GRPOTrainer, group_shares, iteration_metrics
 from rl_service.config import NavrlConfig
 from rl_service.keys import ROLE_LEARNER, ROLE_SIM_WORKER, Keys
 from rl_service.messages import (
@@ -44,7 +46,7 @@ from rl_service.messages import (
 from rl_service.policy import codebook_hash, load_policy, save_policy
 from rl_service.transport import open_session, put_message
 
-__all__ = ["LearnerArgs", "main"]
+__all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "read_iteration"]
 
 
 @dataclass(frozen=True)
@@ -77,7 +79,7 @@ def _save_state(
     trainer: GRPOTrainer,
     iteration: int,
     version: int,
-    rng: np.random.Generator,
+    sampler: PoolSampler,
     pool_path: str,
     quarantined: list[str],
 ) -> None:
@@ -97,7 +99,8 @@ def _save_state(
         "iteration": iteration,
         "policy_version": version,
         "pool": pool_path,
-        "rng": rng.bit_generator.state,
+        "sampler": sampler.state(),  # the draws without replacement resume where they were
+        "trainer_rng": trainer.rng.bit_generator.state,  # decision subsets, placebo
         "quarantined": quarantined,
         "saved": time.time(),
     }
@@ -120,6 +123,25 @@ def _load_optimizer(run: Path, trainer: GRPOTrainer) -> None:
                 "exp_avg_sq": saved[f"{i}.exp_avg_sq"],
                 "step": saved[f"{i}.step"][0].clone(),
             }
+
+
+def read_iteration(run_dir: str | Path, from_metrics: bool = False) -> int:
+    """Iterations a run has finished: its checkpoint state's (0 without one).
+
+    With ``from_metrics`` the last row of ``metrics.jsonl`` instead (ahead of the checkpoint
+    between saves; for progress lines).
+    """
+    run = Path(run_dir)
+    if from_metrics:
+        from rl_service.status import read_metrics
+
+        try:
+            rows = read_metrics(run)
+        except (FileNotFoundError, ValueError):  # not written yet, or a line half-written
+            return 0
+        return int(rows[-1]["iteration"]) if rows else 0
+    state = run / "learner_state.json"
+    return int(json.loads(state.read_text())["iteration"]) if state.is_file() else 0
 
 
 def _entry_key(entry) -> str:
@@ -170,8 +192,140 @@ def _report_dropped(disp: Dispatcher, it: int, quarantined: list[str]) -> list[s
     return out
 
 
+class _Fleet:
+    """The learner's side of the fleet: membership, job dispatch and the results coming back.
+
+    Callbacks only enqueue; :meth:`collect` runs one batch of jobs to completion (or until
+    ``stop``) through a fresh :class:`Dispatcher`, sending each job to the live worker that
+    owns its scene.
+    """
+
+    def __init__(self, session, keys: Keys, cfg: NavrlConfig, stop: threading.Event) -> None:
+        self.session, self.keys, self.cfg, self.stop = session, keys, cfg, stop
+        self.events: queue.Queue = queue.Queue()
+        self.results: queue.Queue = queue.Queue()  # (message class, payload) from the fleet
+        self.live: set[str] = set()
+        session.liveliness().declare_subscriber(
+            keys.alive_all(ROLE_SIM_WORKER),
+            lambda s: self.events.put((_kind(s), keys.parse_alive(str(s.key_expr))[1])),
+            history=True,
+        )
+        for topic, cls in ((keys.results(), RolloutResult), (keys.failures(), JobFailure)):
+            session.declare_subscriber(
+                topic, lambda s, cls=cls: self.results.put((cls, bytes(s.payload.to_bytes())))
+            )
+
+    def collect(self, jobs: list, it: int) -> tuple[list[RolloutResult], Dispatcher]:
+        """Run ``jobs`` of iteration ``it``; returns the results of complete groups only."""
+        lc = self.cfg.learner
+        disp = Dispatcher(lc.job_timeout_s, max_attempts=lc.max_job_attempts)
+        pending = list(disp.submit(jobs))
+        got: list[RolloutResult] = []
+        while disp.outstanding and not self.stop.is_set():
+            while True:  # membership first, so assignments go to live workers
+                try:
+                    kind, wid = self.events.get_nowait()
+                except queue.Empty:
+                    break
+                if kind == "PUT":
+                    self.live.add(wid)
+                else:  # at once: a worker restarted under its id has lost its queue
+                    self.live.discard(wid)
+                    pending += disp.worker_lost(wid)
+            if self.live - disp.workers:  # all newcomers at once: waiting jobs meet their owner
+                pending += disp.worker_joined(*sorted(self.live - disp.workers))
+            for a in [a for a in pending if a.worker]:
+                put_message(self.session, self.keys.jobs(a.worker), a.job)
+            pending = [a for a in pending if not a.worker]
+            try:
+                cls, data = self.results.get(timeout=0.2)
+                msg = decode(data, cls)
+                if msg.iteration != it:
+                    pass  # a late message of an earlier iteration
+                elif isinstance(msg, JobFailure):
+                    pending += disp.on_failure(msg)
+                elif disp.on_result(msg):
+                    got.append(msg)
+            except queue.Empty:
+                pass
+            except MessageError:
+                pass  # a malformed message is dropped; its job times out and runs again
+            pending += disp.check_timeouts()
+        return [r for r in got if r.job_id not in disp.dropped], disp  # no partial groups
+
+
+@dataclass
+class Rolled:
+    """One iteration's rollouts: complete groups, the entries drawn, dispatch counts."""
+
+    results: list[RolloutResult]
+    entries: list
+    dispatchers: list[Dispatcher]
+    refills: int = 0
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Redispatches, duplicates and failures summed over the iteration's dispatchers."""
+        keys = ("redispatches", "duplicates", "failures")
+        return {k: sum(getattr(d, k) for d in self.dispatchers) for k in keys}
+
+
+def collect_iteration(fleet, sampler: PoolSampler, cfg: NavrlConfig, it: int, version, codebook):
+    """Draw ``batch_seeds`` seeds, roll them out; with refill, more until enough differ.
+
+    The refill draws, on scenes this iteration has not used, as many seeds as informative
+    groups are missing, round after round, until ``batch_seeds`` groups differ or
+    ``refill_max_factor x batch_seeds`` seeds were rolled out (the bound: a pool whose groups
+    never differ cannot stall the learner).
+
+    Args:
+        fleet: ``collect(jobs, it) -> (complete-group results, Dispatcher)``.
+        sampler: The run's seed sampler.
+        cfg: The run's config (``learner.grpo``: batch_seeds, refill, refill_max_factor).
+        it: The iteration.
+        version: The policy version the jobs expect.
+        codebook: The served policy's codebook hash.
+
+    Returns:
+        :class:`Rolled`.
+    """
+    g = cfg.learner.grpo
+    entries = sampler.draw(g.batch_seeds)
+    got, disp = fleet.collect(group_jobs(entries, it, cfg, version, codebook), it)
+    out = Rolled(got, entries, [disp])
+    budget = int(g.refill_max_factor * g.batch_seeds)
+    while g.refill and not fleet.stop.is_set():
+        want = min(g.batch_seeds - len(_informative(out.results)), budget - len(out.entries))
+        if want <= 0:
+            break
+        more = sampler.draw(want, {e.scene_id for e in out.entries})
+        out.refills += 1
+        jobs = group_jobs(more, it, cfg, version, codebook, tag=f"it{it}r{out.refills}-")
+        extra, disp = fleet.collect(jobs, it)
+        out.results += extra
+        out.entries += more
+        out.dispatchers.append(disp)
+    return out
+
+
+def _informative(results: list[RolloutResult]) -> list[str]:
+    """Job ids of the groups whose rewards differ (the others carry no policy gradient)."""
+    by_job: dict[str, list[float]] = {}
+    for r in results:
+        by_job.setdefault(r.job_id, []).append(r.reward)
+    return [j for j, rewards in by_job.items() if np.ptp(rewards) > 0]
+
+
 def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = None) -> int:
-    """Run GRPO iterations; resumes from ``run_dir`` if a state file is there."""
+    """Run GRPO iterations; resumes from ``run_dir`` if a state file is there.
+
+    Seeds are drawn without replacement (:class:`PoolSampler`: an entry comes back only once
+    its bin is used up; ``revisits`` counts those). With ``learner.grpo.refill`` an
+    iteration whose groups all scored alike (no gradient) draws more seeds, on scenes it has
+    not used, until ``batch_seeds`` groups differ or ``refill_max_factor x batch_seeds``
+    seeds were rolled out; the update then uses the informative groups only (DAPO's dynamic
+    sampling).
+    """
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -186,43 +340,40 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     run.mkdir(parents=True, exist_ok=True)
     state_path = run / "learner_state.json"
     g = cfg.learner.grpo
-    rng = np.random.default_rng(cfg.learner.seed)
+    shares = {
+        "mixed": cfg.learner.pool.share_mixed,
+        "always": cfg.learner.pool.share_always,
+        "never": cfg.learner.pool.share_never,
+    }
     start_it, version, pool_path = 0, 0, args.pool
     latest = args.sft_checkpoint
     quarantined: list[str] = []  # pool entries (_entry_key) whose job failed for good
-    if state_path.is_file():  # resume
-        state = json.loads(state_path.read_text())
+    state = json.loads(state_path.read_text()) if state_path.is_file() else None
+    if state is not None:  # resume
         start_it, version, pool_path = state["iteration"], state["policy_version"], state["pool"]
-        rng.bit_generator.state = state["rng"]
         quarantined = list(state.get("quarantined", []))
         latest = str(run / "policy_latest.safetensors")
     pool = load_pool(pool_path)
+    if state is not None and "sampler" in state:
+        sampler = PoolSampler.from_state(pool, shares, state["sampler"])
+    else:
+        sampler = PoolSampler(pool, shares, cfg.learner.seed)
+    sampler.exclude(q for q in quarantined if q in {e.key for e in pool})
     policy, reference = load_policy(latest), load_policy(args.sft_checkpoint)
     codebook = codebook_hash(reference)
     policy.policy_version = version
-    trainer = GRPOTrainer(
-        policy, reference, g, cfg.learner.seed + start_it, cfg.inference.temperature
-    )
-    if state_path.is_file():
+    trainer = GRPOTrainer(policy, reference, g, cfg.learner.seed, cfg.inference.temperature)
+    if state is not None:
         _load_optimizer(run, trainer)
+        if "trainer_rng" in state:
+            trainer.rng.bit_generator.state = state["trainer_rng"]
     total = args.iterations if args.iterations is not None else cfg.learner.iterations
     keys = Keys(cfg.transport.namespace)
-    events: queue.Queue = queue.Queue()
-    results: queue.Queue = queue.Queue()  # (message class, payload) from the fleet
     connect = args.connect or cfg.transport.connect
     metrics_file = run / "metrics.jsonl"
     with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
-        session.liveliness().declare_subscriber(
-            keys.alive_all(ROLE_SIM_WORKER),
-            lambda s: events.put((_kind(s), keys.parse_alive(str(s.key_expr))[1])),
-            history=True,
-        )
-        for topic, cls in ((keys.results(), RolloutResult), (keys.failures(), JobFailure)):
-            session.declare_subscriber(
-                topic, lambda s, cls=cls: results.put((cls, bytes(s.payload.to_bytes())))
-            )
+        fleet = _Fleet(session, keys, cfg, stop)
         token = session.liveliness().declare_token(keys.alive(ROLE_LEARNER, args.learner_id))
-        live: set[str] = set()
 
         def publish_weights() -> None:
             for chunk in split_weights(_weights_payload(policy), version, key):
@@ -232,62 +383,27 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
         it = start_it
         while it < total and not stop.is_set():
             t_start = time.perf_counter()
-            drawable = [e for e in pool if _entry_key(e) not in quarantined]
-            entries = sample_seeds(
-                drawable,
-                g.batch_seeds,
-                {
-                    "mixed": cfg.learner.pool.share_mixed,
-                    "always": cfg.learner.pool.share_always,
-                    "never": cfg.learner.pool.share_never,
-                },
-                rng,
-            )
-            jobs = group_jobs(entries, it, cfg, version, codebook)
-            disp = Dispatcher(cfg.learner.job_timeout_s, max_attempts=cfg.learner.max_job_attempts)
-            pending = list(disp.submit(jobs))
-            got: list[RolloutResult] = []
-            while disp.outstanding and not stop.is_set():
-                while True:  # membership first, so assignments go to live workers
-                    try:
-                        kind, wid = events.get_nowait()
-                    except queue.Empty:
-                        break
-                    if kind == "PUT":
-                        live.add(wid)
-                    else:  # at once: a worker restarted under its id has lost its queue
-                        live.discard(wid)
-                        pending += disp.worker_lost(wid)
-                if live - disp.workers:  # all newcomers at once: waiting jobs meet their owner
-                    pending += disp.worker_joined(*sorted(live - disp.workers))
-                for a in [a for a in pending if a.worker]:
-                    put_message(session, keys.jobs(a.worker), a.job)
-                pending = [a for a in pending if not a.worker]
-                try:
-                    cls, data = results.get(timeout=0.2)
-                    msg = decode(data, cls)
-                    if msg.iteration != it:
-                        pass  # a late message of an earlier iteration
-                    elif isinstance(msg, JobFailure):
-                        pending += disp.on_failure(msg)
-                    elif disp.on_result(msg):
-                        got.append(msg)
-                except queue.Empty:
-                    pass
-                except MessageError:
-                    pass  # a malformed message is dropped; its job times out and runs again
-                pending += disp.check_timeouts()
+            roll = collect_iteration(fleet, sampler, cfg, it, version, codebook)
+            got, entries, counts = roll.results, roll.entries, roll.counts
+            dropped = []
+            for disp in roll.dispatchers:
+                dropped += _report_dropped(disp, it, quarantined)
+            sampler.exclude(q for q in quarantined if q in {e.key for e in pool})
             if stop.is_set():
                 break
             rollout_s = time.perf_counter() - t_start
-            dropped = _report_dropped(disp, it, quarantined)
-            got = [r for r in got if r.job_id not in disp.dropped]  # no partial groups
-            if got:
-                stats = trainer.update(got)
+            shares_all = group_shares(_groups(got))
+            if g.refill:  # the first batch_seeds informative groups, in draw order
+                keep = set(_informative(got)[: g.batch_seeds])
+                train = [r for r in got if r.job_id in keep]
+            else:
+                train = got
+            if train:
+                stats = trainer.update(train)
                 version += 1
                 policy.policy_version = version
                 publish_weights()
-            else:  # every job of the iteration failed: nothing to learn from
+            else:  # every job failed, or no group differed: nothing to learn from
                 stats = {}
             it += 1
             record = {
@@ -296,14 +412,20 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                 "rollout_s": rollout_s,
                 "update_s": time.perf_counter() - t_start - rollout_s,
                 "episodes": len(got),
-                "redispatches": disp.redispatches,
-                "duplicates": disp.duplicates,
-                "job_failures": disp.failures,
+                "redispatches": counts["redispatches"],
+                "duplicates": counts["duplicates"],
+                "job_failures": counts["failures"],
                 "dropped_jobs": len(dropped),
                 "quarantined": len(quarantined),
                 "version_lag": _version_lag(got, version),
+                "seeds_rolled": len(entries),
+                "refill_rounds": roll.refills,
+                "drawn": [e.key for e in entries],
+                "groups_trained": len({r.job_id for r in train}),
+                "revisits": sampler.revisits,
                 **(iteration_metrics(got) if got else {}),
                 **stats,
+                **{f"rolled/{k}": v for k, v in shares_all.items()},
                 **{f"pool/{b}": float(n) for b, n in bin_counts(pool).items()},
                 **({"dropped": dropped} if dropped else {}),
             }
@@ -311,7 +433,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
             with metrics_file.open("a") as f:
                 f.write(json.dumps(record) + "\n")
             if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced
-                _save_state(run, trainer, it, version, rng, pool_path, quarantined)
+                _save_state(run, trainer, it, version, sampler, pool_path, quarantined)
             put_message(
                 session,
                 keys.status(ROLE_LEARNER, args.learner_id),
@@ -328,3 +450,10 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                 signal.signal(sig, signal.SIG_IGN)  # stop request must not kill the exit
         token.undeclare()
     return 0
+
+
+def _groups(results: list[RolloutResult]) -> list[list[RolloutResult]]:
+    by_job: dict[str, list[RolloutResult]] = {}
+    for r in results:
+        by_job.setdefault(r.job_id, []).append(r)
+    return list(by_job.values())

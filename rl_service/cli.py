@@ -6,6 +6,7 @@ Subcommands so far:
     navrl bench rvq [--json] [--out F]         RVQ tokenizer precision and speed
     navrl bench sim [--json] [--out F]         decisions/s of one resident-scene simulator
     navrl bench infer [--json] [--dtype D]     decisions/s of the policy, FLOP/s vs matmul
+    navrl bench learn [--json] [--placebo]     GRPO vs placebo on the probe task (real fleet)
     navrl render-episode --task T --scene S --seed N --out F.png|.gif
     navrl oracle-eval --task T [--split S] [--episodes N]
     navrl collect --out DIR [--tasks vln,objectnav,tracking] [--episodes N] [--seed S]
@@ -79,6 +80,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from rl_service.bench import sim
 
         _emit(sim.run(episodes_per_scene=args.episodes), args)
+    elif args.which == "learn":
+        from rl_service.bench import learn
+
+        _emit(
+            learn.run(
+                args.config, args.overrides, args.placebo, args.budget_s, args.root, args.seed
+            ),
+            args,
+        )
     return 0
 
 
@@ -261,6 +271,21 @@ def _cmd_pool(args: argparse.Namespace) -> int:
     return 0
 
 
+def _variants(specs: list[str]) -> dict[str, list[str]]:
+    """``--variant "NAME KEY=VALUE ..."`` specs as ``{NAME: [KEY=VALUE, ...]}``."""
+    out = {}
+    for spec in specs:
+        name, *sets = spec.split()
+        bad = [s for s in sets if "=" not in s]
+        if not sets or bad or name in out or name == "base":
+            raise SystemExit(
+                f"navrl probe-grad: --variant expects 'NAME KEY=VALUE ...' with a new name "
+                f"(not 'base'), got {spec!r}"
+            )
+        out[name] = sets
+    return out
+
+
 def _cmd_probe_grad(args: argparse.Namespace) -> int:
     from learner.probe import probe_gradient
 
@@ -274,6 +299,8 @@ def _cmd_probe_grad(args: argparse.Namespace) -> int:
         tuple(args.bins.split(",")),
         args.lr,
         args.seed,
+        fresh=not args.fixed_seeds,
+        variants=_variants(args.variant),
     )
     text = json.dumps(report, indent=2)
     if args.out is not None:
@@ -281,6 +308,18 @@ def _cmd_probe_grad(args: argparse.Namespace) -> int:
         args.out.write_text(text)
     print(json.dumps(report["summary"], indent=2) if args.out is not None else text)
     return 0
+
+
+def _cmd_trial(args: argparse.Namespace) -> int:
+    from learner.trial import run_trial
+
+    cfg = load_config(args.config, args.overrides)
+    report = run_trial(
+        cfg, args.checkpoint, args.tokenizer, args.pool, args.out, args.episodes,
+        args.samples, args.workers, args.scenes,
+    )  # fmt: skip
+    print((args.out / "trial.md").read_text())
+    return 0 if report["arms"] else 1
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
@@ -339,7 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_config)
 
     p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
-    p.add_argument("which", choices=["rvq", "sim", "infer", "e2e"])
+    p.add_argument("which", choices=["rvq", "sim", "infer", "e2e", "learn"])
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
     p.add_argument("--train", type=int, default=100_000, help="training chunks (rvq)")
@@ -347,6 +386,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=4, help="episodes per scene (sim)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="(infer)")
+    p.add_argument("--placebo", action="store_true", help="the placebo arm alone (learn)")
+    p.add_argument(
+        "--budget-s", type=float, default=600.0, help="wall-clock budget of each arm (learn)"
+    )
+    p.add_argument("--root", type=Path, default=None, help="run folders (learn)")
     _add_config_args(p)
     p.set_defaults(func=_cmd_bench)
 
@@ -483,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "probe-grad",
-        help="GRPO gradient signal and noise of a policy on fixed seeds, in one process",
+        help="GRPO gradient signal and noise of a policy (and of loss variants), in one process",
     )
     p.add_argument("--checkpoint", type=Path, required=True)
     p.add_argument("--tokenizer", type=Path, required=True)
@@ -493,8 +537,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=0.0, help="0: measure without training")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="write the full report here")
+    p.add_argument("--fixed-seeds", action="store_true", help="one draw of seeds every iteration")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="'NAME KEY=VALUE ...'",
+        help="a loss variant scored on the same rollouts, e.g. "
+        "'l0 learner.grpo.token_weights=[0,1,0,0]' (repeatable; lr 0 only)",
+    )
     _add_config_args(p)
     p.set_defaults(func=_cmd_probe_grad)
+
+    p = sub.add_parser(
+        "trial", help="GRPO vs placebo vs SFT on the same held-out episodes (paired SEs)"
+    )
+    p.add_argument("--checkpoint", type=Path, required=True, help="the SFT policy")
+    p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
+    p.add_argument("--pool", type=Path, required=True, help="the navrl pool both arms draw from")
+    p.add_argument("--out", type=Path, required=True, help="trial folder (rerun to resume)")
+    p.add_argument("--episodes", type=int, default=200, help="val-unseen episodes per family")
+    p.add_argument("--samples", type=int, default=4, help="sampled rollouts per episode")
+    p.add_argument("--scenes", type=int, default=25, help="val-unseen scenes in rotation")
+    p.add_argument("--workers", type=int, default=3, help="evaluation processes")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_trial)
 
     p = sub.add_parser("up", help="start a fleet under supervisord from a config")
     p.add_argument("config_file", type=Path, metavar="CONFIG")

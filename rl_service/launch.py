@@ -21,7 +21,8 @@ supervisord would misread them (a newline, or a ``;`` / ``#`` after whitespace).
 
 Offers:
     render_supervisord, render_programs, fleet_programs, check_fleet_key, exec_with_key,
-    start_programs, up, down, FleetError, Program.
+    start_programs, up, down, run_learner (up, wait for the learner to finish, down),
+    learner_state, FleetError, Program.
 """
 
 from __future__ import annotations
@@ -47,9 +48,11 @@ __all__ = [
     "down",
     "exec_with_key",
     "fleet_programs",
+    "learner_state",
     "render_programs",
     "render_supervisord",
     "start_programs",
+    "run_learner",
     "up",
 ]
 
@@ -304,3 +307,48 @@ def exec_with_key(argv: Sequence[str]) -> NoReturn:
 
 if __name__ == "__main__":
     exec_with_key(sys.argv[1:])
+
+
+def learner_state(run_dir: str | Path) -> str:
+    """``supervisorctl status learner`` of a fleet's run folder (RUNNING, EXITED, FATAL...)."""
+    run = Path(run_dir).resolve()
+    out = subprocess.run(
+        [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(run / "supervisord.conf")]
+        + ["status", "learner"],
+        capture_output=True,
+        text=True,
+    ).stdout
+    for state in ("RUNNING", "STARTING", "BACKOFF", "STOPPED", "EXITED", "FATAL"):
+        if state in out:
+            return state
+    return "UNKNOWN"
+
+
+def run_learner(cfg: NavrlConfig, config_path: str | Path, on_poll=None, poll_s: float = 5.0):
+    """``up`` the fleet, wait until its learner has exited (its iterations done), ``down``.
+
+    Args:
+        cfg: The resolved fleet config (``fleet.run_dir`` holds the run).
+        config_path: The config file the programs load.
+        on_poll: Called with no argument every ``poll_s`` (progress lines).
+        poll_s: Seconds between polls of supervisord.
+
+    Raises:
+        FleetError: The learner went FATAL (it kept crashing; its log is in the run folder).
+    """
+    run = Path(cfg.fleet.run_dir)
+    up(cfg, config_path)
+    try:
+        while True:
+            time.sleep(poll_s)  # the learner exits when done; supervisord reports it EXITED
+            if on_poll is not None:
+                on_poll()
+            state = learner_state(run)
+            if state == "FATAL":
+                raise FleetError(
+                    f"the learner of {run} went FATAL: see {run / 'logs' / 'learner.log'}"
+                )
+            if state == "EXITED":
+                return
+    finally:
+        down(run)

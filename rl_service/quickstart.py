@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -78,10 +76,11 @@ def run_quickstart(
     from learner.collect import collect_parallel
     from learner.data import ExpertDataset
     from learner.poolbuild import build_from_checkpoint
+    from learner.process import read_iteration
     from learner.sft import run_sft
     from learner.tokenizer_fit import fit_tokenizer
     from learner.trainer import noise_scale
-    from rl_service.launch import down, up
+    from rl_service.launch import run_learner
     from rl_service.status import plot_run, read_metrics
 
     if config_path is None:
@@ -114,33 +113,16 @@ def run_quickstart(
     cfg = replace(cfg, fleet=fleet)
     cfg_path = run / "quickstart_resolved.yaml"
     cfg_path.write_text(f"# navrl up {cfg_path}\n" + dump_config(cfg))
-    state = run / "learner_state.json"
-    done = json.loads(state.read_text())["iteration"] if state.is_file() else 0
+    done = read_iteration(run)
     if done < cfg.learner.iterations:
         _log(f"starting the fleet for {cfg.learner.iterations} GRPO iterations")
-        up(cfg, cfg_path)
-        shown = done
-        try:
-            while True:
-                time.sleep(5)  # the learner exits when done; supervisord reports it EXITED
-                status = subprocess.run(
-                    [
-                        sys.executable,
-                        "-m",
-                        "supervisor.supervisorctl",
-                        "-c",
-                        str(run.resolve() / "supervisord.conf"),
-                        "status",
-                        "learner",
-                    ],
-                    capture_output=True,
-                    text=True,
-                ).stdout
-                shown = _log_new_iterations(run, shown, cfg.learner.iterations)
-                if "EXITED" in status or "FATAL" in status:
-                    break
-        finally:
-            down(run)
+        shown = [done]
+
+        def progress() -> None:
+            shown[0] = _log_new_iterations(run, shown[0], cfg.learner.iterations)
+
+        run_learner(cfg, cfg_path, progress)
+        progress()
     rl_ckpt = run / "policy_latest.safetensors"
     _log("evaluating the RL policy on val-unseen")
     after = _eval(cfg, rl_ckpt, tok, run / "eval_rl", eval_episodes)

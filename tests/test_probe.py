@@ -68,7 +68,8 @@ def test_probe_measures_each_iteration_without_changing_the_policy(assets, tmp_p
     assert main([*argv, "--out", str(out)]) == 0
     report = json.loads(out.read_text())
     assert json.loads(capsys.readouterr().out) == report["summary"]
-    assert sorted(s["seed"] for s in report["seeds"]) == [7, 8]  # the mixed bin only
+    # fresh seeds: each iteration draws the 2 mixed entries without replacement (all of them)
+    assert [sorted(s["seed"] for s in draw) for draw in report["seeds"]] == [[7, 8], [7, 8]]
     rows = report["rows"]
     assert [r["iteration"] for r in rows] == [1, 2]
     for r in rows:
@@ -88,3 +89,27 @@ def test_probe_refuses_an_unknown_bin_and_another_tokenizer(assets, capsys):
     other = ["--tokenizer", str(assets / "other.safetensors"), "--iterations", "1"]
     assert main(_args(assets, *other)) == 2
     assert "other.safetensors" in capsys.readouterr().err
+
+
+def test_probe_scores_loss_variants_on_the_same_rollouts(assets, tmp_path):
+    out = tmp_path / "probe.json"
+    argv = _args(assets, "--tokenizer", str(assets / "rvq.safetensors"), "--iterations", "2")
+    argv += ["--variant", "l0 learner.grpo.token_weights=[0,1,0,0]", "--out", str(out)]
+    argv += ["--variant", "paper learner.grpo.stop_mask=false learner.grpo.decision_weights=none"]
+    assert main(argv) == 0
+    report = json.loads(out.read_text())
+    v = report["variants"]
+    assert set(v) == {"base", "l0", "paper"} and v["base"]["rows"] == report["rows"]
+    for name in ("l0", "paper"):  # the same rollouts: the same rewards, another gradient
+        for a, b in zip(v[name]["rows"], v["base"]["rows"], strict=True):
+            assert a["reward_mean"] == b["reward_mean"] and a["decisions"] == b["decisions"]
+    assert v["l0"]["rows"][0]["grad_noise"] != v["base"]["rows"][0]["grad_noise"]
+    assert v["l0"]["summary"]["iterations"] == 2
+
+
+def test_probe_refuses_variants_when_training(assets, capsys):
+    argv = _args(assets, "--tokenizer", str(assets / "rvq.safetensors"), "--iterations", "1")
+    assert (
+        main([*argv, "--lr", "1e-3", "--variant", "l0 learner.grpo.token_weights=[0,1,0,0]"]) == 2
+    )
+    assert "lr 0" in capsys.readouterr().err

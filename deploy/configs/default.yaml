@@ -89,6 +89,9 @@ sim:  # Simulation and camera randomisation.
   decision_period: 1.0  # s
   # Base: differential-drive wheeled or holonomic legged-like.
   embodiment: wheeled  # unitless
+  # SceneSimulator of the sim workers: 'mujoco' (the three tasks) or 'probe' (the known-answer
+  # probe task of navrl bench learn: the frame fixes the correct turn).
+  simulator: mujoco  # unitless
   # Horizontal FOV sampled per episode (paper: 90-130).
   fov_range: [90.0, 130.0]  # deg
   # Camera height sampled per episode (paper: 0.5-1.5).
@@ -161,13 +164,27 @@ inference:  # Inference server.
   cache_timeout_s: 120.0  # s
   # Default RVQ tokens decoded per step, L in {1, 2, 3}.
   prefix_len: 3  # count
-  # Sampling temperature of the fleet, the pool build and `eval --sample`; 0 decodes
-  # greedily. The learner scores rollouts at the same temperature.
+  # Sampling temperature of the fleet, the pool build and `eval --sample`; 0 decodes greedily.
+  # The learner scores rollouts at the same temperature.
   temperature: 1.0  # unitless
   # How greedy decoding (`navrl eval`, the quickstart's evaluation) picks the coarse RVQ
   # token: argmax, or mbr, the L0 code of least expected trajectory distance d_traj under the
   # policy's L0 distribution (minimum Bayes risk).
   greedy_l0: argmax  # unitless
+  # Most episodes whose frame history one server caches; a request that starts more is refused
+  # (episodes idle past cache_timeout_s are dropped first).
+  max_cached_episodes: 4096  # count
+  # Longest instruction (UTF-8) a request may carry; the policy reads its first
+  # policy.max_instruction_bytes.
+  max_instruction_bytes: 1024  # bytes
+  # Largest weight chunk a server accepts (the learner sends 4 MiB).
+  max_weight_chunk_bytes: 8388608  # bytes
+  # Verified weight chunks a server holds for unfinished versions (memory at most this x
+  # max_weight_chunk_bytes); a version of more chunks is refused.
+  max_weight_chunks_in_flight: 512  # count
+  # Unfinished weight versions a server assembles at once; a new one evicts the one that
+  # gained a chunk least recently.
+  max_weight_versions_in_flight: 2  # count
 
 learner:  # GRPO learner.
   grpo:  # GRPO objective and batch shape.
@@ -189,6 +206,26 @@ learner:  # GRPO learner.
     epochs: 1  # count
     # Gradient-norm clip; the paper gives no value.
     max_grad_norm: 1.0  # unitless
+    # Weight of a kept decision in the loss: 'inverse_inclusion' (1 / P(kept), so the capped
+    # subset is an unbiased estimate of the whole episode) or 'none' (the paper's plain
+    # subset: an episode contributes min(T, cap) / T of its score).
+    decision_weights: inverse_inclusion  # unitless
+    # Mask the RVQ tokens of a stop decision (the simulator ignores them) out of the
+    # surrogate, ratio and KL; False credits all 5 tokens as the paper.
+    stop_mask: true  # unitless
+    # Weights of the token groups (pointing, L0, L1, L2) in the surrogate (the KL term keeps
+    # every token); all 1 is the paper's token-level mean.
+    token_weights: [1.0, 1.0, 1.0, 1.0]  # unitless
+    # A = (R - mean) / (std + eps) ('std', the paper) or R - mean ('none', Dr. GRPO).
+    advantage_norm: std  # unitless
+    # Dynamic sampling (DAPO): groups whose rewards are all equal are replaced by more seeds
+    # from the pool until the update has batch_seeds informative groups.
+    refill: false  # unitless
+    # Refill bound: at most this many times batch_seeds seeds rolled out per iteration.
+    refill_max_factor: 3.0  # unitless
+    # Control arm: permute the advantages at random within each group (the same noise and KL
+    # drift as GRPO, no signal). Never for real training.
+    placebo: false  # unitless
   pool:  # Difficulty-binned episode pool.
     # Candidate episodes scored to build the pool.
     candidates: 256  # count
@@ -226,7 +263,9 @@ learner:  # GRPO learner.
     pointing: true  # unitless
     # Stop prior of the saved policy: 'capped' keeps the stop logit as trained on the capped
     # mixture; 'natural' shifts it by the log-odds of the uncapped stop share over the
-    # trained share (logit adjustment), so decoding sees the stop as often as episodes end.
+    # trained share (logit adjustment), so decoding sees the stop as often as episodes end;
+    # 'expert' takes the uncapped share of the oracle's episodes alone (DAgger episodes left
+    # out; the same as 'natural' on expert data).
     stop_prior: natural  # unitless
     # DAgger rounds after the first SFT.
     dagger_rounds: 0  # count
@@ -248,8 +287,8 @@ learner:  # GRPO learner.
   seed: 0  # unitless
   # A rollout job not back this long after dispatch is sent again.
   job_timeout_s: 300.0  # s
-  # Failed attempts (a worker's failure report or a timeout) after which a job is dropped
-  # from its iteration; a seed dropped after a reported failure is not drawn again.
+  # Failed attempts (a worker's failure report or a timeout) after which a job is dropped from
+  # its iteration; a seed dropped after a reported failure is not drawn again.
   max_job_attempts: 3  # count
 
 fleet:  # Processes to launch.
