@@ -86,6 +86,7 @@ class Dispatcher:
         self.redispatches = 0
         self.duplicates = 0
         self.failures = 0
+        self.invalid = 0
 
     # --- membership ------------------------------------------------------------------------
 
@@ -148,6 +149,23 @@ class Dispatcher:
         self.failures += 1
         self._reported.add(j)
         return self._failed_attempt(j, f"{failure.worker_id}: {failure.error}")
+
+    def job(self, job_id: str) -> RolloutJob | None:
+        """The outstanding job (with its missing members), None when finished or unknown."""
+        return self._jobs.get(job_id)
+
+    def on_invalid(self, result: RolloutResult, why: str) -> list[Assignment]:
+        """A result that failed its checks (:func:`learner.validate.check_result`).
+
+        A failed attempt of its job, sent elsewhere as after a timeout; not a reported
+        failure, so the seed is not quarantined for it (a worker's bug or a forgery is not
+        the seed's fault). A result about a job assigned to another worker changes nothing.
+        """
+        self.invalid += 1
+        j = result.job_id
+        if j not in self._jobs or self._owner.get(j) != result.worker_id:
+            return []
+        return self._failed_attempt(j, f"{result.worker_id}: invalid result: {why}")
 
     def check_timeouts(self) -> list[Assignment]:
         """Re-dispatch jobs older than the timeout (each counts as a failed attempt)."""

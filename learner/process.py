@@ -28,11 +28,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from learner.dispatcher import Dispatcher
 from learner.pool import PoolSampler, bin_counts, group_jobs, load_pool
+from learner.runstate import STATE_FILE, load_state, save_checkpoint, trim_metrics
 from learner.trainer import GRPOTrainer, group_shares, iteration_metrics
+from learner.validate import check_result
 from rl_service.config import NavrlConfig
 from rl_service.keys import ROLE_LEARNER, ROLE_SIM_WORKER, Keys
 from rl_service.messages import (
@@ -43,7 +44,8 @@ from rl_service.messages import (
     decode,
     split_weights,
 )
-from rl_service.policy import codebook_hash, load_policy, save_policy
+from rl_service.policy import codebook_hash, load_policy
+from rl_service.tokens import Vocabulary
 from rl_service.transport import open_session, put_message
 
 __all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "read_iteration"]
@@ -74,57 +76,6 @@ def _weights_payload(policy) -> bytes:
     return save({k: v.detach().contiguous() for k, v in policy.model.state_dict().items()})
 
 
-def _save_state(
-    run: Path,
-    trainer: GRPOTrainer,
-    iteration: int,
-    version: int,
-    sampler: PoolSampler,
-    pool_path: str,
-    quarantined: list[str],
-) -> None:
-    from safetensors.torch import save_file
-
-    save_policy(trainer.policy, run / "policy_latest.safetensors")
-    opt = {}
-    for i, p in enumerate(trainer.policy.model.parameters()):
-        st = trainer.opt.state.get(p, {})
-        for k in ("exp_avg", "exp_avg_sq"):
-            if k in st:
-                opt[f"{i}.{k}"] = st[k].contiguous()
-        if "step" in st:
-            opt[f"{i}.step"] = torch.as_tensor(st["step"], dtype=torch.float32).reshape(1)
-    save_file(opt, str(run / "optimizer.safetensors"))
-    state = {
-        "iteration": iteration,
-        "policy_version": version,
-        "pool": pool_path,
-        "sampler": sampler.state(),  # the draws without replacement resume where they were
-        "trainer_rng": trainer.rng.bit_generator.state,  # decision subsets, placebo
-        "quarantined": quarantined,
-        "saved": time.time(),
-    }
-    tmp = run / "learner_state.json.tmp"
-    tmp.write_text(json.dumps(state))
-    tmp.replace(run / "learner_state.json")
-
-
-def _load_optimizer(run: Path, trainer: GRPOTrainer) -> None:
-    from safetensors.torch import load_file
-
-    path = run / "optimizer.safetensors"
-    if not path.is_file():
-        return
-    saved = load_file(str(path))
-    for i, p in enumerate(trainer.policy.model.parameters()):
-        if f"{i}.exp_avg" in saved:
-            trainer.opt.state[p] = {
-                "exp_avg": saved[f"{i}.exp_avg"],
-                "exp_avg_sq": saved[f"{i}.exp_avg_sq"],
-                "step": saved[f"{i}.step"][0].clone(),
-            }
-
-
 def read_iteration(run_dir: str | Path, from_metrics: bool = False) -> int:
     """Iterations a run has finished: its checkpoint state's (0 without one).
 
@@ -140,7 +91,7 @@ def read_iteration(run_dir: str | Path, from_metrics: bool = False) -> int:
         except (FileNotFoundError, ValueError):  # not written yet, or a line half-written
             return 0
         return int(rows[-1]["iteration"]) if rows else 0
-    state = run / "learner_state.json"
+    state = run / STATE_FILE
     return int(json.loads(state.read_text())["iteration"]) if state.is_file() else 0
 
 
@@ -205,6 +156,9 @@ class _Fleet:
         self.events: queue.Queue = queue.Queue()
         self.results: queue.Queue = queue.Queue()  # (message class, payload) from the fleet
         self.live: set[str] = set()
+        self.vocab = Vocabulary.from_config(cfg.tokens)
+        self.image_hw = (cfg.sim.image_height, cfg.sim.image_width)
+        self.max_steps = cfg.sim.max_steps
         session.liveliness().declare_subscriber(
             keys.alive_all(ROLE_SIM_WORKER),
             lambda s: self.events.put((_kind(s), keys.parse_alive(str(s.key_expr))[1])),
@@ -244,6 +198,11 @@ class _Fleet:
                     pass  # a late message of an earlier iteration
                 elif isinstance(msg, JobFailure):
                     pending += disp.on_failure(msg)
+                elif (job := disp.job(msg.job_id)) is not None and (
+                    why := check_result(msg, job, self.vocab, self.image_hw, self.max_steps)
+                ):
+                    print(f"navrl learner: {msg.job_id}: {why}", file=sys.stderr, flush=True)
+                    pending += disp.on_invalid(msg, why)
                 elif disp.on_result(msg):
                     got.append(msg)
             except queue.Empty:
@@ -266,7 +225,7 @@ class Rolled:
     @property
     def counts(self) -> dict[str, int]:
         """Redispatches, duplicates and failures summed over the iteration's dispatchers."""
-        keys = ("redispatches", "duplicates", "failures")
+        keys = ("redispatches", "duplicates", "failures", "invalid")
         return {k: sum(getattr(d, k) for d in self.dispatchers) for k in keys}
 
 
@@ -338,7 +297,6 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
         )
     run = Path(args.run_dir)
     run.mkdir(parents=True, exist_ok=True)
-    state_path = run / "learner_state.json"
     g = cfg.learner.grpo
     shares = {
         "mixed": cfg.learner.pool.share_mixed,
@@ -348,11 +306,19 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     start_it, version, pool_path = 0, 0, args.pool
     latest = args.sft_checkpoint
     quarantined: list[str] = []  # pool entries (_entry_key) whose job failed for good
-    state = json.loads(state_path.read_text()) if state_path.is_file() else None
+    state = load_state(run)
     if state is not None:  # resume
         start_it, version, pool_path = state["iteration"], state["policy_version"], state["pool"]
         quarantined = list(state.get("quarantined", []))
-        latest = str(run / "policy_latest.safetensors")
+        latest = state["policy_path"]
+    cut = trim_metrics(run, start_it)  # iterations run after the checkpoint, before a kill
+    if cut:
+        print(
+            f"navrl learner: resuming at iteration {start_it}: {cut} metrics rows of a run "
+            "killed after its last checkpoint are redone",
+            file=sys.stderr,
+            flush=True,
+        )
     pool = load_pool(pool_path)
     if state is not None and "sampler" in state:
         sampler = PoolSampler.from_state(pool, shares, state["sampler"])
@@ -364,7 +330,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     policy.policy_version = version
     trainer = GRPOTrainer(policy, reference, g, cfg.learner.seed, cfg.inference.temperature)
     if state is not None:
-        _load_optimizer(run, trainer)
+        load_state(run, trainer)  # the optimiser's moments
         if "trainer_rng" in state:
             trainer.rng.bit_generator.state = state["trainer_rng"]
     total = args.iterations if args.iterations is not None else cfg.learner.iterations
@@ -398,13 +364,17 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                 train = [r for r in got if r.job_id in keep]
             else:
                 train = got
-            if train:
-                stats = trainer.update(train)
+            stats = trainer.update(train) if train else {}  # {}: nothing to learn from
+            if stats.get("update_skipped"):
+                print(
+                    f"navrl learner: iteration {it + 1}: update skipped ({stats['skip_reason']})",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            elif train:
                 version += 1
                 policy.policy_version = version
                 publish_weights()
-            else:  # every job failed, or no group differed: nothing to learn from
-                stats = {}
             it += 1
             record = {
                 "iteration": it,
@@ -415,6 +385,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                 "redispatches": counts["redispatches"],
                 "duplicates": counts["duplicates"],
                 "job_failures": counts["failures"],
+                "invalid_results": counts["invalid"],
                 "dropped_jobs": len(dropped),
                 "quarantined": len(quarantined),
                 "version_lag": _version_lag(got, version),
@@ -433,7 +404,19 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
             with metrics_file.open("a") as f:
                 f.write(json.dumps(record) + "\n")
             if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced
-                _save_state(run, trainer, it, version, sampler, pool_path, quarantined)
+                save_checkpoint(
+                    run,
+                    trainer,
+                    {
+                        "iteration": it,
+                        "policy_version": version,
+                        "pool": pool_path,
+                        "sampler": sampler.state(),  # the draws resume where they were
+                        "trainer_rng": trainer.rng.bit_generator.state,  # subsets, placebo
+                        "quarantined": quarantined,
+                        "saved": time.time(),
+                    },
+                )
             put_message(
                 session,
                 keys.status(ROLE_LEARNER, args.learner_id),

@@ -142,6 +142,9 @@ class GRPOTrainer:
         part of the batch loss: the weighted sum over its kept tokens divided by the batch's
         token count (every decision's credited tokens with ``inverse_inclusion``, the kept
         ones' with ``none``), so the gradient is the gradient of the paper's token mean.
+
+        A non-finite loss or gradient skips the step (nothing changes): the result is then
+        ``{"update_skipped": 1.0, "skip_reason": ...}``.
         """
         by_job: dict[str, list[RolloutResult]] = defaultdict(list)
         for r in results:
@@ -179,7 +182,14 @@ class GRPOTrainer:
                     own = now if before is None else now - before  # group i's part of the update
                     noise.add(own * len(groups))  # the update's gradient is the mean of these
                     before = now
-            torch.nn.utils.clip_grad_norm_(self.policy.model.parameters(), self.cfg.max_grad_norm)
+            norm_g = torch.nn.utils.clip_grad_norm_(
+                self.policy.model.parameters(), self.cfg.max_grad_norm
+            )
+            if not (np.isfinite(stats_acc["loss"]).all() and torch.isfinite(norm_g)):
+                self.opt.zero_grad(set_to_none=True)  # never step on NaN / inf
+                self.policy.model.eval()
+                what = "loss" if not np.isfinite(stats_acc["loss"]).all() else "gradient"
+                return {"update_skipped": 1.0, "skip_reason": f"non-finite {what}"}
             self.opt.step()
         self.policy.model.eval()
         n_ep = self.cfg.epochs

@@ -26,7 +26,7 @@ class FakeFleet:
         for j in jobs:
             for g, r in zip(j.group_indices, self.rewards(j), strict=True):
                 out.append(SimpleNamespace(job_id=j.job_id, group_index=g, reward=r))
-        return out, SimpleNamespace(redispatches=0, duplicates=0, failures=1, dropped={})
+        return out, SimpleNamespace(redispatches=0, duplicates=0, failures=1, invalid=0, dropped={})
 
 
 def _pool(n=40):

@@ -1,0 +1,160 @@
+"""The learner's run folder, written so that a kill at any instruction leaves it resumable.
+
+A checkpoint is one unit: ``ckpt/it<iteration>/`` holds the policy (safetensors + sidecar)
+and the optimiser state, written into a temporary folder, each file fsynced, the folder
+renamed into place and its parent fsynced. Only then is ``learner_state.json`` replaced
+(temporary file, fsync, rename): it names the checkpoint folder it belongs to, so a state
+never points at a half-written checkpoint and a checkpoint without a state is ignored.
+``policy_latest.safetensors`` (+ ``.json``) is an export of the newest checkpoint for users
+(each file replaced atomically), never read on resume. Older checkpoint folders are removed
+after the state moved on (the newest two are kept).
+
+``metrics.jsonl`` is appended after each iteration; rows past the state's iteration (an
+iteration that ran after the last checkpoint, before a kill) are cut on resume
+(:func:`trim_metrics`), so the resumed run writes each iteration once.
+
+Offers:
+    save_checkpoint, load_state, trim_metrics, atomic_write, STATE_FILE.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["STATE_FILE", "atomic_write", "load_state", "save_checkpoint", "trim_metrics"]
+
+STATE_FILE = "learner_state.json"
+KEEP = 2  # checkpoint folders kept
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    with path.open("rb+") as f:
+        os.fsync(f.fileno())
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Replace ``path`` with ``data``: temporary file, fsync, rename, fsync of the folder."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+    _fsync_dir(path.parent)
+
+
+def _optimizer_tensors(policy, opt) -> dict[str, torch.Tensor]:
+    out = {}
+    for i, p in enumerate(policy.model.parameters()):
+        st = opt.state.get(p, {})
+        for k in ("exp_avg", "exp_avg_sq"):
+            if k in st:
+                out[f"{i}.{k}"] = st[k].contiguous()
+        if "step" in st:
+            out[f"{i}.step"] = torch.as_tensor(st["step"], dtype=torch.float32).reshape(1)
+    return out
+
+
+def save_checkpoint(run: Path, trainer, state: dict[str, Any]) -> Path:
+    """Write the policy, optimiser and ``state`` (JSON-able) as one unit; returns its folder.
+
+    Raises:
+        ValueError: A non-finite weight (nothing is written: a run never checkpoints NaN).
+    """
+    from safetensors.torch import save_file
+
+    from rl_service.policy import save_policy
+
+    policy = trainer.policy
+    bad = [n for n, p in policy.model.named_parameters() if not torch.isfinite(p).all()]
+    if bad:
+        raise ValueError(f"refusing to checkpoint non-finite weights: {bad[:3]}")
+    root = run / "ckpt"
+    root.mkdir(parents=True, exist_ok=True)
+    name = f"it{int(state['iteration']):06d}"
+    final, tmp = root / name, root / f".{name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    save_policy(policy, tmp / "policy.safetensors")
+    save_file(_optimizer_tensors(policy, trainer.opt), str(tmp / "optimizer.safetensors"))
+    for f in tmp.iterdir():
+        _fsync_file(f)
+    _fsync_dir(tmp)
+    if final.exists():  # the same iteration saved before a kill, its state not yet moved
+        shutil.rmtree(final)
+    tmp.rename(final)
+    _fsync_dir(root)
+    atomic_write(run / STATE_FILE, json.dumps({**state, "checkpoint": f"ckpt/{name}"}).encode())
+    atomic_write(run / "policy_latest.safetensors", (final / "policy.safetensors").read_bytes())
+    atomic_write(run / "policy_latest.json", (final / "policy.json").read_bytes())
+    for old in sorted(p for p in root.iterdir() if p.name.startswith("it"))[:-KEEP]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load_state(run: Path, trainer=None) -> dict[str, Any] | None:
+    """The run's state (None on a fresh run); loads its optimiser state into ``trainer``.
+
+    The policy to resume from is ``state["policy_path"]``: the checkpoint folder's (the
+    state's own), or ``policy_latest.safetensors`` for a state written before checkpoint
+    folders existed.
+    """
+    from safetensors.torch import load_file
+
+    path = run / STATE_FILE
+    if not path.is_file():
+        return None
+    state = json.loads(path.read_text())
+    folder = run / state["checkpoint"] if "checkpoint" in state else run
+    state["policy_path"] = str(
+        folder / ("policy.safetensors" if "checkpoint" in state else "policy_latest.safetensors")
+    )
+    opt_path = folder / "optimizer.safetensors"
+    if trainer is not None and opt_path.is_file():
+        saved = load_file(str(opt_path))
+        for i, p in enumerate(trainer.policy.model.parameters()):
+            if f"{i}.exp_avg" in saved:
+                trainer.opt.state[p] = {
+                    "exp_avg": saved[f"{i}.exp_avg"],
+                    "exp_avg_sq": saved[f"{i}.exp_avg_sq"],
+                    "step": saved[f"{i}.step"][0].clone(),
+                }
+    return state
+
+
+def trim_metrics(run: Path, iteration: int) -> int:
+    """Cut ``metrics.jsonl`` to the rows of iterations ``<= iteration``; returns rows cut.
+
+    A torn last line (a kill mid-append) is cut too.
+    """
+    path = run / "metrics.jsonl"
+    if not path.is_file():
+        return 0
+    keep, cut = [], 0
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            cut += 1
+            continue
+        if int(row.get("iteration", 0)) <= iteration:
+            keep.append(line)
+        else:
+            cut += 1
+    if cut:
+        atomic_write(path, "".join(f"{x}\n" for x in keep).encode())
+    return cut

@@ -1,0 +1,160 @@
+"""The learner's run folder survives a kill at any write: checkpoint, state and metrics."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from learner.runstate import load_state, save_checkpoint, trim_metrics
+from rl_service.config import load_config
+from rl_service.policy import NavVLM, TorchPolicy, load_policy
+from rl_service.tokens import Vocabulary
+
+
+def _trainer(seed: int = 0):
+    from types import SimpleNamespace
+
+    cfg = load_config(None, [])
+    vocab = Vocabulary.from_config(cfg.tokens)
+    torch.manual_seed(seed)
+    policy = TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history)
+    opt = torch.optim.AdamW(policy.model.parameters(), lr=1e-3)
+    loss = sum(p.square().sum() for p in policy.model.parameters())
+    loss.backward()
+    opt.step()
+    return SimpleNamespace(policy=policy, opt=opt)
+
+
+def test_checkpoint_round_trip_and_older_folders_pruned(tmp_path):
+    t = _trainer()
+    for it in (1, 2, 3):
+        save_checkpoint(tmp_path, t, {"iteration": it, "policy_version": it})
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["it000002", "it000003"]
+    fresh = _trainer(seed=1)
+    state = load_state(tmp_path, fresh)
+    assert state["iteration"] == 3 and state["checkpoint"] == "ckpt/it000003"
+    restored = load_policy(state["policy_path"])
+    for a, b in zip(restored.model.parameters(), t.policy.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+    p0 = next(t.policy.model.parameters())
+    q0 = next(fresh.policy.model.parameters())
+    assert torch.equal(fresh.opt.state[q0]["exp_avg"], t.opt.state[p0]["exp_avg"])
+    assert load_policy(tmp_path / "policy_latest.safetensors") is not None  # the export
+    assert load_state(tmp_path / "nothing") is None
+
+
+def test_non_finite_weights_are_never_checkpointed(tmp_path):
+    t = _trainer()
+    with torch.no_grad():
+        next(t.policy.model.parameters())[0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        save_checkpoint(tmp_path, t, {"iteration": 1, "policy_version": 1})
+    assert not (tmp_path / "learner_state.json").exists()
+
+
+def test_trim_metrics_cuts_rows_past_the_checkpoint_and_a_torn_line(tmp_path):
+    rows = [json.dumps({"iteration": i, "reward_mean": 0.1 * i}) for i in (1, 2, 3, 4)]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(rows) + '\n{"iteration": 5, "rew')
+    assert trim_metrics(tmp_path, 2) == 3  # rows 3, 4 and the torn 5
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines] == [1, 2]
+    assert trim_metrics(tmp_path, 2) == 0 and trim_metrics(tmp_path / "none", 0) == 0
+
+
+CHILD = textwrap.dedent(
+    """
+    import sys
+    sys.path.insert(0, {tests!r})
+    from pathlib import Path
+    from test_runstate import _trainer
+    from learner.runstate import save_checkpoint
+    run = Path({run!r})
+    t = _trainer()
+    save_checkpoint(run, t, {{"iteration": 1, "policy_version": 1}})
+    with (run / "metrics.jsonl").open("a") as f:
+        f.write('{{"iteration": 1}}\\n{{"iteration": 2}}\\n')  # iteration 2 ran, then...
+    print("ready", flush=True)
+    sys.stdin.readline()
+    with __import__("torch").no_grad():
+        for p in t.policy.model.parameters():
+            p.add_(1.0)
+    save_checkpoint(run, t, {{"iteration": 2, "policy_version": 2}})
+    print("saved", flush=True)
+    """
+)
+
+
+def _kill_at(tmp_path: Path, syscall: str, when: int) -> bool:
+    """Run the child, SIGKILL it at the ``when``-th ``syscall`` of checkpoint 2; True if hit."""
+    run = tmp_path / f"{syscall}{when}"
+    shutil.rmtree(run, ignore_errors=True)
+    run.mkdir()
+    code = CHILD.format(tests=str(Path(__file__).parent), run=str(run))
+    child = subprocess.Popen(
+        [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    assert child.stdout.readline().strip() == "ready"
+    tracer = subprocess.Popen(
+        ["strace", "-qq", "-f", "-p", str(child.pid), "-e", f"trace={syscall}",
+         "-e", f"inject={syscall}:signal=SIGKILL:when={when}", "-o", "/dev/null"],
+    )  # fmt: skip
+    import time
+
+    deadline = time.monotonic() + 10  # strace says nothing when attached: wait on /proc
+    while time.monotonic() < deadline:
+        status = Path(f"/proc/{child.pid}/status").read_text()
+        if "TracerPid:\t0" not in status:
+            break
+    child.stdin.write("go\n")
+    child.stdin.flush()
+    out = child.stdout.read()
+    code = child.wait(timeout=60)
+    tracer.wait(timeout=10)
+    killed = code == -9
+    assert killed or "saved" in out
+    # whatever instant the kill hit: the state loads, names a complete checkpoint whose policy
+    # passes its sha256 check, and the metrics are cut back to the state's iteration
+    state = load_state(run)
+    assert state["iteration"] in (1, 2)
+    policy = load_policy(state["policy_path"])
+    first = float(next(policy.model.parameters()).detach().flatten()[0])
+    ref = float(next(_trainer().policy.model.parameters()).detach().flatten()[0])
+    assert first == pytest.approx(ref + (state["iteration"] - 1), abs=1e-5)
+    trim_metrics(run, state["iteration"])
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines] == list(range(1, state["iteration"] + 1))
+    return killed
+
+
+def _strace_works() -> bool:
+    if shutil.which("strace") is None:
+        return False
+    probe = subprocess.run(["strace", "-qq", "-e", "trace=none", "true"], capture_output=True)
+    return probe.returncode == 0
+
+
+needs_strace = pytest.mark.skipif(not _strace_works(), reason="strace missing or not permitted")
+
+
+@needs_strace
+def test_kill_at_each_rename_of_a_checkpoint_leaves_it_resumable(tmp_path):
+    hits = [_kill_at(tmp_path, "rename", k) for k in range(1, 6)]
+    # the checkpoint folder, the state, the two exports: four renames, then none to hit
+    assert hits == [True, True, True, True, False]
+
+
+@pytest.mark.slow
+@needs_strace
+def test_kill_at_each_fsync_and_write_of_a_checkpoint_leaves_it_resumable(tmp_path):
+    for syscall in ("fsync", "write"):
+        k = 1
+        while _kill_at(tmp_path, syscall, k):
+            k += 1
+        assert k > 3, syscall  # several points of each kind were hit
