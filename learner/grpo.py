@@ -3,13 +3,19 @@
     A^(g) = (R^(g) - mean_g R) / (std_g R + 1e-6)                      group advantage
     L = -E[min(rho A, clip(rho, 1 - eps, 1 + eps) A)] + beta KL(pi || pi_ref)   token level
 
-Every token of an episode shares its episode's advantage. The KL term uses the per-token
-estimator ``exp(ref - lp) - (ref - lp) - 1`` (non-negative, unbiased for KL(pi || pi_ref)
-under samples of pi). Decisions kept per episode are chosen by event stratification: first
-and last, every event decision and its immediate neighbours, the rest spread uniformly.
+Every credited token of an episode shares its episode's advantage. The KL term uses the
+per-token estimator ``exp(ref - lp) - (ref - lp) - 1`` (non-negative, unbiased for
+KL(pi || pi_ref) under samples of pi). Decisions kept per episode are chosen by event
+stratification: first and last, every event decision and its immediate neighbours, the rest
+spread uniformly; each kept decision carries its inverse inclusion probability, so the
+capped subset estimates the whole episode without bias (``learner.grpo.decision_weights``).
+Where this departs from the paper, a config option keeps the paper's behaviour: the RVQ
+tokens of a stop decision carry no credit (``stop_mask``; the simulator ignores them), token
+groups can be weighted (``token_weights``), decisions reweighted or not.
 
 Offers:
-    group_advantages, stratified_decisions, grpo_loss, GRPOStats.
+    group_advantages, stratified_decisions, grpo_loss, token_credit, column_weights,
+    GRPOStats.
 """
 
 from __future__ import annotations

@@ -1,17 +1,23 @@
 """One GRPO update from the rollout results of an iteration.
 
-Groups are the G results of each seed; the terminal reward of an episode is its advantage
-source (every token shares it). Per episode a capped, event-stratified subset of decisions
-is re-scored: new log-probs by teacher forcing from the episode's frames (the same context
-assembly the inference server used), reference log-probs under the frozen SFT policy, old
-log-probs from the rollout. Loss: :func:`learner.grpo.grpo_loss`.
+Groups are the G results of each job (one seed); the terminal reward of an episode is its
+advantage source (``advantage_norm``: the paper's std, or mean-centred only; the placebo arm
+permutes the advantages within each group). Per episode a capped, event-stratified subset
+of decisions is re-scored, each with its inverse-inclusion weight: new log-probs by teacher
+forcing from the episode's frames (the same context assembly the inference server used),
+reference log-probs under the frozen SFT policy, old log-probs from the rollout. The batch
+loss (:func:`learner.grpo.grpo_loss`) is the weighted sum over credited tokens divided by
+the batch's credited-token count, so its gradient is that of the paper's token mean over
+every decision. A non-finite loss or gradient skips the step.
 
 Each update also measures the signal and the noise of its policy gradient from the
-gradients of its groups (:class:`GradientNoise`): how many groups per update it takes for
-the signal to outweigh the sampling noise.
+gradients of its groups, weighted as the update weights them (:class:`GradientNoise`): how
+many groups per update it takes for the signal to outweigh the sampling noise, with
+jackknife errors over iterations (:func:`noise_scale`).
 
 Offers:
-    GRPOTrainer, GradientNoise, iteration_metrics, behaviour_entropy, noise_scale.
+    GRPOTrainer, GradientNoise, iteration_metrics, behaviour_entropy, noise_scale,
+    group_shares.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ __all__ = [
     "GRPOTrainer",
     "GradientNoise",
     "behaviour_entropy",
+    "group_shares",
     "iteration_metrics",
     "noise_scale",
 ]

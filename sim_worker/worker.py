@@ -8,10 +8,12 @@ on step 0) to an inference server, decodes the returned RVQ codes to waypoints, 
 them, and finally publishes one :class:`RolloutResult` per episode. A job it cannot run (an
 unknown scene, a codebook other than its tokenizer's, a simulator or inference error) is
 answered with a :class:`JobFailure` naming the cause, and the worker takes the next job.
-Callbacks only enqueue; SIGINT / SIGTERM stop it between jobs.
+Callbacks only enqueue; SIGINT / SIGTERM stop it between jobs. ``sim.simulator`` picks the
+:class:`~rl_service.interfaces.SceneSimulator` it drives (``mujoco``: the three tasks;
+``probe``: the known-answer probe task of ``navrl bench learn``).
 
 Offers:
-    main, WorkerArgs, run_job.
+    main, WorkerArgs, run_job, simulator_factory.
 """
 
 from __future__ import annotations
@@ -22,12 +24,14 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
 from rl_service.config import NavrlConfig
+from rl_service.interfaces import SceneSimulator
 from rl_service.keys import ROLE_INFER, ROLE_SIM_WORKER, Keys
 from rl_service.messages import (
     InferenceRequest,
@@ -45,7 +49,7 @@ from rl_service.transport import open_session, put_message, query_message
 from sim_worker.episode_sim import MujocoEpisodeSim
 from sim_worker.simulator import SceneCache
 
-__all__ = ["WorkerArgs", "main", "run_job"]
+__all__ = ["WorkerArgs", "main", "run_job", "simulator_factory"]
 
 
 @dataclass(frozen=True)
@@ -72,21 +76,44 @@ class _Stats:
     scene: str = ""
 
 
+def simulator_factory(
+    cfg: NavrlConfig, cache: SceneCache | None = None
+) -> Callable[[], SceneSimulator]:
+    """A maker of the simulators ``cfg.sim.simulator`` names, one per concurrent episode.
+
+    MuJoCo simulators made by one factory share one :class:`SceneCache` (``cache``, or a
+    new one), so the G members of a job build the scene's CPU-side assets once.
+    """
+    if cfg.sim.simulator == "probe":
+        from sim_worker.probe_sim import ProbeSim
+
+        return lambda: ProbeSim(cfg)
+    shared = cache if cache is not None else SceneCache()
+    return lambda: MujocoEpisodeSim(cfg, cache=shared)
+
+
 def run_job(
     job: RolloutJob,
-    sims: list[MujocoEpisodeSim],
+    sims: list[SceneSimulator],
     infer,
     tokenizer: RVQTokenizer,
     vocab: Vocabulary,
     worker_id: str,
     stats: _Stats | None = None,
+    make_sim: Callable[[], SceneSimulator] | None = None,
 ) -> list[RolloutResult]:
-    """Run the job's group members in lockstep; ``infer(request) -> InferenceReply``."""
+    """Run the job's group members in lockstep; ``infer(request) -> InferenceReply``.
+
+    ``sims`` grows (by ``make_sim()``) to the job's group size; without ``make_sim`` the new
+    ones are MuJoCo simulators sharing the scene cache of ``sims[0]``.
+    """
     stats = stats or _Stats()
     check_codebook(job.codebook_hash, tokenizer, "the served policy")
     members = list(job.group_indices)
+    if len(sims) < len(members) and make_sim is None:
+        make_sim = simulator_factory(sims[0].cfg, sims[0].sim.cache)
     while len(sims) < len(members):
-        sims.append(MujocoEpisodeSim(sims[0].cfg, cache=sims[0].sim.cache))
+        sims.append(make_sim())
     if any([s.load_scene(job.scene_id) for s in sims[: len(members)]]):  # load every one
         stats.scene_switches += 1
         stats.scene = job.scene_id
@@ -181,7 +208,8 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
     keys = Keys(cfg.transport.namespace)
     vocab = Vocabulary.from_config(cfg.tokens)
     tokenizer = RVQTokenizer.load(args.tokenizer)
-    sims = [MujocoEpisodeSim(cfg, cache=SceneCache())]
+    make_sim = simulator_factory(cfg)
+    sims = [make_sim()]
     jobs: queue.Queue = queue.Queue()
     servers: set[str] = set()
     stats = _Stats()
@@ -222,7 +250,7 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
                 try:
                     job = decode(data, RolloutJob)
                     for result in run_job(
-                        job, sims, infer_rv, tokenizer, vocab, args.worker_id, stats
+                        job, sims, infer_rv, tokenizer, vocab, args.worker_id, stats, make_sim
                     ):
                         put_message(session, keys.results(), result)
                 except Exception as exc:  # noqa: BLE001 - report the job, keep serving
