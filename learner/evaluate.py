@@ -174,6 +174,7 @@ def run_parallel(
     argv_of: Callable[[str, Path, Path], list[str]],
     workers: int,
     progress: bool = True,
+    status_every_s: float | None = 10.0,
 ) -> dict[str, list[dict[str, Any]]]:
     """The records of each task family from its own ``navrl eval --tasks <family>`` process.
 
@@ -190,6 +191,8 @@ def run_parallel(
             of one family.
         workers: Processes at once.
         progress: A line per process start and finish.
+        status_every_s: At most this often, each family's latest progress line (episodes
+            done and SR so far); None: start and finish only.
 
     Raises:
         rl_service.parallel.WorkerFailed: A family's process failed (named, with its stderr).
@@ -201,8 +204,9 @@ def run_parallel(
     out = Path(out)
     part = {t: out / f".part-{t}" for t in tasks}
     run_per_task(
-        cfg, out, tasks, lambda t, config: argv_of(t, config, part[t]), workers, "eval", progress
-    )
+        cfg, out, tasks, lambda t, config: argv_of(t, config, part[t]), workers, "eval",
+        progress, status_every_s,
+    )  # fmt: skip
     records = {}
     for t in tasks:
         records[t] = json.loads((part[t] / "eval.json").read_text())["records"][t]
