@@ -297,7 +297,8 @@ def noise_scale(rows: list[dict]) -> dict[str, float | int | None]:
         ``groups_se``, None when the mean signal is not positive, and ``groups_low``: a
         lower bound of the noise scale, ``noise_mean / (signal_mean + 2 signal_se)``, that
         stays defined when the signal is not distinguishable from 0 (a batch of fewer groups
-        than this has an update whose noise exceeds its signal, at ~2 sigma).
+        than this has an update whose noise exceeds its signal, at ~2 sigma). A standard
+        error of fewer than 2 iterations is None.
     """
     pairs = np.array(
         [(r["grad_signal"], r["grad_noise"]) for r in rows if "grad_signal" in r], float
@@ -316,7 +317,7 @@ def noise_scale(rows: list[dict]) -> dict[str, float | int | None]:
         out.update(groups=None, groups_se=None)
     upper = signal + 2 * (signal_se if np.isfinite(signal_se) else 0.0)
     out["groups_low"] = noise / upper if upper > 0 else None
-    return out
+    return {k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in out.items()}
 
 
 def iteration_metrics(results: list[RolloutResult]) -> dict[str, float]:
