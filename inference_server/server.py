@@ -1,14 +1,19 @@
 """``navrl infer-server``: the inference service on a zenoh queryable.
 
-Zenoh callbacks only enqueue; the main loop takes the first waiting query, keeps collecting
-until ``inference.max_batch`` episodes or ``inference.max_wait_ms`` have passed (a request
-that would take the window past ``max_batch`` waits for the next one), serves the window
-(:meth:`InferenceService.handle` admits each request on its own and retries a failed batch
-request by request), replies to every query (and drops it), applies verified weights
-between batches, and publishes status. Weight chunks go from the subscriber through an
-inbox bounded in bytes (a chunk over ``inference.max_weight_chunk_bytes`` is dropped at
-once; a full inbox holds the publisher back, then drops) to a verifier thread that checks
-each chunk's MAC as it arrives. SIGINT / SIGTERM stop it cleanly.
+Zenoh callbacks only check and enqueue: a query whose payload does not open under the
+fleet key (:mod:`rl_service.envelope`; unsigned, forged, replayed, of another run) is
+dropped unanswered and counted on status. The main loop takes the first waiting query,
+keeps collecting until ``inference.max_batch`` episodes or ``inference.max_wait_ms`` have
+passed (a request that would take the window past ``max_batch`` waits for the next one),
+serves the window (:meth:`InferenceService.handle` admits each request on its own and
+retries a failed batch request by request), replies to every query with a reply sealed and
+bound to its request, applies verified weights between batches, and publishes status.
+Weight chunks that opened go from the subscriber through an inbox bounded in bytes (a chunk
+over ``inference.max_weight_chunk_bytes`` is dropped at once; a full inbox holds the
+publisher back, then drops) to a verifier thread that checks each chunk's MAC as it
+arrives. The server follows the (run, epoch) of the announced learner and announces the
+(run, epoch, version) it serves (:class:`~rl_service.membership.Announcer`), so the
+learner republishes to a server that serves anything else. SIGINT / SIGTERM stop it.
 
 Offers:
     main, ServerArgs, WeightInbox.
@@ -26,10 +31,12 @@ from dataclasses import dataclass
 
 from inference_server.service import InferenceService, ServiceLimits
 from rl_service.config import NavrlConfig
-from rl_service.keys import ROLE_INFER, Keys
+from rl_service.envelope import AuthError, FleetAuth
+from rl_service.keys import ROLE_INFER, ROLE_LEARNER, Keys
+from rl_service.membership import Announcer, Membership
 from rl_service.messages import MessageError, StatusRecord, WeightChunk, decode
 from rl_service.policy import load_policy
-from rl_service.transport import open_session, put_message
+from rl_service.transport import open_payload, open_session, put_message, reply_message, subscribe
 
 __all__ = ["ServerArgs", "WeightInbox", "main"]
 
@@ -110,6 +117,7 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     key = os.environ.get(cfg.transport.shared_key_env, "").encode() or None
+    auth = FleetAuth.from_config(cfg.transport, f"{ROLE_INFER}/{args.server_id}")
     limits = ServiceLimits.from_config(cfg.inference)
     service = InferenceService(
         load_policy(args.checkpoint),
@@ -127,7 +135,7 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
     )
     verifier.start()
     try:
-        _serve(cfg, args, service, inbox, queries, stop)
+        _serve(cfg, args, service, inbox, queries, stop, auth)
     finally:
         done.set()
         verifier.join(timeout=5.0)
@@ -141,63 +149,96 @@ def _serve(
     inbox: WeightInbox,
     queries: queue.Queue,
     stop: threading.Event,
+    auth: FleetAuth | None,
 ) -> None:
     """The session and the batch loop of :func:`main`, until ``stop`` is set."""
     keys = Keys(cfg.transport.namespace)
     connect = args.connect or cfg.transport.connect
+    learners = Membership(keys, ROLE_LEARNER, cfg.transport.member_timeout_s)
+
+    def on_query(q) -> None:  # opened here, so only verified requests are queued
+        try:
+            queries.put((q, open_payload(auth, str(q.key_expr), _payload(q))))
+        except AuthError:
+            q.drop()  # counted on auth.stats; no reply to a message that is not ours
+
     with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
-        session.declare_queryable(keys.infer(args.server_id), queries.put)
-        session.declare_subscriber(keys.weights(), lambda s: inbox.put(bytes(s.payload.to_bytes())))
-        token = session.liveliness().declare_token(keys.alive(ROLE_INFER, args.server_id))
+        session.declare_queryable(keys.infer(args.server_id), on_query)
+        subscribe(session, keys.weights(), auth, lambda o: inbox.put(o.body))
+        learners.attach(session, auth)
+        announcer = Announcer(
+            session,
+            keys,
+            auth,
+            ROLE_INFER,
+            args.server_id,
+            cfg.transport.announce_every_s,
+            lambda: (service.served_run, service.served_epoch, service.policy.policy_version),
+        )
         seq, last_status = 0, 0.0
         max_wait = cfg.inference.max_wait_ms / 1000.0
         max_batch = cfg.inference.max_batch
-        held: tuple | None = None  # (query, parsed) left for the next window
-        while not stop.is_set():
-            if service.apply_pending_weights():
-                last_status = 0.0  # report the new version at once
-            if held is not None:
-                first, held = held, None
-            else:
-                try:
-                    q = queries.get(timeout=0.2)
-                    first = (q, service.parse(_payload(q)))  # each request decoded once
-                except queue.Empty:
-                    first = None
-            if first is not None:
-                window, held = _collect(first, queries, service, max_batch, max_wait)
-                replies = service.handle([p for _, p in window])
-                for (q, _), reply in zip(window, replies, strict=True):
-                    with q:
-                        q.reply(q.key_expr, reply)
-            now = time.monotonic()
-            if now - last_status >= args.status_every_s:
-                seq += 1
-                last_status = now
-                put_message(
-                    session,
-                    keys.status(ROLE_INFER, args.server_id),
-                    _status(service, inbox, args.server_id, seq),
-                )
-        token.undeclare()
+        held: tuple | None = None  # (query, opened, parsed) left for the next window
+        with announcer:
+            while not stop.is_set():
+                current = _current_learner(learners)
+                if current is not None:
+                    service.follow(*current)
+                if service.apply_pending_weights():
+                    last_status = 0.0  # report the new version at once
+                    announcer.poke()
+                if held is not None:
+                    first, held = held, None
+                else:
+                    try:
+                        q, opened = queries.get(timeout=0.2)
+                        first = (q, opened, service.parse(opened.body))  # decoded once
+                    except queue.Empty:
+                        first = None
+                if first is not None:
+                    window, held = _collect(first, queries, service, max_batch, max_wait)
+                    replies = service.handle([p for _, _, p in window])
+                    for (q, opened, _), reply in zip(window, replies, strict=True):
+                        with q:
+                            reply_message(q, opened, reply, auth)
+                now = time.monotonic()
+                if now - last_status >= args.status_every_s:
+                    seq += 1
+                    last_status = now
+                    put_message(
+                        session,
+                        keys.status(ROLE_INFER, args.server_id),
+                        _status(service, inbox, args.server_id, seq, auth, learners),
+                        auth,
+                    )
         if held is not None:  # a query left for a window that never came
             with held[0] as q:
-                q.reply(q.key_expr, service.handle([held[1]])[0])
+                reply_message(q, held[1], service.handle([held[2]])[0], auth)
+
+
+def _current_learner(learners: Membership) -> tuple[str, int] | None:
+    """(run, epoch) of the announced learner (the newest epoch if several), None if none."""
+    anns = [a for p in learners.members() if (a := learners.announcement(p)) is not None]
+    anns = [a for a in anns if a.run_id]
+    if not anns:
+        return None
+    newest = max(anns, key=lambda a: a.epoch)
+    return newest.run_id, newest.epoch
 
 
 def _collect(
     first, queries: queue.Queue, service: InferenceService, max_batch: int, max_wait: float
 ):
-    """One batch window from its first (query, parsed): returns (window, held or None).
+    """One batch window from its first (query, opened, parsed): returns (window, held).
 
     Waits up to ``max_wait`` s for the workers whose episodes are under way (so their
     requests share one forward pass), then takes whatever else is waiting, up to
     ``max_batch`` episodes; a request that would overfill the window is held for the next.
     """
     window = [first]
-    episodes = first[1].episodes
+    episodes = first[2].episodes
     expected = service.expected_workers()
-    expected.discard(first[1].worker_id)
+    expected.discard(first[2].worker_id)
     deadline = time.monotonic() + max_wait
     while episodes < max_batch:
         left = deadline - time.monotonic()
@@ -207,12 +248,13 @@ def _collect(
             if expected and left > 0:
                 continue
             break
-        item = (q, service.parse(_payload(q)))  # each request decoded once
-        if episodes + item[1].episodes > max_batch:
+        q, opened = q
+        item = (q, opened, service.parse(opened.body))  # each request decoded once
+        if episodes + item[2].episodes > max_batch:
             return window, item  # would overfill this window: the first of the next
         window.append(item)
-        episodes += item[1].episodes
-        expected.discard(item[1].worker_id)
+        episodes += item[2].episodes
+        expected.discard(item[2].worker_id)
     return window, None
 
 
@@ -231,14 +273,23 @@ def _verify_chunks(service: InferenceService, inbox: WeightInbox, stop: threadin
         except MessageError as exc:
             service.reject_weights(f"bad weight chunk: {exc}")
             continue
-        service.offer_weights(chunk)
+        try:
+            service.offer_weights(chunk)
+        except Exception as exc:  # noqa: BLE001 - the verifier thread must not die
+            service.reject_weights(f"weight chunk failed: {type(exc).__name__}: {exc}")
 
 
 def _status(
-    service: InferenceService, inbox: WeightInbox, server_id: str, seq: int
+    service: InferenceService,
+    inbox: WeightInbox,
+    server_id: str,
+    seq: int,
+    auth: FleetAuth | None,
+    learners: Membership,
 ) -> StatusRecord:
     s = service.stats
     sizes = s.batch_sizes[-200:]
+    target = service.target or ("", 0)
     return StatusRecord(
         role=ROLE_INFER,
         process_id=server_id,
@@ -246,6 +297,13 @@ def _status(
         time=time.time(),
         metrics={
             "policy_version": service.policy.policy_version,
+            "run_id": service.served_run,
+            "epoch": service.served_epoch,
+            "following_run": target[0],
+            "following_epoch": target[1],
+            "weight_stale": s.weight_stale,
+            "learners": len(learners.members()),
+            **(auth.stats.metrics() if auth is not None else {}),
             "requests": s.requests,
             "decisions": s.decisions,
             "batches": s.batches,

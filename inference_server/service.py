@@ -15,7 +15,11 @@ once), at most ``inference.max_cached_episodes`` episodes, dropped at episode en
 verified chunk by chunk by :meth:`InferenceService.offer_weights` and applied by
 :meth:`InferenceService.apply_pending_weights`, which the server calls between batches; a
 signed payload that does not load into the served model is counted and the old weights
-stay.
+stay. Weights belong to a (run id, epoch): the service follows the learner's current one
+(:meth:`InferenceService.follow`, from the learner's signed announcement), takes a newer
+epoch of its run at once (a restarted learner republishes), and refuses an older epoch or
+another run, so a resumed or new run is served its own weights even where its version
+numbers are lower than those served before.
 
 Offers:
     InferenceService, ServiceLimits, EpisodeCache, ServiceStats.
@@ -23,6 +27,7 @@ Offers:
 
 from __future__ import annotations
 
+import hmac
 import threading
 import time
 from collections.abc import Callable
@@ -38,8 +43,10 @@ from rl_service.messages import (
     MessageError,
     WeightAssembler,
     WeightChunk,
+    WeightVerificationError,
     decode,
     encode,
+    sign_chunk,
 )
 from rl_service.policy import EpisodeInput, TorchPolicy
 
@@ -138,6 +145,7 @@ class ServiceStats:
     weight_updates: int = 0
     weight_rejections: int = 0  # chunks that failed verification or a bound
     weight_load_errors: int = 0  # signed payloads that did not load into the model
+    weight_stale: int = 0  # signed chunks of an older epoch or another run than followed
     last_error: str = ""
     batch_sizes: list[int] = field(default_factory=list)
 
@@ -192,18 +200,13 @@ class InferenceService:
         self.cache = EpisodeCache(cache_timeout_s, capacity=self.limits.max_cached_episodes)
         self.stats = ServiceStats()
         self.gen = torch.Generator().manual_seed(seed)
-        self._assembler = (
-            WeightAssembler(
-                weight_key,
-                max_chunk_bytes=self.limits.max_weight_chunk_bytes,
-                max_chunks=self.limits.max_weight_chunks_in_flight,
-                max_pending=self.limits.max_weight_versions_in_flight,
-            )
-            if weight_key
-            else None
-        )
-        self._pending: tuple[int, bytes] | None = None
+        self._key = weight_key
+        self._assembler = self._new_assembler()
+        self._pending: tuple[str, int, int, bytes] | None = None  # run, epoch, version, bytes
         self._weights_lock = threading.Lock()  # chunks may be offered from another thread
+        self.served_run, self.served_epoch = "", 0  # of the weights served ("": a checkpoint's)
+        self._scope: tuple[str, int] | None = None  # (run, epoch) the assembler collects
+        self.target: tuple[str, int] | None = None  # the learner's current (run, epoch)
 
     # --- requests --------------------------------------------------------------------------
 
@@ -482,6 +485,16 @@ class InferenceService:
 
     # --- weights ---------------------------------------------------------------------------
 
+    def _new_assembler(self) -> WeightAssembler | None:
+        if not self._key:
+            return None
+        return WeightAssembler(
+            self._key,
+            max_chunk_bytes=self.limits.max_weight_chunk_bytes,
+            max_chunks=self.limits.max_weight_chunks_in_flight,
+            max_pending=self.limits.max_weight_versions_in_flight,
+        )
+
     @property
     def weight_evictions(self) -> int:
         """Unfinished weight versions dropped to make room for another."""
@@ -493,18 +506,66 @@ class InferenceService:
             self.stats.weight_rejections += 1
             self.stats.last_error = f"weight update rejected: {reason}"[:300]
 
+    def follow(self, run_id: str, epoch: int) -> None:
+        """Follow the learner's current (run, epoch) (from its signed announcement).
+
+        Chunks of another run or an older epoch are refused from now on; a verified version
+        of another scope that waits to be applied is dropped.
+        """
+        with self._weights_lock:
+            if self.target == (run_id, epoch):
+                return
+            self.target = (run_id, epoch)
+            if self._pending is not None and self._pending[:2] != self.target:
+                self._pending = None
+
+    def _refusal(self, run_id: str, epoch: int) -> str:
+        """Why weights of (run_id, epoch) are refused, or "" when they may be taken."""
+        ref = self.target or ((self.served_run, self.served_epoch) if self.served_run else None)
+        if ref is None or (run_id, epoch) == ref:
+            return ""
+        what = "the learner's current" if self.target else "the served"
+        if run_id != ref[0]:
+            if self.target is None:
+                return ""  # no learner to follow yet: a new run's weights are taken
+            return f"expected weights of {what} run {ref[0]!r}, got run {run_id!r}"
+        if epoch < ref[1]:
+            return (
+                f"expected epoch >= {ref[1]} ({what} one) of run {run_id!r}, got an older "
+                f"epoch {epoch}"
+            )
+        return ""  # a newer epoch of the run: the learner restarted and republishes
+
     def offer_weights(self, chunk: WeightChunk) -> bool:
         """Feed a weight chunk; True when a complete, verified version is pending.
 
         Each chunk is verified on arrival; one that fails verification or a bound is
-        counted as a rejection (and reported on status), and nothing of it is kept.
-        Thread-safe with :meth:`apply_pending_weights`.
+        counted as a rejection (and reported on status), and nothing of it is kept. A
+        signed chunk of another run or an older epoch than followed is counted in
+        ``weight_stale``; a newer epoch of the run starts a fresh assembly. Thread-safe
+        with :meth:`apply_pending_weights`.
         """
         if self._assembler is None:
             self.reject_weights("this server has no fleet key")
             return False
         with self._weights_lock:
             try:
+                if not chunk.hmac or not hmac.compare_digest(
+                    sign_chunk(chunk, self._key), chunk.hmac
+                ):
+                    raise WeightVerificationError(
+                        "hmac",
+                        f"expected a chunk signed with our key, got "
+                        f"{'another MAC' if chunk.hmac else 'none'} (version {chunk.version})",
+                    )
+                why = self._refusal(chunk.run_id, chunk.epoch)
+                if why:
+                    self.stats.weight_stale += 1
+                    self.stats.last_error = f"weight update refused: {why}"[:300]
+                    return False
+                scope = (chunk.run_id, chunk.epoch)
+                if scope != self._scope:  # a new run or epoch: its versions start afresh
+                    self._scope, self._assembler = scope, self._new_assembler()
                 payload = self._assembler.add(chunk)
             except MessageError as exc:
                 self.stats.weight_rejections += 1
@@ -512,7 +573,7 @@ class InferenceService:
                 return False
             if payload is None:
                 return False
-            self._pending = (chunk.version, payload)
+            self._pending = (chunk.run_id, chunk.epoch, chunk.version, payload)
             return True
 
     def apply_pending_weights(self) -> bool:
@@ -525,7 +586,7 @@ class InferenceService:
         with self._weights_lock:
             if self._pending is None:
                 return False
-            version, payload = self._pending
+            run_id, epoch, version, payload = self._pending
             self._pending = None
         try:
             state = self._loadable(payload)
@@ -536,6 +597,8 @@ class InferenceService:
                 f"weight update v{version} not loadable: {type(exc).__name__}: {exc}"
             )[:300]
             return False
+        with self._weights_lock:
+            self.served_run, self.served_epoch = run_id, epoch
         self.policy.policy_version = version
         self.stats.weight_updates += 1
         return True

@@ -2,17 +2,26 @@
 
 Per iteration: draw B pool entries with pairwise-distinct scenes (without replacement across
 iterations; with ``learner.grpo.refill`` more until B groups differ), send one job (G rollouts)
-per seed to the worker that owns its scene hash, wait until every group member is back
-(re-dispatching the jobs of workers that vanish, time out or report a failure, ignoring
+per seed to the announced worker that owns its scene hash, wait until every group member is
+back (re-dispatching the jobs of workers that vanish, time out or report a failure, ignoring
 duplicates; a job that keeps failing is dropped with its group, and a seed dropped after a
-reported failure is quarantined: never drawn again, also after a restart), run one GRPO
-update, publish the new weights (signed chunks), append the metrics to
-``metrics.jsonl``, publish them on the status topic, and checkpoint (policy safetensors,
-optimiser state safetensors, a JSON state with iteration, version, the pool sampler's and the
-trainer's RNG states and the pool path).
+failure of its own is quarantined: never drawn again, also after a restart; infrastructure
+failures only wait and retry, see :mod:`learner.dispatcher`), run one GRPO update, publish
+the new weights (signed chunks), append the metrics to ``metrics.jsonl``, publish them on
+the status topic, and checkpoint (policy safetensors, optimiser state safetensors, a JSON
+state with iteration, version, run id, epoch, the pool sampler's and the trainer's RNG
+states and the pool path).
+
+Every fleet message is sealed and opened under the fleet key (:mod:`rl_service.envelope`);
+workers and inference servers are members only once their signed announcements arrive
+(:mod:`rl_service.membership`). Weights versions belong to a run: the run id is made on the
+first start, and each start takes the next epoch, written (``epoch.json``, atomically)
+before any weights go out; the learner publishes its current version on start, announces
+(run id, epoch, version), and republishes to an announced server that serves anything else.
 
 Offers:
-    main, LearnerArgs, read_iteration, collect_iteration (with the refill), Rolled.
+    main, LearnerArgs, read_iteration, collect_iteration (with the refill), Rolled,
+    start_epoch.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,11 +41,13 @@ import numpy as np
 
 from learner.dispatcher import Dispatcher
 from learner.pool import PoolSampler, bin_counts, group_jobs, load_pool
-from learner.runstate import STATE_FILE, load_state, save_checkpoint, trim_metrics
+from learner.runstate import STATE_FILE, atomic_write, load_state, save_checkpoint, trim_metrics
 from learner.trainer import GRPOTrainer, group_shares, iteration_metrics
 from learner.validate import check_result
 from rl_service.config import NavrlConfig
-from rl_service.keys import ROLE_LEARNER, ROLE_SIM_WORKER, Keys
+from rl_service.envelope import FleetAuth
+from rl_service.keys import ROLE_INFER, ROLE_LEARNER, ROLE_SIM_WORKER, Keys
+from rl_service.membership import Announcer, Membership
 from rl_service.messages import (
     JobFailure,
     MessageError,
@@ -46,9 +58,11 @@ from rl_service.messages import (
 )
 from rl_service.policy import codebook_hash, load_policy
 from rl_service.tokens import Vocabulary
-from rl_service.transport import open_session, put_message
+from rl_service.transport import open_session, put_message, subscribe
 
-__all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "read_iteration"]
+__all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "read_iteration", "start_epoch"]
+
+EPOCH_FILE = "epoch.json"  # the run id and the epoch of the newest start, written first
 
 
 @dataclass(frozen=True)
@@ -63,11 +77,21 @@ class LearnerArgs:
     iterations: int | None = None
 
 
-def _kind(sample) -> str:
-    """``"PUT"`` for a liveliness token that appeared, ``"DELETE"`` for one that vanished."""
-    import zenoh
+def start_epoch(run: Path, state: dict | None) -> tuple[str, int]:
+    """The run id and this start's epoch, written to ``epoch.json`` before it is used.
 
-    return "PUT" if sample.kind == zenoh.SampleKind.PUT else "DELETE"
+    The run id is the state's (or ``epoch.json``'s), a new random one for a new run; the
+    epoch is one more than the last start's (0 for the first). Written atomically before
+    any weights are published, so no two starts of a run publish under one epoch, also
+    when one was killed before its first checkpoint.
+    """
+    path = run / EPOCH_FILE
+    last = json.loads(path.read_text()) if path.is_file() else {}
+    run_id = (state or {}).get("run_id") or last.get("run_id") or uuid.uuid4().hex
+    previous = [e for e in (last.get("epoch"), (state or {}).get("epoch")) if e is not None]
+    epoch = max(previous) + 1 if previous else 0
+    atomic_write(path, json.dumps({"run_id": run_id, "epoch": epoch}).encode())
+    return run_id, epoch
 
 
 def _weights_payload(policy) -> bytes:
@@ -146,55 +170,88 @@ def _report_dropped(disp: Dispatcher, it: int, quarantined: list[str]) -> list[s
 class _Fleet:
     """The learner's side of the fleet: membership, job dispatch and the results coming back.
 
-    Callbacks only enqueue; :meth:`collect` runs one batch of jobs to completion (or until
-    ``stop``) through a fresh :class:`Dispatcher`, sending each job to the live worker that
-    owns its scene.
+    Callbacks only check and enqueue; :meth:`collect` runs one batch of jobs to completion
+    (or until ``stop``) through a fresh :class:`Dispatcher`, sending each job to the
+    announced worker that owns its scene, and republishing the weights (``republish``) to
+    announced servers that serve others.
     """
 
-    def __init__(self, session, keys: Keys, cfg: NavrlConfig, stop: threading.Event) -> None:
-        self.session, self.keys, self.cfg, self.stop = session, keys, cfg, stop
-        self.events: queue.Queue = queue.Queue()
-        self.results: queue.Queue = queue.Queue()  # (message class, payload) from the fleet
-        self.live: set[str] = set()
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        cfg: NavrlConfig,
+        stop: threading.Event,
+        auth: FleetAuth | None,
+        current=lambda: ("", 0, 0),
+        republish=lambda: None,
+    ) -> None:
+        self.session, self.keys, self.cfg, self.stop, self.auth = session, keys, cfg, stop, auth
+        self.current, self.republish = current, republish
+        self.results: queue.Queue = queue.Queue()  # (message class, opened) from the fleet
+        timeout = cfg.transport.member_timeout_s
+        self.workers = Membership(keys, ROLE_SIM_WORKER, timeout)
+        self.servers = Membership(keys, ROLE_INFER, timeout)
         self.vocab = Vocabulary.from_config(cfg.tokens)
         self.image_hw = (cfg.sim.image_height, cfg.sim.image_width)
         self.max_steps = cfg.sim.max_steps
-        session.liveliness().declare_subscriber(
-            keys.alive_all(ROLE_SIM_WORKER),
-            lambda s: self.events.put((_kind(s), keys.parse_alive(str(s.key_expr))[1])),
-            history=True,
-        )
+        self.refused = 0  # opened results / failures that named another sender
+        self._published = time.monotonic()
+        self.workers.attach(session, auth)
+        self.servers.attach(session, auth)
         for topic, cls in ((keys.results(), RolloutResult), (keys.failures(), JobFailure)):
-            session.declare_subscriber(
-                topic, lambda s, cls=cls: self.results.put((cls, bytes(s.payload.to_bytes())))
-            )
+            subscribe(session, topic, auth, lambda o, cls=cls: self.results.put((cls, o)))
+
+    def published(self) -> None:
+        """The weights went out now (the republish timer starts over)."""
+        self._published = time.monotonic()
+
+    def _check_servers(self) -> None:
+        """Republish when an announced server serves another (run, epoch, version)."""
+        if time.monotonic() - self._published < self.cfg.learner.republish_every_s:
+            return
+        want = self.current()
+        for sid in self.servers.members():
+            ann = self.servers.announcement(sid)
+            if ann is not None and (ann.run_id, ann.epoch, ann.policy_version) != want:
+                self.republish()
+                self.published()
+                return
 
     def collect(self, jobs: list, it: int) -> tuple[list[RolloutResult], Dispatcher]:
         """Run ``jobs`` of iteration ``it``; returns the results of complete groups only."""
         lc = self.cfg.learner
-        disp = Dispatcher(lc.job_timeout_s, max_attempts=lc.max_job_attempts)
+        disp = Dispatcher(
+            lc.job_timeout_s,
+            max_attempts=lc.max_job_attempts,
+            infra_backoff_s=lc.infra_backoff_s,
+            infra_backoff_max_s=lc.infra_backoff_max_s,
+            max_infra_retries=lc.max_infra_retries,
+        )
         pending = list(disp.submit(jobs))
         got: list[RolloutResult] = []
+        known: dict[str, int] = {}  # member -> its generation when it joined this dispatcher
         while disp.outstanding and not self.stop.is_set():
-            while True:  # membership first, so assignments go to live workers
-                try:
-                    kind, wid = self.events.get_nowait()
-                except queue.Empty:
-                    break
-                if kind == "PUT":
-                    self.live.add(wid)
-                else:  # at once: a worker restarted under its id has lost its queue
-                    self.live.discard(wid)
+            live = self.workers.generations()  # membership first: assignments go to members
+            for wid in sorted(disp.workers):  # at once: a restarted worker lost its queue
+                if live.get(wid) != known.get(wid):
                     pending += disp.worker_lost(wid)
-            if self.live - disp.workers:  # all newcomers at once: waiting jobs meet their owner
-                pending += disp.worker_joined(*sorted(self.live - disp.workers))
+                    known.pop(wid, None)
+            if set(live) - disp.workers:  # all newcomers at once: waiting jobs meet owners
+                new = sorted(set(live) - disp.workers)
+                known.update({w: live[w] for w in new})
+                pending += disp.worker_joined(*new)
+            disp.servers_up(bool(self.servers.members()))
+            self._check_servers()
             for a in [a for a in pending if a.worker]:
-                put_message(self.session, self.keys.jobs(a.worker), a.job)
+                put_message(self.session, self.keys.jobs(a.worker), a.job, self.auth)
             pending = [a for a in pending if not a.worker]
             try:
-                cls, data = self.results.get(timeout=0.2)
-                msg = decode(data, cls)
-                if msg.iteration != it:
+                cls, opened = self.results.get(timeout=0.2)
+                msg = decode(opened.body, cls)
+                if opened.sender and opened.sender != f"{ROLE_SIM_WORKER}/{msg.worker_id}":
+                    self.refused += 1  # a key holder's bug: a message naming another worker
+                elif msg.iteration != it:
                     pass  # a late message of an earlier iteration
                 elif isinstance(msg, JobFailure):
                     pending += disp.on_failure(msg)
@@ -335,17 +392,35 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
             trainer.rng.bit_generator.state = state["trainer_rng"]
     total = args.iterations if args.iterations is not None else cfg.learner.iterations
     keys = Keys(cfg.transport.namespace)
+    auth = FleetAuth.from_config(cfg.transport, f"{ROLE_LEARNER}/{args.learner_id}")
     connect = args.connect or cfg.transport.connect
     metrics_file = run / "metrics.jsonl"
-    with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
-        fleet = _Fleet(session, keys, cfg, stop)
-        token = session.liveliness().declare_token(keys.alive(ROLE_LEARNER, args.learner_id))
+    run_id, epoch = start_epoch(run, state)  # on disk before any weights of this epoch go out
+    print(
+        f"navrl learner: run {run_id} epoch {epoch}, from iteration {start_it} version {version}",
+        file=sys.stderr,
+        flush=True,
+    )
+
+    def served() -> tuple[str, int, int]:  # what the learner serves now (read at call time)
+        return run_id, epoch, version
+
+    with (
+        open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session,
+        Announcer(
+            session, keys, auth, ROLE_LEARNER, args.learner_id, cfg.transport.announce_every_s,
+            served,
+        ) as announcer,
+    ):  # fmt: skip
 
         def publish_weights() -> None:
-            for chunk in split_weights(_weights_payload(policy), version, key):
-                put_message(session, keys.weights(), chunk)
+            payload = _weights_payload(policy)
+            for chunk in split_weights(payload, version, key, run_id=run_id, epoch=epoch):
+                put_message(session, keys.weights(), chunk, auth)
 
-        publish_weights()
+        fleet = _Fleet(session, keys, cfg, stop, auth, served, publish_weights)
+        publish_weights()  # every start: the servers follow this run and epoch from now on
+        fleet.published()
         it = start_it
         while it < total and not stop.is_set():
             t_start = time.perf_counter()
@@ -375,6 +450,8 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                 version += 1
                 policy.policy_version = version
                 publish_weights()
+                fleet.published()
+                announcer.poke()
             it += 1
             record = {
                 "iteration": it,
@@ -387,6 +464,9 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                 "job_failures": counts["failures"],
                 "invalid_results": counts["invalid"],
                 "dropped_jobs": len(dropped),
+                "infra_failures": sum(d.infra_failures for d in roll.dispatchers),
+                "infra_waits": sum(d.infra_waits for d in roll.dispatchers),
+                "epoch": epoch,
                 "quarantined": len(quarantined),
                 "version_lag": _version_lag(got, version),
                 "seeds_rolled": len(entries),
@@ -414,6 +494,8 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                         "sampler": sampler.state(),  # the draws resume where they were
                         "trainer_rng": trainer.rng.bit_generator.state,  # subsets, placebo
                         "quarantined": quarantined,
+                        "run_id": run_id,
+                        "epoch": epoch,
                         "saved": time.time(),
                     },
                 )
@@ -425,13 +507,21 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
                     process_id=args.learner_id,
                     seq=it,
                     time=time.time(),
-                    metrics={k: v for k, v in record.items() if isinstance(v, int | float)},
+                    metrics={
+                        **{k: v for k, v in record.items() if isinstance(v, int | float)},
+                        "run_id": run_id,
+                        "workers": len(fleet.workers.members()),
+                        "unannounced_workers": fleet.workers.unannounced,
+                        "infer_servers": len(fleet.servers.members()),
+                        "refused_results": fleet.refused,
+                        **(auth.stats.metrics() if auth is not None else {}),
+                    },
                 ),
+                auth,
             )
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):  # shutting down already: a late
                 signal.signal(sig, signal.SIG_IGN)  # stop request must not kill the exit
-        token.undeclare()
     return 0
 
 

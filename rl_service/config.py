@@ -60,6 +60,8 @@ _ENDPOINT = (r"[a-z0-9]+/\S+", "zenoh endpoints like tcp/127.0.0.1:7447")
 _KEY_EXPR = (r"[^/*$#?\s]+(/[^/*$#?\s]+)*", "zenoh key chunks without wildcards, e.g. navrl")
 _ENV_NAME = (r"[A-Za-z_][A-Za-z0-9_]*", "an environment variable name")
 _NON_EMPTY = (r"\S.*", "a non-empty path")
+_OPTIONAL_PATH = (r"(\S.*)?", "a path or ''")
+_OPTIONAL_ID = (r"[^\s]{0,200}", "up to 200 characters without whitespace, or ''")
 
 
 @dataclass(frozen=True)
@@ -85,8 +87,56 @@ class TransportConfig(Section):
         False, "unitless", "Multicast discovery; off so only explicit endpoints are used."
     )
     shared_key_env: str = param(  # unitless
-        "NAVRL_FLEET_KEY", "unitless", "Env var with the HMAC key for weights.", pattern=_ENV_NAME
+        "NAVRL_FLEET_KEY",
+        "unitless",
+        "Env var with the fleet key: it seals every fleet message and signs the weights.",
+        pattern=_ENV_NAME,
     )
+    authenticate: bool = param(  # unitless
+        True, "unitless", "Seal every fleet message in an authenticated envelope (MAC under the "
+        "fleet key over its bytes, key and run id); false only to benchmark without it: any "
+        "process on the network can then forge jobs, results and status.",
+    )  # fmt: skip
+    run_id: str = param(  # unitless
+        "", "unitless", "Run id bound into every message MAC; messages of another run id do "
+        "not open, even under the same key. '' = the namespace.", pattern=_OPTIONAL_ID,
+    )  # fmt: skip
+    replay_window_s: float = param(  # s
+        120.0, "s", "A message sealed further than this from the receiver's clock is refused "
+        "(clock skew plus delivery delay); within it a replay is refused by sender sequence.",
+        gt=0,
+    )  # fmt: skip
+    announce_every_s: float = param(  # s
+        1.0, "s", "Period of each process's signed announcement (membership).", gt=0
+    )
+    member_timeout_s: float = param(  # s
+        10.0, "s", "A process whose last signed announcement is older than this, or whose "
+        "liveliness token vanished, is no member (a token alone never makes one).", gt=0,
+    )  # fmt: skip
+    tls_root_ca: str = param(  # unitless
+        "", "unitless", "PEM file of the CA that signs the routers' and clients' certificates "
+        "(tls/ endpoints; deploy/README.md); '' = no TLS settings.", pattern=_OPTIONAL_PATH,
+    )  # fmt: skip
+    tls_certificate: str = param(  # unitless
+        "", "unitless", "PEM certificate this process presents on tls/ links (listen and "
+        "connect).", pattern=_OPTIONAL_PATH,
+    )  # fmt: skip
+    tls_private_key: str = param(  # unitless
+        "", "unitless", "PEM private key of tls_certificate.", pattern=_OPTIONAL_PATH
+    )
+    tls_mutual: bool = param(  # unitless
+        True, "unitless", "Mutual TLS: a listener refuses a peer without a certificate of "
+        "tls_root_ca, and a client presents its own.",
+    )  # fmt: skip
+
+    def _check(self) -> None:
+        require(self, "announce_every_s", "<", "member_timeout_s")
+        if bool(self.tls_certificate) != bool(self.tls_private_key):
+            raise ConfigError(
+                "tls_private_key",
+                "expected tls_certificate and tls_private_key both set or both '', got "
+                f"{self.tls_certificate!r} and {self.tls_private_key!r}",
+            )
 
 
 @dataclass(frozen=True)
@@ -358,6 +408,11 @@ class InferenceConfig(Section):
         512, "count", "Verified weight chunks a server holds for unfinished versions (memory "
         "at most this x max_weight_chunk_bytes); a version of more chunks is refused.", ge=1,
     )  # fmt: skip
+    request_timeout_s: float = param(  # s
+        60.0, "s", "Longest a simulator worker waits for an announced inference server and "
+        "for its reply; then the job fails as an infrastructure failure (retried with backoff, "
+        "never the seed's fault).", gt=0,
+    )  # fmt: skip
     max_weight_versions_in_flight: int = param(  # count
         2, "count", "Unfinished weight versions a server assembles at once; a new one evicts "
         "the one that gained a chunk least recently.", ge=1,
@@ -396,6 +451,10 @@ class FleetConfig(Section):
     )
     tokenizer: str = param("", "unitless", "RVQ tokenizer file for the workers.")  # unitless
     pool: str = param("", "unitless", "Episode pool file (navrl pool).")  # unitless
+    max_group_size: int = param(  # count
+        16, "count", "Largest group a simulator worker runs (a job's group_size and its "
+        "members; each member is a simulator kept resident): a larger job is refused.", ge=1,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -404,8 +463,9 @@ class NavrlConfig(Section):
 
     Cross-section checks: tokens.levels and tokens.codebook_size equal rvq's,
     inference.prefix_len <= rvq.levels, tokens.num_timestamps >= history.max_frames,
-    sim.decision_period <= rvq.horizon * rvq.dt (a decision never outlives its chunk) and
-    rewards.vln.t0 == sim.max_steps (a timeout is the budget running out).
+    sim.decision_period <= rvq.horizon * rvq.dt (a decision never outlives its chunk),
+    rewards.vln.t0 == sim.max_steps (a timeout is the budget running out) and
+    learner.grpo.group_size <= fleet.max_group_size (the workers run the learner's groups).
     """
 
     transport: TransportConfig = section(TransportConfig, "Zenoh session settings.")
@@ -427,6 +487,7 @@ class NavrlConfig(Section):
         chunk_s = self.rvq.horizon * self.rvq.dt
         require(self, "sim.decision_period", "<=", "rvq.horizon * rvq.dt", chunk_s)
         require(self, "rewards.vln.t0", "==", "sim.max_steps")
+        require(self, "learner.grpo.group_size", "<=", "fleet.max_group_size")
 
 
 # --- public loading and dumping ---------------------------------------------------------------

@@ -104,6 +104,23 @@ class Keys:
         """Returns (role, process_id) of a key from :meth:`alive`; ValueError otherwise."""
         return self._parse(str(key), "alive")
 
+    def announce(self, role: str, process_id: str) -> str:
+        """Signed announcements of a process: ``<ns>/announce/<role>/<id>`` (Announcement).
+
+        A process is a member once its announcement arrives and while its token lives.
+        """
+        return self._key("announce", _check_chunk(role, "role"), _check_chunk(process_id, "id"))
+
+    def announce_all(self, role: str | None = None) -> str:
+        """Announcements of all processes (``<ns>/announce/**``) or of one role (``.../*``)."""
+        if role is None:
+            return self._key("announce", "**")
+        return self._key("announce", _check_chunk(role, "role"), "*")
+
+    def parse_announce(self, key: str) -> tuple[str, str]:
+        """Returns (role, process_id) of a key from :meth:`announce`; ValueError otherwise."""
+        return self._parse(str(key), "announce")
+
     # Status
 
     def status(self, role: str, process_id: str) -> str:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from rl_service.schema import NO_VALUE as _NO_VALUE
-from rl_service.schema import ConfigError, Section, param, section
+from rl_service.schema import ConfigError, Section, param, require, section
 
 
 @dataclass(frozen=True)
@@ -194,7 +194,27 @@ class LearnerConfig(Section):
     max_job_attempts: int = param(  # count
         3,
         "count",
-        "Failed attempts (a worker's failure report or a timeout) after which a job is dropped "
-        "from its iteration; a seed dropped after a reported failure is not drawn again.",
+        "Failed attempts (a worker's report of a seed or worker failure, or a timeout while "
+        "inference servers were up) after which a job is dropped from its iteration; a seed "
+        "dropped after a failure of its own is not drawn again.",
         ge=1,
     )
+    infra_backoff_s: float = param(  # s
+        2.0, "s", "Wait before resending a job after an infrastructure failure (no inference "
+        "server, a server error, a timeout while none was up); doubled per retry. Never an "
+        "attempt of the seed.", gt=0,
+    )  # fmt: skip
+    infra_backoff_max_s: float = param(  # s
+        60.0, "s", "Longest wait between infrastructure retries of a job.", gt=0
+    )
+    max_infra_retries: int = param(  # count
+        30, "count", "Infrastructure retries after which a job is dropped from its iteration "
+        "(its seed is never quarantined for them).", ge=1,
+    )  # fmt: skip
+    republish_every_s: float = param(  # s
+        5.0, "s", "Least time between republishing the current weights to an announced "
+        "inference server that serves another (run, epoch, version).", gt=0,
+    )  # fmt: skip
+
+    def _check(self) -> None:
+        require(self, "infra_backoff_s", "<=", "infra_backoff_max_s")

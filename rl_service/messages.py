@@ -5,7 +5,9 @@ and the msgpack codec of :mod:`rl_service.wire`: it travels as a msgpack map
 ``{"schema": SCHEMA_VERSION, "kind": <kind>, <field>: <value>, ...}``, a numpy array as
 ``{"dtype": "uint8", "shape": [...], "data": <bytes>}`` (C order, little-endian), and
 nothing is ever pickled. A message is validated when it is built and when it is decoded;
-any mismatch raises :class:`MessageError` naming the field.
+any mismatch raises :class:`MessageError` naming the field. On the fleet's keys every
+message travels sealed in the authenticated envelope of :mod:`rl_service.envelope`, opened
+before its bytes are decoded here.
 
 The names of :mod:`rl_service.wire` are re-exported here, so users import from this module
 alone. The size limits are read in :mod:`rl_service.wire`: patch them there, not here.
@@ -14,7 +16,8 @@ Offers:
     EVENT_STOP, EVENT_STUCK, EVENT_COLLISION, EVENT_LARGE_TURN, EVENT_NAMES, EVENT_MASK: the
         event bits of ``RolloutResult.events``.
     RolloutJob, RolloutResult, JobFailure, InferenceRequest, InferenceReply, WeightChunk,
-        StatusRecord: the messages, registered in MESSAGE_TYPES.
+        Announcement, StatusRecord: the messages, registered in MESSAGE_TYPES.
+    CAUSE_SEED, CAUSE_WORKER, CAUSE_INFRA, FAILURE_CAUSES: the values of JobFailure.cause.
     WeightVerificationError: the error that weights failing verification raise.
     sign_weights, sign_chunk, split_weights, WeightAssembler: signed, chunked transfer of
         weights, each chunk verified on its own as it arrives.
@@ -69,12 +72,16 @@ from rl_service.wire import (
 )
 
 __all__ = [
+    "CAUSE_INFRA",
+    "CAUSE_SEED",
+    "CAUSE_WORKER",
     "EVENT_COLLISION",
     "EVENT_LARGE_TURN",
     "EVENT_MASK",
     "EVENT_NAMES",
     "EVENT_STOP",
     "EVENT_STUCK",
+    "FAILURE_CAUSES",
     "ID_SPEC",
     "INT64_MAX",
     "INT64_MIN",
@@ -84,6 +91,7 @@ __all__ = [
     "MAX_STR_LEN",
     "MESSAGE_TYPES",
     "SCHEMA_VERSION",
+    "Announcement",
     "ArraySpec",
     "BoolSpec",
     "BytesSpec",
@@ -135,6 +143,7 @@ EVENT_NAMES = {
 EVENT_MASK = EVENT_STOP | EVENT_STUCK | EVENT_COLLISION | EVENT_LARGE_TURN
 
 _HEX64 = "[0-9a-f]{64}"
+_RUN_ID = "[0-9A-Za-z_.-]{0,64}"  # a learner run id ("" = weights of no run, a checkpoint's)
 
 
 class WeightVerificationError(MessageError):
@@ -142,6 +151,8 @@ class WeightVerificationError(MessageError):
 
 
 _PREFIX_LEN = (1, 2, 3)  # RVQ levels decoded: prefix length L
+CAUSE_SEED, CAUSE_WORKER, CAUSE_INFRA = "seed", "worker", "infra"
+FAILURE_CAUSES = (CAUSE_SEED, CAUSE_WORKER, CAUSE_INFRA)  # JobFailure.cause
 
 
 # ----------------------------------------------------------------------------- messages
@@ -230,9 +241,12 @@ class RolloutResult(Message, kind="rollout_result"):
 class JobFailure(Message, kind="job_failure"):
     """Simulator worker -> learner: a job that could not be run, and why.
 
-    The dispatcher sends the job to another worker, and drops it after
-    ``learner.max_job_attempts`` failed attempts, so a job that always fails (an unknown
-    scene, a tokenizer mismatch, a simulator error) cannot stall an iteration.
+    By ``cause``: a seed's own failure (an unknown scene, a simulator error) or a worker's
+    (a tokenizer mismatch, a job over its bounds) is a failed attempt; the dispatcher sends
+    the job to another worker and drops it after ``learner.max_job_attempts`` of them, so a
+    job that always fails cannot stall an iteration, and only a seed that failed on its own
+    is quarantined. An infrastructure failure (no inference server, a server error or a
+    timeout) is no attempt: the job waits and is sent again with backoff.
     """
 
     job_id: str = id_field()
@@ -240,6 +254,11 @@ class JobFailure(Message, kind="job_failure"):
     seed: int = int_field()
     worker_id: str = id_field()
     error: str = str_field(min_len=1)  # what went wrong, for the learner's log and status
+    # whose fault: "seed" (an unknown scene, a simulator error on this seed: counts toward
+    # quarantine), "worker" (this worker cannot run it: another tokenizer, a job over its
+    # bounds: tried elsewhere), "infra" (no inference server, a server error or timeout:
+    # retried with backoff, never an attempt of the seed)
+    cause: str = str_field(pattern="|".join(FAILURE_CAUSES), default=CAUSE_SEED)
 
 
 @dataclasses.dataclass(frozen=True, eq=False, repr=False)
@@ -315,7 +334,8 @@ class WeightChunk(Message, kind="weight_chunk"):
 
     ``sha256`` is that of the whole payload, repeated in every chunk; ``hmac`` is the chunk's
     own (see :func:`sign_chunk`), so each chunk is verified as it arrives;
-    :class:`WeightAssembler` verifies and joins them.
+    :class:`WeightAssembler` verifies and joins them. ``(run_id, epoch, version)`` names the
+    weights: a server follows the learner's current run and epoch and refuses older epochs.
     """
 
     version: int = int_field(low=0)  # policy version of these weights
@@ -325,6 +345,10 @@ class WeightChunk(Message, kind="weight_chunk"):
     sha256: str = str_field(pattern=_HEX64)  # hex digest of the whole payload
     hmac: str = str_field(pattern=f"(?:{_HEX64})?")  # hex HMAC-SHA256; "" = unsigned
     data: bytes = bytes_field()
+    # the learner run these weights belong to and its epoch (one per start of the learner):
+    # a version number means something only within one (run_id, epoch)
+    run_id: str = str_field(pattern=_RUN_ID, default="")
+    epoch: int = int_field(low=0, default=0)
 
     def _check(self) -> None:
         if self.chunk_index >= self.num_chunks:
@@ -335,6 +359,23 @@ class WeightChunk(Message, kind="weight_chunk"):
             raise MessageError(
                 "data", f"expected at most total_bytes {self.total_bytes}, got {len(self.data)}"
             )
+
+
+@dataclasses.dataclass(frozen=True, eq=False, repr=False)
+class Announcement(Message, kind="announcement"):
+    """Any process -> ``<ns>/announce/<role>/<id>``, every ``transport.announce_every_s``.
+
+    Membership: a process is a member while its liveliness token is alive and its last
+    announcement (sealed under the fleet key) is fresh; a token alone never makes one. The
+    learner's announcement names the run, epoch and version it serves; an inference
+    server's names those of the weights it serves (run "" for a checkpoint's own).
+    """
+
+    role: str = id_field()  # one of the ROLE_* of rl_service.keys
+    process_id: str = id_field()
+    run_id: str = str_field(pattern=_RUN_ID)
+    epoch: int = int_field(low=0)
+    policy_version: int = int_field(low=0)
 
 
 @dataclasses.dataclass(frozen=True, eq=False, repr=False)
@@ -387,11 +428,17 @@ def sign_chunk(chunk: WeightChunk, key: bytes) -> str:
 
 
 def split_weights(
-    payload: bytes, version: int, key: bytes, chunk_bytes: int = 4 * 2**20
+    payload: bytes,
+    version: int,
+    key: bytes,
+    chunk_bytes: int = 4 * 2**20,
+    run_id: str = "",
+    epoch: int = 0,
 ) -> list[WeightChunk]:
     """Splits ``payload`` into chunks of at most ``chunk_bytes`` bytes, each signed.
 
-    Every chunk carries the payload's sha256 and its own MAC (:func:`sign_chunk`).
+    Every chunk carries the payload's sha256, the (``run_id``, ``epoch``) the version
+    belongs to, and its own MAC (:func:`sign_chunk`).
     """
     if chunk_bytes < 1:
         raise ValueError(f"expected chunk_bytes >= 1, got {chunk_bytes}")
@@ -403,7 +450,15 @@ def split_weights(
     chunks = []
     for i in range(n):
         unsigned = WeightChunk(
-            version, i, n, len(payload), sha, "", view[i * chunk_bytes : (i + 1) * chunk_bytes]
+            version,
+            i,
+            n,
+            len(payload),
+            sha,
+            "",
+            view[i * chunk_bytes : (i + 1) * chunk_bytes],
+            run_id,
+            epoch,
         )
         chunks.append(dataclasses.replace(unsigned, hmac=sign_chunk(unsigned, key)))
     return chunks

@@ -13,9 +13,10 @@ import time
 from pathlib import Path
 
 from rl_service.config import NavrlConfig
+from rl_service.envelope import FleetAuth
 from rl_service.keys import Keys
 from rl_service.messages import MessageError, StatusRecord, decode
-from rl_service.transport import open_session
+from rl_service.transport import open_session, subscribe
 
 __all__ = ["follow", "format_table", "plot_run", "read_metrics"]
 
@@ -63,19 +64,29 @@ def format_table(latest: dict[tuple[str, str], StatusRecord]) -> str:
 def follow(
     cfg: NavrlConfig, connect: tuple[str, ...] = (), keep: bool = False, seconds: float = 3.0
 ) -> int:
-    """Print the fleet table (once after ``seconds``, or refreshing with ``keep``)."""
+    """Print the fleet table (once after ``seconds``, or refreshing with ``keep``).
+
+    Records are opened under the fleet key (``$`` ``transport.shared_key_env``); those that
+    do not open are not shown.
+    """
+    import os
+
     keys = Keys(cfg.transport.namespace)
+    auth = FleetAuth.from_config(cfg.transport, f"status/{os.getpid()}")
     q: queue.Queue = queue.Queue()
     latest: dict[tuple[str, str], StatusRecord] = {}
     with open_session(
         cfg.transport, mode="client", connect=connect or cfg.transport.connect, listen=[]
     ) as session:
-        session.declare_subscriber(keys.status_all(), lambda s: q.put(bytes(s.payload.to_bytes())))
+        subscribe(session, keys.status_all(), auth, q.put)
         end = time.monotonic() + seconds
         try:
             while keep or time.monotonic() < end:
                 try:
-                    rec = decode(q.get(timeout=0.5), StatusRecord)
+                    opened = q.get(timeout=0.5)
+                    rec = decode(opened.body, StatusRecord)
+                    if opened.sender and opened.sender != f"{rec.role}/{rec.process_id}":
+                        continue  # a record about another process
                     latest[(rec.role, rec.process_id)] = rec
                 except (queue.Empty, MessageError):
                     pass

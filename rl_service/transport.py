@@ -1,26 +1,46 @@
-"""Zenoh sessions for navrl processes, from the config's transport section.
+"""Zenoh sessions for navrl processes, and the sealed messages they exchange.
 
 On one machine every process connects to the ``navrl router`` endpoint (or peers on explicit
 ``tcp/127.0.0.1:<port>`` endpoints), multicast and gossip scouting off. Between machines one
-router per host, routers connected to each other (``deploy/zenoh/``). Data that must arrive
-is published with congestion control BLOCK; zenoh callbacks only enqueue work.
+router per host, routers connected to each other over ``tls/`` links with mutual TLS
+(``transport.tls_*``; ``deploy/zenoh/``, ``deploy/README.md``). Data that must arrive is
+published with congestion control BLOCK.
+
+Every message on the fleet's keys travels in the envelope of :mod:`rl_service.envelope`
+(``auth``: the process's :class:`~rl_service.envelope.FleetAuth`, or None with
+``transport.authenticate`` off): :func:`put_message` seals, :func:`subscribe` opens each
+sample in the zenoh callback and hands on only what opened (the refused are counted on
+``auth.stats``, so nothing unverified is ever queued), :func:`query_message` seals a request
+and takes the first reply that opens bound to it, :func:`reply_message` seals a reply.
 
 Offers:
-    zenoh_config, open_session, put_message, query_message, free_port.
+    zenoh_config, open_session, put_message, subscribe, query_message, reply_message,
+    open_payload, free_port.
 """
 
 from __future__ import annotations
 
 import json
 import socket
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 
 import zenoh
 
 from rl_service.config import TransportConfig
-from rl_service.messages import InferenceReply, MessageError, decode, encode
+from rl_service.envelope import AuthError, FleetAuth, Opened
+from rl_service.messages import InferenceReply, Message, MessageError, decode, encode
 
-__all__ = ["free_port", "open_session", "put_message", "query_message", "zenoh_config"]
+__all__ = [
+    "free_port",
+    "open_payload",
+    "open_session",
+    "put_message",
+    "query_message",
+    "reply_message",
+    "subscribe",
+    "zenoh_config",
+]
 
 
 def zenoh_config(
@@ -30,10 +50,13 @@ def zenoh_config(
     connect: Sequence[str] | None = None,
     connect_timeout_s: float = 60.0,
 ) -> zenoh.Config:
-    """A zenoh config: mode, explicit endpoints, scouting off unless asked for.
+    """A zenoh config: mode, explicit endpoints, scouting off unless asked for, TLS files.
 
     A client keeps trying its endpoints for ``connect_timeout_s`` before giving up, so a
-    fleet's processes may start before their router listens.
+    fleet's processes may start before their router listens. With ``t.tls_root_ca`` set,
+    ``tls/`` links verify their peer against that CA; with ``t.tls_certificate`` the process
+    presents that certificate when it listens and when it connects; ``t.tls_mutual`` makes a
+    listener refuse a peer without a certificate of the CA.
     """
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode or t.mode))
@@ -43,7 +66,24 @@ def zenoh_config(
         c.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_s * 1000)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(t.multicast_scouting)))
     c.insert_json5("scouting/gossip/enabled", json.dumps(bool(t.multicast_scouting)))
+    tls = tls_settings(t)
+    if tls:
+        c.insert_json5("transport/link/tls", json.dumps(tls))
     return c
+
+
+def tls_settings(t: TransportConfig) -> dict:
+    """The ``transport.link.tls`` section of zenoh's config for ``t`` ({} without TLS)."""
+    tls: dict = {}
+    if t.tls_root_ca:
+        tls["root_ca_certificate"] = t.tls_root_ca
+    if t.tls_certificate:
+        for side in ("listen", "connect"):
+            tls[f"{side}_certificate"] = t.tls_certificate
+            tls[f"{side}_private_key"] = t.tls_private_key
+    if tls:
+        tls["enable_mtls"] = bool(t.tls_mutual)
+    return tls
 
 
 def open_session(t: TransportConfig, **kwargs) -> zenoh.Session:
@@ -51,26 +91,111 @@ def open_session(t: TransportConfig, **kwargs) -> zenoh.Session:
     return zenoh.open(zenoh_config(t, **kwargs))
 
 
-def put_message(session: zenoh.Session, key: str, msg) -> None:
-    """Publish a message reliably (congestion control BLOCK)."""
-    session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+def _seal(auth: FleetAuth | None, key: str, body: bytes, bound_to: bytes = b"") -> bytes:
+    return body if auth is None else auth.seal(key, body, bound_to)
 
 
-def query_message(session: zenoh.Session, key: str, msg, timeout_s: float = 30.0) -> InferenceReply:
-    """Send a query and decode the first reply as an :class:`InferenceReply`.
+def open_payload(
+    auth: FleetAuth | None,
+    key: str,
+    data: bytes,
+    received: float | None = None,
+    bound_to: bytes = b"",
+) -> Opened:
+    """Opens what arrived on ``key`` (with ``auth`` None: the bytes as they are).
 
     Raises:
-        TimeoutError: No reply within the timeout.
-        MessageError: The reply does not decode.
+        AuthError: The envelope is refused (counted on ``auth.stats``).
     """
-    replies = session.get(
-        key, payload=encode(msg), timeout=timeout_s, target=zenoh.QueryTarget.BEST_MATCHING
+    if auth is None:
+        return Opened(key, "", 0, 0, time.time() if received is None else received, b"", data)
+    return auth.open(key, data, received, bound_to)
+
+
+def put_message(session: zenoh.Session, key: str, msg: Message, auth: FleetAuth | None) -> None:
+    """Seal and publish a message reliably (congestion control BLOCK)."""
+    session.put(
+        key, _seal(auth, key, encode(msg)), congestion_control=zenoh.CongestionControl.BLOCK
     )
+
+
+def subscribe(
+    session: zenoh.Session,
+    key: str,
+    auth: FleetAuth | None,
+    handler: Callable[[Opened], None],
+):
+    """Subscribe to ``key``; ``handler`` gets every sample that opens, nothing else.
+
+    The envelope is checked in the zenoh callback (before anything is queued); a refused
+    sample is dropped and counted on ``auth.stats``. ``handler`` should only enqueue.
+    """
+
+    def on_sample(sample) -> None:
+        try:
+            opened = open_payload(auth, str(sample.key_expr), bytes(sample.payload.to_bytes()))
+        except AuthError:
+            return
+        handler(opened)
+
+    return session.declare_subscriber(key, on_sample)
+
+
+def query_message(
+    session: zenoh.Session,
+    key: str,
+    msg: Message,
+    auth: FleetAuth | None,
+    timeout_s: float = 30.0,
+) -> InferenceReply:
+    """Send a sealed query; returns the first reply that opens bound to it and decodes.
+
+    The query goes to every queryable on ``key`` and replies are taken as they come, so an
+    impostor's queryable can neither hide the genuine reply nor stand in for it: a reply
+    that does not open (bound to this request's MAC), does not decode, or names another
+    request id is skipped.
+
+    Raises:
+        TimeoutError: No acceptable reply within the timeout.
+        MessageError: Replies came, none acceptable (the last reason).
+    """
+    sealed = _seal(auth, key, encode(msg))
+    bound = FleetAuth.mac_of(sealed) if auth is not None else b""
+    replies = session.get(
+        key,
+        payload=sealed,
+        timeout=timeout_s,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    problem: MessageError | None = None
     for reply in replies:
-        if reply.ok is not None:
-            return decode(bytes(reply.ok.payload.to_bytes()), InferenceReply)
-        raise MessageError("reply", f"error reply: {bytes(reply.err.payload.to_bytes())!r}")
+        if reply.ok is None:
+            problem = MessageError("reply", "expected a sealed reply, got a zenoh error reply")
+            continue
+        try:
+            opened = open_payload(
+                auth, str(reply.ok.key_expr), bytes(reply.ok.payload.to_bytes()), bound_to=bound
+            )
+            out = decode(opened.body, InferenceReply)
+        except MessageError as exc:  # AuthError included
+            problem = exc
+            continue
+        if out.request_id != getattr(msg, "request_id", out.request_id):
+            problem = MessageError(
+                "request_id", f"expected {msg.request_id!r}, got {out.request_id!r}"
+            )
+            continue
+        return out
+    if problem is not None:
+        raise problem
     raise TimeoutError(f"no reply on {key} within {timeout_s} s")
+
+
+def reply_message(query, request: Opened, body: bytes, auth: FleetAuth | None) -> None:
+    """Seal ``body`` (an encoded reply) bound to ``request`` and send it as the query's reply."""
+    key = str(query.key_expr)
+    query.reply(query.key_expr, _seal(auth, key, body, request.mac))
 
 
 def free_port() -> int:

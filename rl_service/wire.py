@@ -38,7 +38,8 @@ from typing import Any, ClassVar, TypeVar, overload
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2: RolloutJob.codebook_hash, JobFailure
+SCHEMA_VERSION = 3  # 2: RolloutJob.codebook_hash, JobFailure; 3: Announcement, JobFailure.cause,
+# WeightChunk.run_id / epoch (and every fleet message in the envelope of rl_service.envelope)
 MAX_ARRAY_BYTES = 64 * 2**20  # default limit of one array or bytes field
 MAX_PAYLOAD_BYTES = 256 * 2**20  # limit of one encoded message
 MAX_STR_LEN = 2**16  # default limit of one str field, in characters
@@ -312,9 +313,14 @@ def _field(spec: _Spec, default: Any = dataclasses.MISSING) -> Any:
     return dataclasses.field(default=default, metadata={"spec": spec})
 
 
-def int_field(low: int = INT64_MIN, high: int = INT64_MAX, choices: tuple[int, ...] | None = None):
+def int_field(
+    low: int = INT64_MIN,
+    high: int = INT64_MAX,
+    choices: tuple[int, ...] | None = None,
+    default: Any = dataclasses.MISSING,
+):
     """A dataclass field holding an int; see :class:`IntSpec`."""
-    return _field(IntSpec(low, high, choices))
+    return _field(IntSpec(low, high, choices), default)
 
 
 def float_field(low: float = -math.inf, high: float = math.inf):

@@ -1,19 +1,25 @@
 """``navrl sim-worker``: one resident scene, G rollouts in lockstep, one inference request a step.
 
-The worker declares ``<ns>/alive/sim_worker/<id>``, takes :class:`RolloutJob` messages on
-its jobs key, makes the job's scene resident (a scene switch is counted), resets the G
-episodes of the seed, and steps them in lockstep: each step sends ONE batched
-:class:`InferenceRequest` (the newest frame of every running episode; the instruction only
-on step 0) to an inference server, decodes the returned RVQ codes to waypoints, executes
-them, and finally publishes one :class:`RolloutResult` per episode. A job it cannot run (an
-unknown scene, a codebook other than its tokenizer's, a simulator or inference error) is
-answered with a :class:`JobFailure` naming the cause, and the worker takes the next job.
-Callbacks only enqueue; SIGINT / SIGTERM stop it between jobs. ``sim.simulator`` picks the
+The worker declares ``<ns>/alive/sim_worker/<id>`` and announces itself (signed, from a
+background thread, :class:`~rl_service.membership.Announcer`), takes :class:`RolloutJob`
+messages on its jobs key (sealed by the learner; anything that does not open under the
+fleet key is dropped and counted on status), makes the job's scene resident (a scene switch
+is counted), resets the G episodes of the seed, and steps them in lockstep: each step sends
+ONE batched :class:`InferenceRequest` (the newest frame of every running episode; the
+instruction only on step 0) to an announced, live inference server (a liveliness token
+alone is not one), decodes the returned RVQ codes to waypoints, executes them, and finally
+publishes one :class:`RolloutResult` per episode. A job it cannot run is answered with a
+:class:`JobFailure` naming the cause and whose fault it is (``cause``): ``seed`` for the
+simulator's errors on that seed (an unknown scene, a failing reset or step), ``infra`` for
+inference (no announced server within ``inference.request_timeout_s``, a timeout, an error
+reply), ``worker`` for what this worker cannot run (a codebook other than its tokenizer's,
+a group over ``fleet.max_group_size``); then it takes the next job. Callbacks only check
+and enqueue; SIGINT / SIGTERM stop it between jobs. ``sim.simulator`` picks the
 :class:`~rl_service.interfaces.SceneSimulator` it drives (``mujoco``: the three tasks;
 ``probe``: the known-answer probe task of ``navrl bench learn``).
 
 Offers:
-    main, WorkerArgs, run_job, simulator_factory.
+    main, WorkerArgs, run_job, simulator_factory, JobError.
 """
 
 from __future__ import annotations
@@ -28,12 +34,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import zenoh
 
 from rl_service.config import NavrlConfig
+from rl_service.envelope import FleetAuth
 from rl_service.interfaces import SceneSimulator
-from rl_service.keys import ROLE_INFER, ROLE_SIM_WORKER, Keys
+from rl_service.keys import ROLE_DISPATCHER, ROLE_INFER, ROLE_LEARNER, ROLE_SIM_WORKER, Keys
+from rl_service.membership import Announcer, Membership
 from rl_service.messages import (
+    CAUSE_INFRA,
+    CAUSE_SEED,
+    CAUSE_WORKER,
     InferenceRequest,
     JobFailure,
     MessageError,
@@ -45,11 +55,11 @@ from rl_service.messages import (
 from rl_service.policy import check_codebook
 from rl_service.rvq import RVQTokenizer
 from rl_service.tokens import Vocabulary
-from rl_service.transport import open_session, put_message, query_message
+from rl_service.transport import open_session, put_message, query_message, subscribe
 from sim_worker.episode_sim import MujocoEpisodeSim
 from sim_worker.simulator import SceneCache
 
-__all__ = ["WorkerArgs", "main", "run_job", "simulator_factory"]
+__all__ = ["JobError", "WorkerArgs", "main", "run_job", "simulator_factory"]
 
 
 @dataclass(frozen=True)
@@ -60,7 +70,7 @@ class WorkerArgs:
     tokenizer: str
     connect: tuple[str, ...] = ()
     status_every_s: float = 2.0
-    infer_timeout_s: float = 60.0
+    infer_timeout_s: float | None = None  # seconds; None: inference.request_timeout_s
 
 
 @dataclass
@@ -74,6 +84,28 @@ class _Stats:
     infer_s: float = 0.0
     last_error: str = ""
     scene: str = ""
+    failures: dict = None  # cause -> jobs failed for it
+    refused_jobs: int = 0  # opened, but not from a dispatcher, or not a job
+
+    def __post_init__(self) -> None:
+        self.failures = {CAUSE_SEED: 0, CAUSE_WORKER: 0, CAUSE_INFRA: 0}
+
+
+class JobError(RuntimeError):
+    """A job that could not run, and whose fault that is (a ``JobFailure.cause``)."""
+
+    def __init__(self, cause: str, detail: str) -> None:
+        super().__init__(detail)
+        self.cause = cause
+
+
+def _seed_call(fn, *args):
+    """Call a simulator method; its errors are the seed's (an unknown scene, a bad reset)."""
+    try:
+        return fn(*args)
+    except Exception as exc:  # noqa: BLE001 - whatever the simulator raises on this seed
+        text = str(exc) if isinstance(exc, MessageError) else f"{type(exc).__name__}: {exc}"
+        raise JobError(CAUSE_SEED, text) from exc
 
 
 def simulator_factory(
@@ -101,26 +133,41 @@ def run_job(
     worker_id: str,
     stats: _Stats | None = None,
     make_sim: Callable[[], SceneSimulator] | None = None,
+    max_group: int = 16,
 ) -> list[RolloutResult]:
     """Run the job's group members in lockstep; ``infer(request) -> InferenceReply``.
 
     ``sims`` grows (by ``make_sim()``) to the job's group size; without ``make_sim`` the new
     ones are MuJoCo simulators sharing the scene cache of ``sims[0]``.
+
+    Raises:
+        JobError: The job cannot run, with its cause: ``worker`` for a group over
+            ``max_group`` or another codebook, ``seed`` for the simulator's errors,
+            ``infra`` for an inference that failed or an error reply.
     """
     stats = stats or _Stats()
-    check_codebook(job.codebook_hash, tokenizer, "the served policy")
+    if job.group_size > max_group or len(job.group_indices) > max_group:
+        raise JobError(
+            CAUSE_WORKER,
+            f"group_size: expected at most fleet.max_group_size = {max_group} rollouts per "
+            f"job, got group_size {job.group_size} with {len(job.group_indices)} members",
+        )
+    try:
+        check_codebook(job.codebook_hash, tokenizer, "the served policy")
+    except Exception as exc:  # noqa: BLE001 - this worker's tokenizer, not the seed
+        raise JobError(CAUSE_WORKER, f"{type(exc).__name__}: {exc}") from exc
     members = list(job.group_indices)
     if len(sims) < len(members) and make_sim is None:
         make_sim = simulator_factory(sims[0].cfg, sims[0].sim.cache)
     while len(sims) < len(members):
         sims.append(make_sim())
-    if any([s.load_scene(job.scene_id) for s in sims[: len(members)]]):  # load every one
-        stats.scene_switches += 1
+    if any([_seed_call(s.load_scene, job.scene_id) for s in sims[: len(members)]]):
+        stats.scene_switches += 1  # (every simulator loads it)
         stats.scene = job.scene_id
     tag = uuid.uuid4().hex[:8]
     eps = []
     for sim, g in zip(sims, members, strict=False):
-        frame, instruction = sim.reset(job.task, job.seed)
+        frame, instruction = _seed_call(sim.reset, job.task, job.seed)
         eps.append(
             {
                 "g": g,
@@ -152,17 +199,21 @@ def run_job(
         )
         finished = []
         t0 = time.perf_counter()
-        reply = infer(req)
-        stats.infer_s += time.perf_counter() - t0
+        try:
+            reply = infer(req)
+        except Exception as exc:  # noqa: BLE001 - no server, a timeout, a bad reply
+            raise JobError(CAUSE_INFRA, f"inference failed: {type(exc).__name__}: {exc}") from exc
+        finally:
+            stats.infer_s += time.perf_counter() - t0
         if not reply.ok:
-            raise RuntimeError(f"inference server refused the request: {reply.error}")
+            raise JobError(CAUSE_INFRA, f"inference server refused the request: {reply.error}")
         n = 2 + job.prefix_len
         for e, tokens, lps in zip(active, reply.tokens, reply.logprobs, strict=True):
             decision = vocab.decode_decision(tokens[:n])
             stop = decision.apos == stop_idx or decision.opos == stop_idx
             wp = tokenizer.decode_waypoints(np.asarray([decision.codes]))[0]
             obs = e["frame"]
-            out = e["sim"].execute(wp, stop)
+            out = _seed_call(e["sim"].execute, wp, stop)
             e["rec"].append((obs, tokens, lps, reply.policy_version, out.events))
             e["frame"], e["step"] = out.frame, e["step"] + 1
             stats.decisions += 1
@@ -206,99 +257,116 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     keys = Keys(cfg.transport.namespace)
+    auth = FleetAuth.from_config(cfg.transport, f"{ROLE_SIM_WORKER}/{args.worker_id}")
     vocab = Vocabulary.from_config(cfg.tokens)
     tokenizer = RVQTokenizer.load(args.tokenizer)
     make_sim = simulator_factory(cfg)
     sims = [make_sim()]
-    jobs: queue.Queue = queue.Queue()
-    servers: set[str] = set()
+    jobs: queue.Queue = queue.Queue()  # opened envelopes only
+    servers = Membership(keys, ROLE_INFER, cfg.transport.member_timeout_s)
     stats = _Stats()
-
-    def on_server(sample) -> None:
-        _, sid = keys.parse_alive(str(sample.key_expr))
-        if sample.kind == zenoh.SampleKind.PUT:
-            servers.add(sid)
-        else:
-            servers.discard(sid)
 
     connect = args.connect or cfg.transport.connect
     with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
-        session.declare_subscriber(
-            keys.jobs(args.worker_id), lambda s: jobs.put(bytes(s.payload.to_bytes()))
+        subscribe(session, keys.jobs(args.worker_id), auth, jobs.put)
+        servers.attach(session, auth)
+        announcer = Announcer(
+            session, keys, auth, ROLE_SIM_WORKER, args.worker_id, cfg.transport.announce_every_s
         )
-        session.liveliness().declare_subscriber(keys.alive_all(ROLE_INFER), on_server, history=True)
-        token = session.liveliness().declare_token(keys.alive(ROLE_SIM_WORKER, args.worker_id))
+
+        timeout_s = args.infer_timeout_s or cfg.inference.request_timeout_s
 
         def infer_rv(req: InferenceRequest):
-            deadline = time.monotonic() + args.infer_timeout_s
-            while not servers and time.monotonic() < deadline and not stop.is_set():
-                time.sleep(0.05)
-            if not servers:
-                raise TimeoutError("no inference server alive")
-            server = _pick(args.worker_id, servers)
-            return query_message(session, keys.infer(server), req, args.infer_timeout_s)
+            deadline = time.monotonic() + timeout_s
+            while not (live := servers.members()) and time.monotonic() < deadline:
+                if stop.wait(0.05):
+                    break
+            if not live:
+                raise TimeoutError(f"no announced inference server within {timeout_s:g} s")
+            server = _pick(args.worker_id, live)
+            return query_message(session, keys.infer(server), req, auth, timeout_s)
+
+        def run(job: RolloutJob) -> list[RolloutResult]:
+            return run_job(
+                job, sims, infer_rv, tokenizer, vocab, args.worker_id, stats, make_sim,
+                cfg.fleet.max_group_size,
+            )  # fmt: skip
+
+        def status(seq: int) -> StatusRecord:
+            metrics = {
+                "jobs": stats.jobs,
+                "episodes": stats.episodes,
+                "decisions": stats.decisions,
+                "scene_switches": stats.scene_switches,
+                "resident_scene": stats.scene,
+                "errors": stats.errors,
+                **{f"failed_{cause}": n for cause, n in stats.failures.items()},
+                "refused_jobs": stats.refused_jobs,
+                "busy_s": stats.busy_s,
+                "infer_wait_s": stats.infer_s,
+                "queue_depth": jobs.qsize(),
+                "infer_servers": len(servers.members()),
+                "unannounced_servers": servers.unannounced,
+                "last_error": stats.last_error,
+            }
+            if auth is not None:
+                metrics.update(auth.stats.metrics())
+            return StatusRecord(ROLE_SIM_WORKER, args.worker_id, seq, time.time(), metrics)
 
         seq, last = 0, 0.0
-        while not stop.is_set():
-            try:
-                data = jobs.get(timeout=0.2)
-            except queue.Empty:
-                data = None
-            if data is not None:
-                t0 = time.perf_counter()
-                job = None
+        with announcer:
+            while not stop.is_set():
                 try:
-                    job = decode(data, RolloutJob)
-                    for result in run_job(
-                        job, sims, infer_rv, tokenizer, vocab, args.worker_id, stats, make_sim
-                    ):
-                        put_message(session, keys.results(), result)
-                except Exception as exc:  # noqa: BLE001 - report the job, keep serving
-                    why = (
-                        str(exc)
-                        if isinstance(exc, MessageError)
-                        else f"{type(exc).__name__}: {exc}"
+                    opened = jobs.get(timeout=0.2)
+                except queue.Empty:
+                    opened = None
+                if opened is not None:
+                    t0 = time.perf_counter()
+                    _serve_job(opened, session, keys, auth, args, stats, run)
+                    stats.busy_s += time.perf_counter() - t0
+                now = time.monotonic()
+                if now - last >= args.status_every_s:
+                    seq, last = seq + 1, now
+                    put_message(
+                        session, keys.status(ROLE_SIM_WORKER, args.worker_id), status(seq), auth
                     )
-                    stats.errors, stats.last_error = stats.errors + 1, why[:300]
-                    what = f"job {job.job_id}" if job is not None else "a malformed job"
-                    print(
-                        f"navrl sim-worker {args.worker_id}: {what} failed: {why}",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-                    if job is not None:
-                        failure = JobFailure(
-                            job.job_id, job.iteration, job.seed, args.worker_id, why[:2000]
-                        )
-                        put_message(session, keys.failures(), failure)
-                stats.busy_s += time.perf_counter() - t0
-            now = time.monotonic()
-            if now - last >= args.status_every_s:
-                seq, last = seq + 1, now
-                put_message(
-                    session,
-                    keys.status(ROLE_SIM_WORKER, args.worker_id),
-                    StatusRecord(
-                        role=ROLE_SIM_WORKER,
-                        process_id=args.worker_id,
-                        seq=seq,
-                        time=time.time(),
-                        metrics={
-                            "jobs": stats.jobs,
-                            "episodes": stats.episodes,
-                            "decisions": stats.decisions,
-                            "scene_switches": stats.scene_switches,
-                            "resident_scene": stats.scene,
-                            "errors": stats.errors,
-                            "busy_s": stats.busy_s,
-                            "infer_wait_s": stats.infer_s,
-                            "queue_depth": jobs.qsize(),
-                            "last_error": stats.last_error,
-                        },
-                    ),
-                )
-        token.undeclare()
     return 0
+
+
+def _serve_job(opened, session, keys: Keys, auth, args: WorkerArgs, stats: _Stats, run) -> None:
+    """Decode one opened job, run it, publish its results or its failure (with its cause)."""
+    if opened.sender and opened.role not in (ROLE_LEARNER, ROLE_DISPATCHER):
+        stats.refused_jobs += 1
+        stats.last_error = f"a job sealed by {opened.sender}, not a dispatcher: ignored"
+        return
+    job = None
+    try:
+        job = decode(opened.body, RolloutJob)
+        for result in run(job):
+            put_message(session, keys.results(), result, auth)
+    except Exception as exc:  # noqa: BLE001 - report the job, keep serving
+        cause = exc.cause if isinstance(exc, JobError) else CAUSE_WORKER
+        why = (
+            str(exc)
+            if isinstance(exc, (MessageError, JobError))
+            else f"{type(exc).__name__}: {exc}"
+        )
+        stats.errors, stats.last_error = stats.errors + 1, why[:300]
+        if job is None:
+            stats.refused_jobs += 1
+        else:
+            stats.failures[cause] += 1
+        what = f"job {job.job_id}" if job is not None else "a malformed job"
+        print(
+            f"navrl sim-worker {args.worker_id}: {what} failed ({cause}): {why}",
+            file=sys.stderr,
+            flush=True,
+        )
+        if job is not None:
+            failure = JobFailure(
+                job.job_id, job.iteration, job.seed, args.worker_id, why[:2000], cause
+            )
+            put_message(session, keys.failures(), failure, auth)
 
 
 def _pick(worker_id: str, servers: set[str]) -> str:

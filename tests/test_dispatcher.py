@@ -174,3 +174,75 @@ def test_waiting_jobs_are_routed_over_every_worker_that_joins_together():
         j.job_id: rendezvous_owner(j.scene_hash, {"w0", "w1"}) for j in jobs
     }
     assert {a.worker for a in sent} == {"w0", "w1"}
+
+
+def _caused(job: RolloutJob, worker: str, cause: str, error: str = "boom") -> JobFailure:
+    return JobFailure(job.job_id, job.iteration, job.seed, worker, error, cause)
+
+
+def test_infrastructure_failures_wait_with_backoff_and_are_never_attempts():
+    now = [0.0]
+    d = Dispatcher(
+        timeout_s=100.0, clock=lambda: now[0], max_attempts=1, infra_backoff_s=2.0,
+        infra_backoff_max_s=5.0, max_infra_retries=4,
+    )  # fmt: skip
+    d.worker_joined("w0")
+    job = _job(1, "a")
+    d.submit([job])
+    waits = []
+    for _ in range(4):  # an outage: every attempt fails on the inference server
+        assert d.on_failure(_caused(job, "w0", "infra", "no announced inference server")) == []
+        assert d.backing_off == 1 and d.owner_of(job.job_id) == ""
+        assert d.worker_joined("w1") == []  # a newcomer does not cut the backoff short
+        d.workers.discard("w1")
+        t0 = now[0]
+        while not (sent := d.check_timeouts()):
+            now[0] += 0.5
+        waits.append(now[0] - t0)
+        assert [a.worker for a in sent] == ["w0"]  # back to the scene's owner: not avoided
+    assert waits == [2.0, 4.0, 5.0, 5.0]  # doubled, capped at infra_backoff_max_s
+    assert not d.dropped and d.failures == 0 and d.infra_failures == 4
+    d.on_failure(_caused(job, "w0", "infra"))  # the fifth: over max_infra_retries
+    drop = d.dropped[job.job_id]
+    assert not drop.reported and "5 infrastructure failures (never the seed's)" in drop.reason
+
+
+def test_only_a_seed_failure_makes_a_dropped_job_reported():
+    for cause, reported in (("seed", True), ("worker", False)):
+        d = Dispatcher(max_attempts=1)
+        d.worker_joined("w0")
+        job = _job(1, "a")
+        d.submit([job])
+        assert d.on_failure(_caused(job, "w0", cause)) == []
+        assert d.dropped[job.job_id].reported is reported and d.failures == 1
+
+
+def test_a_timeout_while_no_server_was_up_is_an_infrastructure_retry():
+    now = [0.0]
+    d = Dispatcher(timeout_s=10.0, clock=lambda: now[0], max_attempts=1, infra_backoff_s=1.0)
+    d.worker_joined("w0")
+    job = _job(1, "a")
+    d.submit([job])
+    d.servers_up(True)
+    now[0] = 5.0
+    d.servers_up(False)  # the server went down while the job ran
+    now[0] = 11.0
+    d.servers_up(True)
+    assert d.check_timeouts() == [] and not d.dropped and d.infra_failures == 1
+    now[0] = 12.5
+    (again,) = d.check_timeouts()
+    now[0] = 30.0  # this time the servers stayed up: a failed attempt, dropped (max 1)
+    assert d.check_timeouts() == [] and d.dropped[job.job_id].reported is False
+    assert "no result within 10 s" in d.dropped[job.job_id].reason
+
+
+def test_a_job_without_any_worker_waits_without_using_its_attempts():
+    now = [0.0]
+    d = Dispatcher(timeout_s=10.0, clock=lambda: now[0], max_attempts=1)
+    job = _job(1, "a")
+    d.submit([job])
+    for t in (11.0, 22.0, 33.0):
+        now[0] = t
+        assert d.check_timeouts() == []
+    assert not d.dropped and d.infra_waits == 3
+    assert [a.worker for a in d.worker_joined("w0")] == ["w0"]

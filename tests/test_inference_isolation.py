@@ -239,10 +239,11 @@ def test_over_real_zenoh_a_bad_request_and_a_chunk_flood_leave_the_server_servin
     import time
 
     from inference_server.server import ServerArgs, main
+    from rl_service.envelope import FleetAuth
     from rl_service.keys import Keys
     from rl_service.messages import StatusRecord
     from rl_service.policy import save_policy
-    from rl_service.transport import free_port, open_session, put_message
+    from rl_service.transport import free_port, open_session, put_message, subscribe
 
     ckpt = tmp_path / "policy.safetensors"
     save_policy(policy, ckpt, "")
@@ -253,28 +254,36 @@ def test_over_real_zenoh_a_bad_request_and_a_chunk_flood_leave_the_server_servin
     records: queue.Queue = queue.Queue()
     stop = threading.Event()
 
+    auth = FleetAuth.from_config(cfg.transport, "learner/test")
+
     def status(pred, timeout=60.0) -> dict:
         deadline = time.monotonic() + timeout
         while True:
-            rec = decode(records.get(timeout=max(0.01, deadline - time.monotonic())), StatusRecord)
+            opened = records.get(timeout=max(0.01, deadline - time.monotonic()))
+            rec = decode(opened.body, StatusRecord)
             if pred(rec.metrics):
                 return rec.metrics
 
-    def ask(*requests) -> list[InferenceReply]:
-        pending = [client.get(keys.infer("s0"), payload=encode(q), timeout=60) for q in requests]
-        return [decode(bytes(next(iter(p)).ok.payload.to_bytes()), InferenceReply) for p in pending]
+    def ask(*requests) -> list[InferenceReply]:  # all sent before any reply is read
+        key = keys.infer("s0")
+        sealed = [auth.seal(key, encode(q)) for q in requests]
+        pending = [client.get(key, payload=data, timeout=60) for data in sealed]
+        out = []
+        for data, replies in zip(sealed, pending, strict=True):
+            reply = next(iter(replies)).ok
+            opened = auth.open(key, bytes(reply.payload.to_bytes()), bound_to=auth.mac_of(data))
+            out.append(decode(opened.body, InferenceReply))
+        return out
 
     def publish(chunks) -> None:
         for chunk in chunks:
-            put_message(client, keys.weights(), chunk)
+            put_message(client, keys.weights(), chunk, auth)
 
     with (
         open_session(cfg.transport, mode="router", listen=[ep], connect=[]),
         open_session(cfg.transport, mode="client", connect=[ep], listen=[]) as client,
     ):
-        client.declare_subscriber(
-            keys.status_all(), lambda smp: records.put(bytes(smp.payload.to_bytes()))
-        )
+        subscribe(client, keys.status_all(), auth, records.put)
         args = ServerArgs("s0", str(ckpt), (ep,), status_every_s=0.05)
         server = threading.Thread(target=main, args=(cfg, args, stop))
         server.start()
@@ -290,6 +299,11 @@ def test_over_real_zenoh_a_bad_request_and_a_chunk_flood_leave_the_server_servin
             publish(split_weights(b"signed, but not safetensors", 5, KEY))
             m = status(lambda m: m["weight_load_errors"] == 1)
             assert m["weight_rejections"] == 16 and m["policy_version"] == 0
+            # an unsealed request and an unsealed chunk are dropped before decoding, counted
+            assert not list(client.get(keys.infer("s0"), payload=encode(good), timeout=2))
+            client.put(keys.weights(), split_weights(_state_bytes(policy), 8, KEY)[0].encode())
+            m = status(lambda m: m["auth_refused_unsigned"] == 2)
+            assert m["weight_rejections"] == 16 and m["auth_refused"] == 2
             publish(split_weights(_state_bytes(policy), 7, KEY, chunk_bytes=2**18))
             status(lambda m: m["policy_version"] == 7)
             (again,) = ask(_request("g1", "wa", ["a0"], step=1, seed=3))

@@ -178,6 +178,7 @@ def test_registry_covers_every_message_class():
         "inference_request",
         "inference_reply",
         "weight_chunk",
+        "announcement",
         "status_record",
     }
     for kind, cls in MESSAGE_TYPES.items():

@@ -69,14 +69,14 @@ class StatusWatch:
     def __init__(self, ep: str) -> None:
         import queue as _queue
 
-        from rl_service.transport import open_session
+        from rl_service.envelope import FleetAuth
+        from rl_service.transport import open_session, subscribe
 
         self.q: _queue.Queue = _queue.Queue()
         cfg = load_config(None, SETS)
+        self.auth = FleetAuth(KEY.encode(), cfg.transport.namespace, "status/test")
         self.session = open_session(cfg.transport, mode="client", connect=[ep], listen=[])
-        self.sub = self.session.declare_subscriber(
-            "navrl/status/**", lambda smp: self.q.put(bytes(smp.payload.to_bytes()))
-        )
+        self.sub = subscribe(self.session, "navrl/status/**", self.auth, self.q.put)
 
     def wait(self, pred, timeout: float):
         from rl_service.messages import StatusRecord, decode
@@ -86,7 +86,7 @@ class StatusWatch:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise TimeoutError("no matching status record")
-            rec = decode(self.q.get(timeout=left), StatusRecord)
+            rec = decode(self.q.get(timeout=left).body, StatusRecord)
             if pred(rec):
                 return rec
 

@@ -46,8 +46,9 @@ def _add_all(asm, chunks):
 
 
 def test_chunk_mac_matches_hmac_computed_directly():
-    # The MAC input is msgpack([tag, [[field, value] for every field but hmac and data],
-    # sha256(data)]) under HMAC-SHA256 with the fleet key.
+    # The MAC input is msgpack([tag, [[field, value] for every field but hmac and data, in
+    # field order: the run id and epoch of the weights too], sha256(data)]) under
+    # HMAC-SHA256 with the fleet key.
     chunk = _chunks(version=7)[4]
     header = [
         ["version", 7],
@@ -55,6 +56,8 @@ def test_chunk_mac_matches_hmac_computed_directly():
         ["num_chunks", 11],
         ["total_bytes", len(PAYLOAD)],
         ["sha256", hashlib.sha256(PAYLOAD).hexdigest()],
+        ["run_id", ""],
+        ["epoch", 0],
     ]
     signed = msgpack.packb(
         [b"navrl weight chunk v1", header, hashlib.sha256(PAYLOAD[4000:5000]).digest()],

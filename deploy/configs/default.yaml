@@ -21,8 +21,33 @@ transport:  # Zenoh session settings.
   listen: []  # unitless
   # Multicast discovery; off so only explicit endpoints are used.
   multicast_scouting: false  # unitless
-  # Env var with the HMAC key for weights.
+  # Env var with the fleet key: it seals every fleet message and signs the weights.
   shared_key_env: NAVRL_FLEET_KEY  # unitless
+  # Seal every fleet message in an authenticated envelope (MAC under the fleet key over its
+  # bytes, key and run id); false only to benchmark without it: any process on the network can
+  # then forge jobs, results and status.
+  authenticate: true  # unitless
+  # Run id bound into every message MAC; messages of another run id do not open, even under
+  # the same key. '' = the namespace.
+  run_id: ''  # unitless
+  # A message sealed further than this from the receiver's clock is refused (clock skew plus
+  # delivery delay); within it a replay is refused by sender sequence.
+  replay_window_s: 120.0  # s
+  # Period of each process's signed announcement (membership).
+  announce_every_s: 1.0  # s
+  # A process whose last signed announcement is older than this, or whose liveliness token
+  # vanished, is no member (a token alone never makes one).
+  member_timeout_s: 10.0  # s
+  # PEM file of the CA that signs the routers' and clients' certificates (tls/ endpoints;
+  # deploy/README.md); '' = no TLS settings.
+  tls_root_ca: ''  # unitless
+  # PEM certificate this process presents on tls/ links (listen and connect).
+  tls_certificate: ''  # unitless
+  # PEM private key of tls_certificate.
+  tls_private_key: ''  # unitless
+  # Mutual TLS: a listener refuses a peer without a certificate of tls_root_ca, and a client
+  # presents its own.
+  tls_mutual: true  # unitless
 
 tokens:  # The 5-token decision interface.
   # Pointing-grid rows H_g; the paper gives no value.
@@ -182,6 +207,9 @@ inference:  # Inference server.
   # Verified weight chunks a server holds for unfinished versions (memory at most this x
   # max_weight_chunk_bytes); a version of more chunks is refused.
   max_weight_chunks_in_flight: 512  # count
+  # Longest a simulator worker waits for an announced inference server and for its reply; then
+  # the job fails as an infrastructure failure (retried with backoff, never the seed's fault).
+  request_timeout_s: 60.0  # s
   # Unfinished weight versions a server assembles at once; a new one evicts the one that
   # gained a chunk least recently.
   max_weight_versions_in_flight: 2  # count
@@ -287,9 +315,21 @@ learner:  # GRPO learner.
   seed: 0  # unitless
   # A rollout job not back this long after dispatch is sent again.
   job_timeout_s: 300.0  # s
-  # Failed attempts (a worker's failure report or a timeout) after which a job is dropped from
-  # its iteration; a seed dropped after a reported failure is not drawn again.
+  # Failed attempts (a worker's report of a seed or worker failure, or a timeout while
+  # inference servers were up) after which a job is dropped from its iteration; a seed dropped
+  # after a failure of its own is not drawn again.
   max_job_attempts: 3  # count
+  # Wait before resending a job after an infrastructure failure (no inference server, a server
+  # error, a timeout while none was up); doubled per retry. Never an attempt of the seed.
+  infra_backoff_s: 2.0  # s
+  # Longest wait between infrastructure retries of a job.
+  infra_backoff_max_s: 60.0  # s
+  # Infrastructure retries after which a job is dropped from its iteration (its seed is never
+  # quarantined for them).
+  max_infra_retries: 30  # count
+  # Least time between republishing the current weights to an announced inference server that
+  # serves another (run, epoch, version).
+  republish_every_s: 5.0  # s
 
 fleet:  # Processes to launch.
   # Simulator worker processes.
@@ -306,3 +346,6 @@ fleet:  # Processes to launch.
   tokenizer: ''  # unitless
   # Episode pool file (navrl pool).
   pool: ''  # unitless
+  # Largest group a simulator worker runs (a job's group_size and its members; each member is
+  # a simulator kept resident): a larger job is refused.
+  max_group_size: 16  # count
