@@ -1,14 +1,22 @@
 # navrl up deploy/configs/two_host_a.yaml
 #
-# Host A of a two-host fleet (see deploy/README.md): router on all interfaces, learner,
-# one inference server and two workers here; host B adds workers through its own router.
+# Host A (10.0.0.1) of a two-host fleet (see deploy/README.md): the learner, one inference
+# server and two workers here; host B adds workers through its own router (two_host_b.yaml).
+# Every zenoh link is mutual TLS: this host's router listens on a tls/ endpoint that B's
+# router connects to, and the local processes connect to it the same way, each presenting
+# this host's certificate (make them first: deploy/zenoh/make_certs.sh deploy/certs hosta
+# 10.0.0.1). Every message is also sealed under the fleet key ($NAVRL_FLEET_KEY, the same on
+# both hosts).
 fleet:
   num_sim_workers: 2
   num_infer_servers: 1
   run_dir: runs/rl
-  router: tcp/0.0.0.0:7447
+  router: tls/10.0.0.1:7447
   sft_checkpoint: runs/rl/sft.safetensors
   tokenizer: runs/rl/rvq.safetensors
   pool: runs/rl/pool.json
 transport:
-  connect: ["tcp/127.0.0.1:7447"]
+  connect: ["tls/10.0.0.1:7447"]
+  tls_root_ca: deploy/certs/ca.pem
+  tls_certificate: deploy/certs/hosta.pem
+  tls_private_key: deploy/certs/hosta.key
