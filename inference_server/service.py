@@ -430,6 +430,8 @@ class InferenceService:
                     tokens=out_tokens[i],
                     logprobs=out_lp[i],
                     error="",
+                    run_id=self.served_run,
+                    epoch=self.served_epoch,
                 ),
             )
             for i, req in work

@@ -26,6 +26,7 @@ Offers:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -228,6 +229,9 @@ class _Fleet:
             infra_backoff_max_s=lc.infra_backoff_max_s,
             max_infra_retries=lc.max_infra_retries,
         )
+        run_id, epoch, _ = self.current()
+        if run_id:  # only weights of this run and epoch may act in these rollouts
+            jobs = [dataclasses.replace(j, run_id=run_id, epoch=epoch) for j in jobs]
         pending = list(disp.submit(jobs))
         got: list[RolloutResult] = []
         known: dict[str, int] = {}  # member -> its generation when it joined this dispatcher

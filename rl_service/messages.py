@@ -191,6 +191,10 @@ class RolloutJob(Message, kind="rollout_job"):
     # worker whose tokenizer has another refuses the job (JobFailure) instead of decoding
     # the policy's codes to other waypoints
     codebook_hash: str = str_field(pattern=f"(?:{_HEX64})?", default="")
+    # the learner run and epoch whose weights must act ("" = unchecked): a worker queries
+    # only servers announcing them and refuses replies of other weights (an infra failure)
+    run_id: str = str_field(pattern=_RUN_ID, default="")
+    epoch: int = int_field(low=0, default=0)
 
     def _check(self) -> None:
         g = self.group_indices
@@ -302,6 +306,8 @@ class InferenceReply(Message, kind="inference_reply"):
     tokens: np.ndarray = array_field("int32", ("B", 5), low=-1)  # [B, 5] int32 token ids
     logprobs: np.ndarray = array_field("float32", ("B", 5), high=0)  # [B, 5] float32 nats
     error: str = str_field(default="")  # "" on success, else what went wrong
+    run_id: str = str_field(pattern=_RUN_ID, default="")  # of the weights ("" a checkpoint's)
+    epoch: int = int_field(low=0, default=0)  # of the weights, with run_id and policy_version
 
     @classmethod
     def failure(cls, request_id: str, error: str, policy_version: int = 0) -> "InferenceReply":

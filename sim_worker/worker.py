@@ -2,21 +2,22 @@
 
 The worker declares ``<ns>/alive/sim_worker/<id>`` and announces itself (signed, from a
 background thread, :class:`~rl_service.membership.Announcer`), takes :class:`RolloutJob`
-messages on its jobs key (sealed by the learner; anything that does not open under the
-fleet key is dropped and counted on status), makes the job's scene resident (a scene switch
-is counted), resets the G episodes of the seed, and steps them in lockstep: each step sends
-ONE batched :class:`InferenceRequest` (the newest frame of every running episode; the
-instruction only on step 0) to an announced, live inference server (a liveliness token
-alone is not one), decodes the returned RVQ codes to waypoints, executes them, and finally
-publishes one :class:`RolloutResult` per episode. A job it cannot run is answered with a
-:class:`JobFailure` naming the cause and whose fault it is (``cause``): ``seed`` for the
-simulator's errors on that seed (an unknown scene, a failing reset or step), ``infra`` for
-inference (no announced server within ``inference.request_timeout_s``, a timeout, an error
-reply), ``worker`` for what this worker cannot run (a codebook other than its tokenizer's,
-a group over ``fleet.max_group_size``); then it takes the next job. Callbacks only check
-and enqueue; SIGINT / SIGTERM stop it between jobs. ``sim.simulator`` picks the
-:class:`~rl_service.interfaces.SceneSimulator` it drives (``mujoco``: the three tasks;
-``probe``: the known-answer probe task of ``navrl bench learn``).
+messages on its jobs key (sealed by the learner; anything that does not open under the fleet
+key is dropped and counted on status), makes the job's scene resident (a scene switch is
+counted), resets the G episodes of the seed, and steps them in lockstep: each step sends ONE
+batched :class:`InferenceRequest` (the newest frame of every running episode; the
+instruction only on step 0) to an announced, live inference server (a liveliness token alone
+is not one) that serves the weights of the job's run and epoch, decodes the returned RVQ
+codes to waypoints, executes them, and finally publishes one :class:`RolloutResult` per
+episode. A job it cannot run is answered with a :class:`JobFailure` naming the cause and
+whose fault it is (``cause``): ``seed`` for the simulator's errors on that seed (an unknown
+scene, a failing reset or step), ``infra`` for inference (no announced server within
+``inference.request_timeout_s``, a timeout, an error reply), ``worker`` for what this worker
+cannot run (a codebook other than its tokenizer's, a group over ``fleet.max_group_size``);
+then it takes the next job. Callbacks only check and enqueue; SIGINT / SIGTERM stop it
+between jobs. ``sim.simulator`` picks the :class:`~rl_service.interfaces.SceneSimulator` it
+drives (``mujoco``: the three tasks; ``probe``: the known-answer probe task of ``navrl bench
+learn``).
 
 Offers:
     main, WorkerArgs, run_job, simulator_factory, JobError.
@@ -275,18 +276,39 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
         )
 
         timeout_s = args.infer_timeout_s or cfg.inference.request_timeout_s
+        want: list = [None]  # (run id, epoch) whose weights the running job needs, or None
+
+        def serving() -> set[str]:
+            """Announced servers serving the weights the running job needs."""
+            live = servers.members()
+            if want[0] is None:
+                return live
+            return {
+                s
+                for s in live
+                if (a := servers.announcement(s)) is not None and (a.run_id, a.epoch) == want[0]
+            }
 
         def infer_rv(req: InferenceRequest):
             deadline = time.monotonic() + timeout_s
-            while not (live := servers.members()) and time.monotonic() < deadline:
+            while not (live := serving()) and time.monotonic() < deadline:
                 if stop.wait(0.05):
                     break
             if not live:
-                raise TimeoutError(f"no announced inference server within {timeout_s:g} s")
+                what = f" serving run {want[0][0]} epoch {want[0][1]}" if want[0] else ""
+                raise TimeoutError(f"no announced inference server{what} within {timeout_s:g} s")
             server = _pick(args.worker_id, live)
-            return query_message(session, keys.infer(server), req, auth, timeout_s)
+            reply = query_message(session, keys.infer(server), req, auth, timeout_s)
+            if reply.ok and want[0] is not None and (reply.run_id, reply.epoch) != want[0]:
+                raise MessageError(
+                    "epoch",
+                    f"expected weights of run {want[0][0]} epoch {want[0][1]}, got run "
+                    f"{reply.run_id!r} epoch {reply.epoch} from {server}",
+                )
+            return reply
 
         def run(job: RolloutJob) -> list[RolloutResult]:
+            want[0] = (job.run_id, job.epoch) if job.run_id else None
             return run_job(
                 job, sims, infer_rv, tokenizer, vocab, args.worker_id, stats, make_sim,
                 cfg.fleet.max_group_size,

@@ -140,7 +140,7 @@ class Attacker:
         reply = message(
             "inference_reply", request_id=rid, policy_version=10**6,
             tokens=array(np.zeros((n, 5), np.int32)), logprobs=array(np.zeros((n, 5), np.float32)),
-            error="",
+            error="", run_id="evil", epoch=10**6,
         )  # fmt: skip
         variants = (reply, _forged_envelope(reply, str(query.key_expr), "infer_server/s0", 1))
         with query:
@@ -170,7 +170,8 @@ class Attacker:
             job = message(
                 "rollout_job", job_id=f"evil-{w}", iteration=0, seed=7, task="objectnav",
                 scene_id=scene, scene_hash="0" * 16, group_size=2, group_indices=[0, 1],
-                policy_version=0, prefix_len=3, sample=True, codebook_hash="",
+                policy_version=0, prefix_len=3, sample=True, codebook_hash="", run_id="",
+                epoch=0,
             )  # fmt: skip
             self._variants(f"{NS}/jobs/{w}", job, "rollout_job", "learner/learner0")
         for job_id, it, seed in jobs:

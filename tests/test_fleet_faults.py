@@ -185,7 +185,7 @@ def _insider_oversize(fleet: Fleet) -> str:
     job = message(
         "rollout_job", job_id="insider-oversize", iteration=0, seed=7, task="objectnav",
         scene_id=SCENES[0], scene_hash="0" * 16, group_size=64, group_indices=list(range(64)),
-        policy_version=0, prefix_len=3, sample=True, codebook_hash="",
+        policy_version=0, prefix_len=3, sample=True, codebook_hash="", run_id="", epoch=0,
     )  # fmt: skip
     fleet.session.put("navrl/jobs/w0", seal(KEY.encode(), "navrl", "navrl/jobs/w0",
                                             "dispatcher/insider", job, 1))  # fmt: skip
@@ -217,14 +217,15 @@ def test_forgeries_replays_fake_tokens_and_oversize_inputs_leave_the_run_intact(
         for w in ("w0", "w1"):
             fleet.worker(w)
         learner = fleet.learner(run, 2)
-        rounds = 0
-        while learner.poll() is None:
-            if rounds < 3:
+        rounds, last = 0, 0.0
+        while learner.poll() is None:  # attack while rollouts are under way (jobs seen)
+            if attacker.job_ids and rounds < 4 and time.monotonic() - last > 2.0:
                 attacker.forge_everything()
                 attacker.replay_everything()
-                rounds += 1
-            time.sleep(0.5)
+                rounds, last = rounds + 1, time.monotonic()
+            time.sleep(0.2)
         assert learner.returncode == 0, fleet.log("learner")
+        assert rounds >= 1  # at least one round landed mid-run
         error = _insider_oversize(fleet)
         assert "expected at most inference.max_batch = 64 episodes per request, got 65" in error
         fleet.wait_status(lambda pid, m: pid == "w0" and m["failed_worker"] >= 1, 30)

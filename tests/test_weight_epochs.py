@@ -107,3 +107,24 @@ def test_start_epoch_makes_a_run_id_once_and_counts_starts(tmp_path):
     other = tmp_path / "other"
     other.mkdir()
     assert start_epoch(other, None)[0] != run_id  # a new run folder is a new run
+
+
+def test_replies_name_the_run_and_epoch_of_the_weights_that_made_them(policy):
+    import numpy as np
+
+    from rl_service.messages import InferenceReply, InferenceRequest, decode, encode
+
+    service = InferenceService(policy, KEY)
+    request = InferenceRequest(
+        request_id="r", worker_id="w", episode_ids=("e",), step_index=np.zeros(1, np.int32),
+        frames=np.zeros((1, 96, 96, 3), np.uint8), instructions=("go",), prefix_len=3,
+        sample=False, finished_episodes=(),
+    )  # fmt: skip
+    (before,) = [decode(r, InferenceReply) for r in service.handle([encode(request)])]
+    assert (before.run_id, before.epoch, before.policy_version) == ("", 0, 0)
+    assert _send(service, _payload(policy), 6, "runA", 2)
+    again = InferenceRequest(**{**{f: getattr(request, f) for f in (
+        "worker_id", "step_index", "frames", "instructions", "prefix_len", "sample",
+        "finished_episodes")}, "request_id": "r2", "episode_ids": ("e2",)})  # fmt: skip
+    (after,) = [decode(r, InferenceReply) for r in service.handle([encode(again)])]
+    assert (after.run_id, after.epoch, after.policy_version) == ("runA", 2, 6)
