@@ -1,13 +1,19 @@
 """``navrl bench e2e``: the fleet over zenoh against a single-process vector-env baseline.
 
-Fleet: a router, 2 simulator workers and 1 inference server as separate processes; the
-bench acts as the learner's dispatcher and sends rollout jobs (G rollouts each) and counts
-decisions per second until every result is back. Baseline, in the same run: the same
-simulators in ``gymnasium.vector.AsyncVectorEnv`` (2 G envs, one subprocess each) with the
-same policy called once per step on the whole batch. Also measured alone, in the same run:
-the per-decision CPU cost of the simulator, of inference at the fleet's batch size, and of
-the zenoh round trip, giving the bound ``cores / (sim + infer + transport)``. The report
-names the bottleneck and the inference batch-size distribution.
+Fleet: a router, 2 simulator workers and 1 inference server as separate processes; the bench
+acts as the learner's dispatcher and sends rollout jobs (G rollouts each) and counts
+decisions per second until every result is back. The fleet runs four times in the same run,
+with every message sealed in the authenticated envelope (``transport.authenticate``, the
+default) and without, side by side in the order on, off, off, on (throughput and the fleet's
+CPU seconds per decision, the better of two each: other load on the machine only slows a
+run); and the envelope's own cost is measured alone: seal and open of each message kind at
+the bench's sizes, per message and per decision, as a share of the per-decision time.
+Baseline, in the same run: the same simulators in ``gymnasium.vector.AsyncVectorEnv`` (2 G
+envs, one subprocess each) with the same policy called once per step on the whole batch.
+Also measured alone, in the same run: the per-decision CPU cost of the simulator, of
+inference at the fleet's batch size, and of the zenoh round trip, giving the bound ``cores /
+(sim + infer + transport)``. The report names the bottleneck and the inference batch-size
+distribution.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import secrets
 import subprocess
 import sys
 import tempfile
@@ -26,12 +33,22 @@ import numpy as np
 import torch
 
 from rl_service.config import NavrlConfig
-from rl_service.keys import Keys
-from rl_service.messages import RolloutJob, RolloutResult, StatusRecord, decode
+from rl_service.envelope import FleetAuth
+from rl_service.keys import ROLE_DISPATCHER, ROLE_INFER, ROLE_SIM_WORKER, Keys
+from rl_service.membership import Membership
+from rl_service.messages import (
+    InferenceReply,
+    InferenceRequest,
+    RolloutJob,
+    RolloutResult,
+    StatusRecord,
+    decode,
+    encode,
+)
 from rl_service.policy import EpisodeInput, NavVLM, TorchPolicy, save_policy
 from rl_service.rvq import RVQTokenizer
 from rl_service.tokens import Vocabulary
-from rl_service.transport import free_port, open_session, put_message
+from rl_service.transport import free_port, open_session, put_message, subscribe
 
 SCENES = (
     "apartment-train-0000",
@@ -57,12 +74,23 @@ def _assets(cfg: NavrlConfig, d: Path) -> tuple[Path, Path]:
     return d / "policy.safetensors", d / "rvq.safetensors"
 
 
-def _fleet(cfg, sets, ckpt, tok, jobs_n: int, group: int, task: str, d: Path) -> dict[str, Any]:
+def _fleet(
+    cfg, sets, ckpt, tok, jobs_n: int, group: int, task: str, d: Path, authenticate: bool = True
+) -> dict[str, Any]:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
+    key = secrets.token_hex(32)
     env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
+    env[cfg.transport.shared_key_env] = key
     base = [sys.executable, "-m", "rl_service.cli"]
+    sets = [*sets, f"transport.authenticate={str(authenticate).lower()}"]
     setargs = [x for s in sets for x in ("--set", s)]
+    auth = (
+        FleetAuth(key.encode(), cfg.transport.run_id or cfg.transport.namespace,
+                  f"{ROLE_DISPATCHER}/bench", cfg.transport.replay_window_s)
+        if authenticate
+        else None
+    )  # fmt: skip
     procs = [
         subprocess.Popen(
             [*base, "router", "--listen", ep, *setargs],
@@ -73,7 +101,7 @@ def _fleet(cfg, sets, ckpt, tok, jobs_n: int, group: int, task: str, d: Path) ->
         )
     ]
     procs[0].stdout.readline()  # "listening"
-    logs = open(d / "fleet.log", "w")
+    logs = open(d / f"fleet-{'auth' if authenticate else 'plain'}.log", "w")
     procs.append(
         subprocess.Popen(
             [
@@ -114,17 +142,19 @@ def _fleet(cfg, sets, ckpt, tok, jobs_n: int, group: int, task: str, d: Path) ->
     keys = Keys(cfg.transport.namespace)
     results: queue.Queue = queue.Queue()
     statuses: dict[str, StatusRecord] = {}
-    alive: queue.Queue = queue.Queue()
+    workers_m = Membership(keys, ROLE_SIM_WORKER, cfg.transport.member_timeout_s)
+    servers_m = Membership(keys, ROLE_INFER, cfg.transport.member_timeout_s)
     try:
         with open_session(cfg.transport, mode="client", connect=[ep], listen=[]) as s:
-            s.declare_subscriber(keys.results(), lambda m: results.put(bytes(m.payload.to_bytes())))
-            s.declare_subscriber(keys.status_all(), lambda m: _keep_status(statuses, m))
-            s.liveliness().declare_subscriber(
-                keys.alive_all(), lambda m: alive.put(str(m.key_expr)), history=True
-            )
-            seen: set[str] = set()
-            while len(seen) < 3:  # both workers and the server announced themselves
-                seen.add(alive.get(timeout=120))
+            subscribe(s, keys.results(), auth, lambda o: results.put(o.body))
+            subscribe(s, keys.status_all(), auth, lambda o: _keep_status(statuses, o.body))
+            workers_m.attach(s, auth)
+            servers_m.attach(s, auth)
+            deadline = time.monotonic() + 120
+            while len(workers_m.members()) < 2 or not servers_m.members():  # all announced
+                if time.monotonic() > deadline:
+                    raise TimeoutError("the fleet did not announce itself within 120 s")
+                time.sleep(0.1)
             from learner.dispatcher import rendezvous_owner
 
             workers = {"w0", "w1"}
@@ -153,15 +183,16 @@ def _fleet(cfg, sets, ckpt, tok, jobs_n: int, group: int, task: str, d: Path) ->
 
             def run_jobs(ks: list[int]) -> list[RolloutResult]:
                 for k in ks:
-                    put_message(s, keys.jobs(rendezvous_owner(scenes[k % 2], workers)), job(k))
+                    owner = rendezvous_owner(scenes[k % 2], workers)
+                    put_message(s, keys.jobs(owner), job(k), auth)
                 return [
                     decode(results.get(timeout=600), RolloutResult) for _ in range(len(ks) * group)
                 ]
 
             run_jobs([-2, -1])  # warm-up, not timed: scene builds, first model calls
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), _cpu_s(procs)
             got = run_jobs(list(range(jobs_n)))
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, _cpu_s(procs) - cpu0
             time.sleep(2.5)  # one status period, so the server's last counters arrive
     finally:
         for p in procs:
@@ -172,9 +203,11 @@ def _fleet(cfg, sets, ckpt, tok, jobs_n: int, group: int, task: str, d: Path) ->
     decisions = sum(len(r.events) for r in got)
     server = statuses.get("s0")
     return {
+        "authenticated": authenticate,
         "decisions": decisions,
         "wall_s": wall,
         "decisions_per_s": decisions / wall,
+        "fleet_cpu_s_per_decision": cpu / decisions,  # all fleet processes, user + system
         "episodes": len(got),
         "scenes": scenes,
         "server_batch": {
@@ -185,12 +218,77 @@ def _fleet(cfg, sets, ckpt, tok, jobs_n: int, group: int, task: str, d: Path) ->
     }
 
 
-def _keep_status(store: dict, sample) -> None:
+def _cpu_s(procs: list[subprocess.Popen]) -> float:
+    """CPU seconds (user + system) the processes used so far (Linux ``/proc``; 0 elsewhere).
+
+    Less sensitive than throughput to what else the machine runs.
+    """
+    total = 0.0
+    for p in procs:
+        try:
+            fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+    return total
+
+
+def _best(runs: list[dict], authenticated: bool, key: str, pick) -> float:
+    """The least disturbed of the runs of one mode (``pick``: max throughput, min CPU)."""
+    return pick(r[key] for r in runs if r["authenticated"] == authenticated)
+
+
+def _keep_status(store: dict, body: bytes) -> None:
     try:
-        rec = decode(bytes(sample.payload.to_bytes()), StatusRecord)
+        rec = decode(body, StatusRecord)
         store[rec.process_id] = rec
     except ValueError:
         pass
+
+
+def _auth_cost(cfg: NavrlConfig, group: int, steps: int, reps: int = 200) -> dict[str, Any]:
+    """Seal + open (wall seconds) of each message kind at the bench's sizes, measured alone.
+
+    Per decision: one request and one reply per lockstep step carry ``group`` decisions,
+    and each episode's result (``steps`` decisions of frames) is sealed and opened once.
+    """
+    h, w = cfg.sim.image_height, cfg.sim.image_width
+    rng = np.random.default_rng(0)
+    request = InferenceRequest(
+        request_id="r" * 32,
+        worker_id="w0",
+        episode_ids=tuple(f"w0-abcdef01-{g}" for g in range(group)),
+        step_index=np.ones(group, np.int32),
+        frames=rng.integers(0, 256, (group, h, w, 3), dtype=np.uint8),
+        instructions=("",) * group,
+        prefix_len=3,
+        sample=True,
+        finished_episodes=(),
+    )
+    reply = InferenceReply(
+        "r" * 32, 3, np.ones((group, 5), np.int32), np.full((group, 5), -1.0, np.float32), ""
+    )
+    result = RolloutResult(
+        job_id="it0-0-7", iteration=0, seed=7, group_index=0, worker_id="w0", task="vln",
+        scene_hash="0" * 16, instruction="go to the chair", tokens=np.ones((steps, 5), np.int32),
+        logprobs=np.full((steps, 5), -1.0, np.float32),
+        policy_versions=np.zeros(steps, np.int64), events=np.zeros(steps, np.uint8),
+        frames=rng.integers(0, 256, (steps, h, w, 3), dtype=np.uint8), metrics={"sr": 1.0},
+        reward=1.0, reward_terms={"r": 1.0}, success=True,
+    )  # fmt: skip
+    key = b"bench key"
+    sender = FleetAuth(key, "navrl", "sim_worker/w0", clock=time.time)
+    out: dict[str, Any] = {}
+    for name, msg in (("request", request), ("reply", reply), ("result", result)):
+        body = encode(msg)
+        receiver = FleetAuth(key, "navrl", "infer_server/s0")
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            receiver.open("navrl/k", sender.seal("navrl/k", body))
+        out[f"{name}_bytes"] = len(body)
+        out[f"{name}_s"] = (time.perf_counter() - t0) / reps
+    out["per_decision_s"] = (out["request_s"] + out["reply_s"]) / group + out["result_s"] / steps
+    return out
 
 
 def _baseline(
@@ -307,9 +405,16 @@ def run(
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         ckpt, tok = _assets(cfg, d)
-        fleet = _fleet(cfg, sets, ckpt, tok, jobs, group, task, d)
+        # on, off, off, on: neither mode gets only the quiet or only the busy part of the run
+        runs = [
+            _fleet(cfg, sets, ckpt, tok, jobs, group, task, d, authenticate=on)
+            for on in (True, False, False, True)
+        ]
+        fleet, plain = runs[0], runs[1]
         base = _baseline(cfg, ckpt, tok, 2 * group, task, fleet["decisions"], fleet["scenes"])
         alone = _alone(cfg, ckpt, tok, group, task)
+    steps = max(1, round(fleet["decisions"] / max(1, fleet["episodes"])))
+    auth = _auth_cost(cfg, group, steps)
     cores = os.cpu_count() or 1
     per = alone["sim_s"] + alone["infer_s"] + alone["transport_s"]
     bound = cores / per
@@ -325,6 +430,21 @@ def run(
         "jobs": jobs,
         "cores": cores,
         "fleet": fleet,
+        "fleet_unauthenticated": plain,
+        "authentication": {
+            "seal_open_s": auth,
+            "per_decision_s": auth["per_decision_s"],
+            "share_of_fleet_decision_time": auth["per_decision_s"] * fleet["decisions_per_s"],
+            "share_of_cpu_decision_cost": auth["per_decision_s"] / per,
+            "fleet_runs": [
+                {k: r[k] for k in ("authenticated", "decisions_per_s", "fleet_cpu_s_per_decision")}
+                for r in runs
+            ],
+            "fleet_on_vs_off": _best(runs, True, "decisions_per_s", max)
+            / _best(runs, False, "decisions_per_s", max),
+            "fleet_cpu_on_vs_off": _best(runs, True, "fleet_cpu_s_per_decision", min)
+            / _best(runs, False, "fleet_cpu_s_per_decision", min),
+        },
         "baseline_async_vector_env": base,
         "fleet_vs_baseline": fleet["decisions_per_s"] / base["decisions_per_s"],
         "cpu_cost_per_decision_s": parts,
