@@ -203,6 +203,19 @@ class _Fleet:
         for topic, cls in ((keys.results(), RolloutResult), (keys.failures(), JobFailure)):
             subscribe(session, topic, auth, lambda o, cls=cls: self.results.put((cls, o)))
 
+    def settle(self, grace_s: float) -> None:
+        """Wait (at most ``grace_s``) until workers are members and every token announced.
+
+        Called once at start, so the first jobs are routed over all the workers already
+        up, not all sent to the first one whose announcement happened to arrive; a token
+        that never announces (a fake), or no worker at all, costs this wait once.
+        """
+        deadline = time.monotonic() + grace_s
+        while time.monotonic() < deadline and not self.stop.is_set():
+            if self.workers.members() and not self.workers.unannounced:
+                return
+            time.sleep(0.05)
+
     def published(self) -> None:
         """The weights went out now (the republish timer starts over)."""
         self._published = time.monotonic()
@@ -425,6 +438,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
         fleet = _Fleet(session, keys, cfg, stop, auth, served, publish_weights)
         publish_weights()  # every start: the servers follow this run and epoch from now on
         fleet.published()
+        fleet.settle(2 * cfg.transport.announce_every_s + 0.5)
         it = start_it
         while it < total and not stop.is_set():
             t_start = time.perf_counter()

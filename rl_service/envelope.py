@@ -207,11 +207,11 @@ def fleet_key(env_name: str) -> bytes:
     """The fleet key from environment variable ``env_name``.
 
     Raises:
-        RuntimeError: The variable is unset or empty.
+        ValueError: The variable is unset or empty (``navrl`` prints it as an error).
     """
     key = os.environ.get(env_name, "").encode()
     if not key:
-        raise RuntimeError(
+        raise ValueError(
             f"environment variable {env_name} (the fleet key) is not set: fleet messages are "
             "sealed and checked under it (set transport.authenticate=false only for a "
             "benchmark without authentication)"
@@ -279,7 +279,7 @@ class FleetAuth:
         """The process's auth for a ``transport`` config section; None when it is off.
 
         Raises:
-            RuntimeError: ``transport.authenticate`` is on and the fleet key is not set.
+            ValueError: ``transport.authenticate`` is on and the fleet key is not set.
         """
         if not transport.authenticate:
             return None

@@ -181,9 +181,9 @@ def test_replay_guard_is_bounded_and_eviction_never_reopens_a_replay():
 def test_from_config_reads_the_key_and_is_none_when_off(monkeypatch):
     cfg = load_config(None, ["transport.namespace=lab/run7"])
     monkeypatch.delenv("NAVRL_FLEET_KEY", raising=False)
-    with pytest.raises(RuntimeError, match="NAVRL_FLEET_KEY"):
+    with pytest.raises(ValueError, match="NAVRL_FLEET_KEY"):
         FleetAuth.from_config(cfg.transport, "learner/l0")
-    with pytest.raises(RuntimeError, match="not set"):
+    with pytest.raises(ValueError, match="not set"):
         fleet_key("NAVRL_FLEET_KEY")
     monkeypatch.setenv("NAVRL_FLEET_KEY", "k")
     auth = FleetAuth.from_config(cfg.transport, "learner/l0")

@@ -155,3 +155,15 @@ def test_distinct_topics_never_intersect():
     for i, a in enumerate(concrete):
         for b in concrete[i + 1 :]:
             assert not K(a).intersects(K(b)), (a, b)
+
+
+def test_announcement_keys():
+    k = Keys("ns")
+    assert k.announce(ROLE_SIM_WORKER, "w0") == "ns/announce/sim_worker/w0"
+    assert k.announce_all() == "ns/announce/**"
+    assert k.announce_all(ROLE_INFER) == "ns/announce/infer_server/*"
+    assert k.parse_announce(k.announce(ROLE_LEARNER, "l0")) == (ROLE_LEARNER, "l0")
+    with pytest.raises(ValueError, match="announce"):
+        k.parse_announce(k.alive(ROLE_LEARNER, "l0"))
+    with pytest.raises(ValueError, match="id"):
+        k.announce(ROLE_LEARNER, "a/b")
