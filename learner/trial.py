@@ -398,13 +398,12 @@ def run_trial(
         **{a: r / "policy_latest.safetensors" for a, r in runs.items()},
     }
     modes = ["greedy", *(f"sample{k}" for k in range(samples))]
-    evals = {
-        arm: {
-            mode: _evaluate(cfg, arm, ckpts[arm], tokenizer, out, mode, episodes, scenes, workers)
-            for mode in modes
-        }
-        for arm in ARMS
-    }
+    evals: dict[str, dict[str, dict]] = {arm: {} for arm in ARMS}
+    for mode in modes:  # mode by mode, every arm: a cut-short trial still pairs its arms
+        for arm in ARMS:
+            evals[arm][mode] = _evaluate(
+                cfg, arm, ckpts[arm], tokenizer, out, mode, episodes, scenes, workers
+            )
     report = analyse(evals)
     g = cfg.learner.grpo
     report["title"] = (

@@ -311,8 +311,14 @@ def _cmd_probe_grad(args: argparse.Namespace) -> int:
 
 
 def _cmd_trial(args: argparse.Namespace) -> int:
+    import signal
+
     from learner.trial import run_trial
 
+    def stop(*_):  # SIGTERM as Ctrl-C: the running fleet is shut down on the way out
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
     cfg = load_config(args.config, args.overrides)
     report = run_trial(
         cfg, args.checkpoint, args.tokenizer, args.pool, args.out, args.episodes,
