@@ -119,9 +119,19 @@ class EpisodeCache:
             del self.entries[k]
         return len(stale)
 
-    def evict(self, episode_ids, now: float) -> int:
-        """Drop finished episodes and those unused for ``timeout_s``; returns how many went."""
-        gone = [e for e in episode_ids if self.entries.pop(e, None) is not None]
+    def evict(self, episode_ids, now: float, worker: str | None = None) -> int:
+        """Drop finished episodes and those unused for ``timeout_s``; returns how many went.
+
+        With ``worker``, only that worker's own episodes are dropped (a request cannot end
+        another worker's episodes).
+        """
+        gone = [
+            e
+            for e in episode_ids
+            if e in self.entries and (worker is None or self.entries[e].worker == worker)
+        ]
+        for e in gone:
+            del self.entries[e]
         return len(gone) + self.sweep(now)
 
     def room(self, new: int, now: float) -> bool:
@@ -456,7 +466,7 @@ class InferenceService:
             for s in [s for s in entry.frames if s not in keep and s < x.step - self.cache.keep]:
                 del entry.frames[s]
         for _, req in work:
-            self.cache.evict(req.finished_episodes, now)
+            self.cache.evict(req.finished_episodes, now, req.worker_id)
 
     def _error(self, request_id: str, text: str) -> bytes:
         self.stats.errors += 1

@@ -32,7 +32,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -76,6 +76,9 @@ class WorkerArgs:
 
 @dataclass
 class _Stats:
+    # episodes the server still caches that ended after this worker's last request
+    unreleased: list[str] = field(default_factory=list)
+    released: set[str] = field(default_factory=set)  # of the running job, so far
     jobs: int = 0
     episodes: int = 0
     decisions: int = 0
@@ -182,45 +185,12 @@ def run_job(
             }
         )
     stop_idx = vocab.reserved("stop")
-    finished: list[str] = []
-    while True:
-        active = [e for e in eps if not e["done"]]
-        if not active:
-            break
-        req = InferenceRequest(
-            request_id=uuid.uuid4().hex,
-            worker_id=worker_id,
-            episode_ids=tuple(e["id"] for e in active),
-            step_index=np.array([e["step"] for e in active], np.int32),
-            frames=np.stack([e["frame"] for e in active]),
-            instructions=tuple(e["instruction"] if e["step"] == 0 else "" for e in active),
-            prefix_len=job.prefix_len,
-            sample=job.sample,
-            finished_episodes=tuple(finished),
-        )
-        finished = []
-        t0 = time.perf_counter()
-        try:
-            reply = infer(req)
-        except Exception as exc:  # noqa: BLE001 - no server, a timeout, a bad reply
-            raise JobError(CAUSE_INFRA, f"inference failed: {type(exc).__name__}: {exc}") from exc
-        finally:
-            stats.infer_s += time.perf_counter() - t0
-        if not reply.ok:
-            raise JobError(CAUSE_INFRA, f"inference server refused the request: {reply.error}")
-        n = 2 + job.prefix_len
-        for e, tokens, lps in zip(active, reply.tokens, reply.logprobs, strict=True):
-            decision = vocab.decode_decision(tokens[:n])
-            stop = decision.apos == stop_idx or decision.opos == stop_idx
-            wp = tokenizer.decode_waypoints(np.asarray([decision.codes]))[0]
-            obs = e["frame"]
-            out = _seed_call(e["sim"].execute, wp, stop)
-            e["rec"].append((obs, tokens, lps, reply.policy_version, out.events))
-            e["frame"], e["step"] = out.frame, e["step"] + 1
-            stats.decisions += 1
-            if out.done:
-                e["done"], e["final"] = True, out
-                finished.append(e["id"])
+    finished, stats.unreleased = stats.unreleased, []  # ended on an earlier job's last step
+    try:
+        _lockstep(eps, job, infer, tokenizer, vocab, worker_id, stats, finished, stop_idx)
+    finally:  # the last step's (or a failed job's) episodes: released with the next request
+        stats.unreleased += [e["id"] for e in eps if e["id"] not in stats.released]
+        stats.released.clear()
     results = []
     for e in eps:
         obs, toks, lps, versions, events = zip(*e["rec"], strict=True)
@@ -249,6 +219,54 @@ def run_job(
         stats.episodes += 1
     stats.jobs += 1
     return results
+
+
+def _lockstep(eps, job, infer, tokenizer, vocab, worker_id, stats, finished, stop_idx) -> None:
+    """Step the episodes in lockstep, one batched request a step, until all are done.
+
+    ``finished`` starts with episodes to release on the server (ended before); each
+    request carries those that ended since the previous one, recorded in
+    ``stats.released`` once a reply came back.
+    """
+    while True:
+        active = [e for e in eps if not e["done"]]
+        if not active:
+            break
+        req = InferenceRequest(
+            request_id=uuid.uuid4().hex,
+            worker_id=worker_id,
+            episode_ids=tuple(e["id"] for e in active),
+            step_index=np.array([e["step"] for e in active], np.int32),
+            frames=np.stack([e["frame"] for e in active]),
+            instructions=tuple(e["instruction"] if e["step"] == 0 else "" for e in active),
+            prefix_len=job.prefix_len,
+            sample=job.sample,
+            finished_episodes=tuple(finished),
+        )
+        finished = []
+        t0 = time.perf_counter()
+        try:
+            reply = infer(req)
+        except Exception as exc:  # noqa: BLE001 - no server, a timeout, a bad reply
+            raise JobError(CAUSE_INFRA, f"inference failed: {type(exc).__name__}: {exc}") from exc
+        finally:
+            stats.infer_s += time.perf_counter() - t0
+        if not reply.ok:
+            raise JobError(CAUSE_INFRA, f"inference server refused the request: {reply.error}")
+        stats.released.update(req.finished_episodes)
+        n = 2 + job.prefix_len
+        for e, tokens, lps in zip(active, reply.tokens, reply.logprobs, strict=True):
+            decision = vocab.decode_decision(tokens[:n])
+            stop = decision.apos == stop_idx or decision.opos == stop_idx
+            wp = tokenizer.decode_waypoints(np.asarray([decision.codes]))[0]
+            obs = e["frame"]
+            out = _seed_call(e["sim"].execute, wp, stop)
+            e["rec"].append((obs, tokens, lps, reply.policy_version, out.events))
+            e["frame"], e["step"] = out.frame, e["step"] + 1
+            stats.decisions += 1
+            if out.done:
+                e["done"], e["final"] = True, out
+                finished.append(e["id"])
 
 
 def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None) -> int:

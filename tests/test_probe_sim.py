@@ -202,3 +202,63 @@ def test_worker_job_on_probe_sims_with_frame_reading_and_frame_blind_policies():
         for r in run_job(job(seed), sims, lambda r: reply(r, False), tok, vocab, "w")[:1]
     )
     assert abs(wins / 200 - CHANCE) < 4 * np.sqrt(CHANCE * (1 - CHANCE) / 200)
+
+
+def test_episodes_that_end_on_a_jobs_last_step_are_released_with_the_next_request():
+    """The server caches each episode's frames until a request lists it as finished; the
+    episodes of a job all end on its last step, so the worker carries them to its next
+    request (once a frame-cache leak that filled the server after ~90 probe iterations)."""
+    from sim_worker.worker import JobError, _Stats, run_job, simulator_factory
+
+    tok = RVQTokenizer.fit(synthetic_chunks(400), codebook_size=16, iters=2, refine_rounds=0)
+    cfg = load_config(
+        None, ["sim.simulator=probe", "tokens.codebook_size=16", "rvq.codebook_size=16"]
+    )
+    vocab = Vocabulary.from_config(cfg.tokens)
+    seen = []
+
+    def reply(req) -> InferenceReply:
+        seen.append(req)
+        row = [vocab.token("apos", 0), vocab.token("opos", 0), vocab.token("act_L0", 0), -1, -1]
+        tokens = np.asarray([row] * len(req.frames), np.int32)
+        lps = np.where(tokens >= 0, -1.0, 0.0).astype(np.float32)
+        return InferenceReply(request_id=req.request_id, policy_version=0, tokens=tokens,
+                              logprobs=lps)  # fmt: skip
+
+    def job(seed: int) -> RolloutJob:
+        return RolloutJob(
+            job_id=f"j{seed}", iteration=0, seed=seed, task=TASK, scene_id="probe-train-0001",
+            scene_hash=probe_scene_hash("probe-train-0001"), group_size=2,
+            group_indices=(0, 1), policy_version=0, prefix_len=1, sample=True,
+            codebook_hash=tok.codebook_hash,
+        )  # fmt: skip
+
+    make, stats = simulator_factory(cfg), _Stats()
+    sims = [make()]
+    first = {r.group_index for r in run_job(job(1), sims, reply, tok, vocab, "w", stats, make)}
+    ids = set(seen[0].episode_ids)
+    ended_last = ids - {e for req in seen for e in req.finished_episodes}
+    assert first == {0, 1} and ended_last  # some ended on the job's last step, unreleased
+    assert set(stats.unreleased) == ended_last
+    n = len(seen)
+    run_job(job(2), sims, reply, tok, vocab, "w", stats, make)
+    assert ended_last <= set(seen[n].finished_episodes)  # the next job's first request
+
+    def broken(req):
+        seen.append(req)
+        raise TimeoutError("no server")
+
+    stats.unreleased = []
+    with pytest.raises(JobError):
+        run_job(job(3), sims, broken, tok, vocab, "w", stats, make)
+    assert set(stats.unreleased) == set(seen[-1].episode_ids)  # a failed job's too
+
+
+def test_a_request_cannot_end_another_workers_episodes():
+    from inference_server.service import EpisodeCache
+
+    cache = EpisodeCache(capacity=8, timeout_s=100.0)
+    cache.start("a-1", "wa", "go", 0.0)
+    cache.start("b-1", "wb", "go", 0.0)
+    assert cache.evict(["a-1", "b-1"], 1.0, worker="wa") == 1
+    assert set(cache.entries) == {"b-1"}
