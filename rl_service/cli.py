@@ -17,12 +17,235 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
+import socket
+import struct
 import sys
+import time
 from pathlib import Path
 
 from rl_service.config import ConfigError, describe_config, load_config
 
 SPLITS = ("train", "val_seen", "val_unseen")
+TASKS = ("vln", "objectnav", "tracking")
+
+# The ``format`` each navrl file names (the FORMAT of rl_service.policy.checkpoint,
+# rl_service.rvq, learner.data and learner.pool; tests/test_cli_errors.py keeps them equal),
+# so that a file given in the wrong place is named for what it is.
+FILE_KINDS = {
+    "navrl-policy-v1": "a policy checkpoint",
+    "navrl-rvq-v1": "a tokenizer",
+    "navrl-shard-v1": "an expert data shard",
+    "navrl-pool-v1": "an episode pool",
+}
+POLICY, TOKENIZER, POOL, DATA = "navrl-policy-v1", "navrl-rvq-v1", "navrl-pool-v1", "data"
+
+# The input files of each subcommand: (argument dest, what it must be). Checked before any
+# work starts, so a missing or misplaced file is one line, not a traceback minutes later.
+INPUTS = {
+    "collect": (("policy", POLICY), ("tokenizer", TOKENIZER)),
+    "fit-tokenizer": (("data", DATA),),
+    "sft": (("data", DATA), ("tokenizer", TOKENIZER), ("init", POLICY)),
+    "stop-prior": (("checkpoint", POLICY), ("data", DATA), ("tokenizer", TOKENIZER)),
+    "eval": (("checkpoint", POLICY), ("tokenizer", TOKENIZER)),
+    "sim-worker": (("tokenizer", TOKENIZER),),
+    "infer-server": (("checkpoint", POLICY),),
+    "learner": (("checkpoint", POLICY), ("pool", POOL)),
+    "pool": (("checkpoint", POLICY), ("tokenizer", TOKENIZER)),
+    "probe-grad": (("checkpoint", POLICY), ("tokenizer", TOKENIZER), ("pool", POOL)),
+    "trial": (("checkpoint", POLICY), ("tokenizer", TOKENIZER), ("pool", POOL)),
+}
+# Client processes that need a router before they can do anything.
+NEEDS_ROUTER = ("status", "sim-worker", "infer-server", "learner")
+ROUTER_WAIT_S = 5.0  # s: a person at a terminal waits this long for the router
+SUPERVISED_ROUTER_WAIT_S = 60.0  # s: under supervisord the router starts beside its clients
+
+
+class UsageError(ValueError):
+    """A wrong argument, argument combination or input file (one line, exit status 2)."""
+
+
+def _positive_int(value: str) -> int:
+    """An integer >= 1 (episodes, scenes, workers, ...)."""
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
+    return n
+
+
+def _non_negative(value: str) -> float:
+    """A number of seconds >= 0."""
+    try:
+        x = float(value)
+    except ValueError:
+        x = -1.0
+    if not x >= 0:
+        raise argparse.ArgumentTypeError(f"expected seconds >= 0, got {value!r}")
+    return x
+
+
+def _endpoint(value: str) -> str:
+    """A zenoh endpoint ``PROTO/ADDRESS``, e.g. ``tcp/127.0.0.1:7447``."""
+    if not re.fullmatch(r"[a-z0-9]+/\S+", value):
+        raise argparse.ArgumentTypeError(
+            f"expected a zenoh endpoint like tcp/127.0.0.1:7447, got {value!r}"
+        )
+    return value
+
+
+def _task_list(value: str) -> str:
+    """A comma-separated subset of the task families (kept as the string the commands split)."""
+    tasks = [t.strip() for t in value.split(",") if t.strip()]
+    bad = [t for t in tasks if t not in TASKS]
+    if not tasks or bad:
+        raise argparse.ArgumentTypeError(
+            f"expected task families from {', '.join(TASKS)} (comma-separated), got {value!r}"
+        )
+    return ",".join(tasks)
+
+
+def file_format(path: Path) -> str | None:
+    """The ``format`` a navrl file names (safetensors metadata or a JSON object's key).
+
+    Returns:
+        The format string, or None where the file names none (or is not one of these kinds).
+    """
+    try:
+        with path.open("rb") as f:
+            if path.suffix == ".safetensors":
+                (n,) = struct.unpack("<Q", f.read(8))
+                header = json.loads(f.read(min(n, 1 << 24)))
+                return (header.get("__metadata__") or {}).get("format")
+            if path.suffix == ".json":
+                data = json.loads(f.read())
+                return data.get("format") if isinstance(data, dict) else None
+    except (OSError, ValueError, struct.error):
+        return None
+    return None
+
+
+def _wrong_kind(flag: str, path: Path, fmt: str | None, want: str) -> UsageError:
+    """The error for ``path`` (naming format ``fmt``) given where ``want`` belongs."""
+    expected = "a data folder (the --out folder of navrl collect)" if want == DATA else None
+    expected = expected or FILE_KINDS[want]
+    if fmt in FILE_KINDS:
+        return UsageError(f"{flag} {path} is {FILE_KINDS[fmt]}, not {expected}")
+    what = f"format {want!r}" if want != DATA else "a folder"
+    return UsageError(f"{flag} {path} is not {expected} (expected {what}, got format {fmt!r})")
+
+
+def check_input(flag: str, path: Path, want: str) -> None:
+    """Raise :class:`UsageError` naming ``path`` if it is missing or not what ``want`` names.
+
+    Args:
+        flag: The option it came from, e.g. ``--checkpoint`` (for the message).
+        path: The path given.
+        want: A format of :data:`FILE_KINDS`, or ``"data"`` for a folder of expert shards.
+    """
+    if want == DATA:
+        if path.is_dir():
+            return
+        if path.is_file():
+            raise _wrong_kind(flag, path, file_format(path), want)
+        raise UsageError(f"{flag} {path}: no such folder (the --out folder of navrl collect)")
+    if want == POLICY:  # NAME, NAME.safetensors or NAME.json: the pair of files
+        stem = path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
+        files = [stem.with_suffix(".safetensors"), stem.with_suffix(".json")]
+    else:
+        files = [path]
+    if path.is_dir():
+        raise UsageError(f"{flag} {path} is a folder, expected {FILE_KINDS[want]} file")
+    for f in files:
+        if not f.is_file():
+            present = next((g for g in files if g.is_file()), None)
+            fmt = None if present is None else file_format(present)
+            if fmt is not None and fmt != want:  # e.g. a tokenizer (no sidecar) as --checkpoint
+                raise _wrong_kind(flag, path, fmt, want)
+            if f == path:
+                raise UsageError(f"{flag} {path}: no such file")
+            raise UsageError(
+                f"{flag} {path}: no such file {f} (a checkpoint is NAME.safetensors + NAME.json)"
+            )
+        fmt = file_format(f)
+        if fmt != want:
+            raise _wrong_kind(flag, path, fmt, want)
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Argument combinations and input files of ``args``, before any work starts.
+
+    Raises:
+        UsageError: The first problem, in one line.
+    """
+    if args.command == "eval" and (args.checkpoint is None) == (not args.random):
+        raise UsageError(
+            "eval: give one of --checkpoint FILE (a policy) or --random (the uniform baseline)"
+            + (", not both" if args.random else "")
+        )
+    if args.command == "collect" and (args.policy is None) != (args.tokenizer is None):
+        raise UsageError("collect: --policy and --tokenizer go together (DAgger)")
+    for dest, want in INPUTS.get(args.command, ()):
+        value = getattr(args, dest, None)
+        if value is not None:
+            check_input(f"{args.command}: --{dest.replace('_', '-')}", Path(value), want)
+
+
+def _host_port(endpoint: str) -> tuple[str, int] | None:
+    """``(host, port)`` of a ``tcp/`` or ``tls/`` endpoint; None for other protocols."""
+    m = re.fullmatch(r"(tcp|tls)/\[?([^\]]+?)\]?:(\d+)([#?].*)?", endpoint)
+    return None if m is None else (m.group(2), int(m.group(3)))
+
+
+def wait_for_router(endpoints: list[str] | tuple[str, ...], timeout_s: float) -> None:
+    """Return once one of ``endpoints`` accepts a TCP connection; raise after ``timeout_s``.
+
+    A plain TCP connect in Python, so Ctrl-C and SIGTERM stop the wait at once (zenoh's own
+    connect blocks both until its timeout). Endpoints of other protocols (udp, quic, ...)
+    are not probed: with one of them the wait is left to zenoh.
+
+    Raises:
+        ConnectionError: Nothing listened within ``timeout_s``, naming the endpoints and
+            what to start.
+    """
+    targets = [_host_port(e) for e in endpoints]
+    if not endpoints or any(t is None for t in targets):
+        return
+    end, reason, where = time.monotonic() + timeout_s, "", ", ".join(endpoints)
+    said = False
+    while True:
+        for host, port in targets:
+            try:
+                with socket.create_connection((host, port), timeout=0.5):
+                    return
+            except OSError as exc:
+                reason = exc.strerror or str(exc)
+        if time.monotonic() >= end:
+            break
+        if not said:
+            print(
+                f"navrl: waiting up to {timeout_s:g} s for a zenoh router at {where} "
+                "(Ctrl-C stops)",
+                file=sys.stderr,
+                flush=True,
+            )
+            said = True
+        time.sleep(0.2)
+    raise ConnectionError(
+        f"no zenoh router at {where} after {timeout_s:g} s ({reason}); start one with "
+        f"`navrl router --listen {endpoints[0]}` (or a fleet with `navrl up CONFIG`), or pass "
+        "--connect ENDPOINT of a running one"
+    )
+
+
+def _router_wait_s(args: argparse.Namespace) -> float:
+    """``--router-wait``, else longer under supervisord, whose router starts with its clients."""
+    if args.router_wait is not None:
+        return args.router_wait
+    return SUPERVISED_ROUTER_WAIT_S if os.environ.get("SUPERVISOR_ENABLED") else ROUTER_WAIT_S
 
 
 def _split(value: str) -> str:
@@ -115,9 +338,6 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
     seed = cfg.learner.sft.seed if args.seed is None else args.seed
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    if (args.policy is None) != (args.tokenizer is None):
-        print("navrl: collect: --policy and --tokenizer go together (DAgger)", file=sys.stderr)
-        return 2
     policy = None if args.policy is None else (args.policy, args.tokenizer)
     out = collect_parallel(cfg, args.out, tasks, args.episodes, seed, args.workers, policy=policy)
     print(json.dumps(summarize(out), indent=2))
@@ -373,7 +593,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("quickstart", help="the embedded default end to end on one machine")
-    p.add_argument("--eval-episodes", type=int, default=30, help="per task family, each eval")
+    p.add_argument(
+        "--eval-episodes", type=_positive_int, default=30, help="per task family, each eval"
+    )
     _add_config_args(p)
     p.set_defaults(func=_cmd_quickstart)
 
@@ -387,10 +609,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("which", choices=["rvq", "sim", "infer", "e2e", "learn"])
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
-    p.add_argument("--train", type=int, default=100_000, help="training chunks (rvq)")
-    p.add_argument("--test", type=int, default=10_000, help="held-out chunks (rvq)")
+    p.add_argument("--train", type=_positive_int, default=100_000, help="training chunks (rvq)")
+    p.add_argument("--test", type=_positive_int, default=10_000, help="held-out chunks (rvq)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--episodes", type=int, default=4, help="episodes per scene (sim)")
+    p.add_argument("--episodes", type=_positive_int, default=4, help="episodes per scene (sim)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="(infer)")
     p.add_argument("--placebo", action="store_true", help="the placebo arm alone (learn)")
     p.add_argument(
@@ -411,19 +633,28 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("oracle-eval", help="success rate of the oracle on its own tasks")
     p.add_argument("--task", choices=[*tasks, "all"], default="all")
     p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS)
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--scenes", type=int, default=25, help="scenes the episodes spread over")
+    p.add_argument("--episodes", type=_positive_int, default=100)
+    p.add_argument(
+        "--scenes", type=_positive_int, default=25, help="scenes the episodes spread over"
+    )
     p.set_defaults(func=_cmd_oracle_eval)
 
     p = sub.add_parser("collect", help="oracle episodes -> quality-controlled expert shards")
     p.add_argument("--out", type=Path, required=True, help="data directory (shards appended)")
-    p.add_argument("--tasks", default=",".join(tasks), help="comma-separated task families")
-    p.add_argument("--episodes", type=int, default=None, help="per task (default: learner.sft's)")
+    p.add_argument(
+        "--tasks", default=",".join(tasks), type=_task_list, help="comma-separated task families"
+    )
+    p.add_argument(
+        "--episodes", type=_positive_int, default=None, help="per task (default: learner.sft's)"
+    )
     p.add_argument(
         "--seed", type=int, default=None, help="episode seed offset (default learner.sft.seed)"
     )
     p.add_argument(
-        "--workers", type=int, default=1, help="task families collected in parallel processes"
+        "--workers",
+        type=_positive_int,
+        default=1,
+        help="task families collected in parallel processes",
     )
     p.add_argument("--policy", type=Path, help="DAgger: this checkpoint acts, the oracle labels")
     p.add_argument("--tokenizer", type=Path, help="the RVQ tokenizer of --policy")
@@ -444,7 +675,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--init", type=Path, help="start the DAgger rounds from this checkpoint (no first SFT)"
     )
     p.add_argument(
-        "--workers", type=int, default=1, help="DAgger rollouts: task families in parallel"
+        "--workers",
+        type=_positive_int,
+        default=1,
+        help="DAgger rollouts: task families in parallel",
     )
     _add_config_args(p)
     p.set_defaults(func=_cmd_sft)
@@ -464,33 +698,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tokenizer", type=Path, required=True)
     p.add_argument("--random", action="store_true", help="the uniform-random token baseline")
     p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS)
-    p.add_argument("--tasks", default="vln,objectnav,tracking")
-    p.add_argument("--episodes", type=int, default=50, help="episodes per task family")
-    p.add_argument("--scenes", type=int, default=25)
+    p.add_argument("--tasks", default="vln,objectnav,tracking", type=_task_list)
+    p.add_argument("--episodes", type=_positive_int, default=50, help="episodes per task family")
+    p.add_argument("--scenes", type=_positive_int, default=25)
     p.add_argument("--out", type=Path, required=True, help="report folder")
     p.add_argument(
         "--sample", action="store_true", help="sample the decision tokens instead of argmax"
     )
     p.add_argument("--seed", type=int, default=0, help="sampler seed (with --sample)")
     p.add_argument(
-        "--workers", type=int, default=1, help="processes, one task family each (same records)"
+        "--workers",
+        type=_positive_int,
+        default=1,
+        help="processes, one task family each (same records)",
     )
     _add_config_args(p)
     p.set_defaults(func=_cmd_eval)
 
-    def endpoints(p: argparse.ArgumentParser) -> None:
+    def endpoints(p: argparse.ArgumentParser, client: bool = True) -> None:
         p.add_argument(
             "--connect",
             action="append",
             default=[],
+            type=_endpoint,
             metavar="ENDPOINT",
             help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
         )
+        if client:
+            p.add_argument(
+                "--router-wait",
+                type=_non_negative,
+                default=None,
+                metavar="S",
+                help=f"seconds to wait for the router before giving up (default "
+                f"{ROUTER_WAIT_S:g}; {SUPERVISED_ROUTER_WAIT_S:g} under supervisord)",
+            )
         _add_config_args(p)
 
     p = sub.add_parser("router", help="a zenoh router (PyPI's zenoh has no zenohd)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    endpoints(p)
+    p.add_argument("--listen", action="append", default=[], type=_endpoint, metavar="ENDPOINT")
+    endpoints(p, client=False)
     p.set_defaults(func=_cmd_router)
 
     p = sub.add_parser("sim-worker", help="a simulator worker process")
@@ -519,9 +766,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tokenizer", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--candidates", type=int, default=None)
-    p.add_argument("--k", type=int, default=None, help="rollouts per candidate")
-    p.add_argument("--tasks", default="vln,objectnav,tracking", help="comma-separated families")
-    p.add_argument("--workers", type=int, default=1, help="processes, one family each")
+    p.add_argument("--k", type=_positive_int, default=None, help="rollouts per candidate")
+    p.add_argument(
+        "--tasks",
+        default="vln,objectnav,tracking",
+        type=_task_list,
+        help="comma-separated families",
+    )
+    p.add_argument("--workers", type=_positive_int, default=1, help="processes, one family each")
     p.add_argument(
         "--part-only",
         action="store_true",
@@ -562,10 +814,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
     p.add_argument("--pool", type=Path, required=True, help="the navrl pool both arms draw from")
     p.add_argument("--out", type=Path, required=True, help="trial folder (rerun to resume)")
-    p.add_argument("--episodes", type=int, default=200, help="val-unseen episodes per family")
-    p.add_argument("--samples", type=int, default=4, help="sampled rollouts per episode")
-    p.add_argument("--scenes", type=int, default=25, help="val-unseen scenes in rotation")
-    p.add_argument("--workers", type=int, default=3, help="evaluation processes")
+    p.add_argument(
+        "--episodes", type=_positive_int, default=200, help="val-unseen episodes per family"
+    )
+    p.add_argument("--samples", type=_positive_int, default=4, help="sampled rollouts per episode")
+    p.add_argument("--scenes", type=_positive_int, default=25, help="val-unseen scenes in rotation")
+    p.add_argument("--workers", type=_positive_int, default=3, help="evaluation processes")
     _add_config_args(p)
     p.set_defaults(func=_cmd_trial)
 
@@ -581,7 +835,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("status", help="live fleet / learner table from the status topic")
     p.add_argument("--follow", action="store_true", help="keep refreshing")
-    p.add_argument("--seconds", type=float, default=3.0, help="listen this long (no --follow)")
+    p.add_argument(
+        "--seconds", type=_non_negative, default=3.0, help="listen this long (no --follow)"
+    )
     endpoints(p)
     p.set_defaults(func=_cmd_status)
 
@@ -598,10 +854,28 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
+        check_args(args)
+        if args.command in NEEDS_ROUTER:
+            cfg = load_config(args.config, args.overrides)
+            wait_for_router(args.connect or cfg.transport.connect, _router_wait_s(args))
         return args.func(args)
     except (ConfigError, FileNotFoundError, ValueError, WorkerFailed, FleetError) as exc:
         print(f"navrl: error: {exc}", file=sys.stderr)
         return 2
+    except ConnectionError as exc:  # no router (before or while opening a session)
+        print(f"navrl {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"navrl {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        zenoh = sys.modules.get("zenoh")
+        if zenoh is None or not isinstance(exc, zenoh.ZError):
+            raise
+        # zenoh's message ends with the Rust source location: keep what it says, not where
+        text = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(exc))
+        print(f"navrl {args.command}: error: zenoh: {text}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
