@@ -15,7 +15,8 @@ depends on no simulator module.
 
 Offers:
     ENV_IDS, run_episodes, run_agent, run_parallel (one process per family) with eval_argv,
-    run_families (either), evaluate, write_report, heatmap.
+    run_families (either), evaluate, write_report, heatmap; markdown with the LEGEND of its
+    metrics.
 """
 
 from __future__ import annotations
@@ -378,8 +379,45 @@ def _goal_lines(name: str, table: dict[str, Any]) -> list[str]:
     return lines
 
 
+# One line per metric of the tables: what it measures and in what unit. Every value is a
+# mean over the row's episodes; all but NE are percentages of episodes (or of steps: TR).
+LEGEND = {
+    "NE": "navigation error: geodesic distance (m) from where the episode ended to the goal; "
+    "lower is better",
+    "OS": "oracle success: % of episodes whose path came within the success radius of the goal "
+    "at some step, stopped there or not",
+    "SR": "success rate: % of episodes that succeeded (VLN, ObjectNav: stopped within the "
+    "success radius, rewards.vln / rewards.obj.success_radius; tracking: ended behind the "
+    "target within rewards.evt's success distances, 1-3 m by default, facing it, with no "
+    "collision and the target not lost)",
+    "SPL": "success weighted by path length: mean of success x l / max(p, l), l the shortest "
+    "path's length and p the path taken's, in %",
+    "nDTW": "normalised dynamic time warping: exp(-DTW / (|R| x 3 m)), how closely the path "
+    "taken follows the instruction's reference path R, in % (100: the same points)",
+    "TR": "tracking rate: % of an episode's decision steps with the target in view and within "
+    "the success distance band, averaged over episodes",
+    "CR": "collision rate: % of episodes that ended in a collision (with anything)",
+    "CR (person)": "% of episodes that ended in a collision with a person",
+    "lost": "% of episodes that ended because the target was lost (out of view and far)",
+}
+_LEGEND_OF = {
+    "vln": ("NE", "OS", "SR", "SPL", "nDTW"),
+    "objectnav": ("SR", "SPL", "OS"),
+    "tracking": ("SR", "TR", "CR", "CR (person)", "lost"),
+}
+
+
+def legend(tables: dict[str, Any]) -> list[str]:
+    """Markdown lines explaining each metric the tables of ``tables`` show, once each."""
+    names = [m for task in _LEGEND_OF if task in tables for m in _LEGEND_OF[task]]
+    order = [m for m in LEGEND if m in names]
+    return ["Metrics (means over the row's episodes):", ""] + [
+        f"- **{m}**: {LEGEND[m]}" for m in order
+    ]
+
+
 def markdown(tables: dict[str, Any], title: str = "") -> str:
-    """The tables as markdown."""
+    """The tables as markdown, with a legend of their metrics after them."""
     lines = [f"## {title}".rstrip(), ""]
     if "vln" in tables:
         t = tables["vln"]
@@ -409,7 +447,7 @@ def markdown(tables: dict[str, Any], title: str = "") -> str:
             cells = " | ".join(_fmt(u[k]) for k in _TRACK_COLS)
             lines.append(f"| {v} | {cells} | {u['episodes']} |")
         lines.append("")
-    lines.append(f"Mean SR over task families: {_fmt(tables['mean_SR'])}%")
+    lines += [f"Mean SR over task families: {_fmt(tables['mean_SR'])}%", "", *legend(tables)]
     return "\n".join(lines) + "\n"
 
 

@@ -1,7 +1,8 @@
 """``navrl status`` (live table from the status topic) and ``navrl plot`` (curves from a run).
 
 Offers:
-    follow, format_table, plot_run, read_metrics.
+    follow, format_table, plot_run (the PNGs of run_figures), read_metrics; FAMILIES,
+    COLOURS and CURVES name what the plots show.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from rl_service.keys import Keys
 from rl_service.messages import MessageError, StatusRecord, decode
 from rl_service.transport import open_session, subscribe
 
-__all__ = ["follow", "format_table", "plot_run", "read_metrics"]
+__all__ = ["follow", "format_table", "plot_run", "read_metrics", "run_figures"]
 
 COLUMNS = {
     "sim_worker": ("jobs", "episodes", "decisions", "scene_switches", "resident_scene", "errors"),
@@ -44,21 +45,38 @@ COLUMNS = {
 }
 
 
+def _cell(v) -> str:
+    """One table cell: floats to 4 significant digits, the rest as they are (never cut)."""
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
 def format_table(latest: dict[tuple[str, str], StatusRecord]) -> str:
-    """One block per role, one row per process, the role's main columns."""
-    lines = []
+    """One block per role, one row per process, the role's main columns.
+
+    Every column is as wide as its widest cell or header, two spaces apart, so headers never
+    run together and values (scene ids included) are never cut. Text is left-aligned,
+    numbers right-aligned; a metric a process did not report is blank.
+    """
+    blocks = []
     for role, cols in COLUMNS.items():
         rows = [r for (ro, _), r in sorted(latest.items()) if ro == role]
         if not rows:
             continue
-        lines.append(f"{role:<14}" + "".join(f"{c:>16}" for c in cols))
-        for r in rows:
-            cells = []
-            for c in cols:
-                v = r.metrics.get(c, "")
-                cells.append(f"{v:>16.4g}" if isinstance(v, float) else f"{str(v)[:15]:>16}")
-            lines.append(f"  {r.process_id:<12}" + "".join(cells))
-    return "\n".join(lines) or "(no status yet)"
+        cells = [[r.process_id, *(_cell(r.metrics.get(c, "")) for c in cols)] for r in rows]
+        header = [role, *cols]
+        numeric = [False] + [
+            all(isinstance(r.metrics.get(c, 0), int | float) for r in rows) for c in cols
+        ]
+        widths = [max(len(x) for x in col) for col in zip(header, *cells, strict=True)]
+
+        def line(values, numeric=numeric, widths=widths) -> str:
+            return "  ".join(
+                f"{v:>{w}}" if num else f"{v:<{w}}"
+                for v, w, num in zip(values, widths, numeric, strict=True)
+            ).rstrip()
+
+        blocks.append("\n".join([line(header), *(line(c) for c in cells)]))
+    return "\n\n".join(blocks) or "(no status yet)"
 
 
 def follow(
@@ -111,39 +129,141 @@ def read_metrics(run: str | Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def plot_run(run: str | Path) -> list[Path]:
-    """Write the reward, success, KL and grad_snr curves of ``run/metrics.jsonl`` as PNGs.
+FAMILIES = ("vln", "objectnav", "tracking")  # task families, in the paper's order
+# One colour per series name, the same on every plot.
+COLOURS = {
+    "vln": "tab:blue",
+    "objectnav": "tab:orange",
+    "tracking": "tab:green",
+    "pointing": "tab:purple",
+    "L0": "tab:red",
+    "L1": "tab:brown",
+    "L2": "tab:pink",
+}
+SNR_NOTE = (
+    "grad_snr = n |G|^2 / tr(Sigma): the signal-to-noise ratio of one update's policy gradient "
+    "over its n groups\n(below 1: the step is mostly noise). |G|^2 is estimated from that one "
+    "iteration's groups, as the mean dot product\nof two different groups' gradients: unbiased "
+    "but noisy, so it is below 0 when the groups' gradients disagree.\nThe dashed line, the ratio "
+    "of the running means of |G|^2 and tr(Sigma), is the steadier estimate."
+)
+TOKEN_GROUPS = ("pointing", "L0", "L1", "L2")  # learner.grpo.TOKEN_GROUPS, in token order
+# name -> (metric prefix, y-axis label, what the sub-keys are, label of the prefix's own line)
+CURVES = {
+    "reward": (
+        "reward_mean", "mean episode reward (terminal, unitless)", "task family", "all families"
+    ),
+    "success": ("sr", "success rate (fraction of rollouts)", "task family", "all families"),
+    "kl": ("kl", "KL to the SFT reference (nats / token)", "token group", "all tokens"),
+    "grad_snr": ("grad_snr", "gradient SNR (unitless)", "", "grad_snr"),
+}  # fmt: skip
 
+
+def _by_iteration(recs: list[dict]) -> tuple[list[int], list[dict]]:
+    """Every iteration from the first to the last (a resumed run's repeat: its last record).
+
+    An iteration with no record gets ``{}``, so its values are NaN and a curve shows a gap.
+    """
+    last = {int(r["iteration"]): r for r in recs if "iteration" in r}
+    if not last:
+        return [], []
+    its = list(range(min(last), max(last) + 1))
+    return its, [last.get(i, {}) for i in its]
+
+
+def _series(rows: list[dict], key: str) -> list[float]:
+    out = []
+    for r in rows:
+        v = r.get(key)
+        out.append(float(v) if isinstance(v, int | float) else float("nan"))
+    return out
+
+
+def _running_snr(rows: list[dict]) -> list[float]:
+    """``mean(grad_groups) * mean(grad_signal) / mean(grad_noise)`` over iterations so far."""
+    out, sig, noise, groups = [], [], [], []
+    for r in rows:
+        if all(isinstance(r.get(k), int | float) for k in ("grad_signal", "grad_noise")):
+            sig.append(r["grad_signal"])
+            noise.append(r["grad_noise"])
+            groups.append(r.get("grad_groups", float("nan")))
+        n, s, q = (sum(x) / len(x) if x else float("nan") for x in (groups, sig, noise))
+        out.append(n * s / q if sig and q > 0 else float("nan"))
+    return out
+
+
+def run_figures(run: str | Path) -> dict:
+    """The figures of :func:`plot_run`, by name (matplotlib ``Figure``; the caller closes).
+
+    Each plot has the iteration (integer ticks) on x and a labelled y axis; success rates
+    are on [0, 1]. Reward and success show the mean over the iteration's rollouts (black)
+    and one line per task family, every family of the run on both plots, each in its own
+    colour everywhere; KL shows one line per token group. An iteration without a value
+    (no rollouts of that family, or no record) is a gap in its line, not a line across it.
     ``grad_snr`` is the signal-to-noise ratio of each update's policy gradient
-    (:class:`learner.trainer.GradientNoise`): well below 1, the update is mostly noise.
+    (:class:`learner.trainer.GradientNoise`), with a note on the plot on how to read it.
     A curve whose key no iteration has is left out.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     run = Path(run)
-    recs = read_metrics(run)
-    it = [r["iteration"] for r in recs]
-    out = []
-    for name, prefix in (
-        ("reward", "reward_mean"),
-        ("success", "sr"),
-        ("kl", "kl"),
-        ("grad_snr", "grad_snr"),
-    ):
-        if not any(prefix in r for r in recs):  # runs before the gradient noise metrics
+    its, rows = _by_iteration(read_metrics(run))
+    found = {k.split("/", 1)[1] for r in rows for k in r if k.startswith(("reward_mean/", "sr/"))}
+    families = [f for f in FAMILIES if f in found] + sorted(found - set(FAMILIES))
+    figures = {}
+    for name, (prefix, ylabel, subs, total) in CURVES.items():
+        if not any(prefix in r for r in rows):  # runs before the gradient noise metrics
             continue
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        keys = sorted({k for r in recs for k in r if k == prefix or k.startswith(prefix + "/")})
-        for k in keys:
-            ax.plot(it, [r.get(k, float("nan")) for r in recs], label=k, marker="o", ms=3)
-        ax.set_xlabel("GRPO iteration")
-        ax.set_title(f"{name} ({run.name})")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        p = run / f"{name}.png"
+        note = name == "grad_snr"
+        fig, ax = plt.subplots(figsize=(7.5, 5.2 if note else 4.2))
+        ax.plot(
+            its, _series(rows, prefix), label=total, color="black", lw=2, marker="o", ms=6
+        )  # fmt: skip (a bigger marker: it shows round a family's equal value)
+        present = {k.split("/", 1)[1] for r in rows for k in r if k.startswith(prefix + "/")}
+        order = families if subs == "task family" else list(TOKEN_GROUPS)
+        keys = [k for k in order if k in present or subs == "task family"]
+        keys += sorted(present - set(keys))
+        for sub in keys:
+            ys = _series(rows, f"{prefix}/{sub}")
+            empty = all(y != y for y in ys)
+            ax.plot(its, ys, label=sub + (" (no rollouts)" if empty else ""),
+                    color=COLOURS.get(sub), marker="o", ms=3, lw=1.2)  # fmt: skip
+        if note:
+            ax.plot(its, _running_snr(rows), label="ratio of running means", color="tab:gray",
+                    ls="--", lw=1.5, marker="x", ms=4)  # fmt: skip
+            ax.axhline(0.0, color="gray", lw=0.8)
+            ax.axhline(1.0, color="gray", lw=0.8, ls=":")
+            fig.text(0.01, 0.01, SNR_NOTE, fontsize=7, va="bottom", ha="left", wrap=True)
+        if prefix == "sr":
+            ax.set_ylim(-0.03, 1.03)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+        if its:
+            ax.set_xlim(its[0] - 0.5, its[-1] + 0.5)
+        ax.set_xlabel("GRPO iteration (one policy update each)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{name}: {run.name}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, title=subs or None, title_fontsize=7, loc="best")
+        fig.tight_layout(rect=(0, 0.15 if note else 0, 1, 1))
+        figures[name] = fig
+    return figures
+
+
+def plot_run(run: str | Path) -> list[Path]:
+    """Write the figures of :func:`run_figures` as ``run/<name>.png``; returns their paths.
+
+    Raises:
+        FileNotFoundError: The run folder has no ``metrics.jsonl``.
+    """
+    import matplotlib.pyplot as plt
+
+    out = []
+    for name, fig in run_figures(run).items():
+        p = Path(run) / f"{name}.png"
         fig.savefig(p, dpi=110)
         plt.close(fig)
         out.append(p)
