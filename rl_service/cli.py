@@ -40,6 +40,9 @@ FILE_KINDS = {
     "navrl-pool-v1": "an episode pool",
 }
 POLICY, TOKENIZER, POOL, DATA = "navrl-policy-v1", "navrl-rvq-v1", "navrl-pool-v1", "data"
+# A Hugging Face policy checkpoint is a folder whose navrl.json names this format; it is
+# accepted wherever a policy checkpoint is (rl_service.policy.hf_checkpoint.HF_FORMAT).
+HF_POLICY, HF_SIDECAR = "navrl-hf-policy-v1", "navrl.json"
 
 # The input files of each subcommand: (argument dest, what it must be). Checked before any
 # work starts, so a missing or misplaced file is one line, not a traceback minutes later.
@@ -158,7 +161,14 @@ def check_input(flag: str, path: Path, want: str) -> None:
     else:
         files = [path]
     if path.is_dir():
-        raise UsageError(f"{flag} {path} is a folder, expected {FILE_KINDS[want]} file")
+        if want == POLICY and file_format(path / HF_SIDECAR) == HF_POLICY:
+            return
+        if want == POLICY:
+            raise UsageError(
+                f"{flag} {path} is a folder without a Hugging Face policy's {HF_SIDECAR}, "
+                f"not {FILE_KINDS[want]}"
+            )
+        raise UsageError(f"{flag} {path} is a folder, not {FILE_KINDS[want]}")
     for f in files:
         if not f.is_file():
             present = next((g for g in files if g.is_file()), None)

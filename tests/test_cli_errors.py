@@ -118,6 +118,20 @@ def test_a_pool_of_the_wrong_kind_is_named_as_that(capsys, files):
     assert err.endswith("is an expert data shard, not an episode pool")
 
 
+def test_a_hugging_face_checkpoint_folder_is_a_policy_and_other_folders_are_not(capsys, files):
+    hf = files["data"].parent / "hf"
+    hf.mkdir()
+    (hf / "navrl.json").write_text(json.dumps({"format": "navrl-hf-policy-v1"}))
+    cli.check_input("--checkpoint", hf, cli.POLICY)  # accepted: the HF backend loads it
+    err = _error(capsys, _eval(files, "--checkpoint", files["data"]))
+    assert err.endswith(
+        f"--checkpoint {files['data']} is a folder without a Hugging Face policy's navrl.json, "
+        "not a policy checkpoint"
+    )
+    err = _error(capsys, ["eval", "--tokenizer", files["data"], "--random", "--out", "o"])
+    assert err.endswith(f"--tokenizer {files['data']} is a folder, not a tokenizer")
+
+
 def test_a_file_given_as_a_data_folder_is_named(capsys, files):
     argv = ["sft", "--data", files["tokenizer"], "--tokenizer", files["tokenizer"], "--out", "o"]
     err = _error(capsys, argv)
