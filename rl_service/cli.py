@@ -883,7 +883,7 @@ def main(argv: list[str] | None = None) -> int:
         if zenoh is None or not isinstance(exc, zenoh.ZError):
             raise
         # zenoh's message ends with the Rust source location: keep what it says, not where
-        text = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(exc))
+        text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
         print(f"navrl {args.command}: error: zenoh: {text}", file=sys.stderr)
         return 1
 

@@ -259,3 +259,18 @@ def test_a_zenoh_error_is_one_line_without_the_rust_location(capsys, monkeypatch
     assert err == (
         "navrl plot: error: zenoh: Unable to connect to any of [Single(tls/hostb:7447)]. Timeout!"
     )
+
+
+def test_a_router_on_a_port_in_use_is_one_line():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        proc = subprocess.run(
+            [sys.executable, "-m", "rl_service.cli", "router", "--listen", ep],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("navrl router: error: zenoh: ") and ep in line
+    assert "Address already in use" in line and ".rs:" not in line
