@@ -419,9 +419,54 @@ class InferenceConfig(Section):
     )  # fmt: skip
 
 
+_LORA_TARGET = (r"[A-Za-z_][A-Za-z0-9_.]*", "module names like q_proj")
+
+
+@dataclass(frozen=True)
+class HFPolicyConfig(Section):
+    """A Hugging Face Qwen3-VL / Qwen2.5-VL policy (``policy.backend: hf``; extra ``[hf]``)."""
+
+    path: str = param(  # unitless
+        "", "unitless", "Local model folder (Hugging Face format, safetensors) or a navrl HF "
+        "checkpoint folder; '' only with backend navvlm.", pattern=_OPTIONAL_PATH,
+    )  # fmt: skip
+    device: str = param(  # unitless
+        "auto", "unitless", "cpu, cuda, cuda:N or auto (CUDA when available).",
+        pattern=(r"cpu|auto|cuda(:\d+)?", "cpu, cuda, cuda:N or auto"),
+    )  # fmt: skip
+    dtype: Literal["float32", "bfloat16"] = param(  # unitless
+        "bfloat16", "unitless", "Weights dtype for serving and training (float32 for exact "
+        "CPU checks).",
+    )  # fmt: skip
+    image_size: int = param(  # px
+        224, "px", "Frames are resized to this square side before the vision tower; a "
+        "multiple of patch * merge (32 for Qwen3-VL, 28 for Qwen2.5-VL).", ge=8,
+    )  # fmt: skip
+    max_instruction_tokens: int = param(  # tokens
+        64, "tokens", "Instruction tokens kept (longer ones are cut).", ge=1
+    )
+    lora_rank: int = param(  # count
+        0, "count", "LoRA rank r; 0 = no adapters (full fine-tuning).", ge=0
+    )
+    lora_alpha: float = param(  # unitless
+        32.0, "unitless", "LoRA scale alpha (the update is alpha / r * B A).", gt=0
+    )
+    lora_dropout: float = param(  # unitless
+        0.0, "unitless", "Dropout on the LoRA input.", ge=0, lt=1
+    )
+    lora_targets: tuple[str, ...] = param(  # unitless
+        ("q_proj", "k_proj", "v_proj", "o_proj"), "unitless", "Language-model modules that "
+        "get adapters (the added tokens' rows always train).", pattern=_LORA_TARGET,
+    )  # fmt: skip
+
+
 @dataclass(frozen=True)
 class PolicyConfig(Section):
-    """The built-in VLM: sizes come from the preset."""
+    """The policy: the built-in VLM (sizes from the preset) or a Hugging Face VLM."""
+
+    backend: Literal["navvlm", "hf"] = param(  # unitless
+        "navvlm", "unitless", "navvlm: the built-in model; hf: a Qwen-VL from policy.hf.path."
+    )
 
     preset: Literal["tiny", "compact", "small"] = param(  # unitless
         "small", "unitless", "Model size preset: tiny (tests), compact, small."
@@ -432,6 +477,11 @@ class PolicyConfig(Section):
     dtype: Literal["float32", "bfloat16"] = param(  # unitless
         "float32", "unitless", "Inference dtype (bfloat16 pays on CPUs with AMX)."
     )
+    hf: HFPolicyConfig = section(HFPolicyConfig, "The Hugging Face backend.")
+
+    def _check(self) -> None:
+        if self.backend == "hf" and not self.hf.path:
+            raise ConfigError("hf.path", "expected a model folder with backend hf, got ''")
 
 
 @dataclass(frozen=True)
@@ -472,7 +522,7 @@ class NavrlConfig(Section):
     tokens: TokensConfig = section(TokensConfig, "The 5-token decision interface.")
     rvq: RVQConfig = section(RVQConfig, "Residual VQ action tokenizer.")
     history: HistoryConfig = section(HistoryConfig, "Visual history compression.")
-    policy: PolicyConfig = section(PolicyConfig, "The built-in policy model.")
+    policy: PolicyConfig = section(PolicyConfig, "The policy model (built-in or Hugging Face).")
     sim: SimConfig = section(SimConfig, "Simulation and camera randomisation.")
     rewards: RewardsConfig = section(RewardsConfig, "Task-specific terminal rewards.")
     inference: InferenceConfig = section(InferenceConfig, "Inference server.")

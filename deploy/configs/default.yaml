@@ -97,13 +97,36 @@ history:  # Visual history compression.
   # Cap on visual tokens per context (CPU default); the paper gives no value.
   visual_token_budget: 192  # tokens
 
-policy:  # The built-in policy model.
+policy:  # The policy model (built-in or Hugging Face).
+  # navvlm: the built-in model; hf: a Qwen-VL from policy.hf.path.
+  backend: navvlm  # unitless
   # Model size preset: tiny (tests), compact, small.
   preset: small  # unitless
   # Instruction bytes kept (longer ones are cut).
   max_instruction_bytes: 96  # tokens
   # Inference dtype (bfloat16 pays on CPUs with AMX).
   dtype: float32  # unitless
+  hf:  # The Hugging Face backend.
+    # Local model folder (Hugging Face format, safetensors) or a navrl HF checkpoint folder;
+    # '' only with backend navvlm.
+    path: ''  # unitless
+    # cpu, cuda, cuda:N or auto (CUDA when available).
+    device: auto  # unitless
+    # Weights dtype for serving and training (float32 for exact CPU checks).
+    dtype: bfloat16  # unitless
+    # Frames are resized to this square side before the vision tower; a multiple of patch *
+    # merge (32 for Qwen3-VL, 28 for Qwen2.5-VL).
+    image_size: 224  # px
+    # Instruction tokens kept (longer ones are cut).
+    max_instruction_tokens: 64  # tokens
+    # LoRA rank r; 0 = no adapters (full fine-tuning).
+    lora_rank: 0  # count
+    # LoRA scale alpha (the update is alpha / r * B A).
+    lora_alpha: 32.0  # unitless
+    # Dropout on the LoRA input.
+    lora_dropout: 0.0  # unitless
+    # Language-model modules that get adapters (the added tokens' rows always train).
+    lora_targets: [q_proj, k_proj, v_proj, o_proj]  # unitless
 
 sim:  # Simulation and camera randomisation.
   # Rendered RGB width (CPU default; the paper streams 480).
