@@ -281,3 +281,93 @@ def test_device_and_dtype(policy, feats):
     tokens, lp = pol.sample(pol.context([EpisodeInput("go", f)]), greedy=True)
     assert lp.dtype is torch.float32 and torch.isfinite(lp).all()
     assert torch.isfinite(pol.logprobs(pol.context([EpisodeInput("go", f)]), tokens)).all()
+
+
+# --- LoRA, building from config, Qwen2.5-VL ------------------------------------------------------
+
+
+def test_lora_trains_adapters_only_and_the_reference_is_the_base(feats, tmp_path):
+    pytest.importorskip("peft")
+    from rl_service.policy.hf_checkpoint import add_lora
+
+    pol = make_policy()
+    inputs = batch(feats)
+    tokens, _ = pol.sample(pol.context(inputs), greedy=True)
+    base_lp = pol.logprobs(pol.context(inputs), tokens).detach()
+    add_lora(pol, rank=4, alpha=8.0, targets=("q_proj", "v_proj"))
+    trainable = [n for n, p in pol.model.named_parameters() if p.requires_grad]
+    assert trainable and all(".lora_" in n or "trainable_tokens_delta" in n for n in trainable)
+    # LoRA starts at B = 0 and zero token deltas: the policy is unchanged.
+    assert torch.allclose(pol.logprobs(pol.context(inputs), tokens), base_lp, atol=1e-6)
+    gen = torch.Generator().manual_seed(5)
+    with torch.no_grad():  # stand-in for training: move every adapter parameter
+        for p in pol.model.parameters():
+            if p.requires_grad:
+                p.add_(0.3 * torch.randn(p.shape, generator=gen))
+    tuned = pol.logprobs(pol.context(inputs), tokens)
+    assert not torch.allclose(tuned, base_lp, atol=1e-3)
+    tuned.sum().backward()  # gradients reach adapters only
+    q = pol._hf.model.language_model.layers[0].self_attn.q_proj
+    assert q.base_layer.weight.grad is None and q.lora_B["default"].weight.grad is not None
+    with pol.reference():  # the base with adapters disabled, no copy of the weights
+        ref = pol.logprobs(pol.context(inputs), tokens)
+    assert torch.allclose(ref, base_lp, atol=1e-5)
+    new_tokens, behaviour = pol.sample(pol.context(inputs), generator=gen)
+    ratio = (pol.logprobs(pol.context(inputs), new_tokens) - behaviour).exp()
+    assert torch.allclose(ratio, torch.ones_like(ratio), atol=1e-5)
+    # Round trip: the base in the HF format, the adapter as peft's safetensors folder.
+    folder = save_hf_policy(pol, tmp_path / "lora")
+    assert (folder / "adapter" / "adapter_model.safetensors").is_file()
+    loaded = load_hf_policy(folder)
+    assert loaded.lora == pol.lora
+    assert torch.allclose(loaded.logprobs(loaded.context(inputs), tokens), tuned, atol=1e-5)
+    with loaded.reference():
+        assert torch.allclose(loaded.logprobs(loaded.context(inputs), tokens), base_lp, atol=1e-5)
+
+
+def test_policy_from_config_extends_a_base_folder(tmp_path):
+    pytest.importorskip("peft")
+    from rl_service.config import load_config
+    from rl_service.policy.hf_checkpoint import hf_policy_from_config
+
+    tok = tiny_tokenizer()
+    tiny_qwen_vl(tok).save_pretrained(tmp_path / "base")
+    tok.save_pretrained(tmp_path / "base")
+    cfg = load_config(
+        None,
+        [
+            "policy.backend=hf",
+            f"policy.hf.path={tmp_path / 'base'}",
+            "policy.hf.device=cpu",
+            "policy.hf.dtype=float32",
+            "policy.hf.image_size=32",
+            "policy.hf.lora_rank=2",
+        ],
+    )
+    pol = hf_policy_from_config(cfg)
+    assert pol.vocab == Vocabulary.from_config(cfg.tokens) and pol.lora["rank"] == 2
+    f = pol.encode_frames(torch.zeros(1, 20, 20, 3, dtype=torch.uint8))
+    tokens, lp = pol.sample(pol.context([EpisodeInput("go", f)]), greedy=True)
+    assert tokens.shape == (1, 5) and torch.isfinite(lp).all()
+
+
+def test_qwen2_5_vl_is_served_by_the_same_code():
+    tok = tiny_tokenizer()
+    pol = HFPolicy(tiny_qwen_vl(tok, "qwen2_5_vl"), tok, VOCAB, HISTORY, image_size=32)
+    with torch.no_grad():
+        f = pol.encode_frames(torch.randint(0, 256, (4, 32, 32, 3), dtype=torch.uint8))
+    assert f.shape == (4, 64, 32)  # no deepstack features
+    ctx = pol.context([EpisodeInput("go", f), EpisodeInput("turn", f[:2])])
+    assert ctx.deepstack == []
+    tokens, behaviour = pol.sample(ctx, generator=torch.Generator().manual_seed(0))
+    ratio = (pol.logprobs(ctx, tokens) - behaviour).exp()
+    assert torch.allclose(ratio, torch.ones_like(ratio), atol=1e-5)
+
+
+def test_frames_encode_independently(policy):
+    """Each frame is encoded alone (the server caches them one by one), batched or not."""
+    frames = torch.randint(0, 256, (3, 32, 32, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        together = policy.encode_frames(frames)
+        alone = torch.cat([policy.encode_frames(frames[i : i + 1]) for i in range(3)])
+    assert torch.allclose(together, alone, atol=1e-5)
