@@ -23,7 +23,12 @@ from rl_service.policy.hf_backend import (  # noqa: E402
     resolve_device,
     resolve_dtype,
 )
-from rl_service.policy.hf_checkpoint import load_hf_policy, save_hf_policy  # noqa: E402
+from rl_service.policy.hf_checkpoint import (  # noqa: E402
+    load_hf_policy,
+    load_published_state,
+    publishable_state,
+    save_hf_policy,
+)
 from rl_service.policy.hf_tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
 from rl_service.tokens import DECISION_FAMILIES, Decision, Vocabulary  # noqa: E402
 
@@ -72,7 +77,8 @@ def test_vocabulary_extension_round_trip(policy):
         assert fams[family][0] == first
         first += fams[family][1]
     assert fams["apos"][1] == VOCAB.pointing_size == 16 + 3
-    assert rec["rows_after"] == first == policy._hf.get_input_embeddings().weight.shape[0]
+    rows = policy._hf.get_input_embeddings().weight.shape[0]
+    assert rec["rows_after"] == rows == 384  # first = 357 rows needed, padded to 64s
     # navrl ids map onto the token strings the paper names, reserved indices included.
     names = tok.convert_ids_to_tokens
     assert names(int(policy.token_map[VOCAB.token("apos", 5)])) == "<apos_5>"
@@ -95,7 +101,7 @@ def test_new_rows_are_mean_plus_small_noise_and_extension_is_idempotent(policy):
     w = policy._hf.get_input_embeddings().weight.detach()  # [V, d] (tied to the LM head)
     first = policy.vocab_record["rows_before"]
     mean, std = w[:first].mean(0), w[:first].std(0)
-    new = w[first:]
+    new = w[first : first + sum(c for _, c in policy.vocab_record["families"].values())]
     assert torch.allclose(new.mean(0), mean, atol=float(std.max()) * 0.02)
     assert ((new - mean).abs() <= 0.02 * std * 6).all()  # 6 sigma of the 0.02 * std noise
     assert (new - mean).abs().sum() > 0  # not degenerate
@@ -315,6 +321,12 @@ def test_lora_trains_adapters_only_and_the_reference_is_the_base(feats, tmp_path
     new_tokens, behaviour = pol.sample(pol.context(inputs), generator=gen)
     ratio = (pol.logprobs(pol.context(inputs), new_tokens) - behaviour).exp()
     assert torch.allclose(ratio, torch.ones_like(ratio), atol=1e-5)
+    # Publication carries the adapter only; a fresh LoRA policy takes it and matches.
+    state = publishable_state(pol)
+    assert set(state) == set(trainable)
+    server = add_lora(make_policy(), rank=4, alpha=8.0, targets=("q_proj", "v_proj"))
+    load_published_state(server, state)
+    assert torch.allclose(server.logprobs(server.context(inputs), tokens), tuned, atol=1e-5)
     # Round trip: the base in the HF format, the adapter as peft's safetensors folder.
     folder = save_hf_policy(pol, tmp_path / "lora")
     assert (folder / "adapter" / "adapter_model.safetensors").is_file()
@@ -371,3 +383,18 @@ def test_frames_encode_independently(policy):
         together = policy.encode_frames(frames)
         alone = torch.cat([policy.encode_frames(frames[i : i + 1]) for i in range(3)])
     assert torch.allclose(together, alone, atol=1e-5)
+
+
+def test_full_publication_round_trip_and_refusals(policy, feats):
+    state = publishable_state(policy)
+    assert "lm_head.weight" in state or "model.language_model.embed_tokens.weight" in state
+    other = make_policy(seed=1)
+    inputs = batch(feats)
+    tokens, lp = policy.sample(policy.context(inputs), greedy=True)
+    load_published_state(other, state)
+    assert torch.allclose(other.logprobs(other.context(inputs), tokens), lp, atol=1e-5)
+    name = next(iter(state))
+    with pytest.raises(CheckpointError, match="not finite"):
+        load_published_state(other, {**state, name: state[name] * float("nan")})
+    with pytest.raises(CheckpointError, match="missing"):
+        load_published_state(other, {k: v for k, v in state.items() if k != name})

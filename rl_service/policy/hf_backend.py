@@ -156,8 +156,8 @@ def extend_vocabulary(
             raise TokenError(f"model: {rows_before} embedding rows, the added tokens need {last}")
         record["rows_after"] = rows_before
         return record
-    if last > rows_before:
-        model.resize_token_embeddings(last, mean_resizing=False)
+    if last > rows_before:  # rows padded to a multiple of 64 (matmul tiles); extras unused
+        model.resize_token_embeddings(last, pad_to_multiple_of=64, mean_resizing=False)
     new = torch.arange(first, last)
     gen = torch.Generator().manual_seed(seed)
     weights = [model.get_input_embeddings().weight]
@@ -334,6 +334,11 @@ class HFPolicy:
         vc = hf.config.vision_config
         self.patch, self.merge = vc.patch_size, vc.spatial_merge_size
         self.temporal = vc.temporal_patch_size
+        if image_size % (self.patch * self.merge):
+            raise ValueError(
+                f"image_size: expected a multiple of patch * merge = {self.patch * self.merge} "
+                f"px, got {image_size}"
+            )
         self.grid = image_size // (self.patch * self.merge)  # merged tokens per side
         self.image_mean, self.image_std = IMAGE_NORM[self.family]
         fam = self.vocab_record["families"]

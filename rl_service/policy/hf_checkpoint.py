@@ -19,9 +19,12 @@ trainable-token deltas on the added tokens' embedding and LM-head rows (the new 
 learn, and only their rows do); everything else is frozen. The GRPO reference policy is the
 base with adapters disabled (:meth:`HFPolicy.reference`), no second copy of the weights.
 
+Weight publication (:func:`publishable_state` / :func:`load_published_state`): the full
+state without LoRA, only the adapter tensors (LoRA and token deltas) with it.
+
 Offers:
     save_hf_policy, load_hf_policy, add_lora, hf_policy_from_config, load_pretrained,
-    HF_FORMAT.
+    publishable_state, load_published_state, HF_FORMAT.
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ __all__ = [
     "hf_policy_from_config",
     "load_hf_policy",
     "load_pretrained",
+    "load_published_state",
+    "publishable_state",
     "save_hf_policy",
 ]
 
@@ -132,6 +137,45 @@ def _base_state(policy: HFPolicy) -> dict[str, torch.Tensor]:
         key = key.replace(".token_adapter.", ".").replace(".base_layer.", ".")
         state[key] = value.detach().contiguous()
     return state
+
+
+def publishable_state(policy: HFPolicy) -> dict[str, torch.Tensor]:
+    """What the learner publishes to inference servers: tensors by name, detached, on CPU.
+
+    With LoRA only the trainable adapter tensors (the base is the same on every server);
+    without it the whole model.
+    """
+    if policy.lora:
+        named = [(n, p) for n, p in policy.model.named_parameters() if p.requires_grad]
+    else:
+        named = list(policy.model.state_dict().items())
+    return {n: p.detach().contiguous().cpu() for n, p in named}
+
+
+def load_published_state(policy: HFPolicy, state: dict[str, torch.Tensor]) -> None:
+    """Apply :func:`publishable_state` of a policy of the same layout (in place).
+
+    Raises:
+        CheckpointError: Names, shapes or dtypes differ from the policy's, or a tensor is
+            not finite; nothing is applied then.
+    """
+    own = dict(policy.model.named_parameters()) if policy.lora else policy.model.state_dict()
+    if policy.lora:
+        own = {n: p for n, p in own.items() if p.requires_grad}
+    if set(state) != set(own):
+        missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+        raise CheckpointError(f"published state: missing {missing[:3]}, unexpected {extra[:3]}")
+    for name, value in state.items():
+        if value.shape != own[name].shape or value.dtype != own[name].dtype:
+            raise CheckpointError(
+                f"published state: {name} is {value.dtype} {tuple(value.shape)}, expected "
+                f"{own[name].dtype} {tuple(own[name].shape)}"
+            )
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise CheckpointError(f"published state: {name} is not finite")
+    with torch.no_grad():
+        for name, value in state.items():
+            own[name].copy_(value)
 
 
 def _sha256(path: Path) -> str:
