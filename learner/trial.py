@@ -189,6 +189,8 @@ def analyse(evals: dict[str, dict[str, dict[str, list[dict]]]]) -> dict[str, Any
     for arm, by_dec in values.items():
         arms[arm] = {}
         for dec, by_metric in by_dec.items():
+            if not by_metric:  # that decoding was not evaluated
+                continue
             arms[arm][dec] = {}
             for fam in families:
                 row = {}

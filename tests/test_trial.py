@@ -72,3 +72,10 @@ def test_target_not_met_when_grpo_equals_placebo():
     rep = analyse({"sft": rows, "grpo": rows, "placebo": rows})
     assert not rep["target"]["met"] and rep["target"]["families"] == []
     assert "**not met**" in markdown(rep)
+
+
+def test_a_trial_with_greedy_evaluation_only_still_tabulates():
+    rows = {"greedy": {"vln": [_rec(i, i % 2, 0.5) for i in range(4)]}}
+    rep = analyse({"sft": rows, "grpo": rows, "placebo": rows})
+    assert set(rep["arms"]["grpo"]) == {"greedy"} and "sampled" not in rep["contrasts"]["grpo-sft"]
+    assert "| grpo | SR |" in markdown(rep) and not rep["target"]["met"]
