@@ -426,14 +426,16 @@ def test_pool_cli_builds_the_same_candidates_in_one_process_or_one_per_family(
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         bad = [*args[:-1], "vln,swimming", "--out", str(tmp_path / "x.json"), *OVERRIDES]
-        assert main(bad) != 0
+        with pytest.raises(SystemExit) as exc:  # an argparse error: usage and one line
+            main(bad)
+        assert exc.value.code == 2
     assert "swimming" in err.getvalue()
     gone = [*args, "--out", str(tmp_path / "y.json"), "--workers", "2", *OVERRIDES]
     gone[2] = str(tmp_path / "missing.safetensors")
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        assert main(gone) == 2  # each family's process fails; one error names them
-    assert "vln (exit 2)" in err.getvalue() and "missing.safetensors" in err.getvalue()
+        assert main(gone) == 2  # checked before any family's process starts
+    assert "missing.safetensors" in err.getvalue()
     assert not (tmp_path / "y.json").exists()
 
 
