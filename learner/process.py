@@ -43,7 +43,7 @@ import numpy as np
 from learner.dispatcher import Dispatcher
 from learner.pool import PoolSampler, bin_counts, group_jobs, load_pool
 from learner.runstate import STATE_FILE, atomic_write, load_state, save_checkpoint, trim_metrics
-from learner.trainer import GRPOTrainer, group_shares, iteration_metrics
+from learner.trainer import GRPOTrainer, group_shares, groups_by_job, iteration_metrics
 from learner.validate import check_result
 from rl_service.config import NavrlConfig
 from rl_service.envelope import FleetAuth
@@ -343,10 +343,8 @@ def collect_iteration(fleet, sampler: PoolSampler, cfg: NavrlConfig, it: int, ve
 
 def _informative(results: list[RolloutResult]) -> list[str]:
     """Job ids of the groups whose rewards differ (the others carry no policy gradient)."""
-    by_job: dict[str, list[float]] = {}
-    for r in results:
-        by_job.setdefault(r.job_id, []).append(r.reward)
-    return [j for j, rewards in by_job.items() if np.ptp(rewards) > 0]
+    groups = groups_by_job(results).items()
+    return [j for j, members in groups if np.ptp([m.reward for m in members]) > 0]
 
 
 def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = None) -> int:
@@ -398,7 +396,8 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
         sampler = PoolSampler.from_state(pool, shares, state["sampler"])
     else:
         sampler = PoolSampler(pool, shares, cfg.learner.seed)
-    sampler.exclude(q for q in quarantined if q in {e.key for e in pool})
+    pool_keys = {e.key for e in pool}
+    sampler.exclude(q for q in quarantined if q in pool_keys)
     policy, reference = load_policy(latest), load_policy(args.sft_checkpoint)
     codebook = codebook_hash(reference)
     policy.policy_version = version
@@ -447,11 +446,11 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
             dropped = []
             for disp in roll.dispatchers:
                 dropped += _report_dropped(disp, it, quarantined)
-            sampler.exclude(q for q in quarantined if q in {e.key for e in pool})
+            sampler.exclude(q for q in quarantined if q in pool_keys)
             if stop.is_set():
                 break
             rollout_s = time.perf_counter() - t_start
-            shares_all = group_shares(_groups(got))
+            shares_all = group_shares(list(groups_by_job(got).values()))
             if g.refill:  # the first batch_seeds informative groups, in draw order
                 keep = set(_informative(got)[: g.batch_seeds])
                 train = [r for r in got if r.job_id in keep]
@@ -541,10 +540,3 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
             for sig in (signal.SIGINT, signal.SIGTERM):  # shutting down already: a late
                 signal.signal(sig, signal.SIG_IGN)  # stop request must not kill the exit
     return 0
-
-
-def _groups(results: list[RolloutResult]) -> list[list[RolloutResult]]:
-    by_job: dict[str, list[RolloutResult]] = {}
-    for r in results:
-        by_job.setdefault(r.job_id, []).append(r)
-    return list(by_job.values())

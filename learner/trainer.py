@@ -17,7 +17,7 @@ jackknife errors over iterations (:func:`noise_scale`).
 
 Offers:
     GRPOTrainer, GradientNoise, iteration_metrics, behaviour_entropy, noise_scale,
-    group_shares.
+    group_shares, groups_by_job.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ __all__ = [
     "GradientNoise",
     "behaviour_entropy",
     "group_shares",
+    "groups_by_job",
     "iteration_metrics",
     "noise_scale",
 ]
@@ -153,10 +154,7 @@ class GRPOTrainer:
         A non-finite loss or gradient skips the step (nothing changes): the result is then
         ``{"update_skipped": 1.0, "skip_reason": ...}``.
         """
-        by_job: dict[str, list[RolloutResult]] = defaultdict(list)
-        for r in results:
-            by_job[r.job_id].append(r)
-        groups = [sorted(by_job[j], key=lambda x: x.group_index) for j in sorted(by_job)]
+        groups = [members for _, members in sorted(groups_by_job(results).items())]
         adv = self.advantages(groups)
         reweight = self.cfg.decision_weights == "inverse_inclusion"
         parts, norm = [], 0.0  # (episode, kept steps, weights, credit, advantage, group)
@@ -204,6 +202,17 @@ class GRPOTrainer:
         out.update(noise.result())
         out.update(group_shares(groups))
         return out
+
+
+def groups_by_job(results: list[RolloutResult]) -> dict[str, list[RolloutResult]]:
+    """``job_id -> its results by group index``, jobs in the order they first appear.
+
+    A job is one seed's group (seed numbers repeat across task families, job ids do not).
+    """
+    by_job: dict[str, list[RolloutResult]] = defaultdict(list)
+    for r in results:
+        by_job[r.job_id].append(r)
+    return {j: sorted(rs, key=lambda x: x.group_index) for j, rs in by_job.items()}
 
 
 def group_shares(groups: list[list[RolloutResult]]) -> dict[str, float]:

@@ -156,6 +156,24 @@ def test_worker_builds_the_configured_simulator():
     assert isinstance(a, MujocoEpisodeSim) and a.sim.cache is b.sim.cache
 
 
+def _reply_of(req, rows) -> InferenceReply:
+    """A reply of these token rows (prefix L = 1), each emitted token at log-prob -1."""
+    tokens = np.asarray(rows, np.int32)
+    lps = np.where(tokens >= 0, -1.0, 0.0).astype(np.float32)
+    return InferenceReply(request_id=req.request_id, policy_version=0, tokens=tokens,
+                          logprobs=lps)  # fmt: skip
+
+
+def _probe_job(seed: int, g: int, codebook: str) -> RolloutJob:
+    """A sampling job of G rollouts of one probe seed, prefix length 1."""
+    return RolloutJob(
+        job_id=f"j{seed}", iteration=0, seed=seed, task=TASK, scene_id="probe-train-0001",
+        scene_hash=probe_scene_hash("probe-train-0001"), group_size=g,
+        group_indices=tuple(range(g)), policy_version=0, prefix_len=1, sample=True,
+        codebook_hash=codebook,
+    )  # fmt: skip
+
+
 def test_worker_job_on_probe_sims_with_frame_reading_and_frame_blind_policies():
     """run_job with a fake inference server that answers by reading each frame (all G
     rollouts succeed) or with a fixed left turn (about chance)."""
@@ -176,18 +194,10 @@ def test_worker_job_on_probe_sims_with_frame_reading_and_frame_blind_policies():
             side = _read_side(frame) if read else 1
             rows.append([vocab.token("apos", 0), vocab.token("opos", 0),
                          vocab.token("act_L0", code[side]), -1, -1])  # fmt: skip
-        tokens = np.asarray(rows, np.int32)
-        lps = np.where(tokens >= 0, -1.0, 0.0).astype(np.float32)
-        return InferenceReply(request_id=req.request_id, policy_version=0, tokens=tokens,
-                              logprobs=lps)  # fmt: skip
+        return _reply_of(req, rows)
 
     def job(seed: int) -> RolloutJob:
-        return RolloutJob(
-            job_id=f"j{seed}", iteration=0, seed=seed, task=TASK, scene_id="probe-train-0001",
-            scene_hash=probe_scene_hash("probe-train-0001"), group_size=4,
-            group_indices=(0, 1, 2, 3), policy_version=0, prefix_len=1, sample=True,
-            codebook_hash=tok.codebook_hash,
-        )  # fmt: skip
+        return _probe_job(seed, 4, tok.codebook_hash)
 
     make = simulator_factory(cfg)
     sims = [make()]
@@ -220,18 +230,10 @@ def test_episodes_that_end_on_a_jobs_last_step_are_released_with_the_next_reques
     def reply(req) -> InferenceReply:
         seen.append(req)
         row = [vocab.token("apos", 0), vocab.token("opos", 0), vocab.token("act_L0", 0), -1, -1]
-        tokens = np.asarray([row] * len(req.frames), np.int32)
-        lps = np.where(tokens >= 0, -1.0, 0.0).astype(np.float32)
-        return InferenceReply(request_id=req.request_id, policy_version=0, tokens=tokens,
-                              logprobs=lps)  # fmt: skip
+        return _reply_of(req, [row] * len(req.frames))
 
     def job(seed: int) -> RolloutJob:
-        return RolloutJob(
-            job_id=f"j{seed}", iteration=0, seed=seed, task=TASK, scene_id="probe-train-0001",
-            scene_hash=probe_scene_hash("probe-train-0001"), group_size=2,
-            group_indices=(0, 1), policy_version=0, prefix_len=1, sample=True,
-            codebook_hash=tok.codebook_hash,
-        )  # fmt: skip
+        return _probe_job(seed, 2, tok.codebook_hash)
 
     make, stats = simulator_factory(cfg), _Stats()
     sims = [make()]
