@@ -1,16 +1,7 @@
 """The ``navrl`` command line: argument parsing only; each subcommand calls a typed entry point.
 
-Subcommands so far:
-    navrl config show [FILE] [--set k=v ...]   every setting with its unit and doc
-    navrl config check FILE                    validate a config file
-    navrl bench rvq [--json] [--out F]         RVQ tokenizer precision and speed
-    navrl bench sim [--json] [--out F]         decisions/s of one resident-scene simulator
-    navrl bench infer [--json] [--dtype D]     decisions/s of the policy, FLOP/s vs matmul
-    navrl bench learn [--json] [--placebo]     GRPO vs placebo on the probe task (real fleet)
-    navrl render-episode --task T --scene S --seed N --out F.png|.gif
-    navrl oracle-eval --task T [--split S] [--episodes N]
-    navrl collect --out DIR [--tasks vln,objectnav,tracking] [--episodes N] [--seed S]
-    navrl fit-tokenizer --data DIR --out FILE               RVQ tokenizer on the expert data
+``navrl --help`` lists the subcommands (:data:`DESCRIPTION`, :data:`EPILOG`) and ``navrl CMD
+--help`` their options; every option carries a help string (tests/test_cli_help.py).
 """
 
 from __future__ import annotations
@@ -26,6 +17,14 @@ import time
 from pathlib import Path
 
 from rl_service.config import ConfigError, describe_config, load_config
+
+# What ``navrl --help`` says before and after the list of subcommands.
+DESCRIPTION = "Online RL (GRPO) post-training of token-emitting navigation policies."
+EPILOG = (
+    "From expert data to a GRPO fleet (router, simulator workers, inference servers, learner). "
+    "`navrl COMMAND --help` lists a command's options; `navrl quickstart` runs the whole "
+    "pipeline on one machine; README.md shows every command in use."
+)
 
 SPLITS = ("train", "val_seen", "val_unseen")
 TASKS = ("vln", "objectnav", "tracking")
@@ -599,29 +598,53 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``navrl`` argument parser (exposed for tests and docs)."""
-    parser = argparse.ArgumentParser(prog="navrl", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(prog="navrl", description=DESCRIPTION, epilog=EPILOG)
+    sub = parser.add_subparsers(dest="command", required=True, title="commands", metavar="COMMAND")
 
-    p = sub.add_parser("quickstart", help="the embedded default end to end on one machine")
+    p = sub.add_parser(
+        "quickstart",
+        help="the whole pipeline on one machine: data, tokenizer, SFT, pool, GRPO, eval",
+    )
     p.add_argument(
-        "--eval-episodes", type=_positive_int, default=30, help="per task family, each eval"
+        "--eval-episodes",
+        type=_positive_int,
+        default=30,
+        help="evaluation episodes per task family, before and after GRPO",
     )
     _add_config_args(p)
     p.set_defaults(func=_cmd_quickstart)
 
     p = sub.add_parser("config", help="show or check a config")
-    p.add_argument("action", choices=["show", "check"])
-    p.add_argument("file", nargs="?", type=Path, default=None)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "action",
+        choices=["show", "check"],
+        help="show: every setting with its value, unit and doc; check: validate FILE",
+    )
+    p.add_argument(
+        "file", nargs="?", type=Path, default=None, help="YAML config (default: the defaults)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one setting, e.g. --set learner.grpo.lr=2e-6 (repeatable)",
+    )
     p.set_defaults(func=_cmd_config)
 
     p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
-    p.add_argument("which", choices=["rvq", "sim", "infer", "e2e", "learn"])
+    p.add_argument(
+        "which",
+        choices=["rvq", "sim", "infer", "e2e", "learn"],
+        help="rvq: tokenizer precision and speed; sim: decisions/s of one scene; infer: the "
+        "policy's decisions/s; e2e: the fleet end to end; learn: GRPO vs placebo on a probe task",
+    )
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
     p.add_argument("--train", type=_positive_int, default=100_000, help="training chunks (rvq)")
     p.add_argument("--test", type=_positive_int, default=10_000, help="held-out chunks (rvq)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed (rvq, learn)")
     p.add_argument("--episodes", type=_positive_int, default=4, help="episodes per scene (sim)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="(infer)")
     p.add_argument("--placebo", action="store_true", help="the placebo arm alone (learn)")
@@ -634,16 +657,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     tasks = ["vln", "objectnav", "tracking"]
     p = sub.add_parser("render-episode", help="an oracle episode as a PNG sheet or a GIF")
-    p.add_argument("--task", choices=tasks, required=True)
+    p.add_argument("--task", choices=tasks, required=True, help="task family")
     p.add_argument("--scene", required=True, help="scene id, e.g. house-val_unseen-0001")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--out", type=Path, required=True, help="output .png or .gif")
     p.set_defaults(func=_cmd_render_episode)
 
     p = sub.add_parser("oracle-eval", help="success rate of the oracle on its own tasks")
-    p.add_argument("--task", choices=[*tasks, "all"], default="all")
-    p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS)
-    p.add_argument("--episodes", type=_positive_int, default=100)
+    p.add_argument("--task", choices=[*tasks, "all"], default="all", help="task family")
+    p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS, help="scene split")
+    p.add_argument("--episodes", type=_positive_int, default=100, help="per task family")
     p.add_argument(
         "--scenes", type=_positive_int, default=25, help="scenes the episodes spread over"
     )
@@ -705,12 +728,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="run a policy on a split and tabulate the metrics")
     p.add_argument("--checkpoint", type=Path, help="policy checkpoint")
-    p.add_argument("--tokenizer", type=Path, required=True)
+    p.add_argument("--tokenizer", type=Path, required=True, help="RVQ tokenizer of the policy")
     p.add_argument("--random", action="store_true", help="the uniform-random token baseline")
-    p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS)
-    p.add_argument("--tasks", default="vln,objectnav,tracking", type=_task_list)
+    p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS, help="scene split")
+    p.add_argument(
+        "--tasks",
+        default="vln,objectnav,tracking",
+        type=_task_list,
+        help="comma-separated task families",
+    )
     p.add_argument("--episodes", type=_positive_int, default=50, help="episodes per task family")
-    p.add_argument("--scenes", type=_positive_int, default=25)
+    p.add_argument(
+        "--scenes", type=_positive_int, default=25, help="scenes the episodes spread over"
+    )
     p.add_argument("--out", type=Path, required=True, help="report folder")
     p.add_argument(
         "--sample", action="store_true", help="sample the decision tokens instead of argmax"
@@ -746,37 +776,68 @@ def build_parser() -> argparse.ArgumentParser:
         _add_config_args(p)
 
     p = sub.add_parser("router", help="a zenoh router (PyPI's zenoh has no zenohd)")
-    p.add_argument("--listen", action="append", default=[], type=_endpoint, metavar="ENDPOINT")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        type=_endpoint,
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable; default transport.listen, else "
+        "tcp/127.0.0.1:7447)",
+    )
     endpoints(p, client=False)
     p.set_defaults(func=_cmd_router)
 
     p = sub.add_parser("sim-worker", help="a simulator worker process")
-    p.add_argument("--id", required=True)
-    p.add_argument("--tokenizer", type=Path, required=True)
+    p.add_argument("--id", required=True, help="worker id, unique in the fleet")
+    p.add_argument(
+        "--tokenizer", type=Path, required=True, help="RVQ tokenizer of the served policy"
+    )
     endpoints(p)
     p.set_defaults(func=_cmd_sim_worker)
 
     p = sub.add_parser("infer-server", help="an inference server process")
-    p.add_argument("--id", required=True)
-    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--id", required=True, help="server id, unique in the fleet")
+    p.add_argument(
+        "--checkpoint", type=Path, required=True, help="policy served until the learner publishes"
+    )
     endpoints(p)
     p.set_defaults(func=_cmd_infer_server)
 
     p = sub.add_parser("learner", help="the GRPO learner process")
-    p.add_argument("--id", default="learner0")
-    p.add_argument("--run-dir", type=Path, required=True)
+    p.add_argument("--id", default="learner0", help="learner id")
+    p.add_argument(
+        "--run-dir",
+        type=Path,
+        required=True,
+        help="run folder: metrics.jsonl, checkpoints, learner_state.json (a rerun resumes)",
+    )
     p.add_argument("--checkpoint", type=Path, required=True, help="SFT checkpoint (reference)")
-    p.add_argument("--pool", type=Path, required=True)
-    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--pool", type=Path, required=True, help="episode pool (navrl pool)")
+    p.add_argument(
+        "--iterations", type=int, default=None, help="GRPO iterations (default learner.iterations)"
+    )
     endpoints(p)
     p.set_defaults(func=_cmd_learner)
 
     p = sub.add_parser("pool", help="build the difficulty-binned episode pool")
-    p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--tokenizer", type=Path, required=True)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--candidates", type=int, default=None)
-    p.add_argument("--k", type=_positive_int, default=None, help="rollouts per candidate")
+    p.add_argument(
+        "--checkpoint", type=Path, required=True, help="policy whose rollouts bin the candidates"
+    )
+    p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
+    p.add_argument("--out", type=Path, required=True, help="pool file (.json)")
+    p.add_argument(
+        "--candidates",
+        type=int,
+        default=None,
+        help="candidates over all families (default learner.pool.candidates)",
+    )
+    p.add_argument(
+        "--k",
+        type=_positive_int,
+        default=None,
+        help="rollouts per candidate (default learner.pool.rollouts_per_candidate)",
+    )
     p.add_argument(
         "--tasks",
         default="vln,objectnav,tracking",
@@ -797,13 +858,15 @@ def build_parser() -> argparse.ArgumentParser:
         "probe-grad",
         help="GRPO gradient signal and noise of a policy (and of loss variants), in one process",
     )
-    p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--tokenizer", type=Path, required=True)
-    p.add_argument("--pool", type=Path, required=True)
-    p.add_argument("--iterations", type=int, default=8)
+    p.add_argument("--checkpoint", type=Path, required=True, help="policy checkpoint")
+    p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
+    p.add_argument("--pool", type=Path, required=True, help="episode pool (navrl pool)")
+    p.add_argument(
+        "--iterations", type=int, default=8, help="iterations (one gradient sample each)"
+    )
     p.add_argument("--bins", default="mixed", help="comma-separated pool bins to draw from")
     p.add_argument("--lr", type=float, default=0.0, help="0: measure without training")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--out", type=Path, default=None, help="write the full report here")
     p.add_argument("--fixed-seeds", action="store_true", help="one draw of seeds every iteration")
     p.add_argument(
@@ -834,13 +897,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_trial)
 
     p = sub.add_parser("up", help="start a fleet under supervisord from a config")
-    p.add_argument("config_file", type=Path, metavar="CONFIG")
-    p.add_argument("--iterations", type=int, default=None)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "config_file",
+        type=Path,
+        metavar="CONFIG",
+        help="fleet config, e.g. deploy/configs/fleet_tiny.yaml",
+    )
+    p.add_argument(
+        "--iterations", type=int, default=None, help="GRPO iterations (default learner.iterations)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one setting, e.g. --set learner.iterations=3 (repeatable)",
+    )
     p.set_defaults(func=_cmd_up)
 
     p = sub.add_parser("down", help="stop the fleet of a run folder")
-    p.add_argument("run", type=Path, metavar="RUN")
+    p.add_argument("run", type=Path, metavar="RUN", help="the fleet's run folder (fleet.run_dir)")
     p.set_defaults(func=_cmd_down)
 
     p = sub.add_parser("status", help="live fleet / learner table from the status topic")
@@ -852,7 +929,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_status)
 
     p = sub.add_parser("plot", help="reward / success / KL / grad_snr curves of a run as PNG")
-    p.add_argument("run", type=Path, metavar="RUN")
+    p.add_argument("run", type=Path, metavar="RUN", help="run folder with metrics.jsonl")
     p.set_defaults(func=_cmd_plot)
     return parser
 
