@@ -3,7 +3,8 @@
 Offers:
     LearnerConfig: the ``learner`` section of :class:`rl_service.config.NavrlConfig`, with
         GRPOConfig (``learner.grpo``), PoolConfig (``learner.pool``) and SFTConfig
-        (``learner.sft``) and the iteration schedule.
+        (``learner.sft``), DistributedConfig (``learner.distributed``: data-parallel ranks)
+        and the iteration schedule.
 
 The sections follow the rules of :mod:`rl_service.config` (every field a ``param`` with its
 unit, doc and bounds; defaults are the paper's where it gives one); ``navrl config show``
@@ -177,12 +178,44 @@ class SFTConfig(Section):
 
 
 @dataclass(frozen=True)
+class DistributedConfig(Section):
+    """Data-parallel learner ranks (``navrl learner --nproc N``, ``navrl sft --nproc N``)."""
+
+    nproc: int = param(  # count
+        1, "count", "Learner ranks (processes) on this host; --nproc overrides.", ge=1
+    )
+    backend: Literal["auto", "gloo", "nccl"] = param(  # unitless
+        "auto",
+        "unitless",
+        "torch.distributed backend of the gradient all-reduce: 'auto' is NCCL where CUDA is"
+        " available, gloo otherwise (the rollouts always travel over gloo).",
+    )
+    timeout_s: float = param(  # s
+        300.0,
+        "s",
+        "A collective of an update (gradients, statistics) not complete in this long fails"
+        " every rank (a rank that hangs); a rank that dies fails the others at once.",
+        gt=0,
+    )
+    wait_timeout_s: float = param(  # s
+        7200.0,
+        "s",
+        "Longest wait of ranks 1..N-1 for the next iteration's rollouts (or SFT's DAgger"
+        " data) while rank 0 collects them; must outlast an iteration's collection.",
+        gt=0,
+    )
+
+
+@dataclass(frozen=True)
 class LearnerConfig(Section):
     """Learner: GRPO, the episode pool and the iteration schedule."""
 
     grpo: GRPOConfig = section(GRPOConfig, "GRPO objective and batch shape.")
     pool: PoolConfig = section(PoolConfig, "Difficulty-binned episode pool.")
     sft: SFTConfig = section(SFTConfig, "Expert data, SFT and DAgger.")
+    distributed: DistributedConfig = section(
+        DistributedConfig, "Data-parallel learner ranks (torch.distributed)."
+    )
     iterations: int = param(100, "count", "GRPO iterations to run" + _NO_VALUE, ge=1)  # count
     checkpoint_every: int = param(10, "count", "Iterations between checkpoints.", ge=1)  # count
     seed: int = param(  # unitless

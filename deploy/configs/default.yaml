@@ -330,6 +330,18 @@ learner:  # GRPO learner.
     dagger_greedy: true  # unitless
     # Seed of data collection and training.
     seed: 0  # unitless
+  distributed:  # Data-parallel learner ranks (torch.distributed).
+    # Learner ranks (processes) on this host; --nproc overrides.
+    nproc: 1  # count
+    # torch.distributed backend of the gradient all-reduce: 'auto' is NCCL where CUDA is
+    # available, gloo otherwise (the rollouts always travel over gloo).
+    backend: auto  # unitless
+    # A collective of an update (gradients, statistics) not complete in this long fails
+    # every rank (a rank that hangs); a rank that dies fails the others at once.
+    timeout_s: 300.0  # s
+    # Longest wait of ranks 1..N-1 for the next iteration's rollouts (or SFT's DAgger data)
+    # while rank 0 collects them; must outlast an iteration's collection.
+    wait_timeout_s: 7200.0  # s
   # GRPO iterations to run; the paper gives no value.
   iterations: 100  # count
   # Iterations between checkpoints.
