@@ -13,9 +13,13 @@ sample in the zenoh callback and hands on only what opened (the refused are coun
 ``auth.stats``, so nothing unverified is ever queued), :func:`query_message` seals a request
 and takes the first reply that opens bound to it, :func:`reply_message` seals a reply.
 
+Zenoh's own access control narrows a multi-host router further: with ``acl_common_names``
+(:func:`access_control_settings`) it forwards the fleet's keys only for links whose TLS
+certificate names one of the fleet's hosts, and nothing else for anyone (default deny).
+
 Offers:
-    zenoh_config, open_session, put_message, subscribe, query_message, reply_message,
-    open_payload, free_port.
+    zenoh_config, open_session, access_control_settings, ACL_MESSAGES, put_message,
+    subscribe, query_message, reply_message, open_payload, free_port.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ from rl_service.envelope import AuthError, FleetAuth, Opened
 from rl_service.messages import InferenceReply, Message, MessageError, decode, encode
 
 __all__ = [
+    "ACL_MESSAGES",
+    "access_control_settings",
     "free_port",
     "open_payload",
     "open_session",
@@ -49,6 +55,7 @@ def zenoh_config(
     listen: Sequence[str] | None = None,
     connect: Sequence[str] | None = None,
     connect_timeout_s: float = 60.0,
+    acl_common_names: Sequence[str] = (),
 ) -> zenoh.Config:
     """A zenoh config: mode, explicit endpoints, scouting off unless asked for, TLS files.
 
@@ -56,7 +63,9 @@ def zenoh_config(
     fleet's processes may start before their router listens. With ``t.tls_root_ca`` set,
     ``tls/`` links verify their peer against that CA; with ``t.tls_certificate`` the process
     presents that certificate when it listens and when it connects; ``t.tls_mutual`` makes a
-    listener refuse a peer without a certificate of the CA.
+    listener refuse a peer without a certificate of the CA. With ``acl_common_names`` (a
+    router of a multi-host fleet, mutual TLS) zenoh's access control is on:
+    :func:`access_control_settings` of ``t.namespace``.
     """
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode or t.mode))
@@ -69,7 +78,58 @@ def zenoh_config(
     tls = tls_settings(t)
     if tls:
         c.insert_json5("transport/link/tls", json.dumps(tls))
+    if acl_common_names:
+        acl = access_control_settings(t.namespace, acl_common_names)
+        c.insert_json5("access_control", json.dumps(acl))
     return c
+
+
+# Every message kind zenoh's access control filters (zenoh 1.x ``AclMessage``).
+ACL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+
+
+def access_control_settings(namespace: str, common_names: Sequence[str]) -> dict:
+    """Zenoh's ``access_control`` section: the fleet's keys for the fleet's hosts only.
+
+    Default deny. One rule allows every message kind (:data:`ACL_MESSAGES`), both flows, on
+    ``<namespace>/**``, to one subject: the links whose peer presented a TLS certificate
+    with one of ``common_names`` (each host's CN, ``make_certs.sh``; the other hosts' routers
+    and this host's own processes). Anything else (another CN, even under the fleet's CA;
+    a plain tcp link; a key outside the namespace) is dropped by the router. Only links
+    with a client certificate have a CN, so the router must listen with mutual TLS.
+
+    Raises:
+        ValueError: No common name, or one that is empty or not a str.
+    """
+    names = list(common_names)
+    bad = [n for n in names if not isinstance(n, str) or not n.strip()]
+    if not names or bad:
+        raise ValueError(f"acl common names: expected non-empty host CNs, got {names!r}")
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [
+            {
+                "id": "fleet_keys",
+                "permission": "allow",
+                "flows": ["ingress", "egress"],
+                "messages": list(ACL_MESSAGES),
+                "key_exprs": [f"{namespace}/**"],
+            }
+        ],
+        "subjects": [{"id": "fleet_hosts", "cert_common_names": names}],
+        "policies": [{"id": "fleet", "rules": ["fleet_keys"], "subjects": ["fleet_hosts"]}],
+    }
 
 
 def tls_settings(t: TransportConfig) -> dict:
