@@ -46,15 +46,19 @@ usage() {
     sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
 }
 
-# pip, quiet, with the one warning this machine's local wheel folders print on every run
-# dropped; pip's own exit status is kept.
+# pip install, its output shown only when it fails (on success it is build back-ends'
+# deprecation notices and this machine's local wheel folders' warnings).
 pip_q() {
     local log status=0
     log="$(mktemp)"
     "$VENV/bin/python" -m pip install -q "$@" >"$log" 2>&1 || status=$?
-    grep -v '^WARNING: Location' "$log" >&2 || true
+    [ "$status" -eq 0 ] || grep -v '^WARNING: Location' "$log" >&2 || true
     rm -f "$log"
     [ "$status" -eq 0 ] || die "pip install $* failed (exit $status; its output is above)"
+}
+
+torch_version() {
+    "$VENV/bin/python" -c 'import importlib.metadata as m; print(m.version("torch"))' 2>/dev/null
 }
 
 have_lib() { ldconfig -p 2>/dev/null | grep -q "[[:space:]]$1 "; }
@@ -153,7 +157,7 @@ install() {
             die "NAVRL_TORCH=keep but $VENV has no torch: install one first (see the top of $0)"
     else
         local want="${NAVRL_TORCH#torch==}" have
-        have="$("$VENV/bin/python" -c 'import torch; print(torch.__version__)' 2>/dev/null || true)"
+        have="$(torch_version || true)"
         if [ -n "$have" ] && [ "${have%%+*}" = "$want" ]; then
             say "torch $have already installed"
         else
@@ -164,7 +168,7 @@ install() {
             else
                 pip_q "$NAVRL_TORCH"
             fi
-            have="$("$VENV/bin/python" -c 'import torch; print(torch.__version__)')"
+            have="$(torch_version)"
             case "$NAVRL_TORCH" in
                 torch==*) [ "${have%%+*}" = "$want" ] || die "asked for $NAVRL_TORCH, got torch $have" ;;
             esac
@@ -184,7 +188,7 @@ install() {
         "import rl_service, zenoh, mujoco, gymnasium, msgpack, yaml, safetensors, supervisor, torch" ||
         die "the installed environment does not import (see above)"
     check_render
-    say "ready: $("$VENV/bin/python" -c 'import torch; print("torch", torch.__version__)')," \
+    say "ready: torch $(torch_version)," \
         "MUJOCO_GL=$MUJOCO_GL renders; activate with: . $VENV/bin/activate"
 }
 
