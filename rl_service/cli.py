@@ -303,7 +303,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     elif args.which == "infer":
         from rl_service.bench import infer
 
-        _emit(infer.run(cfg, dtype=args.dtype), args)
+        hf = tuple(args.hf) or (("config",) if cfg.policy.backend == "hf" else ())
+        _emit(infer.run(cfg, dtype=args.dtype, hf_models=hf, max_row_s=args.max_row_s), args)
     elif args.which == "e2e":
         from rl_service.bench import e2e
 
@@ -647,6 +648,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (rvq, learn)")
     p.add_argument("--episodes", type=_positive_int, default=4, help="episodes per scene (sim)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="(infer)")
+    p.add_argument(
+        "--hf",
+        action="append",
+        default=[],
+        choices=["tiny", "2b-shape", "config"],
+        help="(infer, repeatable) also time a Hugging Face model: tiny, 2b-shape (random "
+        "weights of Qwen3-VL-2B's shape) or config (policy.hf.path; the default with "
+        "--set policy.backend=hf)",
+    )
+    p.add_argument(
+        "--max-row-s",
+        type=float,
+        default=120.0,
+        help="(infer) skip an HF batch size predicted to take longer than this per step (s)",
+    )
     p.add_argument("--placebo", action="store_true", help="the placebo arm alone (learn)")
     p.add_argument(
         "--budget-s", type=float, default=600.0, help="wall-clock budget of each arm (learn)"
