@@ -59,7 +59,7 @@ INPUTS = {
     "trial": (("checkpoint", POLICY), ("tokenizer", TOKENIZER), ("pool", POOL)),
 }
 # Client processes that need a router before they can do anything.
-NEEDS_ROUTER = ("status", "sim-worker", "infer-server", "learner")
+NEEDS_ROUTER = ("sim-worker", "infer-server", "learner")  # status waits in _cmd_status
 ROUTER_WAIT_S = 5.0  # s: a person at a terminal waits this long for the router
 SUPERVISED_ROUTER_WAIT_S = 60.0  # s: under supervisord the router starts beside its clients
 
@@ -559,27 +559,43 @@ def _cmd_trial(args: argparse.Namespace) -> int:
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
-    from rl_service.launch import up
+    from rl_service.launch import RUN_ID_FILE, log_dir, up
 
     cfg = load_config(args.config_file, args.overrides)
     path = up(cfg, args.config_file, args.iterations)
-    print(f"fleet started: {path} (logs in {path.parent / 'logs'}; stop: navrl down {path.parent})")
+    run = path.parent
+    run_id = (run / RUN_ID_FILE).read_text().strip()
+    print(
+        f"fleet started: {', '.join(cfg.fleet.roles)} running (run {run_id}; logs in "
+        f"{log_dir(run, run_id)}; status: navrl status --config {args.config_file}; stop: "
+        f"navrl down {cfg.fleet.run_dir})"
+    )
     return 0
 
 
 def _cmd_down(args: argparse.Namespace) -> int:
     from rl_service.launch import down
 
-    down(args.run)
-    print(f"fleet of {args.run} stopped")
+    run = args.run
+    if run.is_file():  # the config given to up: its fleet.run_dir
+        run = Path(load_config(run).fleet.run_dir)
+    down(run)
+    print(f"fleet of {run} stopped")
     return 0
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
+    from rl_service.launch import fleet_report, fleet_transport
     from rl_service.status import follow
 
     cfg = load_config(args.config, args.overrides)
-    return follow(cfg, tuple(args.connect), args.follow, args.seconds)
+    report = fleet_report(cfg.fleet.run_dir)  # the supervised programs, before any router wait
+    if report:
+        print(report + "\n", flush=True)
+    cfg = fleet_transport(cfg)  # the run id (and key) of the fleet navrl up started there
+    connect = args.connect or cfg.transport.connect
+    wait_for_router(connect, _router_wait_s(args))
+    return follow(cfg, tuple(connect), args.follow, args.seconds)
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
@@ -933,7 +949,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_up)
 
     p = sub.add_parser("down", help="stop the fleet of a run folder")
-    p.add_argument("run", type=Path, metavar="RUN", help="the fleet's run folder (fleet.run_dir)")
+    p.add_argument(
+        "run", type=Path, metavar="RUN", help="the fleet's run folder (fleet.run_dir) or its config"
+    )
     p.set_defaults(func=_cmd_down)
 
     p = sub.add_parser("status", help="live fleet / learner table from the status topic")

@@ -62,6 +62,10 @@ _ENV_NAME = (r"[A-Za-z_][A-Za-z0-9_]*", "an environment variable name")
 _NON_EMPTY = (r"\S.*", "a non-empty path")
 _OPTIONAL_PATH = (r"(\S.*)?", "a path or ''")
 _OPTIONAL_ID = (r"[^\s]{0,200}", "up to 200 characters without whitespace, or ''")
+ROLES = ("router", "infer", "workers", "learner")  # what `navrl up` can start (fleet.roles)
+_ROLE = ("|".join(ROLES), "router, infer, workers or learner")
+_HOST = (r"([A-Za-z0-9][A-Za-z0-9_-]{0,31})?", "up to 32 letters, digits, '-' or '_', or ''")
+STARTSECS = 10  # s: fleet.startsecs (measured: see rl_service/launch.py)
 
 
 @dataclass(frozen=True)
@@ -505,6 +509,36 @@ class FleetConfig(Section):
         16, "count", "Largest group a simulator worker runs (a job's group_size and its "
         "members; each member is a simulator kept resident): a larger job is refused.", ge=1,
     )  # fmt: skip
+    roles: tuple[str, ...] = param(  # unitless
+        ("router", "infer", "workers", "learner"), "unitless", "The roles `navrl up` starts on "
+        "this host (a subset): router, infer (inference servers), workers, learner.",
+        pattern=_ROLE,
+    )  # fmt: skip
+    host: str = param(  # unitless
+        "", "unitless", "Short name of this host; set, every program name and process id is "
+        "prefixed `<host>-` (hostb-worker0), so ids are unique across hosts. '' = none.",
+        pattern=_HOST,
+    )  # fmt: skip
+    router_connect: tuple[str, ...] = param(  # unitless
+        (), "unitless", "Endpoints of other hosts' routers this host's router connects to.",
+        pattern=_ENDPOINT,
+    )  # fmt: skip
+    startsecs: int = param(  # s
+        STARTSECS, "s", "A supervised program that exits sooner after its start failed to "
+        "start (supervisord's startsecs): it must outlast the start-up (imports, loads, router "
+        "wait; measured in rl_service/launch.py).", ge=1,
+    )  # fmt: skip
+    startretries: int = param(  # count
+        3, "count", "Failed starts in a row after which a program is FATAL (not restarted).",
+        ge=0,
+    )  # fmt: skip
+
+    def _check(self) -> None:
+        if not self.roles:
+            raise ConfigError("roles", f"expected at least one of {', '.join(ROLES)}, got []")
+        dup = sorted({r for r in self.roles if self.roles.count(r) > 1})
+        if dup:
+            raise ConfigError("roles", f"expected each role once, got {dup[0]!r} twice")
 
 
 @dataclass(frozen=True)

@@ -1,28 +1,54 @@
 """``navrl up`` / ``navrl down``: a fleet under supervisord, rendered from the config.
 
-``up`` writes ``<run_dir>/supervisord.conf`` from ``deploy/supervisor/*.tmpl``: the router,
-``fleet.num_infer_servers`` inference servers, ``fleet.num_sim_workers`` simulator workers
-and the learner, all with autorestart (a restarted learner resumes from its checkpoint state),
-SIGINT as stop signal, one log per program; then starts supervisord. The fleet's HMAC key is
-taken from ``$NAVRL_FLEET_KEY`` or generated into ``<run_dir>/fleet.key`` (mode 0600).
+``up`` checks its inputs (:mod:`rl_service.fleet_checks`: files of the right kind for the
+roles of this host, codebook hashes, the router's port, no fleet already running there),
+then writes ``<run_dir>/supervisord.conf`` from ``deploy/supervisor/*.tmpl`` with the
+programs of ``fleet.roles``: the router (``--connect`` to each of ``fleet.router_connect``,
+other hosts' routers), ``fleet.num_infer_servers`` inference servers,
+``fleet.num_sim_workers`` simulator workers and the learner, each connected to
+``fleet.router`` (this host's router), all with autorestart (a restarted learner resumes
+from its checkpoint state) and SIGINT as stop signal. With ``fleet.host`` set, program names
+and process ids are ``<host>-router``, ``<host>-worker0``, ... so ids are unique across
+hosts. ``up`` starts supervisord and waits until every program is RUNNING; a program that
+exits within ``fleet.startsecs`` ``fleet.startretries`` + 1 times in a row is FATAL, and
+``up`` then stops the fleet and fails with the last lines of that program's log.
 ``down`` shuts supervisord down (each process stops cleanly on SIGINT).
 
-The key never enters supervisord.conf: supervisord's ``environment=`` strips quote
-characters at the ends of values, cuts them at ``;`` / ``#`` comments and expands ``%``, so
-no quoting carries every key. ``up`` writes it byte for byte into
-``<run_dir>/supervised.key`` (mode 0600), and each program's command runs through
-``python -m rl_service.launch ENV_NAME KEY_FILE -- COMMAND...`` (:func:`exec_with_key`),
-which puts the file's bytes into the environment variable and execs the program, so the
-key arrives unchanged whatever its bytes. A key that no environment variable can carry (a
-NUL byte), that is not UTF-8 (the programs encode it so) or that is empty is an error at
-``up``. Paths and commands written into the config have ``%`` escaped (the run folder,
-part of log paths that supervisord expands twice, must have none) and are refused when
-supervisord would misread them (a newline, or a ``;`` / ``#`` after whitespace).
+The run id: every program of a run gets the same ``transport.run_id`` (bound into every
+message MAC), the config's when set, else the id of the run the folder holds (a resumed
+learner run keeps it), else a new random one; ``up`` writes it to ``<run_dir>/run_id`` and
+the resolved config every program loads to ``<run_dir>/fleet_resolved.yaml``. A host
+without the learner must be given the learner's host's run id (``--set
+transport.run_id=$(cat <run_dir>/run_id)`` of that host) and its fleet key. Logs are per
+run: ``<run_dir>/logs/<run_id>/<program>.log`` (``logs/supervisord.log`` is the supervisor's
+own, of every ``up`` in the folder).
+
+The fleet's HMAC key is taken from ``$NAVRL_FLEET_KEY`` or ``<run_dir>/fleet.key``, which a
+host that runs the learner generates (mode 0600). The key never enters supervisord.conf:
+supervisord's ``environment=`` strips quote characters at the ends of values, cuts them at
+``;`` / ``#`` comments and expands ``%``, so no quoting carries every key. ``up`` writes it
+byte for byte into ``<run_dir>/supervised.key`` (mode 0600), and each program's command runs
+through ``python -m rl_service.launch ENV_NAME KEY_FILE -- COMMAND...``
+(:func:`exec_with_key`), which puts the file's bytes into the environment variable and
+execs the program, so the key arrives unchanged whatever its bytes. A key that no
+environment variable can carry (a NUL byte), that is not UTF-8 (the programs encode it so)
+or that is empty is an error at ``up``. Paths and commands written into the config have
+``%`` escaped (the run folder, part of log paths that supervisord expands twice, must have
+none) and are refused when supervisord would misread them (a newline, or a ``;`` / ``#``
+after whitespace).
+
+``fleet.startsecs`` (default 10 s): a program's start-up on this 2-core machine, all five
+programs of the tiny fleet starting at once (torch and MuJoCo imports, checkpoint loads, the
+session), measured from spawn to each program's start line: at most 4.6 s (the learner,
+which also waits for the workers' announcements); 10 s leaves twice that. Clients wait for
+the router at most half of it (``--router-wait``), so a missing router is a failed start,
+not a restart loop.
 
 Offers:
     render_supervisord, render_programs, fleet_programs, check_fleet_key, exec_with_key,
-    start_programs, up, down, run_learner (up, wait for the learner to finish, down),
-    learner_state, FleetError, Program.
+    start_programs, wait_running, program_states, fleet_report, fleet_transport,
+    resolve_run_id, log_dir, up, down, run_learner (up, wait for the learner to finish,
+    down), learner_state, FleetError, Program.
 """
 
 from __future__ import annotations
@@ -34,12 +60,15 @@ import shlex
 import subprocess
 import sys
 import time
+import uuid
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from string import Template
 from typing import NamedTuple, NoReturn
 
-from rl_service.config import NavrlConfig
+from rl_service.config import STARTSECS as DEFAULT_STARTSECS
+from rl_service.config import NavrlConfig, dump_config
 
 __all__ = [
     "FleetError",
@@ -48,12 +77,18 @@ __all__ = [
     "down",
     "exec_with_key",
     "fleet_programs",
+    "fleet_report",
+    "fleet_transport",
     "learner_state",
+    "log_dir",
+    "program_states",
     "render_programs",
     "render_supervisord",
+    "resolve_run_id",
     "start_programs",
     "run_learner",
     "up",
+    "wait_running",
 ]
 
 
@@ -62,25 +97,46 @@ class FleetError(RuntimeError):
 
 
 class Program(NamedTuple):
-    """One supervised program: its name, argv, start priority and autorestart value."""
+    """One supervised program: its name, argv, start priority, autorestart value and role."""
 
     name: str
     argv: list[str]
     priority: int
     autorestart: str  # supervisord's: true, false or unexpected
+    role: str = ""  # of fleet.roles ("" for a program not of a fleet)
 
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "deploy" / "supervisor"
 KEY_FILE = "supervised.key"  # in the run folder: the key exactly as the programs get it
+RUN_ID_FILE = "run_id"  # in the run folder: the run id every program of this run uses
+RESOLVED = "fleet_resolved.yaml"  # in the run folder: the config every program loads
+# the learner's files in its run folder (learner.runstate.STATE_FILE, learner.process
+# .EPOCH_FILE): either one means the folder holds a learner run that a restart resumes
+LEARNER_RUN_FILES = ("learner_state.json", "epoch.json")
 _MISREAD = re.compile(r"[\n\r\x00]|\s[;#]")  # what supervisord's ini parser would misread
+_RUN_ID = re.compile(r"[0-9A-Za-z_.-]{1,64}")  # also a log folder's name (messages' _RUN_ID)
+SERVING_ROLES = ("infer", "workers")  # roles that need the learner's run id and key
 
 
-def _fleet_key(run: Path, env_name: str) -> str:
+def _fleet_key(run: Path, env_name: str, generate: bool = True) -> str:
+    """The fleet key: ``$env_name``, else ``<run>/fleet.key`` (made here with ``generate``).
+
+    Raises:
+        ValueError: Neither is there and ``generate`` is off (a host without the learner
+            must use the key of the learner's host).
+    """
     key = os.environ.get(env_name)
     if key:
         return key
     path = run / "fleet.key"
     if not path.exists():
+        if not generate:
+            raise ValueError(
+                f"fleet key: ${env_name} is not set and {path} does not exist; a host without "
+                f"the learner must use the key of the learner's host (export {env_name}, or "
+                "copy that host's <run_dir>/fleet.key here)"
+            )
+        run.mkdir(parents=True, exist_ok=True)
         _write_private(path, secrets.token_hex(32).encode())
     return path.read_text().strip()
 
@@ -134,32 +190,103 @@ def _conf_value(value: str, what: str, percent: bool = True) -> str:
     return value.replace("%", "%%")
 
 
+def resolve_run_id(cfg: NavrlConfig) -> str:
+    """The run id every program of this ``up`` gets as ``transport.run_id``.
+
+    The config's when set; else, when the run folder holds a learner run (its state or
+    epoch file) and its ``run_id`` file, that run's (a restart resumes the same run); else a
+    new random id, so a new run never reuses an old one's.
+
+    Raises:
+        ValueError: The config's id cannot name a log folder, or this host runs inference
+            servers or workers without the learner and no run id is given (it must be the
+            learner's host's: a made-up one would seal messages nobody else opens).
+    """
+    f, given = cfg.fleet, cfg.transport.run_id
+    if given:
+        if not _RUN_ID.fullmatch(given):
+            raise ValueError(
+                f"transport.run_id: expected 1-64 letters, digits, '.', '_' or '-' (navrl up "
+                f"names the run's log folder after it), got {given!r}"
+            )
+        return given
+    if "learner" not in f.roles and set(f.roles) & set(SERVING_ROLES):
+        raise ValueError(
+            "transport.run_id: a host without the learner must use the run id of the learner's "
+            "host: copy it from that host's <run_dir>/run_id into this config, or pass --set "
+            "transport.run_id=ID"
+        )
+    run = Path(f.run_dir)
+    path = run / RUN_ID_FILE
+    resumes = any((run / name).is_file() for name in LEARNER_RUN_FILES)
+    if resumes and path.is_file() and _RUN_ID.fullmatch(old := path.read_text().strip()):
+        return old
+    return uuid.uuid4().hex
+
+
+def log_dir(run_dir: str | Path, run_id: str) -> Path:
+    """``<run_dir>/logs/<run_id>``: the programs' logs of one run."""
+    return Path(run_dir).resolve() / "logs" / run_id
+
+
+def _router_wait_s(startsecs: int) -> float:
+    """How long a supervised client waits for the router: half of ``startsecs``.
+
+    So a client that finds no router exits within ``startsecs``: a failed start, which
+    supervisord retries ``startretries`` times and then marks FATAL (a later exit would
+    count as a crash of a running program and be restarted for ever).
+    """
+    return startsecs / 2
+
+
 def fleet_programs(
     cfg: NavrlConfig, config_path: str | Path, iterations: int | None = None
 ) -> list[Program]:
-    """The programs of the fleet of ``cfg``: router, inference servers, workers, learner."""
+    """The programs of ``cfg.fleet.roles``: router, inference servers, workers, learner.
+
+    Each loads ``config_path``; clients connect to ``fleet.router``, the router also to
+    each of ``fleet.router_connect``. Names and ids carry ``fleet.host`` as a prefix.
+
+    Raises:
+        ValueError: An input setting that a selected role needs is empty.
+    """
+    from rl_service.fleet_checks import ROLE_INPUTS
+
     f = cfg.fleet
-    missing = [k for k in ("sft_checkpoint", "tokenizer", "pool") if not getattr(f, k)]
+    need = {name: role for role in f.roles for name, _ in ROLE_INPUTS.get(role, ())}
+    missing = [
+        k for k in ("sft_checkpoint", "tokenizer", "pool") if k in need and not getattr(f, k)
+    ]
     if missing:
         raise ValueError(f"fleet: set {', '.join('fleet.' + k for k in missing)} to launch")
+    pre = f"{f.host}-" if f.host else ""
     run = Path(f.run_dir).resolve()
     base = [sys.executable, "-m", "rl_service.cli"]
     conf = ["--config", str(Path(config_path).resolve())]
-    conn = ["--connect", f.router]
-    sft = str(Path(f.sft_checkpoint).resolve())
-    progs = [Program("router", [*base, "router", "--listen", f.router, *conf], 1, "true")]
-    for i in range(f.num_infer_servers):
-        argv = [*base, "infer-server", "--id", f"infer{i}", "--checkpoint", sft, *conn, *conf]
-        progs.append(Program(f"infer{i}", argv, 10, "true"))
-    tokenizer = str(Path(f.tokenizer).resolve())
-    for i in range(f.num_sim_workers):
-        argv = [*base, "sim-worker", "--id", f"worker{i}", "--tokenizer", tokenizer, *conn, *conf]
-        progs.append(Program(f"worker{i}", argv, 20, "true"))
-    learner = [*base, "learner", "--run-dir", str(run), "--checkpoint", sft]
-    learner += ["--pool", str(Path(f.pool).resolve()), *conn, *conf]
-    if iterations is not None:
-        learner += ["--iterations", str(iterations)]
-    progs.append(Program("learner", learner, 30, "unexpected"))
+    conn = ["--connect", f.router, "--router-wait", f"{_router_wait_s(f.startsecs):g}", *conf]
+    progs = []
+    if "router" in f.roles:
+        argv = [*base, "router", "--listen", f.router]
+        argv += [x for ep in f.router_connect for x in ("--connect", ep)]
+        progs.append(Program(f"{pre}router", [*argv, *conf], 1, "true", "router"))
+    sft = str(Path(f.sft_checkpoint).resolve()) if f.sft_checkpoint else ""
+    if "infer" in f.roles:
+        for i in range(f.num_infer_servers):
+            name = f"{pre}infer{i}"
+            argv = [*base, "infer-server", "--id", name, "--checkpoint", sft, *conn]
+            progs.append(Program(name, argv, 10, "true", "infer"))
+    if "workers" in f.roles:
+        tokenizer = str(Path(f.tokenizer).resolve())
+        for i in range(f.num_sim_workers):
+            name = f"{pre}worker{i}"
+            argv = [*base, "sim-worker", "--id", name, "--tokenizer", tokenizer, *conn]
+            progs.append(Program(name, argv, 20, "true", "workers"))
+    if "learner" in f.roles:
+        learner = [*base, "learner", "--id", f"{pre}learner0", "--run-dir", str(run)]
+        learner += ["--checkpoint", sft, "--pool", str(Path(f.pool).resolve()), *conn]
+        if iterations is not None:
+            learner += ["--iterations", str(iterations)]
+        progs.append(Program(f"{pre}learner", learner, 30, "unexpected", "learner"))
     return progs
 
 
@@ -169,11 +296,15 @@ def render_programs(
     key_env: str,
     key_file: str | Path,
     cwd: str | Path | None = None,
+    logs: str | Path | None = None,
+    startsecs: int = DEFAULT_STARTSECS,
+    startretries: int = 3,
 ) -> str:
     """The supervisord config text running ``programs``, each given the key of ``key_file``.
 
     Every command runs through :func:`exec_with_key`, which sets ``$key_env`` to the bytes
-    of ``key_file`` and execs the program; the key itself is not in the text.
+    of ``key_file`` and execs the program; the key itself is not in the text. Each
+    program's output goes to ``<logs>/<name>.log`` (``logs`` defaults to ``<run>/logs``).
 
     Raises:
         ValueError: A path or argument supervisord would misread (see :func:`_conf_value`).
@@ -182,6 +313,7 @@ def render_programs(
     shim = [sys.executable, "-m", "rl_service.launch", key_env, str(Path(key_file).resolve()), "--"]
     program = Template((TEMPLATES / "program.tmpl").read_text())
     rundir = _conf_value(str(run), "fleet.run_dir", percent=False)
+    logdir = _conf_value(str(Path(logs or run / "logs").resolve()), "log folder", percent=False)
     blocks = [
         program.substitute(
             name=_conf_value(p.name, "program name"),
@@ -190,7 +322,9 @@ def render_programs(
             environment='MUJOCO_GL="egl",PYTHONUNBUFFERED="1"',
             autorestart=p.autorestart,
             priority=p.priority,
-            run=rundir,
+            startsecs=int(startsecs),
+            startretries=int(startretries),
+            logs=logdir,
         )
         for p in programs
     ]
@@ -203,46 +337,256 @@ def render_supervisord(
     cfg: NavrlConfig, config_path: str | Path, key_file: str | Path, iterations: int | None = None
 ) -> str:
     """The supervisord config text for the fleet of ``cfg``, its key read from ``key_file``."""
+    f = cfg.fleet
     return render_programs(
-        cfg.fleet.run_dir,
+        f.run_dir,
         fleet_programs(cfg, config_path, iterations),
         cfg.transport.shared_key_env,
         key_file,
+        logs=log_dir(f.run_dir, cfg.transport.run_id) if cfg.transport.run_id else None,
+        startsecs=f.startsecs,
+        startretries=f.startretries,
     )
 
 
-def up(cfg: NavrlConfig, config_path: str | Path, iterations: int | None = None) -> Path:
-    """Render the config into the run folder and start supervisord; returns the conf path.
+def up(
+    cfg: NavrlConfig, config_path: str | Path, iterations: int | None = None, wait: bool = True
+) -> Path:
+    """Check the inputs, render the config into the run folder, start supervisord.
+
+    Writes ``<run_dir>/run_id`` and ``<run_dir>/fleet_resolved.yaml`` (``cfg`` with its run
+    id: what every program loads; ``config_path`` is named in its header). With ``wait``,
+    returns once every program is RUNNING (see :func:`wait_running`). Returns the conf path.
 
     Raises:
-        ValueError: A fleet key that cannot be passed unchanged (:func:`check_fleet_key`),
-            or a path supervisord would misread; nothing is started.
+        ValueError: An input check failed (:func:`rl_service.fleet_checks.check_inputs`), a
+            run id or fleet key that cannot be used (:func:`resolve_run_id`,
+            :func:`check_fleet_key`), or a path supervisord would misread; nothing is
+            started.
+        FleetError: A program went FATAL (the fleet is stopped again; the error holds the
+            last lines of its log) or supervisord did not start.
     """
-    run = Path(cfg.fleet.run_dir).resolve()
-    (run / "logs").mkdir(parents=True, exist_ok=True)
+    from rl_service.fleet_checks import check_inputs
+
+    f = cfg.fleet
+    check_inputs(cfg)
+    run_id = resolve_run_id(cfg)
+    cfg = replace(cfg, transport=replace(cfg.transport, run_id=run_id))
+    run = Path(f.run_dir).resolve()
     env_name = cfg.transport.shared_key_env
-    programs = fleet_programs(cfg, config_path, iterations)
-    return start_programs(run, programs, env_name, _fleet_key(run, env_name))
+    key = _fleet_key(run, env_name, generate="learner" in f.roles)
+    check_fleet_key(key, env_name)
+    resolved = run / RESOLVED
+    programs = fleet_programs(cfg, resolved, iterations)
+    logs = log_dir(run, run_id)
+    render_programs(run, programs, env_name, run / KEY_FILE, logs=logs)  # refuse before writing
+    run.mkdir(parents=True, exist_ok=True)
+    (run / RUN_ID_FILE).write_text(run_id + "\n")
+    resolved.write_text(
+        f"# written by `navrl up {config_path}`: the config every program of run {run_id} "
+        "loads\n" + dump_config(cfg)
+    )
+    logs.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    for p in programs:  # a resumed run's logs go on in the same files: mark each start
+        with (logs / f"{p.name}.log").open("a") as log:
+            log.write(f"--- navrl up {stamp}: run {run_id}, program {p.name} ---\n")
+    path = start_programs(
+        run, programs, env_name, key, logs=logs, startsecs=f.startsecs,
+        startretries=f.startretries,
+    )  # fmt: skip
+    if wait:
+        try:
+            wait_running(run, [p.name for p in programs], f.startsecs, f.startretries)
+        except FleetError:
+            down(run)
+            raise
+    return path
 
 
-def start_programs(run: str | Path, programs: Sequence[Program], key_env: str, key: str) -> Path:
+def start_programs(
+    run: str | Path,
+    programs: Sequence[Program],
+    key_env: str,
+    key: str,
+    logs: str | Path | None = None,
+    startsecs: int = DEFAULT_STARTSECS,
+    startretries: int = 3,
+) -> Path:
     """Write ``<run>/supervised.key`` and ``<run>/supervisord.conf`` and start supervisord.
 
-    What ``up`` does once it knows the programs; returns the conf path.
+    What ``up`` does once it knows the programs; returns the conf path. supervisord forks
+    into the background; its programs are still starting when this returns.
 
     Raises:
         ValueError: The key or a path cannot be passed unchanged; nothing is written.
-        subprocess.CalledProcessError: supervisord did not start.
+        FleetError: supervisord did not start (its words are in the message).
     """
     run = Path(run).resolve()
     data = check_fleet_key(key, key_env)
-    text = render_programs(run, programs, key_env, run / KEY_FILE)
+    text = render_programs(
+        run, programs, key_env, run / KEY_FILE, logs=logs, startsecs=startsecs,
+        startretries=startretries,
+    )  # fmt: skip
     (run / "logs").mkdir(parents=True, exist_ok=True)
+    Path(logs or run / "logs").mkdir(parents=True, exist_ok=True)
     _write_private(run / KEY_FILE, data)
     path = run / "supervisord.conf"
     path.write_text(text)
-    subprocess.run([sys.executable, "-m", "supervisor.supervisord", "-c", str(path)], check=True)
+    done = subprocess.run(
+        [sys.executable, "-m", "supervisor.supervisord", "-c", str(path)],
+        capture_output=True,
+        text=True,
+    )
+    if done.returncode:
+        said = (done.stdout + done.stderr).strip().splitlines()
+        raise FleetError(f"supervisord -c {path} did not start: {said[-1] if said else ''}")
     return path
+
+
+def _rpc(run: Path):
+    """The XML-RPC interface of supervisord on the run folder's unix socket."""
+    from xmlrpc.client import ServerProxy
+
+    from supervisor.xmlrpc import SupervisorTransport
+
+    url = f"unix://{run / 'supervisor.sock'}"
+    return ServerProxy("http://127.0.0.1", transport=SupervisorTransport(None, None, url))
+
+
+def program_states(run_dir: str | Path) -> dict[str, dict]:
+    """The supervisord info of each program of a run folder (``statename``, ``pid``, ...).
+
+    Raises:
+        FleetError: No supervisord answers in ``run_dir``.
+    """
+    run = Path(run_dir).resolve()
+    try:
+        return {p["name"]: p for p in _rpc(run).supervisor.getAllProcessInfo()}
+    except OSError as exc:
+        raise FleetError(f"no fleet running in {run_dir} ({exc.strerror or exc})") from None
+
+
+def _last_lines(path: str | Path, n: int = 12) -> list[str]:
+    """The last ``n`` lines of a log (its last start's, after the ``navrl up`` marker)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 64 * 1024))
+            lines = f.read().decode("utf-8", "replace").splitlines()
+    except OSError:
+        return []
+    lines = [x for x in lines if x.strip()]
+    marks = [i for i, x in enumerate(lines) if x.startswith("--- navrl up ")]
+    if marks:
+        lines = lines[marks[-1] + 1 :]
+    return lines[-n:]
+
+
+def _fatal(info: dict, startsecs: int, startretries: int) -> FleetError:
+    """The error naming a FATAL program, with its log's last lines."""
+    log = info.get("stdout_logfile") or ""
+    tail = _last_lines(log) if log else []
+    said = "\n".join("    " + x for x in tail) or "    (its log is empty)"
+    return FleetError(
+        f"{info['name']} went FATAL: it exited within startsecs ({startsecs} s) "
+        f"{startretries + 1} times in a row ({info.get('spawnerr') or 'exited too quickly'}); "
+        f"the last lines of {log}:\n{said}"
+    )
+
+
+def _started(info: dict) -> bool:
+    """RUNNING, or EXITED with status 0 (a learner done with its iterations)."""
+    state = info.get("statename")
+    return state == "RUNNING" or (state == "EXITED" and info.get("exitstatus") == 0)
+
+
+def wait_running(
+    run_dir: str | Path,
+    names: Sequence[str],
+    startsecs: int = DEFAULT_STARTSECS,
+    startretries: int = 3,
+    poll_s: float = 0.2,
+) -> None:
+    """Return once every program of ``names`` is RUNNING (or EXITED as expected).
+
+    Waits at most as long as supervisord can take to give a program up: each of
+    ``startretries + 1`` starts lasts up to ``startsecs`` and the n-th retry waits n s.
+
+    Raises:
+        FleetError: A program went FATAL (naming it, with its log's last lines), or some
+            are still not running after that time.
+    """
+    run = Path(run_dir).resolve()
+    deadline = time.monotonic() + (startretries + 1) * (startsecs + 1)
+    deadline += startretries * (startretries + 1) / 2 + 10
+    states: dict[str, dict] = {}
+    while time.monotonic() < deadline:
+        try:
+            states = program_states(run)
+        except FleetError:  # supervisord's socket not up yet
+            time.sleep(poll_s)
+            continue
+        for name in names:
+            if states.get(name, {}).get("statename") == "FATAL":
+                raise _fatal(states[name], startsecs, startretries)
+        if all(_started(states.get(n, {})) for n in names):
+            return
+        time.sleep(poll_s)
+    late = [f"{n} {states.get(n, {}).get('statename', 'UNKNOWN')}" for n in names]
+    raise FleetError(f"programs of {run} not RUNNING in time: {', '.join(late)}")
+
+
+def fleet_report(run_dir: str | Path) -> str:
+    """The supervised programs of a run folder and their states; "" when no fleet runs.
+
+    A program that is FATAL, in BACKOFF or EXITED with an unexpected status is followed by
+    the last lines of its log.
+    """
+    run = Path(run_dir).resolve()
+    from rl_service.fleet_checks import fleet_running
+
+    if not fleet_running(run):
+        return ""
+    try:
+        states = program_states(run)
+    except FleetError:
+        return ""
+    run_id = (run / RUN_ID_FILE).read_text().strip() if (run / RUN_ID_FILE).is_file() else "?"
+    rows = [("program", "state", "pid", "")]
+    for name, info in sorted(states.items(), key=lambda kv: kv[0]):
+        pid = str(info["pid"]) if info.get("pid") else "-"
+        rows.append((name, info["statename"], pid, info.get("description", "")))
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = [f"fleet of {run} (run {run_id}):"]
+    lines += ["  " + "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=False)) + "  " + r[3]
+              for r in rows]  # fmt: skip
+    for name, info in sorted(states.items()):
+        bad = info["statename"] in ("FATAL", "BACKOFF") or (
+            info["statename"] == "EXITED" and info.get("exitstatus")
+        )
+        if bad and info.get("stdout_logfile"):
+            lines.append(
+                f"{name} is {info['statename']}; the last lines of {info['stdout_logfile']}:"
+            )
+            lines += ["    " + x for x in _last_lines(info["stdout_logfile"])]
+    return "\n".join(x.rstrip() for x in lines)
+
+
+def fleet_transport(cfg: NavrlConfig) -> NavrlConfig:
+    """``cfg`` as a program of the fleet ``navrl up`` started in ``fleet.run_dir`` sees it.
+
+    For a client of the fleet on its host (``navrl status``): a ``transport.run_id`` left
+    empty becomes the run's (``<run_dir>/run_id``), and an unset fleet key variable is set
+    from ``<run_dir>/supervised.key``. Without those files, ``cfg`` is returned unchanged.
+    """
+    run = Path(cfg.fleet.run_dir)
+    if not cfg.transport.run_id and (run / RUN_ID_FILE).is_file():
+        run_id = (run / RUN_ID_FILE).read_text().strip()
+        cfg = replace(cfg, transport=replace(cfg.transport, run_id=run_id))
+    env = cfg.transport.shared_key_env
+    if not os.environ.get(env) and (run / KEY_FILE).is_file():
+        os.environb[os.fsencode(env)] = (run / KEY_FILE).read_bytes()
+    return cfg
 
 
 def down(run_dir: str | Path, timeout_s: float = 60.0) -> None:
@@ -309,45 +653,41 @@ if __name__ == "__main__":
     exec_with_key(sys.argv[1:])
 
 
-def learner_state(run_dir: str | Path) -> str:
-    """``supervisorctl status learner`` of a fleet's run folder (RUNNING, EXITED, FATAL...)."""
-    run = Path(run_dir).resolve()
-    out = subprocess.run(
-        [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(run / "supervisord.conf")]
-        + ["status", "learner"],
-        capture_output=True,
-        text=True,
-    ).stdout
-    for state in ("RUNNING", "STARTING", "BACKOFF", "STOPPED", "EXITED", "FATAL"):
-        if state in out:
-            return state
-    return "UNKNOWN"
+def learner_state(run_dir: str | Path, name: str = "learner") -> str:
+    """The supervisord state of the learner program ``name`` of a run folder (RUNNING, ...)."""
+    try:
+        info = program_states(run_dir).get(name)
+    except FleetError:
+        return "UNKNOWN"
+    return info["statename"] if info else "UNKNOWN"
 
 
 def run_learner(cfg: NavrlConfig, config_path: str | Path, on_poll=None, poll_s: float = 5.0):
     """``up`` the fleet, wait until its learner has exited (its iterations done), ``down``.
 
     Args:
-        cfg: The resolved fleet config (``fleet.run_dir`` holds the run).
-        config_path: The config file the programs load.
+        cfg: The resolved fleet config (``fleet.run_dir`` holds the run; it must run the
+            learner).
+        config_path: The config file ``cfg`` came from (named in the resolved config).
         on_poll: Called with no argument every ``poll_s`` (progress lines).
         poll_s: Seconds between polls of supervisord.
 
     Raises:
-        FleetError: The learner went FATAL (it kept crashing; its log is in the run folder).
+        FleetError: A program went FATAL at start, or the learner did later (it kept
+            crashing; its log is in the run folder).
     """
     run = Path(cfg.fleet.run_dir)
+    name = f"{cfg.fleet.host}-learner" if cfg.fleet.host else "learner"
     up(cfg, config_path)
     try:
         while True:
             time.sleep(poll_s)  # the learner exits when done; supervisord reports it EXITED
             if on_poll is not None:
                 on_poll()
-            state = learner_state(run)
+            state = learner_state(run, name)
             if state == "FATAL":
-                raise FleetError(
-                    f"the learner of {run} went FATAL: see {run / 'logs' / 'learner.log'}"
-                )
+                info = program_states(run)[name]
+                raise _fatal(info, cfg.fleet.startsecs, cfg.fleet.startretries)
             if state == "EXITED":
                 return
     finally:

@@ -384,3 +384,17 @@ fleet:  # Processes to launch.
   # Largest group a simulator worker runs (a job's group_size and its members; each member is
   # a simulator kept resident): a larger job is refused.
   max_group_size: 16  # count
+  # The roles `navrl up` starts on this host (a subset): router, infer (inference servers),
+  # workers, learner.
+  roles: [router, infer, workers, learner]  # unitless
+  # Short name of this host; set, every program name and process id is prefixed `<host>-`
+  # (hostb-worker0), so ids are unique across hosts. '' = none.
+  host: ''  # unitless
+  # Endpoints of other hosts' routers this host's router connects to.
+  router_connect: []  # unitless
+  # A supervised program that exits sooner after its start failed to start (supervisord's
+  # startsecs): it must outlast the start-up (imports, loads, router wait; measured in
+  # rl_service/launch.py).
+  startsecs: 10  # s
+  # Failed starts in a row after which a program is FATAL (not restarted).
+  startretries: 3  # count

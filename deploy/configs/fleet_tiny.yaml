@@ -1,8 +1,11 @@
 # navrl up deploy/configs/fleet_tiny.yaml --iterations 1
 #
 # A tiny fleet on one machine (router, 1 inference server, 2 simulator workers, learner) for a
-# smoke test: tiny policy, 2 seeds x 2 rollouts per iteration, 6-decision episodes. The paths
-# under fleet: must exist (the end-to-end test writes them into its run folder).
+# smoke test: tiny policy, 2 seeds x 2 rollouts per iteration, 6-decision episodes. Its three
+# input files are what the tiny quickstart writes, so after
+#   navrl quickstart --config deploy/configs/quickstart_tiny.yaml --eval-episodes 2
+# the command above starts it (it checks them first); `navrl status --config
+# deploy/configs/fleet_tiny.yaml` shows it, `navrl down runs/fleet_tiny` stops it.
 policy:
   preset: tiny
 rvq:
@@ -27,6 +30,6 @@ fleet:
   num_infer_servers: 1
   run_dir: runs/fleet_tiny
   router: tcp/127.0.0.1:7447
-  sft_checkpoint: runs/fleet_tiny/sft.safetensors
-  tokenizer: runs/fleet_tiny/rvq.safetensors
-  pool: runs/fleet_tiny/pool.json
+  sft_checkpoint: runs/qs_tiny/sft.safetensors  # navrl quickstart --config quickstart_tiny.yaml
+  tokenizer: runs/qs_tiny/data/rvq.safetensors  # writes these three into its run_dir
+  pool: runs/qs_tiny/pool.json

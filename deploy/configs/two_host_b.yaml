@@ -1,14 +1,25 @@
-# navrl router --listen tls/10.0.0.2:7447 --connect tls/10.0.0.1:7447 --config deploy/configs/two_host_b.yaml
+# navrl up deploy/configs/two_host_b.yaml --set transport.run_id=$(ssh 10.0.0.1 cat runs/rl/run_id)
 #
-# Host B (10.0.0.2) of a two-host fleet (see deploy/README.md): a router joined to host A's
-# over mutual TLS, and simulator workers connected to it:
-#   navrl sim-worker --id hostb-w0 --tokenizer runs/rl/rvq.safetensors \
-#       --config deploy/configs/two_host_b.yaml
-# Every setting but the transport must be host A's (here: the defaults, as in
+# Host B (10.0.0.2) of a two-host fleet (see deploy/README.md): a router that connects to host
+# A's over mutual TLS, and four simulator workers connected to it, supervised like host A's
+# (navrl down runs/rl stops them; logs in runs/rl/logs/<run id>/). Start host A first: this
+# host takes A's run id (above, or set transport.run_id below) and A's fleet key
+# ($NAVRL_FLEET_KEY, or A's runs/rl/fleet.key copied to runs/rl/fleet.key here). The one input
+# file, the tokenizer, is A's runs/rl/rvq.safetensors copied to the same path here. Every
+# setting but fleet and transport must be host A's (here: the defaults, as in
 # two_host_a.yaml). Certificates: deploy/zenoh/make_certs.sh deploy/certs hostb 10.0.0.2, with
 # the CA of host A's (copy ca.pem, never ca.key).
+fleet:
+  roles: [router, workers]
+  host: hostb  # programs and ids hostb-router, hostb-worker0, ...: unique across the hosts
+  num_sim_workers: 4
+  run_dir: runs/rl
+  router: tls/10.0.0.2:7447
+  router_connect: ["tls/10.0.0.1:7447"]  # host A's router
+  tokenizer: runs/rl/rvq.safetensors  # copied from host A
 transport:
-  connect: ["tls/10.0.0.2:7447"]
+  run_id: ""  # host A's runs/rl/run_id (or --set transport.run_id=...)
+  connect: ["tls/10.0.0.2:7447"]  # navrl status on this host
   tls_root_ca: deploy/certs/ca.pem
   tls_certificate: deploy/certs/hostb.pem
   tls_private_key: deploy/certs/hostb.key
