@@ -31,6 +31,7 @@ import numpy as np
 from learner.data import FORMAT, shard_paths, write_shard
 from rl_service.config import NavrlConfig
 from rl_service.interfaces import EpisodeSamplingError
+from rl_service.parallel import eta_s, format_duration, report_progress
 
 __all__ = [
     "SEED_STRIDE",
@@ -48,6 +49,7 @@ __all__ = [
 
 TASK_ORDER = ("vln", "objectnav", "tracking")
 STOP_TASKS = ("vln", "objectnav")  # the paper's target filter applies to these
+STATUS_EVERY_S = 10.0  # s: the parent's progress lines per family (not on a terminal)
 SEED_STRIDE = 10_000_000  # episode seeds of task j are j * SEED_STRIDE + seed + i
 
 Policy = Callable[[dict[str, Any], dict[str, Any], Any], dict[str, Any]]
@@ -397,6 +399,8 @@ def collect(
             randomize_camera=True,
         ).unwrapped
         writer = _ShardWriter(out_dir, task, shard_episodes, actor)
+        task_done, task_samples = 0, 0
+        report_progress(task, 0, n, "episodes")  # the parent's rate starts here, after set-up
         try:
             for i in _scene_order(task, seed, n, cfg.learner.sft.train_scenes):
                 t0 = time.perf_counter()
@@ -404,22 +408,26 @@ def collect(
                     raw = _run_episode(env, episode_seed(task, seed, i), policy)
                 except EpisodeSamplingError as exc:
                     writer.skip(str(exc))
-                    done += 1
-                    continue
-                kept, reason = quality_control(raw, task, num_cells, expert=policy is None)
-                writer.add(raw, kept, reason, time.perf_counter() - t0)
-                done += 1
-                samples += len(kept) if kept is not None else 0
+                    raw = None
+                if raw is not None:
+                    kept, reason = quality_control(raw, task, num_cells, expert=policy is None)
+                    writer.add(raw, kept, reason, time.perf_counter() - t0)
+                    task_samples += len(kept) if kept is not None else 0
+                done, task_done = done + 1, task_done + 1
+                report_progress(task, task_done, n, "episodes", f"samples {task_samples}")
                 if progress:
-                    rate = samples / max(1e-9, time.perf_counter() - t_start)
+                    now = time.perf_counter()
+                    eta = eta_s((t_start, 0), (now, done), total, now)
                     print(
-                        f"\rcollect {task}: episodes {done}/{total}, samples {samples} "
-                        f"({rate:.0f}/s)",
+                        f"\rcollect {task}: episodes {done}/{total}, samples "
+                        f"{samples + task_samples} ({60 * done / (now - t_start):.1f} episodes/min"
+                        f", ETA {format_duration(eta) if eta is not None else '?'})",
                         end="",
                         file=sys.stderr,
                         flush=True,
                     )
             writer.flush()
+            samples += task_samples
         finally:
             env.close()
     if progress:
@@ -474,7 +482,7 @@ def collect_parallel(
             argv += ["--policy", str(policy[0]), "--tokenizer", str(policy[1])]
         return argv
 
-    run_per_task(cfg, out_dir, tasks, argv_of, workers, "collect", progress)
+    run_per_task(cfg, out_dir, tasks, argv_of, workers, "collect", progress, STATUS_EVERY_S)
     return out_dir
 
 

@@ -32,6 +32,7 @@ import gymnasium as gym
 import numpy as np
 
 from rl_service.interfaces import EpisodeSamplingError
+from rl_service.parallel import report_progress
 
 __all__ = [
     "ENV_IDS",
@@ -84,11 +85,13 @@ def run_episodes(
         ENV_IDS[task], split=split, num_scenes=num_scenes, config=cfg, randomize_camera=False
     ).unwrapped
     records, skipped = [], []
+    report_progress(task, 0, episodes, "episodes")  # to a parent run_per_task, if any
     for k in range(episodes):
         try:
             obs, info = env.reset(seed=seed_offset + k)
         except EpisodeSamplingError as exc:  # the same seeds for every agent: comparable
             skipped.append(f"seed {seed_offset + k} ({exc})")
+            report_progress(task, k + 1, episodes, "episodes", f"{len(skipped)} skipped")
             continue
         begin(obs)
         meta = {
@@ -102,8 +105,9 @@ def run_episodes(
             if term or trunc:
                 break
         records.append({**meta, **info["metrics"], "reward": info["reward_terms"]["reward_total"]})
+        sr = np.mean([r["success"] for r in records])
+        report_progress(task, k + 1, episodes, "episodes", f"SR {sr:.3f}")
         if progress:
-            sr = np.mean([r["success"] for r in records])
             print(f"\r{task} {k + 1}/{episodes} SR {sr:.3f}", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
@@ -191,9 +195,10 @@ def run_parallel(
         argv_of: ``argv_of(task, config_path, part_folder)``: the ``navrl eval`` arguments
             of one family.
         workers: Processes at once.
-        progress: A line per process start and finish.
-        status_every_s: At most this often, each family's latest progress line (episodes
-            done and SR so far); None: start and finish only.
+        progress: Each family's progress (:class:`rl_service.parallel.ProgressBoard`).
+        status_every_s: Not on a terminal: at most this often, a line per family whose
+            progress changed (episodes done, rate, ETA, SR so far); None: start and finish
+            only.
 
     Raises:
         rl_service.parallel.WorkerFailed: A family's process failed (named, with its stderr).
