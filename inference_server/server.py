@@ -35,7 +35,7 @@ from rl_service.envelope import AuthError, FleetAuth
 from rl_service.keys import ROLE_INFER, ROLE_LEARNER, Keys
 from rl_service.membership import Announcer, Membership
 from rl_service.messages import MessageError, StatusRecord, WeightChunk, decode
-from rl_service.policy import load_policy
+from rl_service.policy import load_any, prepare_for_rl
 from rl_service.transport import open_payload, open_session, put_message, reply_message, subscribe
 
 __all__ = ["ServerArgs", "WeightInbox", "main"]
@@ -119,8 +119,10 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
     key = os.environ.get(cfg.transport.shared_key_env, "").encode() or None
     auth = FleetAuth.from_config(cfg.transport, f"{ROLE_INFER}/{args.server_id}")
     limits = ServiceLimits.from_config(cfg.inference)
+    # Either backend, from what the checkpoint is; with LoRA the same base as the learner's.
+    policy = prepare_for_rl(load_any(args.checkpoint, cfg), cfg)
     service = InferenceService(
-        load_policy(args.checkpoint),
+        policy,
         key,
         cfg.inference.cache_timeout_s,
         temperature=cfg.inference.temperature,

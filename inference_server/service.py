@@ -48,7 +48,7 @@ from rl_service.messages import (
     encode,
     sign_chunk,
 )
-from rl_service.policy import EpisodeInput, TorchPolicy
+from rl_service.policy import EpisodeInput, PolicyBackend, apply_published, published_layout
 
 __all__ = ["EpisodeCache", "InferenceService", "ServiceLimits", "ServiceStats"]
 
@@ -178,7 +178,12 @@ class _Row:
 
 
 class InferenceService:
-    """Serves a :class:`TorchPolicy` to simulator workers.
+    """Serves a policy of either backend (``TorchPolicy`` or ``HFPolicy``) to simulator workers.
+
+    The frame cache holds what the policy's ``encode_frames`` returns (for a Hugging Face
+    policy the vision tower's merged tokens with their deepstack features), and weight
+    updates are what the learner publishes (:func:`rl_service.policy.publishable`: the
+    whole state, or only the LoRA adapter tensors).
 
     Args:
         policy: The policy (its ``policy_version`` is stamped on replies).
@@ -195,7 +200,7 @@ class InferenceService:
 
     def __init__(
         self,
-        policy: TorchPolicy,
+        policy: PolicyBackend,
         weight_key: bytes | None = None,
         cache_timeout_s: float = 120.0,
         seed: int = 0,
@@ -209,7 +214,7 @@ class InferenceService:
         self.limits = limits or ServiceLimits.from_config(InferenceConfig())
         self.cache = EpisodeCache(cache_timeout_s, capacity=self.limits.max_cached_episodes)
         self.stats = ServiceStats()
-        self.gen = torch.Generator().manual_seed(seed)
+        self.gen = torch.Generator(getattr(policy, "device", "cpu")).manual_seed(seed)
         self._key = weight_key
         self._assembler = self._new_assembler()
         self._pending: tuple[str, int, int, bytes] | None = None  # run, epoch, version, bytes
@@ -249,8 +254,7 @@ class InferenceService:
     @property
     def frame_shape(self) -> tuple[int, int, int]:
         """``(H, W, 3)`` of the frames the served policy's vision encoder takes."""
-        side = self.policy.model.spec.image
-        return (side, side, 3)
+        return tuple(self.policy.frame_shape)
 
     def handle(self, payloads: list[bytes | InferenceService.Parsed]) -> list[bytes]:
         """Serve one batch window: one encoded :class:`InferenceReply` per request.
@@ -424,7 +428,7 @@ class InferenceService:
                     tokens, lp = self.policy.sample(
                         ctx, 2 + prefix, greedy, self.gen, self.temperature
                     )
-                tokens, lp = tokens.numpy(), lp.numpy()  # [G, 2 + L]
+                tokens, lp = tokens.cpu().numpy(), lp.float().cpu().numpy()  # [G, 2 + L]
                 if not np.isfinite(lp).all():
                     raise FloatingPointError("non-finite log-probs from the policy")
                 for x, t, p in zip(group, tokens, lp, strict=True):
@@ -591,9 +595,10 @@ class InferenceService:
     def apply_pending_weights(self) -> bool:
         """Swap in verified weights (call between batches); True if the version changed.
 
-        The payload must be safetensors holding exactly the served model's tensors (names,
-        shapes, dtypes), all finite; anything else (not safetensors, a truncated file, other
-        tensors) is counted in ``weight_load_errors`` and the old weights keep serving.
+        The payload must be safetensors holding exactly the served policy's published tensors
+        (:func:`rl_service.policy.published_layout`: names, shapes, dtypes), all finite;
+        anything else (not safetensors, a truncated file, other tensors) is counted in
+        ``weight_load_errors`` and the old weights keep serving.
         """
         with self._weights_lock:
             if self._pending is None:
@@ -602,7 +607,7 @@ class InferenceService:
             self._pending = None
         try:
             state = self._loadable(payload)
-            self.policy.model.load_state_dict(state, strict=True)
+            apply_published(self.policy, state)
         except Exception as exc:  # noqa: BLE001 - SafetensorError and every other load error
             self.stats.weight_load_errors += 1
             self.stats.last_error = (
@@ -625,7 +630,7 @@ class InferenceService:
         from safetensors.torch import load as load_tensors
 
         state = load_tensors(payload)
-        want = self.policy.model.state_dict()
+        want = published_layout(self.policy)
         if set(state) != set(want):
             extra, lacking = sorted(set(state) - set(want)), sorted(set(want) - set(state))
             raise ValueError(

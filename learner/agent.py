@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_service.policy import EpisodeInput, TorchPolicy, check_codebook
+from rl_service.policy import EpisodeInput, PolicyBackend, check_codebook
 from rl_service.rvq import RVQTokenizer, traj_distance
 
 __all__ = ["PolicyAgent", "RandomAgent", "l0_cost", "random_agent"]
@@ -45,7 +45,7 @@ class PolicyAgent:
 
     def __init__(
         self,
-        policy: TorchPolicy,
+        policy: PolicyBackend,
         tokenizer: RVQTokenizer,
         greedy: bool = True,
         prefix_len: int = 3,
@@ -59,7 +59,7 @@ class PolicyAgent:
         self.policy, self.tokenizer, self.temperature = policy, tokenizer, temperature
         self.greedy, self.prefix_len = greedy, prefix_len
         self.l0_cost = l0_cost(tokenizer) if greedy_l0 == "mbr" else None
-        self.gen = torch.Generator().manual_seed(seed)
+        self.gen = torch.Generator(getattr(policy, "device", "cpu")).manual_seed(seed)
         self.reset("")
 
     def reset(self, instruction: str) -> None:
@@ -81,7 +81,7 @@ class PolicyAgent:
         tokens, _ = self.policy.sample(
             ctx, 2 + self.prefix_len, self.greedy, self.gen, self.temperature, self.l0_cost
         )
-        ids = tokens[0].numpy()
+        ids = tokens[0].cpu().numpy()
         decision = self.policy.vocab.decode_decision(ids)
         stop_idx = self.policy.vocab.reserved("stop")
         stop = decision.apos == stop_idx or decision.opos == stop_idx

@@ -380,17 +380,15 @@ def _summary(out, pool, skipped: int, k: int, resumed: int) -> dict:
 
 
 def _weights_sha256(checkpoint) -> str:
-    """The weights sha256 its sidecar records (``load_policy`` checks the weights against it).
+    """The weights sha256 its sidecar records (the loader checks the weights against it).
 
-    Empty when the sidecar cannot be read: loading the checkpoint then fails with the error
-    that names it.
+    A Hugging Face folder: the sha256 of its sidecar's file table
+    (:func:`rl_service.policy.store.checkpoint_digest`). Empty when the sidecar cannot be
+    read: loading the checkpoint then fails with the error that names it.
     """
-    path = Path(checkpoint)
-    stem = path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
-    try:
-        return str(json.loads(stem.with_suffix(".json").read_text()).get("weights_sha256", ""))
-    except (OSError, ValueError, AttributeError):
-        return ""
+    from rl_service.policy.store import checkpoint_digest
+
+    return checkpoint_digest(checkpoint)
 
 
 def _rollout_seed(task: str, seed: int, rollout: int) -> int:
@@ -404,10 +402,10 @@ def _fill_here(cfg, checkpoint, tokenizer, out: Path, headers, todo, progress) -
     import gymnasium as gym
 
     from learner.agent import PolicyAgent
-    from rl_service.policy import load_policy
+    from rl_service.policy import load_any
     from rl_service.rvq import RVQTokenizer
 
-    policy, tok = load_policy(checkpoint), RVQTokenizer.load(tokenizer)
+    policy, tok = load_any(checkpoint, cfg), RVQTokenizer.load(tokenizer)
     scenes = cfg.learner.sft.train_scenes
     envs = {
         t: gym.make(ENV_IDS[t], split="train", num_scenes=scenes, config=cfg).unwrapped

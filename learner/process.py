@@ -57,7 +57,13 @@ from rl_service.messages import (
     decode,
     split_weights,
 )
-from rl_service.policy import codebook_hash, load_policy
+from rl_service.policy import (
+    checkpoint_codebook,
+    load_any,
+    prepare_for_rl,
+    publishable,
+    rl_reference,
+)
 from rl_service.tokens import Vocabulary
 from rl_service.transport import open_session, put_message, subscribe
 
@@ -98,7 +104,7 @@ def start_epoch(run: Path, state: dict | None) -> tuple[str, int]:
 def _weights_payload(policy) -> bytes:
     from safetensors.torch import save
 
-    return save({k: v.detach().contiguous() for k, v in policy.model.state_dict().items()})
+    return save(publishable(policy))  # with LoRA: the adapter tensors only
 
 
 def read_iteration(run_dir: str | Path, from_metrics: bool = False) -> int:
@@ -398,8 +404,9 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
         sampler = PoolSampler(pool, shares, cfg.learner.seed)
     pool_keys = {e.key for e in pool}
     sampler.exclude(q for q in quarantined if q in pool_keys)
-    policy, reference = load_policy(latest), load_policy(args.sft_checkpoint)
-    codebook = codebook_hash(reference)
+    policy = prepare_for_rl(load_any(latest, cfg), cfg)  # either backend, from the files
+    reference = rl_reference(policy, args.sft_checkpoint, cfg)  # None: adapters disabled
+    codebook = checkpoint_codebook(args.sft_checkpoint)
     policy.policy_version = version
     trainer = GRPOTrainer(policy, reference, g, cfg.learner.seed, cfg.inference.temperature)
     if state is not None:

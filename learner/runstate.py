@@ -6,8 +6,9 @@ renamed into place and its parent fsynced. Only then is ``learner_state.json`` r
 (temporary file, fsync, rename): it names the checkpoint folder it belongs to, so a state
 never points at a half-written checkpoint and a checkpoint without a state is ignored.
 ``policy_latest.safetensors`` (+ ``.json``) is an export of the newest checkpoint for users
-(each file replaced atomically), never read on resume. Older checkpoint folders are removed
-after the state moved on (the newest two are kept).
+(each file replaced atomically), never read on resume. A Hugging Face policy is the folder
+``policy/`` of the checkpoint (``policy_latest/`` the export; ``rl_service.policy.save_any``).
+Older checkpoint folders are removed after the state moved on (the newest two are kept).
 
 ``metrics.jsonl`` is appended after each iteration; rows past the state's iteration (an
 iteration that ran after the last checkpoint, before a kill) are cut on resume
@@ -77,7 +78,7 @@ def save_checkpoint(run: Path, trainer, state: dict[str, Any]) -> Path:
     """
     from safetensors.torch import save_file
 
-    from rl_service.policy import save_policy
+    from rl_service.policy import save_any
 
     policy = trainer.policy
     bad = [n for n, p in policy.model.named_parameters() if not torch.isfinite(p).all()]
@@ -89,21 +90,38 @@ def save_checkpoint(run: Path, trainer, state: dict[str, Any]) -> Path:
     final, tmp = root / name, root / f".{name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    save_policy(policy, tmp / "policy.safetensors")
+    saved = save_any(policy, tmp / "policy.safetensors")  # a Hugging Face policy: tmp/policy/
     save_file(_optimizer_tensors(policy, trainer.opt), str(tmp / "optimizer.safetensors"))
-    for f in tmp.iterdir():
-        _fsync_file(f)
+    for f in tmp.rglob("*"):
+        _fsync_dir(f) if f.is_dir() else _fsync_file(f)
     _fsync_dir(tmp)
     if final.exists():  # the same iteration saved before a kill, its state not yet moved
         shutil.rmtree(final)
     tmp.rename(final)
     _fsync_dir(root)
     atomic_write(run / STATE_FILE, json.dumps({**state, "checkpoint": f"ckpt/{name}"}).encode())
-    atomic_write(run / "policy_latest.safetensors", (final / "policy.safetensors").read_bytes())
-    atomic_write(run / "policy_latest.json", (final / "policy.json").read_bytes())
+    if saved.is_dir():  # a Hugging Face folder: copied beside, swapped in
+        _export_folder(final / saved.name, run / "policy_latest")
+    else:
+        atomic_write(run / "policy_latest.safetensors", (final / "policy.safetensors").read_bytes())
+        atomic_write(run / "policy_latest.json", (final / "policy.json").read_bytes())
     for old in sorted(p for p in root.iterdir() if p.name.startswith("it"))[:-KEEP]:
         shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def _export_folder(src: Path, dst: Path) -> None:
+    """Copy a checkpoint folder to ``dst``: into ``.dst.tmp`` first, then renamed into place.
+
+    A folder cannot replace another atomically: between removing the old export and the
+    rename there is none (the export is for users; resume reads ``ckpt/`` only).
+    """
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    shutil.rmtree(dst, ignore_errors=True)
+    tmp.rename(dst)
+    _fsync_dir(dst.parent)
 
 
 def load_state(run: Path, trainer=None) -> dict[str, Any] | None:
@@ -123,6 +141,8 @@ def load_state(run: Path, trainer=None) -> dict[str, Any] | None:
     state["policy_path"] = str(
         folder / ("policy.safetensors" if "checkpoint" in state else "policy_latest.safetensors")
     )
+    if (folder / "policy").is_dir():  # a Hugging Face policy's checkpoint folder
+        state["policy_path"] = str(folder / "policy")
     opt_path = folder / "optimizer.safetensors"
     if trainer is not None and opt_path.is_file():
         saved = load_file(str(opt_path))

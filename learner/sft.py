@@ -33,7 +33,8 @@ import numpy as np
 import torch
 
 from rl_service.config import NavrlConfig
-from rl_service.policy import EpisodeInput, NavVLM, TorchPolicy, save_policy
+from rl_service.policy import EpisodeInput, TorchPolicy, is_hf, save_any, trainable_parameters
+from rl_service.policy.store import new_policy
 from rl_service.rvq import RVQTokenizer
 from rl_service.tokens import Decision, Vocabulary
 
@@ -111,7 +112,14 @@ def stop_prior(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> dict[str, fl
 
 
 def shift_stop_logit(policy: TorchPolicy, shift: float) -> None:
-    """Add ``shift`` to the LM-head bias of the ``<apos_stop>`` token (in place)."""
+    """Add ``shift`` to the LM-head bias of the ``<apos_stop>`` token (in place).
+
+    A Hugging Face policy (no LM-head bias) keeps the shift beside its head instead
+    (``HFPolicy.shift_stop_logit``).
+    """
+    if is_hf(policy):
+        policy.shift_stop_logit(shift)
+        return
     stop = policy.vocab.token("apos", policy.vocab.reserved("stop"))
     with torch.no_grad():
         policy.model.head.bias[stop] += shift
@@ -206,14 +214,20 @@ def train_sft(
     budget_min: float | None = None,
     lr: float | None = None,
 ) -> tuple[TorchPolicy, SFTResult]:
-    """Train (or continue training) the built-in policy on an expert dataset.
+    """Train (or continue training) the policy on an expert dataset.
+
+    ``policy.backend: navvlm`` trains the built-in model on packed rows; ``hf`` the Hugging
+    Face model of ``policy.hf.path`` on padded batches through the same ``context`` and
+    ``logprobs`` the learner uses (only the LoRA adapters and the added tokens' rows with
+    ``policy.hf.lora_rank > 0``).
 
     Args:
         cfg: ``learner.sft`` (batch size, lr, steps, time budget, packing, pointing) and the
             model / history / token settings.
         ds: A :class:`learner.data.ExpertDataset`.
         tokenizer: RVQ tokenizer that turns expert chunks into codes.
-        out: Checkpoint path (``.safetensors``; a ``.json`` sidecar is written beside it).
+        out: Checkpoint path (``.safetensors``; a ``.json`` sidecar is written beside it; a
+            Hugging Face policy writes the folder of that name without the suffix).
         init: Continue from this policy (DAgger); a fresh model otherwise.
         weights: Sampling weights ``[N]`` (default: :func:`learner.index.build_index`).
         progress: A progress line on stderr.
@@ -233,14 +247,12 @@ def train_sft(
     targets = torch.from_numpy(decision_tokens(vocab, ds.apos, ds.opos, ds.stop, codes, s.pointing))
     if weights is None:
         weights = build_index(ds, codes[:, 0], s.stop_cap, s.cluster_cap, s.seed)
-    if init is None:
-        model = NavVLM.from_preset(cfg.policy.preset, vocab.size)
-        policy = TorchPolicy(model, vocab, cfg.history, cfg.policy.max_instruction_bytes)
-    else:
-        policy = init
+    policy = new_policy(cfg, vocab) if init is None else init
     model = policy.model.train()
+    hf = is_hf(policy)
     base_lr = s.lr if lr is None else lr
-    opt = torch.optim.AdamW(model.parameters(), lr=base_lr, weight_decay=0.01)
+    params = trainable_parameters(policy)  # with LoRA: the adapters and token deltas
+    opt = torch.optim.AdamW(params, lr=base_lr, weight_decay=0.01)
     start = time.perf_counter()
     budget = 60.0 * (s.time_budget_min if budget_min is None else budget_min)
     loss_ema, step = float("nan"), 0
@@ -249,15 +261,18 @@ def train_sft(
             break
         idx = rng.choice(len(weights), size=s.batch_size, p=weights)
         inputs = _batch_inputs(policy, ds, idx, s.history_grad)
-        seqs = [policy._sequence(i) for i in inputs]  # noqa: SLF001 (same assembly as context())
-        lp = policy.packed_logprobs(seqs, targets[idx], s.pack_len)  # [B, 5]
+        if hf:  # padded, through the learner's own path (the model packs nothing)
+            lp = policy.logprobs(policy.context(inputs), targets[idx]).cpu()  # [B, 5]
+        else:
+            seqs = [policy._sequence(i) for i in inputs]  # noqa: SLF001 (as context())
+            lp = policy.packed_logprobs(seqs, targets[idx], s.pack_len)  # [B, 5]
         loss = -lp.sum(1).mean()
         done = max(step / s.max_steps, (time.perf_counter() - start) / budget)
         for group in opt.param_groups:
             group["lr"] = _lr(step, done, base_lr)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         value = loss.item()
         loss_ema = value if math.isnan(loss_ema) else 0.98 * loss_ema + 0.02 * value
@@ -275,7 +290,7 @@ def train_sft(
     policy.policy_version = 0
     prior = stop_prior(ds, codes[:, 0], weights, s)
     shift_stop_logit(policy, prior["logit_shift"])
-    path = save_policy(
+    path = save_any(
         policy,
         out,
         tokenizer.codebook_hash,
@@ -310,10 +325,10 @@ def set_stop_prior(
     """
     from learner.data import ExpertDataset
     from learner.index import build_index
-    from rl_service.policy import check_codebook, load_policy
+    from rl_service.policy import check_codebook, load_any
 
     s = cfg.learner.sft
-    policy = load_policy(checkpoint)
+    policy = load_any(checkpoint, cfg)
     tokenizer = RVQTokenizer.load(tokenizer_path)
     check_codebook(policy, tokenizer)
     ds = ExpertDataset.load(data_dir)
@@ -322,7 +337,7 @@ def set_stop_prior(
     prior = stop_prior(ds, codes_l0, weights, s)
     shift_stop_logit(policy, prior["logit_shift"] - _recorded_shift(policy))
     keep = {k: v for k, v in policy.meta.items() if k in ("sft_steps", "pointing", "train_loss")}
-    path = save_policy(policy, out, tokenizer.codebook_hash, extra={**keep, "stop_prior": prior})
+    path = save_any(policy, out, tokenizer.codebook_hash, extra={**keep, "stop_prior": prior})
     return {"checkpoint": str(path), **prior}
 
 
@@ -392,7 +407,7 @@ def run_sft(
     """
     from learner.collect import TASK_ORDER, collect_parallel, free_seed_offset
     from learner.data import ExpertDataset
-    from rl_service.policy import check_codebook, load_policy
+    from rl_service.policy import check_codebook, load_any
 
     tokenizer = RVQTokenizer.load(tokenizer_path)
     ds = ExpertDataset.load(data_dir)
@@ -403,7 +418,7 @@ def run_sft(
             raise ValueError(
                 "init: continuing from a checkpoint needs learner.sft.dagger_rounds >= 1"
             )
-        policy = load_policy(init)
+        policy = load_any(init, cfg)
         check_codebook(policy, tokenizer)
         meta = policy.meta
         steps, loss = int(meta.get("sft_steps", 0)), float(meta.get("train_loss", float("nan")))

@@ -22,11 +22,13 @@ Offers:
 
 from __future__ import annotations
 
+import contextlib
 from collections import defaultdict
 
 import numpy as np
 import torch
 
+from learner.distributed import Ranks, pack_results, unpack_results
 from learner.grpo import (
     TOKEN_GROUPS,
     column_weights,
@@ -36,7 +38,7 @@ from learner.grpo import (
     token_credit,
 )
 from rl_service.messages import RolloutResult
-from rl_service.policy import EpisodeInput, TorchPolicy
+from rl_service.policy import EpisodeInput, PolicyBackend, trainable_parameters
 
 __all__ = [
     "GRPOTrainer",
@@ -53,8 +55,9 @@ class GRPOTrainer:
     """Owns the optimiser of the policy being trained and the frozen reference.
 
     Args:
-        policy: Trained in place.
-        reference: Frozen SFT policy (never updated).
+        policy: Trained in place (with LoRA only its adapters train).
+        reference: Frozen SFT policy (never updated); None: the policy's own ``reference()``
+            (a Hugging Face policy with LoRA: its base with the adapters disabled, no copy).
         grpo: ``learner.grpo`` config (clip_eps, kl_beta, lr, adv_eps, advantage_norm,
             decisions_per_episode, decision_weights, stop_mask, token_weights, placebo,
             epochs, max_grad_norm).
@@ -67,11 +70,12 @@ class GRPOTrainer:
 
     def __init__(
         self,
-        policy: TorchPolicy,
-        reference: TorchPolicy,
+        policy: PolicyBackend,
+        reference: PolicyBackend | None,
         grpo,
         seed: int = 0,
         temperature: float = 1.0,
+        ranks: Ranks | None = None,
     ) -> None:
         if not temperature > 0:
             raise ValueError(
@@ -80,9 +84,10 @@ class GRPOTrainer:
             )
         self.policy, self.reference, self.cfg = policy, reference, grpo
         self.temperature = temperature
-        for p in reference.model.parameters():
-            p.requires_grad_(False)
-        self.opt = torch.optim.AdamW(policy.model.parameters(), lr=grpo.lr, weight_decay=0.0)
+        if reference is not None:
+            for p in reference.model.parameters():
+                p.requires_grad_(False)
+        self.opt = torch.optim.AdamW(trainable_parameters(policy), lr=grpo.lr, weight_decay=0.0)
         self.rng = np.random.default_rng(seed)
         v = policy.vocab
         self.stop_tokens = (
@@ -91,7 +96,13 @@ class GRPOTrainer:
         )
         self.columns = column_weights(grpo.token_weights)  # [5]
 
-    def _inputs(self, pol: TorchPolicy, r: RolloutResult, steps: np.ndarray, grad: bool):
+    def _reference(self):
+        """A context manager giving the reference policy (see ``reference`` above)."""
+        if self.reference is not None:
+            return contextlib.nullcontext(self.reference)
+        return self.policy.reference()
+
+    def _inputs(self, pol: PolicyBackend, r: RolloutResult, steps: np.ndarray, grad: bool):
         needed = sorted({s for t in steps for s in pol.needed_steps(int(t))})
         frames = torch.from_numpy(np.ascontiguousarray(r.frames[needed]))
         with torch.set_grad_enabled(grad):
@@ -121,10 +132,10 @@ class GRPOTrainer:
         safe = torch.where(tokens >= 0, tokens, torch.zeros_like(tokens))
         width = int((tokens >= 0).sum(1).max())  # the RVQ prefix length decoded
         ctx = self.policy.context(self._inputs(self.policy, r, steps, grad=True))
-        new_lp = self.policy.logprobs(ctx, safe[:, :width], self.temperature)  # [n, width]
-        with torch.no_grad():
-            rctx = self.reference.context(self._inputs(self.reference, r, steps, False))
-            ref_lp = self.reference.logprobs(rctx, safe[:, :width], self.temperature)
+        new_lp = self.policy.logprobs(ctx, safe[:, :width], self.temperature).cpu()  # [n, width]
+        with torch.no_grad(), self._reference() as ref:
+            rctx = ref.context(self._inputs(ref, r, steps, False))
+            ref_lp = ref.logprobs(rctx, safe[:, :width], self.temperature).cpu()
         old = torch.from_numpy(r.logprobs[steps][:, :width])
         if width < 5:
             z = torch.zeros(len(steps), 5 - width)

@@ -368,9 +368,12 @@ def _cmd_fit_tokenizer(args: argparse.Namespace) -> int:
 def _cmd_sft(args: argparse.Namespace) -> int:
     from learner.sft import run_sft
 
+    from rl_service.policy import checkpoint_exists
+    from rl_service.policy.store import checkpoint_target
+
     cfg = load_config(args.config, args.overrides)
-    out = Path(args.out)
-    if out.with_suffix(".safetensors").exists() and not args.force:
+    out = Path(args.out)  # policy.backend hf: the folder of that name without .safetensors
+    if checkpoint_exists(checkpoint_target(out, cfg.policy.backend)) and not args.force:
         print(f"navrl: {out} exists; pass --force to retrain", file=sys.stderr)
         return 0
     summary = run_sft(cfg, args.data, args.tokenizer, out, init=args.init, workers=args.workers)
@@ -390,7 +393,7 @@ def _cmd_stop_prior(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from learner.agent import PolicyAgent, RandomAgent
     from learner.evaluate import evaluate, run_families, write_report
-    from rl_service.policy import load_policy
+    from rl_service.policy import load_any
     from rl_service.rvq import RVQTokenizer
 
     cfg = load_config(args.config, args.overrides)
@@ -403,7 +406,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             from rl_service.tokens import Vocabulary
 
             return RandomAgent(tokenizer, Vocabulary.from_config(cfg.tokens))
-        policy = load_policy(args.checkpoint)
+        policy = load_any(args.checkpoint, cfg)  # navvlm file or HF folder, from what is there
         return PolicyAgent(
             policy, tokenizer, greedy, seed=args.seed, temperature=temp,
             greedy_l0=cfg.inference.greedy_l0,

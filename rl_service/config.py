@@ -462,6 +462,10 @@ class HFPolicyConfig(Section):
         ("q_proj", "k_proj", "v_proj", "o_proj"), "unitless", "Language-model modules that "
         "get adapters (the added tokens' rows always train).", pattern=_LORA_TARGET,
     )  # fmt: skip
+    tiny: bool = param(  # unitless
+        False, "unitless", "Tests and smoke runs: when policy.hf.path does not exist, build a "
+        "tiny random Qwen3-VL there (image_size side, byte tokenizer; rl_service.policy.hf_tiny).",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -35,14 +35,14 @@ def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> d
     from learner.agent import PolicyAgent
     from learner.collect import TASK_ORDER
     from learner.evaluate import evaluate, run_families, write_report
-    from rl_service.policy import load_policy
+    from rl_service.policy import load_any
     from rl_service.rvq import RVQTokenizer
 
     if (out / "eval.json").is_file():
         return json.loads((out / "eval.json").read_text())["tables"]
 
     def make_agent() -> PolicyAgent:
-        policy, tok = load_policy(checkpoint), RVQTokenizer.load(tokenizer)
+        policy, tok = load_any(checkpoint, cfg), RVQTokenizer.load(tokenizer)
         return PolicyAgent(policy, tok, greedy=True, greedy_l0=cfg.inference.greedy_l0)
 
     workers = min(len(TASK_ORDER), os.cpu_count() or 1)  # the families side by side
@@ -81,6 +81,8 @@ def run_quickstart(
     from learner.tokenizer_fit import fit_tokenizer
     from learner.trainer import noise_scale
     from rl_service.launch import run_learner
+    from rl_service.policy import checkpoint_exists
+    from rl_service.policy.store import checkpoint_target
     from rl_service.status import plot_run, read_metrics
 
     if config_path is None:
@@ -93,7 +95,8 @@ def run_quickstart(
     cfg: NavrlConfig = load_config(config_path, overrides)
     run = Path(cfg.fleet.run_dir)
     data, tok = run / "data", run / "data" / "rvq.safetensors"
-    sft, pool = run / "sft.safetensors", run / "pool.json"
+    backend = cfg.policy.backend  # hf: checkpoints are folders (sft/, policy_latest/)
+    sft, pool = checkpoint_target(run / "sft.safetensors", backend), run / "pool.json"
     run.mkdir(parents=True, exist_ok=True)
     if not any(data.glob("shard_*.safetensors")):
         _log("collecting expert data")
@@ -101,7 +104,7 @@ def run_quickstart(
     if not tok.is_file():
         _log("fitting the RVQ tokenizer")
         fit_tokenizer(ExpertDataset.load(data), cfg, tok)
-    if not sft.is_file():
+    if not checkpoint_exists(sft):
         _log("supervised fine-tuning")
         run_sft(cfg, data, tok, sft, workers=3)  # DAgger rollouts: one process per family
     if not pool.is_file():
@@ -123,7 +126,7 @@ def run_quickstart(
 
         run_learner(cfg, cfg_path, progress)
         progress()
-    rl_ckpt = run / "policy_latest.safetensors"
+    rl_ckpt = checkpoint_target(run / "policy_latest.safetensors", backend)
     _log("evaluating the RL policy on val-unseen")
     after = _eval(cfg, rl_ckpt, tok, run / "eval_rl", eval_episodes)
     plots = plot_run(run)

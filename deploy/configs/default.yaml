@@ -127,6 +127,9 @@ policy:  # The policy model (built-in or Hugging Face).
     lora_dropout: 0.0  # unitless
     # Language-model modules that get adapters (the added tokens' rows always train).
     lora_targets: [q_proj, k_proj, v_proj, o_proj]  # unitless
+    # Tests and smoke runs: when policy.hf.path does not exist, build a tiny random Qwen3-VL
+    # there (image_size side, byte tokenizer; rl_service.policy.hf_tiny).
+    tiny: false  # unitless
 
 sim:  # Simulation and camera randomisation.
   # Rendered RGB width (CPU default; the paper streams 480).

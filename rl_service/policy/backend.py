@@ -112,6 +112,12 @@ class TorchPolicy:
 
     # --- frames and contexts ---------------------------------------------------------------
 
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """``(H, W, 3)`` of the frames the vision encoder takes (``spec.image`` square)."""
+        side = self.model.spec.image
+        return (side, side, 3)
+
     def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
         """``[N, H, W, 3]`` uint8 -> ``[N, P, d]`` (cacheable per episode)."""
         return self.model.encode_frames(frames)

@@ -330,6 +330,7 @@ class HFPolicy:
         self.image_size, self.max_instruction_tokens = image_size, max_instruction_tokens
         self.policy_version = policy_version
         self.lora: dict[str, Any] | None = None  # set by hf_checkpoint.add_lora
+        self.stop_shift = 0.0  # added to the <apos_stop> logit (SFT's stop prior, see below)
         self.vocab_record = extend_vocabulary(hf, tokenizer, vocab, seed=seed)
         vc = hf.config.vision_config
         self.patch, self.merge = vc.patch_size, vc.spatial_merge_size
@@ -354,6 +355,23 @@ class HFPolicy:
         self._pad = tid("<|image_pad|>")
         self._prefix = tokenizer(PROMPT_PREFIX, add_special_tokens=False)["input_ids"]
         self._suffix = tokenizer(PROMPT_SUFFIX, add_special_tokens=False)["input_ids"]
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """``(H, W, 3)`` of the frames an inference server admits: ``image_size`` square.
+
+        :meth:`encode_frames` resizes frames of any size; a server takes exactly this one
+        (``sim.image_width`` / ``image_height`` should equal ``policy.hf.image_size``).
+        """
+        return (self.image_size, self.image_size, 3)
+
+    def shift_stop_logit(self, shift: float) -> None:
+        """Add ``shift`` to the ``<apos_stop>`` logit from now on (the LM head has no bias).
+
+        The shift applies wherever the family's log-softmax does (sampling, teacher forcing,
+        the reference), and is saved in the checkpoint's sidecar (``stop_shift``).
+        """
+        self.stop_shift += float(shift)
 
     # --- device, dtype, modes ---------------------------------------------------------------
 
@@ -503,6 +521,11 @@ class HFPolicy:
     def _logprobs(self, h: torch.Tensor, p: int, temperature: float = 1.0) -> torch.Tensor:
         """Log-softmax ``[..., K_p]`` of the LM head's family-``p`` columns at hidden ``h``."""
         logits = self._hf.lm_head(h)[..., self._fam_cols[p].to(h.device)].float()
+        if p == 0 and self.stop_shift:
+            stop = self.vocab.reserved("stop")  # column of <apos_stop> in the apos family
+            logits = logits + F.one_hot(torch.tensor(stop), logits.shape[-1]).to(logits) * (
+                self.stop_shift
+            )
         if temperature != 1.0:
             logits = logits / temperature
         return torch.log_softmax(logits, dim=-1)

@@ -24,7 +24,7 @@ state without LoRA, only the adapter tensors (LoRA and token deltas) with it.
 
 Offers:
     save_hf_policy, load_hf_policy, add_lora, hf_policy_from_config, load_pretrained,
-    publishable_state, load_published_state, HF_FORMAT.
+    publishable_state, load_published_state, write_tiny_base, HF_FORMAT.
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ __all__ = [
     "load_published_state",
     "publishable_state",
     "save_hf_policy",
+    "write_tiny_base",
 ]
 
 HF_FORMAT = "navrl-hf-policy-v1"
@@ -205,6 +206,7 @@ def save_hf_policy(
         "max_instruction_tokens": policy.max_instruction_tokens,
         "policy_version": policy.policy_version,
         "rvq_codebook_hash": rvq_hash,
+        "stop_shift": float(getattr(policy, "stop_shift", 0.0)),
         "lora": lora,
         "sha256": {str(p.relative_to(folder)): _sha256(p) for p in files},
         **(extra or {}),
@@ -268,6 +270,7 @@ def load_hf_policy(folder: str | Path, device: str = "cpu", dtype: str = "float3
             model, folder / ADAPTER, is_trainable=True, use_safetensors=True
         )
         policy.lora = lora
+    policy.stop_shift = float(meta.get("stop_shift", 0.0))
     policy.meta = meta
     return policy
 
@@ -277,11 +280,14 @@ def hf_policy_from_config(cfg, vocab: Vocabulary | None = None) -> HFPolicy:
 
     A folder with ``navrl.json`` is a navrl checkpoint and loads as such; any other Qwen-VL
     folder is a base model whose vocabulary is extended here, with LoRA adapters added when
-    ``cfg.policy.hf.lora_rank > 0``.
+    ``cfg.policy.hf.lora_rank > 0``. With ``policy.hf.tiny`` a missing folder is first
+    created with a tiny random Qwen3-VL (:func:`write_tiny_base`).
     """
     hc = cfg.policy.hf
     if not hc.path:
         raise CheckpointError("policy.hf.path: expected a local model folder, got ''")
+    if hc.tiny and not Path(hc.path).exists():  # smoke runs: a tiny random base, built here
+        write_tiny_base(hc.path, hc.image_size)
     if (Path(hc.path) / SIDECAR).is_file():
         return load_hf_policy(hc.path, hc.device, hc.dtype)
     model, tokenizer = load_pretrained(hc.path, hc.device, hc.dtype)
@@ -296,3 +302,35 @@ def hf_policy_from_config(cfg, vocab: Vocabulary | None = None) -> HFPolicy:
     if hc.lora_rank > 0:
         add_lora(policy, hc.lora_rank, hc.lora_alpha, hc.lora_targets, hc.lora_dropout)
     return policy
+
+
+def write_tiny_base(folder, image_size: int = 32, seed: int = 0, **text):
+    """Write a tiny random Qwen3-VL base model folder (config, safetensors, tokenizer).
+
+    What ``policy.hf.tiny: true`` builds at ``policy.hf.path`` when that folder does not
+    exist, so that a smoke run (``deploy/configs/quickstart_hf_tiny.yaml``) needs no model
+    download. The folder loads like any local Qwen3-VL base (``load_pretrained``).
+
+    Args:
+        folder: The folder to create (refused if it exists and is not empty).
+        image_size: Side of the frames the model will see (px), a multiple of 4.
+        seed: Seed of the random initialisation.
+        **text: Overrides of the text config (see :func:`tiny_qwen_vl`).
+
+    Returns:
+        The folder, as a ``Path``.
+    """
+    folder = Path(folder)
+    if folder.exists() and any(folder.iterdir()):
+        raise FileExistsError(
+            f"{folder}: expected a new folder for the tiny model, it is not empty"
+        )
+    from rl_service.policy.hf_tiny import tiny_qwen_vl, tiny_tokenizer
+
+    tok = tiny_tokenizer()
+    model = tiny_qwen_vl(tok, image_size=image_size, seed=seed, **text)
+    tmp = folder.with_name(f".{folder.name}.tmp")
+    model.save_pretrained(tmp, safe_serialization=True)
+    tok.save_pretrained(tmp)
+    tmp.rename(folder)
+    return folder
