@@ -28,7 +28,6 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from learner.distributed import Ranks, pack_results, unpack_results
 from learner.grpo import (
     TOKEN_GROUPS,
     column_weights,
@@ -75,7 +74,6 @@ class GRPOTrainer:
         grpo,
         seed: int = 0,
         temperature: float = 1.0,
-        ranks: Ranks | None = None,
     ) -> None:
         if not temperature > 0:
             raise ValueError(
