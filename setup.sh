@@ -105,7 +105,7 @@ install_system() {
     local sudo=""
     [ "$(id -u)" -eq 0 ] || sudo="sudo"
     $sudo apt-get update
-    $sudo apt-get install -y --no-install-recommends $APT_PACKAGES
+    $sudo apt-get install -y --no-install-recommends --no-upgrade $APT_PACKAGES  # installs what is missing
 }
 
 check_python() {
