@@ -641,7 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="show: every setting with its value, unit and doc; check: validate FILE",
     )
     p.add_argument(
-        "file", nargs="?", type=Path, default=None, help="YAML config (default: the defaults)"
+        "file", nargs="?", type=Path, default=None, help="YAML config (default: built-in settings)"
     )
     p.add_argument(
         "--set",
