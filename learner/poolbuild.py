@@ -18,7 +18,8 @@ complete the pool file is written atomically (tmp + rename) and the part files a
 
 ``workers > 1`` fills each unfinished family's part in its own
 ``navrl pool --tasks <family> --part-only`` process (:func:`rl_service.parallel.run_per_task`)
-and shows each family's progress line (count, bins so far, rate, ETA) every few seconds.
+and shows each family's progress (count, rate, ETA, bins so far) as the processes report it
+(:func:`rl_service.parallel.report_progress`).
 
 Offers:
     build_from_checkpoint, fill_part, join_parts, part_header, part_path, read_part.
@@ -41,6 +42,7 @@ import numpy as np
 from learner.evaluate import ENV_IDS
 from learner.pool import PoolEntry, bin_counts, save_pool, score_candidate
 from rl_service.interfaces import EpisodeSamplingError
+from rl_service.parallel import report_progress
 
 __all__ = [
     "build_from_checkpoint",
@@ -214,6 +216,7 @@ def fill_part(
         if progress and results:
             print(f"pool {task}: {len(results)} candidates already in {path}", file=sys.stderr)
         t0 = time.monotonic()
+        report_progress(task, len(results), header["candidates"], "candidates")
         for n, seed in enumerate(todo):
             try:
                 entry = score_candidate(run_episode, task, seed, k)
@@ -222,6 +225,7 @@ def fill_part(
             except EpisodeSamplingError as exc:  # the seed makes no valid episode
                 results[seed] = str(exc)
                 _append(f, {"seed": seed, "unsampleable": str(exc)})
+            report_progress(task, len(results), header["candidates"], "candidates", _bins(results))
             if progress:
                 line = _progress_line(task, results, header, n + 1, len(todo), t0)
                 print(f"\r{line}", end="", file=sys.stderr, flush=True)
@@ -239,14 +243,19 @@ def _append(f, record: dict) -> None:
 
 def _progress_line(task: str, results: dict, header: dict, done: int, todo: int, t0: float):
     """``pool <task>: n/N candidates, bins ..., rate/min, ETA``; the rate is this run's."""
-    entries = [r for r in results.values() if isinstance(r, PoolEntry)]
-    bins = " ".join(f"{b} {n}" for b, n in bin_counts(entries).items())
     per_s = done / max(time.monotonic() - t0, 1e-9)
     eta = _duration((todo - done) / per_s)
     return (
-        f"pool {task}: {len(results)}/{header['candidates']} candidates, {bins}, "
-        f"unsampleable {len(results) - len(entries)}, {60 * per_s:.1f}/min, ETA {eta}"
+        f"pool {task}: {len(results)}/{header['candidates']} candidates, {_bins(results)}, "
+        f"{60 * per_s:.1f}/min, ETA {eta}"
     )
+
+
+def _bins(results: dict) -> str:
+    """``mixed 3 always 1 never 0, unsampleable 1``: the results so far."""
+    entries = [r for r in results.values() if isinstance(r, PoolEntry)]
+    bins = " ".join(f"{b} {n}" for b, n in bin_counts(entries).items())
+    return f"{bins}, unsampleable {len(results) - len(entries)}"
 
 
 def _duration(seconds: float) -> str:

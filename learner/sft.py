@@ -42,6 +42,8 @@ __all__ = [
     "SFTResult",
     "decision_tokens",
     "set_stop_prior",
+    "sft_eta",
+    "sft_progress_line",
     "shift_stop_logit",
     "stop_logit_shift",
     "stop_prior",
@@ -155,6 +157,34 @@ def decision_tokens(
     return out
 
 
+def sft_eta(steps: int, max_steps: int, elapsed_s: float, budget_s: float) -> tuple[float, str]:
+    """Seconds left of an SFT run and what ends it: ``"max_steps"`` or ``"time budget"``.
+
+    Training stops at ``max_steps`` or once ``budget_s`` is spent, whichever comes first:
+    the steps left at the mean step time so far, ``(max_steps - steps) * elapsed_s /
+    steps``, against the budget left, ``budget_s - elapsed_s`` (at least 0).
+    """
+    by_steps = (max_steps - steps) * elapsed_s / steps if steps > 0 else math.inf
+    by_budget = max(0.0, budget_s - elapsed_s)
+    return (by_steps, "max_steps") if by_steps < by_budget else (by_budget, "time budget")
+
+
+def sft_progress_line(steps: int, max_steps: int, elapsed_s: float, budget_s: float) -> str:
+    """``sft 1m00s/25m00s of the time budget, step 101 (max_steps 4000), ETA 24m00s ...``.
+
+    The limit that will stop the run (:func:`sft_eta`) comes first and names the ETA.
+    """
+    from rl_service.parallel import format_duration as dur
+
+    eta, by = sft_eta(steps, max_steps, elapsed_s, budget_s)
+    if by == "time budget":
+        head = f"sft {dur(elapsed_s)}/{dur(budget_s)} of the time budget, step {steps}"
+        head += f" (max_steps {max_steps})"
+    else:
+        head = f"sft step {steps}/{max_steps}, {dur(elapsed_s)} (time budget {dur(budget_s)})"
+    return f"{head}, ETA {dur(eta)} ({by} ends it)"
+
+
 def _lr(step: int, progress: float, base: float, warmup: int = 50) -> float:
     """Linear warm-up, then cosine decay over the run's progress (steps or time, further one)."""
     if step < warmup:
@@ -255,7 +285,7 @@ def train_sft(
     opt = torch.optim.AdamW(params, lr=base_lr, weight_decay=0.01)
     start = time.perf_counter()
     budget = 60.0 * (s.time_budget_min if budget_min is None else budget_min)
-    loss_ema, step = float("nan"), 0
+    loss_ema, step, shown = float("nan"), 0, 0
     for step in range(s.max_steps):
         if time.perf_counter() - start > budget:
             break
@@ -277,13 +307,9 @@ def train_sft(
         value = loss.item()
         loss_ema = value if math.isnan(loss_ema) else 0.98 * loss_ema + 0.02 * value
         if progress and (step % 10 == 0):
-            el = time.perf_counter() - start
-            print(
-                f"\rsft step {step + 1}/{s.max_steps} loss {loss_ema:.3f} {el:.0f}s/{budget:.0f}s",
-                end="",
-                file=sys.stderr,
-                flush=True,
-            )
+            line = sft_progress_line(step + 1, s.max_steps, time.perf_counter() - start, budget)
+            shown = max(shown, len(line := f"{line}, loss {loss_ema:.3f}"))
+            print(f"\r{line.ljust(shown)}", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
     model.eval()
