@@ -36,6 +36,7 @@ from rl_service.keys import ROLE_INFER, ROLE_LEARNER, Keys
 from rl_service.membership import Announcer, Membership
 from rl_service.messages import MessageError, StatusRecord, WeightChunk, decode
 from rl_service.policy import load_any, prepare_for_rl
+from rl_service.startlog import log_start
 from rl_service.transport import open_payload, open_session, put_message, reply_message, subscribe
 
 __all__ = ["ServerArgs", "WeightInbox", "main"]
@@ -177,6 +178,10 @@ def _serve(
             cfg.transport.announce_every_s,
             lambda: (service.served_run, service.served_epoch, service.policy.policy_version),
         )
+        log_start(
+            "infer-server", args.server_id, cfg, connect, checkpoint=args.checkpoint,
+            policy_version=service.policy.policy_version, max_batch=cfg.inference.max_batch,
+        )  # fmt: skip
         seq, last_status = 0, 0.0
         max_wait = cfg.inference.max_wait_ms / 1000.0
         max_batch = cfg.inference.max_batch

@@ -64,7 +64,9 @@ from rl_service.policy import (
     publishable,
     rl_reference,
 )
+from rl_service.startlog import log_start
 from rl_service.tokens import Vocabulary
+from rl_service.trackers import open_trackers
 from rl_service.transport import open_session, put_message, subscribe
 
 __all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "read_iteration", "start_epoch"]
@@ -435,6 +437,10 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
             served,
         ) as announcer,
     ):  # fmt: skip
+        log_start(
+            "learner", args.learner_id, cfg, connect, weights_run=run_id, epoch=epoch,
+            iteration=f"{start_it}/{total}", policy_version=version, run_dir=run,
+        )  # fmt: skip
 
         def publish_weights() -> None:
             payload = _weights_payload(policy)

@@ -562,7 +562,7 @@ def _cmd_trial(args: argparse.Namespace) -> int:
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
-    from rl_service.launch import RUN_ID_FILE, log_dir, up
+    from rl_service.launch import RESOLVED, RUN_ID_FILE, log_dir, up
 
     cfg = load_config(args.config_file, args.overrides)
     path = up(cfg, args.config_file, args.iterations)
@@ -570,7 +570,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     run_id = (run / RUN_ID_FILE).read_text().strip()
     print(
         f"fleet started: {', '.join(cfg.fleet.roles)} running (run {run_id}; logs in "
-        f"{log_dir(run, run_id)}; status: navrl status --config {args.config_file}; stop: "
+        f"{log_dir(run, run_id)}; status: navrl status --config {run / RESOLVED}; stop: "
         f"navrl down {cfg.fleet.run_dir})"
     )
     return 0

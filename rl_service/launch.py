@@ -37,12 +37,16 @@ or that is empty is an error at ``up``. Paths and commands written into the conf
 none) and are refused when supervisord would misread them (a newline, or a ``;`` / ``#``
 after whitespace).
 
-``fleet.startsecs`` (default 10 s): a program's start-up on this 2-core machine, all five
-programs of the tiny fleet starting at once (torch and MuJoCo imports, checkpoint loads, the
-session), measured from spawn to each program's start line: at most 4.6 s (the learner,
-which also waits for the workers' announcements); 10 s leaves twice that. Clients wait for
-the router at most half of it (``--router-wait``), so a missing router is a failed start,
-not a restart loop.
+``fleet.startsecs`` (default 10 s) must outlast a program's start-up, so that a crash in it is
+a failed start. Measured with the tiny fleet's five programs started at once by ``navrl up``,
+each one's CPU time read from ``/proc`` when its start line appears: 1.5 CPU-s for an
+inference server, 1.6 for a worker, 2.5 for the learner (imports of torch and MuJoCo,
+checkpoint loads, the session); about 8 CPU-s in all, so ~4-5 s of wall time on an idle
+2-core host, and 10 s leaves twice that. On a loaded host the same start-ups take longer
+(9-37 s from spawn at a load average of 11-13 on this 2-core machine): raise
+``fleet.startsecs`` there. Clients wait for the router at most half of it
+(``--router-wait``), so a missing router is a failed start (retried, then FATAL), not a
+restart loop.
 
 Offers:
     render_supervisord, render_programs, fleet_programs, check_fleet_key, exec_with_key,

@@ -55,6 +55,7 @@ from rl_service.messages import (
 )
 from rl_service.policy import check_codebook
 from rl_service.rvq import RVQTokenizer
+from rl_service.startlog import log_start
 from rl_service.tokens import Vocabulary
 from rl_service.transport import open_session, put_message, query_message, subscribe
 from sim_worker.episode_sim import MujocoEpisodeSim
@@ -292,6 +293,10 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
         announcer = Announcer(
             session, keys, auth, ROLE_SIM_WORKER, args.worker_id, cfg.transport.announce_every_s
         )
+        log_start(
+            "sim-worker", args.worker_id, cfg, connect, tokenizer=args.tokenizer,
+            codebook=tokenizer.codebook_hash[:12], simulator=type(sims[0]).__name__,
+        )  # fmt: skip
 
         timeout_s = args.infer_timeout_s or cfg.inference.request_timeout_s
         want: list = [None]  # (run id, epoch) whose weights the running job needs, or None
