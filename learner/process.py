@@ -66,6 +66,7 @@ from rl_service.policy import (
 )
 from rl_service.startlog import log_start
 from rl_service.tokens import Vocabulary
+from rl_service.trackers import open_trackers
 from rl_service.transport import open_session, put_message, subscribe
 
 __all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "read_iteration", "start_epoch"]

@@ -1,0 +1,382 @@
+"""Two hosts for real: separate supervised fleets in two network namespaces, a link cut, a rejoin.
+
+Host A (namespace ``a``, 10.77.0.1) runs ``navrl up`` of a host config with its router, the
+learner, the inference server and one simulator worker; host B (namespace ``b``, 10.77.0.2)
+runs ``navrl up`` of a config with only a router connected to A's and two workers. The
+hosts share nothing but the veth link between them and the files the recipe of
+deploy/README.md copies (the fleet key, the tokenizer, host A's run id). The pool's two
+scenes both belong, by rendezvous hashing over all three workers, to B's workers, so every
+job goes to B while B is reachable, and to A's worker only when B is cut off.
+
+The test follows the recipe, then: iterations complete with every job on B's workers;
+the link is cut (B's end down: host B loses its network, A sees no carrier) right after an
+iteration's jobs went to B; they are re-dispatched to A's worker; the link comes back and
+B's workers get jobs again. Nothing is lost or counted twice: every iteration is in
+metrics.jsonl once with all its episodes, nothing dropped, no seed quarantined. It measures
+the inference round trip from each host (the cross-host hop per decision), the time from
+the cut to the re-dispatch, and from the restore to B's rejoin, into
+``<tmp>/multihost_measurements.json`` (printed: ``pytest -s``).
+
+Why a worker on A and not a third namespace: the learner and the inference server are on
+A, so A is the side that keeps working when the link goes; a worker there is the fleet's
+own failover target (the recipe's host A has workers too), and a third host would cost a
+namespace, a router and a link for no behaviour the test does not already show.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from learner.dispatcher import rendezvous_owner
+from learner.pool import PoolEntry, save_pool
+from rl_service.config import load_config
+from tests.netns import ADDR_A, ADDR_B, TwoHosts, Watch, in_ns, netns_unavailable
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "deploy" / "configs"
+PY = sys.executable  # the venv's python: `ip netns exec` keeps the environment, not PATH's venv
+WHY = netns_unavailable()
+pytestmark = pytest.mark.skipif(bool(WHY), reason=f"no network namespaces here: {WHY}")
+
+WORKERS_A = ("hosta-worker0",)
+WORKERS_B = ("hostb-worker0", "hostb-worker1")
+PORT = 7447  # each namespace has its own ports: the recipe's port, free in every run
+# the test's own timings: a member lost after 2 s of silence (default 10), a cut-off worker's
+# inference request given up after 4 s (default 60); everything else is the recipe's
+FAST = {
+    "transport": {"announce_every_s": 0.5, "member_timeout_s": 2.0},
+    "inference": {"request_timeout_s": 4.0},
+}
+
+
+def _scene_hash(scene_id: str) -> str:
+    return hashlib.sha256(scene_id.encode()).hexdigest()[:16]
+
+
+def b_scenes() -> list[str]:
+    """Two scenes owned, over all three workers, one by each of B's workers."""
+    from sim_worker.scenes import scene_ids
+
+    every = set(WORKERS_A + WORKERS_B)
+    picked: dict[str, str] = {}
+    for s in scene_ids("train", 60):
+        owner = rendezvous_owner(_scene_hash(s), every)
+        if owner in WORKERS_B and owner not in picked:
+            picked[owner] = s
+    assert len(picked) == 2, picked
+    return [picked[w] for w in WORKERS_B]
+
+
+def _assets(d: Path, cfg) -> None:
+    """Host A's inputs: tokenizer, a random tiny SFT checkpoint, a pool of B's two scenes."""
+    import torch
+
+    from rl_service.motion import synthetic_chunks
+    from rl_service.policy import NavVLM, TorchPolicy, save_policy
+    from rl_service.rvq import RVQTokenizer
+    from rl_service.tokens import Vocabulary
+
+    tok = RVQTokenizer.fit(synthetic_chunks(1000), codebook_size=16, iters=2, refine_rounds=0)
+    tok.save(d / "rvq.safetensors")
+    torch.manual_seed(0)
+    vocab = Vocabulary.from_config(cfg.tokens)
+    policy = TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history)
+    save_policy(policy, d / "sft.safetensors", tok.codebook_hash)
+    entries = [
+        PoolEntry("objectnav", s, _scene_hash(s), seed, 1, 2)
+        for s in b_scenes()
+        for seed in range(1, 9)
+    ]
+    save_pool(entries, d / "pool.json")
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def _host_config(name: str, run: Path, fleet: dict, transport: dict | None = None) -> Path:
+    """deploy/configs/multihost_<name>.yaml with this run's folder and files, in ``run``."""
+    data = yaml.safe_load((CONFIGS / f"multihost_{name}.yaml").read_text())
+    data = _merge(data, {**FAST, "fleet": {"run_dir": str(run), **fleet}})
+    data = _merge(data, {"transport": transport or {}})
+    path = run / f"host_{name}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    load_config(path)  # the file is a valid config
+    return path
+
+
+def _navrl(ns: str, env: dict, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        in_ns(ns, [PY, "-m", "rl_service.cli", *args]),
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _tails(*runs: Path) -> str:
+    out = []
+    for run in runs:
+        for log in sorted((run / "logs").rglob("*.log")):
+            out.append(f"--- {log}\n{log.read_text()[-1500:]}")
+    return "\n".join(out)
+
+
+def _supervisorctl(run: Path, *args: str) -> str:
+    conf = str(run / "supervisord.conf")
+    argv = [PY, "-m", "supervisor.supervisorctl", "-c", conf, *args]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    return done.stdout + done.stderr
+
+
+def _tool(ns: str, env: dict, log, name: str, cfg: Path, router: str) -> Watch:
+    """``python -m tests.netns NAME`` inside ``ns``, a client of ``router``, once it is ready."""
+    argv = [PY, "-m", "tests.netns", name, "--config", str(cfg), "--connect", router]
+    return Watch(in_ns(ns, argv), env, log)
+
+
+def _probe(ns: str, env: dict, cfg: Path, router: str) -> list[float]:
+    """Round trips (s) of a group step's sealed request to the echo, from a client of ``router``."""
+    argv = [PY, "-m", "tests.netns", "probe", "--config", str(cfg), "--connect", router]
+    done = subprocess.run(
+        in_ns(ns, argv), env=env, cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    out = json.loads(done.stdout)
+    assert len(out["rtt_s"]) == 300, out
+    return out["rtt_s"]
+
+
+def _per_decision_wait(watch: Watch, worker: str, since: float, until: float) -> float | None:
+    """A worker's inference wait per decision between two status records in [since, until]."""
+    recs = watch.select(
+        lambda r: r["kind"] == "status" and r["id"] == worker and since <= r["t"] <= until
+    )
+    if len(recs) < 2:
+        return None
+    first, last = recs[0]["metrics"], recs[-1]["metrics"]
+    decisions = last["decisions"] - first["decisions"]
+    if decisions <= 0:
+        return None
+    return (last["infer_wait_s"] - first["infer_wait_s"]) / decisions
+
+
+def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
+    t0 = time.monotonic()
+    phases: dict[str, float] = {}  # seconds since the start, per step
+
+    def mark(name: str) -> None:
+        phases[name] = round(time.monotonic() - t0, 2)
+
+    hosts = TwoHosts()
+    run_a, run_b = tmp_path / "hosta", tmp_path / "hostb"
+    run_a.mkdir()
+    run_b.mkdir()
+    tools: list[Watch] = []
+    logs = [open(tmp_path / f"{n}.log", "w") for n in ("watch", "echo")]
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
+    env.pop("NAVRL_FLEET_KEY", None)  # each host's key is its run folder's fleet.key
+    try:
+        # --- the recipe, step 1: host A's inputs and config --------------------------------
+        router_a, router_b = f"tcp/{ADDR_A}:{PORT}", f"tcp/{ADDR_B}:{PORT}"
+        inputs = {k: str(run_a / f) for k, f in (("sft_checkpoint", "sft.safetensors"),
+                  ("tokenizer", "rvq.safetensors"), ("pool", "pool.json"))}  # fmt: skip
+        cfg_a = _host_config("a", run_a, {"router": router_a, **inputs}, {"connect": [router_a]})
+        _assets(run_a, load_config(cfg_a))
+        # step 2: start host A (its `navrl up` makes the fleet key and the run id) ---------
+        up_a = subprocess.Popen(
+            in_ns(hosts.a, [PY, "-m", "rl_service.cli", "up", str(cfg_a), "--iterations", "60"]),
+            env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        deadline = time.monotonic() + 60
+        while not (run_a / "run_id").is_file() and up_a.poll() is None:
+            assert time.monotonic() < deadline, "host A's navrl up wrote no run_id in 60 s"
+            time.sleep(0.05)  # a file, not a message: nothing to wait on but the file system
+        # step 3: copy to host B the tokenizer, the fleet key and A's run id (B needs
+        # neither the checkpoint nor the pool); start host B ---------------------------------
+        run_id = (run_a / "run_id").read_text().strip()
+        key = (run_a / "fleet.key").read_bytes()
+        fd = os.open(run_b / "fleet.key", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.write(fd, key)
+        os.close(fd)
+        (run_b / "rvq.safetensors").write_bytes((run_a / "rvq.safetensors").read_bytes())
+        tokenizer_b = str(run_b / "rvq.safetensors")
+        cfg_b = _host_config(
+            "b",
+            run_b,
+            {"router": router_b, "router_connect": [router_a], "tokenizer": tokenizer_b},
+            {"connect": [router_b]},
+        )
+        up_b = _navrl(hosts.b, env, "up", str(cfg_b), "--set", f"transport.run_id={run_id}")
+        said_a = up_a.communicate(timeout=60)[0]
+        assert up_a.returncode == 0, said_a + _tails(run_a)
+        assert up_b.returncode == 0, up_b.stdout + up_b.stderr + _tails(run_b)
+        mark("both_up")
+        env_t = {**env, "NAVRL_FLEET_KEY": key.decode().strip()}  # the test's own clients
+        res_a, res_b = run_a / "fleet_resolved.yaml", run_b / "fleet_resolved.yaml"  # + run id
+        watch = _tool(hosts.a, env_t, logs[0], "watch", res_a, router_a)
+        tools.append(watch)
+
+        def is_(kind, **kw):
+            return lambda r: r["kind"] == kind and all(r.get(k) == v for k, v in kw.items())
+
+        def learner_at(it: int, timeout: float = 60) -> dict:
+            return watch.wait(
+                lambda r: (
+                    r["kind"] == "status"
+                    and r["role"] == "learner"
+                    and r["metrics"].get("iteration", 0) >= it
+                ),
+                timeout,
+            )
+
+        # step 4: host B joined: `navrl status` on A lists B's workers, and an iteration
+        # runs wholly on them ----------------------------------------------------------------
+        status = _navrl(hosts.a, env_t, "status", "--config", str(res_a), "--seconds", "3")
+        assert status.returncode == 0 and all(w in status.stdout for w in WORKERS_B), status
+        try:
+            full = None  # the first wire iteration (0-based; metrics row full + 1) wholly on B
+            for it in range(1, 15):
+                learner_at(it)
+                got = watch.select(is_("result", iteration=it - 1))
+                members = {(r["job_id"], r["group_index"]) for r in got}
+                if len(members) == 4 and {r["worker"] for r in got} == set(WORKERS_B):
+                    full = it - 1
+                    break
+        except TimeoutError as exc:
+            raise AssertionError(f"{exc}\n{_tails(run_a, run_b)}") from None
+        assert full is not None, watch.select(is_("result"))
+        mark("iteration_on_b")
+
+        # --- cut the link right after the next iteration's jobs went to B ----------------
+        job_b = watch.wait(
+            lambda r: r["kind"] == "job" and r["worker"] in WORKERS_B and r["iteration"] > full,
+            60,
+            start=len(watch.records),
+        )
+        cut_it = job_b["iteration"]
+        time.sleep(0.1)  # B's workers have the jobs (a group takes them ~1 s)
+        t_cut = time.time()
+        hosts.cut()
+        mark("cut")
+        redispatched = watch.wait(
+            lambda r: r["kind"] == "job" and r["worker"] in WORKERS_A and r["iteration"] == cut_it,
+            60,
+        )
+        mark("redispatched")
+        # --- restore once the cut iteration's groups are all back (from A) -------------
+        try:
+            cut_done = watch.wait(
+                lambda r: r["kind"] == "result" and r["iteration"] == cut_it
+                and len({(x["job_id"], x["group_index"]) for x in watch.select(
+                    is_("result", iteration=cut_it))}) == 4,
+                60,
+            )  # fmt: skip
+        except TimeoutError as exc:
+            raise AssertionError(f"{exc}\n{_tails(run_a, run_b)}") from None
+        cut_results = watch.select(lambda r: r["kind"] == "result" and r["iteration"] == cut_it
+                                   and r["t"] <= cut_done["t"])  # fmt: skip
+        assert {r["worker"] for r in cut_results} == set(WORKERS_A), cut_results  # ran on A
+        t_restore = time.time()
+        hosts.restore()
+        mark("restored")
+        back = watch.wait(lambda r: r["kind"] == "announce" and r["id"] in WORKERS_B
+                          and r["t"] > t_restore, 60)  # fmt: skip
+        mark("b_announced_again")
+        rejob = watch.wait(lambda r: r["kind"] == "result" and r["worker"] in WORKERS_B
+                           and r["iteration"] > cut_it, 60)  # fmt: skip
+        learner_at(rejob["iteration"] + 1)
+        mark("iteration_on_b_again")
+
+        # --- stop the learner; on the idle fleet, the hop's round trip from either host ----
+        said = _supervisorctl(run_a, "stop", "hosta-learner")
+        assert "stopped" in said, said
+        tools.append(_tool(hosts.a, env_t, logs[1], "echo", res_a, router_a))
+        rtt = {"a": _probe(hosts.a, env_t, res_a, router_a),
+               "b": _probe(hosts.b, env_t, res_b, router_b)}  # fmt: skip
+        mark("probed")
+        # --- both hosts down, every program stopped cleanly -----------------------------
+        downs = [
+            (run, names, subprocess.Popen(
+                in_ns(ns, [PY, "-m", "rl_service.cli", "down", str(run)]), env=env, cwd=ROOT,
+                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            ))
+            for run, ns, names in ((run_b, hosts.b, WORKERS_B), (run_a, hosts.a, WORKERS_A))
+        ]  # fmt: skip
+        for run, names, proc in downs:
+            said = proc.communicate(timeout=90)[0]
+            assert proc.returncode == 0, said
+            log = (run / "logs" / "supervisord.log").read_text()
+            for program in names:
+                assert f"stopped: {program} (exit status 0)" in log, log[-2000:]
+        mark("down")
+    finally:
+        for tool in tools:
+            tool.close()
+        if tools:  # what the watcher saw, for a reader of a failure
+            with (tmp_path / "watch.jsonl").open("w") as f:
+                f.writelines(json.dumps(r) + "\n" for r in tools[0].records)
+        for f in logs:
+            f.close()
+        for ns, run in ((hosts.b, run_b), (hosts.a, run_a)):
+            if (run / "supervisord.pid").is_file():  # a failure above: stop what still runs
+                _navrl(ns, env, "down", str(run), timeout=90)
+        hosts.close()
+    # --- nothing lost or counted twice -------------------------------------------------
+    rows = [json.loads(line) for line in (run_a / "metrics.jsonl").read_text().splitlines()]
+    its = [r["iteration"] for r in rows]
+    assert its == list(range(1, len(rows) + 1)), its  # every iteration once, in order
+    assert all(r["episodes"] == 4 and r["dropped_jobs"] == 0 for r in rows), rows
+    assert all(r["quarantined"] == 0 for r in rows)
+    cut_row = rows[cut_it]  # metrics row cut_it + 1
+    assert cut_row["redispatches"] >= 1, cut_row
+    state = json.loads((run_a / "learner_state.json").read_text())
+    assert state["quarantined"] == [] and state["iteration"] == len(rows)
+    results = watch.select(is_("result"))
+    accepted = {(r["job_id"], r["group_index"]) for r in results}
+    assert len(accepted) >= 4 * len(rows)  # every group member of every iteration came back
+    # --- the numbers -----------------------------------------------------------------------
+    ms = {h: sorted(1000 * x for x in v) for h, v in rtt.items()}
+    hop = statistics.median(ms["b"]) - statistics.median(ms["a"])
+    wait_b = _per_decision_wait(watch, WORKERS_B[0], 0, t_cut)
+    wait_a = _per_decision_wait(watch, WORKERS_A[0], t_cut, time.time())
+    g = load_config(cfg_a).learner.grpo.group_size
+    out = {
+        "step_rtt_ms_median": {h: statistics.median(v) for h, v in ms.items()},
+        "step_rtt_ms_p90": {h: v[int(0.9 * (len(v) - 1))] for h, v in ms.items()},
+        "cross_host_ms_per_request": hop,
+        "cross_host_ms_per_decision": hop / g,  # a request carries the group's G decisions
+        "worker_infer_wait_ms_per_decision": {
+            WORKERS_B[0] + " (before the cut)": None if wait_b is None else 1000 * wait_b,
+            WORKERS_A[0] + " (after the cut)": None if wait_a is None else 1000 * wait_a,
+        },
+        "redispatch_after_cut_s": redispatched["t"] - t_cut,
+        "announced_again_after_restore_s": back["t"] - t_restore,
+        "result_on_b_after_restore_s": rejob["t"] - t_restore,
+        "member_timeout_s": FAST["transport"]["member_timeout_s"],
+        "rollout_s": {"on_b": rows[full]["rollout_s"], "cut": cut_row["rollout_s"]},
+        "iterations": len(rows),
+        "cut_iteration": cut_it + 1,
+        "redispatches": sum(r["redispatches"] for r in rows),
+        "duplicates_in_iteration": sum(r["duplicates"] for r in rows),
+        "results_on_the_wire_beyond_one_per_member": len(results) - len(accepted),
+        "phases_s": phases,
+    }
+    (tmp_path / "multihost_measurements.json").write_text(json.dumps(out, indent=2))
+    print("\nmultihost measurements:", json.dumps(out, indent=2))
+    assert out["redispatch_after_cut_s"] < 30
