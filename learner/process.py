@@ -7,8 +7,9 @@ back (re-dispatching the jobs of workers that vanish, time out or report a failu
 duplicates; a job that keeps failing is dropped with its group, and a seed dropped after a
 failure of its own is quarantined: never drawn again, also after a restart; infrastructure
 failures only wait and retry, see :mod:`learner.dispatcher`), run one GRPO update, publish
-the new weights (signed chunks), append the metrics to ``metrics.jsonl``, publish them on
-the status topic, and checkpoint (policy safetensors, optimiser state safetensors, a JSON
+the new weights (signed chunks), append the metrics to ``metrics.jsonl`` (and hand them to
+the trackers of ``learner.trackers``: :mod:`rl_service.trackers`), publish them on the
+status topic, and checkpoint (policy safetensors, optimiser state safetensors, a JSON
 state with iteration, version, run id, epoch, the pool sampler's and the trainer's RNG
 states and the pool path).
 
@@ -431,6 +432,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
         return run_id, epoch, version
 
     with (
+        open_trackers(cfg, run, start_it, run_id) as trackers,  # learner.trackers: TensorBoard...
         open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session,
         Announcer(
             session, keys, auth, ROLE_LEARNER, args.learner_id, cfg.transport.announce_every_s,
@@ -513,6 +515,7 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
             _check_ratio(record, g.epochs, it)
             with metrics_file.open("a") as f:
                 f.write(json.dumps(record) + "\n")
+            trackers.log(record, step=it)
             if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced
                 save_checkpoint(
                     run,

@@ -4,7 +4,8 @@ Offers:
     LearnerConfig: the ``learner`` section of :class:`rl_service.config.NavrlConfig`, with
         GRPOConfig (``learner.grpo``), PoolConfig (``learner.pool``) and SFTConfig
         (``learner.sft``), DistributedConfig (``learner.distributed``: data-parallel ranks)
-        and the iteration schedule.
+        and the iteration schedule; the metrics trackers (``learner.trackers``, WandbConfig
+        ``learner.wandb``).
 
 The sections follow the rules of :mod:`rl_service.config` (every field a ``param`` with its
 unit, doc and bounds; defaults are the paper's where it gives one); ``navrl config show``
@@ -207,6 +208,25 @@ class DistributedConfig(Section):
 
 
 @dataclass(frozen=True)
+class WandbConfig(Section):
+    """Weights & Biases run of the learner (with ``wandb`` in ``learner.trackers``)."""
+
+    project: str = param("navrl", "unitless", "W&B project of the run.")  # unitless
+    entity: str = param(  # unitless
+        "", "unitless", "W&B entity (user or team); '' = the logged-in account's default."
+    )
+    name: str = param(  # unitless
+        "", "unitless", "Display name of the W&B run; '' = the run folder's name."
+    )
+    mode: Literal["online", "offline"] = param(  # unitless
+        "online",
+        "unitless",
+        "'online' streams to the W&B server (needs `wandb login`); 'offline' writes the run"
+        " under <run_dir>/wandb for `wandb sync`. WANDB_MODE in the environment wins.",
+    )
+
+
+@dataclass(frozen=True)
 class LearnerConfig(Section):
     """Learner: GRPO, the episode pool and the iteration schedule."""
 
@@ -216,6 +236,15 @@ class LearnerConfig(Section):
     distributed: DistributedConfig = section(
         DistributedConfig, "Data-parallel learner ranks (torch.distributed)."
     )
+    trackers: tuple[str, ...] = param(  # unitless
+        ("tensorboard",),
+        "unitless",
+        "Where each metrics row goes besides metrics.jsonl (step = iteration): 'tensorboard'"
+        " (event files in the run folder; the tensorboard package), 'wandb' (learner.wandb;"
+        " the wandb package); [] = none.",
+        pattern=("tensorboard|wandb", "'tensorboard' or 'wandb'"),
+    )
+    wandb: WandbConfig = section(WandbConfig, "Weights & Biases run (trackers: [wandb]).")
     iterations: int = param(100, "count", "GRPO iterations to run" + _NO_VALUE, ge=1)  # count
     checkpoint_every: int = param(10, "count", "Iterations between checkpoints.", ge=1)  # count
     seed: int = param(  # unitless
@@ -251,3 +280,5 @@ class LearnerConfig(Section):
 
     def _check(self) -> None:
         require(self, "infra_backoff_s", "<=", "infra_backoff_max_s")
+        if len(set(self.trackers)) != len(self.trackers):
+            raise ConfigError("trackers", f"expected each tracker once, got {list(self.trackers)}")

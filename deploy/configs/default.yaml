@@ -345,6 +345,20 @@ learner:  # GRPO learner.
     # Longest wait of ranks 1..N-1 for the next iteration's rollouts (or SFT's DAgger data)
     # while rank 0 collects them; must outlast an iteration's collection.
     wait_timeout_s: 7200.0  # s
+  # Where each metrics row goes besides metrics.jsonl (step = iteration): 'tensorboard' (event
+  # files in the run folder; the tensorboard package), 'wandb' (learner.wandb; the wandb
+  # package); [] = none.
+  trackers: [tensorboard]  # unitless
+  wandb:  # Weights & Biases run (trackers: [wandb]).
+    # W&B project of the run.
+    project: navrl  # unitless
+    # W&B entity (user or team); '' = the logged-in account's default.
+    entity: ''  # unitless
+    # Display name of the W&B run; '' = the run folder's name.
+    name: ''  # unitless
+    # 'online' streams to the W&B server (needs `wandb login`); 'offline' writes the run
+    # under <run_dir>/wandb for `wandb sync`. WANDB_MODE in the environment wins.
+    mode: online  # unitless
   # GRPO iterations to run; the paper gives no value.
   iterations: 100  # count
   # Iterations between checkpoints.
