@@ -188,8 +188,15 @@ def test_readme_inputs_are_written_by_the_quickstart_or_an_earlier_example():
         written.add(f"{run_dir}/policy_latest.safetensors")
     problems = []
     for argv in navrl_commands(README):
-        for flag, value in zip(argv, argv[1:], strict=False):
-            if flag in INPUT_FLAGS and value.startswith("runs/") and value not in written:
+        reads = [v for f, v in zip(argv, argv[1:], strict=False) if f in INPUT_FLAGS]
+        if argv[0] == "up":  # a fleet config names its inputs; the fleet writes its run folder
+            fleet = load_config(ROOT / argv[1]).fleet
+            reads += [fleet.sft_checkpoint, fleet.tokenizer, fleet.pool]
+            written.add(fleet.run_dir)
+        if argv[0] in ("plot", "down"):  # a run folder
+            reads.append(argv[1])
+        for value in reads:
+            if value.startswith("runs/") and value not in written:
                 problems.append(f"`navrl {shlex.join(argv)}` reads {value}")
         for flag in ("--out", "--run-dir"):
             if flag in argv[:-1]:
