@@ -207,6 +207,20 @@ def test_bad_roles_and_hosts_are_config_errors():
             load_config(None, sets)
 
 
+def test_the_two_host_configs_split_the_roles():
+    a = load_config(Path("deploy/configs/two_host_a.yaml"))
+    b = load_config(Path("deploy/configs/two_host_b.yaml"), ["transport.run_id=runofa"])
+    pa, pb = fleet_programs(a, "a.yaml"), fleet_programs(b, "b.yaml")
+    assert [p.name for p in pa] == ["hosta-router", "hosta-infer0", "hosta-worker0",
+                                    "hosta-worker1", "hosta-learner"]  # fmt: skip
+    assert [p.name for p in pb] == ["hostb-router", *(f"hostb-worker{i}" for i in range(4))]
+    assert _arg(pb[0].argv, "--connect") == [a.fleet.router]  # B's router joins A's
+    assert _arg(pa[0].argv, "--connect") == []
+    assert {x for p in pb[1:] for x in _arg(p.argv, "--connect")} == {b.fleet.router}
+    assert a.transport.tls_certificate != b.transport.tls_certificate  # each host's own
+    assert a.fleet.router.startswith("tls/") and b.fleet.router.startswith("tls/")
+
+
 # --- input checks: one line each, nothing started ------------------------------------------
 
 
@@ -357,6 +371,7 @@ def test_workers_without_a_router_go_fatal_and_up_shows_their_error(assets, shor
     assert log.count("no zenoh router") == 2  # both starts, in this run's log
 
 
+@pytest.mark.usefixtures("key_env")  # set: navrl status would take the run folder's key
 def test_status_shows_a_fatal_program_with_its_last_error(short_dir, capsys):
     from rl_service.cli import main
 
@@ -377,7 +392,8 @@ def test_status_shows_a_fatal_program_with_its_last_error(short_dir, capsys):
     assert main(["status", "--config", str(conf), "--connect", f"tcp/127.0.0.1:{port}",
                  "--router-wait", "0"]) == 1  # fmt: skip
     out, err = capsys.readouterr()
-    assert "crash    FATAL" in out and "ok       RUNNING" in out
+    assert re.search(r"\n  crash +FATAL +- +Exited too quickly", out), out
+    assert re.search(r"\n  ok +(STARTING|RUNNING) +\d+", out), out
     assert "crash is FATAL; the last lines of" in out and "bad input: the answer is 41" in out
     assert "no zenoh router" in err  # the table came first, then the router wait
     assert main(["down", str(conf)]) == 0  # down takes the config too
