@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from learner.dispatcher import Dispatcher
+from learner.distributed import Ranks
 from learner.pool import PoolSampler, bin_counts, group_jobs, load_pool
 from learner.runstate import STATE_FILE, atomic_write, load_state, save_checkpoint, trim_metrics
 from learner.trainer import GRPOTrainer, group_shares, groups_by_job, iteration_metrics
@@ -356,7 +357,12 @@ def _informative(results: list[RolloutResult]) -> list[str]:
     return [j for j, members in groups if np.ptp([m.reward for m in members]) > 0]
 
 
-def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = None) -> int:
+def main(
+    cfg: NavrlConfig,
+    args: LearnerArgs,
+    stop: threading.Event | None = None,
+    ranks: Ranks | None = None,
+) -> int:
     """Run GRPO iterations; resumes from ``run_dir`` if a state file is there.
 
     Seeds are drawn without replacement (:class:`PoolSampler`: an entry comes back only once
@@ -365,8 +371,15 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     not used, until ``batch_seeds`` groups differ or ``refill_max_factor x batch_seeds``
     seeds were rolled out; the update then uses the informative groups only (DAPO's dynamic
     sampling).
+
+    With ``ranks`` of several processes (``--nproc N``, :mod:`learner.distributed`) every
+    rank loads the same checkpoint (or resume state); rank 0 runs the loop below, and each
+    update is scored by all ranks (:meth:`GRPOTrainer.follow` on ranks 1..N-1). A rank that
+    exits early stops the loop at once.
     """
     stop = stop or threading.Event()
+    ranks = ranks or Ranks()
+    ranks.on_failure(stop.set)
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
@@ -392,7 +405,8 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
         start_it, version, pool_path = state["iteration"], state["policy_version"], state["pool"]
         quarantined = list(state.get("quarantined", []))
         latest = state["policy_path"]
-    cut = trim_metrics(run, start_it)  # iterations run after the checkpoint, before a kill
+    # iterations run after the checkpoint, before a kill (rank 0 alone writes the run folder)
+    cut = trim_metrics(run, start_it) if ranks.leader else 0
     if cut:
         print(
             f"navrl learner: resuming at iteration {start_it}: {cut} metrics rows of a run "
@@ -411,11 +425,16 @@ def main(cfg: NavrlConfig, args: LearnerArgs, stop: threading.Event | None = Non
     reference = rl_reference(policy, args.sft_checkpoint, cfg)  # None: adapters disabled
     codebook = checkpoint_codebook(args.sft_checkpoint)
     policy.policy_version = version
-    trainer = GRPOTrainer(policy, reference, g, cfg.learner.seed, cfg.inference.temperature)
+    trainer = GRPOTrainer(
+        policy, reference, g, cfg.learner.seed, cfg.inference.temperature, ranks=ranks
+    )
     if state is not None:
         load_state(run, trainer)  # the optimiser's moments
         if "trainer_rng" in state:
             trainer.rng.bit_generator.state = state["trainer_rng"]
+    if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
+        trainer.follow()
+        return 0
     total = args.iterations if args.iterations is not None else cfg.learner.iterations
     keys = Keys(cfg.transport.namespace)
     auth = FleetAuth.from_config(cfg.transport, f"{ROLE_LEARNER}/{args.learner_id}")

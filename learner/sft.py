@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from learner.distributed import Ranks
 from rl_service.config import NavrlConfig
 from rl_service.policy import EpisodeInput, TorchPolicy, is_hf, save_any, trainable_parameters
 from rl_service.policy.store import new_policy
@@ -53,9 +54,9 @@ __all__ = [
 
 @dataclass(frozen=True)
 class SFTResult:
-    """Where the checkpoint went and how training went."""
+    """Where the checkpoint went (None on ranks 1..N-1: rank 0 writes it), how training went."""
 
-    checkpoint: Path
+    checkpoint: Path | None
     steps: int
     seconds: float
     final_loss: float
@@ -243,6 +244,7 @@ def train_sft(
     progress: bool = True,
     budget_min: float | None = None,
     lr: float | None = None,
+    ranks: Ranks | None = None,
 ) -> tuple[TorchPolicy, SFTResult]:
     """Train (or continue training) the policy on an expert dataset.
 
@@ -263,6 +265,10 @@ def train_sft(
         progress: A progress line on stderr.
         budget_min: Wall-clock budget (default ``learner.sft.time_budget_min``).
         lr: Peak learning rate (default ``learner.sft.lr``).
+        ranks: Data-parallel ranks (:mod:`learner.distributed`; default one). Every rank
+            draws the same batch and scores its share (``ranks.mine``) of it, the loss is the
+            whole batch's mean (the ranks' gradients sum to it), rank 0's clock decides
+            the time budget and the learning rate, and rank 0 alone writes the checkpoint.
 
     Returns:
         The trained policy and a summary.
@@ -279,6 +285,11 @@ def train_sft(
         weights = build_index(ds, codes[:, 0], s.stop_cap, s.cluster_cap, s.seed)
     policy = new_policy(cfg, vocab) if init is None else init
     model = policy.model.train()
+    ranks = ranks or Ranks()
+    if ranks.world > s.batch_size:
+        raise ValueError(
+            f"learner.sft.batch_size: expected >= the {ranks.world} ranks, got {s.batch_size}"
+        )
     hf = is_hf(policy)
     base_lr = s.lr if lr is None else lr
     params = trainable_parameters(policy)  # with LoRA: the adapters and token deltas
@@ -286,25 +297,29 @@ def train_sft(
     start = time.perf_counter()
     budget = 60.0 * (s.time_budget_min if budget_min is None else budget_min)
     loss_ema, step, shown = float("nan"), 0, 0
+    ranks.check_same(params)  # every rank starts from the same weights
     for step in range(s.max_steps):
-        if time.perf_counter() - start > budget:
+        if ranks.clock(time.perf_counter() - start) > budget:
             break
-        idx = rng.choice(len(weights), size=s.batch_size, p=weights)
+        batch = rng.choice(len(weights), size=s.batch_size, p=weights)  # the same on every rank
+        idx = batch[ranks.mine(len(batch))]  # this rank's samples of it
         inputs = _batch_inputs(policy, ds, idx, s.history_grad)
         if hf:  # padded, through the learner's own path (the model packs nothing)
             lp = policy.logprobs(policy.context(inputs), targets[idx]).cpu()  # [B, 5]
         else:
             seqs = [policy._sequence(i) for i in inputs]  # noqa: SLF001 (as context())
             lp = policy.packed_logprobs(seqs, targets[idx], s.pack_len)  # [B, 5]
-        loss = -lp.sum(1).mean()
-        done = max(step / s.max_steps, (time.perf_counter() - start) / budget)
+        loss = -lp.sum(1).sum() / len(batch)  # this rank's part of the batch mean
+        done = max(step / s.max_steps, ranks.clock(time.perf_counter() - start) / budget)
         for group in opt.param_groups:
             group["lr"] = _lr(step, done, base_lr)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        ranks.all_reduce_grads(params)
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
-        value = loss.item()
+        ranks.check_same(params)
+        value = float(ranks.sum([loss.item()])[0])  # the batch mean
         loss_ema = value if math.isnan(loss_ema) else 0.98 * loss_ema + 0.02 * value
         if progress and (step % 10 == 0):
             line = sft_progress_line(step + 1, s.max_steps, time.perf_counter() - start, budget)
@@ -316,17 +331,10 @@ def train_sft(
     policy.policy_version = 0
     prior = stop_prior(ds, codes[:, 0], weights, s)
     shift_stop_logit(policy, prior["logit_shift"])
-    path = save_any(
-        policy,
-        out,
-        tokenizer.codebook_hash,
-        extra={
-            "sft_steps": step + 1,
-            "pointing": s.pointing,
-            "train_loss": loss_ema,
-            "stop_prior": prior,
-        },
-    )
+    extra = {"sft_steps": step + 1, "pointing": s.pointing, "train_loss": loss_ema}
+    extra["stop_prior"] = prior
+    # rank 0 alone writes the checkpoint (the others hold the same weights)
+    path = save_any(policy, out, tokenizer.codebook_hash, extra=extra) if ranks.leader else None
     seconds = time.perf_counter() - start
     shift = prior["logit_shift"]
     result = SFTResult(path, step + 1, seconds, loss_ema, (step + 1) * s.batch_size, shift)
@@ -420,6 +428,7 @@ def run_sft(
     progress: bool = True,
     init: str | Path | None = None,
     workers: int = 1,
+    ranks: Ranks | None = None,
 ) -> dict:
     """SFT, then ``learner.sft.dagger_rounds`` DAgger rounds; returns a JSON-ready summary.
 
@@ -429,7 +438,8 @@ def run_sft(
     ``data_dir`` and trains on the aggregate for ``dagger_budget_min`` at ``dagger_lr``.
     With ``init`` (a checkpoint trained with this tokenizer) the first SFT is skipped and
     the rounds start from it. The rollouts of a round run the task families in ``workers``
-    processes, each loading the round's starting checkpoint.
+    processes, each loading the round's starting checkpoint. With ``ranks`` every rank
+    trains (:func:`train_sft`); rank 0 alone collects, writes and shows progress.
     """
     from learner.collect import TASK_ORDER, collect_parallel, free_seed_offset
     from learner.data import ExpertDataset
@@ -439,6 +449,8 @@ def run_sft(
     ds = ExpertDataset.load(data_dir)
     out = Path(out)
     s = cfg.learner.sft
+    ranks = ranks or Ranks()
+    progress = progress and ranks.leader
     if init is not None:
         if s.dagger_rounds == 0:
             raise ValueError(
@@ -451,18 +463,22 @@ def run_sft(
         result = SFTResult(Path(init), steps, 0.0, loss, 0, _recorded_shift(policy))
     else:
         first = out if s.dagger_rounds == 0 else out.with_name(f"{out.stem}_r0{out.suffix}")
-        policy, result = train_sft(cfg, ds, tokenizer, first, progress=progress)
+        policy, result = train_sft(cfg, ds, tokenizer, first, progress=progress, ranks=ranks)
     rounds = [_round_summary(0, len(ds.z), result)]
     for r in range(1, s.dagger_rounds + 1):
-        collect_parallel(
-            cfg,
-            data_dir,
-            episodes_per_task=s.dagger_episodes,
-            seed=free_seed_offset(data_dir, TASK_ORDER, s.dagger_episodes, s.seed + 100_000 * r),
-            workers=workers,
-            progress=progress,
-            policy=(result.checkpoint, tokenizer_path),
-        )
+        if ranks.leader:  # the other ranks wait for the round's shards
+            collect_parallel(
+                cfg,
+                data_dir,
+                episodes_per_task=s.dagger_episodes,
+                seed=free_seed_offset(
+                    data_dir, TASK_ORDER, s.dagger_episodes, s.seed + 100_000 * r
+                ),
+                workers=workers,
+                progress=progress,
+                policy=(result.checkpoint, tokenizer_path),
+            )
+        ranks.barrier()
         ds = ExpertDataset.load(data_dir)
         shift_stop_logit(policy, -result.stop_shift)  # train on, from the trained prior
         policy, result = train_sft(
@@ -474,6 +490,7 @@ def run_sft(
             progress=progress,
             budget_min=s.dagger_budget_min,
             lr=s.dagger_lr,
+            ranks=ranks,
         )
         rounds.append(_round_summary(r, len(ds.z), result))
     return {"checkpoint": str(result.checkpoint), "pointing": s.pointing, "rounds": rounds}

@@ -28,6 +28,7 @@ from collections import defaultdict
 import numpy as np
 import torch
 
+from learner.distributed import Ranks, pack_results, unpack_results
 from learner.grpo import (
     TOKEN_GROUPS,
     column_weights,
@@ -49,6 +50,10 @@ __all__ = [
     "noise_scale",
 ]
 
+_SCALAR_STATS = ("loss", "surrogate", "kl", "clip_fraction", "ratio_mean")  # of GRPOStats
+_GROUP_STATS = ("logprob", "kl", "clip_fraction")  # GRPOStats.by_group, per token group
+STAT_KEYS = (*_SCALAR_STATS, *(f"{k}/{g}" for g in TOKEN_GROUPS for k in _GROUP_STATS))
+
 
 class GRPOTrainer:
     """Owns the optimiser of the policy being trained and the frozen reference.
@@ -65,6 +70,8 @@ class GRPOTrainer:
         temperature: The inference servers' ``inference.temperature``: new, old and reference
             log-probs are all of the tempered distributions, so the ratio of an unchanged
             policy is 1. Must be > 0: greedy rollouts have no policy gradient.
+        ranks: The data-parallel learner ranks (:mod:`learner.distributed`; default one):
+            each update scores this rank's share of the groups and sums the gradients.
     """
 
     def __init__(
@@ -74,6 +81,7 @@ class GRPOTrainer:
         grpo,
         seed: int = 0,
         temperature: float = 1.0,
+        ranks: Ranks | None = None,
     ) -> None:
         if not temperature > 0:
             raise ValueError(
@@ -93,6 +101,8 @@ class GRPOTrainer:
             v.token("opos", v.reserved("stop")),
         )
         self.columns = column_weights(grpo.token_weights)  # [5]
+        self.ranks = ranks or Ranks()
+        self.ranks.check_same(list(policy.model.parameters()))  # every rank loaded the same
 
     def _reference(self):
         """A context manager giving the reference policy (see ``reference`` above)."""
@@ -162,7 +172,14 @@ class GRPOTrainer:
 
         A non-finite loss or gradient skips the step (nothing changes): the result is then
         ``{"update_skipped": 1.0, "skip_reason": ...}``.
+
+        With several ranks, rank 0 first hands ``results`` and its RNG state to the others
+        (in :meth:`follow`); every rank draws the same advantages and decision subsets for
+        every group, scores its own groups (``ranks.mine``) against the batch's token count,
+        and the summed gradients and statistics decide the step (and a skip) on all ranks.
         """
+        if self.ranks.world > 1 and self.ranks.leader:
+            self.ranks.share(pack_results(results, self.rng.bit_generator.state))
         groups = [members for _, members in sorted(groups_by_job(results).items())]
         adv = self.advantages(groups)
         reweight = self.cfg.decision_weights == "inverse_inclusion"
@@ -175,18 +192,21 @@ class GRPOTrainer:
                     w = np.ones_like(w)
                 norm += float(credit.sum() if reweight else credit[steps].sum())
                 parts.append((r, steps, w, credit, float(a), i))
+        own = set(self.ranks.mine(len(groups)))
+        parts = [p for p in parts if p[5] in own]  # this rank's groups, each whole
         self.policy.model.train()
         params = [p for p in self.policy.model.parameters() if p.requires_grad]
-        stats_acc: dict[str, list[float]] = defaultdict(list)
+        totals: dict[str, float] = defaultdict(float)
         noise = GradientNoise()
         for epoch in range(self.cfg.epochs):
+            stats_acc: dict[str, list[float]] = defaultdict(list)  # this epoch's, per episode
             self.opt.zero_grad(set_to_none=True)
             before = None  # the accumulated gradient before the current group (first epoch)
             for n, (r, steps, w, credit, a, i) in enumerate(parts):
                 loss, st = self._episode_loss(r, steps, w, credit, a, norm)
                 loss.backward()
                 share = float((w[:, None] * credit[steps]).sum()) / max(norm, 1e-12)
-                for k in ("loss", "surrogate", "kl", "clip_fraction", "ratio_mean"):
+                for k in _SCALAR_STATS:
                     stats_acc[k].append(st.loss if k == "loss" else share * getattr(st, k))
                 for g, d in st.by_group.items():
                     for k, v in d.items():
@@ -196,21 +216,53 @@ class GRPOTrainer:
                     own = now if before is None else now - before  # group i's part of the update
                     noise.add(own * len(groups))  # the update's gradient is the mean of these
                     before = now
+            self.ranks.all_reduce_grads(params)
+            if epoch == 0 and self.ranks.world > 1:  # every rank's groups: S is n x the sum
+                n, q = self.ranks.sum([noise.n, noise.q])
+                noise.merge(int(n), float(q), _flat_grad(params) * len(groups))
+            sums = self._sums(stats_acc)
             norm_g = torch.nn.utils.clip_grad_norm_(
                 self.policy.model.parameters(), self.cfg.max_grad_norm
             )
-            if not (np.isfinite(stats_acc["loss"]).all() and torch.isfinite(norm_g)):
+            if not (np.isfinite(sums["loss"]) and torch.isfinite(norm_g)):  # on every rank
                 self.opt.zero_grad(set_to_none=True)  # never step on NaN / inf
                 self.policy.model.eval()
-                what = "loss" if not np.isfinite(stats_acc["loss"]).all() else "gradient"
+                what = "loss" if not np.isfinite(sums["loss"]) else "gradient"
                 return {"update_skipped": 1.0, "skip_reason": f"non-finite {what}"}
             self.opt.step()
+            self.ranks.check_same(params)
+            for k, v in sums.items():
+                totals[k] += v
         self.policy.model.eval()
         n_ep = self.cfg.epochs
-        out = {k: float(np.sum(v)) / n_ep for k, v in stats_acc.items()}
+        out = {k: v / n_ep for k, v in totals.items()}
         out.update(noise.result())
         out.update(group_shares(groups))
         return out
+
+    def follow(self) -> int:
+        """Ranks 1..N-1: run rank 0's updates on the rollouts it hands over, until it stops.
+
+        Each update starts from rank 0's RNG state, so the decision subsets and the
+        placebo's permutations are those one rank would draw. Returns the updates run.
+        """
+        done = 0
+        while (data := self.ranks.share(None)) is not None:
+            results, rng = unpack_results(data)
+            self.rng.bit_generator.state = rng
+            self.update(results)
+            done += 1
+        return done
+
+    def _sums(self, acc: dict[str, list[float]]) -> dict[str, float]:
+        """One epoch's statistics summed over its episodes, and over the ranks (``STAT_KEYS``)."""
+        if self.ranks.world == 1:
+            return {k: float(np.sum(v)) for k, v in acc.items()}
+        extra = sorted(set(acc) - set(STAT_KEYS))
+        if extra:
+            raise ValueError(f"GRPO statistics the ranks do not sum: {extra} (add to STAT_KEYS)")
+        total = self.ranks.sum([float(np.sum(acc.get(k, []))) for k in STAT_KEYS])
+        return dict(zip(STAT_KEYS, total.tolist(), strict=True))
 
 
 def groups_by_job(results: list[RolloutResult]) -> dict[str, list[RolloutResult]]:
@@ -277,6 +329,10 @@ class GradientNoise:
         self.n += 1
         self.q += float(g @ g)
         self.s = g.clone() if self.s is None else self.s + g
+
+    def merge(self, n: int, q: float, s: torch.Tensor) -> None:
+        """Take the totals over several ranks' groups: ``n`` and ``Q`` summed, ``S`` given."""
+        self.n, self.q, self.s = n, q, s
 
     def result(self) -> dict[str, float]:
         """``grad_signal`` (|G|^2), ``grad_noise`` (tr Sigma), ``grad_snr``; {} below 2 groups."""

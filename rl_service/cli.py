@@ -366,8 +366,8 @@ def _cmd_fit_tokenizer(args: argparse.Namespace) -> int:
 
 
 def _cmd_sft(args: argparse.Namespace) -> int:
+    from learner.distributed import launch
     from learner.sft import run_sft
-
     from rl_service.policy import checkpoint_exists
     from rl_service.policy.store import checkpoint_target
 
@@ -376,8 +376,13 @@ def _cmd_sft(args: argparse.Namespace) -> int:
     if checkpoint_exists(checkpoint_target(out, cfg.policy.backend)) and not args.force:
         print(f"navrl: {out} exists; pass --force to retrain", file=sys.stderr)
         return 0
-    summary = run_sft(cfg, args.data, args.tokenizer, out, init=args.init, workers=args.workers)
-    print(json.dumps(summary, indent=2))
+    with launch(_nproc(args, cfg), args.argv, cfg.learner.distributed, "sft") as ranks:
+        summary = run_sft(
+            cfg, args.data, args.tokenizer, out, init=args.init, workers=args.workers,
+            ranks=ranks,
+        )  # fmt: skip
+    if ranks.leader:
+        print(json.dumps(summary, indent=2))
     return 0
 
 
@@ -463,22 +468,30 @@ def _cmd_infer_server(args: argparse.Namespace) -> int:
     return server_main(cfg, ServerArgs(args.id, str(args.checkpoint), tuple(args.connect)))
 
 
+def _nproc(args: argparse.Namespace, cfg) -> int:
+    """Ranks of ``--nproc``, or ``learner.distributed.nproc`` without it."""
+    return args.nproc if args.nproc is not None else cfg.learner.distributed.nproc
+
+
 def _cmd_learner(args: argparse.Namespace) -> int:
+    from learner.distributed import launch
     from learner.process import LearnerArgs
     from learner.process import main as learner_main
 
     cfg = load_config(args.config, args.overrides)
-    return learner_main(
-        cfg,
-        LearnerArgs(
-            args.id,
-            str(args.run_dir),
-            str(args.checkpoint),
-            str(args.pool),
-            tuple(args.connect),
-            args.iterations,
-        ),
-    )
+    with launch(_nproc(args, cfg), args.argv, cfg.learner.distributed, "learner") as ranks:
+        return learner_main(
+            cfg,
+            LearnerArgs(
+                args.id,
+                str(args.run_dir),
+                str(args.checkpoint),
+                str(args.pool),
+                tuple(args.connect),
+                args.iterations,
+            ),
+            ranks=ranks,
+        )
 
 
 def _cmd_pool(args: argparse.Namespace) -> int:
@@ -748,6 +761,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="DAgger rollouts: task families in parallel",
     )
+    p.add_argument(
+        "--nproc",
+        type=_positive_int,
+        default=None,
+        help="data-parallel training ranks on this host (default learner.distributed.nproc)",
+    )
     _add_config_args(p)
     p.set_defaults(func=_cmd_sft)
 
@@ -851,6 +870,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pool", type=Path, required=True, help="episode pool (navrl pool)")
     p.add_argument(
         "--iterations", type=int, default=None, help="GRPO iterations (default learner.iterations)"
+    )
+    p.add_argument(
+        "--nproc",
+        type=_positive_int,
+        default=None,
+        help="data-parallel learner ranks on this host (default learner.distributed.nproc)",
     )
     endpoints(p)
     p.set_defaults(func=_cmd_learner)
@@ -977,6 +1002,7 @@ def main(argv: list[str] | None = None) -> int:
     from rl_service.parallel import WorkerFailed
 
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what the ranks of --nproc run
     try:
         check_args(args)
         if args.command in NEEDS_ROUTER:
