@@ -65,7 +65,7 @@ def test_bench_infer_hf_tiny_json(report):
     assert rates["float32"] > 0 and rates["bfloat16"] > 0
     for b in ("1", "2"):
         row = hf["batches"][b]
-        assert row["decisions_per_s"] > 0 and row["timed_calls"] >= 1
+        assert row["decisions_per_s"] > 0 and row["timed_calls"] >= 1 and row["cpu_share"] > 0
         assert 0 < row["fraction_of_matmul"] <= 1
         assert row["achieved_flops_per_s"] == pytest.approx(
             row["decisions_per_s"] * hf["flops_per_decision"]

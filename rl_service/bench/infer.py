@@ -18,6 +18,7 @@ on each device used, and the load average of the machine before and after is rec
 
 from __future__ import annotations
 
+import gc
 import os
 import time
 from typing import Any
@@ -156,6 +157,7 @@ def run(
         dict(
             backend="navvlm",
             model=cfg.policy.preset,
+            dtype=report["dtype"].removeprefix("torch."),
             batch=int(b),
             decisions_per_s=r["decisions_per_s_cache"],
             flops_per_decision=r["flops_per_decision_cache"],
@@ -171,10 +173,12 @@ def run(
                     dict(
                         backend="hf",
                         model=name,
+                        dtype=m["dtype"],
                         batch=int(b),
                         decisions_per_s=r.get("decisions_per_s"),
                         flops_per_decision=m["flops_per_decision"],
                         fraction_of_matmul=r.get("fraction_of_matmul"),
+                        cpu_share=r.get("cpu_share"),
                         **({"skipped": r["skipped"]} if "skipped" in r else {}),
                     )
                 )
@@ -211,4 +215,5 @@ def _run_hf(cfg, vocab, models, batches, step, max_row_s, min_time, report) -> d
         )
         out[name] = {"build_s": build_s, **res}
         del policy
+        gc.collect()  # the 2b-shape model's 4 GB before the next one
     return out

@@ -141,17 +141,24 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _timed(fn: Callable[[], Any], device, min_time: float, warmup: bool) -> tuple[float, int]:
-    """Mean seconds per call over at least ``min_time`` s (one call at least), and calls."""
+def _timed(
+    fn: Callable[[], Any], device, min_time: float, warmup: bool
+) -> tuple[float, int, float]:
+    """Seconds per call (over ``min_time`` s, one call at least), calls, and the CPU share.
+
+    The CPU share is this process's CPU seconds over wall seconds x torch's threads: below 1
+    where other processes took the cores.
+    """
     if warmup:
         fn()
         _sync(device)
-    reps, start = 0, time.perf_counter()
+    reps, start, cpu = 0, time.perf_counter(), time.process_time()
     while reps < 1 or time.perf_counter() - start < min_time:
         fn()
         _sync(device)
         reps += 1
-    return (time.perf_counter() - start) / reps, reps
+    wall = time.perf_counter() - start
+    return wall / reps, reps, (time.process_time() - cpu) / (wall * torch.get_num_threads())
 
 
 def bench_model(
@@ -243,12 +250,13 @@ def bench_model(
             continue
         # Batch 1 was warmed up before counting; a larger one only when that is cheap.
         warm = predicted is not None and predicted <= min_time
-        t, reps = _timed(one if b == 1 else decision(frames(b)), dev, min_time, warm)
+        t, reps, share = _timed(one if b == 1 else decision(frames(b)), dev, min_time, warm)
         per_decision_s = t / b
         report["batches"][str(b)] = {
             "decisions_per_s": b / t,
             "ms_per_batch": 1e3 * t,
             "timed_calls": reps,
+            "cpu_share": share,
             "warmup": warm or b == 1,
             "achieved_flops_per_s": b * flops / t,
             "fraction_of_matmul": b * flops / t / rate,
