@@ -143,7 +143,10 @@ class Watch:
 
     def _read(self) -> None:
         for line in self.proc.stdout:
-            rec = json.loads(line)
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                rec = {"t": time.time(), "kind": "unreadable", "line": line[:200]}
             with self._cond:
                 self.records.append(rec)
                 self._cond.notify_all()

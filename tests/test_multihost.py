@@ -231,6 +231,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         res_a, res_b = run_a / "fleet_resolved.yaml", run_b / "fleet_resolved.yaml"  # + run id
         watch = _tool(hosts.a, env_t, logs[0], "watch", res_a, router_a)
         tools.append(watch)
+        tools.append(_tool(hosts.a, env_t, logs[1], "echo", res_a, router_a))  # for the probes
 
         def is_(kind, **kw):
             return lambda r: r["kind"] == kind and all(r.get(k) == v for k, v in kw.items())
@@ -306,7 +307,6 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         # --- stop the learner; on the idle fleet, the hop's round trip from either host ----
         said = _supervisorctl(run_a, "stop", "hosta-learner")
         assert "stopped" in said, said
-        tools.append(_tool(hosts.a, env_t, logs[1], "echo", res_a, router_a))
         rtt = {"a": _probe(hosts.a, env_t, res_a, router_a),
                "b": _probe(hosts.b, env_t, res_b, router_b)}  # fmt: skip
         mark("probed")
