@@ -91,6 +91,7 @@ def save_checkpoint(run: Path, trainer, state: dict[str, Any]) -> Path:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     saved = save_any(policy, tmp / "policy.safetensors")  # a Hugging Face policy: tmp/policy/
+    folder = saved.is_dir()
     save_file(_optimizer_tensors(policy, trainer.opt), str(tmp / "optimizer.safetensors"))
     for f in tmp.rglob("*"):
         _fsync_dir(f) if f.is_dir() else _fsync_file(f)
@@ -100,7 +101,7 @@ def save_checkpoint(run: Path, trainer, state: dict[str, Any]) -> Path:
     tmp.rename(final)
     _fsync_dir(root)
     atomic_write(run / STATE_FILE, json.dumps({**state, "checkpoint": f"ckpt/{name}"}).encode())
-    if saved.is_dir():  # a Hugging Face folder: copied beside, swapped in
+    if folder:  # a Hugging Face folder: copied beside, swapped in
         _export_folder(final / saved.name, run / "policy_latest")
     else:
         atomic_write(run / "policy_latest.safetensors", (final / "policy.safetensors").read_bytes())
