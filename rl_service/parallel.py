@@ -341,7 +341,7 @@ class ProgressBoard:
         if not force and now - self._last_draw < REDRAW_EVERY_S:
             return
         self._last_draw = now
-        width = max(20, shutil.get_terminal_size().columns - 1)  # no wrap: the block's height
+        width = max(20, _columns(self.stream) - 1)  # no wrap: the block keeps its height
         out = [f"\x1b[{self._drawn}F"] if self._drawn else []  # up to the block's first line
         out += [f"\x1b[2K{line[:width]}\n" for line in self.lines()]
         self._drawn = len(self.families)
@@ -350,6 +350,14 @@ class ProgressBoard:
 
     def _print(self, line: str) -> None:
         print(line, file=self.stream, flush=True)
+
+
+def _columns(stream) -> int:
+    """The width of the terminal ``stream`` writes to (stdout may go elsewhere)."""
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except (AttributeError, OSError, ValueError):
+        return shutil.get_terminal_size().columns
 
 
 def run_per_task(
