@@ -2,7 +2,8 @@
 
 Host A (namespace ``a``, 10.77.0.1) runs ``navrl up`` of a host config with its router, the
 learner, the inference server and one simulator worker; host B (namespace ``b``, 10.77.0.2)
-runs ``navrl up`` of a config with only a router connected to A's and two workers. The
+runs ``navrl up`` of a config with only a router connected to A's (listening on B's loopback:
+nothing connects in to B) and two workers. The
 hosts share nothing but the veth link between them and the files the recipe of
 deploy/README.md copies (the fleet key, the tokenizer, host A's run id). The pool's two
 scenes both belong, by rendezvous hashing over all three workers, to B's workers, so every
@@ -13,8 +14,9 @@ the link is cut (B's end down: host B loses its network, A sees no carrier) righ
 iteration's jobs went to B; they are re-dispatched to A's worker; the link comes back and
 B's workers get jobs again. Nothing is lost or counted twice: every iteration is in
 metrics.jsonl once with all its episodes, nothing dropped, no seed quarantined. It measures
-the inference round trip from each host (the cross-host hop per decision), the time from
-the cut to the re-dispatch, and from the restore to B's rejoin, into
+the round trip of a worker's inference request (one step of its group) from each host to
+host A (the cross-host hop per decision), the time from the cut to the re-dispatch, and from
+the restore to B's rejoin, into
 ``<tmp>/multihost_measurements.json`` (printed: ``pytest -s``).
 
 Why a worker on A and not a third namespace: the learner and the inference server are on
@@ -40,7 +42,7 @@ import yaml
 from learner.dispatcher import rendezvous_owner
 from learner.pool import PoolEntry, save_pool
 from rl_service.config import load_config
-from tests.netns import ADDR_A, ADDR_B, TwoHosts, Watch, in_ns, netns_unavailable
+from tests.netns import ADDR_A, TwoHosts, Watch, in_ns, netns_unavailable
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "deploy" / "configs"
@@ -193,7 +195,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
     env.pop("NAVRL_FLEET_KEY", None)  # each host's key is its run folder's fleet.key
     try:
         # --- the recipe, step 1: host A's inputs and config --------------------------------
-        router_a, router_b = f"tcp/{ADDR_A}:{PORT}", f"tcp/{ADDR_B}:{PORT}"
+        router_a, router_b = f"tcp/{ADDR_A}:{PORT}", f"tcp/127.0.0.1:{PORT}"  # B's: loopback
         inputs = {k: str(run_a / f) for k, f in (("sft_checkpoint", "sft.safetensors"),
                   ("tokenizer", "rvq.safetensors"), ("pool", "pool.json"))}  # fmt: skip
         cfg_a = _host_config("a", run_a, {"router": router_a, **inputs}, {"connect": [router_a]})
@@ -248,8 +250,14 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
 
         # step 4: host B joined: `navrl status` on A lists B's workers, and an iteration
         # runs wholly on them ----------------------------------------------------------------
-        status = _navrl(hosts.a, env_t, "status", "--config", str(res_a), "--seconds", "3")
-        assert status.returncode == 0 and all(w in status.stdout for w in WORKERS_B), status
+        seen = ""  # a worker publishes status between jobs: listen until both have
+        for _ in range(5):
+            status = _navrl(hosts.a, env_t, "status", "--config", str(res_a), "--seconds", "3")
+            assert status.returncode == 0, status.stderr
+            seen += status.stdout
+            if all(w in seen for w in WORKERS_B):
+                break
+        assert all(w in seen for w in WORKERS_B), seen
         try:
             full = None  # the first wire iteration (0-based; metrics row full + 1) wholly on B
             for it in range(1, 15):

@@ -32,10 +32,10 @@ fleet:
   roles: [router, workers]
   num_sim_workers: 2
   run_dir: runs/multihost_b
-  router: tcp/10.77.0.2:7447  # this host's router; its workers connect here
+  router: tcp/127.0.0.1:7447  # this host's router, for its own workers only: nothing inbound
   router_connect: [tcp/10.77.0.1:7447]  # host A's router
   tokenizer: runs/multihost_b/rvq.safetensors  # copied from host A
 transport:
-  connect: [tcp/10.77.0.2:7447]  # navrl status on this host
+  connect: [tcp/127.0.0.1:7447]  # navrl status on this host
   announce_every_s: 1.0  # s
   member_timeout_s: 5.0  # s
