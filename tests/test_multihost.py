@@ -152,7 +152,7 @@ def _tool(ns: str, env: dict, log, name: str, cfg: Path, router: str) -> Watch:
     return Watch(in_ns(ns, argv), env, log)
 
 
-def _probe(ns: str, env: dict, cfg: Path, router: str) -> list[float]:
+def _probe(ns: str, env: dict, cfg: Path, router: str) -> dict:
     """Round trips (s) of a group step's sealed request to the echo, from a client of ``router``."""
     argv = [PY, "-m", "tests.netns", "probe", "--config", str(cfg), "--connect", router]
     done = subprocess.run(
@@ -161,7 +161,7 @@ def _probe(ns: str, env: dict, cfg: Path, router: str) -> list[float]:
     assert done.returncode == 0, done.stderr[-2000:]
     out = json.loads(done.stdout)
     assert len(out["rtt_s"]) == 300, out
-    return out["rtt_s"]
+    return out
 
 
 def _per_decision_wait(watch: Watch, worker: str, since: float, until: float) -> float | None:
@@ -252,12 +252,14 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         # runs wholly on them ----------------------------------------------------------------
         seen = ""  # a worker publishes status between jobs: listen until both have
         for _ in range(5):
-            status = _navrl(hosts.a, env_t, "status", "--config", str(res_a), "--seconds", "3")
+            status = _navrl(hosts.a, env, "status", "--config", str(cfg_a), "--seconds", "3")
             assert status.returncode == 0, status.stderr
             seen += status.stdout
             if all(w in seen for w in WORKERS_B):
                 break
         assert all(w in seen for w in WORKERS_B), seen
+        status = _navrl(hosts.b, env, "status", "--config", str(cfg_b), "--seconds", "3")
+        assert "hosta-infer0" in status.stdout, status  # the same fleet, through B's router
         try:
             full = None  # the first wire iteration (0-based; metrics row full + 1) wholly on B
             for it in range(1, 15):
@@ -324,7 +326,10 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
                 in_ns(ns, [PY, "-m", "rl_service.cli", "down", str(run)]), env=env, cwd=ROOT,
                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             ))
-            for run, ns, names in ((run_b, hosts.b, WORKERS_B), (run_a, hosts.a, WORKERS_A))
+            for run, ns, names in (
+                (run_b, hosts.b, ("hostb-router", *WORKERS_B)),
+                (run_a, hosts.a, ("hosta-router", "hosta-infer0", "hosta-learner", *WORKERS_A)),
+            )
         ]  # fmt: skip
         for run, names, proc in downs:
             said = proc.communicate(timeout=90)[0]
@@ -359,7 +364,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
     accepted = {(r["job_id"], r["group_index"]) for r in results}
     assert len(accepted) >= 4 * len(rows)  # every group member of every iteration came back
     # --- the numbers -----------------------------------------------------------------------
-    ms = {h: sorted(1000 * x for x in v) for h, v in rtt.items()}
+    ms = {h: sorted(1000 * x for x in v["rtt_s"]) for h, v in rtt.items()}
     hop = statistics.median(ms["b"]) - statistics.median(ms["a"])
     wait_b = _per_decision_wait(watch, WORKERS_B[0], 0, t_cut)
     wait_a = _per_decision_wait(watch, WORKERS_A[0], t_cut, time.time())
@@ -367,6 +372,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
     out = {
         "step_rtt_ms_median": {h: statistics.median(v) for h, v in ms.items()},
         "step_rtt_ms_p90": {h: v[int(0.9 * (len(v) - 1))] for h, v in ms.items()},
+        "request_bytes": rtt["a"]["request_bytes"],
         "cross_host_ms_per_request": hop,
         "cross_host_ms_per_decision": hop / g,  # a request carries the group's G decisions
         "worker_infer_wait_ms_per_decision": {

@@ -8,10 +8,12 @@
 # (runs/multihost_a/run_id) that host B needs. tests/test_multihost.py runs this file and
 # multihost_b.yaml in two network namespaces.
 #
-# Tiny sizes (the tiny policy, 2 seeds x 2 rollouts of 6 decisions per iteration) make it a
-# smoke test; for a real run drop every section but fleet and transport, and give fleet the
-# quickstart's (or your own) checkpoint, tokenizer and pool. Every section but fleet and
-# transport must be the same on every host.
+# Tiny sizes (the tiny policy, 2 seeds x 2 rollouts of 6 decisions per iteration), as
+# fleet_tiny.yaml: its three inputs are what the tiny quickstart writes on this host
+# (navrl quickstart --config deploy/configs/quickstart_tiny.yaml --eval-episodes 2). For a
+# real run keep the fleet and transport sections and take every other one from the config
+# that trained your checkpoint; every section but fleet and transport must be the same on
+# every host.
 policy:
   preset: tiny
 rvq:
@@ -39,9 +41,9 @@ fleet:
   num_infer_servers: 1
   run_dir: runs/multihost_a
   router: tcp/10.77.0.1:7447  # this host's router: host B's router connects here (open 7447/tcp)
-  sft_checkpoint: runs/multihost_a/sft.safetensors
-  tokenizer: runs/multihost_a/rvq.safetensors
-  pool: runs/multihost_a/pool.json
+  sft_checkpoint: runs/qs_tiny/sft.safetensors  # the tiny quickstart's outputs
+  tokenizer: runs/qs_tiny/data/rvq.safetensors  # host B gets a copy of this one
+  pool: runs/qs_tiny/pool.json
 transport:
   connect: [tcp/10.77.0.1:7447]  # navrl status on this host
   announce_every_s: 1.0  # s

@@ -4,7 +4,7 @@
 # machines"): a router connected to host A's (multihost_a.yaml) and two simulator workers
 # connected to it. No learner, no inference server, no checkpoint, no pool here: the workers
 # need the RVQ tokenizer only, the fleet key and host A's run id, all copied from host A
-# (runs/multihost_a/{rvq.safetensors,fleet.key} into runs/multihost_b/, and
+# (runs/qs_tiny/data/rvq.safetensors and runs/multihost_a/fleet.key into runs/multihost_b/,
 # runs/multihost_a/run_id as hosta.run_id): every message's MAC binds key and run id.
 # Every section but fleet and transport must be the same as host A's.
 policy:
