@@ -63,7 +63,11 @@ SCENES = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
 
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory):
-    d = tmp_path_factory.mktemp("faults")
+    return make_assets(tmp_path_factory.mktemp("faults"))
+
+
+def make_assets(d: Path) -> Path:
+    """The fleet's files in ``d``: RVQ tokenizer, tiny SFT policy, a pool of SCENES."""
     cfg = load_config(None, SETS)
     tok = RVQTokenizer.fit(synthetic_chunks(1000), codebook_size=16, iters=2, refine_rounds=0)
     tok.save(d / "rvq.safetensors")
