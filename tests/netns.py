@@ -12,7 +12,8 @@ Run inside a namespace (``ip netns exec NS python -m tests.netns ...``):
   receipt time (``time.time()``: one kernel, one clock for every namespace).
 - ``echo``: a queryable that answers each query with the bytes of a sealed inference reply.
 - ``probe``: round trips of a worker's sealed inference request (one step of its group) to
-  the echo, as JSON: the transport's share of a decision, without the model's.
+  the echo, a block at a time on request (stdin), as JSON: the transport's share of a
+  decision, without the model's.
 
 Offers:
     netns_unavailable, TwoHosts, in_ns, Watch, main.
@@ -103,6 +104,15 @@ class TwoHosts:
         """Bring B's end of the link back up."""
         _ip("-n", self.b, "link", "set", self.veth_b, "up")
 
+    def delay(self, ms: float) -> str:
+        """Delay what B sends on the link by ``ms`` (tc netem); why not ("" when done)."""
+        done = subprocess.run(
+            ["ip", "netns", "exec", self.b, "tc", "qdisc", "add", "dev", self.veth_b, "root",
+             "netem", "delay", f"{ms:g}ms"],
+            capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+        return (done.stderr.strip() or f"tc exited {done.returncode}") if done.returncode else ""
+
     def pids(self, ns: str) -> list[int]:
         """Processes whose network namespace is ``ns`` (all of them started by the test)."""
         out = _ip("netns", "pids", ns, check=False).stdout.split()
@@ -125,16 +135,20 @@ class TwoHosts:
 
 
 class Watch:
-    """``python -m tests.netns watch`` inside a namespace; its records, searchable as they come.
+    """A ``python -m tests.netns`` tool inside a namespace; its JSON records as they come.
+
+    Returns once the tool printed ``ready``.
 
     Args:
         argv: The full command (``in_ns(ns, [python, -m, tests.netns, watch, ...])``).
         env: Its environment (with the fleet key).
-        log: File the watcher's stderr goes to.
+        log: File the tool's stderr goes to.
     """
 
     def __init__(self, argv: Sequence[str], env: dict, log) -> None:
-        self.proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=log, text=True)
+        self.proc = subprocess.Popen(
+            argv, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True
+        )
         self.records: list[dict] = []
         self._cond = threading.Condition()
         self._thread = threading.Thread(target=self._read, daemon=True)
@@ -166,13 +180,22 @@ class Watch:
                     raise TimeoutError(f"no matching record within {timeout:g} s")
                 self._cond.wait(min(left, 0.5))
 
+    def send(self, line: str) -> None:
+        """Write one line to the tool's stdin."""
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
     def select(self, pred: Callable[[dict], bool]) -> list[dict]:
         """Every record so far matching ``pred``."""
         with self._cond:
             return [r for r in self.records if pred(r)]
 
     def close(self) -> None:
-        """Stop the watcher (SIGINT, then SIGKILL)."""
+        """Stop the tool (stdin closed, SIGINT, then SIGKILL)."""
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
@@ -316,35 +339,43 @@ def _echo(args) -> int:
 
 
 def _probe(args) -> int:
-    """Time ``--n`` round trips of a request's bytes to the echo; print them as JSON."""
+    """Round trips of a request's bytes to the echo, ``N`` for each line ``N`` on stdin.
+
+    Warms up first (a new session waits for its routes), prints ``ready``, then for each line
+    of stdin times that many round trips and prints them as one JSON record; ends at EOF.
+    Driven a block at a time, a probe on each host can take turns with the other.
+    """
     import zenoh
 
     cfg, keys, auth, session = _session(args)
     request, _ = _messages(cfg, auth)
     key = f"{keys.namespace}/{ECHO_KEY}"
-    rtts, errors = [], 0
 
     def ask(timeout: float) -> bool:
         replies = session.get(key, payload=request, timeout=timeout, target=zenoh.QueryTarget.ALL)
         return any(r.ok is not None for r in replies)
 
     with session:
-        warm = 0
-        while warm < args.warmup and errors < 50:  # a new session waits for its routes
+        warm = errors = 0
+        while warm < args.warmup and errors < 50:
             if ask(1.0):
                 warm += 1
             else:
                 errors += 1
-        for _ in range(args.n):
-            t0 = time.perf_counter()
-            ok = ask(args.timeout)
-            dt = time.perf_counter() - t0
-            if ok:
-                rtts.append(dt)
-            else:
-                errors += 1
-    out = {"rtt_s": rtts, "errors": errors, "request_bytes": len(request)}
-    print(json.dumps(out), flush=True)
+        print(json.dumps({"t": time.time(), "kind": "ready", "errors": errors}), flush=True)
+        for line in sys.stdin:
+            rtts, errors = [], 0
+            for _ in range(int(line)):
+                t0 = time.perf_counter()
+                ok = ask(args.timeout)
+                dt = time.perf_counter() - t0
+                if ok:
+                    rtts.append(dt)
+                else:
+                    errors += 1
+            rec = {"t": time.time(), "kind": "rtts", "rtt_s": rtts, "errors": errors,
+                   "request_bytes": len(request)}  # fmt: skip
+            print(json.dumps(rec), flush=True)
     return 0
 
 
@@ -358,7 +389,6 @@ def main(argv: list[str] | None = None) -> int:
         s.add_argument("--connect", required=True, help="the host's router endpoint")
         s.add_argument("--sender", default=f"status/netns-{name}", help="envelope sender")
     probe = sub.choices["probe"]
-    probe.add_argument("--n", type=int, default=300, help="timed round trips")
     probe.add_argument("--warmup", type=int, default=10, help="untimed round trips first")
     probe.add_argument("--timeout", type=float, default=5.0, help="seconds per round trip")
     args = p.parse_args(argv)

@@ -52,6 +52,7 @@ pytestmark = pytest.mark.skipif(bool(WHY), reason=f"no network namespaces here: 
 
 WORKERS_A = ("hosta-worker0",)
 WORKERS_B = ("hostb-worker0", "hostb-worker1")
+NETEM_MS = 5.0  # ms: a delay on B's end of the link, where tc netem is there to add it
 PORT = 7447  # each namespace has its own ports: the recipe's port, free in every run
 # the test's own timings: a member lost after 2 s of silence (default 10), a cut-off worker's
 # inference request given up after 4 s (default 60); everything else is the recipe's
@@ -152,15 +153,22 @@ def _tool(ns: str, env: dict, log, name: str, cfg: Path, router: str) -> Watch:
     return Watch(in_ns(ns, argv), env, log)
 
 
-def _probe(ns: str, env: dict, cfg: Path, router: str) -> dict:
-    """Round trips (s) of a group step's sealed request to the echo, from a client of ``router``."""
-    argv = [PY, "-m", "tests.netns", "probe", "--config", str(cfg), "--connect", router]
-    done = subprocess.run(
-        in_ns(ns, argv), env=env, cwd=ROOT, capture_output=True, text=True, timeout=60
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
-    out = json.loads(done.stdout)
-    assert len(out["rtt_s"]) == 300, out
+def _hop(probes: dict[str, Watch], blocks: int = 15, n: int = 20) -> dict[str, dict]:
+    """Round trips (s) of each probe, ``blocks`` blocks of ``n`` taken in turn.
+
+    In turn, so a burst of the machine's load hits every probe alike.
+    """
+    out = {h: {"rtt_s": [], "errors": 0} for h in probes}
+    for _ in range(blocks):
+        for h, probe in probes.items():
+            start = len(probe.records)
+            probe.send(str(n))
+            rec = probe.wait(lambda r: r["kind"] == "rtts", 60, start=start)
+            out[h]["rtt_s"] += rec["rtt_s"]
+            out[h]["errors"] += rec["errors"]
+            out[h]["request_bytes"] = rec["request_bytes"]
+    for h, got in out.items():
+        assert len(got["rtt_s"]) == blocks * n, (h, got["errors"])
     return out
 
 
@@ -190,7 +198,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
     run_a.mkdir()
     run_b.mkdir()
     tools: list[Watch] = []
-    logs = [open(tmp_path / f"{n}.log", "w") for n in ("watch", "echo")]
+    logs = [open(tmp_path / f"{n}.log", "w") for n in ("watch", "echo", "probe_a", "probe_b")]
     env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     env.pop("NAVRL_FLEET_KEY", None)  # each host's key is its run folder's fleet.key
     try:
@@ -317,8 +325,13 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         # --- stop the learner; on the idle fleet, the hop's round trip from either host ----
         said = _supervisorctl(run_a, "stop", "hosta-learner")
         assert "stopped" in said, said
-        rtt = {"a": _probe(hosts.a, env_t, res_a, router_a),
-               "b": _probe(hosts.b, env_t, res_b, router_b)}  # fmt: skip
+        probes = {"a": _tool(hosts.a, env_t, logs[2], "probe", res_a, router_a),
+                  "b": _tool(hosts.b, env_t, logs[3], "probe", res_b, router_b)}  # fmt: skip
+        tools += probes.values()
+        rtt = _hop(probes)
+        no_netem = hosts.delay(NETEM_MS)  # where the kernel has netem: the probe sees a delay
+        if not no_netem:
+            rtt["b_netem"] = _hop({"b": probes["b"]}, blocks=5)["b"]
         mark("probed")
         # --- both hosts down, every program stopped cleanly -----------------------------
         downs = [
@@ -365,12 +378,13 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
     assert len(accepted) >= 4 * len(rows)  # every group member of every iteration came back
     # --- the numbers -----------------------------------------------------------------------
     ms = {h: sorted(1000 * x for x in v["rtt_s"]) for h, v in rtt.items()}
-    hop = statistics.median(ms["b"]) - statistics.median(ms["a"])
+    hop = statistics.median(ms["b"]) - statistics.median(ms["a"])  # B's router and the link
     wait_b = _per_decision_wait(watch, WORKERS_B[0], 0, t_cut)
     wait_a = _per_decision_wait(watch, WORKERS_A[0], t_cut, time.time())
     g = load_config(cfg_a).learner.grpo.group_size
     out = {
         "step_rtt_ms_median": {h: statistics.median(v) for h, v in ms.items()},
+        "step_rtt_ms_p10": {h: v[int(0.1 * (len(v) - 1))] for h, v in ms.items()},
         "step_rtt_ms_p90": {h: v[int(0.9 * (len(v) - 1))] for h, v in ms.items()},
         "request_bytes": rtt["a"]["request_bytes"],
         "cross_host_ms_per_request": hop,
@@ -391,6 +405,13 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         "results_on_the_wire_beyond_one_per_member": len(results) - len(accepted),
         "phases_s": phases,
     }
+    if no_netem:
+        out["netem"] = f"not measured: tc netem refused ({no_netem})"
+    else:
+        added = statistics.median(ms["b_netem"]) - statistics.median(ms["b"])
+        out["netem"] = {"delay_ms": NETEM_MS, "step_rtt_ms_median_added": added}
     (tmp_path / "multihost_measurements.json").write_text(json.dumps(out, indent=2))
     print("\nmultihost measurements:", json.dumps(out, indent=2))
     assert out["redispatch_after_cut_s"] < 30
+    if not no_netem:  # one way delayed: the round trip grows by the delay
+        assert 0.8 * NETEM_MS <= out["netem"]["step_rtt_ms_median_added"] <= 3 * NETEM_MS
