@@ -71,7 +71,7 @@ SETS = [
     "rewards.vln.t0=6",
     "learner.grpo.group_size=2",
     "learner.grpo.batch_seeds=2",
-    "learner.grpo.decisions_per_episode=4",
+    "learner.grpo.decisions_per_episode=6",  # = sim.max_steps: all kept, weights 1
     "learner.grpo.lr=1.0e-2",
     "inference.max_wait_ms=2",
     "learner.checkpoint_every=1",
@@ -108,7 +108,7 @@ def sft_ckpt(tmp_path_factory) -> Path:
     return save_any(policy, tmp_path_factory.mktemp("hf") / "sft.safetensors")
 
 
-def _request(rid, worker, episodes, steps, frames, instructions, prefix=3, finished=()):
+def _request(rid, worker, episodes, steps, frames, instructions, prefix=3, sample=True):
     return InferenceRequest(
         request_id=rid,
         worker_id=worker,
@@ -117,8 +117,8 @@ def _request(rid, worker, episodes, steps, frames, instructions, prefix=3, finis
         frames=frames,
         instructions=tuple(instructions),
         prefix_len=prefix,
-        sample=True,
-        finished_episodes=tuple(finished),
+        sample=sample,
+        finished_episodes=(),
     )
 
 
@@ -161,7 +161,7 @@ def test_importance_ratio_is_one_through_the_servers_batching_and_frame_cache(sf
     start = {"a": 0, "b": 0, "c": 1, "d": 2, "e": 3}  # first step each episode is served
     prefix = {"a": 3, "b": 3, "c": 2, "d": 3, "e": 2}
     eps = {n: _Episode(f"go to the {n} chair") for n in names}
-    for t in range(7):
+    for t in range(5):  # ages up to 4: strides 1, 2, 4, 7
         live = [n for n in names if start[n] <= t]
         # changing compositions: rotate, then cut into requests of one worker and prefix
         live = live[t % len(live) :] + live[: t % len(live)]
@@ -186,7 +186,7 @@ def test_importance_ratio_is_one_through_the_servers_batching_and_frame_cache(sf
             for b, n in enumerate(q.episode_ids):
                 eps[n].tokens.append(rep.tokens[b])
                 eps[n].logprobs.append(rep.logprobs[b])
-    assert max(service.stats.batch_sizes) >= 3 and service.stats.batches == 7
+    assert max(service.stats.batch_sizes) >= 3 and service.stats.batches == 5
 
     trainer = GRPOTrainer(learner, rl_reference(learner, sft_ckpt, cfg), cfg.learner.grpo)
     assert trainer.reference is None  # LoRA: the reference is the base, adapters disabled
@@ -220,6 +220,42 @@ def test_importance_ratio_is_one_through_the_servers_batching_and_frame_cache(sf
             torch.from_numpy(np.stack(e.tokens).astype(np.int64)),
         )
     assert (ref_lp - torch.from_numpy(np.stack(e.logprobs))).abs().max() > 1e-3
+
+
+def test_isolation_checks_hold_for_the_hf_server(sft_ckpt):
+    """Frames of another shape and weights of another layout are refused alone."""
+    cfg = _cfg()
+    served = prepare_for_rl(load_any(sft_ckpt, cfg), cfg)
+    service = InferenceService(served, KEY.encode())
+    assert service.frame_shape == (32, 32, 3)  # policy.hf.image_size, not the navvlm 96
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (1, 32, 32, 3), np.uint8)
+    good = _request("g", "w0", ["x"], [0], frame, ["go"], sample=False)
+    bad = _request("b", "w1", ["y"], [0], rng.integers(0, 256, (1, 96, 96, 3), np.uint8), ["go"])
+    r_good, r_bad = (decode(r, InferenceReply) for r in service.handle([encode(good), encode(bad)]))
+    assert r_good.ok and not r_bad.ok and "[B, 32, 32, 3]" in r_bad.error
+    assert list(service.cache.entries) == ["x"]  # the cache holds the good episode only
+    (cached,) = service.cache.entries["x"].frames.values()
+    assert cached.shape == (64, 2 * 32)  # 8 x 8 merged tokens, with the deepstack features
+    from safetensors.torch import save
+
+    full = {k: v.detach().clone() for k, v in served.model.state_dict().items()}
+    adapters = publishable(served)
+    for i, state in enumerate(
+        [
+            full,  # the whole model: not what a LoRA server takes
+            {**adapters, next(iter(adapters)): adapters[next(iter(adapters))][:1]},  # a shape
+            {k: v.double() for k, v in adapters.items()},  # a dtype
+        ]
+    ):
+        for chunk in split_weights(save(state), i + 1, KEY.encode(), run_id="r", epoch=0):
+            service.offer_weights(chunk)
+        assert not service.apply_pending_weights()
+    assert service.stats.weight_load_errors == 3 and served.policy_version == 0
+    again = _request("a", "w0", ["z"], [0], frame, ["go"], sample=False)  # the old weights serve
+    r_again = decode(service.handle([encode(again)])[0], InferenceReply)
+    assert r_again.ok and np.array_equal(r_again.tokens, r_good.tokens)
+    assert np.allclose(r_again.logprobs, r_good.logprobs, atol=1e-6)
 
 
 def test_checkpoint_round_trip_through_load_any_and_save_any(sft_ckpt, tmp_path):
@@ -272,6 +308,35 @@ def test_checkpoint_round_trip_through_load_any_and_save_any(sft_ckpt, tmp_path)
     (tmp_path / "empty").mkdir()
     with pytest.raises(CheckpointError, match="folder without navrl.json"):
         load_any(tmp_path / "empty", cfg)
+
+
+def test_hf_learner_checkpoint_resumes_weights_and_optimiser(sft_ckpt, tmp_path):
+    """save_checkpoint / load_state with a LoRA policy: a folder, adapters and moments back."""
+    from learner.runstate import load_state, save_checkpoint
+
+    cfg = _cfg()
+    policy = prepare_for_rl(load_any(sft_ckpt, cfg), cfg)
+    trainer = GRPOTrainer(policy, rl_reference(policy, sft_ckpt, cfg), cfg.learner.grpo)
+    for p in trainer.opt.param_groups[0]["params"]:  # one optimiser step on made-up gradients
+        p.grad = torch.full_like(p, 0.01)
+    trainer.opt.step()
+    policy.policy_version = 1
+    folder = save_checkpoint(tmp_path, trainer, {"iteration": 1, "policy_version": 1})
+    assert (folder / "policy" / "navrl.json").is_file() and checkpoint_kind(
+        tmp_path / "policy_latest"
+    ) == "hf"
+
+    state = load_state(tmp_path)
+    assert state["policy_path"] == str(folder / "policy")
+    resumed = prepare_for_rl(load_any(state["policy_path"], cfg), cfg)  # its base kept as is
+    again = GRPOTrainer(resumed, rl_reference(resumed, sft_ckpt, cfg), cfg.learner.grpo)
+    load_state(tmp_path, again)
+    a, b = publishable(policy), publishable(resumed)
+    assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
+    for p, q in zip(
+        trainer.opt.param_groups[0]["params"], again.opt.param_groups[0]["params"], strict=True
+    ):
+        assert torch.equal(trainer.opt.state[p]["exp_avg"], again.opt.state[q]["exp_avg"])
 
 
 def test_sft_on_the_hf_backend_trains_only_the_adapters_and_saves_a_folder(tmp_path):
