@@ -1,16 +1,17 @@
-"""kill -9 in a fleet under the real supervisord: a simulator worker mid-job, the inference
-server mid-iteration.
+"""kill -9 in a fleet under the real supervisord: a simulator worker mid-job, then the
+inference server and the router mid-iteration.
 
 The fleet is ``navrl up`` of a tiny config with the fault suite's short timeouts (router,
-one inference server, two workers, the learner for three iterations, each under
-supervisord with autorestart). The test's own session opens the jobs as they are sent: the
-first job of iteration 1 gets its worker killed (SIGKILL, the job half run), the first job
-of iteration 2 gets the inference server killed; supervisord restarts both. The run must end
-as if nothing happened: every program running again (the learner exited 0), every iteration
-written once with every group complete, no job dropped and no seed quarantined (the losses
-are the worker's and the infrastructure's, never the seed's), and the restarted server
-(started from the SFT checkpoint) serving the run's own (run, epoch, version). The learner's
-kill at each checkpoint write is ``tests/test_runstate.py``.
+one inference server, two workers, the learner for four iterations, each under supervisord
+with autorestart). The test's own session opens the jobs as they are sent: the next job
+sent gets its worker killed (SIGKILL, the job half run), the first job of a later iteration
+gets the inference server killed, and one of a later iteration still the router (every
+zenoh session loses its links and reconnects to the restarted router); supervisord restarts
+each. The run must end as if nothing happened: every program running again (the learner
+exited 0), every iteration written once with every group complete, no job dropped and no
+seed quarantined (the losses are the worker's and the infrastructure's, never the seed's),
+and the restarted server (started from the SFT checkpoint) serving the run's own (run,
+epoch, version). The learner's kill at each checkpoint write is ``tests/test_runstate.py``.
 """
 
 import json
@@ -36,7 +37,7 @@ EXTRA = [  # episodes long enough to be killed in; an outage is infrastructure f
     "rewards.vln.t0=20",
     "learner.max_infra_retries=1000",
 ]
-ITERATIONS = 3  # the worker dies in iteration 1 or 2, the server in a later one
+ITERATIONS = 4  # the worker dies in iteration 1 or 2, the server and the router later
 RUN_ID = "kill-suite"  # every program of the up seals under it
 
 
@@ -174,34 +175,40 @@ def _kill(pid: int) -> None:
     os.kill(pid, 9)
 
 
-@pytest.mark.slow  # three iterations and two restarts: about 1.5 min idle, 4 min on a busy machine
-def test_kill_9_of_a_worker_mid_job_and_of_the_server_mid_iteration(assets, tmp_path):
+@pytest.mark.slow  # four iterations and three restarts: about 2 min idle, 4 on a busy machine
+def test_kill_9_of_a_worker_mid_job_the_server_and_the_router_mid_iteration(assets, tmp_path):
     fleet = Supervised(assets, tmp_path)
     killed: list[str] = []
     try:
-        pids = {p: fleet.pid(p) for p in ("infer0", "worker0", "worker1")}  # all RUNNING
-        assert all(pids.values()), fleet.ctl("status")
+        pids = {p: fleet.pid(p) for p in ("router", "infer0", "worker0", "worker1")}
+        assert all(pids.values()), fleet.ctl("status")  # all RUNNING
         _, server_boot = fleet.wait_status(lambda p, m, b: p == "infer0", 60)
         worker, job = fleet.next_job(0, 120)  # its episodes are being stepped right now
-        assert job.iteration < ITERATIONS - 1, job.iteration
+        assert job.iteration < ITERATIONS - 2, job.iteration
         _kill(pids[worker])
         killed.append(f"{worker} mid-job {job.job_id}")
-        new_worker_pid = fleet.wait_running(worker, pids[worker], 60)
+        new_pids = {worker: fleet.wait_running(worker, pids[worker], 60)}
+
         _, later = fleet.next_job(job.iteration + 1, 120)  # the next iteration's rollouts begin
         _kill(pids["infer0"])
         killed.append(f"infer0 mid-iteration {later.iteration + 1}")
-        new_server_pid = fleet.wait_running("infer0", pids["infer0"], 60)
+        new_pids["infer0"] = fleet.wait_running("infer0", pids["infer0"], 60)
         # the restarted server (a new boot) serves the rest of that iteration's rollouts
         fleet.wait_status(
             lambda p, m, b: p == "infer0" and b != server_boot and m["decisions"], 120
         )
-        deadline = time.monotonic() + 240
+
+        _, last = fleet.next_job(later.iteration + 1, 120)
+        assert last.iteration < ITERATIONS, last.iteration
+        _kill(pids["router"])  # every session loses its links; zenoh clients reconnect
+        killed.append(f"router mid-iteration {last.iteration + 1}")
+        new_pids["router"] = fleet.wait_running("router", pids["router"], 60)
+
+        deadline = time.monotonic() + 300
         while "EXITED" not in fleet.ctl("status", "learner") and time.monotonic() < deadline:
             assert "FATAL" not in fleet.ctl("status", "learner"), fleet.log("learner")
             time.sleep(1)
-        assert "exit status 0" in fleet.ctl("status", "learner") or "EXITED" in fleet.ctl(
-            "status", "learner"
-        ), fleet.log("learner")
+        assert "EXITED" in fleet.ctl("status", "learner"), fleet.log("learner")
 
         rows = [json.loads(x) for x in (fleet.run / "metrics.jsonl").read_text().splitlines()]
         assert [r["iteration"] for r in rows] == list(range(1, ITERATIONS + 1)), rows
@@ -218,18 +225,18 @@ def test_kill_9_of_a_worker_mid_job_and_of_the_server_mid_iteration(assets, tmp_
             ),
             60,
         )  # the restarted server (from the SFT checkpoint) serves the run's own weights
-        assert fleet.pid(worker) == new_worker_pid and fleet.pid("infer0") == new_server_pid
+        assert {p: fleet.pid(p) for p in new_pids} == new_pids  # restarted once, running since
         for program in ("router", "infer0", "worker0", "worker1"):
             assert "RUNNING" in fleet.ctl("status", program), fleet.ctl("status")
         sup = (fleet.run / "logs" / "supervisord.log").read_text()
-        for program in (worker, "infer0"):
+        for program in new_pids:
             assert f"exited: {program} (terminated by SIGKILL; not expected)" in sup, sup[-2000:]
         assert "exited: learner (exit status 0; expected)" in sup, sup[-2000:]
         print(
             f"\nkill suite: {len(killed)} kill -9 tried ({', '.join(killed)}), {len(killed)} "
             f"survived, 0 lost; redispatches {[r['redispatches'] for r in rows]}, infra failures "
-            f"{[r['infra_failures'] for r in rows]}, job failures "
-            f"{[r['job_failures'] for r in rows]}"
+            f"{[r['infra_failures'] for r in rows]}, infra waits "
+            f"{[r['infra_waits'] for r in rows]}, job failures {[r['job_failures'] for r in rows]}"
         )
     finally:
         fleet.down()
