@@ -1,18 +1,20 @@
 """The rank program of tests/test_ddp.py: GRPO updates, a resume and an SFT step on N ranks.
 
-    python -m tests.ddp_ranks DIR --nproc N
+    python -m tests.ddp_ranks DIR --nproc N [--backend navvlm|hf]
 
 :func:`run` is the same sequence for one rank (the test calls it in its own process) and for
 N ranks (this module as a program: rank 0 starts the others through
-:func:`learner.distributed.launch`). From ``DIR/rollouts_a.bin`` and ``DIR/rollouts_b.bin``
-(:func:`learner.distributed.pack_results`) and ``DIR/tokenizer.safetensors``, each rank writes
-``DIR/<phase>_rank<r>.safetensors`` (parameters and gradients) after each phase, and rank 0
-``DIR/<phase>_stats.json``:
+:func:`learner.distributed.launch`). From ``DIR/rollouts_{a,b}<hf>.bin``
+(:func:`learner.distributed.pack_results`; ``<hf>`` is ``_hf`` for the Hugging Face backend)
+and ``DIR/tokenizer.safetensors``, each rank writes ``DIR/<phase><N><hf>_rank<r>.safetensors``
+(parameters and gradients) after each phase, and rank 0 ``DIR/<phase>_stats<N><hf>.json``:
 
 1. ``a``: one GRPO update of the tiny policy on rollouts A.
 2. ``b``: a trainer resumed from the checkpoint of phase a (policy, optimiser moments, RNG
    state, as ``navrl learner`` resumes) runs one placebo update on rollouts B.
 3. ``sft``: one SFT step on a small synthetic expert dataset (:func:`synthetic_dataset`).
+
+With ``--bench K`` it times K GRPO updates instead (:func:`bench`).
 """
 
 from __future__ import annotations
@@ -48,12 +50,18 @@ def config():
     return load_config(None, SETS)
 
 
-def tiny_policy(cfg):
-    """The tiny built-in policy, the same on every rank (seed 0)."""
+def tiny_policy(cfg, backend: str = "navvlm"):
+    """The tiny policy of ``backend`` (built-in, or a tiny random Qwen3-VL), seed 0."""
     from rl_service.policy import NavVLM, TorchPolicy
     from rl_service.tokens import Vocabulary
 
     vocab = Vocabulary.from_config(cfg.tokens)
+    if backend == "hf":
+        from rl_service.policy.hf_backend import HFPolicy
+        from rl_service.policy.hf_tiny import tiny_qwen_vl, tiny_tokenizer
+
+        tok = tiny_tokenizer()
+        return HFPolicy(tiny_qwen_vl(tok, seed=0), tok, vocab, cfg.history, image_size=32)
     torch.manual_seed(0)
     model = NavVLM.from_preset("tiny", vocab.size).eval()
     return TorchPolicy(model, vocab, cfg.history)
@@ -85,6 +93,38 @@ def synthetic_dataset(cfg, episodes: int = 4, steps: int = 4):
     )
 
 
+def sampled_rollouts(policy, seeds, g: int = 2, t: int = 6, first: int = 0) -> list:
+    """Episodes sampled from ``policy`` (the trainer's context assembly), rewards spread."""
+    from rl_service.messages import RolloutResult
+    from rl_service.policy import EpisodeInput
+
+    gen = torch.Generator().manual_seed(first)
+    out = []
+    for seed in seeds:
+        for k in range(g):
+            frames = torch.randint(0, 256, (t, 96, 96, 3), dtype=torch.uint8, generator=gen)
+            with torch.no_grad():
+                feats = policy.encode_frames(frames)
+            inputs = [
+                EpisodeInput("go", {s: feats[s] for s in policy.needed_steps(i)}, i)
+                for i in range(t)
+            ]
+            tokens, lp = policy.sample(policy.context(inputs), 5, False, gen, 1.0)
+            events = np.zeros(t, np.uint8)
+            events[k + 1] = 2  # a stuck decision: the stratified subset draws around it
+            out.append(
+                RolloutResult(
+                    job_id=f"j{seed}", iteration=0, seed=seed, group_index=k, worker_id="w",
+                    task="vln", scene_hash="h", instruction="go",
+                    tokens=tokens.numpy().astype(np.int32), logprobs=lp.numpy(),
+                    policy_versions=np.zeros(t, np.int64), events=events,
+                    frames=frames.numpy(), metrics={}, reward=float((k + 1) * (seed % 3 + 1)),
+                    reward_terms={}, success=bool(k),
+                )
+            )  # fmt: skip
+    return out
+
+
 def _save(out: Path, phase: str, rank: int, policy) -> None:
     from safetensors.torch import save_file
 
@@ -96,48 +136,90 @@ def _save(out: Path, phase: str, rank: int, policy) -> None:
     save_file(tensors, str(out / f"{phase}_rank{rank}.safetensors"))
 
 
-def run(ranks, out: Path) -> None:
-    """The three phases (module docstring) on ``ranks`` (one rank: ``Ranks()``)."""
+def run(ranks, out: Path, backend: str = "navvlm") -> None:
+    """The three phases (module docstring) on ``ranks`` (one rank: ``Ranks()``).
+
+    Files are named ``<phase><world><tag>`` (``tag`` ``_hf`` for the Hugging Face backend).
+    """
     from learner.distributed import unpack_results
     from learner.runstate import load_state, save_checkpoint
     from learner.sft import train_sft
     from learner.trainer import GRPOTrainer
-    from rl_service.policy import load_policy
+    from rl_service.policy import load_any
     from rl_service.rvq import RVQTokenizer
 
     cfg = config()
     g = cfg.learner.grpo
-    run_dir = out / f"run{ranks.world}"
-    trainer = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), g, seed=3, ranks=ranks)
+    hf = "_hf" if backend == "hf" else ""
+    tag = f"{ranks.world}{hf}"
+    run_dir = out / f"run{tag}"
+    pol = lambda: tiny_policy(cfg, backend)  # noqa: E731
+    trainer = GRPOTrainer(pol(), pol(), g, seed=3, ranks=ranks)
     for phase in ("a", "b"):
         if phase == "b":  # resume from phase a's checkpoint, as navrl learner does
             state = load_state(run_dir)
-            policy = load_policy(state["policy_path"])
+            policy = load_any(state["policy_path"])
             placebo = dataclasses.replace(g, placebo=True)  # the permutations draw the RNG too
-            trainer = GRPOTrainer(policy, tiny_policy(cfg), placebo, seed=99, ranks=ranks)
+            trainer = GRPOTrainer(policy, pol(), placebo, seed=99, ranks=ranks)
             load_state(run_dir, trainer)
             trainer.rng.bit_generator.state = state["trainer_rng"]
         if ranks.leader:
-            results, _ = unpack_results((out / f"rollouts_{phase}.bin").read_bytes())
+            results, _ = unpack_results((out / f"rollouts_{phase}{hf}.bin").read_bytes())
             stats = trainer.update(results)
             ranks.stop()
-            (out / f"{phase}_stats{ranks.world}.json").write_text(json.dumps(stats))
+            (out / f"{phase}_stats{tag}.json").write_text(json.dumps(stats))
             if phase == "a":
                 state = {"iteration": 1, "trainer_rng": trainer.rng.bit_generator.state}
                 save_checkpoint(run_dir, trainer, state)
         else:
             assert trainer.follow() == 1
-        _save(out, f"{phase}{ranks.world}", ranks.rank, trainer.policy)
+        _save(out, f"{phase}{tag}", ranks.rank, trainer.policy)
         ranks.barrier()  # phase a's checkpoint is on disk before any rank resumes from it
     tok = RVQTokenizer.load(out / "tokenizer.safetensors")
     ds = synthetic_dataset(cfg)
     policy, result = train_sft(
-        cfg, ds, tok, out / f"sft{ranks.world}.safetensors",
+        cfg, ds, tok, out / f"sft{tag}.safetensors", init=pol() if backend == "hf" else None,
         weights=np.full(len(ds), 1 / len(ds)), progress=False, ranks=ranks,
     )  # fmt: skip
-    _save(out, f"sft{ranks.world}", ranks.rank, policy)
+    _save(out, f"sft{tag}", ranks.rank, policy)
     if ranks.leader:
-        (out / f"sft_stats{ranks.world}.json").write_text(json.dumps({"loss": result.final_loss}))
+        (out / f"sft_stats{tag}.json").write_text(json.dumps({"loss": result.final_loss}))
+
+
+def bench(ranks, out: Path, repeats: int) -> None:
+    """Wall time of ``repeats`` GRPO updates of the tiny policy on 8 groups of 4 episodes.
+
+    Rank 0 times :meth:`GRPOTrainer.update` (the hand-off of the rollouts included) and
+    writes ``DIR/bench<N>.json``; the rollouts are sampled in rank 0 (seeded).
+    """
+    import time
+
+    from learner.trainer import GRPOTrainer
+
+    cfg = config()
+    g = dataclasses.replace(cfg.learner.grpo, decisions_per_episode=8)
+    trainer = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), g, seed=0, ranks=ranks)
+    if not ranks.leader:
+        trainer.follow()
+        return
+    results = sampled_rollouts(tiny_policy(cfg), range(8), g=4, t=12)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        trainer.update(results)
+        times.append(time.perf_counter() - t0)
+    ranks.stop()
+    record = {
+        "ranks": ranks.world,
+        "threads_per_rank": torch.get_num_threads(),
+        "groups": 8,
+        "episodes": len(results),
+        "decisions_per_episode": 8,
+        "update_s": times,
+        "median_s": float(np.median(times)),
+    }
+    (out / f"bench{ranks.world}.json").write_text(json.dumps(record))
+    print(json.dumps(record))
 
 
 def main(argv: list[str]) -> int:
@@ -147,13 +229,18 @@ def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m tests.ddp_ranks")
     p.add_argument("out", type=Path)
     p.add_argument("--nproc", type=int, default=2)
+    p.add_argument("--backend", choices=["navvlm", "hf"], default="navvlm")
     p.add_argument("--die", action="store_true", help="rank 1 exits with status 3 at once")
+    p.add_argument("--bench", type=int, default=0, help="time this many updates instead")
     args = p.parse_args(argv)
     dcfg = config().learner.distributed
     with launch(args.nproc, argv, dcfg, "test", module="tests.ddp_ranks") as ranks:
         if args.die and ranks.rank == 1:
             sys.exit(3)
-        run(ranks, args.out)
+        if args.bench:
+            bench(ranks, args.out, args.bench)
+        else:
+            run(ranks, args.out, args.backend)
     return 0
 
 

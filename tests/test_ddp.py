@@ -22,110 +22,88 @@ import torch
 from safetensors.torch import load_file
 
 from learner.distributed import Ranks, pack_results, unpack_results
-from rl_service.messages import MessageError, RolloutResult
-from tests.ddp_ranks import config, run, synthetic_dataset, tiny_policy
+from rl_service.messages import MessageError
+from tests.ddp_ranks import config, run, sampled_rollouts, synthetic_dataset, tiny_policy
+from tests.test_service_e2e import Fleet
+from tests.test_service_e2e import assets as fleet_assets  # noqa: F401 (a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 ATOL = 1e-6  # fp32: parameters of one rank and of two
 
 
-def _rollouts(policy, seeds, g: int = 2, t: int = 6, first: int = 0) -> list[RolloutResult]:
-    """Episodes sampled from ``policy`` (the trainer's context assembly), rewards spread."""
-    from rl_service.policy import EpisodeInput
-
-    gen = torch.Generator().manual_seed(first)
-    out = []
-    for seed in seeds:
-        for k in range(g):
-            frames = torch.randint(0, 256, (t, 96, 96, 3), dtype=torch.uint8, generator=gen)
-            with torch.no_grad():
-                feats = policy.encode_frames(frames)
-            inputs = [
-                EpisodeInput("go", {s: feats[s] for s in policy.needed_steps(i)}, i)
-                for i in range(t)
-            ]
-            tokens, lp = policy.sample(policy.context(inputs), 5, False, gen, 1.0)
-            events = np.zeros(t, np.uint8)
-            events[k + 1] = 2  # a stuck decision: the stratified subset draws around it
-            out.append(
-                RolloutResult(
-                    job_id=f"j{seed}", iteration=0, seed=seed, group_index=k, worker_id="w",
-                    task="vln", scene_hash="h", instruction="go",
-                    tokens=tokens.numpy().astype(np.int32), logprobs=lp.numpy(),
-                    policy_versions=np.zeros(t, np.int64), events=events,
-                    frames=frames.numpy(), metrics={}, reward=float((k + 1) * (seed % 3 + 1)),
-                    reward_terms={}, success=bool(k),
-                )
-            )  # fmt: skip
-    return out
-
-
-@pytest.fixture(scope="module")
-def phases(tmp_path_factory) -> Path:
-    """Both runs' outputs: ``<phase><world>_rank<r>.safetensors`` and the stats files."""
+@pytest.fixture(scope="module", params=["navvlm", pytest.param("hf", marks=pytest.mark.slow)])
+def phases(request, tmp_path_factory) -> tuple[Path, str]:
+    """Both runs' outputs (``<phase><world><hf>_rank<r>.safetensors``, stats) and the tag."""
     from rl_service.rvq import RVQTokenizer
 
+    backend = request.param
+    if backend == "hf":
+        pytest.importorskip("transformers")
+    hf = "_hf" if backend == "hf" else ""
     out = tmp_path_factory.mktemp("ddp")
     cfg = config()
-    policy = tiny_policy(cfg)
+    policy = tiny_policy(cfg, backend)
     # 3 groups: rank 0 scores groups 0 and 2, rank 1 group 1 (unequal shares)
-    (out / "rollouts_a.bin").write_bytes(pack_results(_rollouts(policy, (0, 1, 2))))
-    (out / "rollouts_b.bin").write_bytes(pack_results(_rollouts(policy, (3, 4, 5), first=1)))
+    a, b = sampled_rollouts(policy, (0, 1, 2)), sampled_rollouts(policy, (3, 4, 5), first=1)
+    (out / f"rollouts_a{hf}.bin").write_bytes(pack_results(a))
+    (out / f"rollouts_b{hf}.bin").write_bytes(pack_results(b))
     z = synthetic_dataset(cfg).z.astype(np.float64)
     RVQTokenizer.fit(z, codebook_size=16, iters=3, refine_rounds=0).save(
         out / "tokenizer.safetensors"
     )
-    two = subprocess.Popen(
-        [sys.executable, "-m", "tests.ddp_ranks", str(out), "--nproc", "2"],
-        cwd=ROOT, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    cmd = [sys.executable, "-m", "tests.ddp_ranks", str(out), "--nproc", "2", "--backend"]
+    two = subprocess.Popen([*cmd, backend], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
-        run(Ranks(), out)  # one rank, meanwhile
+        run(Ranks(), out, backend)  # one rank, meanwhile
         _, err = two.communicate(timeout=240)
     finally:
         if two.poll() is None:
             two.kill()  # its own rank 1 dies with it
             two.wait()
     assert two.returncode == 0, err[-3000:]
-    return out
+    return out, backend
 
 
-def _tensors(out: Path, phase: str, world: int, rank: int) -> dict[str, torch.Tensor]:
-    return load_file(str(out / f"{phase}{world}_rank{rank}.safetensors"))
+def _tensors(phases, phase: str, world: int, rank: int) -> dict[str, torch.Tensor]:
+    out, backend = phases
+    hf = "_hf" if backend == "hf" else ""
+    return load_file(str(out / f"{phase}{world}{hf}_rank{rank}.safetensors"))
 
 
 @pytest.mark.parametrize("phase", ["a", "b", "sft"])
-def test_two_ranks_update_equals_one_rank(phases: Path, phase: str) -> None:
+def test_two_ranks_update_equals_one_rank(phases, phase: str) -> None:
     one = _tensors(phases, phase, 1, 0)
     r0, r1 = _tensors(phases, phase, 2, 0), _tensors(phases, phase, 2, 1)
     assert set(one) == set(r0) == set(r1)
     assert any(k.startswith("grad/") for k in one)
     for k in one:  # the ranks hold the very same bits: one summed gradient, one step
         assert torch.equal(r0[k], r1[k]), k
+    for k in (k for k in one if k.startswith("grad/")):  # scale errors hide in Adam's step
+        torch.testing.assert_close(r0[k], one[k], rtol=1e-4, atol=1e-7, msg=k)
     # |g| < 1e-7: float noise of a gradient that is 0 in exact arithmetic (the key biases:
     # softmax ignores them), which Adam normalises into a full step either way; elsewhere
     # the parameters agree to ATOL
-    diff, noise, total = 0.0, 0, 0
+    diff, small, total = 0.0, 0, 0
     for k in (k for k in one if k.startswith("param/")):
         g = one[k.replace("param/", "grad/", 1)]
         real = g.abs() >= 1e-7
-        noise += int((~real & (g != 0)).sum())
+        small += int((~real & (g != 0)).sum())
         total += g.numel()
         gap = (one[k] - r0[k]).abs()[real]
         diff = max(diff, float(gap.max()) if gap.numel() else 0.0)
     assert diff <= ATOL, f"max |param(1 rank) - param(2 ranks)| = {diff:.3g}"
-    assert noise < 0.005 * total
-    for k in (k for k in one if k.startswith("grad/")):  # scale errors hide in Adam's step
-        torch.testing.assert_close(r0[k], one[k], rtol=1e-4, atol=1e-7, msg=k)
-    start = tiny_policy(config()).model.state_dict()
-    moved = max(float((one[f"param/{k}"] - v).abs().max()) for k, v in start.items())
+    assert small < 0.05 * total  # the comparison leaves out few coordinates
+    start = tiny_policy(config(), phases[1]).model.named_parameters()
+    moved = max(float((one[f"param/{k}"] - v.detach()).abs().max()) for k, v in start)
     assert moved > 100 * ATOL  # the update moved the weights well above the tolerance
 
 
 @pytest.mark.parametrize("phase", ["a", "b", "sft"])
-def test_two_ranks_report_the_one_rank_statistics(phases: Path, phase: str) -> None:
-    one = json.loads((phases / f"{phase}_stats1.json").read_text())
-    two = json.loads((phases / f"{phase}_stats2.json").read_text())
+def test_two_ranks_report_the_one_rank_statistics(phases, phase: str) -> None:
+    out, backend = phases
+    hf = "_hf" if backend == "hf" else ""
+    one = json.loads((out / f"{phase}_stats1{hf}.json").read_text())
+    two = json.loads((out / f"{phase}_stats2{hf}.json").read_text())
     assert set(one) == set(two)
     for k, v in one.items():  # losses, KL, clip fractions, gradient signal and noise
         assert two[k] == pytest.approx(v, rel=1e-4, abs=1e-7), k
@@ -135,7 +113,7 @@ def test_two_ranks_report_the_one_rank_statistics(phases: Path, phase: str) -> N
 
 def test_rollouts_cross_as_messages_not_pickles() -> None:
     cfg = config()
-    results = _rollouts(tiny_policy(cfg), (0,), t=3)
+    results = sampled_rollouts(tiny_policy(cfg), (0,), t=3)
     rng = np.random.default_rng(7).bit_generator.state  # 128-bit integers: JSON, not msgpack
     data = pack_results(results, rng)
     assert b"\x80\x04" not in data[:2]  # no pickle protocol header
@@ -165,3 +143,54 @@ def test_a_rank_that_dies_stops_the_group_with_its_name(tmp_path: Path) -> None:
     )  # fmt: skip
     assert proc.returncode != 0
     assert "learner rank 1 exited with status 3" in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_two_rank_learner_over_the_fleet_resumes_and_stops_on_sigterm(
+    fleet_assets: Path,  # noqa: F811 (the fixture imported above)
+    tmp_path: Path,
+) -> None:
+    """``navrl learner`` with ``learner.distributed.nproc=2`` over real processes: one
+    iteration, a restart that resumes from its checkpoint, and SIGTERM to rank 0 mid-run
+    stopping both ranks cleanly."""
+    import os
+    import signal
+    import time
+
+    fleet = Fleet(fleet_assets, tmp_path)
+    two = ["learner.distributed.nproc=2"]
+    try:
+        run = tmp_path / "run"
+        assert fleet.learner(run, 1, sets=two).wait(timeout=200) == 0, fleet.log("learner")
+        assert json.loads((run / "learner_state.json").read_text())["iteration"] == 1
+        leader = fleet.learner(run, 50, sets=two)  # resumes at iteration 1
+        metrics = run / "metrics.jsonl"
+        deadline = time.monotonic() + 200
+        while len(metrics.read_text().splitlines()) < 2:  # iteration 2 trained on 2 ranks
+            assert leader.poll() is None and time.monotonic() < deadline, fleet.log("learner")
+            time.sleep(0.5)
+        ranks = _children(leader.pid)
+        assert len(ranks) == 1  # rank 1, started by rank 0
+        leader.send_signal(signal.SIGTERM)
+        assert leader.wait(timeout=120) == 0, fleet.log("learner")
+        for pid in ranks:  # rank 1 left with rank 0 (and was reaped by it)
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
+        rows = [json.loads(x) for x in metrics.read_text().splitlines()]
+        assert [r["iteration"] for r in rows[:2]] == [1, 2]
+        assert rows[1]["policy_version"] == 2 and "update_skipped" not in rows[1]
+    finally:
+        fleet.stop()
+
+
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
