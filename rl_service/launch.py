@@ -556,14 +556,11 @@ def fleet_report(run_dir: str | Path) -> str:
     except FleetError:
         return ""
     run_id = (run / RUN_ID_FILE).read_text().strip() if (run / RUN_ID_FILE).is_file() else "?"
-    rows = [("program", "state", "pid", "")]
-    for name, info in sorted(states.items(), key=lambda kv: kv[0]):
-        pid = str(info["pid"]) if info.get("pid") else "-"
-        rows.append((name, info["statename"], pid, info.get("description", "")))
-    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    rows = [("program", "state", "supervisord says")]
+    rows += [(n, i["statename"], i.get("description", "")) for n, i in sorted(states.items())]
+    widths = [max(len(r[i]) for r in rows) for i in range(2)]
     lines = [f"fleet of {run} (run {run_id}):"]
-    lines += ["  " + "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=False)) + "  " + r[3]
-              for r in rows]  # fmt: skip
+    lines += [f"  {r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]}" for r in rows]
     for name, info in sorted(states.items()):
         bad = info["statename"] in ("FATAL", "BACKOFF") or (
             info["statename"] == "EXITED" and info.get("exitstatus")

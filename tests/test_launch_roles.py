@@ -392,8 +392,8 @@ def test_status_shows_a_fatal_program_with_its_last_error(short_dir, capsys):
     assert main(["status", "--config", str(conf), "--connect", f"tcp/127.0.0.1:{port}",
                  "--router-wait", "0"]) == 1  # fmt: skip
     out, err = capsys.readouterr()
-    assert re.search(r"\n  crash +FATAL +- +Exited too quickly", out), out
-    assert re.search(r"\n  ok +(STARTING|RUNNING) +\d+", out), out
+    assert re.search(r"\n  crash +FATAL +Exited too quickly", out), out
+    assert re.search(r"\n  ok +(STARTING|RUNNING)", out), out
     assert "crash is FATAL; the last lines of" in out and "bad input: the answer is 41" in out
     assert "no zenoh router" in err  # the table came first, then the router wait
     assert main(["down", str(conf)]) == 0  # down takes the config too
