@@ -35,7 +35,7 @@ from rl_service.envelope import AuthError, FleetAuth
 from rl_service.keys import ROLE_INFER, ROLE_LEARNER, Keys
 from rl_service.membership import Announcer, Membership
 from rl_service.messages import MessageError, StatusRecord, WeightChunk, decode
-from rl_service.policy import load_any, prepare_for_rl
+from rl_service.policy import is_hf, load_any, prepare_for_rl
 from rl_service.startlog import log_start
 from rl_service.transport import open_payload, open_session, put_message, reply_message, subscribe
 
@@ -122,6 +122,13 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
     limits = ServiceLimits.from_config(cfg.inference)
     # Either backend, from what the checkpoint is; with LoRA the same base as the learner's.
     policy = prepare_for_rl(load_any(args.checkpoint, cfg), cfg)
+    sim_hw = (cfg.sim.image_height, cfg.sim.image_width)
+    if is_hf(policy) and tuple(policy.frame_shape[:2]) != sim_hw:  # every request would fail
+        raise ValueError(
+            f"sim.image_height x image_width: expected {policy.frame_shape[0]} x "
+            f"{policy.frame_shape[1]} (policy.hf.image_size of {args.checkpoint}), got "
+            f"{sim_hw[0]} x {sim_hw[1]}; the server admits only frames of the policy's size"
+        )
     service = InferenceService(
         policy,
         key,

@@ -258,6 +258,16 @@ def test_isolation_checks_hold_for_the_hf_server(sft_ckpt):
     assert np.allclose(r_again.logprobs, r_good.logprobs, atol=1e-6)
 
 
+def test_hf_server_refuses_to_start_when_the_sims_frames_are_not_its_size(sft_ckpt, monkeypatch):
+    from inference_server.server import ServerArgs
+    from inference_server.server import main as server_main
+
+    monkeypatch.setenv("NAVRL_FLEET_KEY", KEY)
+    cfg = _cfg(**{"sim.image_width": 96, "sim.image_height": 96})
+    with pytest.raises(ValueError, match="expected 32 x 32 .*got 96 x 96"):
+        server_main(cfg, ServerArgs("s0", str(sft_ckpt)))
+
+
 def test_checkpoint_round_trip_through_load_any_and_save_any(sft_ckpt, tmp_path):
     """Either backend by what is on disk; HF LoRA round trip keeps weights, adapters, base."""
     cfg = _cfg()
