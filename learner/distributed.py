@@ -46,6 +46,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 
 import msgpack
@@ -462,11 +463,12 @@ def launch(
 
 
 def _join(dcfg) -> Ranks:
-    """Ranks 1..N-1: die with rank 0, leave the signals to it, join its group."""
+    """Ranks 1..N-1: die with rank 0, leave the signals and warnings to it, join its group."""
     rank, world, port = (int(os.environ[k]) for k in (ENV_RANK, ENV_WORLD, ENV_PORT))
     _die_with_parent(int(os.environ.get(ENV_PARENT, "0")))
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
+    warnings.simplefilter("ignore")  # they repeat rank 0's own (the same computations)
     store = dist.TCPStore(HOST, port, world, is_master=False, timeout=_timeout(dcfg.timeout_s))
     store.set(f"joined/{rank}", "1")
     device, wait = _init(backend_for(dcfg.backend), store, rank, world, dcfg)
