@@ -80,12 +80,16 @@ class Attacker:
     Counts what it sent in ``sent`` (by kind and variant).
     """
 
-    def __init__(self, endpoint: str) -> None:
+    def __init__(self, endpoint: str, tls: dict | None = None) -> None:
+        """Connects to ``endpoint``; ``tls``: zenoh's ``transport/link/tls`` section (files
+        of a certificate it holds, for a ``tls/`` endpoint)."""
         c = zenoh.Config()
         c.insert_json5("mode", '"client"')
         c.insert_json5("connect/endpoints", json.dumps([endpoint]))
         c.insert_json5("scouting/multicast/enabled", "false")
         c.insert_json5("scouting/gossip/enabled", "false")
+        if tls:
+            c.insert_json5("transport/link/tls", json.dumps(tls))
         self.session = zenoh.open(c)
         self.captured: dict[str, list[bytes]] = defaultdict(list)  # key -> payloads seen
         self.queries: list[tuple[str, bytes]] = []  # inference requests seen (key, payload)

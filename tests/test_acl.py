@@ -231,3 +231,115 @@ def test_access_control_settings_follow_the_namespace_and_refuse_no_names():
         access_control_settings("navrl", [])
     with pytest.raises(ValueError, match=r"got \['h1', ''\]"):
         access_control_settings("navrl", ["h1", ""])
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    from tests.test_fleet_faults import make_assets
+
+    return make_assets(tmp_path_factory.mktemp("acl_fleet"))
+
+
+def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_of_it(
+    certs, assets, tmp_path
+):
+    """The real fleet over two ACL routers: host A (router_acl.json5) has the learner and the
+    inference server, host B (transport's ACL) the two workers, every process presenting its
+    host's certificate. One iteration completes. The attacker of the fault suite, with a
+    certificate of the fleet's CA under another CN, connects to B the whole time: it captures
+    nothing, no query of the fleet's reaches its impostor, and none of its forgeries or fake
+    tokens reaches a process (no envelope refused anywhere: they never arrive)."""
+    from rl_service.envelope import FleetAuth
+    from rl_service.messages import StatusRecord, decode
+    from rl_service.transport import subscribe
+    from tests.attacker import Attacker
+    from tests.test_fleet_faults import KEY, SETS
+
+    ep_a, ep_b = f"tls/localhost:{free_port()}", f"tls/localhost:{free_port()}"
+    files = {h: {"root_ca_certificate": str(certs / "ca.pem"),
+                 **{f"{s}_certificate": str(certs / f"{h}.pem") for s in ("listen", "connect")},
+                 **{f"{s}_private_key": str(certs / f"{h}.key") for s in ("listen", "connect")}}
+             for h in (*FLEET, "intruder")}  # fmt: skip
+    procs: dict[str, subprocess.Popen] = {}
+    procs["router_a"] = _start(
+        [sys.executable, str(ZENOH_DIR / "zenoh_router.py"), str(ZENOH_DIR / "router_acl.json5"),
+         "--cfg", f"listen/endpoints:{json.dumps([ep_a])}",
+         "--cfg", f"transport/link/tls:{json.dumps({**files['hosta'], 'enable_mtls': True})}"],
+        "access control on",
+    )  # fmt: skip
+    procs["router_b"] = _start(
+        [sys.executable, "-c", ROUTER_B, str(certs), ep_b, ep_a], "listening"
+    )
+    env = {**os.environ, "NAVRL_FLEET_KEY": KEY, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
+
+    def spawn(name: str, host: str, args: list[str]) -> subprocess.Popen:
+        tls = [f"transport.tls_root_ca={certs / 'ca.pem'}",
+               f"transport.tls_certificate={certs / host}.pem",
+               f"transport.tls_private_key={certs / host}.key"]  # fmt: skip
+        sets = [x for s in [*SETS, *tls] for x in ("--set", s)]
+        log = open(tmp_path / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
+        procs[name] = subprocess.Popen([sys.executable, "-m", "rl_service.cli", *args, *sets],
+                                       env=env, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
+        return procs[name]
+
+    attacker = Attacker(
+        ep_b, tls={**files["intruder"], "enable_mtls": True}
+    )  # there before anyone, and throughout
+    status: queue.Queue = queue.Queue()
+    watch = _client(certs, "hosta", ep_a)
+    subscribe(watch, "navrl/status/**", FleetAuth(KEY.encode(), "navrl", "status/acl"), status.put)
+    run = tmp_path / "run"
+    try:
+        spawn("s0", "hosta", ["infer-server", "--id", "s0", "--checkpoint",
+                              str(assets / "sft.safetensors"), "--connect", ep_a])  # fmt: skip
+        for w in ("w0", "w1"):
+            spawn(w, "hostb", ["sim-worker", "--id", w, "--tokenizer",
+                               str(assets / "rvq.safetensors"), "--connect", ep_b])  # fmt: skip
+        learner = spawn("learner", "hosta", [
+            "learner", "--run-dir", str(run), "--checkpoint", str(assets / "sft.safetensors"),
+            "--pool", str(assets / "pool.json"), "--iterations", "1", "--connect", ep_a,
+        ])  # fmt: skip
+        while learner.poll() is None:  # forgeries of every kind while the rollouts run
+            attacker.forge_everything()
+            attacker.replay_everything()
+            time.sleep(1.0)
+        assert learner.returncode == 0, (tmp_path / "learner.log").read_text()[-3000:]
+        attacker.forge_everything()
+        sent_at = time.time()
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        assert [(r["iteration"], r["episodes"]) for r in rows] == [(1, 4)], rows
+        latest: dict[str, dict] = {}
+        deadline = time.monotonic() + 30
+        while set(latest) < {"s0", "w0", "w1"} and time.monotonic() < deadline:
+            try:
+                opened = status.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            rec = decode(opened.body, StatusRecord)
+            if rec.time > sent_at + 1.0:  # published after the last forgeries had arrived
+                latest[rec.process_id] = rec.metrics
+        assert set(latest) >= {"s0", "w0", "w1"}, latest
+        for pid in ("s0", "w0", "w1"):
+            assert latest[pid]["auth_refused"] == 0, (pid, latest[pid])  # nothing arrived
+        assert latest["w0"]["unannounced_servers"] == 0  # the fake token never reached B's
+        assert dict(attacker.captured) == {} and attacker.queries == [], "the intruder saw traffic"
+        tried = attacker.total()
+        print(f"\nACL fleet: {tried} intruder inputs tried ({len(attacker.sent)} kinds), 0 arrived")
+        assert tried > 0
+        assert {n: p.poll() for n, p in procs.items() if n != "learner"} == dict.fromkeys(
+            [n for n in procs if n != "learner"]
+        )
+    finally:
+        attacker.close()
+        watch.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        codes = {}
+        for n, p in procs.items():
+            try:
+                codes[n] = p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes[n] = "killed"
+    assert set(codes.values()) == {0}, codes
