@@ -536,6 +536,11 @@ class FleetConfig(Section):
         3, "count", "Failed starts in a row after which a program is FATAL (not restarted).",
         ge=0,
     )  # fmt: skip
+    ready_timeout_s: float = param(  # s
+        180.0, "s", "`navrl up` waits at most this long for every program to write its start "
+        "line (or go FATAL); one that has not by then fails the up, which stops the fleet.",
+        gt=0,
+    )  # fmt: skip
 
     def _check(self) -> None:
         if not self.roles:

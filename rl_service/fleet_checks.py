@@ -3,11 +3,12 @@
 For the roles a host runs (``fleet.roles``) and only for them: the input files exist and are
 of the right kind (``fleet.sft_checkpoint`` a policy checkpoint for the inference servers and
 the learner, ``fleet.tokenizer`` an RVQ tokenizer for the workers, ``fleet.pool`` an episode
-pool for the learner), the tokenizer's codebook hash is the one the checkpoint was trained
-with (when this host runs the workers and a role that serves the checkpoint), and the
-router's listen port is free (when this host runs the router). No fleet may already run in
-the run folder. The checks read file headers and sidecars only (no torch import), so they
-take milliseconds.
+pool for the learner), the checkpoint's weights match its sidecar's sha256, the tokenizer's
+codebook hash is the one the checkpoint was trained with (when this host runs the workers
+and a role that serves the checkpoint), and the router's listen port is free (when this host
+runs the router). No fleet may already run in the run folder. The checks read headers,
+sidecars and the tokenizer, and hash the checkpoint's weights (no torch import): well under
+a second for the built-in presets.
 
 Offers:
     check_inputs, fleet_running, ROLE_INPUTS.
@@ -16,6 +17,7 @@ Offers:
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import socket
 from pathlib import Path
@@ -58,6 +60,33 @@ def _checkpoint_hash(path: Path) -> str:
         return json.loads(sidecar.read_text()).get("rvq_codebook_hash") or ""
     except (OSError, ValueError, AttributeError):
         return ""
+
+
+def _check_weights(checkpoint: Path) -> None:
+    """Refuse a policy checkpoint whose weights are not the ones its sidecar names (sha256).
+
+    What :func:`rl_service.policy.load_policy` checks first, here before anything starts;
+    a Hugging Face folder is left to its loader.
+    """
+    if checkpoint.is_dir():
+        return
+    stem = (
+        checkpoint.with_suffix("") if checkpoint.suffix in (".safetensors", ".json") else checkpoint
+    )
+    weights, sidecar = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+    try:
+        want = json.loads(sidecar.read_text()).get("weights_sha256")
+    except (OSError, ValueError, AttributeError):
+        return  # check_input has named the sidecar already
+    h = hashlib.sha256()
+    with weights.open("rb") as f:
+        while chunk := f.read(1 << 24):
+            h.update(chunk)
+    if want and h.hexdigest() != want:
+        raise ValueError(
+            f"fleet.sft_checkpoint {checkpoint}: the weights' sha256 {h.hexdigest()[:12]} is not "
+            f"the one {sidecar.name} names ({want[:12]}): a damaged or replaced file"
+        )
 
 
 def _check_codebook(checkpoint: Path, tokenizer: Path) -> None:
@@ -131,6 +160,8 @@ def check_inputs(cfg: NavrlConfig) -> None:
                 f"fleet.{name}, or leave {' and '.join(roles)} out of fleet.roles)"
             )
         check_input(f"fleet.{name}", Path(value), fmt)
+    if "sft_checkpoint" in needed:
+        _check_weights(Path(f.sft_checkpoint))
     if "tokenizer" in needed and "sft_checkpoint" in needed:
         _check_codebook(Path(f.sft_checkpoint), Path(f.tokenizer))
     if "router" in f.roles:

@@ -9,8 +9,9 @@ other hosts' routers), ``fleet.num_infer_servers`` inference servers,
 ``fleet.router`` (this host's router), all with autorestart (a restarted learner resumes
 from its checkpoint state) and SIGINT as stop signal. With ``fleet.host`` set, program names
 and process ids are ``<host>-router``, ``<host>-worker0``, ... so ids are unique across
-hosts. ``up`` starts supervisord and waits until every program is RUNNING; a program that
-exits within ``fleet.startsecs`` ``fleet.startretries`` + 1 times in a row is FATAL, and
+hosts. ``up`` starts supervisord and waits until every program is RUNNING and has written
+its start line (:mod:`rl_service.startlog`; at most ``fleet.ready_timeout_s``); a program
+that exits within ``fleet.startsecs`` ``fleet.startretries`` + 1 times in a row is FATAL, and
 ``up`` then stops the fleet and fails with the last lines of that program's log.
 ``down`` shuts supervisord down (each process stops cleanly on SIGINT).
 
@@ -120,6 +121,13 @@ LEARNER_RUN_FILES = ("learner_state.json", "epoch.json")
 _MISREAD = re.compile(r"[\n\r\x00]|\s[;#]")  # what supervisord's ini parser would misread
 _RUN_ID = re.compile(r"[0-9A-Za-z_.-]{1,64}")  # also a log folder's name (messages' _RUN_ID)
 SERVING_ROLES = ("infer", "workers")  # roles that need the learner's run id and key
+# what each role's log says once its start-up is over (rl_service.startlog; the router's own)
+START_MARK = {
+    "router": "navrl router listening on",
+    "infer": ": started (",
+    "workers": ": started (",
+    "learner": ": started (",
+}
 
 
 def _fleet_key(run: Path, env_name: str, generate: bool = True) -> str:
@@ -360,7 +368,8 @@ def up(
 
     Writes ``<run_dir>/run_id`` and ``<run_dir>/fleet_resolved.yaml`` (``cfg`` with its run
     id: what every program loads; ``config_path`` is named in its header). With ``wait``,
-    returns once every program is RUNNING (see :func:`wait_running`). Returns the conf path.
+    returns once every program is RUNNING and has written its start line (see
+    :func:`wait_running`). Returns the conf path.
 
     Raises:
         ValueError: An input check failed (:func:`rl_service.fleet_checks.check_inputs`), a
@@ -401,7 +410,13 @@ def up(
     )  # fmt: skip
     if wait:
         try:
-            wait_running(run, [p.name for p in programs], f.startsecs, f.startretries)
+            names, marks = (
+                [p.name for p in programs],
+                {p.name: START_MARK[p.role] for p in programs},
+            )
+            wait_running(
+                run, names, f.startsecs, f.startretries, ready=marks, timeout_s=f.ready_timeout_s
+            )
         except FleetError:
             down(run)
             raise
@@ -504,26 +519,40 @@ def _started(info: dict) -> bool:
     return state == "RUNNING" or (state == "EXITED" and info.get("exitstatus") == 0)
 
 
+def _said(log: str | Path, mark: str) -> bool:
+    """Whether the last start in ``log`` (after the ``navrl up`` marker) wrote ``mark``."""
+    return any(mark in x for x in _last_lines(log, n=10_000))
+
+
 def wait_running(
     run_dir: str | Path,
     names: Sequence[str],
     startsecs: int = DEFAULT_STARTSECS,
     startretries: int = 3,
     poll_s: float = 0.2,
+    ready: dict[str, str] | None = None,
+    timeout_s: float | None = None,
 ) -> None:
     """Return once every program of ``names`` is RUNNING (or EXITED as expected).
 
-    Waits at most as long as supervisord can take to give a program up: each of
-    ``startretries + 1`` starts lasts up to ``startsecs`` and the n-th retry waits n s.
+    With ``ready`` (program name -> text), a program counts once its log's last start has
+    also written that text (its start line: a start-up that outlasts ``startsecs`` is not
+    over when supervisord calls it RUNNING, and a crash in it is a restart, not a failed
+    start). Waits at most ``timeout_s``, by default as long as supervisord can take to give
+    a program up (each of ``startretries + 1`` starts lasts up to ``startsecs``, the n-th
+    retry waits n s).
 
     Raises:
         FleetError: A program went FATAL (naming it, with its log's last lines), or some
-            are still not running after that time.
+            are still not running (or silent) after that time.
     """
     run = Path(run_dir).resolve()
-    deadline = time.monotonic() + (startretries + 1) * (startsecs + 1)
-    deadline += startretries * (startretries + 1) / 2 + 10
+    if timeout_s is None:
+        timeout_s = (startretries + 1) * (startsecs + 1) + startretries * (startretries + 1) / 2
+        timeout_s += 10
+    deadline, ready = time.monotonic() + timeout_s, ready or {}
     states: dict[str, dict] = {}
+    pending = list(names)
     while time.monotonic() < deadline:
         try:
             states = program_states(run)
@@ -533,11 +562,23 @@ def wait_running(
         for name in names:
             if states.get(name, {}).get("statename") == "FATAL":
                 raise _fatal(states[name], startsecs, startretries)
-        if all(_started(states.get(n, {})) for n in names):
+        pending = [
+            n for n in names
+            if not _started(info := states.get(n, {}))
+            or (n in ready and not _said(info.get("stdout_logfile", ""), ready[n]))
+        ]  # fmt: skip
+        if not pending:
             return
         time.sleep(poll_s)
-    late = [f"{n} {states.get(n, {}).get('statename', 'UNKNOWN')}" for n in names]
-    raise FleetError(f"programs of {run} not RUNNING in time: {', '.join(late)}")
+    late = [
+        f"{n} {states.get(n, {}).get('statename', 'UNKNOWN')}"
+        + (" (no start line yet)" if _started(states.get(n, {})) else "")
+        for n in pending
+    ]
+    raise FleetError(
+        f"programs of {run} not started after {timeout_s:g} s: {', '.join(late)} (see their "
+        "logs; on a loaded host raise fleet.ready_timeout_s and fleet.startsecs)"
+    )
 
 
 def fleet_report(run_dir: str | Path) -> str:

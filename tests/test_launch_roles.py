@@ -253,6 +253,19 @@ def test_each_missing_or_wrong_input_is_named_before_anything_starts(assets, tmp
     ]  # fmt: skip
     for sets, says in cases:
         _refused(_cfg(assets, run, *sets), says)
+    damaged = run.parent / "damaged"
+    damaged.mkdir()
+    for name in ("sft.safetensors", "sft.json"):
+        shutil.copy(assets / name, damaged / name)
+    with (damaged / "sft.safetensors").open("r+b") as f:  # one bit of the last byte
+        f.seek(-1, os.SEEK_END)
+        last = f.read(1)[0]
+        f.seek(-1, os.SEEK_END)
+        f.write(bytes([last ^ 1]))
+    _refused(
+        _cfg(assets, run, f"fleet.sft_checkpoint={damaged / 'sft.safetensors'}"),
+        "is not the one sft.json names",
+    )
     msg = _refused(_cfg(assets, run, f"fleet.tokenizer={assets / 'other_rvq.safetensors'}"), "")
     assert "is not the one fleet.sft_checkpoint" in msg and "was trained with" in msg
     # a workers-only host checks only the tokenizer: no checkpoint, pool or codebook check
@@ -398,3 +411,25 @@ def test_status_shows_a_fatal_program_with_its_last_error(short_dir, capsys):
     assert "no zenoh router" in err  # the table came first, then the router wait
     assert main(["down", str(conf)]) == 0  # down takes the config too
     assert not os.path.exists(run / "supervisor.sock") or fleet_report(run) == ""
+
+
+def test_up_waits_for_start_lines_not_just_startsecs(short_dir):
+    run = short_dir / "run"
+    ready = "import time; print('navrl x w0: started (pid 1)', flush=True); time.sleep(600)"
+    slow = "import sys, time; time.sleep(1.5); sys.exit('crashed while loading, after startsecs')"
+    progs = [
+        Program("ready", [sys.executable, "-c", ready], 1, "true"),
+        Program("slow", [sys.executable, "-c", slow], 2, "true"),
+    ]
+    start_programs(run, progs, "NAVRL_FLEET_KEY", KEY, startsecs=1, startretries=0)
+    marks = {"ready": ": started (", "slow": ": started ("}
+    wait_running(run, ["ready"], startsecs=1, startretries=0, ready=marks, timeout_s=30)
+    with pytest.raises(FleetError) as info:  # RUNNING after 1 s, restarted after each crash
+        wait_running(run, ["ready", "slow"], startsecs=1, startretries=0, ready=marks, timeout_s=4)
+    said = str(info.value)
+    assert "not started after 4 s: slow" in said and "(no start line yet)" in said
+    assert "ready RUNNING" not in said  # it wrote its start line
+    assert (
+        "exited: slow (exit status 1; not expected)" in (run / "logs/supervisord.log").read_text()
+    )
+    down(run)

@@ -415,3 +415,6 @@ fleet:  # Processes to launch.
   startsecs: 10  # s
   # Failed starts in a row after which a program is FATAL (not restarted).
   startretries: 3  # count
+  # `navrl up` waits at most this long for every program to write its start line (or go
+  # FATAL); one that has not by then fails the up, which stops the fleet.
+  ready_timeout_s: 180.0  # s
