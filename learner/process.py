@@ -43,6 +43,7 @@ import numpy as np
 
 from learner.dispatcher import Dispatcher
 from learner.distributed import Ranks
+from learner.distributed import Ranks
 from learner.pool import PoolSampler, bin_counts, group_jobs, load_pool
 from learner.runstate import STATE_FILE, atomic_write, load_state, save_checkpoint, trim_metrics
 from learner.trainer import GRPOTrainer, group_shares, groups_by_job, iteration_metrics
@@ -435,6 +436,9 @@ def main(
     if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
         trainer.follow()
         return 0
+    if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
+        trainer.follow()
+        return 0
     total = args.iterations if args.iterations is not None else cfg.learner.iterations
     keys = Keys(cfg.transport.namespace)
     auth = FleetAuth.from_config(cfg.transport, f"{ROLE_LEARNER}/{args.learner_id}")
@@ -524,6 +528,7 @@ def main(
                 "refill_rounds": roll.refills,
                 "drawn": [e.key for e in entries],
                 "groups_trained": len({r.job_id for r in train}),
+                "learner_ranks": ranks.world,  # processes the update ran on (--nproc)
                 "revisits": sampler.revisits,
                 **(iteration_metrics(got) if got else {}),
                 **stats,
