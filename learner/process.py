@@ -43,7 +43,6 @@ import numpy as np
 
 from learner.dispatcher import Dispatcher
 from learner.distributed import Ranks
-from learner.distributed import Ranks
 from learner.pool import PoolSampler, bin_counts, group_jobs, load_pool
 from learner.runstate import STATE_FILE, atomic_write, load_state, save_checkpoint, trim_metrics
 from learner.trainer import GRPOTrainer, group_shares, groups_by_job, iteration_metrics
@@ -433,9 +432,6 @@ def main(
         load_state(run, trainer)  # the optimiser's moments
         if "trainer_rng" in state:
             trainer.rng.bit_generator.state = state["trainer_rng"]
-    if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
-        trainer.follow()
-        return 0
     if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
         trainer.follow()
         return 0
