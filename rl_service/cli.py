@@ -304,7 +304,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from rl_service.bench import infer
 
         hf = tuple(args.hf) or (("config",) if cfg.policy.backend == "hf" else ())
-        _emit(infer.run(cfg, dtype=args.dtype, hf_models=hf, max_row_s=args.max_row_s), args)
+        report = infer.run(
+            cfg, dtype=args.dtype, hf_models=hf, max_row_s=args.max_row_s, server=args.server_path
+        )
+        _emit(report, args)
     elif args.which == "e2e":
         from rl_service.bench import e2e
 
@@ -694,6 +697,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=120.0,
         help="(infer) skip an HF batch size predicted to take longer than this per step (s)",
+    )
+    p.add_argument(
+        "--server-path",
+        action="store_true",
+        help="(infer) also time the HF models through the inference server's request handling",
     )
     p.add_argument("--placebo", action="store_true", help="the placebo arm alone (learn)")
     p.add_argument(

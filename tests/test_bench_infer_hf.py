@@ -78,19 +78,31 @@ def test_bench_infer_hf_tiny_json(report):
     assert len(report["load_average_1_5_15"]["before"]) == 3
 
 
-def test_a_batch_predicted_too_slow_is_skipped():
+@pytest.fixture(scope="module")
+def tiny_policy():
     cfg = load_config(None, ["policy.hf.dtype=float32"])
-    policy = infer_hf.build_policy("tiny", cfg, Vocabulary.from_config(cfg.tokens))
+    return infer_hf.build_policy("tiny", cfg, Vocabulary.from_config(cfg.tokens))
+
+
+def test_a_batch_predicted_too_slow_is_skipped(tiny_policy):
     rates = {"float32": 1e12}
-    out = infer_hf.bench_model(policy, rates, "go", (1, 4), min_time=0.0, max_row_s=1e-9)
+    out = infer_hf.bench_model(tiny_policy, rates, "go", (1, 4), min_time=0.0, max_row_s=1e-9)
     assert out["batches"]["1"]["decisions_per_s"] > 0
     assert out["batches"]["4"]["skipped"].startswith("predicted")
+
+
+def test_server_path_times_the_inference_service(tiny_policy):
+    rates = {"float32": 1e12}
+    out = infer_hf.bench_model(tiny_policy, rates, "go", (1, 3), min_time=0.0, server=True)
+    for b in ("1", "3"):
+        assert out["batches"][b]["server_decisions_per_s"] > 0
+        assert out["batches"][b]["server_timed_calls"] >= 1
 
 
 def test_cli_bench_infer_options():
     parser = build_parser()
     args = parser.parse_args(["bench", "infer", "--hf", "tiny", "--hf", "2b-shape"])
-    assert args.hf == ["tiny", "2b-shape"] and args.max_row_s == 120.0
+    assert args.hf == ["tiny", "2b-shape"] and args.max_row_s == 120.0 and not args.server_path
     with pytest.raises(SystemExit):
         parser.parse_args(["bench", "infer", "--hf", "7b"])
     with pytest.raises(ValueError, match="policy.hf.path"):

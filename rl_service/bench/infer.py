@@ -70,6 +70,7 @@ def run(
     hf_batches: tuple[int, ...] = (1, 8, 32),
     max_row_s: float = 120.0,
     min_time: float = 1.0,
+    server: bool = False,
 ) -> dict[str, Any]:
     """Benchmark one decision step per batch size (see the module docstring).
 
@@ -82,6 +83,8 @@ def run(
         hf_batches: Their batch sizes.
         max_row_s: An HF batch size predicted to take longer than this per step is skipped.
         min_time: Seconds each batch size is timed for at least.
+        server: Also time the HF models through the inference server's code
+            (``server_decisions_per_s``).
     """
     load_before = os.getloadavg()
     vocab = Vocabulary.from_config(cfg.tokens)
@@ -166,7 +169,9 @@ def run(
         for b, r in report["batches"].items()
     ]
     if hf_models:
-        report["hf"] = _run_hf(cfg, vocab, hf_models, hf_batches, step, max_row_s, min_time, report)
+        report["hf"] = _run_hf(
+            cfg, vocab, hf_models, hf_batches, step, max_row_s, min_time, server, report
+        )
         for name, m in report["hf"].items():
             for b, r in m["batches"].items():
                 rows.append(
@@ -179,6 +184,11 @@ def run(
                         flops_per_decision=m["flops_per_decision"],
                         fraction_of_matmul=r.get("fraction_of_matmul"),
                         cpu_share=r.get("cpu_share"),
+                        **(
+                            {"server_decisions_per_s": r["server_decisions_per_s"]}
+                            if "server_decisions_per_s" in r
+                            else {}
+                        ),
                         **({"skipped": r["skipped"]} if "skipped" in r else {}),
                     )
                 )
@@ -188,7 +198,9 @@ def run(
     return report
 
 
-def _run_hf(cfg, vocab, models, batches, step, max_row_s, min_time, report) -> dict[str, Any]:
+def _run_hf(
+    cfg, vocab, models, batches, step, max_row_s, min_time, server, report
+) -> dict[str, Any]:
     """Each HF model in turn (built, timed, released), matmul rates of its device in ``report``."""
     from rl_service.bench import infer_hf
 
@@ -212,6 +224,7 @@ def _run_hf(cfg, vocab, models, batches, step, max_row_s, min_time, report) -> d
             step,
             min_time,
             max_row_s,
+            server,
         )
         out[name] = {"build_s": build_s, **res}
         del policy

@@ -20,12 +20,18 @@ is timed for at least ``min_time`` seconds (one run at least); a batch size whos
 time (the last batch's seconds per decision times the batch) exceeds ``max_row_s`` is
 skipped and says so.
 
+With ``server=True`` each batch size is also timed through the inference server's own code
+(``InferenceService.handle`` of one encoded request of B episodes whose history is in the
+server's frame cache: admission, the batched vision tower on the newest frames, contexts,
+decoding, the encoded reply), as ``server_decisions_per_s`` beside the policy-path numbers.
+
 Offers:
-    HF_MODELS, build_policy, hf_flops_per_decision, count_flops, bench_model.
+    HF_MODELS, build_policy, hf_flops_per_decision, count_flops, bench_model, server_call.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from typing import Any
@@ -37,7 +43,14 @@ from rl_service.config import NavrlConfig
 from rl_service.policy.backend import EpisodeInput
 from rl_service.tokens import Vocabulary
 
-__all__ = ["HF_MODELS", "bench_model", "build_policy", "count_flops", "hf_flops_per_decision"]
+__all__ = [
+    "HF_MODELS",
+    "bench_model",
+    "build_policy",
+    "count_flops",
+    "hf_flops_per_decision",
+    "server_call",
+]
 
 HF_MODELS = ("tiny", "2b-shape", "config")
 TINY_IMAGE = 32  # px: the tiny model's frames (patch 2, merge 2 -> 8 x 8 merged tokens)
@@ -136,6 +149,55 @@ def hf_flops_per_decision(
     return dict(vision=vision, prefill=prefill, decode=decode, lm_head=lm_head, total=total)
 
 
+def server_call(
+    policy, instruction: str, history: dict[int, torch.Tensor], step: int, new: torch.Tensor
+) -> Callable[[], None]:
+    """One decision step of ``new.shape[0]`` episodes through ``InferenceService.handle``.
+
+    The episodes' cache entries hold ``history`` (the encoded frames the plan of ``step``
+    keeps) and stand at ``step - 1``; the request asks for ``step`` greedily, and asking for
+    the same step again is what the server admits as a repeat, so the call can be timed
+    repeatedly.
+    """
+    import numpy as np
+
+    from inference_server.service import InferenceService, ServiceLimits
+    from rl_service.config import InferenceConfig
+    from rl_service.messages import InferenceReply, InferenceRequest, decode, encode
+
+    b = new.shape[0]
+    base = ServiceLimits.from_config(InferenceConfig())
+    service = InferenceService(
+        policy, limits=dataclasses.replace(base, max_batch=max(b, base.max_batch))
+    )
+    episodes = tuple(f"bench-{i}" for i in range(b))
+    for ep in episodes:
+        entry = service.cache.start(ep, "bench", instruction, service.clock())
+        entry.frames.update(history)
+        entry.last_step = step - 1
+    data = encode(
+        InferenceRequest(
+            request_id="bench",
+            worker_id="bench",
+            episode_ids=episodes,
+            step_index=np.full(b, step, np.int32),
+            frames=new.numpy(),
+            instructions=(instruction,) * b,
+            prefix_len=policy.vocab.levels,
+            sample=False,
+            finished_episodes=(),
+        )
+    )
+
+    def run() -> None:
+        (reply,) = service.handle([data])
+        error = decode(reply, InferenceReply).error
+        if error:
+            raise RuntimeError(f"server path: {error}")
+
+    return run
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -169,6 +231,7 @@ def bench_model(
     step: int = 12,
     min_time: float = 1.0,
     max_row_s: float = 120.0,
+    server: bool = False,
 ) -> dict[str, Any]:
     """Time one decision step per batch size (see the module docstring).
 
@@ -180,6 +243,7 @@ def bench_model(
         step: Decision index (the history holds the frames its plan keeps).
         min_time: Seconds each batch size is timed for at least.
         max_row_s: A batch size predicted to take longer than this per step is skipped.
+        server: Also time each batch size through the inference server's code.
 
     Returns:
         The model's sizes, its FLOPs per decision (counted and from the config) and one
@@ -252,7 +316,7 @@ def bench_model(
         warm = predicted is not None and predicted <= min_time
         t, reps, share = _timed(one if b == 1 else decision(frames(b)), dev, min_time, warm)
         per_decision_s = t / b
-        report["batches"][str(b)] = {
+        row = {
             "decisions_per_s": b / t,
             "ms_per_batch": 1e3 * t,
             "timed_calls": reps,
@@ -261,4 +325,9 @@ def bench_model(
             "achieved_flops_per_s": b * flops / t,
             "fraction_of_matmul": b * flops / t / rate,
         }
+        if server:
+            call = server_call(policy, instruction, history, step, frames(b))
+            ts, reps_s, _ = _timed(call, dev, min_time, warmup=b == 1 or warm)
+            row.update(server_decisions_per_s=b / ts, server_timed_calls=reps_s)
+        report["batches"][str(b)] = row
     return report
