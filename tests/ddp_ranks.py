@@ -1,4 +1,4 @@
-"""The rank program of tests/test_ddp.py: GRPO updates, a resume and an SFT step on N ranks.
+"""The rank program of tests/test_ddp.py: GRPO updates, a resume, a skip, an SFT step on N ranks.
 
     python -m tests.ddp_ranks DIR --nproc N [--backend navvlm|hf]
 
@@ -12,7 +12,8 @@ and ``DIR/tokenizer.safetensors``, each rank writes ``DIR/<phase><N><hf>_rank<r>
 1. ``a``: one GRPO update of the tiny policy on rollouts A.
 2. ``b``: a trainer resumed from the checkpoint of phase a (policy, optimiser moments, RNG
    state, as ``navrl learner`` resumes) runs one placebo update on rollouts B.
-3. ``sft``: one SFT step on a small synthetic expert dataset (:func:`synthetic_dataset`).
+3. ``skip``: an update whose loss is infinite in rank 1's group only is skipped by all.
+4. ``sft``: one SFT step on a small synthetic expert dataset (:func:`synthetic_dataset`).
 
 With ``--bench K`` it times K GRPO updates instead (:func:`bench`).
 """
@@ -125,6 +126,14 @@ def sampled_rollouts(policy, seeds, g: int = 2, t: int = 6, first: int = 0) -> l
     return out
 
 
+def _poisoned(r):
+    """``r`` with a behaviour log-prob of -1e30 (finite, so it passes the message checks;
+    its importance ratio is inf, and so is the loss of a group with a negative advantage)."""
+    lp = r.logprobs.copy()
+    lp[:, 0] = -1e30
+    return dataclasses.replace(r, logprobs=lp)
+
+
 def _save(out: Path, phase: str, rank: int, policy) -> None:
     from safetensors.torch import save_file
 
@@ -175,6 +184,16 @@ def run(ranks, out: Path, backend: str = "navvlm") -> None:
             assert trainer.follow() == 1
         _save(out, f"{phase}{tag}", ranks.rank, trainer.policy)
         ranks.barrier()  # phase a's checkpoint is on disk before any rank resumes from it
+    # an infinite loss in rank 1's group alone (group j1): every rank skips the step
+    if ranks.leader:
+        results, _ = unpack_results((out / f"rollouts_a{hf}.bin").read_bytes())
+        bad = [_poisoned(r) if r.job_id == "j1" else r for r in results]
+        stats = trainer.update(bad)
+        ranks.stop()
+        (out / f"skip_stats{tag}.json").write_text(json.dumps(stats))
+    else:
+        assert trainer.follow() == 1
+    _save(out, f"skip{tag}", ranks.rank, trainer.policy)
     tok = RVQTokenizer.load(out / "tokenizer.safetensors")
     ds = synthetic_dataset(cfg)
     policy, result = train_sft(

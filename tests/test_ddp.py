@@ -111,6 +111,20 @@ def test_two_ranks_report_the_one_rank_statistics(phases, phase: str) -> None:
         assert one["grad_groups"] == 3.0 and one["grad_noise"] > 0
 
 
+def test_a_non_finite_loss_on_one_rank_skips_the_step_on_every_rank(phases) -> None:
+    out, backend = phases
+    hf = "_hf" if backend == "hf" else ""
+    for world in (1, 2):
+        stats = json.loads((out / f"skip_stats{world}{hf}.json").read_text())
+        assert stats == {"update_skipped": 1.0, "skip_reason": "non-finite loss"}
+    before = _tensors(phases, "b", 2, 0)  # the weights the skipped update started from
+    for rank in (0, 1):
+        after = _tensors(phases, "skip", 2, rank)
+        assert not any(k.startswith("grad/") for k in after)  # gradients dropped
+        for k, v in after.items():
+            assert torch.equal(v, before[k]), k
+
+
 def test_rollouts_cross_as_messages_not_pickles() -> None:
     cfg = config()
     results = sampled_rollouts(tiny_policy(cfg), (0,), t=3)
