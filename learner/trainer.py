@@ -8,7 +8,9 @@ forcing from the episode's frames (the same context assembly the inference serve
 reference log-probs under the frozen SFT policy, old log-probs from the rollout. The batch
 loss (:func:`learner.grpo.grpo_loss`) is the weighted sum over credited tokens divided by
 the batch's credited-token count, so its gradient is that of the paper's token mean over
-every decision. A non-finite loss or gradient skips the step.
+every decision. A non-finite loss or gradient skips the step. With several learner ranks
+(:mod:`learner.distributed`) each scores its share of the groups against the same token
+count, so the summed gradient, the step and a skip are those of one rank.
 
 Each update also measures the signal and the noise of its policy gradient from the
 gradients of its groups, weighted as the update weights them (:class:`GradientNoise`): how
