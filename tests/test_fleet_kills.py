@@ -3,17 +3,19 @@ inference server and the router mid-iteration.
 
 The fleet is ``navrl up`` of a tiny config with the fault suite's short timeouts (router,
 one inference server, two workers, the learner for four iterations, each under supervisord
-with autorestart). The test's own session opens the jobs as they are sent: the next job
-sent gets its worker killed (SIGKILL, the job half run), the first job of a later iteration
-gets the inference server killed, and one of a later iteration still the router (every
-zenoh session loses its links and reconnects to the restarted router); supervisord restarts
-each. The run must end as if nothing happened: every program running again (the learner
-exited 0), every iteration written once with every group complete, no job dropped and no
-seed quarantined (the losses are the worker's and the infrastructure's, never the seed's),
-and the restarted server (started from the SFT checkpoint) serving the run's own (run,
-epoch, version). The learner's kill at each checkpoint write is ``tests/test_runstate.py``.
+with autorestart). The test's own session opens the jobs and results as they are sent: the
+first job whose results are not all back gets its worker killed (SIGKILL, the job half
+run), a running job of a later iteration gets the inference server killed, and one of a
+later iteration still the router (every zenoh session loses its links and reconnects to the
+restarted router); supervisord restarts each. The run must end as if nothing happened:
+every program running again (the learner exited 0), every iteration written once with every
+group complete, no job dropped and no seed quarantined (the losses are the worker's and the
+infrastructure's, never the seed's), and the restarted server (started from the SFT
+checkpoint) serving the run's own (run, epoch, version). The learner's kill at each
+checkpoint write is ``tests/test_runstate.py``.
 """
 
+import collections
 import json
 import os
 import queue
@@ -28,7 +30,7 @@ import yaml
 
 from rl_service.config import load_config
 from rl_service.envelope import FleetAuth
-from rl_service.messages import RolloutJob, StatusRecord, decode
+from rl_service.messages import RolloutJob, RolloutResult, StatusRecord, decode
 from rl_service.transport import free_port, open_session, subscribe
 from tests.test_fleet_faults import KEY, SETS, make_assets
 
@@ -81,6 +83,8 @@ class Supervised:
         cfg = load_config(self.config)
         self.auth = FleetAuth(KEY.encode(), RUN_ID, "status/watch")
         self.jobs: queue.Queue = queue.Queue()  # jobs as sent (Opened, keyed by worker)
+        self.results: queue.Queue = queue.Queue()
+        self.done: collections.Counter = collections.Counter()  # job id -> results back
         self.status: queue.Queue = queue.Queue()
         self.latest: dict[str, dict] = {}
         opened: list = []
@@ -88,6 +92,7 @@ class Supervised:
         def watch() -> None:  # a client waits for the router that `up` is about to start
             opened.append(open_session(cfg.transport, mode="client", connect=[self.ep], listen=[]))
             subscribe(opened[0], "navrl/jobs/*", self.auth, self.jobs.put)
+            subscribe(opened[0], "navrl/results", self.auth, self.results.put)
             subscribe(opened[0], "navrl/status/**", self.auth, self.status.put)
 
         watcher = threading.Thread(target=watch, daemon=True)
@@ -114,14 +119,11 @@ class Supervised:
         return int(out) if out.isdigit() else 0
 
     def next_job(self, iteration: int, timeout: float) -> tuple[str, RolloutJob]:
-        """The next job sent, from now on, for ``iteration`` or a later one: (worker, job).
+        """The next job sent for ``iteration`` or a later one that is still running: (worker
+        id, job), the job's results not all back yet.
 
         A job's iteration counts from 0 (metrics.jsonl's from 1).
-
-        Jobs sent before the call are skipped: the job returned is being run right now.
         """
-        while not self.jobs.empty():
-            self.jobs.get()
         deadline, seen = time.monotonic() + timeout, []
         while time.monotonic() < deadline:
             try:
@@ -129,10 +131,12 @@ class Supervised:
             except queue.Empty:
                 continue
             job = decode(opened.body, RolloutJob)
-            seen.append((job.iteration, round(time.time() - opened.time, 2)))
-            if job.iteration >= iteration:
+            while not self.results.empty():
+                self.done[decode(self.results.get().body, RolloutResult).job_id] += 1
+            seen.append((job.job_id, self.done[job.job_id]))
+            if job.iteration >= iteration and self.done[job.job_id] < len(job.group_indices):
                 return opened.key_expr.rsplit("/", 1)[1], job
-        raise TimeoutError(f"no job of iteration >= {iteration} in {timeout} s; seen {seen}")
+        raise TimeoutError(f"no running job of iteration >= {iteration} in {timeout} s: {seen}")
 
     def wait_status(self, pred, timeout: float) -> tuple[dict, int]:
         """The first status record for which ``pred(process id, metrics, boot)`` holds.
@@ -171,8 +175,11 @@ class Supervised:
                        capture_output=True, timeout=90)  # fmt: skip
 
 
-def _kill(pid: int) -> None:
-    os.kill(pid, 9)
+def _kill(pids: dict[str, int], fleet: Supervised, program: str) -> None:
+    """kill -9 of ``program``'s running process; its pid goes into ``pids``."""
+    pids[program] = fleet.pid(program)
+    assert pids[program], fleet.ctl("status")
+    os.kill(pids[program], 9)
 
 
 @pytest.mark.slow  # four iterations and three restarts: about 2 min idle, 4 on a busy machine
@@ -180,17 +187,16 @@ def test_kill_9_of_a_worker_mid_job_the_server_and_the_router_mid_iteration(asse
     fleet = Supervised(assets, tmp_path)
     killed: list[str] = []
     try:
-        pids = {p: fleet.pid(p) for p in ("router", "infer0", "worker0", "worker1")}
-        assert all(pids.values()), fleet.ctl("status")  # all RUNNING
-        _, server_boot = fleet.wait_status(lambda p, m, b: p == "infer0", 60)
+        pids: dict[str, int] = {}  # each victim's pid, looked up as it is killed
         worker, job = fleet.next_job(0, 120)  # its episodes are being stepped right now
         assert job.iteration < ITERATIONS - 2, job.iteration
-        _kill(pids[worker])
+        _kill(pids, fleet, worker)
         killed.append(f"{worker} mid-job {job.job_id}")
         new_pids = {worker: fleet.wait_running(worker, pids[worker], 60)}
 
+        _, server_boot = fleet.wait_status(lambda p, m, b: p == "infer0", 60)
         _, later = fleet.next_job(job.iteration + 1, 120)  # the next iteration's rollouts begin
-        _kill(pids["infer0"])
+        _kill(pids, fleet, "infer0")
         killed.append(f"infer0 mid-iteration {later.iteration + 1}")
         new_pids["infer0"] = fleet.wait_running("infer0", pids["infer0"], 60)
         # the restarted server (a new boot) serves the rest of that iteration's rollouts
@@ -200,7 +206,7 @@ def test_kill_9_of_a_worker_mid_job_the_server_and_the_router_mid_iteration(asse
 
         _, last = fleet.next_job(later.iteration + 1, 120)
         assert last.iteration < ITERATIONS, last.iteration
-        _kill(pids["router"])  # every session loses its links; zenoh clients reconnect
+        _kill(pids, fleet, "router")  # every session loses its links; zenoh clients reconnect
         killed.append(f"router mid-iteration {last.iteration + 1}")
         new_pids["router"] = fleet.wait_running("router", pids["router"], 60)
 
