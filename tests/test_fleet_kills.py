@@ -182,7 +182,7 @@ def _kill(pids: dict[str, int], fleet: Supervised, program: str) -> None:
     os.kill(pids[program], 9)
 
 
-@pytest.mark.slow  # four iterations and three restarts: about 2 min idle, 4 on a busy machine
+@pytest.mark.slow  # four iterations and three restarts: 54 to 146 s measured here
 def test_kill_9_of_a_worker_mid_job_the_server_and_the_router_mid_iteration(assets, tmp_path):
     fleet = Supervised(assets, tmp_path)
     killed: list[str] = []
@@ -238,6 +238,7 @@ def test_kill_9_of_a_worker_mid_job_the_server_and_the_router_mid_iteration(asse
         for program in new_pids:
             assert f"exited: {program} (terminated by SIGKILL; not expected)" in sup, sup[-2000:]
         assert "exited: learner (exit status 0; expected)" in sup, sup[-2000:]
+        assert sup.count("spawned: 'learner'") == 1, sup[-2000:]  # it never crashed
         print(
             f"\nkill suite: {len(killed)} kill -9 tried ({', '.join(killed)}), {len(killed)} "
             f"survived, 0 lost; redispatches {[r['redispatches'] for r in rows]}, infra failures "
