@@ -142,6 +142,8 @@ def test_two_acl_routers_carry_the_fleet_and_drop_a_certified_stranger(certs):
         a.declare_subscriber("navrl/results", lambda s: at_a.put(bytes(s.payload.to_bytes())))
         b.declare_subscriber("navrl/weights", lambda s: at_b.put(bytes(s.payload.to_bytes())))
         x_sub.declare_subscriber("navrl/**", lambda s: at_x.put(bytes(s.payload.to_bytes())))
+        outside: queue.Queue = queue.Queue()  # declared now: it has spread by its test below
+        a.declare_subscriber("other/topic", lambda s: outside.put(1))
         kept = [  # a token or queryable that is dropped is undeclared
             a.declare_queryable("navrl/infer/s0", lambda q: q.reply(q.key_expr, b"decision")),
             a.liveliness().declare_token("navrl/alive/infer_server/s0"),
@@ -192,8 +194,6 @@ def test_two_acl_routers_carry_the_fleet_and_drop_a_certified_stranger(certs):
         assert alive == {"navrl/alive/infer_server/s0"}, alive
         assert _drain(at_x) == [], "the intruder's subscription got the fleet's messages"
         # keys outside the namespace are no one's, not even the fleet's
-        outside: queue.Queue = queue.Queue()
-        a.declare_subscriber("other/topic", lambda s: outside.put(1))
         for _ in range(10):
             b.put("other/topic", b"x")
         _until_received(lambda: b.put("navrl/results", b"flush"), at_a, b"flush", "flush")
