@@ -3,12 +3,13 @@
 For the roles a host runs (``fleet.roles``) and only for them: the input files exist and are
 of the right kind (``fleet.sft_checkpoint`` a policy checkpoint for the inference servers and
 the learner, ``fleet.tokenizer`` an RVQ tokenizer for the workers, ``fleet.pool`` an episode
-pool for the learner), the checkpoint's weights match its sidecar's sha256, the tokenizer's
-codebook hash is the one the checkpoint was trained with (when this host runs the workers
-and a role that serves the checkpoint), and the router's listen port is free (when this host
-runs the router). No fleet may already run in the run folder. The checks read headers,
-sidecars and the tokenizer, and hash the checkpoint's weights (no torch import): well under
-a second for the built-in presets.
+pool for the learner, with as many distinct scenes as an iteration draws), the checkpoint's
+weights match its sidecar's sha256, the tokenizer's codebook hash is the one the checkpoint
+was trained with (when this host runs the workers and a role that serves the checkpoint),
+and the router's listen port is free (when this host runs the router). No fleet may already
+run in the run folder. The checks read headers, sidecars, the pool and the tokenizer, and
+hash the checkpoint's weights (no torch import): well under a second for the built-in
+presets.
 
 Offers:
     check_inputs, fleet_running, ROLE_INPUTS.
@@ -89,6 +90,24 @@ def _check_weights(checkpoint: Path) -> None:
         )
 
 
+def _check_pool(pool: Path, batch_seeds: int) -> None:
+    """Refuse a pool with fewer distinct scenes than an iteration draws.
+
+    The learner would exit at its first draw, after its start, and be restarted for ever.
+    """
+    try:
+        entries = json.loads(pool.read_text()).get("entries") or []
+        scenes = {e["scene_id"] for e in entries}
+    except (OSError, ValueError, AttributeError, KeyError, TypeError) as exc:
+        raise ValueError(f"fleet.pool {pool}: not a readable episode pool ({exc})") from None
+    if len(scenes) < batch_seeds:
+        raise ValueError(
+            f"fleet.pool {pool}: {len(scenes)} distinct scenes, fewer than the "
+            f"learner.grpo.batch_seeds ({batch_seeds}) each iteration draws (one seed per "
+            "scene): build a larger pool or lower batch_seeds"
+        )
+
+
 def _check_codebook(checkpoint: Path, tokenizer: Path) -> None:
     """The words of :func:`rl_service.policy.checkpoint.check_codebook`, without torch."""
     from rl_service.rvq import RVQTokenizer
@@ -162,6 +181,8 @@ def check_inputs(cfg: NavrlConfig) -> None:
         check_input(f"fleet.{name}", Path(value), fmt)
     if "sft_checkpoint" in needed:
         _check_weights(Path(f.sft_checkpoint))
+    if "pool" in needed:
+        _check_pool(Path(f.pool), cfg.learner.grpo.batch_seeds)
     if "tokenizer" in needed and "sft_checkpoint" in needed:
         _check_codebook(Path(f.sft_checkpoint), Path(f.tokenizer))
     if "router" in f.roles:

@@ -581,11 +581,28 @@ def wait_running(
     )
 
 
+def _crashes(run: Path) -> dict[str, int]:
+    """Unexpected exits of each program since supervisord last started (its own log).
+
+    A program that crashes after ``startsecs`` is restarted for ever and never FATAL: this
+    is how ``navrl status`` shows it.
+    """
+    try:
+        text = (run / "logs" / "supervisord.log").read_text(errors="replace")
+    except OSError:
+        return {}
+    text = text[text.rfind("supervisord started with pid") :]
+    out: dict[str, int] = {}
+    for name in re.findall(r"exited: (\S+) \(exit status \d+; not expected\)", text):
+        out[name] = out.get(name, 0) + 1
+    return out
+
+
 def fleet_report(run_dir: str | Path) -> str:
     """The supervised programs of a run folder and their states; "" when no fleet runs.
 
-    A program that is FATAL, in BACKOFF or EXITED with an unexpected status is followed by
-    the last lines of its log.
+    A program that is FATAL, in BACKOFF, EXITED with an unexpected status or restarted after
+    crashing (counted in supervisord's log) is followed by the last lines of its log.
     """
     run = Path(run_dir).resolve()
     from rl_service.fleet_checks import fleet_running
@@ -597,8 +614,13 @@ def fleet_report(run_dir: str | Path) -> str:
     except FleetError:
         return ""
     run_id = (run / RUN_ID_FILE).read_text().strip() if (run / RUN_ID_FILE).is_file() else "?"
+    crashes = _crashes(run)
     rows = [("program", "state", "supervisord says")]
-    rows += [(n, i["statename"], i.get("description", "")) for n, i in sorted(states.items())]
+    for n, i in sorted(states.items()):
+        said = i.get("description", "")
+        if crashes.get(n):
+            said += f" ({crashes[n]} unexpected exits since the fleet started)"
+        rows.append((n, i["statename"], said))
     widths = [max(len(r[i]) for r in rows) for i in range(2)]
     lines = [f"fleet of {run} (run {run_id}):"]
     lines += [f"  {r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]}" for r in rows]
@@ -606,10 +628,9 @@ def fleet_report(run_dir: str | Path) -> str:
         bad = info["statename"] in ("FATAL", "BACKOFF") or (
             info["statename"] == "EXITED" and info.get("exitstatus")
         )
-        if bad and info.get("stdout_logfile"):
-            lines.append(
-                f"{name} is {info['statename']}; the last lines of {info['stdout_logfile']}:"
-            )
+        if (bad or crashes.get(name)) and info.get("stdout_logfile"):
+            what = info["statename"] if bad else "restarted after crashing"
+            lines.append(f"{name} is {what}; the last lines of {info['stdout_logfile']}:")
             lines += ["    " + x for x in _last_lines(info["stdout_logfile"])]
     return "\n".join(x.rstrip() for x in lines)
 

@@ -19,6 +19,7 @@ import shutil
 import socket
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -32,6 +33,7 @@ from rl_service.launch import (
     down,
     fleet_programs,
     fleet_report,
+    learner_state,
     log_dir,
     program_states,
     render_supervisord,
@@ -76,9 +78,14 @@ def assets():
     torch.manual_seed(0)
     policy = TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history)
     save_policy(policy, d / "sft.safetensors", tok.codebook_hash)
-    scene = "apartment-train-0000"
-    entry = PoolEntry("objectnav", scene, hashlib.sha256(scene.encode()).hexdigest()[:16], 7, 1, 2)
-    save_pool([entry], d / "pool.json")
+    scenes = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
+    digest = [hashlib.sha256(s.encode()).hexdigest()[:16] for s in scenes]
+    pool = [
+        PoolEntry("objectnav", s, h, 7 + i, 1, 2)
+        for i, (s, h) in enumerate(zip(scenes, digest, strict=True))
+    ]
+    save_pool(pool, d / "pool.json")
+    save_pool(pool[:1], d / "one_scene_pool.json")
     yield d
     shutil.rmtree(d, ignore_errors=True)
 
@@ -248,6 +255,8 @@ def test_each_missing_or_wrong_input_is_named_before_anything_starts(assets, tmp
          "checkpoint"),
         ([f"fleet.tokenizer={assets / 'other_rvq.safetensors'}"], "RVQ codebook hash"),
         (["fleet.pool=''"], "fleet.pool: expected a file for role learner, got ''"),
+        ([f"fleet.pool={assets / 'one_scene_pool.json'}"], "1 distinct scenes, fewer than the "
+         "learner.grpo.batch_seeds (2)"),
         (["fleet.roles=[infer, learner]", "fleet.sft_checkpoint=''"], "fleet.sft_checkpoint: "
          "expected a file for role infer and learner"),
     ]  # fmt: skip
@@ -429,7 +438,56 @@ def test_up_waits_for_start_lines_not_just_startsecs(short_dir):
     said = str(info.value)
     assert "not started after 4 s: slow" in said and "(no start line yet)" in said
     assert "ready RUNNING" not in said  # it wrote its start line
-    assert (
-        "exited: slow (exit status 1; not expected)" in (run / "logs/supervisord.log").read_text()
-    )
+    sup_log, deadline = run / "logs" / "supervisord.log", time.monotonic() + 60
+    while "exited: slow (exit status 1; not expected)" not in sup_log.read_text():
+        assert time.monotonic() < deadline, sup_log.read_text()  # its first crash, on a slow host
+        time.sleep(0.2)
+    report = fleet_report(run)  # a crash loop that never goes FATAL is shown by navrl status
+    assert re.search(r"\n  slow +\S+ .*\(\d+ unexpected exits since the fleet started\)", report)
+    assert "slow is restarted after crashing; the last lines of" in report
+    assert "crashed while loading, after startsecs" in report
+    assert not re.search(r"\n  ready .*unexpected exits", report)
     down(run)
+
+
+@pytest.mark.usefixtures("key_env")
+def test_two_hosts_on_loopback_run_an_iteration_on_host_b_workers(assets, short_dir):
+    """Host A (router, inference server, learner) and host B (its router joined to A's, two
+    workers) as two fleets of ``navrl up``; B takes A's run id; every job runs on B."""
+    import json
+
+    a_run, b_run = short_dir / "a", short_dir / "b"
+    pa, pb = free_port(), free_port()
+    a = _cfg(
+        assets, a_run, "fleet.roles=[router, infer, learner]", "fleet.host=ha",
+        f"fleet.router=tcp/127.0.0.1:{pa}", "learner.checkpoint_every=1",
+        "learner.grpo.decisions_per_episode=4",
+    )  # fmt: skip
+    up(a, "a.yaml", iterations=1)
+    run_id = (a_run / RUN_ID_FILE).read_text().strip()
+    b = _cfg(
+        assets, b_run, "fleet.roles=[router, workers]", "fleet.host=hb",
+        f"fleet.router=tcp/127.0.0.1:{pb}", f"fleet.router_connect=[tcp/127.0.0.1:{pa}]",
+        f"transport.run_id={run_id}", "fleet.num_sim_workers=2",
+    )  # fmt: skip
+    try:
+        up(b, "b.yaml")
+        assert sorted(program_states(b_run)) == ["hb-router", "hb-worker0", "hb-worker1"]
+        deadline = time.monotonic() + 150
+        while learner_state(a_run, "ha-learner") == "RUNNING" and time.monotonic() < deadline:
+            time.sleep(0.5)  # the learner exits after its one iteration
+        logs = log_dir(a_run, run_id)
+        assert learner_state(a_run, "ha-learner") == "EXITED", (logs / "ha-learner.log").read_text()
+        rows = [json.loads(x) for x in (a_run / "metrics.jsonl").read_text().splitlines()]
+        assert [r["iteration"] for r in rows] == [1] and rows[0]["episodes"] == 2 * 2
+        assert "workers" not in a.fleet.roles  # so B's workers ran every episode
+        for w in ("hb-worker0", "hb-worker1"):
+            log = (log_dir(b_run, run_id) / f"{w}.log").read_text()
+            assert f"navrl sim-worker {w}: started (" in log and f"run {run_id}," in log
+            assert f"connected to tcp/127.0.0.1:{pb}" in log  # its own host's router
+    finally:
+        for run in (b_run, a_run):
+            try:
+                down(run, timeout_s=30)
+            except (FleetError, FileNotFoundError):
+                pass
