@@ -83,11 +83,29 @@ def _client(certs: Path, host: str, ep: str) -> zenoh.Session:
 
 
 def _start(argv: list[str], said: str) -> subprocess.Popen:
+    """A router process, once its first line says ``said`` (killed if it says otherwise)."""
     p = subprocess.Popen(argv, env={**os.environ}, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)  # fmt: skip
     line = p.stdout.readline()
-    assert said in line, line + p.stdout.read()
+    if said not in line:
+        p.kill()
+        raise AssertionError(f"expected {said!r} from {argv[:3]}, got: {line}{p.stdout.read()}")
     return p
+
+
+def _stop(procs: dict[str, subprocess.Popen]) -> dict[str, int | str]:
+    """SIGINT to every process still running; their exit codes ("killed" after 20 s)."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    codes: dict[str, int | str] = {}
+    for name, p in procs.items():
+        try:
+            codes[name] = p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes[name] = "killed"
+    return codes
 
 
 def _drain(q: queue.Queue) -> list:
@@ -117,13 +135,7 @@ def test_two_acl_routers_carry_the_fleet_and_drop_a_certified_stranger(certs):
         **{f"{s}_certificate": certs / "hosta.pem" for s in ("listen", "connect")},
         **{f"{s}_private_key": certs / "hosta.key" for s in ("listen", "connect")},
     }
-    router_a = _start(
-        [sys.executable, str(ZENOH_DIR / "zenoh_router.py"), str(ZENOH_DIR / "router_acl.json5"),
-         "--cfg", f"listen/endpoints:{json.dumps([ep_a])}",
-         *[x for k, v in cert_a.items() for x in ("--cfg", f"transport/link/tls/{k}:\"{v}\"")]],
-        "access control on",
-    )  # fmt: skip
-    router_b = _start([sys.executable, "-c", ROUTER_B, str(certs), ep_b, ep_a], "listening")
+    routers: dict[str, subprocess.Popen] = {}
     sessions: list[zenoh.Session] = []
 
     def client(host: str, ep: str) -> zenoh.Session:
@@ -131,6 +143,13 @@ def test_two_acl_routers_carry_the_fleet_and_drop_a_certified_stranger(certs):
         return sessions[-1]
 
     try:
+        routers["a"] = _start(
+            [sys.executable, str(ZENOH_DIR / "zenoh_router.py"),
+             str(ZENOH_DIR / "router_acl.json5"), "--cfg", f"listen/endpoints:{json.dumps([ep_a])}",
+             *[x for k, v in cert_a.items() for x in ("--cfg", f"transport/link/tls/{k}:\"{v}\"")]],
+            "access control on",
+        )  # fmt: skip
+        routers["b"] = _start([sys.executable, "-c", ROUTER_B, str(certs), ep_b, ep_a], "listening")
         a, b = client("hosta", ep_a), client("hostb", ep_b)  # the fleet, one on each host
         # the intruder's certificate is of the fleet's CA: mutual TLS admits it on both
         x_a, x_b, x_sub = (
@@ -199,13 +218,12 @@ def test_two_acl_routers_carry_the_fleet_and_drop_a_certified_stranger(certs):
         _until_received(lambda: b.put("navrl/results", b"flush"), at_a, b"flush", "flush")
         assert outside.empty(), "a key outside navrl/** crossed the routers"
         print(f"\nACL: {tried} intruder inputs tried, 0 arrived, {tried} refused by the routers")
-        assert router_a.poll() is None and router_b.poll() is None
+        assert [r.poll() for r in routers.values()] == [None, None]
     finally:
         for s in sessions:
             s.close()
-        for r in (router_a, router_b):
-            r.send_signal(signal.SIGINT)
-    assert router_a.wait(timeout=20) == 0 and router_b.wait(timeout=20) == 0
+        codes = _stop(routers)
+    assert codes == {"a": 0, "b": 0}, codes
 
 
 def test_the_deploy_acl_file_is_what_transport_builds_for_the_fleet_hosts():
@@ -261,15 +279,6 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
                  **{f"{s}_private_key": str(certs / f"{h}.key") for s in ("listen", "connect")}}
              for h in (*FLEET, "intruder")}  # fmt: skip
     procs: dict[str, subprocess.Popen] = {}
-    procs["router_a"] = _start(
-        [sys.executable, str(ZENOH_DIR / "zenoh_router.py"), str(ZENOH_DIR / "router_acl.json5"),
-         "--cfg", f"listen/endpoints:{json.dumps([ep_a])}",
-         "--cfg", f"transport/link/tls:{json.dumps({**files['hosta'], 'enable_mtls': True})}"],
-        "access control on",
-    )  # fmt: skip
-    procs["router_b"] = _start(
-        [sys.executable, "-c", ROUTER_B, str(certs), ep_b, ep_a], "listening"
-    )
     env = {**os.environ, "NAVRL_FLEET_KEY": KEY, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
 
     def spawn(name: str, host: str, args: list[str]) -> subprocess.Popen:
@@ -282,14 +291,24 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
                                        env=env, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
         return procs[name]
 
-    attacker = Attacker(
-        ep_b, tls={**files["intruder"], "enable_mtls": True}
-    )  # there before anyone, and throughout
     status: queue.Queue = queue.Queue()
-    watch = _client(certs, "hosta", ep_a)
-    subscribe(watch, "navrl/status/**", FleetAuth(KEY.encode(), "navrl", "status/acl"), status.put)
     run = tmp_path / "run"
+    attacker = watch = None
     try:
+        procs["router_a"] = _start(
+            [sys.executable, str(ZENOH_DIR / "zenoh_router.py"),
+             str(ZENOH_DIR / "router_acl.json5"), "--cfg", f"listen/endpoints:{json.dumps([ep_a])}",
+             "--cfg", f"transport/link/tls:{json.dumps({**files['hosta'], 'enable_mtls': True})}"],
+            "access control on",
+        )  # fmt: skip
+        procs["router_b"] = _start(
+            [sys.executable, "-c", ROUTER_B, str(certs), ep_b, ep_a], "listening"
+        )
+        # the intruder: there before anyone, and throughout
+        attacker = Attacker(ep_b, tls={**files["intruder"], "enable_mtls": True})
+        watch = _client(certs, "hosta", ep_a)
+        auth = FleetAuth(KEY.encode(), "navrl", "status/acl")
+        subscribe(watch, "navrl/status/**", auth, status.put)
         spawn("s0", "hosta", ["infer-server", "--id", "s0", "--checkpoint",
                               str(assets / "sft.safetensors"), "--connect", ep_a])  # fmt: skip
         for w in ("w0", "w1"):
@@ -330,16 +349,8 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
             [n for n in procs if n != "learner"]
         )
     finally:
-        attacker.close()
-        watch.close()
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        codes = {}
-        for n, p in procs.items():
-            try:
-                codes[n] = p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                codes[n] = "killed"
+        for closeable in (attacker, watch):
+            if closeable is not None:
+                closeable.close()
+        codes = _stop(procs)
     assert set(codes.values()) == {0}, codes
