@@ -105,8 +105,9 @@ class Supervised:
         )  # fmt: skip
         watcher.join(timeout=60)
         self.session = opened[0] if opened else None
-        assert up.returncode == 0, up.stderr
-        assert self.session is not None, "the watch could not connect to the fleet's router"
+        if up.returncode or self.session is None:
+            self.down()  # whatever did start
+            raise AssertionError(f"navrl up: {up.returncode}, {up.stderr}; watch {self.session}")
 
     def ctl(self, *args: str) -> str:
         conf = str(self.run / "supervisord.conf")
