@@ -449,7 +449,10 @@ def _cmd_router(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     listen = args.listen or list(cfg.transport.listen) or ["tcp/127.0.0.1:7447"]
-    with open_session(cfg.transport, mode="router", listen=listen, connect=args.connect):
+    acl = cfg.transport.acl_common_names
+    with open_session(
+        cfg.transport, mode="router", listen=listen, connect=args.connect, acl_common_names=acl
+    ):
         print(f"navrl router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
         stop.wait()
     return 0

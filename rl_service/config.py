@@ -132,9 +132,22 @@ class TransportConfig(Section):
         True, "unitless", "Mutual TLS: a listener refuses a peer without a certificate of "
         "tls_root_ca, and a client presents its own.",
     )  # fmt: skip
+    acl_common_names: tuple[str, ...] = param(  # unitless
+        (), "unitless", "Router only: zenoh access control, default deny; the fleet's keys "
+        "(<namespace>/**) only over links whose TLS certificate common name is one of these "
+        "hosts (deploy/zenoh/router_acl.json5); () = off. Needs tls_mutual.",
+    )  # fmt: skip
 
     def _check(self) -> None:
         require(self, "announce_every_s", "<", "member_timeout_s")
+        if self.acl_common_names and not (self.tls_mutual and self.tls_certificate):
+            raise ConfigError(
+                "acl_common_names",
+                "expected mutual TLS (tls_mutual true, tls_certificate set): access control "
+                f"matches peers by their certificate's name, got {list(self.acl_common_names)} "
+                f"with tls_mutual {self.tls_mutual} and tls_certificate "
+                f"{self.tls_certificate!r}",
+            )
         if bool(self.tls_certificate) != bool(self.tls_private_key):
             raise ConfigError(
                 "tls_private_key",

@@ -327,6 +327,12 @@ def _error(overrides: object) -> str:
             {"sim.max_steps": 200},
             "rewards.vln.t0: expected a value == sim.max_steps (200), got 300",
         ),
+        (
+            {"transport.acl_common_names": ["hosta"]},
+            "transport.acl_common_names: expected mutual TLS (tls_mutual true, tls_certificate "
+            "set): access control matches peers by their certificate's name, got ['hosta'] with "
+            "tls_mutual True and tls_certificate ''",
+        ),
         # Malformed overrides.
         (["learner.grpo.lr"], "overrides: expected 'dotted.key=value', got 'learner.grpo.lr'"),
         (["learner.grpo.lr=[1,"], "learner.grpo.lr: expected a YAML value after '=', got '[1,'"),

@@ -48,6 +48,10 @@ transport:  # Zenoh session settings.
   # Mutual TLS: a listener refuses a peer without a certificate of tls_root_ca, and a client
   # presents its own.
   tls_mutual: true  # unitless
+  # Router only: zenoh access control, default deny; the fleet's keys (<namespace>/**) only
+  # over links whose TLS certificate common name is one of these hosts
+  # (deploy/zenoh/router_acl.json5); () = off. Needs tls_mutual.
+  acl_common_names: []  # unitless
 
 tokens:  # The 5-token decision interface.
   # Pointing-grid rows H_g; the paper gives no value.
