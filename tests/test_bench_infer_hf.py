@@ -66,6 +66,8 @@ def test_bench_infer_hf_tiny_json(report):
     for b in ("1", "2"):
         row = hf["batches"][b]
         assert row["decisions_per_s"] > 0 and row["timed_calls"] >= 1 and row["cpu_share"] > 0
+        assert set(row["ms_last_call_by_phase"]) == {"vision", "context", "decode"}
+        assert all(v > 0 for v in row["ms_last_call_by_phase"].values())
         assert 0 < row["fraction_of_matmul"] <= 1
         assert row["achieved_flops_per_s"] == pytest.approx(
             row["decisions_per_s"] * hf["flops_per_decision"]

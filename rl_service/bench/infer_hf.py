@@ -260,15 +260,25 @@ def bench_model(
         feats = policy.encode_frames(hist.to(torch.uint8))  # [T, P, D]
     history = {s: feats[i] for i, s in enumerate(needed) if s != step}
 
+    phases = {"vision": 0.0, "context": 0.0, "decode": 0.0}  # seconds of the last call
+
     def decision(new: torch.Tensor) -> Callable[[], None]:
         def run() -> None:
             with torch.no_grad():
+                t0 = time.perf_counter()
                 newest = policy.encode_frames(new)  # [B, P, D]
+                _sync(dev)
+                t1 = time.perf_counter()
                 inputs = [
                     EpisodeInput(instruction, {**history, step: newest[i]}, step)
                     for i in range(new.shape[0])
                 ]
-                policy.sample(policy.context(inputs), n_tokens, greedy=True)
+                ctx = policy.context(inputs)
+                _sync(dev)
+                t2 = time.perf_counter()
+                policy.sample(ctx, n_tokens, greedy=True)
+                _sync(dev)
+                phases.update(vision=t1 - t0, context=t2 - t1, decode=time.perf_counter() - t2)
 
         return run
 
@@ -324,6 +334,9 @@ def bench_model(
             "warmup": warm or b == 1,
             "achieved_flops_per_s": b * flops / t,
             "fraction_of_matmul": b * flops / t / rate,
+            # The last timed call's split: vision tower on the newest frames; the contexts
+            # (history compression, embedding); prefill and the 5-token decode.
+            "ms_last_call_by_phase": {k: 1e3 * v for k, v in phases.items()},
         }
         if server:
             call = server_call(policy, instruction, history, step, frames(b))
