@@ -109,6 +109,7 @@ class Program(NamedTuple):
     priority: int
     autorestart: str  # supervisord's: true, false or unexpected
     role: str = ""  # of fleet.roles ("" for a program not of a fleet)
+    startsecs: int | None = None  # s: its own supervisord startsecs (None: the fleet's)
 
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "deploy" / "supervisor"
@@ -121,6 +122,10 @@ LEARNER_RUN_FILES = ("learner_state.json", "epoch.json")
 _MISREAD = re.compile(r"[\n\r\x00]|\s[;#]")  # what supervisord's ini parser would misread
 _RUN_ID = re.compile(r"[0-9A-Za-z_.-]{1,64}")  # also a log folder's name (messages' _RUN_ID)
 SERVING_ROLES = ("infer", "workers")  # roles that need the learner's run id and key
+# s: the learner's own startsecs. Its start-up is judged by its start line and its crashes
+# before it (wait_running) instead: a short run may finish within fleet.startsecs, and an
+# exit within startsecs, even 0, is a failed start to supervisord (restarted, then FATAL).
+LEARNER_STARTSECS = 1
 # what each role's log says once its start-up is over (rl_service.startlog; the router's own)
 START_MARK = {
     "router": "navrl router listening on",
@@ -298,7 +303,11 @@ def fleet_programs(
         learner += ["--checkpoint", sft, "--pool", str(Path(f.pool).resolve()), *conn]
         if iterations is not None:
             learner += ["--iterations", str(iterations)]
-        progs.append(Program(f"{pre}learner", learner, 30, "unexpected", "learner"))
+        # LEARNER_STARTSECS: a tiny run can end (exit 0) within fleet.startsecs, which
+        # supervisord would count as a failed start and restart (a new epoch each time)
+        progs.append(
+            Program(f"{pre}learner", learner, 30, "unexpected", "learner", LEARNER_STARTSECS)
+        )
     return progs
 
 
@@ -334,7 +343,7 @@ def render_programs(
             environment='MUJOCO_GL="egl",PYTHONUNBUFFERED="1"',
             autorestart=p.autorestart,
             priority=p.priority,
-            startsecs=int(startsecs),
+            startsecs=int(startsecs if p.startsecs is None else p.startsecs),
             startretries=int(startretries),
             logs=logdir,
         )
@@ -513,6 +522,16 @@ def _fatal(info: dict, startsecs: int, startretries: int) -> FleetError:
     )
 
 
+def _crash_loop(info: dict, crashes: int) -> FleetError:
+    """The error naming a program that kept crashing before its start line (not FATAL)."""
+    log = info.get("stdout_logfile") or ""
+    said = "\n".join("    " + x for x in _last_lines(log)) or "    (its log is empty)"
+    return FleetError(
+        f"{info['name']} crashed {crashes} times before its start line (supervisord restarts "
+        f"it, as it ran longer than its startsecs); the last lines of {log}:\n{said}"
+    )
+
+
 def _started(info: dict) -> bool:
     """RUNNING, or EXITED with status 0 (a learner done with its iterations)."""
     state = info.get("statename")
@@ -538,13 +557,15 @@ def wait_running(
     With ``ready`` (program name -> text), a program counts once its log's last start has
     also written that text (its start line: a start-up that outlasts ``startsecs`` is not
     over when supervisord calls it RUNNING, and a crash in it is a restart, not a failed
-    start). Waits at most ``timeout_s``, by default as long as supervisord can take to give
-    a program up (each of ``startretries + 1`` starts lasts up to ``startsecs``, the n-th
-    retry waits n s).
+    start), and one that crashed more than ``startretries`` times without writing it fails
+    the wait as FATAL would. Waits at most ``timeout_s``, by default as long as supervisord
+    can take to give a program up (each of ``startretries + 1`` starts lasts up to
+    ``startsecs``, the n-th retry waits n s).
 
     Raises:
-        FleetError: A program went FATAL (naming it, with its log's last lines), or some
-            are still not running (or silent) after that time.
+        FleetError: A program went FATAL or kept crashing before its start line (naming it,
+            with its log's last lines), or some are still not running (or silent) after
+            that time.
     """
     run = Path(run_dir).resolve()
     if timeout_s is None:
@@ -559,9 +580,14 @@ def wait_running(
         except FleetError:  # supervisord's socket not up yet
             time.sleep(poll_s)
             continue
+        crashed = _crashes(run) if ready else {}
         for name in names:
-            if states.get(name, {}).get("statename") == "FATAL":
-                raise _fatal(states[name], startsecs, startretries)
+            info = states.get(name, {})
+            if info.get("statename") == "FATAL":
+                raise _fatal(info, startsecs, startretries)
+            silent = name in ready and not _said(info.get("stdout_logfile", ""), ready[name])
+            if silent and crashed.get(name, 0) > startretries:  # a crash loop in its start-up
+                raise _crash_loop(info, crashed[name])
         pending = [
             n for n in names
             if not _started(info := states.get(n, {}))

@@ -150,6 +150,7 @@ def test_all_roles_by_default_with_plain_names(assets, tmp_path):
     assert _arg(by["worker1"], "--id") == ["worker1"] and _arg(by["learner"], "--id") == [
         "learner0"
     ]
+    assert [p.startsecs for p in progs] == [None, None, None, None, 1]  # the learner's own
 
 
 def test_a_host_runs_only_its_roles_with_prefixed_names_and_ids(assets, tmp_path):
@@ -425,18 +426,22 @@ def test_status_shows_a_fatal_program_with_its_last_error(short_dir, capsys):
 def test_up_waits_for_start_lines_not_just_startsecs(short_dir):
     run = short_dir / "run"
     ready = "import time; print('navrl x w0: started (pid 1)', flush=True); time.sleep(600)"
+    silent = "import time; time.sleep(600)"  # RUNNING after 1 s, but never says it started
     slow = "import sys, time; time.sleep(1.5); sys.exit('crashed while loading, after startsecs')"
     progs = [
         Program("ready", [sys.executable, "-c", ready], 1, "true"),
-        Program("slow", [sys.executable, "-c", slow], 2, "true"),
+        Program("silent", [sys.executable, "-c", silent], 2, "true"),
+        Program("slow", [sys.executable, "-c", slow], 3, "true"),
     ]
     start_programs(run, progs, "NAVRL_FLEET_KEY", KEY, startsecs=1, startretries=0)
-    marks = {"ready": ": started (", "slow": ": started ("}
+    marks = {n: ": started (" for n in ("ready", "silent", "slow")}
     wait_running(run, ["ready"], startsecs=1, startretries=0, ready=marks, timeout_s=30)
-    with pytest.raises(FleetError) as info:  # RUNNING after 1 s, restarted after each crash
-        wait_running(run, ["ready", "slow"], startsecs=1, startretries=0, ready=marks, timeout_s=4)
+    with pytest.raises(FleetError) as info:
+        wait_running(
+            run, ["ready", "silent"], startsecs=1, startretries=0, ready=marks, timeout_s=4
+        )
     said = str(info.value)
-    assert "not started after 4 s: slow" in said and "(no start line yet)" in said
+    assert "not started after 4 s: silent RUNNING (no start line yet)" in said, said
     assert "ready RUNNING" not in said  # it wrote its start line
     sup_log, deadline = run / "logs" / "supervisord.log", time.monotonic() + 60
     while "exited: slow (exit status 1; not expected)" not in sup_log.read_text():
@@ -491,3 +496,34 @@ def test_two_hosts_on_loopback_run_an_iteration_on_host_b_workers(assets, short_
                 down(run, timeout_s=30)
             except (FleetError, FileNotFoundError):
                 pass
+
+
+def test_a_learner_done_within_startsecs_exits_and_a_start_up_crash_loop_fails(short_dir):
+    # a run shorter than fleet.startsecs (10 s): with the fleet's startsecs supervisord calls
+    # its exit 0 a failed start (FATAL here, with no retry); with the learner's own 1 s, EXITED
+    done = "import time; print('navrl learner l0: started (pid 1)', flush=True); time.sleep(1.5)"
+    crash = "import sys, time; time.sleep(1.2); sys.exit('pool: 1 distinct scenes')"
+    marks = {n: ": started (" for n in ("short", "learner", "crashy")}
+    run = short_dir / "a"
+    progs = [
+        Program("short", [sys.executable, "-c", done], 1, "unexpected"),
+        Program("learner", [sys.executable, "-c", done], 1, "unexpected", "learner", 1),
+    ]
+    start_programs(run, progs, "NAVRL_FLEET_KEY", KEY, startsecs=10, startretries=0)
+    wait_running(run, ["learner"], startsecs=10, startretries=0, ready=marks, timeout_s=60)
+    deadline = time.monotonic() + 30
+    while learner_state(run) == "RUNNING" and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert learner_state(run) == "EXITED"  # done: not restarted
+    with pytest.raises(FleetError, match="short went FATAL: it exited within startsecs"):
+        wait_running(run, ["short"], startsecs=10, startretries=0, ready=marks, timeout_s=60)
+    down(run)
+    run = short_dir / "b"  # crashes after its 1 s, before any start line: restarted for ever
+    crashy = Program("crashy", [sys.executable, "-c", crash], 1, "unexpected", "learner", 1)
+    start_programs(run, [crashy], "NAVRL_FLEET_KEY", KEY, startsecs=10, startretries=1)
+    with pytest.raises(FleetError) as info:
+        wait_running(run, ["crashy"], startsecs=10, startretries=1, ready=marks, timeout_s=60)
+    said = str(info.value)
+    assert "crashy crashed 2 times before its start line" in said, said
+    assert said.count("pool: 1 distinct scenes") >= 2
+    down(run)
