@@ -6,6 +6,11 @@ policy on val-unseen, run ``learner.iterations`` GRPO iterations with the distri
 service under supervisord (router, inference server, simulator workers, learner), evaluate
 the RL policy, print the curve and the before / after table, stop the fleet.
 
+With ``policy.backend: hf`` the same stages train a Hugging Face Qwen-VL: the checkpoints are
+folders (``sft/``, ``policy_latest/``; :func:`rl_service.policy.save_any`), and with
+``policy.hf.tiny: true`` a missing ``policy.hf.path`` is first filled with a tiny random
+Qwen3-VL (``deploy/configs/quickstart_hf_tiny.yaml``).
+
 Offers:
     run_quickstart.
 """
