@@ -99,6 +99,7 @@ def test_server_path_times_the_inference_service(tiny_policy):
     for b in ("1", "3"):
         assert out["batches"][b]["server_decisions_per_s"] > 0
         assert out["batches"][b]["server_timed_calls"] >= 1
+        assert out["batches"][b]["server_cpu_share"] > 0
 
 
 def test_cli_bench_infer_options():

@@ -340,7 +340,9 @@ def bench_model(
         }
         if server:
             call = server_call(policy, instruction, history, step, frames(b))
-            ts, reps_s, _ = _timed(call, dev, min_time, warmup=b == 1 or warm)
-            row.update(server_decisions_per_s=b / ts, server_timed_calls=reps_s)
+            ts, reps_s, share_s = _timed(call, dev, min_time, warmup=b == 1 or warm)
+            row.update(
+                server_decisions_per_s=b / ts, server_timed_calls=reps_s, server_cpu_share=share_s
+            )
         report["batches"][str(b)] = row
     return report
