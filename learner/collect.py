@@ -488,12 +488,12 @@ def collect_parallel(
 
 def _actor_from(cfg: NavrlConfig, checkpoint: str | Path, tokenizer: str | Path, seed: int):
     from learner.sft import dagger_actor
-    from rl_service.policy import load_policy
+    from rl_service.policy import load_any
     from rl_service.rvq import RVQTokenizer
 
     s, inf = cfg.learner.sft, cfg.inference
     return dagger_actor(
-        load_policy(checkpoint),
+        load_any(checkpoint, cfg),  # either backend's checkpoint
         RVQTokenizer.load(tokenizer),
         seed=seed,
         greedy=s.dagger_greedy,

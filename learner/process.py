@@ -88,17 +88,18 @@ class LearnerArgs:
     iterations: int | None = None
 
 
-def start_epoch(run: Path, state: dict | None) -> tuple[str, int]:
+def start_epoch(run: Path, state: dict | None, hint: str = "") -> tuple[str, int]:
     """The run id and this start's epoch, written to ``epoch.json`` before it is used.
 
-    The run id is the state's (or ``epoch.json``'s), a new random one for a new run; the
-    epoch is one more than the last start's (0 for the first). Written atomically before
-    any weights are published, so no two starts of a run publish under one epoch, also
-    when one was killed before its first checkpoint.
+    The run id is the state's (or ``epoch.json``'s); for a new run ``hint`` (the fleet's
+    ``transport.run_id``, which ``navrl up`` sets, so weights and envelopes name one run),
+    else a new random one. The epoch is one more than the last start's (0 for the first).
+    Written atomically before any weights are published, so no two starts of a run publish
+    under one epoch, also when one was killed before its first checkpoint.
     """
     path = run / EPOCH_FILE
     last = json.loads(path.read_text()) if path.is_file() else {}
-    run_id = (state or {}).get("run_id") or last.get("run_id") or uuid.uuid4().hex
+    run_id = (state or {}).get("run_id") or last.get("run_id") or hint or uuid.uuid4().hex
     previous = [e for e in (last.get("epoch"), (state or {}).get("epoch")) if e is not None]
     epoch = max(previous) + 1 if previous else 0
     atomic_write(path, json.dumps({"run_id": run_id, "epoch": epoch}).encode())
@@ -440,7 +441,8 @@ def main(
     auth = FleetAuth.from_config(cfg.transport, f"{ROLE_LEARNER}/{args.learner_id}")
     connect = args.connect or cfg.transport.connect
     metrics_file = run / "metrics.jsonl"
-    run_id, epoch = start_epoch(run, state)  # on disk before any weights of this epoch go out
+    # on disk before any weights of this epoch go out
+    run_id, epoch = start_epoch(run, state, cfg.transport.run_id)
     print(
         f"navrl learner: run {run_id} epoch {epoch}, from iteration {start_it} version {version}",
         file=sys.stderr,

@@ -54,7 +54,12 @@ __all__ = [
 
 _SCALAR_STATS = ("loss", "surrogate", "kl", "clip_fraction", "ratio_mean")  # of GRPOStats
 _GROUP_STATS = ("logprob", "kl", "clip_fraction")  # GRPOStats.by_group, per token group
-STAT_KEYS = (*_SCALAR_STATS, *(f"{k}/{g}" for g in TOKEN_GROUPS for k in _GROUP_STATS))
+STAT_KEYS = (
+    *_SCALAR_STATS,
+    *(f"{k}/{g}" for g in TOKEN_GROUPS for k in _GROUP_STATS),
+    "share",  # the episodes' summed shares: ~1 with inverse-inclusion weights, not exactly
+)
+_LOSS_TERMS = ("loss", "surrogate")  # sums over the batch; every other statistic is a mean
 
 
 class GRPOTrainer:
@@ -208,6 +213,7 @@ class GRPOTrainer:
                 loss, st = self._episode_loss(r, steps, w, credit, a, norm)
                 loss.backward()
                 share = float((w[:, None] * credit[steps]).sum()) / max(norm, 1e-12)
+                stats_acc["share"].append(share)
                 for k in _SCALAR_STATS:
                     stats_acc[k].append(st.loss if k == "loss" else share * getattr(st, k))
                 for g, d in st.by_group.items():
@@ -223,6 +229,10 @@ class GRPOTrainer:
                 n, q = self.ranks.sum([noise.n, noise.q])
                 noise.merge(int(n), float(q), _flat_grad(params) * len(groups))
             sums = self._sums(stats_acc)
+            total_share = sums.pop("share", 0.0)
+            for k in sums:  # a mean is normalised by the shares it was weighted with
+                if k not in _LOSS_TERMS:
+                    sums[k] /= max(total_share, 1e-12)
             norm_g = torch.nn.utils.clip_grad_norm_(
                 self.policy.model.parameters(), self.cfg.max_grad_norm
             )

@@ -98,7 +98,7 @@ def _evaluate(
     """One arm's records in one mode (``greedy`` or ``sample<k>``), from disk if done."""
     from learner.agent import PolicyAgent
     from learner.evaluate import evaluate, run_families, write_report
-    from rl_service.policy import load_policy
+    from rl_service.policy import load_any
     from rl_service.rvq import RVQTokenizer
 
     folder = out / "eval" / arm / mode
@@ -110,7 +110,7 @@ def _evaluate(
 
     def make_agent():
         return PolicyAgent(
-            load_policy(checkpoint),
+            load_any(checkpoint, cfg),
             RVQTokenizer.load(tokenizer),
             greedy=not sample,
             seed=seed,

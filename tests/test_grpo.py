@@ -370,3 +370,36 @@ def test_advantage_norm_and_placebo_permute_within_groups():
             assert sorted(got) == pytest.approx(sorted(want))
         seen.add(tuple(np.round(p[1], 6)))
     assert len(seen) > 5  # permuted at random, not one fixed pattern
+
+
+def test_mean_statistics_are_normalised_by_the_kept_decisions_shares(monkeypatch):
+    """With inverse-inclusion weights the kept decisions' shares sum to ~1, not 1, when
+    decisions carry different numbers of credited tokens (stops): a policy that did not
+    change still reports a mean ratio of 1 and no clipping (it read 0.926 before)."""
+    from learner.trainer import GRPOTrainer
+    from rl_service.config import load_config
+    from rl_service.policy import NavVLM, TorchPolicy
+    from rl_service.tokens import Vocabulary
+
+    cfg = load_config(None, ["learner.grpo.decisions_per_episode=4"])
+    vocab = Vocabulary.from_config(cfg.tokens)
+
+    def tiny():
+        torch.manual_seed(0)
+        return TorchPolicy(NavVLM.from_preset("tiny", vocab.size).eval(), vocab, cfg.history)
+
+    results = _rollouts(tiny(), 1.0, seeds=(0, 1, 2), t=10)  # 10 steps, 4 kept: weights > 1
+    import learner.trainer as trainer_mod
+
+    credit_of = trainer_mod.token_credit
+
+    def uneven(tokens, stop_tokens, stop_mask):  # as if decisions 1, 4, 5 were stops
+        credit = credit_of(tokens, stop_tokens, stop_mask).copy()
+        credit[[1, 4, 5], 2:] = 0
+        return credit
+
+    monkeypatch.setattr(trainer_mod, "token_credit", uneven)
+    stats = GRPOTrainer(tiny(), tiny(), cfg.learner.grpo).update(results)
+    assert stats["ratio_mean"] == pytest.approx(1.0, abs=1e-5)
+    assert stats["clip_fraction"] == pytest.approx(0.0, abs=1e-9)
+    assert "share" not in stats

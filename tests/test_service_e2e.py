@@ -523,10 +523,18 @@ def test_navrl_up_runs_one_iteration_and_down_stops_cleanly(assets, tmp_path):
         for program in ("router", "infer0", "worker0", "worker1", "learner"):
             assert f"[program:{program}]" in conf
         assert "autorestart=true" in conf and "stopsignal=INT" in conf
-        watch = StatusWatch(ep)
-        rec = watch.wait(lambda r: r.role == "learner" and r.metrics.get("iteration") == 1, 150)
-        watch.close()
-        assert rec.metrics["episodes"] == 4
+        # up returns once every program has started; a 1-iteration learner may be done by
+        # then (its status record gone by), so its rows are read from the run folder
+        metrics = run / "metrics.jsonl"
+        deadline = time.monotonic() + 150
+        while not (metrics.is_file() and metrics.read_text().strip()):
+            assert time.monotonic() < deadline, "no metrics row within 150 s"
+            time.sleep(0.5)
+        rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+        assert [r["iteration"] for r in rows] == [1] and rows[0]["episodes"] == 4
+        # the weights name the run id navrl up gave every program
+        epoch = json.loads((run / "epoch.json").read_text())
+        assert epoch["run_id"] == (run / "run_id").read_text().strip()
     finally:
         down = subprocess.run(
             [sys.executable, "-m", "rl_service.cli", "down", str(run)],

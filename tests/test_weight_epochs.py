@@ -107,6 +107,10 @@ def test_start_epoch_makes_a_run_id_once_and_counts_starts(tmp_path):
     other = tmp_path / "other"
     other.mkdir()
     assert start_epoch(other, None)[0] != run_id  # a new run folder is a new run
+    fleet = tmp_path / "fleet"
+    fleet.mkdir()
+    assert start_epoch(fleet, None, "upsid") == ("upsid", 0)  # navrl up's transport.run_id
+    assert start_epoch(fleet, None, "other") == ("upsid", 1)  # the run keeps its id
 
 
 def test_replies_name_the_run_and_epoch_of_the_weights_that_made_them(policy):

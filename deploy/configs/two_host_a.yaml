@@ -25,3 +25,5 @@ transport:
   tls_root_ca: deploy/certs/ca.pem
   tls_certificate: deploy/certs/hosta.pem
   tls_private_key: deploy/certs/hosta.key
+  # the router forwards the fleet's keys only over links of these certificate names
+  acl_common_names: [hosta, hostb]

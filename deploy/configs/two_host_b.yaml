@@ -23,3 +23,5 @@ transport:
   tls_root_ca: deploy/certs/ca.pem
   tls_certificate: deploy/certs/hostb.pem
   tls_private_key: deploy/certs/hostb.key
+  # the router forwards the fleet's keys only over links of these certificate names
+  acl_common_names: [hosta, hostb]
