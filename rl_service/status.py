@@ -197,7 +197,8 @@ def run_figures(run: str | Path) -> dict:
 
     Each plot has the iteration (integer ticks) on x and a labelled y axis; success rates
     are on [0, 1]. Reward and success show the mean over the iteration's rollouts (black)
-    and one line per task family, every family of the run on both plots, each in its own
+    and one line per task family, all three on both plots (one the run never rolled is
+    labelled "no rollouts"; a family found in the metrics beyond them too), each in its own
     colour everywhere; KL shows one line per token group. An iteration without a value
     (no rollouts of that family, or no record) is a gap in its line, not a line across it.
     ``grad_snr`` is the signal-to-noise ratio of each update's policy gradient
@@ -213,7 +214,7 @@ def run_figures(run: str | Path) -> dict:
     run = Path(run)
     its, rows = _by_iteration(read_metrics(run))
     found = {k.split("/", 1)[1] for r in rows for k in r if k.startswith(("reward_mean/", "sr/"))}
-    families = [f for f in FAMILIES if f in found] + sorted(found - set(FAMILIES))
+    families = list(FAMILIES) + sorted(found - set(FAMILIES))  # all three, rolled or not
     figures = {}
     for name, (prefix, ylabel, subs, total) in CURVES.items():
         if not any(prefix in r for r in rows):  # runs before the gradient noise metrics

@@ -72,7 +72,7 @@ def test_plots_label_their_axes_use_integer_ticks_and_keep_every_family(tmp_path
         assert "fraction" in success.get_ylabel()
         for name in ("reward", "success"):  # both families on both plots, gaps as NaN
             lines = {ln.get_label(): list(ln.get_ydata()) for ln in figs[name].axes[0].lines}
-            assert list(lines)[:3] == ["all families", "vln", "tracking"]
+            assert list(lines)[:4] == ["all families", "vln", "objectnav (no rollouts)", "tracking"]
             assert len(lines["vln"]) == 4 and all(math.isnan(y) for y in lines["vln"][2:])
             assert math.isnan(lines["tracking"][1]) and math.isnan(lines["tracking"][2])
         kl = {ln.get_label() for ln in figs["kl"].axes[0].lines}
@@ -97,7 +97,15 @@ def test_a_family_with_no_value_on_one_plot_is_still_in_its_legend(tmp_path):
     figs = run_figures(tmp_path)
     try:
         labels = [ln.get_label() for ln in figs["success"].axes[0].lines]
-        assert labels == ["all families", "vln", "objectnav (no rollouts)"]
+        # every family on every plot, also one the run never rolled
+        assert labels == [
+            "all families",
+            "vln",
+            "objectnav (no rollouts)",
+            "tracking (no rollouts)",
+        ]
+        labels = [ln.get_label() for ln in figs["reward"].axes[0].lines]
+        assert labels == ["all families", "vln", "objectnav", "tracking (no rollouts)"]
     finally:
         for fig in figs.values():
             plt.close(fig)
