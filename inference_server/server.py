@@ -25,6 +25,7 @@ import collections
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -164,7 +165,12 @@ def _serve(
     """The session and the batch loop of :func:`main`, until ``stop`` is set."""
     keys = Keys(cfg.transport.namespace)
     connect = args.connect or cfg.transport.connect
-    learners = Membership(keys, ROLE_LEARNER, cfg.transport.member_timeout_s)
+    learners = Membership(
+        keys,
+        ROLE_LEARNER,
+        cfg.transport.member_timeout_s,
+        log=lambda line: print(f"navrl infer-server {args.server_id}: {line}", file=sys.stderr),
+    )
 
     def on_query(q) -> None:  # opened here, so only verified requests are queued
         try:

@@ -202,8 +202,12 @@ class _Fleet:
         self.current, self.republish = current, republish
         self.results: queue.Queue = queue.Queue()  # (message class, opened) from the fleet
         timeout = cfg.transport.member_timeout_s
-        self.workers = Membership(keys, ROLE_SIM_WORKER, timeout)
-        self.servers = Membership(keys, ROLE_INFER, timeout)
+
+        def log(line: str) -> None:
+            print(f"navrl learner: {line}", file=sys.stderr, flush=True)
+
+        self.workers = Membership(keys, ROLE_SIM_WORKER, timeout, log=log)
+        self.servers = Membership(keys, ROLE_INFER, timeout, log=log)
         self.vocab = Vocabulary.from_config(cfg.tokens)
         self.image_hw = (cfg.sim.image_height, cfg.sim.image_width)
         self.max_steps = cfg.sim.max_steps

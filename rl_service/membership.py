@@ -45,12 +45,21 @@ class Membership:
         role: The role watched.
         timeout_s: An announcement older than this no longer counts, seconds.
         clock: Seconds of a monotonic clock.
+        log: Called with one line per change seen by :meth:`members` (``"sim_worker w0
+            joined"``, ``"sim_worker w0 left"``): the process's log of its joins.
     """
 
     def __init__(
-        self, keys: Keys, role: str, timeout_s: float, clock: Callable[[], float] = time.monotonic
+        self,
+        keys: Keys,
+        role: str,
+        timeout_s: float,
+        clock: Callable[[], float] = time.monotonic,
+        log: Callable[[str], None] | None = None,
     ) -> None:
         self.keys, self.role, self.timeout_s, self.clock = keys, role, timeout_s, clock
+        self.log = log
+        self._seen: set[str] = set()  # the members of the last call, for log
         self._tokens: dict[str, float] = {}  # process id -> when its token appeared
         self._announced: dict[str, tuple[Announcement, float]] = {}  # id -> (last, arrival)
         self._boot: dict[str, int] = {}  # id -> boot of the envelope of its last announcement
@@ -117,13 +126,21 @@ class Membership:
         """Processes with a live token and a fresh announcement since it appeared."""
         now = self.clock()
         with self._lock:
-            return {
+            live = {
                 pid
                 for pid, since in self._tokens.items()
                 if pid in self._announced
                 and self._announced[pid][1] >= since
                 and now - self._announced[pid][1] <= self.timeout_s
             }
+            joined, left = sorted(live - self._seen), sorted(self._seen - live)
+            self._seen = live
+        if self.log is not None:
+            for pid in joined:
+                self.log(f"{self.role} {pid} joined")
+            for pid in left:
+                self.log(f"{self.role} {pid} left")
+        return live
 
     def generations(self) -> dict[str, int]:
         """Each member's generation: it changes when the member restarts (token or boot)."""

@@ -283,7 +283,12 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
     make_sim = simulator_factory(cfg)
     sims = [make_sim()]
     jobs: queue.Queue = queue.Queue()  # opened envelopes only
-    servers = Membership(keys, ROLE_INFER, cfg.transport.member_timeout_s)
+    servers = Membership(
+        keys,
+        ROLE_INFER,
+        cfg.transport.member_timeout_s,
+        log=lambda line: print(f"navrl sim-worker {args.worker_id}: {line}", file=sys.stderr),
+    )
     stats = _Stats()
 
     connect = args.connect or cfg.transport.connect

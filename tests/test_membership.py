@@ -115,3 +115,17 @@ def test_over_zenoh_only_the_announcing_process_becomes_a_member(router, monkeyp
             time.sleep(0.05)
         assert m.members() == set()
         fake.undeclare()
+
+
+def test_joins_and_departures_are_logged_once_each():
+    clock, lines = Clock(), []
+    m = Membership(KEYS, ROLE_SIM_WORKER, timeout_s=5.0, clock=clock, log=lines.append)
+    m.on_token("w0", True)
+    m.members()
+    assert lines == []  # a token alone: no join
+    m.on_announcement(_ann("w0"))
+    m.members(), m.members()
+    assert lines == ["sim_worker w0 joined"]
+    clock.t += 5.1  # announcements stopped
+    m.members(), m.members()
+    assert lines == ["sim_worker w0 joined", "sim_worker w0 left"]
