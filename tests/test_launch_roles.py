@@ -387,7 +387,11 @@ def test_workers_without_a_router_go_fatal_and_up_shows_their_error(assets, shor
     )
     assert main(["up", str(conf)]) == 2
     err = capsys.readouterr().err
-    assert "navrl: error: hb-worker0 went FATAL: it exited within startsecs (4 s) 2 times" in err
+    # FATAL (supervisord gave up), or seen crashing before up waited that long: timing decides
+    assert (
+        "navrl: error: hb-worker0 went FATAL: it exited within startsecs (4 s) 2 times" in err
+        or "navrl: error: hb-worker0 crashed 2 times before its start line" in err
+    ), err
     assert f"no zenoh router at tcp/127.0.0.1:{port} after 2 s" in err  # its log's last lines
     assert not (run / "supervisor.sock").exists() or fleet_report(run) == ""  # stopped again
     log = (log_dir(run, "fromhosta") / "hb-worker0.log").read_text()

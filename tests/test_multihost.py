@@ -373,9 +373,13 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
     assert cut_row["redispatches"] >= 1, cut_row
     state = json.loads((run_a / "learner_state.json").read_text())
     assert state["quarantined"] == [] and state["iteration"] == len(rows)
-    results = watch.select(is_("result"))
+    # every group member of every iteration whose jobs the watcher saw came back (on an idle
+    # machine the learner runs a few iterations before the watcher is up)
+    first = min(r["iteration"] for r in watch.select(is_("job")))  # wire iteration, 0-based
+    assert first <= cut_it, (first, cut_it)
+    results = [r for r in watch.select(is_("result")) if r["iteration"] >= first]
     accepted = {(r["job_id"], r["group_index"]) for r in results}
-    assert len(accepted) >= 4 * len(rows)  # every group member of every iteration came back
+    assert len(accepted) >= 4 * (len(rows) - first), (first, len(rows), len(accepted))
     # --- the numbers -----------------------------------------------------------------------
     ms = {h: sorted(1000 * x for x in v["rtt_s"]) for h, v in rtt.items()}
     hop = statistics.median(ms["b"]) - statistics.median(ms["a"])  # B's router and the link
