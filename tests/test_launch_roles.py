@@ -459,6 +459,7 @@ def test_up_waits_for_start_lines_not_just_startsecs(short_dir):
     down(run)
 
 
+@pytest.mark.slow  # tests/test_multihost.py runs the same split in namespaces by default
 @pytest.mark.usefixtures("key_env")
 def test_two_hosts_on_loopback_run_an_iteration_on_host_b_workers(assets, short_dir):
     """Host A (router, inference server, learner) and host B (its router joined to A's, two
