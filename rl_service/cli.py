@@ -453,7 +453,14 @@ def _cmd_router(args: argparse.Namespace) -> int:
     with open_session(
         cfg.transport, mode="router", listen=listen, connect=args.connect, acl_common_names=acl
     ):
-        print(f"navrl router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
+        joined = f", connecting to {', '.join(args.connect)}" if args.connect else ""
+        acl_on = f", access control for {', '.join(acl)}" if acl else ""
+        print(
+            f"navrl router listening on {', '.join(listen)}{joined}{acl_on} (pid {os.getpid()}, "
+            f"namespace {cfg.transport.namespace})",
+            file=sys.stderr,
+            flush=True,
+        )
         stop.wait()
     return 0
 
