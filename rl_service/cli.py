@@ -1,7 +1,9 @@
 """The ``navrl`` command line: argument parsing only; each subcommand calls a typed entry point.
 
 ``navrl --help`` lists the subcommands (:data:`DESCRIPTION`, :data:`EPILOG`) and ``navrl CMD
---help`` their options; every option carries a help string (tests/test_cli_help.py).
+--help`` their options; every option carries a help string (tests/test_cli_help.py). What
+is checked before a command starts (argument types, input files, the router) is in
+:mod:`rl_service.cli_checks`.
 """
 
 from __future__ import annotations
@@ -10,12 +12,23 @@ import argparse
 import json
 import os
 import re
-import socket
-import struct
 import sys
-import time
 from pathlib import Path
 
+from rl_service.cli_checks import (
+    NEEDS_ROUTER,
+    ROUTER_WAIT_S,
+    SPLITS,
+    SUPERVISED_ROUTER_WAIT_S,
+    check_args,
+    endpoint_arg,
+    non_negative,
+    positive_int,
+    router_wait_s,
+    split_name,
+    task_list,
+    wait_for_router,
+)
 from rl_service.config import ConfigError, describe_config, load_config
 
 # What ``navrl --help`` says before and after the list of subcommands.
@@ -25,241 +38,6 @@ EPILOG = (
     "`navrl COMMAND --help` lists a command's options; `navrl quickstart` runs the whole "
     "pipeline on one machine; README.md shows every command in use."
 )
-
-SPLITS = ("train", "val_seen", "val_unseen")
-TASKS = ("vln", "objectnav", "tracking")
-
-# The ``format`` each navrl file names (the FORMAT of rl_service.policy.checkpoint,
-# rl_service.rvq, learner.data and learner.pool; tests/test_cli_errors.py keeps them equal),
-# so that a file given in the wrong place is named for what it is.
-FILE_KINDS = {
-    "navrl-policy-v1": "a policy checkpoint",
-    "navrl-rvq-v1": "a tokenizer",
-    "navrl-shard-v1": "an expert data shard",
-    "navrl-pool-v1": "an episode pool",
-}
-POLICY, TOKENIZER, POOL, DATA = "navrl-policy-v1", "navrl-rvq-v1", "navrl-pool-v1", "data"
-# A Hugging Face policy checkpoint is a folder whose navrl.json names this format; it is
-# accepted wherever a policy checkpoint is (rl_service.policy.hf_checkpoint.HF_FORMAT).
-HF_POLICY, HF_SIDECAR = "navrl-hf-policy-v1", "navrl.json"
-
-# The input files of each subcommand: (argument dest, what it must be). Checked before any
-# work starts, so a missing or misplaced file is one line, not a traceback minutes later.
-INPUTS = {
-    "collect": (("policy", POLICY), ("tokenizer", TOKENIZER)),
-    "fit-tokenizer": (("data", DATA),),
-    "sft": (("data", DATA), ("tokenizer", TOKENIZER), ("init", POLICY)),
-    "stop-prior": (("checkpoint", POLICY), ("data", DATA), ("tokenizer", TOKENIZER)),
-    "eval": (("checkpoint", POLICY), ("tokenizer", TOKENIZER)),
-    "sim-worker": (("tokenizer", TOKENIZER),),
-    "infer-server": (("checkpoint", POLICY),),
-    "learner": (("checkpoint", POLICY), ("pool", POOL)),
-    "pool": (("checkpoint", POLICY), ("tokenizer", TOKENIZER)),
-    "probe-grad": (("checkpoint", POLICY), ("tokenizer", TOKENIZER), ("pool", POOL)),
-    "trial": (("checkpoint", POLICY), ("tokenizer", TOKENIZER), ("pool", POOL)),
-}
-# Client processes that need a router before they can do anything.
-NEEDS_ROUTER = ("sim-worker", "infer-server", "learner")  # status waits in _cmd_status
-ROUTER_WAIT_S = 5.0  # s: a person at a terminal waits this long for the router
-SUPERVISED_ROUTER_WAIT_S = 60.0  # s: under supervisord the router starts beside its clients
-
-
-class UsageError(ValueError):
-    """A wrong argument, argument combination or input file (one line, exit status 2)."""
-
-
-def _positive_int(value: str) -> int:
-    """An integer >= 1 (episodes, scenes, workers, ...)."""
-    try:
-        n = int(value)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
-    return n
-
-
-def _non_negative(value: str) -> float:
-    """A number of seconds >= 0."""
-    try:
-        x = float(value)
-    except ValueError:
-        x = -1.0
-    if not x >= 0:
-        raise argparse.ArgumentTypeError(f"expected seconds >= 0, got {value!r}")
-    return x
-
-
-def _endpoint(value: str) -> str:
-    """A zenoh endpoint ``PROTO/ADDRESS``, e.g. ``tcp/127.0.0.1:7447``."""
-    if not re.fullmatch(r"[a-z0-9]+/\S+", value):
-        raise argparse.ArgumentTypeError(
-            f"expected a zenoh endpoint like tcp/127.0.0.1:7447, got {value!r}"
-        )
-    return value
-
-
-def _task_list(value: str) -> str:
-    """A comma-separated subset of the task families (kept as the string the commands split)."""
-    tasks = [t.strip() for t in value.split(",") if t.strip()]
-    bad = [t for t in tasks if t not in TASKS]
-    if not tasks or bad:
-        raise argparse.ArgumentTypeError(
-            f"expected task families from {', '.join(TASKS)} (comma-separated), got {value!r}"
-        )
-    return ",".join(tasks)
-
-
-def file_format(path: Path) -> str | None:
-    """The ``format`` a navrl file names (safetensors metadata or a JSON object's key).
-
-    Returns:
-        The format string, or None where the file names none (or is not one of these kinds).
-    """
-    try:
-        with path.open("rb") as f:
-            if path.suffix == ".safetensors":
-                (n,) = struct.unpack("<Q", f.read(8))
-                header = json.loads(f.read(min(n, 1 << 24)))
-                return (header.get("__metadata__") or {}).get("format")
-            if path.suffix == ".json":
-                data = json.loads(f.read())
-                return data.get("format") if isinstance(data, dict) else None
-    except (OSError, ValueError, struct.error):
-        return None
-    return None
-
-
-def _wrong_kind(flag: str, path: Path, fmt: str | None, want: str) -> UsageError:
-    """The error for ``path`` (naming format ``fmt``) given where ``want`` belongs."""
-    expected = "a data folder (the --out folder of navrl collect)" if want == DATA else None
-    expected = expected or FILE_KINDS[want]
-    if fmt in FILE_KINDS:
-        return UsageError(f"{flag} {path} is {FILE_KINDS[fmt]}, not {expected}")
-    what = f"format {want!r}" if want != DATA else "a folder"
-    return UsageError(f"{flag} {path} is not {expected} (expected {what}, got format {fmt!r})")
-
-
-def check_input(flag: str, path: Path, want: str) -> None:
-    """Raise :class:`UsageError` naming ``path`` if it is missing or not what ``want`` names.
-
-    Args:
-        flag: The option it came from, e.g. ``--checkpoint`` (for the message).
-        path: The path given.
-        want: A format of :data:`FILE_KINDS`, or ``"data"`` for a folder of expert shards.
-    """
-    if want == DATA:
-        if path.is_dir():
-            return
-        if path.is_file():
-            raise _wrong_kind(flag, path, file_format(path), want)
-        raise UsageError(f"{flag} {path}: no such folder (the --out folder of navrl collect)")
-    if want == POLICY:  # NAME, NAME.safetensors or NAME.json: the pair of files
-        stem = path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
-        files = [stem.with_suffix(".safetensors"), stem.with_suffix(".json")]
-    else:
-        files = [path]
-    if path.is_dir():
-        if want == POLICY and file_format(path / HF_SIDECAR) == HF_POLICY:
-            return
-        if want == POLICY:
-            raise UsageError(
-                f"{flag} {path} is a folder without a Hugging Face policy's {HF_SIDECAR}, "
-                f"not {FILE_KINDS[want]}"
-            )
-        raise UsageError(f"{flag} {path} is a folder, not {FILE_KINDS[want]}")
-    for f in files:
-        if not f.is_file():
-            present = next((g for g in files if g.is_file()), None)
-            fmt = None if present is None else file_format(present)
-            if fmt is not None and fmt != want:  # e.g. a tokenizer (no sidecar) as --checkpoint
-                raise _wrong_kind(flag, path, fmt, want)
-            if f == path:
-                raise UsageError(f"{flag} {path}: no such file")
-            raise UsageError(
-                f"{flag} {path}: no such file {f} (a checkpoint is NAME.safetensors + NAME.json)"
-            )
-        fmt = file_format(f)
-        if fmt != want:
-            raise _wrong_kind(flag, path, fmt, want)
-
-
-def check_args(args: argparse.Namespace) -> None:
-    """Argument combinations and input files of ``args``, before any work starts.
-
-    Raises:
-        UsageError: The first problem, in one line.
-    """
-    if args.command == "eval" and (args.checkpoint is None) == (not args.random):
-        raise UsageError(
-            "eval: give one of --checkpoint FILE (a policy) or --random (the uniform baseline)"
-            + (", not both" if args.random else "")
-        )
-    if args.command == "collect" and (args.policy is None) != (args.tokenizer is None):
-        raise UsageError("collect: --policy and --tokenizer go together (DAgger)")
-    for dest, want in INPUTS.get(args.command, ()):
-        value = getattr(args, dest, None)
-        if value is not None:
-            check_input(f"{args.command}: --{dest.replace('_', '-')}", Path(value), want)
-
-
-def _host_port(endpoint: str) -> tuple[str, int] | None:
-    """``(host, port)`` of a ``tcp/`` or ``tls/`` endpoint; None for other protocols."""
-    m = re.fullmatch(r"(tcp|tls)/\[?([^\]]+?)\]?:(\d+)([#?].*)?", endpoint)
-    return None if m is None else (m.group(2), int(m.group(3)))
-
-
-def wait_for_router(endpoints: list[str] | tuple[str, ...], timeout_s: float) -> None:
-    """Return once one of ``endpoints`` accepts a TCP connection; raise after ``timeout_s``.
-
-    A plain TCP connect in Python, so Ctrl-C and SIGTERM stop the wait at once (zenoh's own
-    connect blocks both until its timeout). Endpoints of other protocols (udp, quic, ...)
-    are not probed: with one of them the wait is left to zenoh.
-
-    Raises:
-        ConnectionError: Nothing listened within ``timeout_s``, naming the endpoints and
-            what to start.
-    """
-    targets = [_host_port(e) for e in endpoints]
-    if not endpoints or any(t is None for t in targets):
-        return
-    end, reason, where = time.monotonic() + timeout_s, "", ", ".join(endpoints)
-    said = False
-    while True:
-        for host, port in targets:
-            try:
-                with socket.create_connection((host, port), timeout=0.5):
-                    return
-            except OSError as exc:
-                reason = exc.strerror or str(exc)
-        if time.monotonic() >= end:
-            break
-        if not said:
-            print(
-                f"navrl: waiting up to {timeout_s:g} s for a zenoh router at {where} "
-                "(Ctrl-C stops)",
-                file=sys.stderr,
-                flush=True,
-            )
-            said = True
-        time.sleep(0.2)
-    raise ConnectionError(
-        f"no zenoh router at {where} after {timeout_s:g} s ({reason}); start one with "
-        f"`navrl router --listen {endpoints[0]}` (or a fleet with `navrl up CONFIG`), or pass "
-        "--connect ENDPOINT of a running one"
-    )
-
-
-def _router_wait_s(args: argparse.Namespace) -> float:
-    """``--router-wait``, else longer under supervisord, whose router starts with its clients."""
-    if args.router_wait is not None:
-        return args.router_wait
-    return SUPERVISED_ROUTER_WAIT_S if os.environ.get("SUPERVISOR_ENABLED") else ROUTER_WAIT_S
-
-
-def _split(value: str) -> str:
-    """A scene split; ``val-unseen`` and ``val_unseen`` both name the same split."""
-    return value.replace("-", "_")
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -623,7 +401,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
         print(report + "\n", flush=True)
     cfg = fleet_transport(cfg)  # the run id (and key) of the fleet navrl up started there
     connect = args.connect or cfg.transport.connect
-    wait_for_router(connect, _router_wait_s(args))
+    wait_for_router(connect, router_wait_s(args))
     return follow(cfg, tuple(connect), args.follow, args.seconds)
 
 
@@ -653,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--eval-episodes",
-        type=_positive_int,
+        type=positive_int,
         default=30,
         help="evaluation episodes per task family, before and after GRPO",
     )
@@ -688,10 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
-    p.add_argument("--train", type=_positive_int, default=100_000, help="training chunks (rvq)")
-    p.add_argument("--test", type=_positive_int, default=10_000, help="held-out chunks (rvq)")
+    p.add_argument("--train", type=positive_int, default=100_000, help="training chunks (rvq)")
+    p.add_argument("--test", type=positive_int, default=10_000, help="held-out chunks (rvq)")
     p.add_argument("--seed", type=int, default=0, help="random seed (rvq, learn)")
-    p.add_argument("--episodes", type=_positive_int, default=4, help="episodes per scene (sim)")
+    p.add_argument("--episodes", type=positive_int, default=4, help="episodes per scene (sim)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="(infer)")
     p.add_argument(
         "--hf",
@@ -731,27 +509,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("oracle-eval", help="success rate of the oracle on its own tasks")
     p.add_argument("--task", choices=[*tasks, "all"], default="all", help="task family")
-    p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS, help="scene split")
-    p.add_argument("--episodes", type=_positive_int, default=100, help="per task family")
     p.add_argument(
-        "--scenes", type=_positive_int, default=25, help="scenes the episodes spread over"
+        "--split", default="val_unseen", type=split_name, choices=SPLITS, help="scene split"
+    )
+    p.add_argument("--episodes", type=positive_int, default=100, help="per task family")
+    p.add_argument(
+        "--scenes", type=positive_int, default=25, help="scenes the episodes spread over"
     )
     p.set_defaults(func=_cmd_oracle_eval)
 
     p = sub.add_parser("collect", help="oracle episodes -> quality-controlled expert shards")
     p.add_argument("--out", type=Path, required=True, help="data directory (shards appended)")
     p.add_argument(
-        "--tasks", default=",".join(tasks), type=_task_list, help="comma-separated task families"
+        "--tasks", default=",".join(tasks), type=task_list, help="comma-separated task families"
     )
     p.add_argument(
-        "--episodes", type=_positive_int, default=None, help="per task (default: learner.sft's)"
+        "--episodes", type=positive_int, default=None, help="per task (default: learner.sft's)"
     )
     p.add_argument(
         "--seed", type=int, default=None, help="episode seed offset (default learner.sft.seed)"
     )
     p.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=1,
         help="task families collected in parallel processes",
     )
@@ -775,13 +555,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=1,
         help="DAgger rollouts: task families in parallel",
     )
     p.add_argument(
         "--nproc",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="data-parallel training ranks on this host (default learner.distributed.nproc)",
     )
@@ -802,16 +582,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, help="policy checkpoint")
     p.add_argument("--tokenizer", type=Path, required=True, help="RVQ tokenizer of the policy")
     p.add_argument("--random", action="store_true", help="the uniform-random token baseline")
-    p.add_argument("--split", default="val_unseen", type=_split, choices=SPLITS, help="scene split")
+    p.add_argument(
+        "--split", default="val_unseen", type=split_name, choices=SPLITS, help="scene split"
+    )
     p.add_argument(
         "--tasks",
         default="vln,objectnav,tracking",
-        type=_task_list,
+        type=task_list,
         help="comma-separated task families",
     )
-    p.add_argument("--episodes", type=_positive_int, default=50, help="episodes per task family")
+    p.add_argument("--episodes", type=positive_int, default=50, help="episodes per task family")
     p.add_argument(
-        "--scenes", type=_positive_int, default=25, help="scenes the episodes spread over"
+        "--scenes", type=positive_int, default=25, help="scenes the episodes spread over"
     )
     p.add_argument("--out", type=Path, required=True, help="report folder")
     p.add_argument(
@@ -820,7 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="sampler seed (with --sample)")
     p.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=1,
         help="processes, one task family each (same records)",
     )
@@ -832,14 +614,14 @@ def build_parser() -> argparse.ArgumentParser:
             "--connect",
             action="append",
             default=[],
-            type=_endpoint,
+            type=endpoint_arg,
             metavar="ENDPOINT",
             help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
         )
         if client:
             p.add_argument(
                 "--router-wait",
-                type=_non_negative,
+                type=non_negative,
                 default=None,
                 metavar="S",
                 help=f"seconds to wait for the router before giving up (default "
@@ -852,7 +634,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--listen",
         action="append",
         default=[],
-        type=_endpoint,
+        type=endpoint_arg,
         metavar="ENDPOINT",
         help="endpoint to listen on (repeatable; default transport.listen, else "
         "tcp/127.0.0.1:7447)",
@@ -891,7 +673,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--nproc",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="data-parallel learner ranks on this host (default learner.distributed.nproc)",
     )
@@ -912,17 +694,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--k",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="rollouts per candidate (default learner.pool.rollouts_per_candidate)",
     )
     p.add_argument(
         "--tasks",
         default="vln,objectnav,tracking",
-        type=_task_list,
+        type=task_list,
         help="comma-separated families",
     )
-    p.add_argument("--workers", type=_positive_int, default=1, help="processes, one family each")
+    p.add_argument("--workers", type=positive_int, default=1, help="processes, one family each")
     p.add_argument(
         "--part-only",
         action="store_true",
@@ -966,11 +748,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pool", type=Path, required=True, help="the navrl pool both arms draw from")
     p.add_argument("--out", type=Path, required=True, help="trial folder (rerun to resume)")
     p.add_argument(
-        "--episodes", type=_positive_int, default=200, help="val-unseen episodes per family"
+        "--episodes", type=positive_int, default=200, help="val-unseen episodes per family"
     )
-    p.add_argument("--samples", type=_positive_int, default=4, help="sampled rollouts per episode")
-    p.add_argument("--scenes", type=_positive_int, default=25, help="val-unseen scenes in rotation")
-    p.add_argument("--workers", type=_positive_int, default=3, help="evaluation processes")
+    p.add_argument("--samples", type=positive_int, default=4, help="sampled rollouts per episode")
+    p.add_argument("--scenes", type=positive_int, default=25, help="val-unseen scenes in rotation")
+    p.add_argument("--workers", type=positive_int, default=3, help="evaluation processes")
     _add_config_args(p)
     p.set_defaults(func=_cmd_trial)
 
@@ -1003,7 +785,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("status", help="live fleet / learner table from the status topic")
     p.add_argument("--follow", action="store_true", help="keep refreshing")
     p.add_argument(
-        "--seconds", type=_non_negative, default=3.0, help="listen this long (no --follow)"
+        "--seconds", type=non_negative, default=3.0, help="listen this long (no --follow)"
     )
     endpoints(p)
     p.set_defaults(func=_cmd_status)
@@ -1025,7 +807,7 @@ def main(argv: list[str] | None = None) -> int:
         check_args(args)
         if args.command in NEEDS_ROUTER:
             cfg = load_config(args.config, args.overrides)
-            wait_for_router(args.connect or cfg.transport.connect, _router_wait_s(args))
+            wait_for_router(args.connect or cfg.transport.connect, router_wait_s(args))
         return args.func(args)
     except (ConfigError, FileNotFoundError, ValueError, WorkerFailed, FleetError) as exc:
         print(f"navrl: error: {exc}", file=sys.stderr)

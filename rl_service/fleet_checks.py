@@ -27,7 +27,7 @@ from rl_service.config import NavrlConfig
 
 __all__ = ["ROLE_INPUTS", "check_inputs", "fleet_running"]
 
-# fleet.<setting> each role reads, with the format it must name (rl_service.cli.FILE_KINDS)
+# fleet.<setting> each role reads, with the format it must name (rl_service.cli_checks.FILE_KINDS)
 ROLE_INPUTS = {
     "infer": (("sft_checkpoint", "navrl-policy-v1"),),
     "workers": (("tokenizer", "navrl-rvq-v1"),),
@@ -127,9 +127,9 @@ def _check_codebook(checkpoint: Path, tokenizer: Path) -> None:
 
 def _check_port(endpoint: str) -> None:
     """Refuse a router endpoint whose address cannot be bound here (in use, or not ours)."""
-    from rl_service.cli import _host_port
+    from rl_service.cli_checks import host_port
 
-    where = _host_port(endpoint)
+    where = host_port(endpoint)
     if where is None:  # udp/, quic/, unixsock-stream/...: left to zenoh
         return
     host, port = where
@@ -158,7 +158,7 @@ def check_inputs(cfg: NavrlConfig) -> None:
             folder, an input setting left empty, a missing file or one of another kind, a
             tokenizer of other codebooks than the checkpoint's, the router's port taken.
     """
-    from rl_service.cli import check_input
+    from rl_service.cli_checks import check_input
 
     f = cfg.fleet
     run = Path(f.run_dir).resolve()

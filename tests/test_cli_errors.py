@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import save_file
 
-from rl_service import cli
+from rl_service import cli, cli_checks
 from rl_service.cli import main
 from rl_service.transport import free_port
 
@@ -122,7 +122,8 @@ def test_a_hugging_face_checkpoint_folder_is_a_policy_and_other_folders_are_not(
     hf = files["data"].parent / "hf"
     hf.mkdir()
     (hf / "navrl.json").write_text(json.dumps({"format": "navrl-hf-policy-v1"}))
-    cli.check_input("--checkpoint", hf, cli.POLICY)  # accepted: the HF backend loads it
+    # accepted: the HF backend loads it
+    cli_checks.check_input("--checkpoint", hf, cli_checks.POLICY)
     err = _error(capsys, _eval(files, "--checkpoint", files["data"]))
     assert err.endswith(
         f"--checkpoint {files['data']} is a folder without a Hugging Face policy's navrl.json, "
@@ -173,8 +174,8 @@ def test_file_kinds_are_the_formats_the_loaders_check():
     from rl_service.policy.checkpoint import FORMAT as POLICY
     from rl_service.rvq import FORMAT as RVQ
 
-    assert set(cli.FILE_KINDS) == {SHARD, POOL, POLICY, RVQ}
-    assert (cli.POLICY, cli.TOKENIZER, cli.POOL) == (POLICY, RVQ, POOL)
+    assert set(cli_checks.FILE_KINDS) == {SHARD, POOL, POLICY, RVQ}
+    assert (cli_checks.POLICY, cli_checks.TOKENIZER, cli_checks.POOL) == (POLICY, RVQ, POOL)
 
 
 # --- no router -------------------------------------------------------------------------------
@@ -199,11 +200,11 @@ def test_a_worker_with_no_router_says_so_before_loading_anything(capsys, files):
 def test_router_wait_defaults_to_seconds_at_a_terminal_and_a_minute_supervised(monkeypatch):
     args = cli.build_parser().parse_args(["status"])
     monkeypatch.delenv("SUPERVISOR_ENABLED", raising=False)
-    assert cli._router_wait_s(args) == cli.ROUTER_WAIT_S <= 5
+    assert cli_checks.router_wait_s(args) == cli_checks.ROUTER_WAIT_S <= 5
     monkeypatch.setenv("SUPERVISOR_ENABLED", "1")  # supervisord's router starts beside it
-    assert cli._router_wait_s(args) == cli.SUPERVISED_ROUTER_WAIT_S
+    assert cli_checks.router_wait_s(args) == cli_checks.SUPERVISED_ROUTER_WAIT_S
     args = cli.build_parser().parse_args(["status", "--router-wait", "2.5"])
-    assert cli._router_wait_s(args) == 2.5
+    assert cli_checks.router_wait_s(args) == 2.5
 
 
 def test_wait_for_router_returns_once_something_listens():
@@ -212,9 +213,9 @@ def test_wait_for_router_returns_once_something_listens():
         s.listen()
         port = s.getsockname()[1]
         t0 = time.monotonic()
-        cli.wait_for_router([f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{port}"], 10.0)
+        cli_checks.wait_for_router([f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{port}"], 10.0)
         assert time.monotonic() - t0 < 2
-    cli.wait_for_router(["udp/127.0.0.1:1"], 0.0)  # not probed: zenoh's to wait on
+    cli_checks.wait_for_router(["udp/127.0.0.1:1"], 0.0)  # not probed: zenoh's to wait on
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
