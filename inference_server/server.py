@@ -1,7 +1,7 @@
 """``navrl infer-server``: the inference service on a zenoh queryable.
 
 Zenoh callbacks only check and enqueue: a query whose payload does not open under the
-fleet key (:mod:`rl_service.envelope`; unsigned, forged, replayed, of another run) is
+fleet key (:mod:`rl_service.net.envelope`; unsigned, forged, replayed, of another run) is
 dropped unanswered and counted on status. The main loop takes the first waiting query,
 keeps collecting until ``inference.max_batch`` episodes or ``inference.max_wait_ms`` have
 passed (a request that would take the window past ``max_batch`` waits for the next one),
@@ -12,7 +12,7 @@ Weight chunks that opened go from the subscriber through an inbox bounded in byt
 over ``inference.max_weight_chunk_bytes`` is dropped at once; a full inbox holds the
 publisher back, then drops) to a verifier thread that checks each chunk's MAC as it
 arrives. The server follows the (run, epoch) of the announced learner and announces the
-(run, epoch, version) it serves (:class:`~rl_service.membership.Announcer`), so the
+(run, epoch, version) it serves (:class:`~rl_service.net.membership.Announcer`), so the
 learner republishes to a server that serves anything else. SIGINT / SIGTERM stop it.
 
 Offers:
@@ -32,13 +32,19 @@ from dataclasses import dataclass
 
 from inference_server.service import InferenceService, ServiceLimits
 from rl_service.config import NavrlConfig
-from rl_service.envelope import AuthError, FleetAuth
-from rl_service.keys import ROLE_INFER, ROLE_LEARNER, Keys
-from rl_service.membership import Announcer, Membership
-from rl_service.messages import MessageError, StatusRecord, WeightChunk, decode
+from rl_service.net.envelope import AuthError, FleetAuth
+from rl_service.net.keys import ROLE_INFER, ROLE_LEARNER, Keys
+from rl_service.net.membership import Announcer, Membership
+from rl_service.net.messages import MessageError, StatusRecord, WeightChunk, decode
+from rl_service.net.transport import (
+    open_payload,
+    open_session,
+    put_message,
+    reply_message,
+    subscribe,
+)
 from rl_service.policy import is_hf, load_any, prepare_for_rl
-from rl_service.startlog import log_start
-from rl_service.transport import open_payload, open_session, put_message, reply_message, subscribe
+from rl_service.runtime.startlog import log_start
 
 __all__ = ["ServerArgs", "WeightInbox", "main"]
 

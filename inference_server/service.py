@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from rl_service.config import InferenceConfig
-from rl_service.messages import (
+from rl_service.net.messages import (
     InferenceReply,
     InferenceRequest,
     MessageError,

@@ -2,7 +2,7 @@
 
 ``navrl learner --nproc N`` and ``navrl sft --nproc N`` run N ranks on one host. The process
 that was started (by a person or by supervisord) is rank 0, the leader: it starts ranks
-1..N-1 as subprocesses of its own command line (``python -m rl_service.cli ...``, told their
+1..N-1 as subprocesses of its own command line (``python -m rl_service.app.cli ...``, told their
 rank by ``NAVRL_RANK``) and alone talks to the fleet, publishes weights, checkpoints and
 writes metrics. Every rank holds the same policy and optimiser state. Per update each rank
 scores its share of the groups (of an SFT batch: of its samples), the gradients are summed
@@ -54,8 +54,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from rl_service.messages import MessageError, RolloutResult, decode, encode
-from rl_service.parallel import WorkerFailed, worker_env
+from rl_service.net.messages import MessageError, RolloutResult, decode, encode
+from rl_service.runtime.parallel import WorkerFailed, worker_env
 
 __all__ = ["RankFailed", "Ranks", "backend_for", "launch", "pack_results", "unpack_results"]
 
@@ -88,7 +88,7 @@ def backend_for(name: str) -> str:
 def pack_results(results: Sequence[RolloutResult], rng_state: dict | None = None) -> bytes:
     """One iteration's rollouts (and the trainer's RNG state) as bytes, without pickle.
 
-    Each result is its fleet message (:func:`rl_service.messages.encode`); the RNG state is
+    Each result is its fleet message (:func:`rl_service.net.messages.encode`); the RNG state is
     JSON (numpy's bit-generator state holds 128-bit integers, which msgpack cannot).
     """
     return msgpack.packb(
@@ -404,13 +404,17 @@ def _init(backend: str, store, rank: int, world: int, dcfg) -> tuple[torch.devic
 
 
 def launch(
-    nproc: int, argv: Sequence[str], dcfg, what: str = "learner", module: str = "rl_service.cli"
+    nproc: int,
+    argv: Sequence[str],
+    dcfg,
+    what: str = "learner",
+    module: str = "rl_service.app.cli.main",
 ) -> Ranks:
     """This process's :class:`Ranks`: one rank, rank 0 of ``nproc``, or a rank it started.
 
     Rank 0 (this process, when ``nproc > 1`` and it is no rank itself) starts ranks
     1..nproc-1 as ``python -m <module> <argv>`` with its environment plus the rank
-    variables and each rank's share of the cores (:func:`rl_service.parallel.worker_env`),
+    variables and each rank's share of the cores (:func:`rl_service.runtime.parallel.worker_env`),
     and returns once all have joined; a rank that exits before joining fails the launch.
 
     Args:
@@ -418,7 +422,7 @@ def launch(
         argv: The command line of this process (``navrl`` without the program name).
         dcfg: ``learner.distributed`` (backend, timeout_s, wait_timeout_s).
         what: The subcommand, for messages.
-        module: What the other ranks run (``rl_service.cli``: ``navrl`` itself).
+        module: What the other ranks run (``rl_service.app.cli.main``: ``navrl`` itself).
 
     Raises:
         RankFailed: A rank exited before it joined, or the ranks did not join in

@@ -32,7 +32,7 @@ class SimStep:
 
     Attributes:
         frame: ``[H, W, 3]`` uint8, the new egocentric view.
-        events: Event bitmask (``rl_service.messages.EVENT_*``).
+        events: Event bitmask (``rl_service.net.messages.EVENT_*``).
         terminated: The task ended the episode (stop, success, target lost, collision...).
         truncated: The decision budget ran out.
         reward: Terminal reward on the last decision, 0 before.

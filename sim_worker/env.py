@@ -28,9 +28,9 @@ import numpy as np
 from gymnasium import spaces
 
 from rl_service.config import NavrlConfig, load_config
-from rl_service.messages import EVENT_NAMES
-from rl_service.rvq import RVQTokenizer
-from rl_service.tokens import Vocabulary
+from rl_service.net.messages import EVENT_NAMES
+from rl_service.tokens.rvq import RVQTokenizer
+from rl_service.tokens.vocab import Vocabulary
 from sim_worker.episode_sim import TASKS, MujocoEpisodeSim
 from sim_worker.scenes import scene_ids
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from rl_service.config import NavrlConfig
 from rl_service.interfaces import ExpertLabel, SimStep
-from rl_service.tokens import Vocabulary
+from rl_service.tokens.vocab import Vocabulary
 from sim_worker.simulator import MujocoSceneSimulator, SceneCache
 from sim_worker.tasks.base import NavTask
 from sim_worker.tasks.objectnav import ObjectNavTask

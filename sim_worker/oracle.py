@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rl_service.pointing import grid_index, project_points
-from rl_service.rvq import integrate_se2
-from rl_service.tokens import Vocabulary
+from rl_service.tokens.pointing import grid_index, project_points
+from rl_service.tokens.rvq import integrate_se2
+from rl_service.tokens.vocab import Vocabulary
 from sim_worker.embodiment import Embodiment, wrap_angle
 
 __all__ = ["OracleChunk", "Pointing", "follow_path", "pointing_labels", "turn_chunk", "zero_chunk"]

@@ -39,9 +39,9 @@ import numpy as np
 
 from rl_service.config import NavrlConfig
 from rl_service.interfaces import ExpertLabel, SimStep
-from rl_service.messages import EVENT_LARGE_TURN, EVENT_STOP
-from rl_service.pointing import grid_index
-from rl_service.rvq import integrate_se2
+from rl_service.net.messages import EVENT_LARGE_TURN, EVENT_STOP
+from rl_service.tokens.pointing import grid_index
+from rl_service.tokens.rvq import integrate_se2
 
 __all__ = [
     "CHANCE",

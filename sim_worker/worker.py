@@ -1,7 +1,7 @@
 """``navrl sim-worker``: one resident scene, G rollouts in lockstep, one inference request a step.
 
 The worker declares ``<ns>/alive/sim_worker/<id>`` and announces itself (signed, from a
-background thread, :class:`~rl_service.membership.Announcer`), takes :class:`RolloutJob`
+background thread, :class:`~rl_service.net.membership.Announcer`), takes :class:`RolloutJob`
 messages on its jobs key (sealed by the learner; anything that does not open under the fleet
 key is dropped and counted on status), makes the job's scene resident (a scene switch is
 counted), resets the G episodes of the seed, and steps them in lockstep: each step sends ONE
@@ -37,11 +37,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rl_service.config import NavrlConfig
-from rl_service.envelope import FleetAuth
 from rl_service.interfaces import SceneSimulator
-from rl_service.keys import ROLE_DISPATCHER, ROLE_INFER, ROLE_LEARNER, ROLE_SIM_WORKER, Keys
-from rl_service.membership import Announcer, Membership
-from rl_service.messages import (
+from rl_service.net.envelope import FleetAuth
+from rl_service.net.keys import ROLE_DISPATCHER, ROLE_INFER, ROLE_LEARNER, ROLE_SIM_WORKER, Keys
+from rl_service.net.membership import Announcer, Membership
+from rl_service.net.messages import (
     CAUSE_INFRA,
     CAUSE_SEED,
     CAUSE_WORKER,
@@ -53,11 +53,11 @@ from rl_service.messages import (
     StatusRecord,
     decode,
 )
+from rl_service.net.transport import open_session, put_message, query_message, subscribe
 from rl_service.policy import check_codebook
-from rl_service.rvq import RVQTokenizer
-from rl_service.startlog import log_start
-from rl_service.tokens import Vocabulary
-from rl_service.transport import open_session, put_message, query_message, subscribe
+from rl_service.runtime.startlog import log_start
+from rl_service.tokens.rvq import RVQTokenizer
+from rl_service.tokens.vocab import Vocabulary
 from sim_worker.episode_sim import MujocoEpisodeSim
 from sim_worker.simulator import SceneCache
 

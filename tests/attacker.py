@@ -1,8 +1,8 @@
 """A hostile zenoh client for the fault-and-fuzz suite: no navrl code, only zenoh and msgpack.
 
-It speaks the wire format from its documentation (``rl_service/messages.py``: a msgpack map
+It speaks the wire format from its documentation (``rl_service/net/messages.py``: a msgpack map
 with ``schema``, ``kind`` and the fields, arrays as dtype + shape + bytes;
-``rl_service/envelope.py``: the envelope layout), so its forgeries are schema-valid, and
+``rl_service/net/envelope.py``: the envelope layout), so its forgeries are schema-valid, and
 :func:`seal` is an independent implementation of the envelope that an insider holding the
 fleet key uses (the attacker never has the key).
 
@@ -51,7 +51,7 @@ def message(kind: str, **fields) -> bytes:
 
 def seal(key: bytes, run_id: str, key_expr: str, sender: str, body: bytes, seq: int,
          boot: int = 7, t: float | None = None, bound_to: bytes = b"") -> bytes:  # fmt: skip
-    """The envelope of ``body`` (layout and MAC as documented in rl_service/envelope.py)."""
+    """The envelope of ``body`` (layout and MAC as documented in rl_service/net/envelope.py)."""
 
     def lp(b: bytes) -> bytes:
         return struct.pack(">H", len(b)) + b

@@ -54,12 +54,12 @@ def config():
 def tiny_policy(cfg, backend: str = "navvlm"):
     """The tiny policy of ``backend`` (built-in, or a tiny random Qwen3-VL), seed 0."""
     from rl_service.policy import NavVLM, TorchPolicy
-    from rl_service.tokens import Vocabulary
+    from rl_service.tokens.vocab import Vocabulary
 
     vocab = Vocabulary.from_config(cfg.tokens)
     if backend == "hf":
-        from rl_service.policy.hf_backend import HFPolicy
-        from rl_service.policy.hf_tiny import tiny_qwen_vl, tiny_tokenizer
+        from rl_service.policy.hf.backend import HFPolicy
+        from rl_service.policy.hf.tiny import tiny_qwen_vl, tiny_tokenizer
 
         tok = tiny_tokenizer()
         return HFPolicy(tiny_qwen_vl(tok, seed=0), tok, vocab, cfg.history, image_size=32)
@@ -70,7 +70,7 @@ def tiny_policy(cfg, backend: str = "navvlm"):
 
 def synthetic_dataset(cfg, episodes: int = 4, steps: int = 4):
     """An expert dataset of random frames and chunks (``episodes`` x ``steps`` samples)."""
-    from learner.data import ExpertDataset
+    from learner.sft.data import ExpertDataset
 
     rng = np.random.default_rng(0)
     n = episodes * steps
@@ -96,7 +96,7 @@ def synthetic_dataset(cfg, episodes: int = 4, steps: int = 4):
 
 def sampled_rollouts(policy, seeds, g: int = 2, t: int = 6, first: int = 0) -> list:
     """Episodes sampled from ``policy`` (the trainer's context assembly), rewards spread."""
-    from rl_service.messages import RolloutResult
+    from rl_service.net.messages import RolloutResult
     from rl_service.policy import EpisodeInput
 
     gen = torch.Generator().manual_seed(first)
@@ -151,11 +151,11 @@ def run(ranks, out: Path, backend: str = "navvlm") -> None:
     Files are named ``<phase><world><tag>`` (``tag`` ``_hf`` for the Hugging Face backend).
     """
     from learner.distributed import unpack_results
-    from learner.runstate import load_state, save_checkpoint
-    from learner.sft import train_sft
-    from learner.trainer import GRPOTrainer
+    from learner.grpo.runstate import load_state, save_checkpoint
+    from learner.grpo.trainer import GRPOTrainer
+    from learner.sft.train import train_sft
     from rl_service.policy import load_any
-    from rl_service.rvq import RVQTokenizer
+    from rl_service.tokens.rvq import RVQTokenizer
 
     cfg = config()
     g = cfg.learner.grpo
@@ -213,7 +213,7 @@ def bench(ranks, out: Path, repeats: int) -> None:
     """
     import time
 
-    from learner.trainer import GRPOTrainer
+    from learner.grpo.trainer import GRPOTrainer
 
     cfg = config()
     g = dataclasses.replace(cfg.learner.grpo, decisions_per_episode=8)

@@ -12,7 +12,7 @@ import hashlib
 import numpy as np
 
 from rl_service.interfaces import ExpertLabel, SimStep
-from rl_service.messages import EVENT_STOP
+from rl_service.net.messages import EVENT_STOP
 
 
 class FakeSceneSimulator:

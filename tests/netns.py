@@ -210,9 +210,9 @@ class Watch:
 
 def _session(args):
     from rl_service.config import load_config
-    from rl_service.envelope import FleetAuth
-    from rl_service.keys import Keys
-    from rl_service.transport import open_session
+    from rl_service.net.envelope import FleetAuth
+    from rl_service.net.keys import Keys
+    from rl_service.net.transport import open_session
 
     cfg = load_config(args.config, [])
     auth = FleetAuth.from_config(cfg.transport, args.sender)
@@ -222,7 +222,7 @@ def _session(args):
 
 def _watch(args) -> int:
     """Print every fleet message on the router as a JSON line until SIGINT / SIGTERM."""
-    from rl_service.messages import (
+    from rl_service.net.messages import (
         Announcement,
         JobFailure,
         RolloutJob,
@@ -230,7 +230,7 @@ def _watch(args) -> int:
         StatusRecord,
         decode,
     )
-    from rl_service.transport import subscribe
+    from rl_service.net.transport import subscribe
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -274,7 +274,7 @@ def _watch(args) -> int:
     cfg, keys, auth, session = _session(args)
     with session:
         ns = keys.namespace
-        # wildcards over the keys of rl_service.keys (which builds single keys only)
+        # wildcards over the keys of rl_service.net.keys (which builds single keys only)
         for key, fn in (
             (f"{ns}/jobs/*", job), (keys.results(), result), (keys.failures(), failure),
             (keys.announce_all(), announce), (keys.status_all(), status),
@@ -299,8 +299,8 @@ def _messages(cfg, auth) -> tuple[bytes, bytes]:
     """
     import numpy as np
 
-    from rl_service.keys import Keys
-    from rl_service.messages import InferenceReply, InferenceRequest, encode
+    from rl_service.net.keys import Keys
+    from rl_service.net.messages import InferenceReply, InferenceRequest, encode
 
     g = cfg.learner.grpo.group_size
     shape = (g, cfg.sim.image_height, cfg.sim.image_width, 3)

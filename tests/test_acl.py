@@ -2,7 +2,7 @@
 
 Router A runs ``deploy/zenoh/router_acl.json5`` (through ``deploy/zenoh/zenoh_router.py``,
 as a site without ``zenohd`` would); router B, joined to A, is built by
-:func:`rl_service.transport.zenoh_config` with ``acl_common_names``. Certificates come
+:func:`rl_service.net.transport.zenoh_config` with ``acl_common_names``. Certificates come
 from ``deploy/zenoh/make_certs.sh``: ``hosta`` and ``hostb`` are the fleet's hosts,
 ``intruder`` has a certificate of the same CA, so TLS lets it in and only the ACL can keep
 it off the fleet's keys. Every client is a real zenoh session of this process; the routers
@@ -24,7 +24,7 @@ import pytest
 import zenoh
 
 from rl_service.config import load_config
-from rl_service.transport import (
+from rl_service.net.transport import (
     ACL_MESSAGES,
     access_control_settings,
     free_port,
@@ -35,11 +35,11 @@ from rl_service.transport import (
 ZENOH_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
 FLEET = ("hosta", "hostb")
 
-# Router B: `navrl router` settings plus the ACL, as rl_service.transport builds them.
+# Router B: `navrl router` settings plus the ACL, as rl_service.net.transport builds them.
 ROUTER_B = """
 import signal, sys, threading
 from rl_service.config import load_config
-from rl_service.transport import open_session
+from rl_service.net.transport import open_session
 cert, listen, connect = sys.argv[1:4]
 cfg = load_config(None, [f"transport.tls_root_ca={cert}/ca.pem",
                          f"transport.tls_certificate={cert}/hostb.pem",
@@ -267,9 +267,9 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
     certificate of the fleet's CA under another CN, connects to B the whole time: it captures
     nothing, no query of the fleet's reaches its impostor, and none of its forgeries or fake
     tokens reaches a process (no envelope refused anywhere: they never arrive)."""
-    from rl_service.envelope import FleetAuth
-    from rl_service.messages import StatusRecord, decode
-    from rl_service.transport import subscribe
+    from rl_service.net.envelope import FleetAuth
+    from rl_service.net.messages import StatusRecord, decode
+    from rl_service.net.transport import subscribe
     from tests.attacker import Attacker
     from tests.test_fleet_faults import KEY, SETS
 
@@ -287,7 +287,7 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
                f"transport.tls_private_key={certs / host}.key"]  # fmt: skip
         sets = [x for s in [*SETS, *tls] for x in ("--set", s)]
         log = open(tmp_path / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
-        procs[name] = subprocess.Popen([sys.executable, "-m", "rl_service.cli", *args, *sets],
+        procs[name] = subprocess.Popen([sys.executable, "-m", "rl_service.app.cli", *args, *sets],
                                        env=env, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
         return procs[name]
 

@@ -14,11 +14,11 @@ import torch
 
 pytest.importorskip("transformers")
 
-from rl_service.bench import infer, infer_hf  # noqa: E402
-from rl_service.cli import build_parser  # noqa: E402
+from rl_service.app.bench import infer, infer_hf  # noqa: E402
+from rl_service.app.cli.main import build_parser  # noqa: E402
 from rl_service.config import load_config  # noqa: E402
-from rl_service.policy.hf_tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
-from rl_service.tokens import Vocabulary  # noqa: E402
+from rl_service.policy.hf.tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
+from rl_service.tokens.vocab import Vocabulary  # noqa: E402
 
 
 def test_analytic_flops_of_the_tiny_config_by_hand():
@@ -115,7 +115,7 @@ def test_cli_bench_infer_options():
 @pytest.mark.slow
 def test_qwen3_vl_2b_shape_sizes():
     """~2.1 B parameters (tied embeddings), built in bf16 in well under a minute."""
-    from rl_service.policy.hf_tiny import qwen3_vl_2b_shape
+    from rl_service.policy.hf.tiny import qwen3_vl_2b_shape
 
     model = qwen3_vl_2b_shape(tiny_tokenizer())
     n = sum(p.numel() for p in model.parameters())

@@ -14,8 +14,8 @@ must exit 0 on SIGINT.
 import numpy as np
 import pytest
 
-from rl_service.bench import learn
-from rl_service.cli import build_parser
+from rl_service.app.bench import learn
+from rl_service.app.cli.main import build_parser
 
 SMALL = ["learner.iterations=14", "learner.grpo.lr=1.0e-2", "fleet.num_sim_workers=1"]
 

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from rl_service.cli import main
+from rl_service.app.cli.main import main
 
 
 def test_config_check_and_show(capsys, tmp_path):

@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 from safetensors.numpy import save_file
 
-from rl_service import cli, cli_checks
-from rl_service.cli import main
-from rl_service.transport import free_port
+from rl_service.app.cli import checks as cli_checks
+from rl_service.app.cli import main as cli
+from rl_service.app.cli.main import main
+from rl_service.net.transport import free_port
 
 
 def _safetensors(path: Path, fmt: str) -> Path:
@@ -169,10 +170,10 @@ def test_a_bad_endpoint_is_named(capsys):
 
 
 def test_file_kinds_are_the_formats_the_loaders_check():
-    from learner.data import FORMAT as SHARD
-    from learner.pool import FORMAT as POOL
-    from rl_service.policy.checkpoint import FORMAT as POLICY
-    from rl_service.rvq import FORMAT as RVQ
+    from learner.grpo.pool import FORMAT as POOL
+    from learner.sft.data import FORMAT as SHARD
+    from rl_service.policy.navvlm.checkpoint import FORMAT as POLICY
+    from rl_service.tokens.rvq import FORMAT as RVQ
 
     assert set(cli_checks.FILE_KINDS) == {SHARD, POOL, POLICY, RVQ}
     assert (cli_checks.POLICY, cli_checks.TOKENIZER, cli_checks.POOL) == (POLICY, RVQ, POOL)
@@ -223,7 +224,8 @@ def test_waiting_for_a_router_stops_on_ctrl_c_and_sigterm(sig):
     ep = f"tcp/127.0.0.1:{free_port()}"
     env = {k: v for k, v in os.environ.items() if k != "SUPERVISOR_ENABLED"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rl_service.cli", "status", "--connect", ep, "--router-wait", "60"],
+        [sys.executable, "-m", "rl_service.app.cli", "status", "--connect", ep,
+         "--router-wait", "60"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )  # fmt: skip
     try:
@@ -268,7 +270,7 @@ def test_a_router_on_a_port_in_use_is_one_line():
         s.listen()
         ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
         proc = subprocess.run(
-            [sys.executable, "-m", "rl_service.cli", "router", "--listen", ep],
+            [sys.executable, "-m", "rl_service.app.cli", "router", "--listen", ep],
             capture_output=True, text=True, timeout=60,
         )  # fmt: skip
     assert proc.returncode == 1 and "Traceback" not in proc.stderr

@@ -21,7 +21,7 @@ from rl_service.config import (
     dump_config,
     load_config,
 )
-from rl_service.learner_config import GRPOConfig, PoolConfig
+from rl_service.config.learner import GRPOConfig, PoolConfig
 
 DEFAULT_YAML = Path(__file__).resolve().parents[1] / "deploy" / "configs" / "default.yaml"
 
@@ -411,7 +411,7 @@ def test_post_init_validates_replace_and_direct_construction() -> None:
 
 
 def test_every_example_config_loads_and_starts_with_its_command():
-    from rl_service.quickstart import QUICKSTART_CONFIG
+    from rl_service.app.quickstart import QUICKSTART_CONFIG
 
     configs = sorted(DEFAULT_YAML.parent.glob("*.yaml"))
     assert QUICKSTART_CONFIG in configs  # `navrl quickstart` without --config uses it

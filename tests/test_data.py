@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from learner.collect import (
+from learner.sft.collect import (
     Episode,
     collect,
     episode_seed,
@@ -17,12 +17,12 @@ from learner.collect import (
     pack_shard,
     quality_control,
 )
-from learner.data import DatasetError, ExpertDataset, summarize, write_shard
-from learner.index import build_index, cap_masses
-from learner.tokenizer_fit import fit_tokenizer, tokenizer_summary
-from rl_service.cli import main
+from learner.sft.data import DatasetError, ExpertDataset, summarize, write_shard
+from learner.sft.index import build_index, cap_masses
+from learner.sft.tokenizer_fit import fit_tokenizer, tokenizer_summary
+from rl_service.app.cli.main import main
 from rl_service.config import load_config
-from rl_service.rvq import RVQTokenizer
+from rl_service.tokens.rvq import RVQTokenizer
 
 CELLS = 64  # the default 8 x 8 pointing grid
 NV = CELLS + 2  # the "not visible" reserved index
@@ -157,7 +157,7 @@ def test_collect_refuses_a_reused_seed_and_appends_new_shards(collected, tmp_pat
 
 
 def test_collect_skips_an_unsampleable_seed_and_counts_it(tmp_path, monkeypatch):
-    import learner.collect as lc
+    import learner.sft.collect as lc
     from rl_service.interfaces import EpisodeSamplingError
 
     real = lc._run_episode
@@ -176,7 +176,7 @@ def test_collect_skips_an_unsampleable_seed_and_counts_it(tmp_path, monkeypatch)
 
 
 def test_collect_parallel_runs_tasks_in_processes_and_reports_a_failed_worker(tmp_path):
-    from learner.collect import collect_parallel
+    from learner.sft.collect import collect_parallel
 
     cfg = load_config(None, SMALL)
     collect_parallel(cfg, tmp_path, ("vln", "objectnav"), 1, seed=0, workers=2, progress=False)
@@ -322,7 +322,7 @@ def test_build_index_balances_tasks_and_skips_history_only(tmp_path):
 
 
 def test_stop_prior_shares_hand_computed(tmp_path):
-    from learner.sft import stop_prior
+    from learner.sft.train import stop_prior
 
     # 4 oracle episodes of 5 decisions, each ending in a visible stop (20 samples, 4 stops),
     # and 2 DAgger episodes the policy drove for 20 decisions without a stop (40 samples)
@@ -337,7 +337,7 @@ def test_stop_prior_shares_hand_computed(tmp_path):
     weights = build_index(ds, codes, stop_cap=0.02, cluster_cap=0.05)
 
     def sft(prior):
-        return load_config(None, [f"learner.sft.stop_prior={prior}"]).learner.sft
+        return load_config(None, [f"learner.sft.train.stop_prior={prior}"]).learner.sft
 
     got = stop_prior(ds, codes, weights, sft("expert"))
     assert got["trained"] == pytest.approx(0.02)

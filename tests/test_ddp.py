@@ -22,7 +22,7 @@ import torch
 from safetensors.torch import load_file
 
 from learner.distributed import Ranks, pack_results, unpack_results
-from rl_service.messages import MessageError
+from rl_service.net.messages import MessageError
 from tests.ddp_ranks import config, run, sampled_rollouts, synthetic_dataset, tiny_policy
 from tests.test_service_e2e import Fleet
 from tests.test_service_e2e import assets as fleet_assets  # noqa: F401 (a fixture)
@@ -34,7 +34,7 @@ ATOL = 1e-6  # fp32: parameters of one rank and of two
 @pytest.fixture(scope="module", params=["navvlm", pytest.param("hf", marks=pytest.mark.slow)])
 def phases(request, tmp_path_factory) -> tuple[Path, str]:
     """Both runs' outputs (``<phase><world><hf>_rank<r>.safetensors``, stats) and the tag."""
-    from rl_service.rvq import RVQTokenizer
+    from rl_service.tokens.rvq import RVQTokenizer
 
     backend = request.param
     if backend == "hf":

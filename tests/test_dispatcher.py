@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from learner.dispatcher import Dispatcher, rendezvous_owner
-from rl_service.messages import JobFailure, RolloutJob, RolloutResult
+from learner.grpo.dispatcher import Dispatcher, rendezvous_owner
+from rl_service.net.messages import JobFailure, RolloutJob, RolloutResult
 
 
 def _job(seed: int, scene: str, g: int = 4, it: int = 0) -> RolloutJob:

@@ -6,8 +6,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import sim_worker  # noqa: F401  (registers the envs)
-from rl_service.motion import synthetic_chunks
-from rl_service.rvq import RVQTokenizer
+from rl_service.tokens.motion import synthetic_chunks
+from rl_service.tokens.rvq import RVQTokenizer
 from sim_worker.env import ENV_IDS
 
 

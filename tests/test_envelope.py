@@ -11,7 +11,7 @@ import struct
 import pytest
 
 from rl_service.config import load_config
-from rl_service.envelope import (
+from rl_service.net.envelope import (
     MAGIC,
     AuthError,
     FleetAuth,

@@ -27,15 +27,15 @@ import numpy as np
 import pytest
 import zenoh
 
-from learner.pool import PoolEntry, save_pool
+from learner.grpo.pool import PoolEntry, save_pool
 from rl_service.config import load_config
-from rl_service.envelope import AuthError, FleetAuth
-from rl_service.messages import InferenceReply, StatusRecord, decode
-from rl_service.motion import synthetic_chunks
+from rl_service.net.envelope import AuthError, FleetAuth
+from rl_service.net.messages import InferenceReply, StatusRecord, decode
+from rl_service.net.transport import free_port, open_session, subscribe
 from rl_service.policy import NavVLM, TorchPolicy, save_policy
-from rl_service.rvq import RVQTokenizer
-from rl_service.tokens import Vocabulary
-from rl_service.transport import free_port, open_session, subscribe
+from rl_service.tokens.motion import synthetic_chunks
+from rl_service.tokens.rvq import RVQTokenizer
+from rl_service.tokens.vocab import Vocabulary
 from tests.attacker import Attacker, array, message, seal
 
 KEY = "fault-suite-key"
@@ -112,7 +112,7 @@ class Fleet:
     def _spawn(self, name: str, args: list[str], pipe: bool = False) -> subprocess.Popen:
         out = subprocess.PIPE if pipe else open(self.tmp / f"{name}.log", "a")
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "rl_service.cli", *args, *self.sets],
+            [sys.executable, "-m", "rl_service.app.cli", *args, *self.sets],
             env=self.env,
             stdout=out,
             stderr=subprocess.STDOUT,

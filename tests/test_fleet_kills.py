@@ -29,9 +29,9 @@ import pytest
 import yaml
 
 from rl_service.config import load_config
-from rl_service.envelope import FleetAuth
-from rl_service.messages import RolloutJob, RolloutResult, StatusRecord, decode
-from rl_service.transport import free_port, open_session, subscribe
+from rl_service.net.envelope import FleetAuth
+from rl_service.net.messages import RolloutJob, RolloutResult, StatusRecord, decode
+from rl_service.net.transport import free_port, open_session, subscribe
 from tests.test_fleet_faults import KEY, SETS, make_assets
 
 EXTRA = [  # episodes long enough to be killed in; an outage is infrastructure for long
@@ -98,7 +98,7 @@ class Supervised:
         watcher = threading.Thread(target=watch, daemon=True)
         watcher.start()
         up = subprocess.run(
-            [sys.executable, "-m", "rl_service.cli", "up", str(self.config), "--iterations",
+            [sys.executable, "-m", "rl_service.app.cli", "up", str(self.config), "--iterations",
              str(ITERATIONS)],
             env={**os.environ, "NAVRL_FLEET_KEY": KEY}, capture_output=True, text=True,
             timeout=120,
@@ -172,7 +172,7 @@ class Supervised:
     def down(self) -> None:
         if self.session is not None:
             self.session.close()
-        subprocess.run([sys.executable, "-m", "rl_service.cli", "down", str(self.run)],
+        subprocess.run([sys.executable, "-m", "rl_service.app.cli", "down", str(self.run)],
                        capture_output=True, timeout=90)  # fmt: skip
 
 

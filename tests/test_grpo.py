@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from learner.grpo import group_advantages, grpo_loss, stratified_decisions
+from learner.grpo.loss import group_advantages, grpo_loss, stratified_decisions
 
 
 def test_group_advantages_hand_computed():
@@ -125,7 +125,7 @@ def test_unchanged_policy_has_ratio_one_and_zero_kl():
 def test_behaviour_entropy_is_the_mean_negative_logprob_per_group():
     from types import SimpleNamespace
 
-    from learner.trainer import behaviour_entropy
+    from learner.grpo.trainer import behaviour_entropy
 
     a = SimpleNamespace(
         tokens=np.array([[1, 2, 3, 4, 5], [1, 2, 3, -1, -1]]),  # second decision: prefix L=1
@@ -143,7 +143,7 @@ def test_behaviour_entropy_is_the_mean_negative_logprob_per_group():
 
 def _rollouts(policy, temperature: float, seeds=(0, 1), g: int = 2, t: int = 3):
     """Episodes sampled from ``policy`` at ``temperature`` with the trainer's context assembly."""
-    from rl_service.messages import RolloutResult
+    from rl_service.net.messages import RolloutResult
     from rl_service.policy import EpisodeInput
 
     gen = torch.Generator().manual_seed(0)
@@ -172,10 +172,10 @@ def _rollouts(policy, temperature: float, seeds=(0, 1), g: int = 2, t: int = 3):
 
 
 def test_trainer_scores_rollouts_at_the_servers_temperature():
-    from learner.trainer import GRPOTrainer
+    from learner.grpo.trainer import GRPOTrainer
     from rl_service.config import load_config
     from rl_service.policy import NavVLM, TorchPolicy
-    from rl_service.tokens import Vocabulary
+    from rl_service.tokens.vocab import Vocabulary
 
     cfg = load_config(None, ["learner.grpo.decisions_per_episode=3"])
     vocab = Vocabulary.from_config(cfg.tokens)
@@ -200,7 +200,7 @@ def test_trainer_scores_rollouts_at_the_servers_temperature():
 
 def _tiny_policy(cfg):
     from rl_service.policy import NavVLM, TorchPolicy
-    from rl_service.tokens import Vocabulary
+    from rl_service.tokens.vocab import Vocabulary
 
     torch.manual_seed(0)
     model = NavVLM.from_preset("tiny", Vocabulary.from_config(cfg.tokens).size).eval()
@@ -208,7 +208,7 @@ def _tiny_policy(cfg):
 
 
 def test_gradient_noise_hand_computed():
-    from learner.trainer import GradientNoise, noise_scale
+    from learner.grpo.trainer import GradientNoise, noise_scale
 
     acc = GradientNoise()
     assert acc.result() == {}
@@ -232,7 +232,7 @@ def test_gradient_noise_hand_computed():
 def test_trainer_measures_each_groups_gradient():
     import dataclasses
 
-    from learner.trainer import GRPOTrainer
+    from learner.grpo.trainer import GRPOTrainer
     from rl_service.config import load_config
 
     cfg = load_config(None, ["learner.grpo.decisions_per_episode=3"])
@@ -254,7 +254,7 @@ def test_trainer_measures_each_groups_gradient():
         grads.append(torch.cat([p.grad.reshape(-1) for p in t.policy.model.parameters()]))
     # the update weights a group by its share of the batch's credited tokens: g_i = n c_i
     # with c_i = (its own token-mean gradient) x N_i / N, N_i its credited tokens
-    from learner.grpo import token_credit
+    from learner.grpo.loss import token_credit
 
     n_tok = [
         sum(int(token_credit(r.tokens, one.stop_tokens).sum()) for r in other if r.seed == s)
@@ -268,7 +268,7 @@ def test_trainer_measures_each_groups_gradient():
 
 
 def test_learner_warns_when_rollouts_of_the_current_policy_score_another_ratio(capsys):
-    from learner.process import _check_ratio
+    from learner.grpo.process import _check_ratio
 
     _check_ratio({"ratio_mean": 1.01, "version_lag": 0.0}, 1, 3)
     _check_ratio({"ratio_mean": 1.4, "version_lag": 2.0}, 1, 3)  # stale rollouts may differ
@@ -279,7 +279,7 @@ def test_learner_warns_when_rollouts_of_the_current_policy_score_another_ratio(c
 
 
 def test_noise_scale_jackknife_hand_computed():
-    from learner.trainer import noise_scale
+    from learner.grpo.trainer import noise_scale
 
     rows = [{"grad_signal": s, "grad_noise": 4.0} for s in (1.0, 2.0, 3.0)]
     got = noise_scale(rows)
@@ -321,7 +321,7 @@ def test_loss_weights_decisions_and_token_groups_by_hand():
 
 
 def test_stop_decisions_rvq_tokens_get_no_gradient():
-    from learner.grpo import token_credit
+    from learner.grpo.loss import token_credit
 
     stop = (7, 70)  # the <apos_stop> and <opos_stop> ids
     tokens = np.array(
@@ -349,7 +349,7 @@ def test_advantage_norm_and_placebo_permute_within_groups():
     import dataclasses
     from types import SimpleNamespace
 
-    from learner.trainer import GRPOTrainer
+    from learner.grpo.trainer import GRPOTrainer
     from rl_service.config import load_config
 
     cfg = load_config(None, [])
@@ -376,10 +376,10 @@ def test_mean_statistics_are_normalised_by_the_kept_decisions_shares(monkeypatch
     """With inverse-inclusion weights the kept decisions' shares sum to ~1, not 1, when
     decisions carry different numbers of credited tokens (stops): a policy that did not
     change still reports a mean ratio of 1 and no clipping (it read 0.926 before)."""
-    from learner.trainer import GRPOTrainer
+    from learner.grpo.trainer import GRPOTrainer
     from rl_service.config import load_config
     from rl_service.policy import NavVLM, TorchPolicy
-    from rl_service.tokens import Vocabulary
+    from rl_service.tokens.vocab import Vocabulary
 
     cfg = load_config(None, ["learner.grpo.decisions_per_episode=4"])
     vocab = Vocabulary.from_config(cfg.tokens)
@@ -389,7 +389,7 @@ def test_mean_statistics_are_normalised_by_the_kept_decisions_shares(monkeypatch
         return TorchPolicy(NavVLM.from_preset("tiny", vocab.size).eval(), vocab, cfg.history)
 
     results = _rollouts(tiny(), 1.0, seeds=(0, 1, 2), t=10)  # 10 steps, 4 kept: weights > 1
-    import learner.trainer as trainer_mod
+    import learner.grpo.trainer as trainer_mod
 
     credit_of = trainer_mod.token_credit
 

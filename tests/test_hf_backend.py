@@ -15,22 +15,22 @@ pytest.importorskip("transformers")
 
 from rl_service.config import HistoryConfig  # noqa: E402
 from rl_service.policy.backend import EpisodeInput  # noqa: E402
-from rl_service.policy.checkpoint import CheckpointError  # noqa: E402
-from rl_service.policy.hf_backend import (  # noqa: E402
+from rl_service.policy.hf.backend import (  # noqa: E402
     HFPolicy,
     extend_vocabulary,
     mrope_positions,
     resolve_device,
     resolve_dtype,
 )
-from rl_service.policy.hf_checkpoint import (  # noqa: E402
+from rl_service.policy.hf.checkpoint import (  # noqa: E402
     load_hf_policy,
     load_published_state,
     publishable_state,
     save_hf_policy,
 )
-from rl_service.policy.hf_tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
-from rl_service.tokens import DECISION_FAMILIES, Decision, Vocabulary  # noqa: E402
+from rl_service.policy.hf.tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
+from rl_service.policy.navvlm.checkpoint import CheckpointError  # noqa: E402
+from rl_service.tokens.vocab import DECISION_FAMILIES, Decision, Vocabulary  # noqa: E402
 
 VOCAB = Vocabulary(grid_rows=4, grid_cols=4, codebook_size=16, levels=3, num_timestamps=8)
 # tau_p = 2: strides floor(exp(a / 2)) = 1, 2, 4, 7, 12 for ages 1..5.
@@ -294,7 +294,7 @@ def test_device_and_dtype(policy, feats):
 
 def test_lora_trains_adapters_only_and_the_reference_is_the_base(feats, tmp_path):
     pytest.importorskip("peft")
-    from rl_service.policy.hf_checkpoint import add_lora
+    from rl_service.policy.hf.checkpoint import add_lora
 
     pol = make_policy()
     inputs = batch(feats)
@@ -340,7 +340,7 @@ def test_lora_trains_adapters_only_and_the_reference_is_the_base(feats, tmp_path
 def test_policy_from_config_extends_a_base_folder(tmp_path):
     pytest.importorskip("peft")
     from rl_service.config import load_config
-    from rl_service.policy.hf_checkpoint import hf_policy_from_config
+    from rl_service.policy.hf.checkpoint import hf_policy_from_config
 
     tok = tiny_tokenizer()
     tiny_qwen_vl(tok).save_pretrained(tmp_path / "base")

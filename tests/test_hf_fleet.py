@@ -28,9 +28,9 @@ pytest.importorskip("transformers")
 pytest.importorskip("peft")
 
 from inference_server.service import InferenceService  # noqa: E402
-from learner.trainer import GRPOTrainer  # noqa: E402
+from learner.grpo.trainer import GRPOTrainer  # noqa: E402
 from rl_service.config import load_config  # noqa: E402
-from rl_service.messages import (  # noqa: E402
+from rl_service.net.messages import (  # noqa: E402
     InferenceReply,
     InferenceRequest,
     decode,
@@ -45,12 +45,12 @@ from rl_service.policy import (  # noqa: E402
     rl_reference,
     save_any,
 )
-from rl_service.policy.checkpoint import CheckpointError  # noqa: E402
-from rl_service.policy.hf_backend import HFPolicy  # noqa: E402
-from rl_service.policy.hf_checkpoint import add_lora, write_tiny_base  # noqa: E402
-from rl_service.policy.hf_tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
+from rl_service.policy.hf.backend import HFPolicy  # noqa: E402
+from rl_service.policy.hf.checkpoint import add_lora, write_tiny_base  # noqa: E402
+from rl_service.policy.hf.tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
+from rl_service.policy.navvlm.checkpoint import CheckpointError  # noqa: E402
 from rl_service.policy.store import checkpoint_digest  # noqa: E402
-from rl_service.tokens import Vocabulary  # noqa: E402
+from rl_service.tokens.vocab import Vocabulary  # noqa: E402
 
 KEY = "test-fleet-key"
 SETS = [
@@ -322,7 +322,7 @@ def test_checkpoint_round_trip_through_load_any_and_save_any(sft_ckpt, tmp_path)
 
 def test_hf_learner_checkpoint_resumes_weights_and_optimiser(sft_ckpt, tmp_path):
     """save_checkpoint / load_state with a LoRA policy: a folder, adapters and moments back."""
-    from learner.runstate import load_state, save_checkpoint
+    from learner.grpo.runstate import load_state, save_checkpoint
 
     cfg = _cfg()
     policy = prepare_for_rl(load_any(sft_ckpt, cfg), cfg)
@@ -351,10 +351,10 @@ def test_hf_learner_checkpoint_resumes_weights_and_optimiser(sft_ckpt, tmp_path)
 
 def test_sft_on_the_hf_backend_trains_only_the_adapters_and_saves_a_folder(tmp_path):
     """train_sft with policy.hf.tiny: the base is built, LoRA-only steps, a loadable folder."""
-    from learner.collect import collect
-    from learner.data import ExpertDataset
-    from learner.sft import train_sft
-    from rl_service.rvq import RVQTokenizer
+    from learner.sft.collect import collect
+    from learner.sft.data import ExpertDataset
+    from learner.sft.train import train_sft
+    from rl_service.tokens.rvq import RVQTokenizer
 
     cfg = _cfg(**{
         "policy.hf.path": str(tmp_path / "base"),
@@ -366,7 +366,7 @@ def test_sft_on_the_hf_backend_trains_only_the_adapters_and_saves_a_folder(tmp_p
     })  # fmt: skip
     collect(cfg, tmp_path / "data", episodes_per_task=1, progress=False)
     ds = ExpertDataset.load(tmp_path / "data")
-    from rl_service.motion import synthetic_chunks
+    from rl_service.tokens.motion import synthetic_chunks
 
     tok = RVQTokenizer.fit(synthetic_chunks(300), codebook_size=16, iters=2, refine_rounds=0)
     before = [p.detach().clone() for p in _tiny(cfg).model.parameters()]  # the same seed-0 base
@@ -388,7 +388,7 @@ def test_sft_on_the_hf_backend_trains_only_the_adapters_and_saves_a_folder(tmp_p
 
 
 def _spawn(args, env, log, sets):
-    argv = [sys.executable, "-m", "rl_service.cli", *args]
+    argv = [sys.executable, "-m", "rl_service.app.cli", *args]
     for s in sets:
         argv += ["--set", s]
     return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT)
@@ -396,11 +396,11 @@ def _spawn(args, env, log, sets):
 
 def test_one_hf_fleet_iteration_over_real_processes(sft_ckpt, tmp_path):
     """Router, server, 2 workers, learner: one GRPO iteration with LoRA, weights applied."""
-    from learner.pool import PoolEntry, save_pool
-    from rl_service.keys import ROLE_INFER
-    from rl_service.motion import synthetic_chunks
-    from rl_service.rvq import RVQTokenizer
-    from rl_service.transport import free_port
+    from learner.grpo.pool import PoolEntry, save_pool
+    from rl_service.net.keys import ROLE_INFER
+    from rl_service.net.transport import free_port
+    from rl_service.tokens.motion import synthetic_chunks
+    from rl_service.tokens.rvq import RVQTokenizer
     from tests.test_service_e2e import StatusWatch, _start_router
 
     tok = RVQTokenizer.fit(synthetic_chunks(1000), codebook_size=16, iters=2, refine_rounds=0)

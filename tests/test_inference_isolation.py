@@ -17,9 +17,9 @@ import torch
 
 from inference_server.service import InferenceService, ServiceLimits
 from rl_service.config import InferenceConfig, load_config
-from rl_service.messages import InferenceReply, InferenceRequest, decode, encode, split_weights
+from rl_service.net.messages import InferenceReply, InferenceRequest, decode, encode, split_weights
 from rl_service.policy import NavVLM, TorchPolicy
-from rl_service.tokens import Vocabulary
+from rl_service.tokens.vocab import Vocabulary
 
 SETS = ["policy.preset=tiny", "rvq.codebook_size=16", "tokens.codebook_size=16"]
 KEY = b"test-fleet-key"
@@ -239,11 +239,11 @@ def test_over_real_zenoh_a_bad_request_and_a_chunk_flood_leave_the_server_servin
     import time
 
     from inference_server.server import ServerArgs, main
-    from rl_service.envelope import FleetAuth
-    from rl_service.keys import Keys
-    from rl_service.messages import StatusRecord
+    from rl_service.net.envelope import FleetAuth
+    from rl_service.net.keys import Keys
+    from rl_service.net.messages import StatusRecord
+    from rl_service.net.transport import free_port, open_session, put_message, subscribe
     from rl_service.policy import save_policy
-    from rl_service.transport import free_port, open_session, put_message, subscribe
 
     ckpt = tmp_path / "policy.safetensors"
     save_policy(policy, ckpt, "")

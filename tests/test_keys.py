@@ -1,9 +1,9 @@
-"""Tests of rl_service.keys: the keys, their parsers, and that zenoh accepts and matches them."""
+"""Tests of rl_service.net.keys: the keys, their parsers, and that zenoh accepts them."""
 
 import pytest
 import zenoh
 
-from rl_service.keys import (
+from rl_service.net.keys import (
     ROLE_DISPATCHER,
     ROLE_INFER,
     ROLE_LEARNER,

@@ -2,9 +2,10 @@
 
 ``navrl up`` keeps the key out of supervisord.conf (whose ``environment=`` strips quotes at
 the ends of values, cuts at ``;`` / ``#`` and expands ``%``): it writes the key to
-``<run>/supervised.key`` and each program runs through ``python -m rl_service.launch``,
+``<run>/supervised.key`` and each program runs through ``python -m rl_service.app.fleet.launch``,
 which sets the variable from that file and execs the program. Each test here starts a real
-supervisord on the config :func:`rl_service.launch.start_programs` writes, with one program
+supervisord on the config :func:`rl_service.app.fleet.launch.start_programs` writes, with one
+program
 that sends its ``$NAVRL_FLEET_KEY`` back over a unix socket, and stops it with ``down``.
 """
 
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from rl_service.launch import (
+from rl_service.app.fleet.launch import (
     KEY_FILE,
     Program,
     check_fleet_key,
@@ -125,8 +126,8 @@ def test_paths_supervisord_would_misread_are_refused(tmp_path):
 def test_supervisord_reads_the_fleet_commands_back_unchanged(tmp_path):
     from supervisor.options import ServerOptions
 
+    from rl_service.app.fleet.launch import fleet_programs, render_supervisord
     from rl_service.config import load_config
-    from rl_service.launch import fleet_programs, render_supervisord
 
     odd = tmp_path / "50% a b"  # '%' and spaces in every input path
     run = tmp_path / "run"
@@ -146,7 +147,7 @@ def test_supervisord_reads_the_fleet_commands_back_unchanged(tmp_path):
     opts.configfile = str(conf)
     opts.process_config(do_usage=False)
     got = {p.name: p for g in opts.process_group_configs for p in g.process_configs}
-    shim = [sys.executable, "-m", "rl_service.launch", ENV, str(run / KEY_FILE), "--"]
+    shim = [sys.executable, "-m", "rl_service.app.fleet.launch", ENV, str(run / KEY_FILE), "--"]
     for prog in fleet_programs(cfg, odd / "fleet.yaml", iterations=3):
         assert shlex.split(got[prog.name].command) == [*shim, *prog.argv]
         assert got[prog.name].stdout_logfile == str(run / "logs" / f"{prog.name}.log")
@@ -154,7 +155,7 @@ def test_supervisord_reads_the_fleet_commands_back_unchanged(tmp_path):
 
 def test_the_exec_shim_refuses_a_malformed_command_line():
     done = subprocess.run(
-        [sys.executable, "-m", "rl_service.launch", ENV, "/nonexistent"],
+        [sys.executable, "-m", "rl_service.app.fleet.launch", ENV, "/nonexistent"],
         capture_output=True,
         text=True,
         env={**os.environ},

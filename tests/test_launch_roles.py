@@ -2,7 +2,8 @@
 
 Rendering (which programs a host's roles give, their names and ids with ``fleet.host``, the
 router's ``--connect`` to other hosts) is checked on the programs and on the config a real
-supervisord parses. The input checks run :func:`rl_service.launch.up` (and ``navrl up``) on
+supervisord parses. The input checks run :func:`rl_service.app.fleet.launch.up` (and
+``navrl up``) on
 real files of each kind and must fail with their one line before anything is written or
 started. The rest starts a real supervisord: a router alone (RUNNING, per-run logs, a second
 ``up`` refused, a new run with a new id and log folder), and workers with no router, which
@@ -24,8 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from rl_service.config import load_config
-from rl_service.launch import (
+from rl_service.app.fleet.launch import (
     RESOLVED,
     RUN_ID_FILE,
     FleetError,
@@ -42,7 +42,8 @@ from rl_service.launch import (
     up,
     wait_running,
 )
-from rl_service.transport import free_port
+from rl_service.config import load_config
+from rl_service.net.transport import free_port
 
 KEY = "roles-test-key"
 TINY = [
@@ -61,11 +62,11 @@ def assets():
     """A tiny policy checkpoint, its tokenizer, another tokenizer, and a pool (real files)."""
     import torch
 
-    from learner.pool import PoolEntry, save_pool
-    from rl_service.motion import synthetic_chunks
+    from learner.grpo.pool import PoolEntry, save_pool
     from rl_service.policy import NavVLM, TorchPolicy, save_policy
-    from rl_service.rvq import RVQTokenizer
-    from rl_service.tokens import Vocabulary
+    from rl_service.tokens.motion import synthetic_chunks
+    from rl_service.tokens.rvq import RVQTokenizer
+    from rl_service.tokens.vocab import Vocabulary
 
     d = Path(tempfile.mkdtemp(prefix="nra", dir="/tmp"))
     cfg = load_config(None, TINY)
@@ -311,7 +312,7 @@ def test_a_host_without_the_learner_needs_the_run_id_and_the_key(assets, tmp_pat
 
 
 def test_navrl_up_prints_the_one_line_and_exits_2(assets, tmp_path, capsys, monkeypatch):
-    from rl_service.cli import main
+    from rl_service.app.cli.main import main
 
     monkeypatch.setenv("NAVRL_FLEET_KEY", KEY)
     conf = tmp_path / "c.yaml"
@@ -375,7 +376,7 @@ def test_router_host_up_logs_per_run_refuses_a_second_up_and_gets_a_new_id(asset
 
 @pytest.mark.usefixtures("key_env")
 def test_workers_without_a_router_go_fatal_and_up_shows_their_error(assets, short_dir, capsys):
-    from rl_service.cli import main
+    from rl_service.app.cli.main import main
 
     run = short_dir / "run"
     conf = short_dir / "b.yaml"
@@ -400,7 +401,7 @@ def test_workers_without_a_router_go_fatal_and_up_shows_their_error(assets, shor
 
 @pytest.mark.usefixtures("key_env")  # set: navrl status would take the run folder's key
 def test_status_shows_a_fatal_program_with_its_last_error(short_dir, capsys):
-    from rl_service.cli import main
+    from rl_service.app.cli.main import main
 
     run = short_dir / "run"
     crash = "import sys; print('loading...'); sys.exit('bad input: the answer is 41')"

@@ -5,11 +5,11 @@ import time
 import pytest
 
 from rl_service.config import load_config
-from rl_service.envelope import FleetAuth, Opened
-from rl_service.keys import ROLE_INFER, ROLE_SIM_WORKER, Keys
-from rl_service.membership import Announcer, Membership
-from rl_service.messages import Announcement, encode
-from rl_service.transport import free_port, open_session
+from rl_service.net.envelope import FleetAuth, Opened
+from rl_service.net.keys import ROLE_INFER, ROLE_SIM_WORKER, Keys
+from rl_service.net.membership import Announcer, Membership
+from rl_service.net.messages import Announcement, encode
+from rl_service.net.transport import free_port, open_session
 
 KEYS = Keys("ns")
 

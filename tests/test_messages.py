@@ -1,4 +1,4 @@
-"""Tests of rl_service.messages: round trips, hostile payloads, the message envelope.
+"""Tests of rl_service.net.messages: round trips, hostile payloads, the message envelope.
 
 Strategies are built from the field specs, so a new message class is covered by every
 generic test below as soon as it is registered.
@@ -16,9 +16,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from rl_service import messages as m
-from rl_service import wire as wire_module  # the limits are read there
-from rl_service.messages import (
+from rl_service.net import messages as m
+from rl_service.net import wire as wire_module  # the limits are read there
+from rl_service.net.messages import (
     MESSAGE_TYPES,
     ArraySpec,
     FloatSpec,

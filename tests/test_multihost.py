@@ -39,8 +39,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from learner.dispatcher import rendezvous_owner
-from learner.pool import PoolEntry, save_pool
+from learner.grpo.dispatcher import rendezvous_owner
+from learner.grpo.pool import PoolEntry, save_pool
 from rl_service.config import load_config
 from tests.netns import ADDR_A, TwoHosts, Watch, in_ns, netns_unavailable
 
@@ -84,10 +84,10 @@ def _assets(d: Path, cfg) -> None:
     """Host A's inputs: tokenizer, a random tiny SFT checkpoint, a pool of B's two scenes."""
     import torch
 
-    from rl_service.motion import synthetic_chunks
     from rl_service.policy import NavVLM, TorchPolicy, save_policy
-    from rl_service.rvq import RVQTokenizer
-    from rl_service.tokens import Vocabulary
+    from rl_service.tokens.motion import synthetic_chunks
+    from rl_service.tokens.rvq import RVQTokenizer
+    from rl_service.tokens.vocab import Vocabulary
 
     tok = RVQTokenizer.fit(synthetic_chunks(1000), codebook_size=16, iters=2, refine_rounds=0)
     tok.save(d / "rvq.safetensors")
@@ -123,7 +123,7 @@ def _host_config(name: str, run: Path, fleet: dict, transport: dict | None = Non
 
 def _navrl(ns: str, env: dict, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run(
-        in_ns(ns, [PY, "-m", "rl_service.cli", *args]),
+        in_ns(ns, [PY, "-m", "rl_service.app.cli", *args]),
         env=env,
         cwd=ROOT,
         capture_output=True,
@@ -210,7 +210,8 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         _assets(run_a, load_config(cfg_a))
         # step 2: start host A (its `navrl up` makes the fleet key and the run id) ---------
         up_a = subprocess.Popen(
-            in_ns(hosts.a, [PY, "-m", "rl_service.cli", "up", str(cfg_a), "--iterations", "60"]),
+            in_ns(hosts.a, [PY, "-m", "rl_service.app.cli", "up", str(cfg_a),
+                            "--iterations", "60"]),
             env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         deadline = time.monotonic() + 60
@@ -336,7 +337,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         # --- both hosts down, every program stopped cleanly -----------------------------
         downs = [
             (run, names, subprocess.Popen(
-                in_ns(ns, [PY, "-m", "rl_service.cli", "down", str(run)]), env=env, cwd=ROOT,
+                in_ns(ns, [PY, "-m", "rl_service.app.cli", "down", str(run)]), env=env, cwd=ROOT,
                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             ))
             for run, ns, names in (

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rl_service.pointing import cell_center, grid_index, project_points
+from rl_service.tokens.pointing import cell_center, grid_index, project_points
 
 
 def test_grid_index_hand_computed():

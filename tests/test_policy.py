@@ -15,9 +15,9 @@ from rl_service.policy import (
     load_policy,
     save_policy,
 )
-from rl_service.policy.checkpoint import CheckpointError
 from rl_service.policy.history import grid_pool, pooling_stride, sampling_rate, select_history
-from rl_service.tokens import DECISION_FAMILIES, Vocabulary
+from rl_service.policy.navvlm.checkpoint import CheckpointError
+from rl_service.tokens.vocab import DECISION_FAMILIES, Vocabulary
 
 
 def test_sampling_rate_and_stride_formulas():
@@ -169,7 +169,7 @@ def test_positions_are_anchored_at_the_end_of_the_context(policy):
 
 @pytest.mark.parametrize("preset", ["compact", "small"])
 def test_presets_and_conv_stem_encode_to_the_patch_grid(preset):
-    from rl_service.policy.model import flops_per_decision
+    from rl_service.policy.navvlm.model import flops_per_decision
 
     vocab = Vocabulary()
     frames = torch.randint(0, 256, (2, 96, 96, 3), dtype=torch.uint8)
@@ -216,9 +216,9 @@ def test_minimum_bayes_risk_l0_decoding_hand_computed():
 
 
 def test_agent_mbr_cost_is_the_tokenizers_trajectory_distance():
-    from learner.agent import PolicyAgent, l0_cost
-    from rl_service.motion import synthetic_chunks
-    from rl_service.rvq import RVQTokenizer, traj_distance
+    from learner.eval.agent import PolicyAgent, l0_cost
+    from rl_service.tokens.motion import synthetic_chunks
+    from rl_service.tokens.rvq import RVQTokenizer, traj_distance
 
     z = synthetic_chunks(400, np.random.default_rng(0))
     tok = RVQTokenizer.fit(z, codebook_size=8, iters=2, refine_rounds=0)

@@ -7,7 +7,7 @@ import random
 import numpy as np
 import pytest
 
-from learner.pool import (
+from learner.grpo.pool import (
     PoolEntry,
     PoolSampler,
     bin_counts,
@@ -78,7 +78,7 @@ def test_pool_file_round_trip_and_errors(tmp_path):
 
 
 def test_per_family_processes_get_their_share_of_the_cores(monkeypatch):
-    from rl_service import parallel
+    from rl_service.runtime import parallel
 
     monkeypatch.setattr(parallel.os, "cpu_count", lambda: 8)
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)

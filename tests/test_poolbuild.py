@@ -10,8 +10,15 @@ import zlib
 
 import pytest
 
-from learner.pool import load_pool
-from learner.poolbuild import FIRST_SEED, fill_part, join_parts, part_header, part_path, read_part
+from learner.eval.poolbuild import (
+    FIRST_SEED,
+    fill_part,
+    join_parts,
+    part_header,
+    part_path,
+    read_part,
+)
+from learner.grpo.pool import load_pool
 from rl_service.interfaces import EpisodeSamplingError
 
 FAMILIES = ("vln", "tracking")
@@ -154,8 +161,8 @@ sys.stderr.write("\\rpool vln: 2/2 candidates\\n"); sys.stderr.flush()
 
 
 def test_the_parent_shows_each_family_process_progress_line_while_it_runs(tmp_path, monkeypatch):
-    from rl_service import parallel
     from rl_service.config import load_config
+    from rl_service.runtime import parallel
 
     flag, real_popen = tmp_path / "shown", subprocess.Popen
 

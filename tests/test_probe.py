@@ -8,13 +8,13 @@ import json
 import pytest
 import torch
 
-from learner.pool import PoolEntry, save_pool
-from rl_service.cli import main
+from learner.grpo.pool import PoolEntry, save_pool
+from rl_service.app.cli.main import main
 from rl_service.config import load_config
-from rl_service.motion import synthetic_chunks
 from rl_service.policy import NavVLM, TorchPolicy, save_policy
-from rl_service.rvq import RVQTokenizer
-from rl_service.tokens import Vocabulary
+from rl_service.tokens.motion import synthetic_chunks
+from rl_service.tokens.rvq import RVQTokenizer
+from rl_service.tokens.vocab import Vocabulary
 
 SETS = [
     "policy.preset=tiny",

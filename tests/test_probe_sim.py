@@ -10,10 +10,10 @@ import pytest
 
 from rl_service.config import load_config
 from rl_service.interfaces import SceneSimulator
-from rl_service.messages import EVENT_STOP, InferenceReply, RolloutJob
-from rl_service.motion import synthetic_chunks
-from rl_service.rvq import RVQTokenizer
-from rl_service.tokens import Vocabulary
+from rl_service.net.messages import EVENT_STOP, InferenceReply, RolloutJob
+from rl_service.tokens.motion import synthetic_chunks
+from rl_service.tokens.rvq import RVQTokenizer
+from rl_service.tokens.vocab import Vocabulary
 from sim_worker.probe_sim import (
     CHANCE,
     DECISIONS,

@@ -1,4 +1,4 @@
-"""Progress of the per-family processes (rl_service.parallel) and of SFT (learner.sft)."""
+"""Progress of the per-family processes (rl_service.runtime.parallel) and of SFT (learner.sft)."""
 
 from __future__ import annotations
 
@@ -10,16 +10,22 @@ from pathlib import Path
 
 import pytest
 
-from learner.sft import sft_eta, sft_progress_line
-from rl_service import parallel
+from learner.sft.train import sft_eta, sft_progress_line
 from rl_service.config import load_config
-from rl_service.parallel import FamilyProgress, ProgressBoard, WorkerFailed, eta_s, run_per_task
+from rl_service.runtime import parallel
+from rl_service.runtime.parallel import (
+    FamilyProgress,
+    ProgressBoard,
+    WorkerFailed,
+    eta_s,
+    run_per_task,
+)
 
 # A family's process: reports i/n episodes, each time waiting until the parent has shown
 # that count (the test's stream drops a flag file), so every report is seen, on no timer.
 CHILD = """
 import os, sys, time
-from rl_service.parallel import report_progress
+from rl_service.runtime.parallel import report_progress
 task, n, flags = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 report_progress(task, 0, n, "episodes")
 for i in range(1, n + 1):

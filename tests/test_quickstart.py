@@ -7,12 +7,12 @@ import os
 import subprocess
 import sys
 
-from rl_service.transport import free_port
+from rl_service.net.transport import free_port
 
 
 def test_tiny_quickstart_runs_every_stage_and_reports(tmp_path):
     run = tmp_path / "qs"
-    argv = [sys.executable, "-m", "rl_service.cli", "quickstart", "--eval-episodes", "1"]
+    argv = [sys.executable, "-m", "rl_service.app.cli", "quickstart", "--eval-episodes", "1"]
     argv += ["--config", "deploy/configs/quickstart_tiny.yaml", "--set", f"fleet.run_dir={run}"]
     argv += ["--set", f"fleet.router=tcp/127.0.0.1:{free_port()}"]
     env = {k: v for k, v in os.environ.items() if k != "NAVRL_FLEET_KEY"}

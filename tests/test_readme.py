@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from rl_service.cli import build_parser, main
+from rl_service.app.cli.main import build_parser, main
 from rl_service.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]

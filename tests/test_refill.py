@@ -7,8 +7,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from learner.pool import PoolEntry, PoolSampler
-from learner.process import collect_iteration
+from learner.grpo.pool import PoolEntry, PoolSampler
+from learner.grpo.process import collect_iteration
 from rl_service.config import load_config
 
 CODEBOOK = "0" * 64

@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from learner.runstate import load_state, save_checkpoint, trim_metrics
+from learner.grpo.runstate import load_state, save_checkpoint, trim_metrics
 from rl_service.config import load_config
 from rl_service.policy import NavVLM, TorchPolicy, load_policy
-from rl_service.tokens import Vocabulary
+from rl_service.tokens.vocab import Vocabulary
 
 
 def _trainer(seed: int = 0):
@@ -74,7 +74,7 @@ CHILD = textwrap.dedent(
     sys.path.insert(0, {tests!r})
     from pathlib import Path
     from test_runstate import _trainer
-    from learner.runstate import save_checkpoint
+    from learner.grpo.runstate import save_checkpoint
     run = Path({run!r})
     t = _trainer()
     save_checkpoint(run, t, {{"iteration": 1, "policy_version": 1}})

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from rl_service.motion import synthetic_chunks
-from rl_service.rvq import (
+from rl_service.tokens.motion import synthetic_chunks
+from rl_service.tokens.rvq import (
     RVQTokenizer,
     ade,
     fit_flat_baseline,

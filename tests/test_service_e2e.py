@@ -20,13 +20,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from learner.pool import PoolEntry, save_pool
+from learner.grpo.pool import PoolEntry, save_pool
 from rl_service.config import load_config
-from rl_service.motion import synthetic_chunks
+from rl_service.net.transport import free_port
 from rl_service.policy import NavVLM, TorchPolicy, save_policy
-from rl_service.rvq import RVQTokenizer
-from rl_service.tokens import Vocabulary
-from rl_service.transport import free_port
+from rl_service.tokens.motion import synthetic_chunks
+from rl_service.tokens.rvq import RVQTokenizer
+from rl_service.tokens.vocab import Vocabulary
 
 SETS = [
     "policy.preset=tiny",
@@ -51,7 +51,7 @@ def _scene_hash(scene_id: str) -> str:
 def _start_router(ep: str, env: dict, log) -> subprocess.Popen:
     """Start a router and block until it says it listens (its first stderr line)."""
     p = subprocess.Popen(
-        [sys.executable, "-m", "rl_service.cli", "router", "--listen", ep, *_sets()],
+        [sys.executable, "-m", "rl_service.app.cli", "router", "--listen", ep, *_sets()],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -69,8 +69,8 @@ class StatusWatch:
     def __init__(self, ep: str) -> None:
         import queue as _queue
 
-        from rl_service.envelope import FleetAuth
-        from rl_service.transport import open_session, subscribe
+        from rl_service.net.envelope import FleetAuth
+        from rl_service.net.transport import open_session, subscribe
 
         self.q: _queue.Queue = _queue.Queue()
         cfg = load_config(None, SETS)
@@ -79,7 +79,7 @@ class StatusWatch:
         self.sub = subscribe(self.session, "navrl/status/**", self.auth, self.q.put)
 
     def wait(self, pred, timeout: float):
-        from rl_service.messages import StatusRecord, decode
+        from rl_service.net.messages import StatusRecord, decode
 
         deadline = time.monotonic() + timeout
         while True:
@@ -122,7 +122,7 @@ def assets(tmp_path_factory):
 
 def _spawn(args, env, log):
     return subprocess.Popen(
-        [sys.executable, "-m", "rl_service.cli", *args],
+        [sys.executable, "-m", "rl_service.app.cli", *args],
         env=env,
         stdout=log,
         stderr=subprocess.STDOUT,
@@ -198,7 +198,7 @@ def test_one_iteration_over_real_processes_and_clean_shutdown(assets, tmp_path):
 
 def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(assets):
     from inference_server.service import InferenceService
-    from rl_service.messages import (
+    from rl_service.net.messages import (
         InferenceReply,
         InferenceRequest,
         WeightChunk,
@@ -221,7 +221,7 @@ def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(ass
         finished_episodes=(),
     )
     raw = encode(good)
-    from rl_service.messages import SCHEMA_VERSION
+    from rl_service.net.messages import SCHEMA_VERSION
 
     here = b"\xa6schema" + bytes([SCHEMA_VERSION])  # msgpack: "schema", positive fixint
     assert raw.count(here) == 1
@@ -268,7 +268,7 @@ def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(ass
 
 def test_inference_server_samples_at_its_temperature(assets):
     from inference_server.service import InferenceService
-    from rl_service.messages import InferenceReply, InferenceRequest, decode, encode
+    from rl_service.net.messages import InferenceReply, InferenceRequest, decode, encode
     from rl_service.policy import load_policy
 
     frames = np.random.default_rng(0).integers(0, 256, (1, 96, 96, 3), dtype=np.uint8)
@@ -413,7 +413,7 @@ def test_kill_9_of_a_worker_mid_iteration_still_yields_every_group_once(assets, 
         learner = fleet.learner(run, 1)
         # both pool scenes are drawn (B = 2); kill the worker that owns the first one as soon
         # as the inference server reports served decisions: the rollouts are under way
-        from learner.dispatcher import rendezvous_owner
+        from learner.grpo.dispatcher import rendezvous_owner
 
         victim = rendezvous_owner(_scene_hash(SCENES[0]), {"w0", "w1"})
         watch.wait(lambda r: r.role == "infer_server" and r.metrics["decisions"] > 0, 120)
@@ -450,7 +450,7 @@ def test_refused_and_failing_jobs_neither_stall_nor_poison_the_run(assets, tmp_p
     the job. A job for a scene that cannot exist fails everywhere: after
     learner.max_job_attempts it is dropped with its group, and its seed is never drawn again,
     also not by a restarted learner."""
-    from learner.dispatcher import rendezvous_owner
+    from learner.grpo.dispatcher import rendezvous_owner
 
     good = ["apartment-train-0000", "house-train-0000"]
     wrong_owner = rendezvous_owner(_scene_hash(good[0]), {"w0", "w1"})
@@ -511,7 +511,7 @@ def test_navrl_up_runs_one_iteration_and_down_stops_cleanly(assets, tmp_path):
     cfg_file.write_text(yaml.safe_dump(data))
     env = {**os.environ, "NAVRL_FLEET_KEY": KEY}
     up = subprocess.run(
-        [sys.executable, "-m", "rl_service.cli", "up", str(cfg_file), "--iterations", "1"],
+        [sys.executable, "-m", "rl_service.app.cli", "up", str(cfg_file), "--iterations", "1"],
         env=env,
         capture_output=True,
         text=True,
@@ -537,7 +537,7 @@ def test_navrl_up_runs_one_iteration_and_down_stops_cleanly(assets, tmp_path):
         assert epoch["run_id"] == (run / "run_id").read_text().strip()
     finally:
         down = subprocess.run(
-            [sys.executable, "-m", "rl_service.cli", "down", str(run)],
+            [sys.executable, "-m", "rl_service.app.cli", "down", str(run)],
             capture_output=True,
             text=True,
             timeout=60,

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from learner.agent import PolicyAgent, random_agent
-from learner.collect import collect
-from learner.data import ExpertDataset
-from learner.evaluate import evaluate, markdown, run_agent, write_report
-from learner.sft import decision_tokens, shift_stop_logit, stop_logit_shift, train_sft
+from learner.eval.agent import PolicyAgent, random_agent
+from learner.eval.evaluate import evaluate, markdown, run_agent, write_report
+from learner.sft.collect import collect
+from learner.sft.data import ExpertDataset
+from learner.sft.train import decision_tokens, shift_stop_logit, stop_logit_shift, train_sft
 from rl_service.config import load_config
 from rl_service.policy import load_policy
-from rl_service.rvq import RVQTokenizer
-from rl_service.tokens import Decision, Vocabulary
+from rl_service.tokens.rvq import RVQTokenizer
+from rl_service.tokens.vocab import Decision, Vocabulary
 
 SETS = [
     "learner.sft.train_scenes=2",
@@ -75,7 +75,7 @@ def test_sft_lowers_the_loss_and_writes_a_loadable_checkpoint(tiny):
     weights[idx] = 1.0 / len(idx)
     quick = load_config(None, [*SETS, "learner.sft.max_steps=1"])
     policy, _ = train_sft(quick, ds, tok, out / "p0.safetensors", weights=weights, progress=False)
-    from learner.sft import _batch_inputs
+    from learner.sft.train import _batch_inputs
 
     def loss_of(p):
         with torch.no_grad():
@@ -113,11 +113,13 @@ def test_sft_saves_the_natural_stop_prior(tiny):
         stop_logit_shift(prior["natural"], prior["trained"])
     )
     assert result.stop_shift == pytest.approx(prior["logit_shift"])
-    capped = load_config(None, [*SETS, "learner.sft.max_steps=1", "learner.sft.stop_prior=capped"])
+    capped = load_config(
+        None, [*SETS, "learner.sft.max_steps=1", "learner.sft.train.stop_prior=capped"]
+    )
     _, kept = train_sft(capped, ds, tok, out / "capped.safetensors", progress=False)
     assert kept.stop_shift == 0.0
     # the shift multiplies the odds of <apos_stop> against any other apos token by exp(shift)
-    from learner.sft import _batch_inputs
+    from learner.sft.train import _batch_inputs
 
     vocab = policy.vocab
     i = int(np.flatnonzero(ds.keep)[0])
@@ -137,10 +139,12 @@ def test_sft_saves_the_natural_stop_prior(tiny):
 
 
 def test_stop_prior_cli_rewrites_a_checkpoint_once(tiny, tmp_path):
-    from rl_service.cli import main
+    from rl_service.app.cli.main import main
 
     cfg, ds, tok, out = tiny
-    capped = load_config(None, [*SETS, "learner.sft.max_steps=1", "learner.sft.stop_prior=capped"])
+    capped = load_config(
+        None, [*SETS, "learner.sft.max_steps=1", "learner.sft.train.stop_prior=capped"]
+    )
     _, result = train_sft(capped, ds, tok, tmp_path / "c.safetensors", progress=False)
     tok.save(tmp_path / "rvq.safetensors")
     data = ds.shards[0].parent
@@ -170,7 +174,7 @@ def test_stop_prior_cli_rewrites_a_checkpoint_once(tiny, tmp_path):
 def test_run_sft_with_a_dagger_round(tiny, tmp_path):
     import shutil
 
-    from learner.sft import run_sft
+    from learner.sft.train import run_sft
 
     cfg, ds, tok, _ = tiny
     data = tmp_path / "data"
@@ -190,8 +194,8 @@ def test_run_sft_with_a_dagger_round(tiny, tmp_path):
 def test_dagger_rounds_from_a_checkpoint(tiny, one_step, tmp_path):
     import shutil
 
-    from learner.sft import run_sft
-    from rl_service.cli import main
+    from learner.sft.train import run_sft
+    from rl_service.app.cli.main import main
 
     cfg, ds, tok, _ = tiny
     data = tmp_path / "data"
@@ -221,7 +225,7 @@ def test_dagger_rounds_from_a_checkpoint(tiny, one_step, tmp_path):
 
 
 def test_collect_cli_with_a_policy_acting_in_worker_processes(tiny, one_step, tmp_path):
-    from rl_service.cli import main
+    from rl_service.app.cli.main import main
 
     _, _, tok, _ = tiny
     tok.save(tmp_path / "rvq.safetensors")
@@ -303,7 +307,7 @@ def test_eval_splits_success_by_goal_visibility_from_the_start():
 
 def test_random_agent_emits_valid_actions():
     vocab = Vocabulary(codebook_size=16)
-    from rl_service.motion import synthetic_chunks
+    from rl_service.tokens.motion import synthetic_chunks
 
     tok = RVQTokenizer.fit(synthetic_chunks(500), codebook_size=16, iters=2, refine_rounds=0)
     rng = np.random.default_rng(0)
@@ -317,7 +321,7 @@ def test_eval_cli_policy_sampled_and_random(tiny, one_step, tmp_path):
     import contextlib
     import io
 
-    from rl_service.cli import main
+    from rl_service.app.cli.main import main
 
     _, _, tok, _ = tiny
     tok.save(tmp_path / "rvq.safetensors")
@@ -339,7 +343,7 @@ def test_eval_workers_give_the_records_of_one_process(tiny, one_step, tmp_path):
     import contextlib
     import io
 
-    from rl_service.cli import main
+    from rl_service.app.cli.main import main
 
     _, _, tok, _ = tiny
     tok.save(tmp_path / "rvq.safetensors")
@@ -368,8 +372,8 @@ def test_eval_workers_give_the_records_of_one_process(tiny, one_step, tmp_path):
 
 def test_a_failed_eval_worker_is_named(tiny, tmp_path):
     """A family whose process fails (here: a checkpoint that is not there) is a clear error."""
-    from learner.evaluate import eval_argv, run_parallel
-    from rl_service.parallel import WorkerFailed
+    from learner.eval.evaluate import eval_argv, run_parallel
+    from rl_service.runtime.parallel import WorkerFailed
 
     cfg, _, tok, _ = tiny
     tok.save(tmp_path / "rvq.safetensors")
@@ -382,8 +386,8 @@ def test_a_tokenizer_with_other_codebooks_is_refused(tiny, one_step, tmp_path):
     import contextlib
     import io
 
-    from rl_service.cli import main
-    from rl_service.policy.checkpoint import CheckpointError
+    from rl_service.app.cli.main import main
+    from rl_service.policy.navvlm.checkpoint import CheckpointError
 
     _, ds, tok, _ = tiny
     policy = load_policy(one_step)
@@ -408,8 +412,8 @@ def test_pool_cli_builds_the_same_candidates_in_one_process_or_one_per_family(
     import contextlib
     import io
 
-    from learner.pool import load_pool
-    from rl_service.cli import main
+    from learner.grpo.pool import load_pool
+    from rl_service.app.cli.main import main
 
     _, _, tok, _ = tiny
     tok.save(tmp_path / "rvq.safetensors")
@@ -440,7 +444,7 @@ def test_pool_cli_builds_the_same_candidates_in_one_process_or_one_per_family(
 
 
 def test_eval_skips_a_seed_that_makes_no_episode(tiny, monkeypatch):
-    from learner.agent import RandomAgent
+    from learner.eval.agent import RandomAgent
     from rl_service.interfaces import EpisodeSamplingError
     from sim_worker.env import NavEnv
 

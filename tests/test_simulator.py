@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import sim_worker  # noqa: F401  (selects MUJOCO_GL before mujoco is imported)
-from rl_service.messages import EVENT_COLLISION, EVENT_LARGE_TURN, EVENT_STOP, EVENT_STUCK
-from rl_service.rvq import integrate_se2
+from rl_service.net.messages import EVENT_COLLISION, EVENT_LARGE_TURN, EVENT_STOP, EVENT_STUCK
+from rl_service.tokens.rvq import integrate_se2
 from sim_worker.embodiment import CameraPose
 from sim_worker.simulator import MujocoSceneSimulator
 from sim_worker.tasks.base import events_of

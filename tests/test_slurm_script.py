@@ -13,8 +13,8 @@ import shutil
 import subprocess
 from pathlib import Path
 
+from rl_service.app.fleet.launch import fleet_programs
 from rl_service.config import config_to_dict, load_config
-from rl_service.launch import fleet_programs
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "deploy" / "slurm" / "navrl_fleet.sbatch"

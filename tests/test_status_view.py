@@ -13,7 +13,7 @@ def _write(run, rows):
 
 
 def test_plot_writes_one_png_per_curve_present(tmp_path):
-    from rl_service.cli import main
+    from rl_service.app.cli.main import main
 
     rows = [
         {"iteration": i, "reward_mean": 0.1 * i, "reward_mean/vln": 0.2, "sr": 0.1, "kl": 0.01 * i,
@@ -33,7 +33,7 @@ def test_plot_writes_one_png_per_curve_present(tmp_path):
 
 
 def test_plot_of_a_folder_without_metrics_names_it(tmp_path):
-    from rl_service.status import plot_run
+    from rl_service.app.status import plot_run
 
     with pytest.raises(FileNotFoundError, match="no metrics.jsonl"):
         plot_run(tmp_path)
@@ -44,7 +44,7 @@ def test_plots_label_their_axes_use_integer_ticks_and_keep_every_family(tmp_path
 
     import matplotlib.pyplot as plt
 
-    from rl_service.status import SNR_NOTE, run_figures
+    from rl_service.app.status import SNR_NOTE, run_figures
 
     rows = [
         {"iteration": 1, "reward_mean": 0.2, "reward_mean/vln": 0.3, "reward_mean/tracking": 0.1,
@@ -90,7 +90,7 @@ def test_plots_label_their_axes_use_integer_ticks_and_keep_every_family(tmp_path
 def test_a_family_with_no_value_on_one_plot_is_still_in_its_legend(tmp_path):
     import matplotlib.pyplot as plt
 
-    from rl_service.status import run_figures
+    from rl_service.app.status import run_figures
 
     _write(tmp_path, [{"iteration": 1, "reward_mean": 0.1, "reward_mean/vln": 0.1,
                        "reward_mean/objectnav": 0.0, "sr": 0.0, "sr/vln": 0.0}])  # fmt: skip
@@ -130,8 +130,8 @@ def _columns(header: str, row: str) -> dict[str, str]:
 
 
 def test_status_table_shows_each_roles_columns():
-    from rl_service.messages import StatusRecord
-    from rl_service.status import format_table
+    from rl_service.app.status import format_table
+    from rl_service.net.messages import StatusRecord
 
     learner = StatusRecord(
         role="learner", process_id="l0", seq=3, time=0.0,
@@ -156,8 +156,8 @@ def test_status_table_shows_each_roles_columns():
 
 
 def test_status_table_columns_fit_their_contents():
-    from rl_service.messages import StatusRecord
-    from rl_service.status import COLUMNS, format_table
+    from rl_service.app.status import COLUMNS, format_table
+    from rl_service.net.messages import StatusRecord
 
     metrics = {c: 123456.789 for c in COLUMNS["infer_server"]}
     rec = StatusRecord(role="infer_server", process_id="an-inference-server-id", seq=1,

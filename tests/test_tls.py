@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from rl_service.config import load_config
-from rl_service.transport import free_port, open_session, tls_settings
+from rl_service.net.transport import free_port, open_session, tls_settings
 
 MAKE_CERTS = Path(__file__).resolve().parent.parent / "deploy" / "zenoh" / "make_certs.sh"
 ROUTER_JSON5 = MAKE_CERTS.parent / "router_tls.json5"
@@ -69,7 +69,7 @@ def test_a_tls_only_router_takes_a_fleet_certificate_and_refuses_the_others(cert
     ep = f"tls/localhost:{free_port()}"
     router_sets = _sets(fleet / "ca.pem", fleet / "hosta.pem", fleet / "hosta.key")
     router = subprocess.Popen(
-        [sys.executable, "-m", "rl_service.cli", "router", "--listen", ep,
+        [sys.executable, "-m", "rl_service.app.cli", "router", "--listen", ep,
          *[x for s in router_sets for x in ("--set", s)]],
         env={**os.environ}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip

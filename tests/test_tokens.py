@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rl_service.tokens import (
+from rl_service.tokens.vocab import (
     DECISION_FAMILIES,
     RESERVED,
     SPECIALS,

@@ -1,4 +1,4 @@
-"""Trackers (rl_service.trackers): TensorBoard event files read back, W&B offline runs."""
+"""Trackers (learner.grpo.trackers): TensorBoard event files read back, W&B offline runs."""
 
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pytest
 
-from rl_service.config import load_config
-from rl_service.trackers import (
+from learner.grpo.trackers import (
     TensorBoardTracker,
     Trackers,
     TrackerUnavailable,
     open_trackers,
     scalars,
 )
+from rl_service.config import load_config
 
 pytest.importorskip("tensorboard")  # the test extra installs it
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from learner.trial import analyse, markdown, paired
+from rl_service.app.trial import analyse, markdown, paired
 
 
 def _rec(seed: int, success: float, reward: float) -> dict:

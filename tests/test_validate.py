@@ -7,11 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from learner.dispatcher import Dispatcher
-from learner.validate import check_result
+from learner.grpo.dispatcher import Dispatcher
+from learner.grpo.validate import check_result
 from rl_service.config import load_config
-from rl_service.messages import RolloutJob, RolloutResult
-from rl_service.tokens import Vocabulary
+from rl_service.net.messages import RolloutJob, RolloutResult
+from rl_service.tokens.vocab import Vocabulary
 
 CFG = load_config(None, [])
 VOCAB = Vocabulary.from_config(CFG.tokens)
@@ -94,7 +94,7 @@ def test_an_invalid_result_is_a_failed_attempt_not_a_quarantine():
 def test_trainer_skips_a_non_finite_update():
     import torch
 
-    from learner.trainer import GRPOTrainer
+    from learner.grpo.trainer import GRPOTrainer
     from rl_service.policy import NavVLM, TorchPolicy
 
     def tiny():

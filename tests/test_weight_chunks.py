@@ -13,7 +13,7 @@ import random
 import msgpack
 import pytest
 
-from rl_service.messages import (
+from rl_service.net.messages import (
     MessageError,
     WeightAssembler,
     WeightChunk,

@@ -1,7 +1,7 @@
 """Weights versions belong to a run: a server follows the learner's (run, epoch, version).
 
 In-process :class:`InferenceService` with a tiny policy, fed signed chunks of several runs and
-epochs; and the learner's epoch file (:func:`learner.process.start_epoch`).
+epochs; and the learner's epoch file (:func:`learner.grpo.process.start_epoch`).
 """
 
 import json
@@ -10,11 +10,11 @@ import pytest
 import torch
 
 from inference_server.service import InferenceService
-from learner.process import EPOCH_FILE, start_epoch
+from learner.grpo.process import EPOCH_FILE, start_epoch
 from rl_service.config import load_config
-from rl_service.messages import split_weights
+from rl_service.net.messages import split_weights
 from rl_service.policy import NavVLM, TorchPolicy
-from rl_service.tokens import Vocabulary
+from rl_service.tokens.vocab import Vocabulary
 
 KEY = b"test-fleet-key"
 
@@ -116,7 +116,7 @@ def test_start_epoch_makes_a_run_id_once_and_counts_starts(tmp_path):
 def test_replies_name_the_run_and_epoch_of_the_weights_that_made_them(policy):
     import numpy as np
 
-    from rl_service.messages import InferenceReply, InferenceRequest, decode, encode
+    from rl_service.net.messages import InferenceReply, InferenceRequest, decode, encode
 
     service = InferenceService(policy, KEY)
     request = InferenceRequest(

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from rl_service.config import load_config
-from rl_service.messages import InferenceReply, RolloutJob
-from rl_service.motion import synthetic_chunks
-from rl_service.rvq import RVQTokenizer
-from rl_service.tokens import Decision, Vocabulary
+from rl_service.net.messages import InferenceReply, RolloutJob
+from rl_service.tokens.motion import synthetic_chunks
+from rl_service.tokens.rvq import RVQTokenizer
+from rl_service.tokens.vocab import Decision, Vocabulary
 from sim_worker.worker import JobError, run_job
 from tests.fakes import FakeSceneSimulator
 

@@ -5,7 +5,7 @@
 # Architecture"); the other values are design choices for the embedded CPU default. Each
 # value's unit follows it. Every key is optional: a config file lists only what it changes,
 # and single values can be overridden as dotted keys (learner.grpo.lr=2.0e-6). The checks
-# behind each value live in rl_service/config.py; this file is its commented dump,
+# behind each value live in rl_service/config/__init__.py; this file is its commented dump,
 # regenerated (below this header) by
 #   python -c "import rl_service.config as c; print(c.dump_config(c.NavrlConfig(), comments=True))"
 
@@ -132,7 +132,7 @@ policy:  # The policy model (built-in or Hugging Face).
     # Language-model modules that get adapters (the added tokens' rows always train).
     lora_targets: [q_proj, k_proj, v_proj, o_proj]  # unitless
     # Tests and smoke runs: when policy.hf.path does not exist, build a tiny random Qwen3-VL
-    # there (image_size side, byte tokenizer; rl_service.policy.hf_tiny).
+    # there (image_size side, byte tokenizer; rl_service.policy.hf.tiny).
     tiny: false  # unitless
 
 sim:  # Simulation and camera randomisation.
@@ -415,7 +415,7 @@ fleet:  # Processes to launch.
   router_connect: []  # unitless
   # A supervised program that exits sooner after its start failed to start (supervisord's
   # startsecs): it must outlast the start-up (imports, loads, router wait; measured in
-  # rl_service/launch.py).
+  # rl_service/app/fleet/launch.py).
   startsecs: 10  # s
   # Failed starts in a row after which a program is FATAL (not restarted).
   startretries: 3  # count

@@ -82,11 +82,11 @@ node_main() {
         return 0
     fi
     mkdir -p "$run"
-    if ! "$PY" -m rl_service.cli up "${args[@]}"; then
+    if ! "$PY" -m rl_service.app.cli up "${args[@]}"; then
         [[ $id == 0 ]] && touch "$done"  # the worker nodes stop waiting
         return 1
     fi
-    trap '"$PY" -m rl_service.cli down "$run"; exit 143' TERM INT
+    trap '"$PY" -m rl_service.app.cli down "$run"; exit 143' TERM INT
     if [[ $id == 0 ]]; then
         cat "$run/run_id" > "$ready.tmp" && mv "$ready.tmp" "$ready"
         # the learner exits after its iterations (EXITED), or keeps crashing (FATAL)
@@ -101,7 +101,7 @@ node_main() {
     else
         while [[ ! -e $done ]]; do sleep 5 & wait $!; done
     fi
-    "$PY" -m rl_service.cli down "$run"
+    "$PY" -m rl_service.app.cli down "$run"
 }
 
 if [[ ${1:-} == node ]]; then  # a task of the srun below

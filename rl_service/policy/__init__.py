@@ -23,8 +23,13 @@ from typing import Protocol, runtime_checkable
 import torch
 
 from rl_service.policy.backend import Context, EpisodeInput, TorchPolicy
-from rl_service.policy.checkpoint import check_codebook, codebook_hash, load_policy, save_policy
-from rl_service.policy.model import NavVLM
+from rl_service.policy.navvlm.checkpoint import (
+    check_codebook,
+    codebook_hash,
+    load_policy,
+    save_policy,
+)
+from rl_service.policy.navvlm.model import NavVLM
 from rl_service.policy.store import (
     apply_published,
     checkpoint_codebook,
@@ -39,7 +44,7 @@ from rl_service.policy.store import (
     save_any,
     trainable_parameters,
 )
-from rl_service.tokens import Vocabulary
+from rl_service.tokens.vocab import Vocabulary
 
 __all__ = [
     "Context",

@@ -22,8 +22,8 @@ import torch
 from torch.nn.utils.rnn import pad_sequence
 
 from rl_service.policy.history import grid_pool, select_history
-from rl_service.policy.model import NavVLM
-from rl_service.tokens import DECISION_FAMILIES, Vocabulary
+from rl_service.policy.navvlm.model import NavVLM
+from rl_service.tokens.vocab import DECISION_FAMILIES, Vocabulary
 
 __all__ = ["Context", "EpisodeInput", "TorchPolicy"]
 

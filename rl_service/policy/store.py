@@ -3,9 +3,9 @@
 A checkpoint's kind is read from what is on disk, never from a flag:
 
 - ``NAME.safetensors`` + ``NAME.json`` (format ``navrl-policy-v1``): the built-in ``navvlm``
-  policy (:mod:`rl_service.policy.checkpoint`);
+  policy (:mod:`rl_service.policy.navvlm.checkpoint`);
 - a folder holding ``navrl.json`` (format ``navrl-hf-policy-v1``): a Hugging Face policy
-  (:mod:`rl_service.policy.hf_checkpoint`).
+  (:mod:`rl_service.policy.hf.checkpoint`).
 
 Anything else is refused with one line that says which of the two was expected. Nothing here
 unpickles: both loaders hash the safetensors files against their sidecar first.
@@ -39,7 +39,7 @@ from typing import Any
 
 import torch
 
-from rl_service.policy.checkpoint import CheckpointError, load_policy, save_policy
+from rl_service.policy.navvlm.checkpoint import CheckpointError, load_policy, save_policy
 
 __all__ = [
     "apply_published",
@@ -170,7 +170,7 @@ def load_any(path: str | Path, cfg=None):
     """
     if checkpoint_kind(path) == "navvlm":
         return load_policy(path)
-    from rl_service.policy.hf_checkpoint import load_hf_policy
+    from rl_service.policy.hf.checkpoint import load_hf_policy
 
     device, dtype = (
         ("cpu", "float32") if cfg is None else (cfg.policy.hf.device, cfg.policy.hf.dtype)
@@ -188,7 +188,7 @@ def save_any(
     """
     if not is_hf(policy):
         return save_policy(policy, path, rvq_hash, extra)
-    from rl_service.policy.hf_checkpoint import save_hf_policy
+    from rl_service.policy.hf.checkpoint import save_hf_policy
 
     return save_hf_policy(policy, checkpoint_target(path, "hf"), rvq_hash, extra)
 
@@ -201,7 +201,7 @@ def trainable_parameters(policy) -> list[torch.nn.Parameter]:
 def publishable(policy) -> dict[str, torch.Tensor]:
     """The tensors the learner publishes to inference servers (detached, contiguous, CPU)."""
     if is_hf(policy):
-        from rl_service.policy.hf_checkpoint import publishable_state
+        from rl_service.policy.hf.checkpoint import publishable_state
 
         return publishable_state(policy)
     return {k: v.detach().contiguous().cpu() for k, v in policy.model.state_dict().items()}
@@ -217,7 +217,7 @@ def published_layout(policy) -> dict[str, torch.Tensor]:
 def apply_published(policy, state: dict[str, torch.Tensor]) -> None:
     """Put a published update in place (exact names; shapes and dtypes checked first)."""
     if is_hf(policy):
-        from rl_service.policy.hf_checkpoint import load_published_state
+        from rl_service.policy.hf.checkpoint import load_published_state
 
         load_published_state(policy, state)
     else:
@@ -239,7 +239,7 @@ def prepare_for_rl(policy, cfg):
     hc = cfg.policy.hf
     if (not lora and hc.lora_rank == 0) or lora.get("reference_base"):
         return policy
-    from rl_service.policy.hf_checkpoint import add_lora
+    from rl_service.policy.hf.checkpoint import add_lora
 
     if lora:
         policy.model = policy.model.merge_and_unload()
@@ -277,15 +277,15 @@ def new_policy(cfg, vocab=None):
     vocabulary extended, with LoRA adapters when ``policy.hf.lora_rank > 0``; or a navrl HF
     checkpoint).
     """
-    from rl_service.tokens import Vocabulary
+    from rl_service.tokens.vocab import Vocabulary
 
     vocab = vocab or Vocabulary.from_config(cfg.tokens)
     if cfg.policy.backend == "hf":
-        from rl_service.policy.hf_checkpoint import hf_policy_from_config
+        from rl_service.policy.hf.checkpoint import hf_policy_from_config
 
         return hf_policy_from_config(cfg, vocab)
     from rl_service.policy.backend import TorchPolicy
-    from rl_service.policy.model import NavVLM
+    from rl_service.policy.navvlm.model import NavVLM
 
     model = NavVLM.from_preset(cfg.policy.preset, vocab.size)
     return TorchPolicy(model, vocab, cfg.history, cfg.policy.max_instruction_bytes)

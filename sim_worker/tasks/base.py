@@ -28,15 +28,15 @@ from typing import Any, ClassVar
 import numpy as np
 
 from rl_service.config import NavrlConfig
-from rl_service.messages import (
+from rl_service.net.messages import (
     EVENT_COLLISION,
     EVENT_LARGE_TURN,
     EVENT_NAMES,
     EVENT_STOP,
     EVENT_STUCK,
 )
-from rl_service.pointing import project_points
-from rl_service.tokens import Vocabulary
+from rl_service.tokens.pointing import project_points
+from rl_service.tokens.vocab import Vocabulary
 from sim_worker.embodiment import sample_camera
 from sim_worker.oracle import OracleChunk, Pointing, pointing_labels
 from sim_worker.rewards import RewardTerms
@@ -51,7 +51,7 @@ GOAL_HEADINGS = 12  # headings (30 deg apart) at which the start spot is checked
 
 
 def events_of(outcome: ExecOutcome, commanded: np.ndarray, stop: bool) -> int:
-    """Event bitmask of one decision (see ``rl_service.messages.EVENT_*``).
+    """Event bitmask of one decision (see ``rl_service.net.messages.EVENT_*``).
 
     Args:
         outcome: What the simulator did.

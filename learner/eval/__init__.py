@@ -1,0 +1,1 @@
+"""Evaluation: the policy agent, evaluation tables per task family, and pool building."""

@@ -1,0 +1,128 @@
+"""A policy acting in a Gymnasium navigation env: frames in, decision tokens and waypoints out.
+
+Keeps the encoded frames of the running episode (each frame through the vision encoder
+once), builds the context, decodes the 5 tokens, and turns the RVQ codes into waypoints.
+Used by evaluation, DAgger rollouts and the benchmarks; the inference server does the same
+per episode id over the network.
+
+Offers:
+    PolicyAgent, RandomAgent, random_agent, l0_cost.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from rl_service.policy import EpisodeInput, PolicyBackend, check_codebook
+from rl_service.tokens.rvq import RVQTokenizer, traj_distance
+
+__all__ = ["PolicyAgent", "RandomAgent", "l0_cost", "random_agent"]
+
+
+class PolicyAgent:
+    """Acts for one episode at a time.
+
+    Args:
+        policy: The policy backend.
+        tokenizer: Decodes the RVQ codes.
+        greedy: Argmax decoding (evaluation) instead of sampling.
+        prefix_len: RVQ levels to decode (1..3).
+        seed: Seed of the sampler.
+        temperature: Sampling temperature (``inference.temperature``; unused when greedy).
+        greedy_l0: ``argmax``, or ``mbr`` (``inference.greedy_l0``): greedy decoding takes
+            the level-0 RVQ code of least expected trajectory distance (the tokenizer's
+            ``d_traj``) under the policy's L0 distribution. Many L0 codewords are
+            near-duplicate motions that split the probability of one manoeuvre between
+            them, so the argmax can fall on the one distinct code (standing still) while
+            most of the mass says "drive on".
+
+    Raises:
+        CheckpointError: ``tokenizer`` is not the one the loaded checkpoint was trained with.
+    """
+
+    def __init__(
+        self,
+        policy: PolicyBackend,
+        tokenizer: RVQTokenizer,
+        greedy: bool = True,
+        prefix_len: int = 3,
+        seed: int = 0,
+        temperature: float = 1.0,
+        greedy_l0: str = "argmax",
+    ) -> None:
+        check_codebook(policy, tokenizer)
+        if greedy_l0 not in ("argmax", "mbr"):
+            raise ValueError(f"greedy_l0: expected 'argmax' or 'mbr', got {greedy_l0!r}")
+        self.policy, self.tokenizer, self.temperature = policy, tokenizer, temperature
+        self.greedy, self.prefix_len = greedy, prefix_len
+        self.l0_cost = l0_cost(tokenizer) if greedy_l0 == "mbr" else None
+        self.gen = torch.Generator(getattr(policy, "device", "cpu")).manual_seed(seed)
+        self.reset("")
+
+    def reset(self, instruction: str) -> None:
+        """Forget the previous episode."""
+        self.instruction = instruction
+        self.frames: dict[int, torch.Tensor] = {}
+        self.step = 0
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, Any]) -> tuple[dict[str, Any], np.ndarray]:
+        """Decision for the newest observation; returns ``(env action, token ids [2 + L])``."""
+        if not self.frames:
+            self.instruction = obs["instruction"]
+        frame = torch.from_numpy(np.ascontiguousarray(obs["rgb"]))[None]
+        self.frames[self.step] = self.policy.encode_frames(frame)[0]
+        keep = set(self.policy.needed_steps(self.step))
+        self.frames = {s: f for s, f in self.frames.items() if s in keep or s > self.step - 64}
+        ctx = self.policy.context([EpisodeInput(self.instruction, self.frames, self.step)])
+        tokens, _ = self.policy.sample(
+            ctx, 2 + self.prefix_len, self.greedy, self.gen, self.temperature, self.l0_cost
+        )
+        ids = tokens[0].cpu().numpy()
+        decision = self.policy.vocab.decode_decision(ids)
+        stop_idx = self.policy.vocab.reserved("stop")
+        stop = decision.apos == stop_idx or decision.opos == stop_idx
+        self.step += 1
+        return _action(self.tokenizer, stop, np.asarray([decision.codes])), ids
+
+
+def l0_cost(tokenizer: RVQTokenizer) -> torch.Tensor:
+    """``[K, K]`` distances ``d_traj`` between the level-0 codewords (the tokenizer's ``lam``).
+
+    The cost matrix of minimum-Bayes-risk decoding of the L0 token.
+    """
+    book = np.asarray(tokenizer.codebooks[0], dtype=np.float64)  # [K, T, 3]
+    cost = traj_distance(book[:, None], book[None, :], tokenizer.lam)
+    return torch.from_numpy(cost).float()
+
+
+def _action(tokenizer: RVQTokenizer, stop: bool, codes: np.ndarray) -> dict[str, Any]:
+    """The env action of a decision: its decoded waypoints and the stop flag."""
+    return {"waypoints": tokenizer.decode_waypoints(codes)[0].astype(np.float32), "stop": int(stop)}
+
+
+def random_agent(rng: np.random.Generator, tokenizer: RVQTokenizer, vocab) -> dict[str, Any]:
+    """A uniform-random token policy: every decision token uniform within its family."""
+    apos = int(rng.integers(vocab.pointing_size))
+    opos = int(rng.integers(vocab.pointing_size))
+    codes = rng.integers(tokenizer.codebook_size, size=(1, tokenizer.levels))
+    stop = apos == vocab.reserved("stop") or opos == vocab.reserved("stop")
+    return _action(tokenizer, stop, codes)
+
+
+class RandomAgent:
+    """:func:`random_agent` behind the :class:`PolicyAgent` interface (``reset`` / ``act``)."""
+
+    def __init__(self, tokenizer: RVQTokenizer, vocab, seed: int = 0) -> None:
+        self.tokenizer, self.vocab = tokenizer, vocab
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, instruction: str) -> None:  # noqa: ARG002 - no memory to forget
+        """Nothing to forget."""
+
+    def act(self, obs: dict[str, Any]) -> tuple[dict[str, Any], None]:  # noqa: ARG002
+        """A uniform-random decision; no token ids."""
+        return random_agent(self.rng, self.tokenizer, self.vocab), None

@@ -1,0 +1,590 @@
+"""``navrl learner``: online GRPO over the fleet, with checkpoints a restart resumes from.
+
+Per iteration: draw B pool entries with pairwise-distinct scenes (without replacement across
+iterations; with ``learner.grpo.refill`` more until B groups differ), send one job (G rollouts)
+per seed to the announced worker that owns its scene hash, wait until every group member is
+back (re-dispatching the jobs of workers that vanish, time out or report a failure, ignoring
+duplicates; a job that keeps failing is dropped with its group, and a seed dropped after a
+failure of its own is quarantined: never drawn again, also after a restart; infrastructure
+failures only wait and retry, see :mod:`learner.grpo.dispatcher`), run one GRPO update, publish
+the new weights (signed chunks), append the metrics to ``metrics.jsonl`` (and hand them to
+the trackers of ``learner.trackers``: :mod:`learner.grpo.trackers`), publish them on the
+status topic, and checkpoint (policy safetensors, optimiser state safetensors, a JSON
+state with iteration, version, run id, epoch, the pool sampler's and the trainer's RNG
+states and the pool path).
+
+Every fleet message is sealed and opened under the fleet key (:mod:`rl_service.net.envelope`);
+workers and inference servers are members only once their signed announcements arrive
+(:mod:`rl_service.net.membership`). Weights versions belong to a run: the run id is made on the
+first start, and each start takes the next epoch, written (``epoch.json``, atomically)
+before any weights go out; the learner publishes its current version on start, announces
+(run id, epoch, version), and republishes to an announced server that serves anything else.
+
+Offers:
+    main, LearnerArgs, read_iteration, collect_iteration (with the refill), Rolled,
+    start_epoch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from learner.distributed import Ranks
+from learner.grpo.dispatcher import Dispatcher
+from learner.grpo.pool import PoolSampler, bin_counts, group_jobs, load_pool
+from learner.grpo.runstate import (
+    STATE_FILE,
+    atomic_write,
+    load_state,
+    save_checkpoint,
+    trim_metrics,
+)
+from learner.grpo.trackers import open_trackers
+from learner.grpo.trainer import GRPOTrainer, group_shares, groups_by_job, iteration_metrics
+from learner.grpo.validate import check_result
+from rl_service.config import NavrlConfig
+from rl_service.net.envelope import FleetAuth
+from rl_service.net.keys import ROLE_INFER, ROLE_LEARNER, ROLE_SIM_WORKER, Keys
+from rl_service.net.membership import Announcer, Membership
+from rl_service.net.messages import (
+    JobFailure,
+    MessageError,
+    RolloutResult,
+    StatusRecord,
+    decode,
+    split_weights,
+)
+from rl_service.net.transport import open_session, put_message, subscribe
+from rl_service.policy import (
+    checkpoint_codebook,
+    load_any,
+    prepare_for_rl,
+    publishable,
+    rl_reference,
+)
+from rl_service.runtime.startlog import log_start
+from rl_service.tokens.vocab import Vocabulary
+
+__all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "read_iteration", "start_epoch"]
+
+EPOCH_FILE = "epoch.json"  # the run id and the epoch of the newest start, written first
+
+
+@dataclass(frozen=True)
+class LearnerArgs:
+    """Process arguments."""
+
+    learner_id: str
+    run_dir: str
+    sft_checkpoint: str
+    pool: str
+    connect: tuple[str, ...] = ()
+    iterations: int | None = None
+
+
+def start_epoch(run: Path, state: dict | None, hint: str = "") -> tuple[str, int]:
+    """The run id and this start's epoch, written to ``epoch.json`` before it is used.
+
+    The run id is the state's (or ``epoch.json``'s); for a new run ``hint`` (the fleet's
+    ``transport.run_id``, which ``navrl up`` sets, so weights and envelopes name one run),
+    else a new random one. The epoch is one more than the last start's (0 for the first).
+    Written atomically before any weights are published, so no two starts of a run publish
+    under one epoch, also when one was killed before its first checkpoint.
+    """
+    path = run / EPOCH_FILE
+    last = json.loads(path.read_text()) if path.is_file() else {}
+    run_id = (state or {}).get("run_id") or last.get("run_id") or hint or uuid.uuid4().hex
+    previous = [e for e in (last.get("epoch"), (state or {}).get("epoch")) if e is not None]
+    epoch = max(previous) + 1 if previous else 0
+    atomic_write(path, json.dumps({"run_id": run_id, "epoch": epoch}).encode())
+    return run_id, epoch
+
+
+def _weights_payload(policy) -> bytes:
+    from safetensors.torch import save
+
+    return save(publishable(policy))  # with LoRA: the adapter tensors only
+
+
+def read_iteration(run_dir: str | Path, from_metrics: bool = False) -> int:
+    """Iterations a run has finished: its checkpoint state's (0 without one).
+
+    With ``from_metrics`` the last row of ``metrics.jsonl`` instead (ahead of the checkpoint
+    between saves; for progress lines).
+    """
+    run = Path(run_dir)
+    if from_metrics:
+        from rl_service.app.status import read_metrics
+
+        try:
+            rows = read_metrics(run)
+        except (FileNotFoundError, ValueError):  # not written yet, or a line half-written
+            return 0
+        return int(rows[-1]["iteration"]) if rows else 0
+    state = run / STATE_FILE
+    return int(json.loads(state.read_text())["iteration"]) if state.is_file() else 0
+
+
+def _entry_key(entry) -> str:
+    """A pool entry's (or job's) identity across restarts: ``task/scene_id/seed``."""
+    return f"{entry.task}/{entry.scene_id}/{entry.seed}"
+
+
+def _version_lag(got: list[RolloutResult], version: int) -> float:
+    """Versions between the policy that was updated and the oldest one that acted."""
+    if not got:
+        return 0.0
+    return float(version - 1 - min(int(r.policy_versions.min()) for r in got))
+
+
+def _check_ratio(record: dict, epochs: int, it: int) -> None:
+    """Warn when rollouts of the current policy do not score an importance ratio of 1.
+
+    Then the fleet samples another distribution than the learner scores: an inference
+    server at another ``inference.temperature``, or serving other weights.
+    """
+    ratio = record.get("ratio_mean")
+    if epochs == 1 and record["version_lag"] == 0 and ratio is not None and abs(ratio - 1) > 0.05:
+        print(
+            f"navrl learner: iteration {it}: mean importance ratio {ratio:.3f} on rollouts of "
+            "the current policy (expected 1): do the inference servers run the learner's "
+            "inference.temperature and weights?",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def _report_dropped(disp: Dispatcher, it: int, quarantined: list[str]) -> list[str]:
+    """Warn about the jobs the dispatcher gave up on; quarantine seeds that failed for good."""
+    out = []
+    for d in disp.dropped.values():
+        key = _entry_key(d.job)
+        out.append(f"{key}: {d.reason}"[:1000])
+        note = ""
+        if d.reported and key not in quarantined:
+            quarantined.append(key)
+            note = " (quarantined: not drawn again)"
+        print(
+            f"navrl learner: iteration {it}: dropped job {d.job.job_id} ({key}) after "
+            f"{d.reason}{note}",
+            file=sys.stderr,
+            flush=True,
+        )
+    return out
+
+
+class _Fleet:
+    """The learner's side of the fleet: membership, job dispatch and the results coming back.
+
+    Callbacks only check and enqueue; :meth:`collect` runs one batch of jobs to completion
+    (or until ``stop``) through a fresh :class:`Dispatcher`, sending each job to the
+    announced worker that owns its scene, and republishing the weights (``republish``) to
+    announced servers that serve others.
+    """
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        cfg: NavrlConfig,
+        stop: threading.Event,
+        auth: FleetAuth | None,
+        current=lambda: ("", 0, 0),
+        republish=lambda: None,
+    ) -> None:
+        self.session, self.keys, self.cfg, self.stop, self.auth = session, keys, cfg, stop, auth
+        self.current, self.republish = current, republish
+        self.results: queue.Queue = queue.Queue()  # (message class, opened) from the fleet
+        timeout = cfg.transport.member_timeout_s
+
+        def log(line: str) -> None:
+            print(f"navrl learner: {line}", file=sys.stderr, flush=True)
+
+        self.workers = Membership(keys, ROLE_SIM_WORKER, timeout, log=log)
+        self.servers = Membership(keys, ROLE_INFER, timeout, log=log)
+        self.vocab = Vocabulary.from_config(cfg.tokens)
+        self.image_hw = (cfg.sim.image_height, cfg.sim.image_width)
+        self.max_steps = cfg.sim.max_steps
+        self.refused = 0  # opened results / failures that named another sender
+        self._published = time.monotonic()
+        self.workers.attach(session, auth)
+        self.servers.attach(session, auth)
+        for topic, cls in ((keys.results(), RolloutResult), (keys.failures(), JobFailure)):
+            subscribe(session, topic, auth, lambda o, cls=cls: self.results.put((cls, o)))
+
+    def settle(self, grace_s: float) -> None:
+        """Wait (at most ``grace_s``) until workers are members and every token announced.
+
+        Called once at start, so the first jobs are routed over all the workers already
+        up, not all sent to the first one whose announcement happened to arrive; a token
+        that never announces (a fake), or no worker at all, costs this wait once.
+        """
+        deadline = time.monotonic() + grace_s
+        while time.monotonic() < deadline and not self.stop.is_set():
+            if self.workers.members() and not self.workers.unannounced:
+                return
+            time.sleep(0.05)
+
+    def published(self) -> None:
+        """The weights went out now (the republish timer starts over)."""
+        self._published = time.monotonic()
+
+    def _check_servers(self) -> None:
+        """Republish when an announced server serves another (run, epoch, version)."""
+        if time.monotonic() - self._published < self.cfg.learner.republish_every_s:
+            return
+        want = self.current()
+        for sid in self.servers.members():
+            ann = self.servers.announcement(sid)
+            if ann is not None and (ann.run_id, ann.epoch, ann.policy_version) != want:
+                self.republish()
+                self.published()
+                return
+
+    def collect(self, jobs: list, it: int) -> tuple[list[RolloutResult], Dispatcher]:
+        """Run ``jobs`` of iteration ``it``; returns the results of complete groups only."""
+        lc = self.cfg.learner
+        disp = Dispatcher(
+            lc.job_timeout_s,
+            max_attempts=lc.max_job_attempts,
+            infra_backoff_s=lc.infra_backoff_s,
+            infra_backoff_max_s=lc.infra_backoff_max_s,
+            max_infra_retries=lc.max_infra_retries,
+        )
+        run_id, epoch, _ = self.current()
+        if run_id:  # only weights of this run and epoch may act in these rollouts
+            jobs = [dataclasses.replace(j, run_id=run_id, epoch=epoch) for j in jobs]
+        pending = list(disp.submit(jobs))
+        got: list[RolloutResult] = []
+        known: dict[str, int] = {}  # member -> its generation when it joined this dispatcher
+        while disp.outstanding and not self.stop.is_set():
+            live = self.workers.generations()  # membership first: assignments go to members
+            for wid in sorted(disp.workers):  # at once: a restarted worker lost its queue
+                if live.get(wid) != known.get(wid):
+                    pending += disp.worker_lost(wid)
+                    known.pop(wid, None)
+            if set(live) - disp.workers:  # all newcomers at once: waiting jobs meet owners
+                new = sorted(set(live) - disp.workers)
+                known.update({w: live[w] for w in new})
+                pending += disp.worker_joined(*new)
+            disp.servers_up(bool(self.servers.members()))
+            self._check_servers()
+            for a in [a for a in pending if a.worker]:
+                put_message(self.session, self.keys.jobs(a.worker), a.job, self.auth)
+            pending = [a for a in pending if not a.worker]
+            try:
+                cls, opened = self.results.get(timeout=0.2)
+                msg = decode(opened.body, cls)
+                if opened.sender and opened.sender != f"{ROLE_SIM_WORKER}/{msg.worker_id}":
+                    self.refused += 1  # a key holder's bug: a message naming another worker
+                elif msg.iteration != it:
+                    pass  # a late message of an earlier iteration
+                elif isinstance(msg, JobFailure):
+                    pending += disp.on_failure(msg)
+                elif (job := disp.job(msg.job_id)) is not None and (
+                    why := check_result(msg, job, self.vocab, self.image_hw, self.max_steps)
+                ):
+                    print(f"navrl learner: {msg.job_id}: {why}", file=sys.stderr, flush=True)
+                    pending += disp.on_invalid(msg, why)
+                elif disp.on_result(msg):
+                    got.append(msg)
+            except queue.Empty:
+                pass
+            except MessageError:
+                pass  # a malformed message is dropped; its job times out and runs again
+            pending += disp.check_timeouts()
+        return [r for r in got if r.job_id not in disp.dropped], disp  # no partial groups
+
+
+@dataclass
+class Rolled:
+    """One iteration's rollouts: complete groups, the entries drawn, dispatch counts."""
+
+    results: list[RolloutResult]
+    entries: list
+    dispatchers: list[Dispatcher]
+    refills: int = 0
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Redispatches, duplicates and failures summed over the iteration's dispatchers."""
+        keys = ("redispatches", "duplicates", "failures", "invalid")
+        return {k: sum(getattr(d, k) for d in self.dispatchers) for k in keys}
+
+
+def collect_iteration(fleet, sampler: PoolSampler, cfg: NavrlConfig, it: int, version, codebook):
+    """Draw ``batch_seeds`` seeds, roll them out; with refill, more until enough differ.
+
+    The refill draws, on scenes this iteration has not used, as many seeds as informative
+    groups are missing, round after round, until ``batch_seeds`` groups differ or
+    ``refill_max_factor x batch_seeds`` seeds were rolled out (the bound: a pool whose groups
+    never differ cannot stall the learner).
+
+    Args:
+        fleet: ``collect(jobs, it) -> (complete-group results, Dispatcher)``.
+        sampler: The run's seed sampler.
+        cfg: The run's config (``learner.grpo``: batch_seeds, refill, refill_max_factor).
+        it: The iteration.
+        version: The policy version the jobs expect.
+        codebook: The served policy's codebook hash.
+
+    Returns:
+        :class:`Rolled`.
+    """
+    g = cfg.learner.grpo
+    entries = sampler.draw(g.batch_seeds)
+    got, disp = fleet.collect(group_jobs(entries, it, cfg, version, codebook), it)
+    out = Rolled(got, entries, [disp])
+    budget = int(g.refill_max_factor * g.batch_seeds)
+    while g.refill and not fleet.stop.is_set():
+        want = min(g.batch_seeds - len(_informative(out.results)), budget - len(out.entries))
+        if want <= 0:
+            break
+        more = sampler.draw(want, {e.scene_id for e in out.entries})
+        out.refills += 1
+        jobs = group_jobs(more, it, cfg, version, codebook, tag=f"it{it}r{out.refills}-")
+        extra, disp = fleet.collect(jobs, it)
+        out.results += extra
+        out.entries += more
+        out.dispatchers.append(disp)
+    return out
+
+
+def _informative(results: list[RolloutResult]) -> list[str]:
+    """Job ids of the groups whose rewards differ (the others carry no policy gradient)."""
+    groups = groups_by_job(results).items()
+    return [j for j, members in groups if np.ptp([m.reward for m in members]) > 0]
+
+
+def main(
+    cfg: NavrlConfig,
+    args: LearnerArgs,
+    stop: threading.Event | None = None,
+    ranks: Ranks | None = None,
+) -> int:
+    """Run GRPO iterations; resumes from ``run_dir`` if a state file is there.
+
+    Seeds are drawn without replacement (:class:`PoolSampler`: an entry comes back only once
+    its bin is used up; ``revisits`` counts those). With ``learner.grpo.refill`` an
+    iteration whose groups all scored alike (no gradient) draws more seeds, on scenes it has
+    not used, until ``batch_seeds`` groups differ or ``refill_max_factor x batch_seeds``
+    seeds were rolled out; the update then uses the informative groups only (DAPO's dynamic
+    sampling).
+
+    With ``ranks`` of several processes (``--nproc N``, :mod:`learner.distributed`) every
+    rank loads the same checkpoint (or resume state); rank 0 runs the loop below, and each
+    update is scored by all ranks (:meth:`GRPOTrainer.follow` on ranks 1..N-1). A rank that
+    exits early stops the loop at once.
+    """
+    stop = stop or threading.Event()
+    ranks = ranks or Ranks()
+    ranks.on_failure(stop.set)
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    key = os.environ.get(cfg.transport.shared_key_env, "").encode()
+    if not key:
+        raise RuntimeError(
+            f"environment variable {cfg.transport.shared_key_env} (fleet HMAC key) "
+            "is not set: weights cannot be signed"
+        )
+    run = Path(args.run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    g = cfg.learner.grpo
+    shares = {
+        "mixed": cfg.learner.pool.share_mixed,
+        "always": cfg.learner.pool.share_always,
+        "never": cfg.learner.pool.share_never,
+    }
+    start_it, version, pool_path = 0, 0, args.pool
+    latest = args.sft_checkpoint
+    quarantined: list[str] = []  # pool entries (_entry_key) whose job failed for good
+    state = load_state(run)
+    if state is not None:  # resume
+        start_it, version, pool_path = state["iteration"], state["policy_version"], state["pool"]
+        quarantined = list(state.get("quarantined", []))
+        latest = state["policy_path"]
+    # iterations run after the checkpoint, before a kill (rank 0 alone writes the run folder)
+    cut = trim_metrics(run, start_it) if ranks.leader else 0
+    if cut:
+        print(
+            f"navrl learner: resuming at iteration {start_it}: {cut} metrics rows of a run "
+            "killed after its last checkpoint are redone",
+            file=sys.stderr,
+            flush=True,
+        )
+    pool = load_pool(pool_path)
+    if state is not None and "sampler" in state:
+        sampler = PoolSampler.from_state(pool, shares, state["sampler"])
+    else:
+        sampler = PoolSampler(pool, shares, cfg.learner.seed)
+    pool_keys = {e.key for e in pool}
+    sampler.exclude(q for q in quarantined if q in pool_keys)
+    policy = prepare_for_rl(load_any(latest, cfg), cfg)  # either backend, from the files
+    reference = rl_reference(policy, args.sft_checkpoint, cfg)  # None: adapters disabled
+    codebook = checkpoint_codebook(args.sft_checkpoint)
+    policy.policy_version = version
+    trainer = GRPOTrainer(
+        policy, reference, g, cfg.learner.seed, cfg.inference.temperature, ranks=ranks
+    )
+    if state is not None:
+        load_state(run, trainer)  # the optimiser's moments
+        if "trainer_rng" in state:
+            trainer.rng.bit_generator.state = state["trainer_rng"]
+    if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
+        trainer.follow()
+        return 0
+    total = args.iterations if args.iterations is not None else cfg.learner.iterations
+    keys = Keys(cfg.transport.namespace)
+    auth = FleetAuth.from_config(cfg.transport, f"{ROLE_LEARNER}/{args.learner_id}")
+    connect = args.connect or cfg.transport.connect
+    metrics_file = run / "metrics.jsonl"
+    # on disk before any weights of this epoch go out
+    run_id, epoch = start_epoch(run, state, cfg.transport.run_id)
+    print(
+        f"navrl learner: run {run_id} epoch {epoch}, from iteration {start_it} version {version}",
+        file=sys.stderr,
+        flush=True,
+    )
+
+    def served() -> tuple[str, int, int]:  # what the learner serves now (read at call time)
+        return run_id, epoch, version
+
+    with (
+        open_trackers(cfg, run, start_it, run_id) as trackers,  # learner.trackers: TensorBoard...
+        open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session,
+        Announcer(
+            session, keys, auth, ROLE_LEARNER, args.learner_id, cfg.transport.announce_every_s,
+            served,
+        ) as announcer,
+    ):  # fmt: skip
+        log_start(
+            "learner", args.learner_id, cfg, connect, weights_run=run_id, epoch=epoch,
+            iteration=f"{start_it}/{total}", policy_version=version, run_dir=run,
+        )  # fmt: skip
+
+        def publish_weights() -> None:
+            payload = _weights_payload(policy)
+            for chunk in split_weights(payload, version, key, run_id=run_id, epoch=epoch):
+                put_message(session, keys.weights(), chunk, auth)
+
+        fleet = _Fleet(session, keys, cfg, stop, auth, served, publish_weights)
+        publish_weights()  # every start: the servers follow this run and epoch from now on
+        fleet.published()
+        fleet.settle(2 * cfg.transport.announce_every_s + 0.5)
+        it = start_it
+        while it < total and not stop.is_set():
+            t_start = time.perf_counter()
+            roll = collect_iteration(fleet, sampler, cfg, it, version, codebook)
+            got, entries, counts = roll.results, roll.entries, roll.counts
+            dropped = []
+            for disp in roll.dispatchers:
+                dropped += _report_dropped(disp, it, quarantined)
+            sampler.exclude(q for q in quarantined if q in pool_keys)
+            if stop.is_set():
+                break
+            rollout_s = time.perf_counter() - t_start
+            shares_all = group_shares(list(groups_by_job(got).values()))
+            if g.refill:  # the first batch_seeds informative groups, in draw order
+                keep = set(_informative(got)[: g.batch_seeds])
+                train = [r for r in got if r.job_id in keep]
+            else:
+                train = got
+            stats = trainer.update(train) if train else {}  # {}: nothing to learn from
+            if stats.get("update_skipped"):
+                print(
+                    f"navrl learner: iteration {it + 1}: update skipped ({stats['skip_reason']})",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            elif train:
+                version += 1
+                policy.policy_version = version
+                publish_weights()
+                fleet.published()
+                announcer.poke()
+            it += 1
+            record = {
+                "iteration": it,
+                "policy_version": version,
+                "rollout_s": rollout_s,
+                "update_s": time.perf_counter() - t_start - rollout_s,
+                "episodes": len(got),
+                "redispatches": counts["redispatches"],
+                "duplicates": counts["duplicates"],
+                "job_failures": counts["failures"],
+                "invalid_results": counts["invalid"],
+                "dropped_jobs": len(dropped),
+                "infra_failures": sum(d.infra_failures for d in roll.dispatchers),
+                "infra_waits": sum(d.infra_waits for d in roll.dispatchers),
+                "epoch": epoch,
+                "quarantined": len(quarantined),
+                "version_lag": _version_lag(got, version),
+                "seeds_rolled": len(entries),
+                "refill_rounds": roll.refills,
+                "drawn": [e.key for e in entries],
+                "groups_trained": len({r.job_id for r in train}),
+                "learner_ranks": ranks.world,  # processes the update ran on (--nproc)
+                "revisits": sampler.revisits,
+                **(iteration_metrics(got) if got else {}),
+                **stats,
+                **{f"rolled/{k}": v for k, v in shares_all.items()},
+                **{f"pool/{b}": float(n) for b, n in bin_counts(pool).items()},
+                **({"dropped": dropped} if dropped else {}),
+            }
+            _check_ratio(record, g.epochs, it)
+            with metrics_file.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            trackers.log(record, step=it)
+            if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced
+                save_checkpoint(
+                    run,
+                    trainer,
+                    {
+                        "iteration": it,
+                        "policy_version": version,
+                        "pool": pool_path,
+                        "sampler": sampler.state(),  # the draws resume where they were
+                        "trainer_rng": trainer.rng.bit_generator.state,  # subsets, placebo
+                        "quarantined": quarantined,
+                        "run_id": run_id,
+                        "epoch": epoch,
+                        "saved": time.time(),
+                    },
+                )
+            put_message(
+                session,
+                keys.status(ROLE_LEARNER, args.learner_id),
+                StatusRecord(
+                    role=ROLE_LEARNER,
+                    process_id=args.learner_id,
+                    seq=it,
+                    time=time.time(),
+                    metrics={
+                        **{k: v for k, v in record.items() if isinstance(v, int | float)},
+                        "run_id": run_id,
+                        "workers": len(fleet.workers.members()),
+                        "unannounced_workers": fleet.workers.unannounced,
+                        "infer_servers": len(fleet.servers.members()),
+                        "refused_results": fleet.refused,
+                        **(auth.stats.metrics() if auth is not None else {}),
+                    },
+                ),
+                auth,
+            )
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):  # shutting down already: a late
+                signal.signal(sig, signal.SIG_IGN)  # stop request must not kill the exit
+    return 0

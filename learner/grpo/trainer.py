@@ -1,0 +1,451 @@
+"""One GRPO update from the rollout results of an iteration.
+
+Groups are the G results of each job (one seed); the terminal reward of an episode is its
+advantage source (``advantage_norm``: the paper's std, or mean-centred only; the placebo arm
+permutes the advantages within each group). Per episode a capped, event-stratified subset
+of decisions is re-scored, each with its inverse-inclusion weight: new log-probs by teacher
+forcing from the episode's frames (the same context assembly the inference server used),
+reference log-probs under the frozen SFT policy, old log-probs from the rollout. The batch
+loss (:func:`learner.grpo.loss.grpo_loss`) is the weighted sum over credited tokens divided by
+the batch's credited-token count, so its gradient is that of the paper's token mean over
+every decision. A non-finite loss or gradient skips the step. With several learner ranks
+(:mod:`learner.distributed`) each scores its share of the groups against the same token
+count, so the summed gradient, the step and a skip are those of one rank.
+
+Each update also measures the signal and the noise of its policy gradient from the
+gradients of its groups, weighted as the update weights them (:class:`GradientNoise`): how
+many groups per update it takes for the signal to outweigh the sampling noise, with
+jackknife errors over iterations (:func:`noise_scale`).
+
+Offers:
+    GRPOTrainer, GradientNoise, iteration_metrics, behaviour_entropy, noise_scale,
+    group_shares, groups_by_job.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections import defaultdict
+
+import numpy as np
+import torch
+
+from learner.distributed import Ranks, pack_results, unpack_results
+from learner.grpo.loss import (
+    TOKEN_GROUPS,
+    column_weights,
+    group_advantages,
+    grpo_loss,
+    stratified_decisions,
+    token_credit,
+)
+from rl_service.net.messages import RolloutResult
+from rl_service.policy import EpisodeInput, PolicyBackend, trainable_parameters
+
+__all__ = [
+    "GRPOTrainer",
+    "GradientNoise",
+    "behaviour_entropy",
+    "group_shares",
+    "groups_by_job",
+    "iteration_metrics",
+    "noise_scale",
+]
+
+_SCALAR_STATS = ("loss", "surrogate", "kl", "clip_fraction", "ratio_mean")  # of GRPOStats
+_GROUP_STATS = ("logprob", "kl", "clip_fraction")  # GRPOStats.by_group, per token group
+STAT_KEYS = (
+    *_SCALAR_STATS,
+    *(f"{k}/{g}" for g in TOKEN_GROUPS for k in _GROUP_STATS),
+    "share",  # the episodes' summed shares: ~1 with inverse-inclusion weights, not exactly
+)
+_LOSS_TERMS = ("loss", "surrogate")  # sums over the batch; every other statistic is a mean
+
+
+class GRPOTrainer:
+    """Owns the optimiser of the policy being trained and the frozen reference.
+
+    Args:
+        policy: Trained in place (with LoRA only its adapters train).
+        reference: Frozen SFT policy (never updated); None: the policy's own ``reference()``
+            (a Hugging Face policy with LoRA: its base with the adapters disabled, no copy).
+        grpo: ``learner.grpo`` config (clip_eps, kl_beta, lr, adv_eps, advantage_norm,
+            decisions_per_episode, decision_weights, stop_mask, token_weights, placebo,
+            epochs, max_grad_norm).
+        seed: Seed of the stratified sampling and the placebo's permutations (its state is
+            ``trainer.rng``, which a checkpoint saves).
+        temperature: The inference servers' ``inference.temperature``: new, old and reference
+            log-probs are all of the tempered distributions, so the ratio of an unchanged
+            policy is 1. Must be > 0: greedy rollouts have no policy gradient.
+        ranks: The data-parallel learner ranks (:mod:`learner.distributed`; default one):
+            each update scores this rank's share of the groups and sums the gradients.
+    """
+
+    def __init__(
+        self,
+        policy: PolicyBackend,
+        reference: PolicyBackend | None,
+        grpo,
+        seed: int = 0,
+        temperature: float = 1.0,
+        ranks: Ranks | None = None,
+    ) -> None:
+        if not temperature > 0:
+            raise ValueError(
+                f"inference.temperature: expected > 0 for GRPO (0 decodes greedily, and greedy "
+                f"rollouts carry no policy gradient), got {temperature}"
+            )
+        self.policy, self.reference, self.cfg = policy, reference, grpo
+        self.temperature = temperature
+        if reference is not None:
+            for p in reference.model.parameters():
+                p.requires_grad_(False)
+        self.opt = torch.optim.AdamW(trainable_parameters(policy), lr=grpo.lr, weight_decay=0.0)
+        self.rng = np.random.default_rng(seed)
+        v = policy.vocab
+        self.stop_tokens = (
+            v.token("apos", v.reserved("stop")),
+            v.token("opos", v.reserved("stop")),
+        )
+        self.columns = column_weights(grpo.token_weights)  # [5]
+        self.ranks = ranks or Ranks()
+        self.ranks.check_same(list(policy.model.parameters()))  # every rank loaded the same
+
+    def _reference(self):
+        """A context manager giving the reference policy (see ``reference`` above)."""
+        if self.reference is not None:
+            return contextlib.nullcontext(self.reference)
+        return self.policy.reference()
+
+    def _inputs(self, pol: PolicyBackend, r: RolloutResult, steps: np.ndarray, grad: bool):
+        needed = sorted({s for t in steps for s in pol.needed_steps(int(t))})
+        frames = torch.from_numpy(np.ascontiguousarray(r.frames[needed]))
+        with torch.set_grad_enabled(grad):
+            feats = pol.encode_frames(frames)
+        row = {s: feats[k] for k, s in enumerate(needed)}
+        return [
+            EpisodeInput(r.instruction, {s: row[s] for s in pol.needed_steps(int(t))}, int(t))
+            for t in steps
+        ]
+
+    def advantages(self, groups: list[list[RolloutResult]]) -> list[np.ndarray]:
+        """Each group's advantages (``learner.grpo.advantage_norm``; placebo-permuted)."""
+        out = []
+        for members in groups:
+            r = np.array([[m.reward for m in members]])  # [1, G]
+            if self.cfg.advantage_norm == "std":
+                a = group_advantages(r, self.cfg.adv_eps)[0]
+            else:
+                a = (r - r.mean())[0]
+            out.append(self.rng.permutation(a) if self.cfg.placebo else a)
+        return out
+
+    def _episode_loss(self, r: RolloutResult, steps, w, credit, a: float, norm: float):
+        """The loss of one episode's kept decisions (its share of the batch's token mean)."""
+        tokens = torch.from_numpy(r.tokens[steps].astype(np.int64))  # [n, 5]
+        mask = torch.from_numpy(credit[steps])  # [n, 5]
+        safe = torch.where(tokens >= 0, tokens, torch.zeros_like(tokens))
+        width = int((tokens >= 0).sum(1).max())  # the RVQ prefix length decoded
+        ctx = self.policy.context(self._inputs(self.policy, r, steps, grad=True))
+        new_lp = self.policy.logprobs(ctx, safe[:, :width], self.temperature).cpu()  # [n, width]
+        with torch.no_grad(), self._reference() as ref:
+            rctx = ref.context(self._inputs(ref, r, steps, False))
+            ref_lp = ref.logprobs(rctx, safe[:, :width], self.temperature).cpu()
+        old = torch.from_numpy(r.logprobs[steps][:, :width])
+        if width < 5:
+            z = torch.zeros(len(steps), 5 - width)
+            new_lp, ref_lp, old = (torch.cat([x, z], 1) for x in (new_lp, ref_lp, old))
+        return grpo_loss(
+            new_lp,
+            old,
+            ref_lp,
+            torch.full((len(steps),), float(a)),
+            mask,
+            self.cfg.clip_eps,
+            self.cfg.kl_beta,
+            weights=torch.from_numpy(w),
+            token_weights=self.columns,
+            normalizer=norm,
+        )
+
+    def update(self, results: list[RolloutResult]) -> dict[str, float]:
+        """One update from the iteration's results (grouped by job); returns its statistics.
+
+        Per episode: the kept decisions (:func:`stratified_decisions`) with their weights
+        (``decision_weights``), the credited tokens (:func:`token_credit`), and the episode's
+        part of the batch loss: the weighted sum over its kept tokens divided by the batch's
+        token count (every decision's credited tokens with ``inverse_inclusion``, the kept
+        ones' with ``none``), so the gradient is the gradient of the paper's token mean.
+
+        A non-finite loss or gradient skips the step (nothing changes): the result is then
+        ``{"update_skipped": 1.0, "skip_reason": ...}``.
+
+        With several ranks, rank 0 first hands ``results`` and its RNG state to the others
+        (in :meth:`follow`); every rank draws the same advantages and decision subsets for
+        every group, scores its own groups (``ranks.mine``) against the batch's token count,
+        and the summed gradients and statistics decide the step (and a skip) on all ranks.
+        """
+        if self.ranks.world > 1 and self.ranks.leader:
+            self.ranks.share(pack_results(results, self.rng.bit_generator.state))
+        groups = [members for _, members in sorted(groups_by_job(results).items())]
+        adv = self.advantages(groups)
+        reweight = self.cfg.decision_weights == "inverse_inclusion"
+        parts, norm = [], 0.0  # (episode, kept steps, weights, credit, advantage, group)
+        for i, members in enumerate(groups):
+            for r, a in zip(members, adv[i], strict=True):
+                credit = token_credit(r.tokens, self.stop_tokens, self.cfg.stop_mask)  # [T, 5]
+                steps, w = stratified_decisions(r.events, self.cfg.decisions_per_episode, self.rng)
+                if not reweight:
+                    w = np.ones_like(w)
+                norm += float(credit.sum() if reweight else credit[steps].sum())
+                parts.append((r, steps, w, credit, float(a), i))
+        own = set(self.ranks.mine(len(groups)))
+        parts = [p for p in parts if p[5] in own]  # this rank's groups, each whole
+        self.policy.model.train()
+        params = [p for p in self.policy.model.parameters() if p.requires_grad]
+        totals: dict[str, float] = defaultdict(float)
+        noise = GradientNoise()
+        for epoch in range(self.cfg.epochs):
+            stats_acc: dict[str, list[float]] = defaultdict(list)  # this epoch's, per episode
+            self.opt.zero_grad(set_to_none=True)
+            before = None  # the accumulated gradient before the current group (first epoch)
+            for n, (r, steps, w, credit, a, i) in enumerate(parts):
+                loss, st = self._episode_loss(r, steps, w, credit, a, norm)
+                loss.backward()
+                share = float((w[:, None] * credit[steps]).sum()) / max(norm, 1e-12)
+                stats_acc["share"].append(share)
+                for k in _SCALAR_STATS:
+                    stats_acc[k].append(st.loss if k == "loss" else share * getattr(st, k))
+                for g, d in st.by_group.items():
+                    for k, v in d.items():
+                        stats_acc[f"{k}/{g}"].append(share * v)
+                if epoch == 0 and (n == len(parts) - 1 or parts[n + 1][5] != i):
+                    now = _flat_grad(params)
+                    own = now if before is None else now - before  # group i's part of the update
+                    noise.add(own * len(groups))  # the update's gradient is the mean of these
+                    before = now
+            self.ranks.all_reduce_grads(params)
+            if epoch == 0 and self.ranks.world > 1:  # every rank's groups: S is n x the sum
+                n, q = self.ranks.sum([noise.n, noise.q])
+                noise.merge(int(n), float(q), _flat_grad(params) * len(groups))
+            sums = self._sums(stats_acc)
+            total_share = sums.pop("share", 0.0)
+            for k in sums:  # a mean is normalised by the shares it was weighted with
+                if k not in _LOSS_TERMS:
+                    sums[k] /= max(total_share, 1e-12)
+            norm_g = torch.nn.utils.clip_grad_norm_(
+                self.policy.model.parameters(), self.cfg.max_grad_norm
+            )
+            if not (np.isfinite(sums["loss"]) and torch.isfinite(norm_g)):  # on every rank
+                self.opt.zero_grad(set_to_none=True)  # never step on NaN / inf
+                self.policy.model.eval()
+                what = "loss" if not np.isfinite(sums["loss"]) else "gradient"
+                return {"update_skipped": 1.0, "skip_reason": f"non-finite {what}"}
+            self.opt.step()
+            self.ranks.check_same(params)
+            for k, v in sums.items():
+                totals[k] += v
+        self.policy.model.eval()
+        n_ep = self.cfg.epochs
+        out = {k: v / n_ep for k, v in totals.items()}
+        out.update(noise.result())
+        out.update(group_shares(groups))
+        return out
+
+    def follow(self) -> int:
+        """Ranks 1..N-1: run rank 0's updates on the rollouts it hands over, until it stops.
+
+        Each update starts from rank 0's RNG state, so the decision subsets and the
+        placebo's permutations are those one rank would draw. Returns the updates run.
+        """
+        done = 0
+        while (data := self.ranks.share(None)) is not None:
+            results, rng = unpack_results(data)
+            self.rng.bit_generator.state = rng
+            self.update(results)
+            done += 1
+        return done
+
+    def _sums(self, acc: dict[str, list[float]]) -> dict[str, float]:
+        """One epoch's statistics summed over its episodes, and over the ranks (``STAT_KEYS``)."""
+        if self.ranks.world == 1:
+            return {k: float(np.sum(v)) for k, v in acc.items()}
+        extra = sorted(set(acc) - set(STAT_KEYS))
+        if extra:
+            raise ValueError(f"GRPO statistics the ranks do not sum: {extra} (add to STAT_KEYS)")
+        total = self.ranks.sum([float(np.sum(acc.get(k, []))) for k in STAT_KEYS])
+        return dict(zip(STAT_KEYS, total.tolist(), strict=True))
+
+
+def groups_by_job(results: list[RolloutResult]) -> dict[str, list[RolloutResult]]:
+    """``job_id -> its results by group index``, jobs in the order they first appear.
+
+    A job is one seed's group (seed numbers repeat across task families, job ids do not).
+    """
+    by_job: dict[str, list[RolloutResult]] = defaultdict(list)
+    for r in results:
+        by_job[r.job_id].append(r)
+    return {j: sorted(rs, key=lambda x: x.group_index) for j, rs in by_job.items()}
+
+
+def group_shares(groups: list[list[RolloutResult]]) -> dict[str, float]:
+    """Share of groups whose rewards differ (they carry a gradient) and whose successes do."""
+    if not groups:
+        return {}
+    return {
+        "groups_with_variance": float(np.mean([np.ptp([m.reward for m in g]) > 0 for g in groups])),
+        "groups_success_mixed": float(
+            np.mean([len({bool(m.success) for m in g}) > 1 for g in groups])
+        ),
+    }
+
+
+def _flat_grad(params: list[torch.Tensor]) -> torch.Tensor:
+    flat = [(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in params]
+    return torch.cat(flat).detach().float()
+
+
+class GradientNoise:
+    """Signal and noise of the policy gradient from the gradients of an update's groups.
+
+    The update's gradient is the sum of its groups' parts ``c_i`` (each group's episodes'
+    share of the batch's token mean). ``g_i = n c_i`` is then one group's estimate of the
+    update's gradient, weighted exactly as the update weights it: their mean is the
+    update's gradient. Each ``g_i`` is the expected gradient ``G`` plus noise of covariance
+    ``Sigma`` (the seeds are independent draws, so ``Sigma`` holds both the sampling noise of
+    the rollouts and the spread between seeds). Over ``n`` groups, with ``S = sum g_i`` and
+    ``Q = sum |g_i|^2``,
+
+        |G|^2    ~ (|S|^2 - Q) / (n (n - 1))      (the mean of g_i . g_j over pairs i != j)
+        tr Sigma ~ (Q - |S|^2 / n) / (n - 1)      (the sample variance of the g_i)
+
+    are unbiased. ``tr(Sigma) / |G|^2`` is the gradient noise scale (McCandlish et al. 2018,
+    "An Empirical Model of Large-Batch Training"): the number of groups per update at which
+    the update's noise is as large as its signal. ``grad_snr = n |G|^2 / tr(Sigma)`` is the
+    signal-to-noise ratio of an update of ``n`` groups: well below 1, the step is mostly noise.
+    One update's estimate is noisy (``grad_signal`` may be negative); average ``grad_signal``
+    and ``grad_noise`` over iterations before taking their ratio (:func:`noise_scale`, with
+    jackknife standard errors). Seeds drawn without replacement from a finite pool make two
+    groups' expected gradients slightly anti-correlated: ``grad_signal`` then estimates
+    ``|G|^2 - tr(Sigma_seeds) / (N - 1)`` for a pool of N entries, ``Sigma_seeds`` the
+    spread of the per-seed expected gradients. Only the running sum and one scalar are kept,
+    whatever ``n``: with the trainer's snapshot of the accumulated gradient, the cost is two
+    float32 copies of the gradient.
+    """
+
+    def __init__(self) -> None:
+        self.n, self.q, self.s = 0, 0.0, None
+
+    def add(self, g: torch.Tensor) -> None:
+        """One group's estimate of the update's gradient (flat)."""
+        self.n += 1
+        self.q += float(g @ g)
+        self.s = g.clone() if self.s is None else self.s + g
+
+    def merge(self, n: int, q: float, s: torch.Tensor) -> None:
+        """Take the totals over several ranks' groups: ``n`` and ``Q`` summed, ``S`` given."""
+        self.n, self.q, self.s = n, q, s
+
+    def result(self) -> dict[str, float]:
+        """``grad_signal`` (|G|^2), ``grad_noise`` (tr Sigma), ``grad_snr``; {} below 2 groups."""
+        if self.n < 2:
+            return {}
+        n, s2 = self.n, float(self.s @ self.s)
+        signal = (s2 - self.q) / (n * (n - 1))
+        noise = (self.q - s2 / n) / (n - 1)
+        out = {"grad_signal": signal, "grad_noise": noise, "grad_groups": float(n)}
+        if noise > 0:  # identical groups have none: no finite ratio to report
+            out["grad_snr"] = n * signal / noise
+        return out
+
+
+def _jackknife(values: np.ndarray, stat) -> tuple[float, float]:
+    """``(stat(values), jackknife standard error)`` over the rows of ``values``."""
+    full = stat(values)
+    n = len(values)
+    if n < 2:
+        return full, float("nan")
+    loo = np.array([stat(np.delete(values, i, axis=0)) for i in range(n)])
+    return full, float(np.sqrt((n - 1) / n * np.sum((loo - loo.mean()) ** 2)))
+
+
+def noise_scale(rows: list[dict]) -> dict[str, float | int | None]:
+    """The gradient noise scale of a run: mean ``grad_noise`` over mean ``grad_signal``.
+
+    ``rows`` are per-iteration metrics (``metrics.jsonl``); rows without the two keys are
+    skipped. Standard errors are jackknife estimates over iterations (leave one out), which
+    treats the iterations as independent draws (they are, at lr 0 with fresh seeds; a
+    training run's policy drifts slowly).
+
+    Returns:
+        ``iterations`` (rows used), ``signal_mean`` / ``signal_se``, ``noise_mean`` /
+        ``noise_se`` (None without rows), ``groups`` (the noise scale in groups) and
+        ``groups_se``, None when the mean signal is not positive, and ``groups_low``: a
+        lower bound of the noise scale, ``noise_mean / (signal_mean + 2 signal_se)``, that
+        stays defined when the signal is not distinguishable from 0 (a batch of fewer groups
+        than this has an update whose noise exceeds its signal, at ~2 sigma). A standard
+        error of fewer than 2 iterations is None.
+    """
+    pairs = np.array(
+        [(r["grad_signal"], r["grad_noise"]) for r in rows if "grad_signal" in r], float
+    ).reshape(-1, 2)
+    out: dict[str, float | int | None] = {"iterations": len(pairs)}
+    if not len(pairs):
+        keys = ("signal_mean", "signal_se", "noise_mean", "noise_se", "groups", "groups_se")
+        return {**out, **dict.fromkeys(keys), "groups_low": None}
+    signal, signal_se = _jackknife(pairs[:, 0], np.mean)
+    noise, noise_se = _jackknife(pairs[:, 1], np.mean)
+    out.update(signal_mean=signal, signal_se=signal_se, noise_mean=noise, noise_se=noise_se)
+    if signal > 0:
+        groups, groups_se = _jackknife(pairs, lambda p: p[:, 1].mean() / p[:, 0].mean())
+        out.update(groups=groups, groups_se=groups_se)
+    else:
+        out.update(groups=None, groups_se=None)
+    upper = signal + 2 * (signal_se if np.isfinite(signal_se) else 0.0)
+    out["groups_low"] = noise / upper if upper > 0 else None
+    return {k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in out.items()}
+
+
+def iteration_metrics(results: list[RolloutResult]) -> dict[str, float]:
+    """Per-task reward mean / std and SR, SPL where the task reports it."""
+    by_task: dict[str, list[RolloutResult]] = defaultdict(list)
+    for r in results:
+        by_task[r.task].append(r)
+    out: dict[str, float] = {}
+    for task, rs in by_task.items():
+        rewards = np.array([r.reward for r in rs])
+        out[f"reward_mean/{task}"] = float(rewards.mean())
+        out[f"reward_std/{task}"] = float(rewards.std())
+        out[f"sr/{task}"] = float(np.mean([r.success for r in rs]))
+        spl = [r.metrics["spl"] for r in rs if "spl" in r.metrics]
+        if spl:
+            out[f"spl/{task}"] = float(np.mean(spl))
+    out.update(behaviour_entropy(results))
+    out["reward_mean"] = float(np.mean([r.reward for r in results]))
+    out["sr"] = float(np.mean([r.success for r in results]))
+    out["decisions"] = float(sum(len(r.events) for r in results))
+    return out
+
+
+def behaviour_entropy(results: list[RolloutResult]) -> dict[str, float]:
+    """Entropy (nats per token) of the policy that sampled the rollouts, per token group.
+
+    ``E_{a ~ pi}[-log pi(a)] = H(pi)``: the mean of ``-log pi(a)`` over the sampled tokens is an
+    unbiased estimate of the (family-masked) policy entropy at the visited states, with no
+    extra forward pass. With ``inference.temperature != 1`` it is the entropy of the
+    sampling distribution; greedy rollouts give 0.
+
+    Returns:
+        ``{"entropy": mean over every emitted token, "entropy/<group>": per group of
+        learner.grpo.loss.TOKEN_GROUPS}`` (groups with no emitted token are left out).
+    """
+    lp = np.concatenate([r.logprobs for r in results])  # [D, 5]
+    emitted = np.concatenate([r.tokens for r in results]) >= 0  # [D, 5]
+    if not emitted.any():
+        return {}
+    out = {"entropy": float(-lp[emitted].mean())}
+    for name, cols in TOKEN_GROUPS.items():
+        m = emitted[:, list(cols)]
+        if m.any():
+            out[f"entropy/{name}"] = float(-lp[:, list(cols)][m].mean())
+    return out

@@ -1,0 +1,526 @@
+"""``navrl bench learn``: a known-answer check of the whole GRPO loop, against a placebo.
+
+The probe task (:mod:`sim_worker.probe_sim`): every decision's frame shows a bright
+rectangle on the left or the right; a decision is correct when its chunk turns toward it,
+and 3 correct decisions in a row are a success. A policy that ignores the frame succeeds at
+most 12.5% of the time (chance). From a randomly initialised policy and an RVQ tokenizer
+fitted on synthetic unicycle chunks, the bench runs GRPO over the real fleet: a router,
+``fleet.num_sim_workers`` simulator workers (``sim.simulator: probe``), an inference server
+and the learner, each its own ``navrl`` process on a free loopback port under its own zenoh
+namespace. The pool holds probe episodes only, all in the ``mixed`` bin. Then the same run
+again with ``learner.grpo.placebo: true``: the learner permutes the advantages at random
+within each group (the same noise and KL drift, no signal). GRPO should lift success from
+chance to 90% or more; the placebo should stay within 15 points of chance.
+
+An arm stops after ``learner.iterations`` iterations or when its learner has run
+``budget_s`` seconds (it gets SIGINT and exits after writing what it finished); the placebo
+arm runs as many iterations as the GRPO arm did. Every process is stopped with SIGINT at
+the end of an arm, also on an error or Ctrl-C, and its exit status is in the report.
+
+The defaults (:data:`BENCH_SETTINGS`): the tiny preset, 8 seeds x 8 rollouts per update,
+lr 3e-3 (in one process, 3 seeds, 25 iterations on an earlier, smaller cue: lr 1e-3 ended
+at 0.2-0.55, 3e-3 at 0.5-0.9; 1e-2 got there sooner, then swung between 0.5 and 1), 16
+codes per RVQ level (half of the L0 codes turn left; with 256 one seed was at ~0.75 after
+100 iterations, against ~0.98 with 16), 150 iterations. Every process runs one torch
+thread (``OMP_NUM_THREADS=1`` unless set).
+
+Settings: the bench's own defaults (:data:`BENCH_SETTINGS`) apply over ``--config`` and
+under ``--set``. The report has, per arm, the success rate and mean reward of every
+iteration (``sr/probe`` of ``metrics.jsonl``), the training time at each iteration, the
+final success (mean of the last :data:`FINAL_WINDOW` iterations, with its binomial standard
+error), the first iteration at which the running mean of :data:`FINAL_WINDOW` iterations
+reached the target, the wall times and the exit statuses; and the chance level, the
+difference of the arms' final success with its standard error, and the config used.
+
+Offers:
+    run, BENCH_SETTINGS, FINAL_WINDOW, TARGET_SR, PLACEBO_BAND.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rl_service.config import NavrlConfig, dump_config, load_config
+
+__all__ = ["BENCH_SETTINGS", "FINAL_WINDOW", "PLACEBO_BAND", "TARGET_SR", "run"]
+
+BENCH_SETTINGS = (
+    "sim.simulator=probe",
+    "policy.preset=tiny",
+    "rvq.codebook_size=16",
+    "tokens.codebook_size=16",
+    "learner.grpo.lr=3.0e-3",
+    "learner.grpo.batch_seeds=8",
+    "learner.grpo.group_size=8",
+    "learner.iterations=150",
+    "learner.checkpoint_every=50",
+    # Episodes of 1-3 decisions end fast: the worker does not report the episodes that end
+    # on a job's last step as finished, so their frame caches wait out this timeout on the
+    # server, and at 120 s (the default) the cache was full after ~90 iterations
+    "inference.cache_timeout_s=10",
+    "fleet.num_sim_workers=2",
+    "fleet.num_infer_servers=1",
+)
+"""The bench's defaults, applied over ``--config`` and under ``--set``."""
+
+FINAL_WINDOW = 5  # iterations averaged for the final success and the target check
+TARGET_SR = 0.9  # success the GRPO arm should reach
+PLACEBO_BAND = 0.15  # the placebo's final success should stay this close to chance
+POOL_SCENES = 64  # probe scenes in the pool (B of them are drawn per iteration)
+POOL_SEEDS = 16  # episode seeds per scene
+
+
+def _log(msg: str) -> None:
+    print(f"[bench learn] {msg}", file=sys.stderr, flush=True)
+
+
+def _assets(cfg: NavrlConfig, d: Path, seed: int) -> dict[str, Any]:
+    """Tokenizer, randomly initialised policy and probe pool in ``d``; returns their facts."""
+    import torch
+
+    from learner.grpo.pool import PoolEntry, save_pool
+    from rl_service.policy import NavVLM, TorchPolicy, save_policy
+    from rl_service.tokens.motion import synthetic_chunks
+    from rl_service.tokens.rvq import RVQTokenizer
+    from rl_service.tokens.vocab import Vocabulary
+    from sim_worker.probe_sim import TASK, probe_scene_hash
+
+    s, r = cfg.sim, cfg.rvq
+    if s.image_width != s.image_height:
+        raise ValueError(
+            f"sim.image_width / image_height: the built-in policy takes square frames, got "
+            f"{s.image_width} x {s.image_height}"
+        )
+    d.mkdir(parents=True, exist_ok=True)
+    z = synthetic_chunks(max(4000, 16 * r.codebook_size), seed=seed, horizon=r.horizon, dt=r.dt)
+    tok = RVQTokenizer.fit(
+        z, levels=r.levels, codebook_size=r.codebook_size, seed=seed, iters=5, refine_rounds=0
+    )
+    tok.save(d / "rvq.safetensors")
+    heading = tok.decode_waypoints(np.arange(r.codebook_size)[:, None])[:, -1, 2]  # [K] rad
+    vocab = Vocabulary.from_config(cfg.tokens)
+    torch.manual_seed(seed)
+    model = NavVLM.from_preset(cfg.policy.preset, vocab.size, image=s.image_width)
+    policy = TorchPolicy(model, vocab, cfg.history, cfg.policy.max_instruction_bytes)
+    save_policy(policy, d / "policy.safetensors", tok.codebook_hash)
+    scenes = [f"probe-train-{i:04d}" for i in range(POOL_SCENES)]
+    entries = [
+        PoolEntry(TASK, sc, probe_scene_hash(sc), seed * 100_000 + i * POOL_SEEDS + k, 1, 2)
+        for i, sc in enumerate(scenes)
+        for k in range(POOL_SEEDS)
+    ]  # all "mixed" (1 of 2 solved): the bins are not what this bench measures
+    save_pool(entries, d / "pool.json")
+    return {
+        "tokenizer": str(d / "rvq.safetensors"),
+        "policy": str(d / "policy.safetensors"),
+        "pool": str(d / "pool.json"),
+        "pool_entries": len(entries),
+        "l0_codes_left": int((heading > 0).sum()),
+        "l0_codes_right": int((heading < 0).sum()),
+    }
+
+
+class _Fleet:
+    """The processes of one arm: started in order, stopped with SIGINT, exit codes kept."""
+
+    def __init__(self, run: Path, env: dict[str, str]) -> None:
+        self.run, self.env = run, env
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Any] = {}
+        self.exit_codes: dict[str, int | str] = {}
+        self.copier: threading.Thread | None = None
+        (run / "logs").mkdir(parents=True, exist_ok=True)
+
+    def spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+        """Start ``navrl <args>``; its output goes to ``logs/<name>.log``."""
+        self.logs[name] = open(self.run / "logs" / f"{name}.log", "w")  # noqa: SIM115
+        cmd = [sys.executable, "-m", "rl_service.app.cli", *args]
+        p = subprocess.Popen(cmd, env=self.env, stdout=self.logs[name], stderr=subprocess.STDOUT)
+        self.procs[name] = p
+        return p
+
+    def spawn_router(self, listen: str, conf: list[str]) -> None:
+        """Start the router and return once it listens (its first line says so)."""
+        cmd = [sys.executable, "-m", "rl_service.app.cli", "router", "--listen", listen, *conf]
+        p = subprocess.Popen(
+            cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        self.procs["router"] = p
+        log = self.logs["router"] = open(self.run / "logs" / "router.log", "w")  # noqa: SIM115
+        line = p.stdout.readline()  # blocks until it listens (or exits)
+        log.write(line)
+        log.flush()
+        if "listening" not in line:
+            raise RuntimeError(f"navrl router did not start: {line!r}")
+
+        def copy() -> None:  # the rest of its output, so the pipe never fills
+            for rest in p.stdout:
+                log.write(rest)
+
+        self.copier = threading.Thread(target=copy, daemon=True)
+        self.copier.start()
+
+    def tail(self, name: str, chars: int = 2000) -> str:
+        """The end of a process's log."""
+        path = self.run / "logs" / f"{name}.log"
+        return path.read_text(errors="replace")[-chars:] if path.is_file() else ""
+
+    def dead(self) -> list[str]:
+        """Processes other than the learner that exited."""
+        return [n for n, p in self.procs.items() if n != "learner" and p.poll() is not None]
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        """SIGINT to every process still running, the router after the others; kill stragglers."""
+        rest = [n for n in self.procs if n != "router"]
+        for names in (rest, ["router"] if "router" in self else []):
+            for name in names:
+                if self.procs[name].poll() is None:
+                    self.procs[name].send_signal(signal.SIGINT)
+            for name in names:
+                p = self.procs[name]
+                try:
+                    self.exit_codes[name] = p.wait(timeout=timeout_s)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+                    self.exit_codes[name] = "killed"
+        if self.copier is not None:
+            self.copier.join(timeout=timeout_s)  # the router's pipe is at its end
+        for f in self.logs.values():
+            f.close()
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.procs
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """Within: SIGTERM raises KeyboardInterrupt (as Ctrl-C), so the fleet is still stopped."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(*_) -> None:
+        raise KeyboardInterrupt("SIGTERM")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _read_rows(path: Path) -> list[dict]:
+    """The complete lines of a ``metrics.jsonl`` (a half-written last line is left out)."""
+    if not path.is_file():
+        return []
+    text = path.read_text()
+    return [json.loads(line) for line in text.split("\n")[:-1] if line.strip()]
+
+
+def _run_arm(
+    cfg_path: Path,
+    cfg: NavrlConfig,
+    run: Path,
+    assets: dict[str, Any],
+    budget_s: float,
+    arm: str,
+    progress: bool,
+    abort: threading.Event | None = None,
+) -> dict[str, Any]:
+    """Start the fleet of one arm, wait for its learner, stop everything; the arm's report.
+
+    ``abort`` (set by the caller on Ctrl-C) stops the arm at its next check, within a second.
+    """
+    from rl_service.net.transport import free_port
+
+    env = {
+        **os.environ,
+        cfg.transport.shared_key_env: secrets.token_hex(32),
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        "PYTHONUNBUFFERED": "1",
+        # one thread per process: torch's default of one per core, in every process of the
+        # fleet on a small machine, made the same update 20-50x slower (measured, 2 cores)
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+    }
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    conf = ["--config", str(cfg_path)]
+    conn = ["--connect", ep, *conf]
+    fleet = _Fleet(run, env)
+    total = cfg.learner.iterations
+    t0 = time.perf_counter()
+    stopped_by = "iterations"
+    rows: list[dict] = []
+    try:
+        fleet.spawn_router(ep, conf)
+        for i in range(cfg.fleet.num_infer_servers):
+            fleet.spawn(
+                f"infer{i}",
+                ["infer-server", "--id", f"infer{i}", "--checkpoint", assets["policy"], *conn],
+            )
+        for i in range(cfg.fleet.num_sim_workers):
+            fleet.spawn(
+                f"worker{i}",
+                ["sim-worker", "--id", f"worker{i}", "--tokenizer", assets["tokenizer"], *conn],
+            )
+        learner_args = ["learner", "--run-dir", str(run), "--checkpoint", assets["policy"]]
+        learner_args += ["--pool", assets["pool"], "--iterations", str(total), *conn]
+        learner = fleet.spawn("learner", learner_args)
+        t_learner = time.perf_counter()
+        shown = 0
+        while True:
+            try:
+                learner.wait(timeout=1.0)  # the learner exits when done (or on SIGINT)
+                break
+            except subprocess.TimeoutExpired:
+                pass
+            rows = _read_rows(run / "metrics.jsonl")
+            if progress:
+                for row in rows[shown:]:
+                    _log(
+                        f"{arm} iteration {row['iteration']}/{total}: sr "
+                        f"{row.get('sr', float('nan')):.3f}, reward "
+                        f"{row.get('reward_mean', float('nan')):.3f} "
+                        f"({time.perf_counter() - t_learner:.0f} s)"
+                    )
+            shown = len(rows)
+            if fleet.dead():
+                name = fleet.dead()[0]
+                raise RuntimeError(f"{name} exited during the {arm} arm:\n{fleet.tail(name)}")
+            if abort is not None and abort.is_set():
+                raise RuntimeError(f"the {arm} arm was aborted")
+            elapsed = time.perf_counter() - t_learner
+            if elapsed > budget_s and stopped_by != "budget":
+                stopped_by = "budget"
+                learner.send_signal(signal.SIGINT)  # it stops within its iteration
+            elif elapsed > budget_s + 60:
+                raise RuntimeError(f"the {arm} learner still runs 60 s after SIGINT")
+        train_s = time.perf_counter() - t_learner
+        if learner.returncode != 0:
+            raise RuntimeError(
+                f"the {arm} learner exited with {learner.returncode}:\n{fleet.tail('learner')}"
+            )
+    finally:
+        fleet.stop()
+    rows = _read_rows(run / "metrics.jsonl")
+    return {
+        **_summary(rows),
+        "stopped_by": stopped_by,
+        "train_s": train_s,
+        "wall_s": time.perf_counter() - t0,
+        "exit_codes": fleet.exit_codes,
+        "clean_shutdown": all(c == 0 for c in fleet.exit_codes.values()),
+        "run_dir": str(run),
+    }
+
+
+def _summary(rows: list[dict]) -> dict[str, Any]:
+    """Per-iteration curves and the final success of one arm's ``metrics.jsonl`` rows.
+
+    An iteration whose jobs all failed has no episodes: its success is None, and the final
+    window and the target check take the last iterations that have episodes. The final
+    success pools their episodes (successes / episodes); its standard error is binomial.
+    """
+
+    def value(row: dict, *keys: str) -> float | None:
+        v = next((row[k] for k in keys if k in row), None)
+        return float(v) if v is not None and np.isfinite(v) else None
+
+    sr = [value(r, "sr/probe", "sr") for r in rows]
+    episodes = [int(r.get("episodes", 0)) for r in rows]
+    t = np.cumsum([r.get("rollout_s", 0.0) + r.get("update_s", 0.0) for r in rows])
+    have = [k for k, x in enumerate(sr) if x is not None and episodes[k] > 0]
+    last = have[-FINAL_WINDOW:]
+    n = sum(episodes[k] for k in last)
+    final = sum(sr[k] * episodes[k] for k in last) / n if n else None
+    se = float(np.sqrt(final * (1 - final) / n)) if n else None
+    reached = None
+    for m in range(FINAL_WINDOW - 1, len(have)):  # windows of iterations that have episodes
+        window = have[m - FINAL_WINDOW + 1 : m + 1]
+        if np.mean([sr[k] for k in window]) >= TARGET_SR:
+            k = have[m]  # the row at which the window that reached it ends
+            reached = {"iteration": int(rows[k]["iteration"]), "train_s": float(t[k])}
+            break
+    return {
+        "iterations": len(rows),
+        "sr": sr,
+        "reward_mean": [value(r, "reward_mean") for r in rows],
+        "kl": [value(r, "kl") for r in rows],
+        "episodes": episodes,
+        "train_s_at_iteration": [float(x) for x in t],
+        "final_sr": final,
+        "final_sr_se": se,
+        "final_episodes": n,
+        "first_sr": sr[have[0]] if have else None,
+        "reached_target": reached,
+        "iterations_without_episodes": len(rows) - len(have),
+        "job_failures": int(sum(r.get("job_failures", 0) for r in rows)),
+        "dropped_jobs": int(sum(r.get("dropped_jobs", 0) for r in rows)),
+    }
+
+
+def _arm_config(
+    config_path, settings: list[str], root: Path, arm: str, iterations: int
+) -> tuple[Path, NavrlConfig, Path]:
+    """The config of one arm, written to ``<root>/<arm>/config.yaml`` for its processes."""
+    run_dir = root / arm
+    run_dir.mkdir(parents=True, exist_ok=True)
+    namespace = f"benchlearn{os.getpid()}{arm}{secrets.token_hex(3)}"  # fleets never meet
+    cfg = load_config(
+        config_path,
+        [
+            *settings,
+            f"learner.grpo.placebo={str(arm == 'placebo').lower()}",
+            f"learner.iterations={iterations}",
+            f"transport.namespace={namespace}",
+        ],
+    )
+    cfg_path = run_dir / "config.yaml"
+    cfg_path.write_text(
+        f"# navrl bench learn ({arm} arm; written by the bench)\n" + dump_config(cfg)
+    )
+    return cfg_path, cfg, run_dir
+
+
+def _run_arms(
+    config_path, settings, root, names, assets, budget_s, iterations, progress, parallel
+) -> dict[str, dict[str, Any]]:
+    """Run the arms one after the other (or side by side); their reports by name."""
+    if parallel:  # side by side: each arm runs learner.iterations and shares the machine
+        from concurrent.futures import ThreadPoolExecutor
+
+        abort = threading.Event()
+        with ThreadPoolExecutor(len(names)) as pool:
+            futures = {}
+            for arm in names:
+                paths = _arm_config(config_path, settings, root, arm, iterations)
+                if progress:
+                    _log(f"{arm} arm: {iterations} iterations or {budget_s:.0f} s, in {paths[2]}")
+                futures[arm] = pool.submit(_run_arm, *paths, assets, budget_s, arm, progress, abort)
+            try:
+                return {arm: f.result() for arm, f in futures.items()}
+            except BaseException:  # Ctrl-C, SIGTERM or one arm failed: stop the other too
+                abort.set()
+                raise
+    arms = {}
+    for arm in names:
+        paths = _arm_config(config_path, settings, root, arm, iterations)
+        if progress:
+            _log(f"{arm} arm: {iterations} iterations or {budget_s:.0f} s, in {paths[2]}")
+        arms[arm] = _run_arm(*paths, assets, budget_s, arm, progress)
+        iterations = max(1, arms[arm]["iterations"])  # the placebo runs as many as GRPO did
+    return arms
+
+
+def run(
+    config_path: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    placebo_only: bool = False,
+    budget_s: float = 600.0,
+    root: str | Path | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    parallel: bool = False,
+) -> dict[str, Any]:
+    """Run the GRPO arm and the placebo arm (or the placebo alone); returns the report.
+
+    Args:
+        config_path: A YAML config (``--config``); :data:`BENCH_SETTINGS` apply over it.
+        overrides: ``KEY=VALUE`` settings over both (``--set``).
+        placebo_only: Run the placebo arm alone (``learner.iterations`` iterations).
+        budget_s: Wall-clock budget of each arm's learner (s).
+        root: Folder of the assets and the arms' run folders (default
+            ``runs/bench/learn-<date>-<time>``).
+        seed: Seed of the tokenizer fit, the policy initialisation and the pool's seeds.
+        progress: One line per iteration on stderr.
+        parallel: Run the two arms side by side (each ``learner.iterations`` iterations; the
+            tests do, to halve their wall time). Default: GRPO, then the placebo for as many
+            iterations as GRPO ran, each arm alone on the machine.
+
+    Raises:
+        ValueError: A bad setting, or ``sim.simulator`` set to another simulator.
+        RuntimeError: A process of the fleet failed (the message has its log's end).
+    """
+    import torch
+
+    from sim_worker.probe_sim import CHANCE, DECISIONS
+
+    settings = [*BENCH_SETTINGS, *overrides]
+    base = load_config(config_path, settings)
+    if base.sim.simulator != "probe":
+        raise ValueError(
+            f"sim.simulator: navrl bench learn runs 'probe', got {base.sim.simulator!r}"
+        )
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    root = Path(root) if root is not None else Path("runs") / "bench" / f"learn-{stamp}"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the fit took 4 s instead of 0.05 s beside a busy core
+    try:
+        assets = _assets(base, root / "assets", seed)
+    finally:
+        torch.set_num_threads(threads)
+    names = ("placebo",) if placebo_only else ("grpo", "placebo")
+    with _sigterm_as_interrupt():
+        arms = _run_arms(
+            config_path, settings, root, names, assets, budget_s, base.learner.iterations,
+            progress, parallel,
+        )  # fmt: skip
+    g = base.learner.grpo
+    report: dict[str, Any] = {
+        "bench": "learn",
+        "task": "probe",
+        "decisions_per_success": DECISIONS,
+        "chance_sr": CHANCE,
+        "target_sr": TARGET_SR,
+        "placebo_band": PLACEBO_BAND,
+        "final_window": FINAL_WINDOW,
+        "arms": arms,
+        "config": {
+            "lr": g.lr,
+            "kl_beta": g.kl_beta,
+            "batch_seeds": g.batch_seeds,
+            "group_size": g.group_size,
+            "epochs": g.epochs,
+            "clip_eps": g.clip_eps,
+            "token_weights": list(g.token_weights),
+            "temperature": base.inference.temperature,
+            "prefix_len": base.inference.prefix_len,
+            "iterations": base.learner.iterations,
+            "budget_s": budget_s,
+            "policy_preset": base.policy.preset,
+            "image_px": base.sim.image_width,
+            "codebook_size": base.rvq.codebook_size,
+            "sim_workers": base.fleet.num_sim_workers,
+            "seed": seed,
+            "arms_in_parallel": parallel,
+            "settings": settings,
+            "config_file": str(config_path) if config_path else None,
+        },
+        "assets": assets,
+        "root": str(root),
+        "machine": {"cpus": os.cpu_count(), "load_avg_1m_at_end": os.getloadavg()[0]},
+    }
+    a, b = arms.get("grpo"), arms["placebo"]
+    if a is not None and a["final_sr"] is not None and b["final_sr"] is not None:
+        report["grpo_minus_placebo"] = {
+            "final_sr": a["final_sr"] - b["final_sr"],
+            "se": float(np.hypot(a["final_sr_se"], b["final_sr_se"])),
+        }
+    if a is not None:
+        report["grpo_reached_target"] = a["reached_target"] is not None
+    p = b["final_sr"]
+    report["placebo_within_band"] = p is not None and bool(abs(p - CHANCE) <= PLACEBO_BAND)
+    return report
