@@ -15,7 +15,7 @@
 # not the step cap, ends it). History frames are encoded without
 # gradients (the current view still trains the encoder); rows pack two samples.
 # The saved policy's stop logit is shifted from the 2%-capped stop prior to the natural
-# one (learner.sft.train.stop_prior: natural; +0.98 on this data): greedy val-unseen mean SR 1.1%
+# one (learner.sft.stop_prior: natural; +0.98 on this data): greedy val-unseen mean SR 1.1%
 # with the capped prior, 7.8% with the natural one (VLN 0 -> 16.7%; episodes drawn before
 # VLN starts had to see the landmark). With INSIGHT-Bench's VLN starts (the landmark in view
 # at one of 4 headings; 4904 steps, 60 episodes per family): VLN 20.0% (33% / 7% starting
@@ -35,7 +35,7 @@
 # two 6-minute rounds, 4.4 / 4.4%, the policy stopping less each round.) A second 8-minute
 # round with the fix: 11.1% (VLN 26.7 -> 20.0, tracking 8.3 -> 10.0): the aggregate's stop
 # share falls each round, so the preset keeps one. (Shifting the stop logit to the oracle
-# episodes' own stop share, learner.sft.train.stop_prior=expert: 12.2% after one round, 11.1% after
+# episodes' own stop share, learner.sft.stop_prior=expert: 12.2% after one round, 11.1% after
 # two.) Within 30 minutes, the same expert data: 22 min of SFT 11.7% (VLN 20.0, ObjectNav 6.7,
 # tracking 8.3), then one 8-minute round 8.3% (VLN 13.3): one round moved the mean by -3.4
 # and +4.4 points in two runs; SFT here varies by several points from run to run.
