@@ -7,11 +7,11 @@ from rl_service.tokens.motion import synthetic_chunks
 from rl_service.tokens.rvq import (
     RVQTokenizer,
     ade,
-    fit_flat_baseline,
     integrate_se2,
     integration_jacobian,
     traj_distance,
 )
+from rl_service.tokens.rvq_fit import fit_flat_baseline
 
 
 def test_integrate_se2_hand_computed():

@@ -17,7 +17,8 @@ import torch
 
 from rl_service.config import NavrlConfig
 from rl_service.tokens.motion import synthetic_chunks
-from rl_service.tokens.rvq import RVQTokenizer, ade, fit_flat_baseline, heading_change
+from rl_service.tokens.rvq import RVQTokenizer, ade, heading_change
+from rl_service.tokens.rvq_fit import fit_flat_baseline
 
 
 def _precision(tok: RVQTokenizer, z: np.ndarray, codes: np.ndarray) -> dict[str, float]:
