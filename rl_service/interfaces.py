@@ -1,21 +1,32 @@
 """The Protocols the processes meet through.
 
-So far: :class:`SceneSimulator`, what a simulator worker drives. MuJoCo is the built-in
+:class:`SceneSimulator`, what a simulator worker drives. MuJoCo is the built-in
 implementation (``sim_worker.episode_sim.MujocoEpisodeSim``); a user with Habitat or another
 simulator implements this protocol and keeps the whole service.
 
+:class:`PolicyBackend`, what the inference server and the learner need from a policy: the
+built-in ``rl_service.policy.backend.TorchPolicy`` and the Hugging Face
+``rl_service.policy.hf.backend.HFPolicy`` implement it. torch is named only for type
+checkers: importing this module loads no torch.
+
 Offers:
-    SceneSimulator, SimStep, ExpertLabel.
+    SceneSimulator, SimStep, ExpertLabel, EpisodeSamplingError, PolicyBackend.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["EpisodeSamplingError", "ExpertLabel", "SceneSimulator", "SimStep"]
+if TYPE_CHECKING:
+    import torch
+
+    from rl_service.policy.backend import Context, EpisodeInput
+    from rl_service.tokens.vocab import Vocabulary
+
+__all__ = ["EpisodeSamplingError", "ExpertLabel", "PolicyBackend", "SceneSimulator", "SimStep"]
 
 
 class EpisodeSamplingError(RuntimeError):
@@ -107,4 +118,59 @@ class SceneSimulator(Protocol):
 
     def expert(self) -> ExpertLabel:
         """The oracle's label for the current state."""
+        ...
+
+
+@runtime_checkable
+class PolicyBackend(Protocol):
+    """What the inference server and the learner need from a policy.
+
+    Call sequence (inference server: encode each new frame once, then sample; learner:
+    the same context, then teacher-forced log-probs, so that an unchanged policy gives an
+    importance ratio of exactly 1)::
+
+        feats = policy.encode_frames(frames)                   # [N, P, d], cached per episode
+        ctx = policy.context([EpisodeInput(instruction, feats_of_episode), ...])
+        tokens, behaviour_lp = policy.sample(ctx, n_tokens=5)  # constrained decoding
+        new_lp = policy.logprobs(ctx, tokens)                  # teacher forcing (learner)
+    """
+
+    vocab: Vocabulary
+    policy_version: int
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """``(H, W, 3)`` of the frames an inference server admits for this policy."""
+        ...
+
+    def needed_steps(self, step: int) -> list[int]:
+        """Decision indices whose encoded frames the context of decision ``step`` reads."""
+        ...
+
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """Encode frames once; the result is reused for every later decision of the episode."""
+        ...
+
+    def context(self, inputs: list[EpisodeInput]) -> Context:
+        """Assemble a batch of contexts (instruction, compressed history, current view)."""
+        ...
+
+    def sample(
+        self,
+        ctx: Context,
+        n_tokens: int = 5,
+        greedy: bool = False,
+        generator: torch.Generator | None = None,
+        temperature: float = 1.0,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Constrained decoding: token ids and their behaviour log-probs, ``[B, n]`` each.
+
+        Sampling draws from ``softmax(logits / temperature)`` (0: greedy).
+        """
+        ...
+
+    def logprobs(
+        self, ctx: Context, tokens: torch.Tensor, temperature: float = 1.0
+    ) -> torch.Tensor:
+        """Exact teacher-forced log-probs ``[B, n]`` of given decision tokens at ``temperature``."""
         ...

@@ -54,7 +54,7 @@ from rl_service.net.messages import (
     decode,
 )
 from rl_service.net.transport import open_session, put_message, query_message, subscribe
-from rl_service.policy import check_codebook
+from rl_service.policy.meta import check_codebook
 from rl_service.runtime.startlog import log_start
 from rl_service.tokens.rvq import RVQTokenizer
 from rl_service.tokens.vocab import Vocabulary

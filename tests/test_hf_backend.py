@@ -29,7 +29,7 @@ from rl_service.policy.hf.checkpoint import (  # noqa: E402
     save_hf_policy,
 )
 from rl_service.policy.hf.tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
-from rl_service.policy.navvlm.checkpoint import CheckpointError  # noqa: E402
+from rl_service.policy.meta import CheckpointError  # noqa: E402
 from rl_service.tokens.vocab import DECISION_FAMILIES, Decision, Vocabulary  # noqa: E402
 
 VOCAB = Vocabulary(grid_rows=4, grid_cols=4, codebook_size=16, levels=3, num_timestamps=8)

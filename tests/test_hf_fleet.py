@@ -48,8 +48,7 @@ from rl_service.policy import (  # noqa: E402
 from rl_service.policy.hf.backend import HFPolicy  # noqa: E402
 from rl_service.policy.hf.checkpoint import add_lora, write_tiny_base  # noqa: E402
 from rl_service.policy.hf.tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
-from rl_service.policy.navvlm.checkpoint import CheckpointError  # noqa: E402
-from rl_service.policy.store import checkpoint_digest  # noqa: E402
+from rl_service.policy.meta import CheckpointError, checkpoint_digest  # noqa: E402
 from rl_service.tokens.vocab import Vocabulary  # noqa: E402
 
 KEY = "test-fleet-key"

@@ -16,7 +16,7 @@ from rl_service.policy import (
     save_policy,
 )
 from rl_service.policy.history import grid_pool, pooling_stride, sampling_rate, select_history
-from rl_service.policy.navvlm.checkpoint import CheckpointError
+from rl_service.policy.meta import CheckpointError
 from rl_service.tokens.vocab import DECISION_FAMILIES, Vocabulary
 
 

@@ -387,7 +387,7 @@ def test_a_tokenizer_with_other_codebooks_is_refused(tiny, one_step, tmp_path):
     import io
 
     from rl_service.app.cli.main import main
-    from rl_service.policy.navvlm.checkpoint import CheckpointError
+    from rl_service.policy.meta import CheckpointError
 
     _, ds, tok, _ = tiny
     policy = load_policy(one_step)

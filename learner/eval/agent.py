@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_service.policy import EpisodeInput, PolicyBackend, check_codebook
+from rl_service.interfaces import PolicyBackend
+from rl_service.policy import EpisodeInput, check_codebook
 from rl_service.tokens.rvq import RVQTokenizer, traj_distance
 
 __all__ = ["PolicyAgent", "RandomAgent", "l0_cost", "random_agent"]

@@ -396,7 +396,7 @@ def _weights_sha256(checkpoint) -> str:
     (:func:`rl_service.policy.store.checkpoint_digest`). Empty when the sidecar cannot be
     read: loading the checkpoint then fails with the error that names it.
     """
-    from rl_service.policy.store import checkpoint_digest
+    from rl_service.policy.meta import checkpoint_digest
 
     return checkpoint_digest(checkpoint)
 

@@ -39,8 +39,9 @@ from learner.grpo.loss import (
     stratified_decisions,
     token_credit,
 )
+from rl_service.interfaces import PolicyBackend
 from rl_service.net.messages import RolloutResult
-from rl_service.policy import EpisodeInput, PolicyBackend, trainable_parameters
+from rl_service.policy import EpisodeInput, trainable_parameters
 
 __all__ = [
     "GRPOTrainer",

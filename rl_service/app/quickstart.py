@@ -88,7 +88,7 @@ def run_quickstart(
     from rl_service.app.fleet.launch import run_learner
     from rl_service.app.status import plot_run, read_metrics
     from rl_service.policy import checkpoint_exists
-    from rl_service.policy.store import checkpoint_target
+    from rl_service.policy.meta import checkpoint_target
 
     if config_path is None:
         config_path = QUICKSTART_CONFIG

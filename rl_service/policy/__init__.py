@@ -1,4 +1,4 @@
-"""Policies behind one protocol, shared by the inference server and the learner.
+"""Policies behind one protocol (:class:`rl_service.interfaces.PolicyBackend`).
 
 Call sequence::
 
@@ -8,109 +8,66 @@ Call sequence::
     tokens, behaviour_lp = policy.sample(ctx, n_tokens=5)     # constrained decoding
     new_lp = policy.logprobs(ctx, tokens)                     # teacher forcing (learner)
 
+Submodules: :mod:`.meta` (checkpoint sidecars, torch-free), :mod:`.decoding` (the
+per-position choice of constrained decoding), :mod:`.history`, :mod:`.backend`
+(``TorchPolicy``), :mod:`.store` (either backend's checkpoints and weights), :mod:`.navvlm`
+(the built-in model), :mod:`.hf` (Hugging Face).
+
+The names below are re-exported lazily (PEP 562): importing this package, or a torch-free
+submodule such as :mod:`.meta`, loads no torch; ``from rl_service.policy import TorchPolicy``
+loads the module that defines it on first use.
+
 Offers:
     PolicyBackend (Protocol), TorchPolicy, EpisodeInput, Context, NavVLM, save_policy,
     load_policy, check_codebook, codebook_hash; for either backend (``policy.backend``:
-    navvlm or hf, :mod:`rl_service.policy.store`): load_any, save_any, checkpoint_kind,
-    checkpoint_exists, checkpoint_codebook, publishable, published_layout, apply_published,
+    navvlm or hf): load_any, save_any, checkpoint_kind, checkpoint_exists,
+    checkpoint_codebook, is_hf, publishable, published_layout, apply_published,
     trainable_parameters, prepare_for_rl, rl_reference.
 """
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+import importlib
+from typing import Any
 
-import torch
+# name -> the module that defines it
+_EXPORTS = {
+    "PolicyBackend": "rl_service.interfaces",
+    "Context": "rl_service.policy.backend",
+    "EpisodeInput": "rl_service.policy.backend",
+    "TorchPolicy": "rl_service.policy.backend",
+    "NavVLM": "rl_service.policy.navvlm.model",
+    "load_policy": "rl_service.policy.navvlm.checkpoint",
+    "save_policy": "rl_service.policy.navvlm.checkpoint",
+    "check_codebook": "rl_service.policy.meta",
+    "checkpoint_codebook": "rl_service.policy.meta",
+    "checkpoint_exists": "rl_service.policy.meta",
+    "checkpoint_kind": "rl_service.policy.meta",
+    "codebook_hash": "rl_service.policy.meta",
+    "apply_published": "rl_service.policy.store",
+    "is_hf": "rl_service.policy.store",
+    "load_any": "rl_service.policy.store",
+    "prepare_for_rl": "rl_service.policy.store",
+    "publishable": "rl_service.policy.store",
+    "published_layout": "rl_service.policy.store",
+    "rl_reference": "rl_service.policy.store",
+    "save_any": "rl_service.policy.store",
+    "trainable_parameters": "rl_service.policy.store",
+}
 
-from rl_service.policy.backend import Context, EpisodeInput, TorchPolicy
-from rl_service.policy.navvlm.checkpoint import (
-    check_codebook,
-    codebook_hash,
-    load_policy,
-    save_policy,
-)
-from rl_service.policy.navvlm.model import NavVLM
-from rl_service.policy.store import (
-    apply_published,
-    checkpoint_codebook,
-    checkpoint_exists,
-    checkpoint_kind,
-    is_hf,
-    load_any,
-    prepare_for_rl,
-    publishable,
-    published_layout,
-    rl_reference,
-    save_any,
-    trainable_parameters,
-)
-from rl_service.tokens.vocab import Vocabulary
-
-__all__ = [
-    "Context",
-    "EpisodeInput",
-    "NavVLM",
-    "PolicyBackend",
-    "TorchPolicy",
-    "apply_published",
-    "check_codebook",
-    "checkpoint_codebook",
-    "checkpoint_exists",
-    "checkpoint_kind",
-    "codebook_hash",
-    "is_hf",
-    "load_any",
-    "load_policy",
-    "prepare_for_rl",
-    "published_layout",
-    "publishable",
-    "rl_reference",
-    "save_any",
-    "save_policy",
-    "trainable_parameters",
-]
+__all__ = sorted(_EXPORTS)  # noqa: PLE0605 (built from the table above)
 
 
-@runtime_checkable
-class PolicyBackend(Protocol):
-    """What the inference server and the learner need from a policy."""
+def __getattr__(name: str) -> Any:
+    """Load a re-exported name from its module on first use (PEP 562)."""
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
 
-    vocab: Vocabulary
-    policy_version: int
 
-    @property
-    def frame_shape(self) -> tuple[int, int, int]:
-        """``(H, W, 3)`` of the frames an inference server admits for this policy."""
-        ...
-
-    def needed_steps(self, step: int) -> list[int]:
-        """Decision indices whose encoded frames the context of decision ``step`` reads."""
-        ...
-
-    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
-        """Encode frames once; the result is reused for every later decision of the episode."""
-        ...
-
-    def context(self, inputs: list[EpisodeInput]) -> Context:
-        """Assemble a batch of contexts (instruction, compressed history, current view)."""
-        ...
-
-    def sample(
-        self,
-        ctx: Context,
-        n_tokens: int = 5,
-        greedy: bool = False,
-        generator: torch.Generator | None = None,
-        temperature: float = 1.0,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Constrained decoding: token ids and their behaviour log-probs, ``[B, n]`` each.
-
-        Sampling draws from ``softmax(logits / temperature)`` (0: greedy).
-        """
-        ...
-
-    def logprobs(
-        self, ctx: Context, tokens: torch.Tensor, temperature: float = 1.0
-    ) -> torch.Tensor:
-        """Exact teacher-forced log-probs ``[B, n]`` of given decision tokens at ``temperature``."""
-        ...
+def __dir__() -> list[str]:
+    """The module's names, the lazy re-exports included."""
+    return sorted(set(globals()) | set(_EXPORTS))

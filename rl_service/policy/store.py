@@ -23,32 +23,27 @@ checkpoint), which is then loaded as it is. The learner and every inference serv
 same choice from the same config, so the adapter tensors the learner publishes apply to the
 same base everywhere.
 
+The checkpoint's kind, sidecar and digests are read torch-free by
+:mod:`rl_service.policy.meta` (``checkpoint_kind``, ``checkpoint_target``,
+``checkpoint_exists``, ``checkpoint_meta``, ``checkpoint_codebook``, ``checkpoint_digest``).
+
 Offers:
-    load_any, save_any, checkpoint_kind, checkpoint_target, checkpoint_exists,
-    checkpoint_meta, checkpoint_codebook, checkpoint_digest, is_hf,
-    publishable, published_layout, apply_published, trainable_parameters, prepare_for_rl,
-    rl_reference, new_policy.
+    load_any, save_any, is_hf, publishable, published_layout, apply_published,
+    trainable_parameters, prepare_for_rl, rl_reference, new_policy.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from rl_service.policy.navvlm.checkpoint import CheckpointError, load_policy, save_policy
+from rl_service.policy.meta import checkpoint_kind, checkpoint_target
+from rl_service.policy.navvlm.checkpoint import load_policy, save_policy
 
 __all__ = [
     "apply_published",
-    "checkpoint_codebook",
-    "checkpoint_digest",
-    "checkpoint_exists",
-    "checkpoint_kind",
-    "checkpoint_meta",
-    "checkpoint_target",
     "is_hf",
     "load_any",
     "new_policy",
@@ -60,100 +55,10 @@ __all__ = [
     "trainable_parameters",
 ]
 
-HF_FORMAT = "navrl-hf-policy-v1"  # = hf_checkpoint.HF_FORMAT (not imported: transformers)
-HF_SIDECAR = "navrl.json"
-
 
 def is_hf(policy) -> bool:
     """Whether ``policy`` is a Hugging Face policy (:class:`HFPolicy`), by its attributes."""
     return hasattr(policy, "vocab_record") and hasattr(policy, "tokenizer")
-
-
-def _stem(path: Path) -> Path:
-    return path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
-
-
-def checkpoint_kind(path: str | Path) -> str:
-    """``"navvlm"`` or ``"hf"``: the kind of the checkpoint at ``path``, from what is on disk.
-
-    Raises:
-        CheckpointError: Nothing there, or something that is neither kind (e.g. a base
-            Hugging Face model folder without navrl's sidecar).
-    """
-    path = Path(path)
-    if path.is_dir():
-        if (path / HF_SIDECAR).is_file():
-            return "hf"
-        hint = (
-            " (a Hugging Face model folder: point policy.hf.path at it and run navrl sft first)"
-            if (path / "config.json").is_file()
-            else ""
-        )
-        raise CheckpointError(
-            f"{path}: expected a policy checkpoint (NAME.safetensors with NAME.json, or a "
-            f"navrl Hugging Face folder holding {HF_SIDECAR}), got a folder without "
-            f"{HF_SIDECAR}{hint}"
-        )
-    if _stem(path).with_suffix(".safetensors").is_file():
-        return "navvlm"
-    raise CheckpointError(
-        f"checkpoint not found: {path} (expected NAME.safetensors with NAME.json, or a folder "
-        f"holding {HF_SIDECAR})"
-    )
-
-
-def checkpoint_target(path: str | Path, backend: str) -> Path:
-    """Where :func:`save_any` writes a ``backend`` policy asked to go to ``path``.
-
-    ``navvlm``: ``NAME.safetensors`` (beside ``NAME.json``); ``hf``: the folder ``NAME``.
-    """
-    stem = _stem(Path(path))
-    return stem if backend == "hf" else stem.with_suffix(".safetensors")
-
-
-def checkpoint_exists(path: str | Path) -> bool:
-    """Whether a checkpoint of either kind is at ``path`` (weights and sidecar present)."""
-    path = Path(path)
-    if path.is_dir():
-        return (path / HF_SIDECAR).is_file()
-    stem = _stem(path)
-    return stem.with_suffix(".safetensors").is_file() and stem.with_suffix(".json").is_file()
-
-
-def checkpoint_meta(path: str | Path) -> dict[str, Any]:
-    """The sidecar of a checkpoint of either kind, read without loading any weights.
-
-    Raises:
-        CheckpointError: No checkpoint there, or a sidecar that is not JSON.
-    """
-    kind = checkpoint_kind(path)
-    path = Path(path)
-    side = path / HF_SIDECAR if kind == "hf" else _stem(path).with_suffix(".json")
-    try:
-        return json.loads(side.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{side}: unreadable sidecar ({exc})") from exc
-
-
-def checkpoint_codebook(path: str | Path) -> str:
-    """The RVQ codebook hash the checkpoint was trained with ("" when none is recorded)."""
-    return str(checkpoint_meta(path).get("rvq_codebook_hash") or "")
-
-
-def checkpoint_digest(path: str | Path) -> str:
-    """One sha256 naming the checkpoint's weights, from its sidecar ("" when unreadable).
-
-    ``navvlm``: the weights file's sha256 the sidecar records; ``hf``: the sha256 of the
-    sidecar's sorted ``{file: sha256}`` table (both loaders check the files against it).
-    """
-    try:
-        meta = checkpoint_meta(path)
-    except CheckpointError:
-        return ""
-    if meta.get("format") == HF_FORMAT:
-        table = json.dumps(meta.get("sha256") or {}, sort_keys=True).encode()
-        return hashlib.sha256(table).hexdigest()
-    return str(meta.get("weights_sha256", ""))
 
 
 def load_any(path: str | Path, cfg=None):

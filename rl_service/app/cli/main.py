@@ -150,7 +150,7 @@ def _cmd_sft(args: argparse.Namespace) -> int:
     from learner.distributed import launch
     from learner.sft.train import run_sft
     from rl_service.policy import checkpoint_exists
-    from rl_service.policy.store import checkpoint_target
+    from rl_service.policy.meta import checkpoint_target
 
     cfg = load_config(args.config, args.overrides)
     out = Path(args.out)  # policy.backend hf: the folder of that name without .safetensors

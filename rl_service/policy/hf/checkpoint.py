@@ -37,7 +37,8 @@ from typing import Any
 import torch
 
 from rl_service.policy.hf.backend import HFPolicy, resolve_device, resolve_dtype
-from rl_service.policy.navvlm.checkpoint import CheckpointError
+from rl_service.policy.meta import HF_FORMAT, CheckpointError, read_sidecar
+from rl_service.policy.meta import HF_SIDECAR as SIDECAR
 from rl_service.tokens.vocab import Vocabulary
 
 __all__ = [
@@ -52,8 +53,6 @@ __all__ = [
     "write_tiny_base",
 ]
 
-HF_FORMAT = "navrl-hf-policy-v1"
-SIDECAR = "navrl.json"
 ADAPTER = "adapter"
 _HISTORY_KEYS = ("f_max", "tau_s", "tau_p", "max_frames", "visual_token_budget")
 
@@ -223,14 +222,7 @@ def load_hf_policy(folder: str | Path, device: str = "cpu", dtype: str = "float3
     sidecar = folder / SIDECAR
     if not sidecar.is_file():
         raise CheckpointError(f"checkpoint sidecar not found: {sidecar}")
-    try:
-        meta = json.loads(sidecar.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{sidecar}: not JSON ({exc})") from exc
-    if meta.get("format") != HF_FORMAT:
-        raise CheckpointError(
-            f"{sidecar}: expected format {HF_FORMAT!r}, got {meta.get('format')!r}"
-        )
+    meta = read_sidecar(sidecar, HF_FORMAT)
     hashes = meta.get("sha256") or {}
     present = {str(p.relative_to(folder)) for p in folder.rglob("*.safetensors")}
     if not hashes or present != set(hashes):
