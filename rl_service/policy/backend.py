@@ -21,13 +21,17 @@ from dataclasses import dataclass
 import torch
 from torch.nn.utils.rnn import pad_sequence
 
+from rl_service.policy.decoding import (
+    choose_token,
+    decoding_mode,
+    family_log_softmax,
+    family_mask,
+)
 from rl_service.policy.history import grid_pool, select_history
 from rl_service.policy.navvlm.model import NavVLM
 from rl_service.tokens.vocab import DECISION_FAMILIES, Vocabulary
 
 __all__ = ["Context", "EpisodeInput", "TorchPolicy"]
-
-NEG = -1e9
 
 
 @dataclass
@@ -105,8 +109,7 @@ class TorchPolicy:
         self.model, self.vocab, self.history = model, vocab, history
         self.max_instruction_bytes = max_instruction_bytes
         self.policy_version = policy_version
-        masks = torch.from_numpy(vocab.decision_masks())  # [5, V]
-        self._neg_mask = torch.where(masks, 0.0, NEG)  # additive family masks
+        self._neg_mask = family_mask(vocab)  # [5, V] additive family masks
         sp = {n: vocab.special(n) for n in ("<bos>", "<instr>", "<frame>", "<img>", "<act>")}
         self._special = sp
 
@@ -197,10 +200,7 @@ class TorchPolicy:
         self, logits: torch.Tensor, position: int | torch.Tensor, temperature: float = 1.0
     ) -> torch.Tensor:
         """Log-softmax of ``logits / temperature [..., V]`` under the family mask of position(s)."""
-        logits = logits.float()
-        if temperature != 1.0:
-            logits = logits / temperature
-        return torch.log_softmax(logits + self._neg_mask[position], dim=-1)
+        return family_log_softmax(logits, temperature, self._neg_mask[position])
 
     @torch.no_grad()
     def sample(
@@ -234,10 +234,7 @@ class TorchPolicy:
         """
         if not 3 <= n_tokens <= len(DECISION_FAMILIES):
             raise ValueError(f"n_tokens: expected 3..5 (prefix length 1..3), got {n_tokens}")
-        if not temperature >= 0:
-            raise ValueError(f"temperature: expected >= 0, got {temperature}")
-        greedy = greedy or temperature == 0
-        temperature = temperature or 1.0
+        greedy, temperature = decoding_mode(greedy, temperature)
         l0_start, k = self.vocab.offsets["act_L0"]  # the L0 family: ids l0_start + code
         if l0_cost is not None and l0_cost.shape != (k, k):
             raise ValueError(f"l0_cost: expected [{k}, {k}], got {tuple(l0_cost.shape)}")
@@ -247,13 +244,7 @@ class TorchPolicy:
         tokens, logps = [], []
         for p in range(n_tokens):
             lp = self._logprobs(logits, p, temperature)  # [B, V]
-            if greedy and l0_cost is not None and DECISION_FAMILIES[p] == "act_L0":
-                risk = lp[:, l0_start : l0_start + k].exp() @ l0_cost.T  # [B, K] expected cost
-                tok = l0_start + risk.argmin(-1)
-            elif greedy:
-                tok = lp.argmax(-1)
-            else:
-                tok = torch.multinomial(lp.exp(), 1, generator=generator)[:, 0]
+            tok = choose_token(lp, DECISION_FAMILIES[p], greedy, generator, l0_cost, l0_start)
             tokens.append(tok)
             logps.append(lp.gather(1, tok[:, None])[:, 0])
             if p + 1 < n_tokens:

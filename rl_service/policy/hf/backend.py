@@ -22,7 +22,8 @@ own multimodal rotary positions computed for the pooled grids (:func:`mrope_posi
 scheme of ``get_rope_index``). Batches are left-padded; each row's positions start at 0, so a
 row's numbers do not depend on what it is batched with. Sampling prefills once and decodes
 with the model's KV cache; teacher forcing runs context + tokens in one pass; both apply the
-same family restriction and log-softmax, so an unchanged policy's importance ratio is 1.
+same family restriction and log-softmax (:mod:`rl_service.policy.decoding`), so an unchanged
+policy's importance ratio is 1.
 
 Tokens at this interface are navrl vocabulary ids (``rl_service.tokens.vocab.Vocabulary``), as
 with the built-in backend; the map to the model's ids is :attr:`HFPolicy.token_map`.
@@ -43,6 +44,7 @@ import torch
 import torch.nn.functional as F
 
 from rl_service.policy.backend import EpisodeInput
+from rl_service.policy.decoding import choose_token, decoding_mode, family_log_softmax
 from rl_service.policy.history import grid_pool, select_history
 from rl_service.tokens.vocab import DECISION_FAMILIES, TokenError, Vocabulary
 
@@ -526,9 +528,7 @@ class HFPolicy:
             logits = logits + F.one_hot(torch.tensor(stop), logits.shape[-1]).to(logits) * (
                 self.stop_shift
             )
-        if temperature != 1.0:
-            logits = logits / temperature
-        return torch.log_softmax(logits, dim=-1)
+        return family_log_softmax(logits, temperature)
 
     @torch.no_grad()
     def sample(
@@ -558,22 +558,14 @@ class HFPolicy:
 
         if not 3 <= n_tokens <= len(self._fam_cols):
             raise ValueError(f"n_tokens: expected 3..{len(self._fam_cols)}, got {n_tokens}")
-        if not temperature >= 0:
-            raise ValueError(f"temperature: expected >= 0, got {temperature}")
-        greedy = greedy or temperature == 0
-        temperature = temperature or 1.0
+        greedy, temperature = decoding_mode(greedy, temperature)
         cache = DynamicCache(config=self._hf.config.get_text_config())
         h, cache = self._hidden(ctx.emb, ctx.pos, ctx.valid, ctx.visual, ctx.deepstack, cache)
         h, valid, b = h[:, -1], ctx.valid, ctx.batch  # [B, d]
         tokens, logps = [], []
         for p in range(n_tokens):
             lp = self._logprobs(h, p, temperature)  # [B, K_p]
-            if greedy and l0_cost is not None and DECISION_FAMILIES[p] == "act_L0":
-                idx = (lp.exp() @ l0_cost.to(lp).T).argmin(-1)  # [B] min expected cost
-            elif greedy:
-                idx = lp.argmax(-1)
-            else:
-                idx = torch.multinomial(lp.exp(), 1, generator=generator)[:, 0]
+            idx = choose_token(lp, DECISION_FAMILIES[p], greedy, generator, l0_cost)  # [B]
             tokens.append(idx + self._fam_start[p])
             logps.append(lp.gather(1, idx[:, None])[:, 0])
             if p + 1 < n_tokens:
