@@ -15,20 +15,16 @@ pytest.importorskip("transformers")
 
 from rl_service.config import HistoryConfig  # noqa: E402
 from rl_service.policy.backend import EpisodeInput  # noqa: E402
-from rl_service.policy.hf.backend import (  # noqa: E402
-    HFPolicy,
-    extend_vocabulary,
-    mrope_positions,
-    resolve_device,
-    resolve_dtype,
-)
+from rl_service.policy.hf.backend import HFPolicy, resolve_device, resolve_dtype  # noqa: E402
 from rl_service.policy.hf.checkpoint import (  # noqa: E402
     load_hf_policy,
     load_published_state,
     publishable_state,
     save_hf_policy,
 )
+from rl_service.policy.hf.inputs import mrope_positions  # noqa: E402
 from rl_service.policy.hf.tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
+from rl_service.policy.hf.vocab import extend_vocabulary  # noqa: E402
 from rl_service.policy.meta import CheckpointError  # noqa: E402
 from rl_service.tokens.vocab import DECISION_FAMILIES, Decision, Vocabulary  # noqa: E402
 

@@ -1,10 +1,8 @@
 r"""A Hugging Face Qwen3-VL (or Qwen2.5-VL) policy behind the same protocol as ``TorchPolicy``.
 
 The paper's recipe ("Model Architecture"): keep the pretrained VLM and only extend its
-vocabulary. :func:`extend_vocabulary` adds ``<t_i>``, ``<apos_i>`` / ``<opos_i>`` (grid cells
-then the reserved ``turn``, ``stop``, ``nv``) and the RVQ levels' ``<act_Lk_i>`` to the
-tokenizer as new tokens, one contiguous block per family, resizes the embedding and LM-head
-rows and initialises the new rows from the existing ones. Decisions are decoded through the
+vocabulary (:func:`rl_service.policy.hf.vocab.extend_vocabulary`, on construction). Decisions
+are decoded through the
 model's own LM head, restricted at decision position ``p`` to the columns of family
 ``DECISION_FAMILIES[p]`` (a log-softmax over those columns equals the masked log-softmax
 over the full vocabulary with :meth:`Vocabulary.decision_masks`).
@@ -18,19 +16,19 @@ Frames are encoded once each by the model's vision tower (:meth:`HFPolicy.encode
 the merged patch grid, with Qwen3-VL's deepstack features beside it on the last axis, is what
 the inference server caches), kept by the paper's sampling rule and grid-pooled with its
 stride rule (:func:`rl_service.policy.history.select_history`), and placed with the model's
-own multimodal rotary positions computed for the pooled grids (:func:`mrope_positions`, the
-scheme of ``get_rope_index``). Batches are left-padded; each row's positions start at 0, so a
-row's numbers do not depend on what it is batched with. Sampling prefills once and decodes
-with the model's KV cache; teacher forcing runs context + tokens in one pass; both apply the
-same family restriction and log-softmax (:mod:`rl_service.policy.decoding`), so an unchanged
-policy's importance ratio is 1.
+own multimodal rotary positions computed for the pooled grids
+(:func:`rl_service.policy.hf.inputs.mrope_positions`, the scheme of ``get_rope_index``).
+Batches are left-padded; each row's positions start at 0, so a row's numbers do not depend on
+what it is batched with. Sampling prefills once and decodes with the model's KV cache;
+teacher forcing runs context + tokens in one pass; both apply the same family restriction
+and log-softmax (:mod:`rl_service.policy.decoding`), so an unchanged policy's importance
+ratio is 1.
 
 Tokens at this interface are navrl vocabulary ids (``rl_service.tokens.vocab.Vocabulary``), as
 with the built-in backend; the map to the model's ids is :attr:`HFPolicy.token_map`.
 
 Offers:
-    HFPolicy, HFContext, extend_vocabulary, mrope_positions, frames_to_patches,
-    resolve_device, resolve_dtype, ADDED_FAMILIES.
+    HFPolicy, HFContext, resolve_device, resolve_dtype.
 """
 
 from __future__ import annotations
@@ -45,28 +43,15 @@ import torch.nn.functional as F
 
 from rl_service.policy.backend import EpisodeInput
 from rl_service.policy.decoding import choose_token, decoding_mode, family_log_softmax
+from rl_service.policy.hf.inputs import IMAGE_NORM, frames_to_patches, mrope_positions
+from rl_service.policy.hf.vocab import extend_vocabulary
 from rl_service.policy.history import grid_pool, select_history
 from rl_service.tokens.vocab import DECISION_FAMILIES, TokenError, Vocabulary
 
-__all__ = [
-    "ADDED_FAMILIES",
-    "HFContext",
-    "HFPolicy",
-    "extend_vocabulary",
-    "frames_to_patches",
-    "mrope_positions",
-    "resolve_device",
-    "resolve_dtype",
-]
+__all__ = ["HFContext", "HFPolicy", "resolve_device", "resolve_dtype"]
 
-ADDED_FAMILIES = ("timestamp", "apos", "opos", "act_L0", "act_L1", "act_L2")
 PROMPT_PREFIX = "<|im_start|>user\n"
 PROMPT_SUFFIX = "<|im_end|>\n<|im_start|>assistant\n"
-# Image normalisation of each family's processor (Qwen3-VL: 0.5; Qwen2.5-VL: OpenAI CLIP).
-IMAGE_NORM = {
-    "qwen3_vl": ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5)),
-    "qwen2_5_vl": ((0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)),
-}
 
 
 def resolve_device(device: str) -> torch.device:
@@ -88,175 +73,6 @@ def resolve_dtype(dtype: str | torch.dtype) -> torch.dtype:
     if dtype not in table:
         raise ValueError(f"dtype: expected one of {list(table)}, got {dtype!r}")
     return table[dtype]
-
-
-# --- vocabulary extension -------------------------------------------------------------------
-
-
-def _added_names(vocab: Vocabulary) -> dict[str, list[str]]:
-    """Token strings of each added family, in navrl order (``<apos_12>``, ``<apos_turn>``...)."""
-    out = {}
-    for family in ADDED_FAMILIES:
-        if family not in vocab.offsets:  # fewer RVQ levels
-            continue
-        start, count = vocab.offsets[family]
-        out[family] = [vocab.name(start + i) for i in range(count)]
-    return out
-
-
-def extend_vocabulary(
-    model, tokenizer, vocab: Vocabulary, seed: int = 0, noise: float = 0.02
-) -> dict[str, Any]:
-    """Add navrl's token families to a tokenizer and its model (in place), or check them.
-
-    Each family becomes one contiguous block of new token ids. The input embedding (and an
-    untied LM head) grows to cover them; the rows of the new ids are set to the mean of the
-    rows of the tokens before them plus Gaussian noise of ``noise`` times those rows' per-column
-    standard deviation (seeded), so new tokens start as "an average token" that is not
-    exactly degenerate. A tokenizer that already holds all the tokens (a navrl checkpoint) is
-    only checked.
-
-    Args:
-        model: A ``*ForConditionalGeneration`` model.
-        tokenizer: Its tokenizer.
-        vocab: The navrl vocabulary layout.
-        seed: Seed of the noise.
-        noise: Noise scale relative to the existing rows' per-column std.
-
-    Returns:
-        The record for the checkpoint sidecar: ``families`` (``family -> [first id, count]``),
-        the row counts before and after, and how the new rows were initialised.
-
-    Raises:
-        TokenError: Some but not all of the tokens exist, or a family's ids are not
-            contiguous.
-    """
-    names = _added_names(vocab)
-    flat = [n for family in names.values() for n in family]
-    have = tokenizer.get_vocab()
-    present = sum(n in have for n in flat)
-    if 0 < present < len(flat):
-        raise TokenError(
-            f"tokenizer: holds {present} of navrl's {len(flat)} added tokens; expected all or none"
-        )
-    emb = model.get_input_embeddings()
-    rows_before = emb.weight.shape[0]
-    record: dict[str, Any] = {"rows_before": rows_before, "added": present == 0}
-    if present == 0:
-        tokenizer.add_tokens(flat, special_tokens=True)
-    families = {}
-    for family, fam_names in names.items():
-        ids = tokenizer.convert_tokens_to_ids(fam_names)
-        if ids != list(range(ids[0], ids[0] + len(ids))):
-            raise TokenError(f"tokenizer: the {family} tokens' ids are not contiguous")
-        families[family] = [ids[0], len(ids)]
-    first = min(f for f, _ in families.values())
-    last = max(f + c for f, c in families.values())
-    record["families"] = families
-    if present:
-        if rows_before < last:
-            raise TokenError(f"model: {rows_before} embedding rows, the added tokens need {last}")
-        record["rows_after"] = rows_before
-        return record
-    if last > rows_before:  # rows padded to a multiple of 64 (matmul tiles); extras unused
-        model.resize_token_embeddings(last, pad_to_multiple_of=64, mean_resizing=False)
-    new = torch.arange(first, last)
-    gen = torch.Generator().manual_seed(seed)
-    weights = [model.get_input_embeddings().weight]
-    out = model.get_output_embeddings()
-    if out is not None and out.weight is not weights[0]:
-        weights.append(out.weight)
-    with torch.no_grad():
-        for w in weights:
-            base = w[:first].float()  # [V_old, d] rows of the tokens before the added ones
-            mean, std = base.mean(0), base.std(0)  # [d]
-            rand = torch.randn(len(new), w.shape[1], generator=gen)  # [N_new, d]
-            w[new] = (mean + noise * std * rand).to(w.device, w.dtype)
-    record.update(
-        rows_after=model.get_input_embeddings().weight.shape[0],
-        init=f"mean of rows [0, {first}) + {noise} * their per-column std * N(0, 1)",
-        seed=seed,
-        tied=len(weights) == 1,
-    )
-    return record
-
-
-# --- frames and positions -----------------------------------------------------------------
-
-
-def frames_to_patches(
-    frames: torch.Tensor,
-    size: int,
-    patch: int,
-    merge: int,
-    temporal: int,
-    mean: tuple[float, ...],
-    std: tuple[float, ...],
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Frames -> the flattened patches and ``grid_thw`` a Qwen-VL vision tower takes.
-
-    The layout is that of ``Qwen2VLImageProcessor`` for a still image: the frame is resized to
-    ``size x size``, normalised, repeated ``temporal`` times, and its ``patch x patch``
-    patches are ordered by ``merge x merge`` block, so the tower's merged output is the
-    row-major ``(size / patch / merge)^2`` grid.
-
-    Args:
-        frames: ``[N, H, W, 3]`` uint8.
-        size: Side the frames are resized to (px), a multiple of ``patch * merge``.
-        patch: Vision patch size (px).
-        merge: Spatial merge size.
-        temporal: Temporal patch size.
-        mean: Per-channel normalisation mean.
-        std: Per-channel normalisation std.
-
-    Returns:
-        ``(pixel_values [N * g * g, 3 * temporal * patch^2], grid_thw [N, 3])`` with
-        ``g = size / patch``.
-    """
-    if size % (patch * merge):
-        raise ValueError(f"image_size: expected a multiple of {patch * merge} px, got {size}")
-    n = frames.shape[0]
-    x = frames.permute(0, 3, 1, 2).float() / 255.0  # [N, 3, H, W]
-    if x.shape[-2:] != (size, size):
-        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
-    m = torch.tensor(mean, device=x.device)[:, None, None]
-    s = torch.tensor(std, device=x.device)[:, None, None]
-    x = (x - m) / s
-    g = size // patch
-    x = x[:, None].expand(n, temporal, 3, size, size)  # [N, T, 3, S, S]
-    x = x.reshape(n, temporal, 3, g // merge, merge, patch, g // merge, merge, patch)
-    x = x.permute(0, 3, 6, 4, 7, 2, 1, 5, 8)  # [N, gh/m, gw/m, m, m, 3, T, p, p]
-    pixels = x.reshape(n * g * g, 3 * temporal * patch * patch)
-    thw = torch.tensor([[1, g, g]] * n, device=x.device)
-    return pixels, thw
-
-
-def mrope_positions(segments: list[tuple[str, int, int]]) -> torch.Tensor:
-    """Multimodal rotary position ids ``[3, L]`` (temporal, height, width) of one sequence.
-
-    The scheme of Qwen-VL's ``get_rope_index`` for still images: a text token advances all
-    three by 1; a visual block of an ``h x w`` grid starting at ``s`` (one past the previous
-    maximum) gives token ``(r, c)`` the ids ``(s, s + r, s + c)``, and the next token starts
-    at ``s + max(h, w)``. Here the grids are the pooled ones.
-
-    Args:
-        segments: ``("text", n, 0)`` for ``n`` text tokens, ``("grid", h, w)`` for a visual
-            block, in sequence order.
-
-    Returns:
-        ``[3, L]`` int64.
-    """
-    parts, nxt = [], 0
-    for kind, a, b in segments:
-        if kind == "text":
-            parts.append(torch.arange(nxt, nxt + a).expand(3, a))
-            nxt += a
-        else:
-            r = torch.arange(a).repeat_interleave(b)  # [h * w] row of each token
-            c = torch.arange(b).repeat(a)  # [h * w] column
-            parts.append(torch.stack([torch.zeros_like(r), r, c]) + nxt)
-            nxt += max(a, b)
-    return torch.cat(parts, dim=1) if parts else torch.zeros(3, 0, dtype=torch.long)
 
 
 # --- the policy -----------------------------------------------------------------------------
