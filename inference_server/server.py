@@ -30,7 +30,8 @@ import threading
 import time
 from dataclasses import dataclass
 
-from inference_server.service import InferenceService, ServiceLimits
+from inference_server.admission import ServiceLimits
+from inference_server.service import InferenceService
 from rl_service.config import NavrlConfig
 from rl_service.net.envelope import AuthError, FleetAuth
 from rl_service.net.keys import ROLE_INFER, ROLE_LEARNER, Keys

@@ -21,8 +21,11 @@ epoch of its run at once (a restarted learner republishes), and refuses an older
 another run, so a resumed or new run is served its own weights even where its version
 numbers are lower than those served before.
 
+Admission (the bounds and the checks of one request) is :mod:`inference_server.admission`,
+the frame cache :mod:`inference_server.cache`.
+
 Offers:
-    InferenceService, ServiceLimits, EpisodeCache, ServiceStats.
+    InferenceService, ServiceStats.
 """
 
 from __future__ import annotations
@@ -36,7 +39,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from inference_server.admission import ServiceLimits, admit
+from inference_server.cache import EpisodeCache
 from rl_service.config import InferenceConfig
+from rl_service.interfaces import PolicyBackend
 from rl_service.net.messages import (
     InferenceReply,
     InferenceRequest,
@@ -48,98 +54,9 @@ from rl_service.net.messages import (
     encode,
     sign_chunk,
 )
-from rl_service.policy import EpisodeInput, PolicyBackend, apply_published, published_layout
+from rl_service.policy import EpisodeInput, apply_published, published_layout
 
-__all__ = ["EpisodeCache", "InferenceService", "ServiceLimits", "ServiceStats"]
-
-
-@dataclass(frozen=True)
-class ServiceLimits:
-    """The bounds a server enforces (``inference.*`` keys of the same names)."""
-
-    max_batch: int  # episodes per request, and per batch window
-    max_cached_episodes: int  # episodes in the history cache
-    max_instruction_bytes: int  # UTF-8 bytes of one instruction
-    max_weight_chunk_bytes: int  # data bytes of one weight chunk
-    max_weight_chunks_in_flight: int  # chunks held for unfinished weight versions
-    max_weight_versions_in_flight: int  # unfinished weight versions
-
-    @classmethod
-    def from_config(cls, inference: InferenceConfig) -> ServiceLimits:
-        """The limits of an ``inference`` config section."""
-        return cls(
-            max_batch=inference.max_batch,
-            max_cached_episodes=inference.max_cached_episodes,
-            max_instruction_bytes=inference.max_instruction_bytes,
-            max_weight_chunk_bytes=inference.max_weight_chunk_bytes,
-            max_weight_chunks_in_flight=inference.max_weight_chunks_in_flight,
-            max_weight_versions_in_flight=inference.max_weight_versions_in_flight,
-        )
-
-
-@dataclass
-class _Entry:
-    worker: str
-    instruction: str
-    frames: dict[int, torch.Tensor] = field(default_factory=dict)
-    last_used: float = 0.0
-    last_step: int = 0  # the newest decision served
-
-
-class EpisodeCache:
-    """Encoded frames per episode id; evicted on request or after ``timeout_s`` unused.
-
-    Args:
-        timeout_s: An entry unused this long is dropped by :meth:`evict` and :meth:`sweep`.
-        keep: Recent frames kept beyond those the history plan needs, decisions.
-        capacity: Most entries; :meth:`room` says whether more fit.
-    """
-
-    def __init__(self, timeout_s: float = 120.0, keep: int = 64, capacity: int = 4096) -> None:
-        self.timeout_s, self.keep, self.capacity = timeout_s, keep, capacity
-        self.entries: dict[str, _Entry] = {}
-
-    def start(self, episode_id: str, worker: str, instruction: str, now: float) -> _Entry:
-        """A new episode (step 0): replaces any stale entry of the same id."""
-        entry = _Entry(worker, instruction, {}, now)
-        self.entries[episode_id] = entry
-        return entry
-
-    def get(self, episode_id: str, now: float) -> _Entry | None:
-        """The entry of a running episode, or None if unknown (never started or evicted)."""
-        entry = self.entries.get(episode_id)
-        if entry is not None:
-            entry.last_used = now
-        return entry
-
-    def sweep(self, now: float) -> int:
-        """Drop the entries unused for ``timeout_s``; returns how many went."""
-        stale = [k for k, v in self.entries.items() if now - v.last_used > self.timeout_s]
-        for k in stale:
-            del self.entries[k]
-        return len(stale)
-
-    def evict(self, episode_ids, now: float, worker: str | None = None) -> int:
-        """Drop finished episodes and those unused for ``timeout_s``; returns how many went.
-
-        With ``worker``, only that worker's own episodes are dropped (a request cannot end
-        another worker's episodes).
-        """
-        gone = [
-            e
-            for e in episode_ids
-            if e in self.entries and (worker is None or self.entries[e].worker == worker)
-        ]
-        for e in gone:
-            del self.entries[e]
-        return len(gone) + self.sweep(now)
-
-    def room(self, new: int, now: float) -> bool:
-        """Whether ``new`` more entries fit (stale ones are swept first when they do not)."""
-        if len(self.entries) + new <= self.capacity:
-            return True
-        self.sweep(now)
-        return len(self.entries) + new <= self.capacity
+__all__ = ["InferenceService", "ServiceStats"]
 
 
 @dataclass
@@ -158,11 +75,6 @@ class ServiceStats:
     weight_stale: int = 0  # signed chunks of an older epoch or another run than followed
     last_error: str = ""
     batch_sizes: list[int] = field(default_factory=list)
-
-
-def _refused(field: str, detail: str) -> MessageError:
-    """The error of a request that fails admission, named like a decoding error."""
-    return MessageError(field, detail, "InferenceRequest")
 
 
 @dataclass
@@ -275,7 +187,9 @@ class InferenceService:
             try:
                 if parsed.error is not None:
                     raise parsed.error
-                new_episodes += self._admit(req, now, claimed, new_episodes)
+                new_episodes += admit(
+                    req, self.policy, self.cache, self.limits, now, claimed, new_episodes
+                )
                 claimed.update(req.episode_ids)
                 work.append((i, req))
             except Exception as exc:  # noqa: BLE001 - a bad request fails alone
@@ -298,88 +212,6 @@ class InferenceService:
                             req.request_id, f"inference failed: {type(exc).__name__}: {exc}"
                         )
         return [r if r is not None else self._error("", "internal error") for r in replies]
-
-    def _admit(self, req: InferenceRequest, now: float, claimed: set[str], pending: int) -> int:
-        """Checks a request against the served policy and the cache; returns its new episodes.
-
-        Raises:
-            MessageError: naming the field that is wrong, what was expected and what arrived.
-        """
-        lim = self.limits
-        n = len(req.episode_ids)
-        if n > lim.max_batch:
-            raise _refused(
-                "episode_ids",
-                f"expected at most inference.max_batch = {lim.max_batch} episodes per request, "
-                f"got {n}",
-            )
-        if req.frames.dtype != np.uint8 or req.frames.shape[1:] != self.frame_shape:
-            raise _refused(
-                "frames",
-                f"expected uint8 frames of shape [B, {', '.join(map(str, self.frame_shape))}] "
-                f"(the served policy's input), got {req.frames.dtype} "
-                f"{list(req.frames.shape)}",
-            )
-        levels = self.policy.vocab.levels
-        if not 1 <= req.prefix_len <= levels:
-            raise _refused(
-                "prefix_len",
-                f"expected 1 to {levels} (the policy's RVQ levels), got {req.prefix_len}",
-            )
-        for b, text in enumerate(req.instructions):
-            size = len(text.encode("utf-8"))
-            if size > lim.max_instruction_bytes:
-                raise _refused(
-                    f"instructions.{b}",
-                    f"expected at most inference.max_instruction_bytes = "
-                    f"{lim.max_instruction_bytes} UTF-8 bytes, got {size}",
-                )
-        new = 0
-        for ep, step in zip(req.episode_ids, req.step_index.tolist(), strict=True):
-            if ep in claimed:
-                raise _refused(
-                    "episode_ids", f"episode {ep!r} is also in another request of this batch"
-                )
-            entry = self.cache.entries.get(ep)
-            if step == 0:
-                new += entry is None
-                continue
-            if entry is None:
-                raise _refused(
-                    "episode_ids",
-                    f"episode {ep!r} at step {step} is not cached "
-                    "(never started with step 0, or evicted); restart it",
-                )
-            if entry.worker != req.worker_id:
-                raise _refused(
-                    "worker_id",
-                    f"episode {ep!r} belongs to worker {entry.worker!r}, got a request of "
-                    f"{req.worker_id!r}",
-                )
-            if step not in (entry.last_step, entry.last_step + 1):
-                raise _refused(
-                    "step_index",
-                    f"episode {ep!r}: expected step {entry.last_step + 1} "
-                    f"(or {entry.last_step} again), got {step}",
-                )
-            missing = [
-                s for s in self.policy.needed_steps(step) if s != step and s not in entry.frames
-            ]
-            if missing:
-                raise _refused(
-                    "step_index",
-                    f"episode {ep!r} at step {step}: history frames {missing[:4]} are no longer "
-                    "cached; restart it",
-                )
-        if new and not self.cache.room(pending + new, now):
-            raise _refused(
-                "episode_ids",
-                f"expected room for {new} new episodes in the frame cache, but it holds "
-                f"{len(self.cache.entries)} of inference.max_cached_episodes = "
-                f"{self.cache.capacity} (finish episodes with finished_episodes, or wait "
-                f"{self.cache.timeout_s:g} s for idle ones to expire)",
-            )
-        return new
 
     def _decode(self, work: list[tuple[int, InferenceRequest]], now: float):
         """Decodes admitted requests together; returns [(window index, reply)].

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from inference_server.service import InferenceService, ServiceLimits
+from inference_server.admission import ServiceLimits
+from inference_server.service import InferenceService
 from rl_service.config import InferenceConfig, load_config
 from rl_service.net.messages import InferenceReply, InferenceRequest, decode, encode, split_weights
 from rl_service.policy import NavVLM, TorchPolicy

@@ -257,7 +257,7 @@ def test_episodes_that_end_on_a_jobs_last_step_are_released_with_the_next_reques
 
 
 def test_a_request_cannot_end_another_workers_episodes():
-    from inference_server.service import EpisodeCache
+    from inference_server.cache import EpisodeCache
 
     cache = EpisodeCache(capacity=8, timeout_s=100.0)
     cache.start("a-1", "wa", "go", 0.0)

@@ -161,7 +161,8 @@ def server_call(
     """
     import numpy as np
 
-    from inference_server.service import InferenceService, ServiceLimits
+    from inference_server.admission import ServiceLimits
+    from inference_server.service import InferenceService
     from rl_service.config import InferenceConfig
     from rl_service.net.messages import InferenceReply, InferenceRequest, decode, encode
 
