@@ -23,6 +23,11 @@ import sys
 import time
 from pathlib import Path
 
+# A Hugging Face policy checkpoint is a folder whose navrl.json names HF_POLICY; it is
+# accepted wherever a policy checkpoint is.
+from rl_service.policy.meta import HF_FORMAT as HF_POLICY
+from rl_service.policy.meta import HF_SIDECAR
+
 SPLITS = ("train", "val_seen", "val_unseen")
 TASKS = ("vln", "objectnav", "tracking")
 
@@ -37,9 +42,6 @@ FILE_KINDS = {
     "navrl-pool-v1": "an episode pool",
 }
 POLICY, TOKENIZER, POOL, DATA = "navrl-policy-v1", "navrl-rvq-v1", "navrl-pool-v1", "data"
-# A Hugging Face policy checkpoint is a folder whose navrl.json names this format; it is
-# accepted wherever a policy checkpoint is (rl_service.policy.hf.checkpoint.HF_FORMAT).
-HF_POLICY, HF_SIDECAR = "navrl-hf-policy-v1", "navrl.json"
 
 # The input files of each subcommand: (argument dest, what it must be). Checked before any
 # work starts, so a missing or misplaced file is one line, not a traceback minutes later.

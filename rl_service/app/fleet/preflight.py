@@ -24,6 +24,12 @@ import socket
 from pathlib import Path
 
 from rl_service.config import NavrlConfig
+from rl_service.policy.meta import (
+    CheckpointError,
+    checkpoint_codebook,
+    checkpoint_meta,
+    navvlm_paths,
+)
 
 __all__ = ["ROLE_INPUTS", "check_inputs", "fleet_running"]
 
@@ -53,14 +59,9 @@ def fleet_running(run: str | Path) -> bool:
 
 def _checkpoint_hash(path: Path) -> str:
     """The RVQ codebook hash a policy checkpoint's sidecar records ("" when none)."""
-    if path.is_dir():  # a Hugging Face policy folder: navrl.json
-        sidecar = path / "navrl.json"
-    else:
-        sidecar = path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
-        sidecar = sidecar.with_suffix(".json")
     try:
-        return json.loads(sidecar.read_text()).get("rvq_codebook_hash") or ""
-    except (OSError, ValueError, AttributeError):
+        return checkpoint_codebook(path)
+    except (CheckpointError, AttributeError):
         return ""
 
 
@@ -72,13 +73,10 @@ def _check_weights(checkpoint: Path) -> None:
     """
     if checkpoint.is_dir():
         return
-    stem = (
-        checkpoint.with_suffix("") if checkpoint.suffix in (".safetensors", ".json") else checkpoint
-    )
-    weights, sidecar = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+    weights, sidecar = navvlm_paths(checkpoint)
     try:
-        want = json.loads(sidecar.read_text()).get("weights_sha256")
-    except (OSError, ValueError, AttributeError):
+        want = checkpoint_meta(checkpoint).get("weights_sha256")
+    except (CheckpointError, AttributeError):
         return  # check_input has named the sidecar already
     h = hashlib.sha256()
     with weights.open("rb") as f:
@@ -110,7 +108,7 @@ def _check_pool(pool: Path, batch_seeds: int) -> None:
 
 
 def _check_codebook(checkpoint: Path, tokenizer: Path) -> None:
-    """The words of :func:`rl_service.policy.navvlm.checkpoint.check_codebook`, without torch."""
+    """The words of :func:`rl_service.policy.meta.check_codebook`, for a checkpoint's path."""
     from rl_service.tokens.rvq import RVQTokenizer
 
     want = _checkpoint_hash(checkpoint)
