@@ -55,7 +55,7 @@ _EXPORTS = {
     "trainable_parameters": "rl_service.policy.store",
 }
 
-__all__ = sorted(_EXPORTS)  # noqa: PLE0605 (built from the table above)
+__all__ = sorted(_EXPORTS)  # the names of the table above
 
 
 def __getattr__(name: str) -> Any:
