@@ -71,3 +71,14 @@ assert way.shape == (1, 10, 3)
 def test_policy_package_loads_backends_on_first_use():
     # The lazy re-exports still give the backend names (and then torch is loaded).
     assert _loaded_heavy("from rl_service.policy import TorchPolicy") == ["torch"]
+
+
+def test_a_worker_starts_and_builds_its_scene_without_torch():
+    # navrl bench sim's start-up measurement: the imports of `navrl sim-worker` and one
+    # resident scene, in a fresh process of this tree.
+    from rl_service.app.bench.sim import worker_startup
+
+    got = worker_startup()
+    assert got["cli_module"] == "rl_service.app.cli.main" and not got["torch"]
+    assert got["import_s"] > 0 and got["scene_s"] > 0
+    assert 0 < got["after_imports"]["rss_mb"] <= got["after_scene"]["hwm_mb"]
