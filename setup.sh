@@ -8,6 +8,7 @@
 #   ./setup.sh test [PYTEST ARGS] install, then ruff check, ruff format --check and pytest
 #   ./setup.sh install            install only (.venv in this folder)
 #   ./setup.sh system             apt-get install the system libraries rendering needs (root)
+#   ./setup.sh slurm              apt-get install Slurm and munge (local_cluster.sh; root)
 #   ./setup.sh check              check those libraries and offscreen rendering, install nothing
 #
 # What it installs, into ./.venv (created with $PYTHON, default python3; 3.10 or newer):
@@ -225,6 +226,16 @@ case "$cmd" in
         ;;
     system)
         install_system
+        ;;
+    slurm)
+        # Debian's slurm-wlm (slurmctld, slurmd, sbatch, ...) and munge: what
+        # deploy/slurm/local_cluster.sh runs and tests/test_slurm_cluster.py needs
+        command -v apt-get >/dev/null 2>&1 || die "no apt-get here: install Slurm" \
+            "(slurmctld, slurmd, its client commands) and munge with this system's package manager"
+        sudo=""
+        [ "$(id -u)" -eq 0 ] || sudo="sudo"
+        $sudo apt-get update
+        $sudo apt-get install -y --no-install-recommends --no-upgrade slurm-wlm munge
         ;;
     check)
         check_python
