@@ -51,11 +51,13 @@ load() {
     . "$ENVF"
 }
 
-# the command prefix that runs in node NAME's network (nothing for NODES=1)
+# the command prefix that runs in node NAME's network (nothing for NODES=1). nsenter, not
+# `ip netns exec`: that one mounts a sysfs of its own, without /sys/fs/cgroup, and slurmd
+# (its cgroup plugin loads whatever the proctrack) does not start without it
 in_node() {
     if [[ $NODES == 1 ]]; then return; fi
     local i=${1#n}
-    printf 'ip netns exec %s ' "${NETNS[$i]}"
+    printf 'nsenter --net=/run/netns/%s ' "${NETNS[$i]}"
 }
 
 node_names() {
@@ -247,10 +249,17 @@ case $cmd in
     kill-node)
         load
         node=${1:?kill-node DIR NODE}
-        pids=$(cluster_pids "$node")
-        # shellcheck disable=SC2086
-        [[ -z $pids ]] || kill -KILL $pids 2>/dev/null || true
-        echo "killed node $node: ${pids//$'\n'/ }"
+        killed=""
+        for _ in $(seq 100); do  # again until none is left (a dying process still shows)
+            pids=$(cluster_pids "$node")
+            [[ -n $pids ]] || break
+            # shellcheck disable=SC2086
+            kill -KILL $pids 2>/dev/null || true
+            killed="$killed $pids"
+            sleep 0.1
+        done
+        [[ -z $pids ]] || die "processes of node $node still there: $pids"
+        echo "killed node $node:$(tr '\n' ' ' <<<"$killed" | xargs -n1 | sort -un | xargs)"
         ;;
     start-node)
         load
