@@ -20,7 +20,8 @@
 #   kill-node DIR NODE   a node loss: SIGKILL the node's slurmd, its slurmstepds and every process
 #                        of a job step on it (whatever has SLURMD_NODENAME=NODE of this cluster,
 #                        supervisord and its programs included), all at once
-#   start-node DIR NODE  start the node's slurmd again (the node is back; ReturnToService=2)
+#   start-node DIR NODE  start the node's slurmd again, its spool emptied (the node is back;
+#                        ReturnToService=2)
 #
 # Ports: slurmctld SLURM_LOCAL_PORT (default 6817), each slurmd the next one. With NODES=1 they
 # are this host's ports: pick free ones where 6817/6818 are taken.
@@ -162,13 +163,18 @@ up() {
         --log-file="$DIR/log/munged.log" --seed-file="$DIR/munge/munged.seed" 2>>"$DIR/log/munged.log" ||
         die "munged did not start: $(tail -3 "$DIR/log/munged.log")"
 
-    local nodelines="" cpus
-    cpus=$(nproc)
+    # the node's layout exactly as slurmd finds it (slurmd -C): slurmctld 22.05 crashed
+    # (segfault) allocating a requeued job on a node that re-registered with a layout other
+    # than its configured one (CPUs=2 alone means 2 sockets of 1 core)
+    local nodelines="" hw
+    hw=$(slurmd -C | head -n 1 | tr ' ' '\n' |
+         grep -E '^(CPUs|Boards|SocketsPerBoard|CoresPerSocket|ThreadsPerCore)=' | xargs)
+    [[ -n $hw ]] || hw="CPUs=$(nproc)"
     if [[ $nodes == 1 ]]; then
-        nodelines="NodeName=localhost NodeAddr=127.0.0.1 CPUs=$cpus Port=$((port + 1)) State=UNKNOWN"
+        nodelines="NodeName=localhost NodeAddr=127.0.0.1 $hw Port=$((port + 1)) State=UNKNOWN"
     else
-        nodelines="NodeName=n0 NodeAddr=10.77.1.1 CPUs=$cpus Port=$((port + 1)) State=UNKNOWN
-NodeName=n1 NodeAddr=10.77.1.2 CPUs=$cpus Port=$((port + 1)) State=UNKNOWN"
+        nodelines="NodeName=n0 NodeAddr=10.77.1.1 $hw Port=$((port + 1)) State=UNKNOWN
+NodeName=n1 NodeAddr=10.77.1.2 $hw Port=$((port + 1)) State=UNKNOWN"
     fi
     cat >"$DIR/slurm.conf" <<EOF
 # written by deploy/slurm/local_cluster.sh up $DIR $nodes
@@ -263,7 +269,12 @@ case $cmd in
         ;;
     start-node)
         load
-        start_slurmd "${1:?start-node DIR NODE}"
+        node=${1:?start-node DIR NODE}
+        # a node back from a loss starts with an empty spool (as a re-imaged one): the job
+        # folders the lost slurmd left race with the requeued job's launch (slurmd 22.05
+        # purged the new batch script as a stray one of the same job id, and the job FAILED)
+        rm -rf "$DIR/spool/$node"/job[0-9]*
+        start_slurmd "$node"
         ;;
     *) die "unknown command $cmd (up, down, exec, kill-node, start-node)" ;;
 esac
