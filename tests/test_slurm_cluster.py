@@ -96,6 +96,7 @@ class Cluster:
         self.up_s = round(time.monotonic() - t0, 2)
         if done.returncode:
             _cluster(self.dir, "down")
+            shutil.rmtree(self.dir, ignore_errors=True)
             pytest.skip(f"the local Slurm cluster did not come up: {done.stderr.strip()[-600:]}")
 
     def run(self, *argv: str, env: dict | None = None, timeout: float = 60) -> str:
@@ -319,18 +320,24 @@ def test_a_lost_node_requeues_the_job_and_the_learner_resumes(one_node, inputs):
     info = one_node.wait_job(job, lambda j: int(j.get("Restarts", 0)) >= 1, 120, "requeued")
     requeued_s = round(time.monotonic() - t_kill, 1)
     held = f"{info.get('Reason')} until {info.get('StartTime')}"  # a requeued job: +120 s
-    one_node.run("scontrol", "update", f"JobId={job}", "StartTime=now")  # not for 2 minutes
     node = one_node.run("sinfo", "-h", "-N", "-o", "%t %E").strip()
     started = _cluster(one_node.dir, "start-node", "localhost")
     assert started.returncode == 0, started.stderr
     t_back = time.monotonic()
+    deadline = time.monotonic() + 60
+    while one_node.run("sinfo", "-h", "-N", "-o", "%t").strip() != "idle":
+        assert time.monotonic() < deadline, one_node.run("sinfo", "-N")
+        time.sleep(0.5)  # the node back (ReturnToService=2), then the job may start
+    one_node.run("scontrol", "update", f"JobId={job}", "StartTime=now")  # not 2 minutes on
     info = one_node.wait_job(
         job, lambda j: j["JobState"] not in ("PENDING", "RUNNING", "CONFIGURING", "COMPLETING",
                                              "REQUEUED"),
         600, "finished after its requeue",
     )  # fmt: skip
     wall = round(time.monotonic() - t0, 1)
-    assert info["JobState"] == "COMPLETED", _tail(out) + _logs(run)
+    daemons = _tail(one_node.dir / "log" / "slurmctld.log", 1500)
+    daemons += _tail(one_node.dir / "log" / "slurmd-localhost.log", 1500)
+    assert info["JobState"] == "COMPLETED", _tail(out) + _logs(run) + daemons
     rows = _rows(run)
     its = [r["iteration"] for r in rows]
     assert its == list(range(1, total + 1)), its  # every iteration once
