@@ -284,6 +284,17 @@ learner:  # GRPO learner.
     # Control arm: permute the advantages at random within each group (the same noise and KL
     # drift as GRPO, no signal). Never for real training.
     placebo: false  # unitless
+    # Correction of rollouts served by older weights (learner.max_staleness): 'decoupled'
+    # (AReaL: clip around the proximal policy, the weights before this update, and weight
+    # each token by pi_prox / pi_behaviour, tokens above behaviour_cap left out),
+    # 'truncated_is' (the same clip, the weight truncated at behaviour_cap, as verl's TIS),
+    # 'none' (the clip around the behaviour policy, no proximal forward pass); 'auto' is
+    # 'decoupled' when max_staleness >= 1, else 'none'.
+    off_policy: auto  # unitless
+    # Cap C of the behaviour weight pi_prox / pi_behaviour (off_policy decoupled or
+    # truncated_is). With clip_eps 0.2 the drift the trust region allows over 2 versions is
+    # (1.2)^2 = 1.44 < 2, so only outliers reach the cap (verl suggests 1.5-5).
+    behaviour_cap: 2.0  # unitless
   pool:  # Difficulty-binned episode pool.
     # Candidate episodes scored to build the pool.
     candidates: 256  # count
@@ -369,6 +380,11 @@ learner:  # GRPO learner.
   checkpoint_every: 10  # count
   # Seed of the GRPO run: pool sampling and the decision subsets.
   seed: 0  # unitless
+  # Bounded staleness eta of asynchronous GRPO: rollouts keep running while the learner
+  # updates, and a group is trained at version v only if its oldest decision was served by
+  # version >= v - eta (older groups are discarded and counted); 0 is the synchronous loop
+  # (collect, update, publish).
+  max_staleness: 0  # policy versions
   # A rollout job not back this long after dispatch is sent again.
   job_timeout_s: 300.0  # s
   # Failed attempts (a worker's report of a seed or worker failure, or a timeout while

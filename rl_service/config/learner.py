@@ -5,7 +5,9 @@ Offers:
         GRPOConfig (``learner.grpo``), PoolConfig (``learner.pool``) and SFTConfig
         (``learner.sft``), DistributedConfig (``learner.distributed``: data-parallel ranks)
         and the iteration schedule; the metrics trackers (``learner.trackers``, WandbConfig
-        ``learner.wandb``).
+        ``learner.wandb``); the bounded staleness of asynchronous GRPO
+        (``learner.max_staleness``).
+    resolve_off_policy: the loss variant ``learner.grpo.off_policy: auto`` stands for.
 
 The sections follow the rules of :mod:`rl_service.config` (every field a ``param`` with its
 unit, doc and bounds; defaults are the paper's where it gives one); ``navrl config show``
@@ -19,6 +21,29 @@ from typing import Literal
 
 from rl_service.config.schema import NO_VALUE as _NO_VALUE
 from rl_service.config.schema import ConfigError, Section, param, require, section
+
+OFF_POLICY = ("decoupled", "truncated_is", "none")  # what learner.grpo.off_policy resolves to
+
+
+def resolve_off_policy(off_policy: str, max_staleness: int) -> str:
+    """The loss variant ``learner.grpo.off_policy`` names, with ``auto`` resolved.
+
+    ``auto`` is ``decoupled`` when rollouts may be stale (``max_staleness >= 1``) and
+    ``none`` (today's synchronous loss, no proximal forward pass) when they may not.
+
+    Raises:
+        ValueError: an unknown variant or a negative staleness.
+    """
+    if max_staleness < 0:
+        raise ValueError(f"learner.max_staleness: expected an int >= 0, got {max_staleness}")
+    if off_policy == "auto":
+        return "decoupled" if max_staleness >= 1 else "none"
+    if off_policy not in OFF_POLICY:
+        raise ValueError(
+            f"learner.grpo.off_policy: expected 'auto' or one of {list(OFF_POLICY)}, "
+            f"got {off_policy!r}"
+        )
+    return off_policy
 
 
 @dataclass(frozen=True)
@@ -90,6 +115,24 @@ class GRPOConfig(Section):
         "unitless",
         "Control arm: permute the advantages at random within each group (the same noise"
         " and KL drift as GRPO, no signal). Never for real training.",
+    )
+    off_policy: Literal["auto", "decoupled", "truncated_is", "none"] = param(  # unitless
+        "auto",
+        "unitless",
+        "Correction of rollouts served by older weights (learner.max_staleness): 'decoupled'"
+        " (AReaL: clip around the proximal policy, the weights before this update, and"
+        " weight each token by pi_prox / pi_behaviour, tokens above behaviour_cap left"
+        " out), 'truncated_is' (the same clip, the weight truncated at behaviour_cap, as"
+        " verl's TIS), 'none' (the clip around the behaviour policy, no proximal forward"
+        " pass); 'auto' is 'decoupled' when max_staleness >= 1, else 'none'.",
+    )
+    behaviour_cap: float = param(  # unitless
+        2.0,
+        "unitless",
+        "Cap C of the behaviour weight pi_prox / pi_behaviour (off_policy decoupled or"
+        " truncated_is). With clip_eps 0.2 the drift the trust region allows over 2 versions"
+        " is (1.2)^2 = 1.44 < 2, so only outliers reach the cap (verl suggests 1.5-5).",
+        gt=1,
     )
 
 
@@ -249,6 +292,15 @@ class LearnerConfig(Section):
     checkpoint_every: int = param(10, "count", "Iterations between checkpoints.", ge=1)  # count
     seed: int = param(  # unitless
         0, "unitless", "Seed of the GRPO run: pool sampling and the decision subsets.", ge=0
+    )
+    max_staleness: int = param(  # policy versions
+        0,
+        "policy versions",
+        "Bounded staleness eta of asynchronous GRPO: rollouts keep running while the learner"
+        " updates, and a group is trained at version v only if its oldest decision was"
+        " served by version >= v - eta (older groups are discarded and counted); 0 is the"
+        " synchronous loop (collect, update, publish).",
+        ge=0,
     )
     job_timeout_s: float = param(  # s
         300.0, "s", "A rollout job not back this long after dispatch is sent again.", gt=0
