@@ -13,9 +13,17 @@ Where this departs from the paper, a config option keeps the paper's behaviour: 
 tokens of a stop decision carry no credit (``stop_mask``; the simulator ignores them), token
 groups can be weighted (``token_weights``), decisions reweighted or not.
 
+Rollouts served by older weights (asynchronous GRPO, ``learner.max_staleness``) are
+corrected by ``off_policy`` (see :func:`behaviour_weights`): with a proximal policy pi_prox
+(the weights before this update, scored by the learner without gradients), the ratio is
+``r = pi / pi_prox`` and each token's clipped surrogate is weighted by a capped behaviour
+weight ``pi_prox / pi_behaviour``:
+
+    L = -E[w_b min(r A, clip(r, 1 - eps, 1 + eps) A)] + beta KL(pi || pi_ref)
+
 Offers:
-    group_advantages, stratified_decisions, grpo_loss, token_credit, column_weights,
-    GRPOStats.
+    group_advantages, stratified_decisions, grpo_loss, behaviour_weights, token_credit,
+    column_weights, GRPOStats.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ import torch
 
 __all__ = [
     "GRPOStats",
+    "behaviour_weights",
     "column_weights",
     "group_advantages",
     "grpo_loss",
@@ -116,7 +125,15 @@ def stratified_decisions(
 
 @dataclass(frozen=True)
 class GRPOStats:
-    """Diagnostics of one loss evaluation (floats; per token group where named)."""
+    """Diagnostics of one loss evaluation (floats; per token group where named).
+
+    The behaviour weight's (``off_policy`` other than ``none``; 1, 1 and 0 with ``none``):
+    ``behaviour_weight_mean`` is the mean weight applied (after the cap: below 1, the
+    batch's surrogate is down-weighted), ``behaviour_weight_max`` the largest
+    ``pi_prox / pi_behaviour`` before the cap (how far the behaviour policy strayed), and
+    ``behaviour_capped_fraction`` the share of tokens above the cap. Means are weighted
+    over credited tokens like the other statistics.
+    """
 
     loss: float
     surrogate: float
@@ -124,6 +141,55 @@ class GRPOStats:
     clip_fraction: float
     ratio_mean: float
     by_group: dict[str, dict[str, float]]
+    behaviour_weight_mean: float = 1.0
+    behaviour_weight_max: float = 1.0
+    behaviour_capped_fraction: float = 0.0
+
+
+def behaviour_weights(
+    prox_lp: torch.Tensor, old_lp: torch.Tensor, off_policy: str, cap: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The per-token weight of an off-policy-corrected surrogate (no gradient).
+
+    With ``rho_b = pi_prox / pi_behaviour = exp(prox_lp - old_lp)`` and ``C = cap``:
+
+    - ``decoupled``: ``w = rho_b`` where ``rho_b <= C``, else 0 (the token leaves the
+      surrogate, not the normaliser). The decoupled PPO objective of AReaL (Fu et al. 2025,
+      "AReaL: A Large-Scale Asynchronous Reinforcement Learning System for Language
+      Reasoning", eq. 5, after Hilton et al. 2021, "Batch size-invariance for policy
+      optimization"), with the cap as AReaL's ``behav_imp_weight_cap`` applies it: tokens
+      whose behaviour weight exceeds the cap are filtered out of the loss.
+    - ``truncated_is``: ``w = min(rho_b, C)``: the truncated importance sampling of verl
+      (``tis_imp_ratio_cap``, verl PR 2953; Yao et al. 2025, "Your Efficient RL Framework
+      Secretly Brings You Off-Policy RL Training"): the PPO ratio is taken against the
+      policy the learner recomputes (here the proximal one) and the loss of each token is
+      multiplied by ``min(pi_old / pi_rollout, C)``, truncated rather than dropped.
+
+    Both are exactly 1 where ``prox_lp == old_lp`` (``exp(0) = 1 <= C``), so with fresh
+    rollouts they change nothing.
+
+    Args:
+        prox_lp: ``[N, 5]`` log-probs under the proximal policy.
+        old_lp: ``[N, 5]`` behaviour log-probs (from the rollout).
+        off_policy: ``decoupled`` or ``truncated_is``.
+        cap: The cap C (> 1).
+
+    Returns:
+        ``(w, rho_b, capped)``: ``[N, 5]`` the weights, the uncapped ratios, and a bool mask
+        of the tokens above the cap.
+    """
+    if off_policy not in ("decoupled", "truncated_is"):
+        raise ValueError(f"off_policy: expected 'decoupled' or 'truncated_is', got {off_policy!r}")
+    if not cap > 1:
+        raise ValueError(f"behaviour_cap: expected > 1, got {cap}")
+    with torch.no_grad():
+        rho_b = torch.exp(prox_lp - old_lp)  # [N, 5]
+        capped = rho_b > cap  # [N, 5]
+        if off_policy == "decoupled":
+            w = torch.where(capped, torch.zeros_like(rho_b), rho_b)  # [N, 5]
+        else:
+            w = torch.clamp(rho_b, max=cap)  # [N, 5]
+    return w, rho_b, capped
 
 
 def grpo_loss(
@@ -137,10 +203,25 @@ def grpo_loss(
     weights: torch.Tensor | None = None,
     token_weights: torch.Tensor | None = None,
     normalizer: float | None = None,
+    prox_lp: torch.Tensor | None = None,
+    off_policy: str = "none",
+    behaviour_cap: float = 2.0,
 ) -> tuple[torch.Tensor, GRPOStats]:
     """Token-level clipped surrogate with KL to the reference policy.
 
-        L = sum_{d, k} w_d m_dk (-c_k min(rho A, clip(rho) A) + beta KL_dk) / normalizer
+        L = sum_{d, k} w_d m_dk (-c_k s_dk + beta KL_dk) / normalizer
+
+    with the surrogate ``s`` by ``off_policy``:
+
+    - ``none`` (the paper's, and the only one before asynchronous GRPO):
+      ``s = min(rho A, clip(rho, 1 - eps, 1 + eps) A)``, ``rho = pi / pi_behaviour``, the
+      clip taken around the policy that sampled the rollout.
+    - ``decoupled`` and ``truncated_is``:
+      ``s = w_b min(r A, clip(r, 1 - eps, 1 + eps) A)``, ``r = pi / pi_prox``, the clip
+      taken around the proximal policy and ``w_b`` the capped behaviour weight of
+      :func:`behaviour_weights` (detached: its gradient is ``w_b`` times the clipped
+      surrogate's). With ``prox_lp == old_lp`` both are ``none`` exactly: ``w_b = 1.0``
+      and ``r`` is ``rho`` to the bit.
 
     Args:
         new_lp: ``[N, 5]`` log-probs under the policy being trained (with gradients).
@@ -159,18 +240,33 @@ def grpo_loss(
             token mean of these decisions). A batch passes the count of credited tokens of
             all its episodes' decisions, kept or not, so that the weighted sum estimates the
             paper's token mean over the whole batch.
+        prox_lp: ``[N, 5]`` log-probs under the proximal policy (no gradient); required
+            unless ``off_policy`` is ``none`` (where it is not read).
+        off_policy: ``decoupled``, ``truncated_is`` or ``none`` (above).
+        behaviour_cap: The cap C of the behaviour weight (> 1).
 
     Returns:
-        ``(loss, stats)``; stats are weighted means over credited tokens.
+        ``(loss, stats)``; stats are weighted means over credited tokens (``ratio_mean`` and
+        ``clip_fraction`` of the ratio that is clipped: ``rho`` or ``r``).
     """
     mask = mask.to(new_lp.dtype)
     w = mask if weights is None else mask * weights[:, None].to(new_lp.dtype)  # [N, 5]
     c = torch.ones(5, dtype=new_lp.dtype) if token_weights is None else token_weights
-    ratio = torch.exp(new_lp - old_lp)  # [N, 5]
+    if off_policy == "none":
+        ratio = torch.exp(new_lp - old_lp)  # [N, 5]
+        w_b = rho_b = capped = None
+    else:
+        if prox_lp is None:
+            raise ValueError(f"prox_lp: required with off_policy {off_policy!r}, got None")
+        prox_lp = prox_lp.detach().to(new_lp.dtype)
+        w_b, rho_b, capped = behaviour_weights(prox_lp, old_lp, off_policy, behaviour_cap)
+        ratio = torch.exp(new_lp - prox_lp)  # [N, 5]
     adv = advantages[:, None].to(new_lp.dtype)  # [N, 1]
     unclipped = ratio * adv
     clipped = torch.clamp(ratio, 1 - clip_eps, 1 + clip_eps) * adv
     surrogate = torch.minimum(unclipped, clipped)  # [N, 5]
+    if w_b is not None:
+        surrogate = w_b * surrogate  # [N, 5]
     diff = ref_lp - new_lp
     kl = torch.exp(diff) - diff - 1  # [N, 5], >= 0
     per_token = -c.to(new_lp.dtype) * surrogate + kl_beta * kl  # [N, 5]
@@ -188,6 +284,14 @@ def grpo_loss(
                 "kl": float((kl[:, list(cols)] * m).sum() / k),
                 "clip_fraction": float((was_clipped[:, list(cols)] * m).sum() / k),
             }
+        behaviour = {}
+        if w_b is not None:
+            credited = w > 0  # [N, 5]
+            behaviour = {
+                "behaviour_weight_mean": float((w_b * w).sum() / total),
+                "behaviour_weight_max": float(rho_b[credited].max()) if credited.any() else 1.0,
+                "behaviour_capped_fraction": float((capped.to(w.dtype) * w).sum() / total),
+            }
         stats = GRPOStats(
             float(loss),
             float((surrogate * w).sum() / total),
@@ -195,6 +299,7 @@ def grpo_loss(
             float((was_clipped * w).sum() / total),
             float((ratio * w).sum() / total),
             groups,
+            **behaviour,
         )
     return loss, stats
 

@@ -12,6 +12,12 @@ every decision. A non-finite loss or gradient skips the step. With several learn
 (:mod:`learner.distributed`) each scores its share of the groups against the same token
 count, so the summed gradient, the step and a skip are those of one rank.
 
+Rollouts served by older weights (``learner.max_staleness`` >= 1) are corrected by
+``learner.grpo.off_policy`` (:func:`learner.grpo.loss.behaviour_weights`): the update then
+first scores its kept decisions under the proximal policy (the weights before this update,
+no gradient; each rank its own groups), clips around it and weights each token by the capped
+``pi_prox / pi_behaviour``. With ``none`` (the default at eta = 0) nothing extra is computed.
+
 Each update also measures the signal and the noise of its policy gradient from the
 gradients of its groups, weighted as the update weights them (:class:`GradientNoise`): how
 many groups per update it takes for the signal to outweigh the sampling noise, with
@@ -39,6 +45,7 @@ from learner.grpo.loss import (
     stratified_decisions,
     token_credit,
 )
+from rl_service.config.learner import resolve_off_policy
 from rl_service.net.messages import RolloutResult
 from rl_service.policy import EpisodeInput, PolicyBackend, trainable_parameters
 
@@ -60,6 +67,8 @@ STAT_KEYS = (
     "share",  # the episodes' summed shares: ~1 with inverse-inclusion weights, not exactly
 )
 _LOSS_TERMS = ("loss", "surrogate")  # sums over the batch; every other statistic is a mean
+# of GRPOStats with an off-policy loss: share-weighted means (the max is reduced apart)
+_BEHAVIOUR_STATS = ("behaviour_weight_mean", "behaviour_capped_fraction")
 
 
 class GRPOTrainer:
@@ -71,7 +80,7 @@ class GRPOTrainer:
             (a Hugging Face policy with LoRA: its base with the adapters disabled, no copy).
         grpo: ``learner.grpo`` config (clip_eps, kl_beta, lr, adv_eps, advantage_norm,
             decisions_per_episode, decision_weights, stop_mask, token_weights, placebo,
-            epochs, max_grad_norm).
+            epochs, max_grad_norm, off_policy, behaviour_cap).
         seed: Seed of the stratified sampling and the placebo's permutations (its state is
             ``trainer.rng``, which a checkpoint saves).
         temperature: The inference servers' ``inference.temperature``: new, old and reference
@@ -79,6 +88,9 @@ class GRPOTrainer:
             policy is 1. Must be > 0: greedy rollouts have no policy gradient.
         ranks: The data-parallel learner ranks (:mod:`learner.distributed`; default one):
             each update scores this rank's share of the groups and sums the gradients.
+        max_staleness: ``learner.max_staleness`` (eta, policy versions): resolves
+            ``grpo.off_policy: auto`` (:func:`rl_service.config.learner.resolve_off_policy`);
+            the resolved variant is ``trainer.off_policy``.
     """
 
     def __init__(
@@ -89,6 +101,7 @@ class GRPOTrainer:
         seed: int = 0,
         temperature: float = 1.0,
         ranks: Ranks | None = None,
+        max_staleness: int = 0,
     ) -> None:
         if not temperature > 0:
             raise ValueError(
@@ -110,6 +123,8 @@ class GRPOTrainer:
         self.columns = column_weights(grpo.token_weights)  # [5]
         self.ranks = ranks or Ranks()
         self.ranks.check_same(list(policy.model.parameters()))  # every rank loaded the same
+        self.off_policy = resolve_off_policy(grpo.off_policy, max_staleness)
+        self._stat_keys = STAT_KEYS + (_BEHAVIOUR_STATS if self.off_policy != "none" else ())
 
     def _reference(self):
         """A context manager giving the reference policy (see ``reference`` above)."""
@@ -140,12 +155,37 @@ class GRPOTrainer:
             out.append(self.rng.permutation(a) if self.cfg.placebo else a)
         return out
 
-    def _episode_loss(self, r: RolloutResult, steps, w, credit, a: float, norm: float):
-        """The loss of one episode's kept decisions (its share of the batch's token mean)."""
+    @staticmethod
+    def _decoded(r: RolloutResult, steps) -> tuple[torch.Tensor, int]:
+        """``([n, 5] token ids with -1 as 0, the RVQ prefix width decoded)`` of the steps."""
         tokens = torch.from_numpy(r.tokens[steps].astype(np.int64))  # [n, 5]
-        mask = torch.from_numpy(credit[steps])  # [n, 5]
         safe = torch.where(tokens >= 0, tokens, torch.zeros_like(tokens))
-        width = int((tokens >= 0).sum(1).max())  # the RVQ prefix length decoded
+        return safe, int((tokens >= 0).sum(1).max())
+
+    def _proximal(self, r: RolloutResult, steps) -> torch.Tensor:
+        """``[n, 5]`` log-probs of the kept decisions under the weights as they are now.
+
+        Called before the update's first step, so they are the proximal policy's: no
+        gradient, the model in eval mode (as the inference server runs it), zeros past the
+        decoded width as the other log-probs.
+        """
+        safe, width = self._decoded(r, steps)
+        mode = self.policy.model.training
+        self.policy.model.eval()
+        try:
+            with torch.no_grad():
+                ctx = self.policy.context(self._inputs(self.policy, r, steps, False))
+                lp = self.policy.logprobs(ctx, safe[:, :width], self.temperature).cpu()
+        finally:
+            self.policy.model.train(mode)
+        if width < 5:
+            lp = torch.cat([lp, torch.zeros(len(steps), 5 - width)], 1)
+        return lp  # [n, 5]
+
+    def _episode_loss(self, r: RolloutResult, steps, w, credit, a: float, norm: float, prox=None):
+        """The loss of one episode's kept decisions (its share of the batch's token mean)."""
+        mask = torch.from_numpy(credit[steps])  # [n, 5]
+        safe, width = self._decoded(r, steps)  # the RVQ prefix length decoded
         ctx = self.policy.context(self._inputs(self.policy, r, steps, grad=True))
         new_lp = self.policy.logprobs(ctx, safe[:, :width], self.temperature).cpu()  # [n, width]
         with torch.no_grad(), self._reference() as ref:
@@ -166,6 +206,9 @@ class GRPOTrainer:
             weights=torch.from_numpy(w),
             token_weights=self.columns,
             normalizer=norm,
+            prox_lp=prox,
+            off_policy=self.off_policy,
+            behaviour_cap=self.cfg.behaviour_cap,
         )
 
     def update(self, results: list[RolloutResult]) -> dict[str, float]:
@@ -184,6 +227,12 @@ class GRPOTrainer:
         (in :meth:`follow`); every rank draws the same advantages and decision subsets for
         every group, scores its own groups (``ranks.mine``) against the batch's token count,
         and the summed gradients and statistics decide the step (and a skip) on all ranks.
+
+        With an off-policy loss (``trainer.off_policy`` not ``none``) each rank first scores
+        its kept decisions under the proximal policy (the weights before this update, kept
+        for every epoch), and the result adds ``behaviour_weight_mean`` and
+        ``behaviour_capped_fraction`` (share-weighted means, as the other statistics) and
+        ``behaviour_weight_max`` (before the cap, the largest over every rank).
         """
         if self.ranks.world > 1 and self.ranks.leader:
             self.ranks.share(pack_results(results, self.rng.bit_generator.state))
@@ -201,6 +250,10 @@ class GRPOTrainer:
                 parts.append((r, steps, w, credit, float(a), i))
         own = set(self.ranks.mine(len(groups)))
         parts = [p for p in parts if p[5] in own]  # this rank's groups, each whole
+        prox = [None] * len(parts)  # [n, 5] each: the proximal log-probs, with an off-policy loss
+        if self.off_policy != "none":
+            prox = [self._proximal(p[0], p[1]) for p in parts]
+        weight_max = 0.0  # the largest behaviour weight before the cap (all are > 0)
         self.policy.model.train()
         params = [p for p in self.policy.model.parameters() if p.requires_grad]
         totals: dict[str, float] = defaultdict(float)
@@ -210,12 +263,16 @@ class GRPOTrainer:
             self.opt.zero_grad(set_to_none=True)
             before = None  # the accumulated gradient before the current group (first epoch)
             for n, (r, steps, w, credit, a, i) in enumerate(parts):
-                loss, st = self._episode_loss(r, steps, w, credit, a, norm)
+                loss, st = self._episode_loss(r, steps, w, credit, a, norm, prox[n])
                 loss.backward()
                 share = float((w[:, None] * credit[steps]).sum()) / max(norm, 1e-12)
                 stats_acc["share"].append(share)
                 for k in _SCALAR_STATS:
                     stats_acc[k].append(st.loss if k == "loss" else share * getattr(st, k))
+                if self.off_policy != "none":
+                    for k in _BEHAVIOUR_STATS:
+                        stats_acc[k].append(share * getattr(st, k))
+                    weight_max = max(weight_max, st.behaviour_weight_max)
                 for g, d in st.by_group.items():
                     for k, v in d.items():
                         stats_acc[f"{k}/{g}"].append(share * v)
@@ -250,7 +307,17 @@ class GRPOTrainer:
         out = {k: v / n_ep for k, v in totals.items()}
         out.update(noise.result())
         out.update(group_shares(groups))
+        if self.off_policy != "none":
+            out["behaviour_weight_max"] = self._max(weight_max)
         return out
+
+    def _max(self, value: float) -> float:
+        """``value``'s maximum over the ranks (a sum of one-hot rows: ``Ranks`` only sums)."""
+        if self.ranks.world == 1:
+            return value
+        row = [0.0] * self.ranks.world
+        row[self.ranks.rank] = value
+        return float(self.ranks.sum(row).max())
 
     def follow(self) -> int:
         """Ranks 1..N-1: run rank 0's updates on the rollouts it hands over, until it stops.
@@ -270,11 +337,12 @@ class GRPOTrainer:
         """One epoch's statistics summed over its episodes, and over the ranks (``STAT_KEYS``)."""
         if self.ranks.world == 1:
             return {k: float(np.sum(v)) for k, v in acc.items()}
-        extra = sorted(set(acc) - set(STAT_KEYS))
+        keys = self._stat_keys
+        extra = sorted(set(acc) - set(keys))
         if extra:
             raise ValueError(f"GRPO statistics the ranks do not sum: {extra} (add to STAT_KEYS)")
-        total = self.ranks.sum([float(np.sum(acc.get(k, []))) for k in STAT_KEYS])
-        return dict(zip(STAT_KEYS, total.tolist(), strict=True))
+        total = self.ranks.sum([float(np.sum(acc.get(k, []))) for k in keys])
+        return dict(zip(keys, total.tolist(), strict=True))
 
 
 def groups_by_job(results: list[RolloutResult]) -> dict[str, list[RolloutResult]]:
