@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from rl_service.app.fleet.programs import infer_server_argv, learner_argv, sim_worker_argv
 from rl_service.config import load_config
 from rl_service.net.transport import (
     ACL_MESSAGES,
@@ -281,14 +282,14 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
     procs: dict[str, subprocess.Popen] = {}
     env = {**os.environ, "NAVRL_FLEET_KEY": KEY, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
 
-    def spawn(name: str, host: str, args: list[str]) -> subprocess.Popen:
-        tls = [f"transport.tls_root_ca={certs / 'ca.pem'}",
-               f"transport.tls_certificate={certs / host}.pem",
-               f"transport.tls_private_key={certs / host}.key"]  # fmt: skip
-        sets = [x for s in [*SETS, *tls] for x in ("--set", s)]
+    def sets(host: str) -> list[str]:  # the fleet's settings and the host's certificate
+        return [*SETS, f"transport.tls_root_ca={certs / 'ca.pem'}",
+                f"transport.tls_certificate={certs / host}.pem",
+                f"transport.tls_private_key={certs / host}.key"]  # fmt: skip
+
+    def spawn(name: str, argv: list[str]) -> subprocess.Popen:
         log = open(tmp_path / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
-        procs[name] = subprocess.Popen([sys.executable, "-m", "rl_service.app.cli", *args, *sets],
-                                       env=env, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
+        procs[name] = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT)
         return procs[name]
 
     status: queue.Queue = queue.Queue()
@@ -309,15 +310,13 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
         watch = _client(certs, "hosta", ep_a)
         auth = FleetAuth(KEY.encode(), "navrl", "status/acl")
         subscribe(watch, "navrl/status/**", auth, status.put)
-        spawn("s0", "hosta", ["infer-server", "--id", "s0", "--checkpoint",
-                              str(assets / "sft.safetensors"), "--connect", ep_a])  # fmt: skip
+        ckpt = assets / "sft.safetensors"
+        spawn("s0", infer_server_argv("s0", ckpt, ep_a, sets=sets("hosta")))
         for w in ("w0", "w1"):
-            spawn(w, "hostb", ["sim-worker", "--id", w, "--tokenizer",
-                               str(assets / "rvq.safetensors"), "--connect", ep_b])  # fmt: skip
-        learner = spawn("learner", "hosta", [
-            "learner", "--run-dir", str(run), "--checkpoint", str(assets / "sft.safetensors"),
-            "--pool", str(assets / "pool.json"), "--iterations", "1", "--connect", ep_a,
-        ])  # fmt: skip
+            spawn(w, sim_worker_argv(w, assets / "rvq.safetensors", ep_b, sets=sets("hostb")))
+        learner = spawn("learner", learner_argv(
+            run, ckpt, assets / "pool.json", ep_a, sets=sets("hosta"), iterations=1
+        ))  # fmt: skip
         while learner.poll() is None:  # forgeries of every kind while the rollouts run
             attacker.forge_everything()
             attacker.replay_everything()

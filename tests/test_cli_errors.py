@@ -22,6 +22,7 @@ from safetensors.numpy import save_file
 from rl_service.app.cli import checks as cli_checks
 from rl_service.app.cli import main as cli
 from rl_service.app.cli.main import main
+from rl_service.app.fleet.programs import router_argv
 from rl_service.net.transport import free_port
 
 
@@ -270,7 +271,7 @@ def test_a_router_on_a_port_in_use_is_one_line():
         s.listen()
         ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
         proc = subprocess.run(
-            [sys.executable, "-m", "rl_service.app.cli", "router", "--listen", ep],
+            router_argv(ep),
             capture_output=True, text=True, timeout=60,
         )  # fmt: skip
     assert proc.returncode == 1 and "Traceback" not in proc.stderr

@@ -19,7 +19,6 @@ import os
 import queue
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -28,6 +27,12 @@ import pytest
 import zenoh
 
 from learner.grpo.pool import PoolEntry, save_pool
+from rl_service.app.fleet.programs import (
+    infer_server_argv,
+    learner_argv,
+    router_argv,
+    sim_worker_argv,
+)
 from rl_service.config import load_config
 from rl_service.net.envelope import AuthError, FleetAuth
 from rl_service.net.messages import InferenceReply, StatusRecord, decode
@@ -96,11 +101,11 @@ class Fleet:
     def __init__(self, assets: Path, tmp: Path, extra=()) -> None:
         self.ep = f"tcp/127.0.0.1:{free_port()}"
         self.tmp, self.assets = tmp, assets
-        self.sets = [x for s in [*SETS, *extra] for x in ("--set", s)]
+        self.sets = [*SETS, *extra]
         self.env = {**os.environ, "NAVRL_FLEET_KEY": KEY, "MUJOCO_GL": "egl"}
         self.env["PYTHONUNBUFFERED"] = "1"
         self.procs: dict[str, subprocess.Popen] = {}
-        router = self._spawn("router", ["router", "--listen", self.ep], pipe=True)
+        router = self._spawn("router", router_argv(self.ep, sets=self.sets), pipe=True)
         assert "listening" in router.stdout.readline()
         cfg = load_config(None, [*SETS, *extra])
         self.auth = FleetAuth(KEY.encode(), cfg.transport.namespace, "status/insider")
@@ -109,10 +114,10 @@ class Fleet:
         subscribe(self.session, "navrl/status/**", self.auth, self.status.put)
         self.latest: dict[str, dict] = {}
 
-    def _spawn(self, name: str, args: list[str], pipe: bool = False) -> subprocess.Popen:
+    def _spawn(self, name: str, argv: list[str], pipe: bool = False) -> subprocess.Popen:
         out = subprocess.PIPE if pipe else open(self.tmp / f"{name}.log", "a")
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "rl_service.app.cli", *args, *self.sets],
+            argv,
             env=self.env,
             stdout=out,
             stderr=subprocess.STDOUT,
@@ -121,21 +126,17 @@ class Fleet:
         return self.procs[name]
 
     def server(self) -> subprocess.Popen:
-        ckpt = str(self.assets / "sft.safetensors")
-        return self._spawn("s0", ["infer-server", "--id", "s0", "--checkpoint", ckpt, "--connect",
-                                  self.ep])  # fmt: skip
+        ckpt = self.assets / "sft.safetensors"
+        return self._spawn("s0", infer_server_argv("s0", ckpt, self.ep, sets=self.sets))
 
     def worker(self, wid: str) -> subprocess.Popen:
-        tok = str(self.assets / "rvq.safetensors")
-        return self._spawn(wid, ["sim-worker", "--id", wid, "--tokenizer", tok, "--connect",
-                                 self.ep])  # fmt: skip
+        tok = self.assets / "rvq.safetensors"
+        return self._spawn(wid, sim_worker_argv(wid, tok, self.ep, sets=self.sets))
 
     def learner(self, run: Path, iterations: int) -> subprocess.Popen:
-        return self._spawn("learner", [
-            "learner", "--run-dir", str(run), "--checkpoint", str(self.assets / "sft.safetensors"),
-            "--pool", str(self.assets / "pool.json"), "--iterations", str(iterations),
-            "--connect", self.ep,
-        ])  # fmt: skip
+        ckpt, pool = self.assets / "sft.safetensors", self.assets / "pool.json"
+        argv = learner_argv(run, ckpt, pool, self.ep, sets=self.sets, iterations=iterations)
+        return self._spawn("learner", argv)
 
     def log(self, name: str) -> str:
         return (self.tmp / f"{name}.log").read_text()[-3000:]

@@ -17,7 +17,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,7 @@ pytest.importorskip("peft")
 
 from inference_server.service import InferenceService  # noqa: E402
 from learner.grpo.trainer import GRPOTrainer  # noqa: E402
+from rl_service.app.fleet.programs import infer_server_argv, learner_argv, sim_worker_argv
 from rl_service.config import load_config  # noqa: E402
 from rl_service.net.messages import (  # noqa: E402
     InferenceReply,
@@ -387,10 +387,7 @@ def test_sft_on_the_hf_backend_trains_only_the_adapters_and_saves_a_folder(tmp_p
 # --- one iteration over real processes ------------------------------------------------------
 
 
-def _spawn(args, env, log, sets):
-    argv = [sys.executable, "-m", "rl_service.app.cli", *args]
-    for s in sets:
-        argv += ["--set", s]
+def _spawn(argv, env, log):
     return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT)
 
 
@@ -429,27 +426,14 @@ def test_one_hf_fleet_iteration_over_real_processes(sft_ckpt, tmp_path):
     procs = {"router": _start_router(ep, env, logs["router"])}
     watch = None
     try:
-        conn = ["--connect", ep]
-        procs["infer"] = _spawn(
-            ["infer-server", "--id", "s0", "--checkpoint", str(ckpt), *conn],
-            env,
-            logs["infer"],
-            sets,
-        )
+        procs["infer"] = _spawn(infer_server_argv("s0", ckpt, ep, sets=sets), env, logs["infer"])
         for w in ("w0", "w1"):
-            procs[w] = _spawn(
-                ["sim-worker", "--id", w, "--tokenizer", str(tmp_path / "rvq.safetensors"), *conn],
-                env,
-                logs[w],
-                sets,
-            )
+            argv = sim_worker_argv(w, tmp_path / "rvq.safetensors", ep, sets=sets)
+            procs[w] = _spawn(argv, env, logs[w])
         watch = StatusWatch(ep)
         run = tmp_path / "run"
-        procs["learner"] = _spawn(
-            ["learner", "--run-dir", str(run), "--checkpoint", str(ckpt), "--pool",
-             str(tmp_path / "pool.json"), "--iterations", "1", *conn],
-            env, logs["learner"], sets,
-        )  # fmt: skip
+        argv = learner_argv(run, ckpt, tmp_path / "pool.json", ep, sets=sets, iterations=1)
+        procs["learner"] = _spawn(argv, env, logs["learner"])
         assert procs["learner"].wait(timeout=240) == 0, (tmp_path / "learner.log").read_text()
         rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
         assert len(rows) == 1 and rows[0]["iteration"] == 1 and rows[0]["policy_version"] == 1

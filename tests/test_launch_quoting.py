@@ -20,14 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from rl_service.app.fleet.launch import (
-    KEY_FILE,
-    Program,
-    check_fleet_key,
-    down,
-    render_programs,
-    start_programs,
-)
+from rl_service.app.fleet.keys import KEY_FILE, check_fleet_key
+from rl_service.app.fleet.programs import Program
+from rl_service.app.fleet.supervisord import down, render_programs, start_programs
 
 ENV = "NAVRL_FLEET_KEY"
 KEYS = {
@@ -126,7 +121,8 @@ def test_paths_supervisord_would_misread_are_refused(tmp_path):
 def test_supervisord_reads_the_fleet_commands_back_unchanged(tmp_path):
     from supervisor.options import ServerOptions
 
-    from rl_service.app.fleet.launch import fleet_programs, render_supervisord
+    from rl_service.app.fleet.programs import fleet_programs
+    from rl_service.app.fleet.supervisord import render_supervisord
     from rl_service.config import load_config
 
     odd = tmp_path / "50% a b"  # '%' and spaces in every input path

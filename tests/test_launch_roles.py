@@ -25,21 +25,16 @@ from pathlib import Path
 
 import pytest
 
-from rl_service.app.fleet.launch import (
-    RESOLVED,
-    RUN_ID_FILE,
+from rl_service.app.fleet.keys import RUN_ID_FILE, log_dir, resolve_run_id
+from rl_service.app.fleet.launch import RESOLVED, learner_state, up
+from rl_service.app.fleet.programs import Program, fleet_programs
+from rl_service.app.fleet.supervisord import (
     FleetError,
-    Program,
     down,
-    fleet_programs,
     fleet_report,
-    learner_state,
-    log_dir,
     program_states,
     render_supervisord,
-    resolve_run_id,
     start_programs,
-    up,
     wait_running,
 )
 from rl_service.config import load_config

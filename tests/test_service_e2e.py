@@ -13,7 +13,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -21,6 +20,13 @@ import numpy as np
 import pytest
 
 from learner.grpo.pool import PoolEntry, save_pool
+from rl_service.app.fleet.programs import (
+    infer_server_argv,
+    learner_argv,
+    navrl_argv,
+    router_argv,
+    sim_worker_argv,
+)
 from rl_service.config import load_config
 from rl_service.net.transport import free_port
 from rl_service.policy import NavVLM, TorchPolicy, save_policy
@@ -51,7 +57,7 @@ def _scene_hash(scene_id: str) -> str:
 def _start_router(ep: str, env: dict, log) -> subprocess.Popen:
     """Start a router and block until it says it listens (its first stderr line)."""
     p = subprocess.Popen(
-        [sys.executable, "-m", "rl_service.app.cli", "router", "--listen", ep, *_sets()],
+        router_argv(ep, sets=SETS),
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -120,20 +126,13 @@ def assets(tmp_path_factory):
     return d
 
 
-def _spawn(args, env, log):
+def _spawn(argv, env, log):
     return subprocess.Popen(
-        [sys.executable, "-m", "rl_service.app.cli", *args],
+        argv,
         env=env,
         stdout=log,
         stderr=subprocess.STDOUT,
     )
-
-
-def _sets():
-    out = []
-    for s in SETS:
-        out += ["--set", s]
-    return out
 
 
 def test_one_iteration_over_real_processes_and_clean_shutdown(assets, tmp_path):
@@ -143,35 +142,14 @@ def test_one_iteration_over_real_processes_and_clean_shutdown(assets, tmp_path):
     logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("router", "infer", "w0", "w1", "learner")}
     procs = {"router": _start_router(ep, env, logs["router"])}
     try:
-        conn = ["--connect", ep, *_sets()]
-        procs["infer"] = _spawn(
-            ["infer-server", "--id", "s0", "--checkpoint", str(assets / "sft.safetensors"), *conn],
-            env,
-            logs["infer"],
-        )
+        ckpt = assets / "sft.safetensors"
+        procs["infer"] = _spawn(infer_server_argv("s0", ckpt, ep, sets=SETS), env, logs["infer"])
         for w in ("w0", "w1"):
-            procs[w] = _spawn(
-                ["sim-worker", "--id", w, "--tokenizer", str(assets / "rvq.safetensors"), *conn],
-                env,
-                logs[w],
-            )
+            argv = sim_worker_argv(w, assets / "rvq.safetensors", ep, sets=SETS)
+            procs[w] = _spawn(argv, env, logs[w])
         run = tmp_path / "run"
-        procs["learner"] = _spawn(
-            [
-                "learner",
-                "--run-dir",
-                str(run),
-                "--checkpoint",
-                str(assets / "sft.safetensors"),
-                "--pool",
-                str(assets / "pool.json"),
-                "--iterations",
-                "1",
-                *conn,
-            ],
-            env,
-            logs["learner"],
-        )
+        argv = learner_argv(run, ckpt, assets / "pool.json", ep, sets=SETS, iterations=1)
+        procs["learner"] = _spawn(argv, env, logs["learner"])
         assert procs["learner"].wait(timeout=150) == 0, (tmp_path / "learner.log").read_text()
         lines = (run / "metrics.jsonl").read_text().splitlines()
         assert len(lines) == 1
@@ -325,7 +303,7 @@ class Fleet:
         self.port = free_port()
         self.ep = f"tcp/127.0.0.1:{self.port}"
         self.tmp, self.assets = tmp, assets
-        self.sets = _sets() + [x for s in extra_sets for x in ("--set", s)]
+        self.sets = [*SETS, *extra_sets]
         self.env = {
             **os.environ,
             "NAVRL_FLEET_KEY": KEY,
@@ -335,58 +313,23 @@ class Fleet:
         self.procs: dict[str, subprocess.Popen] = {}
         with open(self.tmp / "router.log", "a") as log:
             self.procs["router"] = _start_router(self.ep, self.env, log)
-        self.start(
-            "infer",
-            [
-                "infer-server",
-                "--id",
-                "s0",
-                "--checkpoint",
-                str(assets / "sft.safetensors"),
-                "--connect",
-                self.ep,
-                *self.sets,
-            ],
-        )
+        ckpt = assets / "sft.safetensors"
+        self.start("infer", infer_server_argv("s0", ckpt, self.ep, sets=self.sets))
         for w in workers:
-            self.start(
-                w,
-                [
-                    "sim-worker",
-                    "--id",
-                    w,
-                    "--tokenizer",
-                    str((tokenizers or {}).get(w, assets / "rvq.safetensors")),
-                    "--connect",
-                    self.ep,
-                    *self.sets,
-                ],
-            )
+            tok = (tokenizers or {}).get(w, assets / "rvq.safetensors")
+            self.start(w, sim_worker_argv(w, tok, self.ep, sets=self.sets))
 
-    def start(self, name: str, args: list[str]) -> subprocess.Popen:
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
         log = open(self.tmp / f"{name}.log", "a")
-        self.procs[name] = _spawn(args, self.env, log)
+        self.procs[name] = _spawn(argv, self.env, log)
         return self.procs[name]
 
     def learner(self, run: Path, iterations: int, pool=None, sets=()) -> subprocess.Popen:
-        return self.start(
-            "learner",
-            [
-                "learner",
-                "--run-dir",
-                str(run),
-                "--checkpoint",
-                str(self.assets / "sft.safetensors"),
-                "--pool",
-                str(pool or self.assets / "pool.json"),
-                "--iterations",
-                str(iterations),
-                "--connect",
-                self.ep,
-                *self.sets,
-                *[x for s in sets for x in ("--set", s)],
-            ],
+        ckpt, pool = self.assets / "sft.safetensors", pool or self.assets / "pool.json"
+        argv = learner_argv(
+            run, ckpt, pool, self.ep, sets=[*self.sets, *sets], iterations=iterations
         )
+        return self.start("learner", argv)
 
     def log(self, name: str) -> str:
         return (self.tmp / f"{name}.log").read_text()[-3000:]
@@ -511,7 +454,7 @@ def test_navrl_up_runs_one_iteration_and_down_stops_cleanly(assets, tmp_path):
     cfg_file.write_text(yaml.safe_dump(data))
     env = {**os.environ, "NAVRL_FLEET_KEY": KEY}
     up = subprocess.run(
-        [sys.executable, "-m", "rl_service.app.cli", "up", str(cfg_file), "--iterations", "1"],
+        navrl_argv("up", cfg_file, "--iterations", "1"),
         env=env,
         capture_output=True,
         text=True,
@@ -537,7 +480,7 @@ def test_navrl_up_runs_one_iteration_and_down_stops_cleanly(assets, tmp_path):
         assert epoch["run_id"] == (run / "run_id").read_text().strip()
     finally:
         down = subprocess.run(
-            [sys.executable, "-m", "rl_service.app.cli", "down", str(run)],
+            navrl_argv("down", run),
             capture_output=True,
             text=True,
             timeout=60,

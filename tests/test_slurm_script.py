@@ -13,7 +13,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from rl_service.app.fleet.launch import fleet_programs
+from rl_service.app.fleet.programs import fleet_programs
 from rl_service.config import config_to_dict, load_config
 
 ROOT = Path(__file__).resolve().parent.parent

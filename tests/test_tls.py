@@ -12,12 +12,12 @@ import queue
 import shutil
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import zenoh
 
+from rl_service.app.fleet.programs import router_argv
 from rl_service.config import load_config
 from rl_service.net.transport import free_port, open_session, tls_settings
 
@@ -69,8 +69,7 @@ def test_a_tls_only_router_takes_a_fleet_certificate_and_refuses_the_others(cert
     ep = f"tls/localhost:{free_port()}"
     router_sets = _sets(fleet / "ca.pem", fleet / "hosta.pem", fleet / "hosta.key")
     router = subprocess.Popen(
-        [sys.executable, "-m", "rl_service.app.cli", "router", "--listen", ep,
-         *[x for s in router_sets for x in ("--set", s)]],
+        router_argv(ep, sets=router_sets),
         env={**os.environ}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:

@@ -23,7 +23,6 @@ import os
 import queue
 import secrets
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from rl_service.app.fleet.programs import infer_server_argv, router_argv, sim_worker_argv
 from rl_service.config import NavrlConfig
 from rl_service.net.envelope import FleetAuth
 from rl_service.net.keys import ROLE_DISPATCHER, ROLE_INFER, ROLE_SIM_WORKER, Keys
@@ -82,9 +82,7 @@ def _fleet(
     key = secrets.token_hex(32)
     env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     env[cfg.transport.shared_key_env] = key
-    base = [sys.executable, "-m", "rl_service.app.cli"]
     sets = [*sets, f"transport.authenticate={str(authenticate).lower()}"]
-    setargs = [x for s in sets for x in ("--set", s)]
     auth = (
         FleetAuth(key.encode(), cfg.transport.run_id or cfg.transport.namespace,
                   f"{ROLE_DISPATCHER}/bench", cfg.transport.replay_window_s)
@@ -93,7 +91,7 @@ def _fleet(
     )  # fmt: skip
     procs = [
         subprocess.Popen(
-            [*base, "router", "--listen", ep, *setargs],
+            router_argv(ep, sets=sets),
             env=env,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -102,43 +100,10 @@ def _fleet(
     ]
     procs[0].stdout.readline()  # "listening"
     logs = open(d / f"fleet-{'auth' if authenticate else 'plain'}.log", "w")
-    procs.append(
-        subprocess.Popen(
-            [
-                *base,
-                "infer-server",
-                "--id",
-                "s0",
-                "--checkpoint",
-                str(ckpt),
-                "--connect",
-                ep,
-                *setargs,
-            ],
-            env=env,
-            stdout=logs,
-            stderr=subprocess.STDOUT,
-        )
-    )
+    out = {"env": env, "stdout": logs, "stderr": subprocess.STDOUT}
+    procs.append(subprocess.Popen(infer_server_argv("s0", ckpt, ep, sets=sets), **out))
     for w in ("w0", "w1"):
-        procs.append(
-            subprocess.Popen(
-                [
-                    *base,
-                    "sim-worker",
-                    "--id",
-                    w,
-                    "--tokenizer",
-                    str(tok),
-                    "--connect",
-                    ep,
-                    *setargs,
-                ],
-                env=env,
-                stdout=logs,
-                stderr=subprocess.STDOUT,
-            )
-        )
+        procs.append(subprocess.Popen(sim_worker_argv(w, tok, ep, sets=sets), **out))
     keys = Keys(cfg.transport.namespace)
     results: queue.Queue = queue.Queue()
     statuses: dict[str, StatusRecord] = {}

@@ -133,79 +133,6 @@ def _assets(cfg: NavrlConfig, d: Path, seed: int) -> dict[str, Any]:
     }
 
 
-class _Fleet:
-    """The processes of one arm: started in order, stopped with SIGINT, exit codes kept."""
-
-    def __init__(self, run: Path, env: dict[str, str]) -> None:
-        self.run, self.env = run, env
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.logs: dict[str, Any] = {}
-        self.exit_codes: dict[str, int | str] = {}
-        self.copier: threading.Thread | None = None
-        (run / "logs").mkdir(parents=True, exist_ok=True)
-
-    def spawn(self, name: str, args: list[str]) -> subprocess.Popen:
-        """Start ``navrl <args>``; its output goes to ``logs/<name>.log``."""
-        self.logs[name] = open(self.run / "logs" / f"{name}.log", "w")  # noqa: SIM115
-        cmd = [sys.executable, "-m", "rl_service.app.cli", *args]
-        p = subprocess.Popen(cmd, env=self.env, stdout=self.logs[name], stderr=subprocess.STDOUT)
-        self.procs[name] = p
-        return p
-
-    def spawn_router(self, listen: str, conf: list[str]) -> None:
-        """Start the router and return once it listens (its first line says so)."""
-        cmd = [sys.executable, "-m", "rl_service.app.cli", "router", "--listen", listen, *conf]
-        p = subprocess.Popen(
-            cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-        )
-        self.procs["router"] = p
-        log = self.logs["router"] = open(self.run / "logs" / "router.log", "w")  # noqa: SIM115
-        line = p.stdout.readline()  # blocks until it listens (or exits)
-        log.write(line)
-        log.flush()
-        if "listening" not in line:
-            raise RuntimeError(f"navrl router did not start: {line!r}")
-
-        def copy() -> None:  # the rest of its output, so the pipe never fills
-            for rest in p.stdout:
-                log.write(rest)
-
-        self.copier = threading.Thread(target=copy, daemon=True)
-        self.copier.start()
-
-    def tail(self, name: str, chars: int = 2000) -> str:
-        """The end of a process's log."""
-        path = self.run / "logs" / f"{name}.log"
-        return path.read_text(errors="replace")[-chars:] if path.is_file() else ""
-
-    def dead(self) -> list[str]:
-        """Processes other than the learner that exited."""
-        return [n for n, p in self.procs.items() if n != "learner" and p.poll() is not None]
-
-    def stop(self, timeout_s: float = 30.0) -> None:
-        """SIGINT to every process still running, the router after the others; kill stragglers."""
-        rest = [n for n in self.procs if n != "router"]
-        for names in (rest, ["router"] if "router" in self else []):
-            for name in names:
-                if self.procs[name].poll() is None:
-                    self.procs[name].send_signal(signal.SIGINT)
-            for name in names:
-                p = self.procs[name]
-                try:
-                    self.exit_codes[name] = p.wait(timeout=timeout_s)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
-                    self.exit_codes[name] = "killed"
-        if self.copier is not None:
-            self.copier.join(timeout=timeout_s)  # the router's pipe is at its end
-        for f in self.logs.values():
-            f.close()
-
-    def __contains__(self, name: str) -> bool:
-        return name in self.procs
-
-
 @contextlib.contextmanager
 def _sigterm_as_interrupt():
     """Within: SIGTERM raises KeyboardInterrupt (as Ctrl-C), so the fleet is still stopped."""
@@ -245,6 +172,13 @@ def _run_arm(
 
     ``abort`` (set by the caller on Ctrl-C) stops the arm at its next check, within a second.
     """
+    from rl_service.app.fleet.local import LocalFleet
+    from rl_service.app.fleet.programs import (
+        infer_server_argv,
+        learner_argv,
+        router_argv,
+        sim_worker_argv,
+    )
     from rl_service.net.transport import free_port
 
     env = {
@@ -257,28 +191,21 @@ def _run_arm(
         "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
     }
     ep = f"tcp/127.0.0.1:{free_port()}"
-    conf = ["--config", str(cfg_path)]
-    conn = ["--connect", ep, *conf]
-    fleet = _Fleet(run, env)
+    fleet = LocalFleet(run, env)
     total = cfg.learner.iterations
     t0 = time.perf_counter()
     stopped_by = "iterations"
     rows: list[dict] = []
     try:
-        fleet.spawn_router(ep, conf)
+        fleet.spawn_router(router_argv(ep, config=cfg_path))
         for i in range(cfg.fleet.num_infer_servers):
-            fleet.spawn(
-                f"infer{i}",
-                ["infer-server", "--id", f"infer{i}", "--checkpoint", assets["policy"], *conn],
-            )
+            name = f"infer{i}"
+            fleet.spawn(name, infer_server_argv(name, assets["policy"], ep, cfg_path))
         for i in range(cfg.fleet.num_sim_workers):
-            fleet.spawn(
-                f"worker{i}",
-                ["sim-worker", "--id", f"worker{i}", "--tokenizer", assets["tokenizer"], *conn],
-            )
-        learner_args = ["learner", "--run-dir", str(run), "--checkpoint", assets["policy"]]
-        learner_args += ["--pool", assets["pool"], "--iterations", str(total), *conn]
-        learner = fleet.spawn("learner", learner_args)
+            name = f"worker{i}"
+            fleet.spawn(name, sim_worker_argv(name, assets["tokenizer"], ep, cfg_path))
+        argv = learner_argv(run, assets["policy"], assets["pool"], ep, cfg_path, iterations=total)
+        learner = fleet.spawn("learner", argv)
         t_learner = time.perf_counter()
         shown = 0
         while True:

@@ -366,7 +366,8 @@ def _cmd_trial(args: argparse.Namespace) -> int:
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
-    from rl_service.app.fleet.launch import RESOLVED, RUN_ID_FILE, log_dir, up
+    from rl_service.app.fleet.keys import RUN_ID_FILE, log_dir
+    from rl_service.app.fleet.launch import RESOLVED, up
 
     cfg = load_config(args.config_file, args.overrides)
     path = up(cfg, args.config_file, args.iterations)
@@ -381,7 +382,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
 
 
 def _cmd_down(args: argparse.Namespace) -> int:
-    from rl_service.app.fleet.launch import down
+    from rl_service.app.fleet.supervisord import down
 
     run = args.run
     if run.is_file():  # the config given to up: its fleet.run_dir
@@ -392,7 +393,8 @@ def _cmd_down(args: argparse.Namespace) -> int:
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
-    from rl_service.app.fleet.launch import fleet_report, fleet_transport
+    from rl_service.app.fleet.keys import fleet_transport
+    from rl_service.app.fleet.supervisord import fleet_report
     from rl_service.app.status import follow
 
     cfg = load_config(args.config, args.overrides)
@@ -798,7 +800,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``navrl``; returns the exit status (2 for a bad config or argument)."""
-    from rl_service.app.fleet.launch import FleetError
+    from rl_service.app.fleet.supervisord import FleetError
     from rl_service.runtime.parallel import WorkerFailed
 
     args = build_parser().parse_args(argv)
