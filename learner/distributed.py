@@ -2,8 +2,9 @@
 
 ``navrl learner --nproc N`` and ``navrl sft --nproc N`` run N ranks on one host. The process
 that was started (by a person or by supervisord) is rank 0, the leader: it starts ranks
-1..N-1 as subprocesses of its own command line (``python -m rl_service.app.cli ...``, told their
-rank by ``NAVRL_RANK``) and alone talks to the fleet, publishes weights, checkpoints and
+1..N-1 as child processes that run the same function with the same arguments (a function
+spec of :mod:`learner.entrypoints`, run by :mod:`rl_service.runtime.child`; told their rank
+by ``NAVRL_RANK``) and alone talks to the fleet, publishes weights, checkpoints and
 writes metrics. Every rank holds the same policy and optimiser state. Per update each rank
 scores its share of the groups (of an SFT batch: of its samples), the gradients are summed
 over the ranks (:meth:`Ranks.all_reduce_grads`) and every rank takes the same optimiser
@@ -11,7 +12,8 @@ step, so the parameters stay identical (:meth:`Ranks.check_same` checks it after
 
 Call sequence (the GRPO learner; SFT is the same without the hand-off)::
 
-    with launch(nproc, argv, cfg.learner.distributed, "learner") as ranks:  # N processes
+    spec = FunctionSpec("learner.entrypoints.learner_ranks", kwargs)  # what ranks 1..N-1 run
+    with launch(nproc, spec, cfg.learner.distributed, "learner") as ranks:  # N processes
         trainer = GRPOTrainer(..., ranks=ranks)   # every rank loads the same checkpoint
         if ranks.leader:
             for it in iterations:
@@ -55,6 +57,7 @@ import torch
 import torch.distributed as dist
 
 from rl_service.net.messages import MessageError, RolloutResult, decode, encode
+from rl_service.runtime.child import FunctionSpec, child_argv, spec_stdin
 from rl_service.runtime.parallel import WorkerFailed, worker_env
 
 __all__ = ["RankFailed", "Ranks", "backend_for", "launch", "pack_results", "unpack_results"]
@@ -403,26 +406,21 @@ def _init(backend: str, store, rank: int, world: int, dcfg) -> tuple[torch.devic
     return device, wait
 
 
-def launch(
-    nproc: int,
-    argv: Sequence[str],
-    dcfg,
-    what: str = "learner",
-    module: str = "rl_service.app.cli.main",
-) -> Ranks:
+def launch(nproc: int, spec: FunctionSpec, dcfg, what: str = "learner") -> Ranks:
     """This process's :class:`Ranks`: one rank, rank 0 of ``nproc``, or a rank it started.
 
     Rank 0 (this process, when ``nproc > 1`` and it is no rank itself) starts ranks
-    1..nproc-1 as ``python -m <module> <argv>`` with its environment plus the rank
+    1..nproc-1 as children that run ``spec`` (:mod:`rl_service.runtime.child`: the function
+    that called this one, with the same arguments), with its environment plus the rank
     variables and each rank's share of the cores (:func:`rl_service.runtime.parallel.worker_env`),
     and returns once all have joined; a rank that exits before joining fails the launch.
 
     Args:
         nproc: Ranks (``--nproc``).
-        argv: The command line of this process (``navrl`` without the program name).
+        spec: What the other ranks run (e.g. ``learner.entrypoints.learner_ranks`` with its
+            arguments); it calls this function again, which there joins rank 0's group.
         dcfg: ``learner.distributed`` (backend, timeout_s, wait_timeout_s).
         what: The subcommand, for messages.
-        module: What the other ranks run (``rl_service.app.cli.main``: ``navrl`` itself).
 
     Raises:
         RankFailed: A rank exited before it joined, or the ranks did not join in
@@ -441,8 +439,12 @@ def launch(
     env = worker_env(nproc)
     torch.set_num_threads(int(env["OMP_NUM_THREADS"]))  # this rank's share of the cores too
     env.update({ENV_WORLD: str(nproc), ENV_PORT: str(store.port), ENV_PARENT: str(os.getpid())})
-    cmd = [sys.executable, "-m", module, *argv]
-    children = [subprocess.Popen(cmd, env={**env, ENV_RANK: str(r)}) for r in range(1, nproc)]
+    children = []
+    for r in range(1, nproc):
+        with spec_stdin(spec) as stdin:
+            children.append(
+                subprocess.Popen(child_argv(), stdin=stdin, env={**env, ENV_RANK: str(r)})
+            )
     try:
         deadline = time.monotonic() + dcfg.timeout_s
         keys = [f"joined/{r}" for r in range(1, nproc)]

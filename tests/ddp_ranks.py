@@ -244,6 +244,7 @@ def bench(ranks, out: Path, repeats: int) -> None:
 def main(argv: list[str]) -> int:
     """Run :func:`run` on ``--nproc`` ranks (this process is rank 0, or a rank it started)."""
     from learner.distributed import launch
+    from rl_service.runtime.child import FunctionSpec
 
     p = argparse.ArgumentParser(prog="python -m tests.ddp_ranks")
     p.add_argument("out", type=Path)
@@ -253,7 +254,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--bench", type=int, default=0, help="time this many updates instead")
     args = p.parse_args(argv)
     dcfg = config().learner.distributed
-    with launch(args.nproc, argv, dcfg, "test", module="tests.ddp_ranks") as ranks:
+    spec = FunctionSpec("tests.ddp_ranks.main", {"argv": list(argv)})  # what ranks 1..N-1 run
+    with launch(args.nproc, spec, dcfg, "test") as ranks:
         if args.die and ranks.rank == 1:
             sys.exit(3)
         if args.bench:

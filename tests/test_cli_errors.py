@@ -21,6 +21,7 @@ from safetensors.numpy import save_file
 
 from rl_service.app.cli import checks as cli_checks
 from rl_service.app.cli import main as cli
+from rl_service.app.cli import offline as cli_offline
 from rl_service.app.cli.main import main
 from rl_service.app.fleet.programs import router_argv
 from rl_service.net.transport import free_port
@@ -258,7 +259,7 @@ def test_a_zenoh_error_is_one_line_without_the_rust_location(capsys, monkeypatch
             "/root/.cargo/git/checkouts/zenoh/src/net/runtime/orchestrator.rs:388."
         )
 
-    monkeypatch.setattr(cli, "_cmd_plot", fail)
+    monkeypatch.setattr(cli_offline, "_cmd_plot", fail)  # the handler the parser binds
     err = _error(capsys, ["plot", tmp_path], status=1)
     assert err == (
         "navrl plot: error: zenoh: Unable to connect to any of [Single(tls/hostb:7447)]. Timeout!"

@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rl_service.app.cli.main import DESCRIPTION, build_parser
+from rl_service.app.cli.parser import DESCRIPTION, build_parser
 
 
 def _subcommands(parser: argparse.ArgumentParser) -> argparse._SubParsersAction:

@@ -163,6 +163,7 @@ sys.stderr.write("\\rpool vln: 2/2 candidates\\n"); sys.stderr.flush()
 def test_the_parent_shows_each_family_process_progress_line_while_it_runs(tmp_path, monkeypatch):
     from rl_service.config import load_config
     from rl_service.runtime import parallel
+    from rl_service.runtime.child import FunctionSpec
 
     flag, real_popen = tmp_path / "shown", subprocess.Popen
 
@@ -184,7 +185,8 @@ def test_the_parent_shows_each_family_process_progress_line_while_it_runs(tmp_pa
     monkeypatch.setattr(parallel.subprocess, "Popen", child)
     monkeypatch.setattr(sys, "stderr", err)
     cfg = load_config(None)
-    parallel.run_per_task(cfg, tmp_path, ["vln"], lambda t, c: [], 1, "pool", status_every_s=0.05)
+    spec = FunctionSpec("learner.entrypoints.pool_part", {})  # not run: Popen is the child above
+    parallel.run_per_task(cfg, tmp_path, ["vln"], lambda t, c: spec, 1, "pool", status_every_s=0.05)
     lines = err.text.splitlines()
     assert lines[0].startswith("pool vln: started")
     assert lines[1:] == ["pool vln: 1/2 candidates", "pool vln: 2/2 candidates", "pool vln: done"]

@@ -1,4 +1,4 @@
-"""Progress of the per-family processes (rl_service.runtime.parallel) and of SFT (learner.sft)."""
+"""Progress of the per-family processes (rl_service.runtime) and of SFT (learner.sft)."""
 
 from __future__ import annotations
 
@@ -12,21 +12,22 @@ import pytest
 
 from learner.sft.train import sft_eta, sft_progress_line
 from rl_service.config import load_config
-from rl_service.runtime import parallel
-from rl_service.runtime.parallel import (
+from rl_service.runtime import progress
+from rl_service.runtime.child import FunctionSpec
+from rl_service.runtime.parallel import WorkerFailed, run_per_task
+from rl_service.runtime.progress import (
     FamilyProgress,
     ProgressBoard,
-    WorkerFailed,
     eta_s,
-    run_per_task,
 )
 
 # A family's process: reports i/n episodes, each time waiting until the parent has shown
 # that count (the test's stream drops a flag file), so every report is seen, on no timer.
 CHILD = """
-import os, sys, time
-from rl_service.runtime.parallel import report_progress
-task, n, flags = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+import json, os, sys, time
+from rl_service.runtime.progress import report_progress
+spec = json.load(sys.stdin)["kwargs"]  # the function spec the parent wrote
+task, n, flags = spec["task"], spec["n"], spec["flags"]
 report_progress(task, 0, n, "episodes")
 for i in range(1, n + 1):
     report_progress(task, i, n, "episodes", f"SR {i / n:.2f}")
@@ -54,11 +55,12 @@ class Stream(io.StringIO):
 
 
 def _run(tmp_path: Path, stream: Stream, tasks=("vln", "objectnav"), n=3, **kw) -> None:
+    flags = stream.flags
     run_per_task(
         load_config(None),
         tmp_path,
         tasks,
-        lambda task, config: [task, str(n), str(stream.flags)],
+        lambda task, config: FunctionSpec("child", {"task": task, "n": n, "flags": str(flags)}),
         len(tasks),
         "eval",
         command=(sys.executable, "-c", CHILD),
@@ -154,20 +156,20 @@ def test_plain_board_prints_a_family_only_when_its_progress_changed():
 
 
 def test_report_progress_is_a_no_op_without_a_parent(monkeypatch):
-    monkeypatch.delenv(parallel.PROGRESS_FD_ENV, raising=False)
-    monkeypatch.setattr(parallel, "_channel_checked", False)
-    parallel.report_progress("vln", 1, 2)  # nothing to write to, nothing raised
-    assert parallel._channel is None
+    monkeypatch.delenv(progress.PROGRESS_FD_ENV, raising=False)
+    monkeypatch.setattr(progress, "_channel_checked", False)
+    progress.report_progress("vln", 1, 2)  # nothing to write to, nothing raised
+    assert progress._channel is None
 
 
 def test_report_progress_survives_a_parent_that_went_away(monkeypatch):
     r, w = os.pipe()
     os.close(r)
-    monkeypatch.setenv(parallel.PROGRESS_FD_ENV, str(w))
-    monkeypatch.setattr(parallel, "_channel_checked", False)
+    monkeypatch.setenv(progress.PROGRESS_FD_ENV, str(w))
+    monkeypatch.setattr(progress, "_channel_checked", False)
     try:
-        parallel.report_progress("vln", 1, 2)  # EPIPE: the reports stop, the work goes on
-        assert parallel._channel is None
+        progress.report_progress("vln", 1, 2)  # EPIPE: the reports stop, the work goes on
+        assert progress._channel is None
     finally:
         os.close(w)
 

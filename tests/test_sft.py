@@ -372,14 +372,14 @@ def test_eval_workers_give_the_records_of_one_process(tiny, one_step, tmp_path):
 
 def test_a_failed_eval_worker_is_named(tiny, tmp_path):
     """A family whose process fails (here: a checkpoint that is not there) is a clear error."""
-    from learner.eval.evaluate import eval_argv, run_parallel
+    from learner.eval.evaluate import eval_spec, run_parallel
     from rl_service.runtime.parallel import WorkerFailed
 
     cfg, _, tok, _ = tiny
     tok.save(tmp_path / "rvq.safetensors")
-    argv_of = eval_argv(tmp_path / "rvq.safetensors", tmp_path / "missing.safetensors", episodes=1)
+    spec_of = eval_spec(tmp_path / "rvq.safetensors", tmp_path / "missing.safetensors", episodes=1)
     with pytest.raises(WorkerFailed, match="tracking.*missing.safetensors"):
-        run_parallel(cfg, tmp_path / "out", ["tracking"], argv_of, 1, progress=False)
+        run_parallel(cfg, tmp_path / "out", ["tracking"], spec_of, 1, progress=False)
 
 
 def test_a_tokenizer_with_other_codebooks_is_refused(tiny, one_step, tmp_path):

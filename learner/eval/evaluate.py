@@ -14,7 +14,7 @@ Envs are made from their Gymnasium ids (``sim_worker:navrl/VLN-v0`` ...), so the
 depends on no simulator module.
 
 Offers:
-    ENV_IDS, run_episodes, run_agent, run_parallel (one process per family) with eval_argv,
+    ENV_IDS, run_episodes, run_agent, run_parallel (one process per family) with eval_spec,
     run_families (either), evaluate, write_report, heatmap; markdown with the LEGEND of its
     metrics.
 """
@@ -32,11 +32,12 @@ import gymnasium as gym
 import numpy as np
 
 from rl_service.interfaces import EpisodeSamplingError
-from rl_service.runtime.parallel import report_progress
+from rl_service.runtime.child import FunctionSpec
+from rl_service.runtime.progress import report_progress
 
 __all__ = [
     "ENV_IDS",
-    "eval_argv",
+    "eval_spec",
     "evaluate",
     "heatmap",
     "run_episodes",
@@ -147,7 +148,7 @@ def run_agent(
     }
 
 
-def eval_argv(
+def eval_spec(
     tokenizer: str | Path,
     checkpoint: str | Path | None = None,
     split: str = "val_unseen",
@@ -155,34 +156,33 @@ def eval_argv(
     scenes: int = 25,
     sample: bool = False,
     seed: int = 0,
-) -> Callable[[str, Path, Path], list[str]]:
-    """The ``argv_of`` of :func:`run_parallel`: one family's ``navrl eval`` arguments.
+) -> Callable[[str, Path, Path], FunctionSpec]:
+    """The ``spec_of`` of :func:`run_parallel`: one family's :func:`learner.entrypoints.eval_part`.
 
     ``checkpoint`` None evaluates the uniform-random token baseline.
     """
 
-    def argv_of(task: str, config: Path, out: Path) -> list[str]:
-        argv = ["eval", "--tasks", task, "--out", str(out), "--config", str(config)]
-        argv += ["--tokenizer", str(tokenizer), "--split", split]
-        argv += ["--episodes", str(episodes), "--scenes", str(scenes)]
-        if checkpoint is None:
-            return [*argv, "--random"]
-        argv += ["--checkpoint", str(checkpoint), "--seed", str(seed)]
-        return [*argv, "--sample"] if sample else argv
+    def spec_of(task: str, config: Path, out: Path) -> FunctionSpec:
+        kwargs = {"config": str(config), "task": task, "out": str(out)}
+        kwargs |= {"tokenizer": str(tokenizer), "split": split, "episodes": episodes}
+        kwargs |= {"checkpoint": None if checkpoint is None else str(checkpoint)}
+        random = checkpoint is None  # the baseline: argmax of nothing, seed 0 (as --random)
+        kwargs |= {"scenes": scenes, "sample": sample and not random, "seed": 0 if random else seed}
+        return FunctionSpec("learner.entrypoints.eval_part", kwargs)
 
-    return argv_of
+    return spec_of
 
 
 def run_parallel(
     cfg,
     out: str | Path,
     tasks,
-    argv_of: Callable[[str, Path, Path], list[str]],
+    spec_of: Callable[[str, Path, Path], FunctionSpec],
     workers: int,
     progress: bool = True,
     status_every_s: float | None = 10.0,
 ) -> dict[str, list[dict[str, Any]]]:
-    """The records of each task family from its own ``navrl eval --tasks <family>`` process.
+    """The records of each task family from its own process (:func:`eval_spec`).
 
     The families are independent (their own envs and seeds), so they run side by side, at
     most ``workers`` at a time with the cores shared between them
@@ -193,10 +193,10 @@ def run_parallel(
         cfg: The resolved config (handed to every process).
         out: The report folder.
         tasks: Task families.
-        argv_of: ``argv_of(task, config_path, part_folder)``: the ``navrl eval`` arguments
-            of one family.
+        spec_of: ``spec_of(task, config_path, part_folder)``: what the process of one
+            family runs (:func:`eval_spec`).
         workers: Processes at once.
-        progress: Each family's progress (:class:`rl_service.runtime.parallel.ProgressBoard`).
+        progress: Each family's progress (:class:`rl_service.runtime.progress.ProgressBoard`).
         status_every_s: Not on a terminal: at most this often, a line per family whose
             progress changed (episodes done, rate, ETA, SR so far); None: start and finish
             only.
@@ -212,7 +212,7 @@ def run_parallel(
     out = Path(out)
     part = {t: out / f".part-{t}" for t in tasks}
     run_per_task(
-        cfg, out, tasks, lambda t, config: argv_of(t, config, part[t]), workers, "eval",
+        cfg, out, tasks, lambda t, config: spec_of(t, config, part[t]), workers, "eval",
         progress, status_every_s,
     )  # fmt: skip
     records = {}
@@ -244,8 +244,8 @@ def run_families(
     processes load the same files with the same ``sample`` and ``seed``.
     """
     if workers > 1 and len(tasks) > 1:
-        argv_of = eval_argv(tokenizer, checkpoint, split, episodes, num_scenes, sample, seed)
-        return run_parallel(cfg, out, tasks, argv_of, workers)
+        spec_of = eval_spec(tokenizer, checkpoint, split, episodes, num_scenes, sample, seed)
+        return run_parallel(cfg, out, tasks, spec_of, workers)
     return run_agent(make_agent(), cfg, tasks, split, episodes, num_scenes)
 
 

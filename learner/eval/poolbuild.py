@@ -17,10 +17,10 @@ the recorded values, or delete the part to start that family over). Once every f
 complete the pool file is written atomically (tmp + rename) and the part files are removed.
 
 ``workers > 1`` fills each unfinished family's part in its own
-``navrl pool --tasks <family> --part-only`` process
+:func:`learner.entrypoints.pool_part` process
 (:func:`rl_service.runtime.parallel.run_per_task`)
 and shows each family's progress (count, rate, ETA, bins so far) as the processes report it
-(:func:`rl_service.runtime.parallel.report_progress`).
+(:func:`rl_service.runtime.progress.report_progress`).
 
 Offers:
     build_from_checkpoint, fill_part, join_parts, part_header, part_path, read_part.
@@ -43,7 +43,7 @@ import numpy as np
 from learner.eval.evaluate import ENV_IDS
 from learner.grpo.pool import PoolEntry, bin_counts, save_pool, score_candidate
 from rl_service.interfaces import EpisodeSamplingError
-from rl_service.runtime.parallel import report_progress
+from rl_service.runtime.progress import report_progress
 
 __all__ = [
     "build_from_checkpoint",
@@ -443,13 +443,14 @@ def _fill_here(cfg, checkpoint, tokenizer, out: Path, headers, todo, progress) -
 
 
 def _fill_parallel(cfg, checkpoint, tokenizer, out: Path, per_task, k, todo, workers, progress):
-    """Fill the families' parts in ``navrl pool --tasks <family> --part-only`` processes."""
+    """Fill the families' parts in :func:`learner.entrypoints.pool_part` processes."""
+    from rl_service.runtime.child import FunctionSpec
     from rl_service.runtime.parallel import run_per_task
 
-    def argv_of(task: str, config: Path) -> list[str]:
-        argv = ["pool", "--checkpoint", str(checkpoint), "--tokenizer", str(tokenizer)]
-        argv += ["--out", str(out), "--tasks", task, "--candidates", str(per_task)]
-        return argv + ["--k", str(k), "--part-only", "--config", str(config)]
+    def spec_of(task: str, config: Path) -> FunctionSpec:
+        kwargs = {"config": str(config), "checkpoint": str(checkpoint), "out": str(out)}
+        kwargs |= {"tokenizer": str(tokenizer), "task": task, "candidates": per_task, "k": k}
+        return FunctionSpec("learner.entrypoints.pool_part", kwargs)
 
     status = STATUS_EVERY_S if progress else None
-    run_per_task(cfg, out.parent, todo, argv_of, workers, "pool", progress, status_every_s=status)
+    run_per_task(cfg, out.parent, todo, spec_of, workers, "pool", progress, status_every_s=status)

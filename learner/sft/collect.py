@@ -31,7 +31,7 @@ import numpy as np
 from learner.sft.data import FORMAT, shard_paths, write_shard
 from rl_service.config import NavrlConfig
 from rl_service.interfaces import EpisodeSamplingError
-from rl_service.runtime.parallel import eta_s, format_duration, report_progress
+from rl_service.runtime.progress import eta_s, format_duration, report_progress
 
 __all__ = [
     "SEED_STRIDE",
@@ -447,7 +447,7 @@ def collect_parallel(
 ) -> Path:
     """:func:`collect` with the task families in up to ``workers`` processes at once.
 
-    Each worker is a ``navrl collect --tasks <task>`` subprocess reading the same config
+    Each worker is a subprocess running :func:`learner.entrypoints.collect_part` on the same config
     (written as YAML into ``out_dir``); they write disjoint shard names. A failing worker
     fails the call with its exit status and the tail of its stderr; the shards the others
     wrote stay. ``workers <= 1`` (or one task) runs :func:`collect` in this process.
@@ -464,6 +464,7 @@ def collect_parallel(
             (:func:`learner.sft.train.dagger_actor` with ``learner.sft.dagger_greedy``, sampler
             seeded by ``seed``) and the oracle labels; None: the oracle acts.
     """
+    from rl_service.runtime.child import FunctionSpec
     from rl_service.runtime.parallel import run_per_task
 
     if workers <= 1 or len(tasks) <= 1:
@@ -473,16 +474,13 @@ def collect_parallel(
         )
     out_dir = Path(out_dir)
 
-    def argv_of(task: str, config: Path) -> list[str]:
-        argv = ["collect", "--out", str(out_dir), "--tasks", task, "--seed", str(seed)]
-        argv += ["--config", str(config)]
-        if episodes_per_task is not None:
-            argv += ["--episodes", str(episodes_per_task)]
-        if policy is not None:
-            argv += ["--policy", str(policy[0]), "--tokenizer", str(policy[1])]
-        return argv
+    def spec_of(task: str, config: Path) -> FunctionSpec:
+        kwargs = {"config": str(config), "out_dir": str(out_dir), "task": task, "seed": seed}
+        kwargs["episodes_per_task"] = episodes_per_task
+        kwargs["policy"] = None if policy is None else [str(policy[0]), str(policy[1])]
+        return FunctionSpec("learner.entrypoints.collect_part", kwargs)
 
-    run_per_task(cfg, out_dir, tasks, argv_of, workers, "collect", progress, STATUS_EVERY_S)
+    run_per_task(cfg, out_dir, tasks, spec_of, workers, "collect", progress, STATUS_EVERY_S)
     return out_dir
 
 

@@ -175,7 +175,7 @@ def sft_progress_line(steps: int, max_steps: int, elapsed_s: float, budget_s: fl
 
     The limit that will stop the run (:func:`sft_eta`) comes first and names the ETA.
     """
-    from rl_service.runtime.parallel import format_duration as dur
+    from rl_service.runtime.progress import format_duration as dur
 
     eta, by = sft_eta(steps, max_steps, elapsed_s, budget_s)
     if by == "time budget":

@@ -1,0 +1,427 @@
+"""The ``navrl`` argument parser: every subcommand, its options and its handler.
+
+``navrl --help`` lists the subcommands (:data:`DESCRIPTION`, :data:`EPILOG`) and ``navrl CMD
+--help`` their options; every option carries a help string (tests/test_cli_help.py). The
+handlers are in :mod:`.offline` (offline stages and one-process tools), :mod:`.fleet` (role
+processes, ``up`` / ``down`` / ``status``) and :mod:`.bench`; the task-family choices come
+from :func:`rl_service.families.family_names`.
+
+Offers:
+    build_parser, DESCRIPTION, EPILOG.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rl_service.app.cli import bench, fleet, offline
+from rl_service.app.cli.checks import (
+    ROUTER_WAIT_S,
+    SPLITS,
+    SUPERVISED_ROUTER_WAIT_S,
+    endpoint_arg,
+    non_negative,
+    positive_int,
+    split_name,
+    task_list,
+)
+from rl_service.families import family_names
+
+__all__ = ["DESCRIPTION", "EPILOG", "build_parser"]
+
+# What ``navrl --help`` says before and after the list of subcommands.
+DESCRIPTION = "Online RL (GRPO) post-training of token-emitting navigation policies."
+EPILOG = (
+    "From expert data to a GRPO fleet (router, simulator workers, inference servers, learner). "
+    "`navrl COMMAND --help` lists a command's options; `navrl quickstart` runs the whole "
+    "pipeline on one machine; README.md shows every command in use."
+)
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None, help="YAML config (default: built-in)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one setting, e.g. --set rvq.beam_width=32 (repeatable)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``navrl`` argument parser (exposed for tests and docs)."""
+    parser = argparse.ArgumentParser(prog="navrl", description=DESCRIPTION, epilog=EPILOG)
+    sub = parser.add_subparsers(dest="command", required=True, title="commands", metavar="COMMAND")
+
+    p = sub.add_parser(
+        "quickstart",
+        help="the whole pipeline on one machine: data, tokenizer, SFT, pool, GRPO, eval",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=positive_int,
+        default=30,
+        help="evaluation episodes per task family, before and after GRPO",
+    )
+    _add_config_args(p)
+    p.set_defaults(func=offline._cmd_quickstart)
+
+    p = sub.add_parser("config", help="show or check a config")
+    p.add_argument(
+        "action",
+        choices=["show", "check"],
+        help="show: every setting with its value, unit and doc; check: validate FILE",
+    )
+    p.add_argument(
+        "file", nargs="?", type=Path, default=None, help="YAML config (default: built-in settings)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one setting, e.g. --set learner.grpo.lr=2e-6 (repeatable)",
+    )
+    p.set_defaults(func=offline._cmd_config)
+
+    p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
+    p.add_argument(
+        "which",
+        choices=["rvq", "sim", "infer", "e2e", "learn"],
+        help="rvq: tokenizer precision and speed; sim: decisions/s of one scene; infer: the "
+        "policy's decisions/s; e2e: the fleet end to end; learn: GRPO vs placebo on a probe task",
+    )
+    p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
+    p.add_argument("--out", type=Path, default=None, help="also write the report here")
+    p.add_argument("--train", type=positive_int, default=100_000, help="training chunks (rvq)")
+    p.add_argument("--test", type=positive_int, default=10_000, help="held-out chunks (rvq)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (rvq, learn)")
+    p.add_argument("--episodes", type=positive_int, default=4, help="episodes per scene (sim)")
+    p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="(infer)")
+    p.add_argument(
+        "--hf",
+        action="append",
+        default=[],
+        choices=["tiny", "2b-shape", "config"],
+        help="(infer, repeatable) also time a Hugging Face model: tiny, 2b-shape (random "
+        "weights of Qwen3-VL-2B's shape) or config (policy.hf.path; the default with "
+        "--set policy.backend=hf)",
+    )
+    p.add_argument(
+        "--max-row-s",
+        type=float,
+        default=120.0,
+        help="(infer) skip an HF batch size predicted to take longer than this per step (s)",
+    )
+    p.add_argument(
+        "--server-path",
+        action="store_true",
+        help="(infer) also time the HF models through the inference server's request handling",
+    )
+    p.add_argument("--placebo", action="store_true", help="the placebo arm alone (learn)")
+    p.add_argument(
+        "--budget-s", type=float, default=600.0, help="wall-clock budget of each arm (learn)"
+    )
+    p.add_argument("--root", type=Path, default=None, help="run folders (learn)")
+    _add_config_args(p)
+    p.set_defaults(func=bench._cmd_bench)
+
+    tasks = list(family_names())
+    p = sub.add_parser("render-episode", help="an oracle episode as a PNG sheet or a GIF")
+    p.add_argument("--task", choices=tasks, required=True, help="task family")
+    p.add_argument("--scene", required=True, help="scene id, e.g. house-val_unseen-0001")
+    p.add_argument("--seed", type=int, default=0, help="episode seed")
+    p.add_argument("--out", type=Path, required=True, help="output .png or .gif")
+    p.set_defaults(func=offline._cmd_render_episode)
+
+    p = sub.add_parser("oracle-eval", help="success rate of the oracle on its own tasks")
+    p.add_argument("--task", choices=[*tasks, "all"], default="all", help="task family")
+    p.add_argument(
+        "--split", default="val_unseen", type=split_name, choices=SPLITS, help="scene split"
+    )
+    p.add_argument("--episodes", type=positive_int, default=100, help="per task family")
+    p.add_argument(
+        "--scenes", type=positive_int, default=25, help="scenes the episodes spread over"
+    )
+    p.set_defaults(func=offline._cmd_oracle_eval)
+
+    p = sub.add_parser("collect", help="oracle episodes -> quality-controlled expert shards")
+    p.add_argument("--out", type=Path, required=True, help="data directory (shards appended)")
+    p.add_argument(
+        "--tasks", default=",".join(tasks), type=task_list, help="comma-separated task families"
+    )
+    p.add_argument(
+        "--episodes", type=positive_int, default=None, help="per task (default: learner.sft's)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="episode seed offset (default learner.sft.seed)"
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="task families collected in parallel processes",
+    )
+    p.add_argument("--policy", type=Path, help="DAgger: this checkpoint acts, the oracle labels")
+    p.add_argument("--tokenizer", type=Path, help="the RVQ tokenizer of --policy")
+    _add_config_args(p)
+    p.set_defaults(func=offline._cmd_collect)
+
+    p = sub.add_parser("fit-tokenizer", help="fit the RVQ tokenizer on expert data")
+    p.add_argument("--data", type=Path, required=True, help="data directory from navrl collect")
+    p.add_argument("--out", type=Path, required=True, help="tokenizer file (.safetensors)")
+    _add_config_args(p)
+    p.set_defaults(func=offline._cmd_fit_tokenizer)
+    p = sub.add_parser("sft", help="supervised fine-tuning (+ DAgger rounds) of the policy")
+    p.add_argument("--data", type=Path, required=True, help="expert shards (navrl collect)")
+    p.add_argument("--tokenizer", type=Path, required=True, help="RVQ tokenizer (fit-tokenizer)")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
+    p.add_argument("--force", action="store_true", help="retrain even if the checkpoint exists")
+    p.add_argument(
+        "--init", type=Path, help="start the DAgger rounds from this checkpoint (no first SFT)"
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="DAgger rollouts: task families in parallel",
+    )
+    p.add_argument(
+        "--nproc",
+        type=positive_int,
+        default=None,
+        help="data-parallel training ranks on this host (default learner.distributed.nproc)",
+    )
+    _add_config_args(p)
+    p.set_defaults(func=offline._cmd_sft)
+
+    p = sub.add_parser(
+        "stop-prior", help="rewrite an SFT checkpoint with learner.sft.train.stop_prior of its data"
+    )
+    p.add_argument("--checkpoint", type=Path, required=True, help="SFT checkpoint")
+    p.add_argument("--data", type=Path, required=True, help="the shards it was trained on")
+    p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
+    _add_config_args(p)
+    p.set_defaults(func=offline._cmd_stop_prior)
+
+    p = sub.add_parser("eval", help="run a policy on a split and tabulate the metrics")
+    p.add_argument("--checkpoint", type=Path, help="policy checkpoint")
+    p.add_argument("--tokenizer", type=Path, required=True, help="RVQ tokenizer of the policy")
+    p.add_argument("--random", action="store_true", help="the uniform-random token baseline")
+    p.add_argument(
+        "--split", default="val_unseen", type=split_name, choices=SPLITS, help="scene split"
+    )
+    p.add_argument(
+        "--tasks",
+        default=",".join(tasks),
+        type=task_list,
+        help="comma-separated task families",
+    )
+    p.add_argument("--episodes", type=positive_int, default=50, help="episodes per task family")
+    p.add_argument(
+        "--scenes", type=positive_int, default=25, help="scenes the episodes spread over"
+    )
+    p.add_argument("--out", type=Path, required=True, help="report folder")
+    p.add_argument(
+        "--sample", action="store_true", help="sample the decision tokens instead of argmax"
+    )
+    p.add_argument("--seed", type=int, default=0, help="sampler seed (with --sample)")
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="processes, one task family each (same records)",
+    )
+    _add_config_args(p)
+    p.set_defaults(func=offline._cmd_eval)
+
+    def endpoints(p: argparse.ArgumentParser, client: bool = True) -> None:
+        p.add_argument(
+            "--connect",
+            action="append",
+            default=[],
+            type=endpoint_arg,
+            metavar="ENDPOINT",
+            help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+        )
+        if client:
+            p.add_argument(
+                "--router-wait",
+                type=non_negative,
+                default=None,
+                metavar="S",
+                help=f"seconds to wait for the router before giving up (default "
+                f"{ROUTER_WAIT_S:g}; {SUPERVISED_ROUTER_WAIT_S:g} under supervisord)",
+            )
+        _add_config_args(p)
+
+    p = sub.add_parser("router", help="a zenoh router (PyPI's zenoh has no zenohd)")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        type=endpoint_arg,
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable; default transport.listen, else "
+        "tcp/127.0.0.1:7447)",
+    )
+    endpoints(p, client=False)
+    p.set_defaults(func=fleet._cmd_router)
+
+    p = sub.add_parser("sim-worker", help="a simulator worker process")
+    p.add_argument("--id", required=True, help="worker id, unique in the fleet")
+    p.add_argument(
+        "--tokenizer", type=Path, required=True, help="RVQ tokenizer of the served policy"
+    )
+    endpoints(p)
+    p.set_defaults(func=fleet._cmd_sim_worker)
+
+    p = sub.add_parser("infer-server", help="an inference server process")
+    p.add_argument("--id", required=True, help="server id, unique in the fleet")
+    p.add_argument(
+        "--checkpoint", type=Path, required=True, help="policy served until the learner publishes"
+    )
+    endpoints(p)
+    p.set_defaults(func=fleet._cmd_infer_server)
+
+    p = sub.add_parser("learner", help="the GRPO learner process")
+    p.add_argument("--id", default="learner0", help="learner id")
+    p.add_argument(
+        "--run-dir",
+        type=Path,
+        required=True,
+        help="run folder: metrics.jsonl, checkpoints, learner_state.json (a rerun resumes)",
+    )
+    p.add_argument("--checkpoint", type=Path, required=True, help="SFT checkpoint (reference)")
+    p.add_argument("--pool", type=Path, required=True, help="episode pool (navrl pool)")
+    p.add_argument(
+        "--iterations", type=int, default=None, help="GRPO iterations (default learner.iterations)"
+    )
+    p.add_argument(
+        "--nproc",
+        type=positive_int,
+        default=None,
+        help="data-parallel learner ranks on this host (default learner.distributed.nproc)",
+    )
+    endpoints(p)
+    p.set_defaults(func=fleet._cmd_learner)
+
+    p = sub.add_parser("pool", help="build the difficulty-binned episode pool")
+    p.add_argument(
+        "--checkpoint", type=Path, required=True, help="policy whose rollouts bin the candidates"
+    )
+    p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
+    p.add_argument("--out", type=Path, required=True, help="pool file (.json)")
+    p.add_argument(
+        "--candidates",
+        type=int,
+        default=None,
+        help="candidates over all families (default learner.pool.candidates)",
+    )
+    p.add_argument(
+        "--k",
+        type=positive_int,
+        default=None,
+        help="rollouts per candidate (default learner.pool.rollouts_per_candidate)",
+    )
+    p.add_argument(
+        "--tasks",
+        default=",".join(tasks),
+        type=task_list,
+        help="comma-separated families",
+    )
+    p.add_argument("--workers", type=positive_int, default=1, help="processes, one family each")
+    p.add_argument(
+        "--part-only",
+        action="store_true",
+        help="fill the families' resumable part files beside --out and stop (the per-family "
+        "processes of --workers run this); a rerun without it writes --out",
+    )
+    _add_config_args(p)
+    p.set_defaults(func=offline._cmd_pool)
+
+    p = sub.add_parser(
+        "probe-grad",
+        help="GRPO gradient signal and noise of a policy (and of loss variants), in one process",
+    )
+    p.add_argument("--checkpoint", type=Path, required=True, help="policy checkpoint")
+    p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
+    p.add_argument("--pool", type=Path, required=True, help="episode pool (navrl pool)")
+    p.add_argument(
+        "--iterations", type=int, default=8, help="iterations (one gradient sample each)"
+    )
+    p.add_argument("--bins", default="mixed", help="comma-separated pool bins to draw from")
+    p.add_argument("--lr", type=float, default=0.0, help="0: measure without training")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--out", type=Path, default=None, help="write the full report here")
+    p.add_argument("--fixed-seeds", action="store_true", help="one draw of seeds every iteration")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="'NAME KEY=VALUE ...'",
+        help="a loss variant scored on the same rollouts, e.g. "
+        "'l0 learner.grpo.token_weights=[0,1,0,0]' (repeatable; lr 0 only)",
+    )
+    _add_config_args(p)
+    p.set_defaults(func=offline._cmd_probe_grad)
+
+    p = sub.add_parser(
+        "trial", help="GRPO vs placebo vs SFT on the same held-out episodes (paired SEs)"
+    )
+    p.add_argument("--checkpoint", type=Path, required=True, help="the SFT policy")
+    p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
+    p.add_argument("--pool", type=Path, required=True, help="the navrl pool both arms draw from")
+    p.add_argument("--out", type=Path, required=True, help="trial folder (rerun to resume)")
+    p.add_argument(
+        "--episodes", type=positive_int, default=200, help="val-unseen episodes per family"
+    )
+    p.add_argument("--samples", type=positive_int, default=4, help="sampled rollouts per episode")
+    p.add_argument("--scenes", type=positive_int, default=25, help="val-unseen scenes in rotation")
+    p.add_argument("--workers", type=positive_int, default=3, help="evaluation processes")
+    _add_config_args(p)
+    p.set_defaults(func=offline._cmd_trial)
+
+    p = sub.add_parser("up", help="start a fleet under supervisord from a config")
+    p.add_argument(
+        "config_file",
+        type=Path,
+        metavar="CONFIG",
+        help="fleet config, e.g. deploy/configs/fleet_tiny.yaml",
+    )
+    p.add_argument(
+        "--iterations", type=int, default=None, help="GRPO iterations (default learner.iterations)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one setting, e.g. --set learner.iterations=3 (repeatable)",
+    )
+    p.set_defaults(func=fleet._cmd_up)
+
+    p = sub.add_parser("down", help="stop the fleet of a run folder")
+    p.add_argument(
+        "run", type=Path, metavar="RUN", help="the fleet's run folder (fleet.run_dir) or its config"
+    )
+    p.set_defaults(func=fleet._cmd_down)
+
+    p = sub.add_parser("status", help="live fleet / learner table from the status topic")
+    p.add_argument("--follow", action="store_true", help="keep refreshing")
+    p.add_argument(
+        "--seconds", type=non_negative, default=3.0, help="listen this long (no --follow)"
+    )
+    endpoints(p)
+    p.set_defaults(func=fleet._cmd_status)
+
+    p = sub.add_parser("plot", help="reward / success / KL / grad_snr curves of a run as PNG")
+    p.add_argument("run", type=Path, metavar="RUN", help="run folder with metrics.jsonl")
+    p.set_defaults(func=offline._cmd_plot)
+    return parser
