@@ -24,6 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from rl_service.config import NavrlConfig, dump_config, load_config
+from rl_service.families import family_names
 
 __all__ = ["run_quickstart"]
 
@@ -137,8 +138,8 @@ def run_quickstart(
     plots = plot_run(run)
     noise = noise_scale(read_metrics(run))
     summary = {
-        "before_sr": {t: before[t]["SR"] for t in ("vln", "objectnav", "tracking")},
-        "after_sr": {t: after[t]["SR"] for t in ("vln", "objectnav", "tracking")},
+        "before_sr": {t: before[t]["SR"] for t in family_names()},
+        "after_sr": {t: after[t]["SR"] for t in family_names()},
         "before_mean_sr": before["mean_SR"],
         "after_mean_sr": after["mean_SR"],
         "plots": [str(p) for p in plots],

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from rl_service.config import NavrlConfig
+from rl_service.families import family_names
 from rl_service.net.envelope import FleetAuth
 from rl_service.net.keys import Keys
 from rl_service.net.messages import MessageError, StatusRecord, decode
@@ -129,7 +130,7 @@ def read_metrics(run: str | Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-FAMILIES = ("vln", "objectnav", "tracking")  # task families, in the paper's order
+FAMILIES = family_names()  # task families, in the paper's order
 # One colour per series name, the same on every plot.
 COLOURS = {
     "vln": "tab:blue",

@@ -42,11 +42,12 @@ from typing import Any
 import numpy as np
 
 from rl_service.config import NavrlConfig, dump_config
+from rl_service.families import family_names
 
 __all__ = ["ARMS", "analyse", "markdown", "paired", "run_trial"]
 
 ARMS = ("sft", "grpo", "placebo")
-TASKS = ("vln", "objectnav", "tracking")
+TASKS = family_names()
 METRICS = ("success", "reward")  # per episode: SR and the terminal reward
 CONTRASTS = (("grpo", "sft"), ("grpo", "placebo"), ("placebo", "sft"))
 

@@ -1,5 +1,9 @@
-"""What every navrl process runs on.
+"""What every navrl process runs on: child processes, their progress, start lines.
 
-What every process of navrl runs on: progress lines, child processes started from a
-function spec (:mod:`.parallel`), and the one start line each process logs (:mod:`.startlog`).
+:mod:`.child` runs a child process from a function spec (a dotted function path and
+JSON-able keyword arguments, read on stdin: ``python -m rl_service.runtime.child``);
+:mod:`.parallel` runs one such child per task family, ``workers`` at a time
+(:func:`~rl_service.runtime.parallel.run_per_task`); :mod:`.progress` carries each child's
+progress to its parent and draws the parent's board of lines; :mod:`.startlog` writes the one
+start line each process logs.
 """

@@ -1,5 +1,7 @@
-"""The ``navrl`` command line.
+"""The ``navrl`` command line, by command group.
 
-The ``navrl`` command line: the parser and its handlers (:mod:`.main`) and what is checked
-before a command starts (:mod:`.checks`).
+:mod:`.main` is the entry point (``navrl``, ``python -m rl_service.app.cli``) and maps errors
+to exit codes; :mod:`.parser` builds the parser; the handlers are :mod:`.offline` (offline
+stages and one-process tools), :mod:`.fleet` (role processes, ``up`` / ``down`` /
+``status``) and :mod:`.bench`; :mod:`.checks` is what is checked before a command starts.
 """

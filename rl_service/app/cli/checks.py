@@ -23,8 +23,10 @@ import sys
 import time
 from pathlib import Path
 
+from rl_service.families import family_names
+
 SPLITS = ("train", "val_seen", "val_unseen")
-TASKS = ("vln", "objectnav", "tracking")
+TASKS = family_names()  # the task families a --tasks / --task option accepts
 
 # The ``format`` each navrl file names (the FORMAT of rl_service.policy.navvlm.checkpoint,
 # rl_service.tokens.rvq, learner.sft.data and learner.grpo.pool; tests/test_cli_errors.py keeps
