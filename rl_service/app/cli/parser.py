@@ -200,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=offline._cmd_sft)
 
     p = sub.add_parser(
-        "stop-prior", help="rewrite an SFT checkpoint with learner.sft.train.stop_prior of its data"
+        "stop-prior", help="rewrite an SFT checkpoint with learner.sft.stop_prior of its data"
     )
     p.add_argument("--checkpoint", type=Path, required=True, help="SFT checkpoint")
     p.add_argument("--data", type=Path, required=True, help="the shards it was trained on")
