@@ -23,13 +23,15 @@ import sys
 import time
 from pathlib import Path
 
+from rl_service.families import family_names
+
 # A Hugging Face policy checkpoint is a folder whose navrl.json names HF_POLICY; it is
 # accepted wherever a policy checkpoint is.
 from rl_service.policy.meta import HF_FORMAT as HF_POLICY
 from rl_service.policy.meta import HF_SIDECAR
 
 SPLITS = ("train", "val_seen", "val_unseen")
-TASKS = ("vln", "objectnav", "tracking")
+TASKS = family_names()  # the task families a --tasks / --task option accepts
 
 # The ``format`` each navrl file names (the FORMAT of rl_service.policy.navvlm.checkpoint,
 # rl_service.tokens.rvq, learner.sft.data and learner.grpo.pool; tests/test_cli_errors.py keeps
