@@ -5,7 +5,7 @@
 # Architecture"); the other values are design choices for the embedded CPU default. Each
 # value's unit follows it. Every key is optional: a config file lists only what it changes,
 # and single values can be overridden as dotted keys (learner.grpo.lr=2.0e-6). The checks
-# behind each value live in rl_service/config/__init__.py; this file is its commented dump,
+# behind each value live in the modules of rl_service/config/; this file is its commented dump,
 # regenerated (below this header) by
 #   python -c "import rl_service.config as c; print(c.dump_config(c.NavrlConfig(), comments=True))"
 

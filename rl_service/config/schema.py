@@ -27,6 +27,7 @@ Offers:
     dump: a section as YAML, optionally with each field's doc and unit as comments.
     describe: (key path, value, unit, doc) rows, one per leaf field.
     NO_VALUE: the doc suffix of a default that is a design choice, not the paper's.
+    OPTIONAL_PATH: the ``pattern`` of a path field that may be '' (shared by the sections).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ import yaml
 S = TypeVar("S")  # a root section class
 
 NO_VALUE = "; the paper gives no value."  # appended to the doc of a default the paper lacks
+OPTIONAL_PATH = (r"(\S.*)?", "a path or ''")  # the pattern of a path field where '' = none
 
 
 class ConfigError(ValueError):
