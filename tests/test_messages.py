@@ -17,7 +17,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from rl_service.net import messages as m
-from rl_service.net import wire as wire_module  # the limits are read there
+from rl_service.net import specs as specs_module  # the field limits are read there
+from rl_service.net import wire as wire_module  # the payload limit is read there
 from rl_service.net.messages import (
     MESSAGE_TYPES,
     ArraySpec,
@@ -472,7 +473,7 @@ def test_bad_arrays_are_rejected_naming_the_field(cls, name, spec, data):
     shape[free] = limit + 1
     big = {**arr, "shape": shape, "data": bytes(math.prod(shape) * np.dtype(spec.dtype).itemsize)}
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(wire_module, "MAX_ARRAY_BYTES", limit)
+        mp.setattr(specs_module, "MAX_ARRAY_BYTES", limit)
         decode(_pack(wire), cls)  # the limit itself is fine
         assert field_of(big) == name
 

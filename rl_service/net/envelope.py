@@ -51,7 +51,8 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from rl_service.net.wire import MAX_PAYLOAD_BYTES, MessageError
+from rl_service.net.specs import MessageError
+from rl_service.net.wire import MAX_PAYLOAD_BYTES
 
 __all__ = [
     "MAC_LEN",

@@ -9,8 +9,10 @@ any mismatch raises :class:`MessageError` naming the field. On the fleet's keys 
 message travels sealed in the authenticated envelope of :mod:`rl_service.net.envelope`, opened
 before its bytes are decoded here.
 
-The names of :mod:`rl_service.net.wire` are re-exported here, so users import from this module
-alone. The size limits are read in :mod:`rl_service.net.wire`: patch them there, not here.
+The names of :mod:`rl_service.net.specs` and :mod:`rl_service.net.wire` are re-exported here,
+so users import from this module alone. The size limits are read where they are defined
+(the field limits in :mod:`rl_service.net.specs`, the payload limit in
+:mod:`rl_service.net.wire`): patch them there, not here.
 
 Offers:
     EVENT_STOP, EVENT_STUCK, EVENT_COLLISION, EVENT_LARGE_TURN, EVENT_NAMES, EVENT_MASK: the
@@ -21,10 +23,10 @@ Offers:
     WeightVerificationError: the error that weights failing verification raise.
     sign_weights, sign_chunk, split_weights, WeightAssembler: signed, chunked transfer of
         weights, each chunk verified on its own as it arrives.
-    Re-exported from rl_service.net.wire: SCHEMA_VERSION, MAX_ARRAY_BYTES, MAX_PAYLOAD_BYTES,
-        MAX_STR_LEN, MAX_ITEMS, INT64_MIN, INT64_MAX, MessageError, Message, MESSAGE_TYPES,
-        encode, decode, the specs (IntSpec ... ArraySpec) and the field helpers
-        (int_field ... array_field, id_field, field_specs).
+    Re-exported from rl_service.net.wire: SCHEMA_VERSION, MAX_PAYLOAD_BYTES, Message,
+        MESSAGE_TYPES, encode, decode; from rl_service.net.specs: MAX_ARRAY_BYTES,
+        MAX_STR_LEN, MAX_ITEMS, INT64_MIN, INT64_MAX, MessageError, the specs (IntSpec ...
+        ArraySpec) and the field helpers (int_field ... array_field, id_field, field_specs).
 """
 
 import dataclasses
@@ -35,24 +37,19 @@ import math
 import msgpack
 import numpy as np
 
-from rl_service.net.wire import (
+from rl_service.net.specs import (
     ID_SPEC,
     INT64_MAX,
     INT64_MIN,
     MAX_ARRAY_BYTES,
     MAX_ITEMS,
-    MAX_PAYLOAD_BYTES,
     MAX_STR_LEN,
-    MESSAGE_TYPES,
-    SCHEMA_VERSION,
     ArraySpec,
     BoolSpec,
     BytesSpec,
     FloatSpec,
     IntSpec,
-    M,
     MapSpec,
-    Message,
     MessageError,
     ScalarSpec,
     StrSpec,
@@ -60,8 +57,6 @@ from rl_service.net.wire import (
     array_field,
     bool_field,
     bytes_field,
-    decode,
-    encode,
     field_specs,
     float_field,
     id_field,
@@ -69,6 +64,15 @@ from rl_service.net.wire import (
     map_field,
     str_field,
     tuple_field,
+)
+from rl_service.net.wire import (
+    MAX_PAYLOAD_BYTES,
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    M,
+    Message,
+    decode,
+    encode,
 )
 
 __all__ = [
