@@ -41,13 +41,11 @@ from rl_service.net.messages import (
     InferenceReply,
     InferenceRequest,
     MessageError,
-    WeightAssembler,
     WeightChunk,
-    WeightVerificationError,
     decode,
     encode,
-    sign_chunk,
 )
+from rl_service.net.weights import WeightAssembler, WeightVerificationError, sign_chunk
 from rl_service.policy import EpisodeInput, PolicyBackend, apply_published, published_layout
 
 __all__ = ["EpisodeCache", "InferenceService", "ServiceLimits", "ServiceStats"]

@@ -35,8 +35,8 @@ from rl_service.net.messages import (  # noqa: E402
     InferenceRequest,
     decode,
     encode,
-    split_weights,  # noqa: E402
 )
+from rl_service.net.weights import split_weights  # noqa: E402
 from rl_service.policy import (  # noqa: E402
     checkpoint_kind,
     load_any,

@@ -17,7 +17,8 @@ import torch
 
 from inference_server.service import InferenceService, ServiceLimits
 from rl_service.config import InferenceConfig, load_config
-from rl_service.net.messages import InferenceReply, InferenceRequest, decode, encode, split_weights
+from rl_service.net.messages import InferenceReply, InferenceRequest, decode, encode
+from rl_service.net.weights import split_weights
 from rl_service.policy import NavVLM, TorchPolicy
 from rl_service.tokens.vocab import Vocabulary
 

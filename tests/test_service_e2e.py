@@ -204,8 +204,8 @@ def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(ass
         WeightChunk,
         decode,
         encode,
-        split_weights,
     )
+    from rl_service.net.weights import split_weights
     from rl_service.policy import load_policy
 
     service = InferenceService(load_policy(assets / "sft.safetensors"), KEY.encode())

@@ -13,12 +13,10 @@ import random
 import msgpack
 import pytest
 
-from rl_service.net.messages import (
-    MessageError,
+from rl_service.net.messages import MessageError, WeightChunk, decode
+from rl_service.net.weights import (
     WeightAssembler,
-    WeightChunk,
     WeightVerificationError,
-    decode,
     sign_chunk,
     sign_weights,
     split_weights,

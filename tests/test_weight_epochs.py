@@ -12,7 +12,7 @@ import torch
 from inference_server.service import InferenceService
 from learner.grpo.process import EPOCH_FILE, start_epoch
 from rl_service.config import load_config
-from rl_service.net.messages import split_weights
+from rl_service.net.weights import split_weights
 from rl_service.policy import NavVLM, TorchPolicy
 from rl_service.tokens.vocab import Vocabulary
 

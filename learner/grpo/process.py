@@ -64,9 +64,9 @@ from rl_service.net.messages import (
     RolloutResult,
     StatusRecord,
     decode,
-    split_weights,
 )
 from rl_service.net.transport import open_session, put_message, subscribe
+from rl_service.net.weights import split_weights
 from rl_service.policy import (
     checkpoint_codebook,
     load_any,

@@ -7,7 +7,8 @@ and the msgpack codec of :mod:`rl_service.net.wire`: it travels as a msgpack map
 nothing is ever pickled. A message is validated when it is built and when it is decoded;
 any mismatch raises :class:`MessageError` naming the field. On the fleet's keys every
 message travels sealed in the authenticated envelope of :mod:`rl_service.net.envelope`, opened
-before its bytes are decoded here.
+before its bytes are decoded here. Signing, splitting and reassembling the weights that
+travel as :class:`WeightChunk` messages is :mod:`rl_service.net.weights`.
 
 The names of :mod:`rl_service.net.specs` and :mod:`rl_service.net.wire` are re-exported here,
 so users import from this module alone. The size limits are read where they are defined
@@ -20,9 +21,6 @@ Offers:
     RolloutJob, RolloutResult, JobFailure, InferenceRequest, InferenceReply, WeightChunk,
         Announcement, StatusRecord: the messages, registered in MESSAGE_TYPES.
     CAUSE_SEED, CAUSE_WORKER, CAUSE_INFRA, FAILURE_CAUSES: the values of JobFailure.cause.
-    WeightVerificationError: the error that weights failing verification raise.
-    sign_weights, sign_chunk, split_weights, WeightAssembler: signed, chunked transfer of
-        weights, each chunk verified on its own as it arrives.
     Re-exported from rl_service.net.wire: SCHEMA_VERSION, MAX_PAYLOAD_BYTES, Message,
         MESSAGE_TYPES, encode, decode; from rl_service.net.specs: MAX_ARRAY_BYTES,
         MAX_STR_LEN, MAX_ITEMS, INT64_MIN, INT64_MAX, MessageError, the specs (IntSpec ...
@@ -30,11 +28,7 @@ Offers:
 """
 
 import dataclasses
-import hashlib
-import hmac
-import math
 
-import msgpack
 import numpy as np
 
 from rl_service.net.specs import (
@@ -114,9 +108,7 @@ __all__ = [
     "StatusRecord",
     "StrSpec",
     "TupleSpec",
-    "WeightAssembler",
     "WeightChunk",
-    "WeightVerificationError",
     "array_field",
     "bool_field",
     "bytes_field",
@@ -127,9 +119,6 @@ __all__ = [
     "id_field",
     "int_field",
     "map_field",
-    "sign_chunk",
-    "sign_weights",
-    "split_weights",
     "str_field",
     "tuple_field",
 ]
@@ -148,10 +137,6 @@ EVENT_MASK = EVENT_STOP | EVENT_STUCK | EVENT_COLLISION | EVENT_LARGE_TURN
 
 _HEX64 = "[0-9a-f]{64}"
 _RUN_ID = "[0-9A-Za-z_.-]{0,64}"  # a learner run id ("" = weights of no run, a checkpoint's)
-
-
-class WeightVerificationError(MessageError):
-    """Weights whose sha256 or HMAC does not match, or whose chunks disagree."""
 
 
 _PREFIX_LEN = (1, 2, 3)  # RVQ levels decoded: prefix length L
@@ -343,9 +328,10 @@ class WeightChunk(Message, kind="weight_chunk"):
     """Learner -> inference servers: one chunk of a versioned, signed weights payload.
 
     ``sha256`` is that of the whole payload, repeated in every chunk; ``hmac`` is the chunk's
-    own (see :func:`sign_chunk`), so each chunk is verified as it arrives;
-    :class:`WeightAssembler` verifies and joins them. ``(run_id, epoch, version)`` names the
-    weights: a server follows the learner's current run and epoch and refuses older epochs.
+    own (see :func:`rl_service.net.weights.sign_chunk`), so each chunk is verified as it
+    arrives; :class:`rl_service.net.weights.WeightAssembler` verifies and joins them.
+    ``(run_id, epoch, version)`` names the weights: a server follows the learner's current
+    run and epoch and refuses older epochs.
     """
 
     version: int = int_field(low=0)  # policy version of these weights
@@ -397,236 +383,3 @@ class StatusRecord(Message, kind="status_record"):
     seq: int = int_field(low=0)  # increases by one per record of the process
     time: float = float_field(low=0)  # unix time, seconds
     metrics: dict[str, bool | int | float | str] = map_field(ScalarSpec())  # flat
-
-
-# ----------------------------------------------------------------------------- weights
-
-_CHUNK_MAC_TAG = b"navrl weight chunk v1"  # domain separation of the chunk MAC
-
-
-def sign_weights(payload: bytes, version: int, key: bytes) -> tuple[str, str]:
-    """Returns (sha256 hex of payload, HMAC-SHA256 hex of version + digest under ``key``).
-
-    The HMAC covers ``version.to_bytes(8, "big") + sha256(payload).digest()``, so a payload
-    cannot be replayed under another version. Chunks carry their own MAC instead (see
-    :func:`sign_chunk`); this one signs a whole payload kept in one piece.
-    """
-    if not key:
-        raise ValueError("expected a non-empty HMAC key, got b''")
-    if not 0 <= version <= INT64_MAX:
-        raise ValueError(f"expected version in [0, 2**63), got {version}")
-    digest = hashlib.sha256(payload).digest()
-    mac = hmac.new(key, version.to_bytes(8, "big") + digest, hashlib.sha256)
-    return digest.hex(), mac.hexdigest()
-
-
-def sign_chunk(chunk: WeightChunk, key: bytes) -> str:
-    """Returns the HMAC-SHA256 hex of one chunk under ``key``; its ``hmac`` field is not read.
-
-    The MAC covers every other field of :class:`WeightChunk` (version, chunk index, chunk
-    count, total size, the whole payload's sha256, and any field added later) and the
-    sha256 of the chunk's ``data``, so each chunk is verified on its own as it arrives and
-    cannot be moved to another version, position or payload.
-    """
-    if not key:
-        raise ValueError("expected a non-empty HMAC key, got b''")
-    header = [[n, getattr(chunk, n)] for n in field_specs(WeightChunk) if n not in ("hmac", "data")]
-    signed = msgpack.packb(
-        [_CHUNK_MAC_TAG, header, hashlib.sha256(chunk.data).digest()], use_bin_type=True
-    )
-    return hmac.new(key, signed, hashlib.sha256).hexdigest()
-
-
-def split_weights(
-    payload: bytes,
-    version: int,
-    key: bytes,
-    chunk_bytes: int = 4 * 2**20,
-    run_id: str = "",
-    epoch: int = 0,
-) -> list[WeightChunk]:
-    """Splits ``payload`` into chunks of at most ``chunk_bytes`` bytes, each signed.
-
-    Every chunk carries the payload's sha256, the (``run_id``, ``epoch``) the version
-    belongs to, and its own MAC (:func:`sign_chunk`).
-    """
-    if chunk_bytes < 1:
-        raise ValueError(f"expected chunk_bytes >= 1, got {chunk_bytes}")
-    if not key:
-        raise ValueError("expected a non-empty HMAC key, got b''")
-    sha = hashlib.sha256(payload).hexdigest()
-    n = max(1, math.ceil(len(payload) / chunk_bytes))
-    view = memoryview(payload)
-    chunks = []
-    for i in range(n):
-        unsigned = WeightChunk(
-            version,
-            i,
-            n,
-            len(payload),
-            sha,
-            "",
-            view[i * chunk_bytes : (i + 1) * chunk_bytes],
-            run_id,
-            epoch,
-        )
-        chunks.append(dataclasses.replace(unsigned, hmac=sign_chunk(unsigned, key)))
-    return chunks
-
-
-@dataclasses.dataclass
-class _Partial:
-    """The verified chunks of one version (one payload) received so far."""
-
-    head: WeightChunk  # the first chunk received; later ones must agree with it
-    chunks: dict[int, bytes]
-    received: int = 0  # bytes held in chunks
-    last: int = 0  # the assembler's tick when this version last gained a chunk
-
-
-class WeightAssembler:
-    """Verifies weight chunks one by one as they arrive and joins them into payloads.
-
-    Feed every received chunk to :meth:`add`. A chunk is checked against its own MAC (and
-    the size bound) before anything is kept, so only verified bytes are ever buffered; it
-    returns the payload when the last chunk of a version arrives and the joined bytes match
-    the payload's sha256. Chunks of a version not newer than the last completed one are
-    ignored; completing a version drops the unfinished older ones.
-
-    Bounds: at most ``max_pending`` unfinished versions and ``max_chunks`` chunks declared
-    by them (so a version once started can always finish); a version needing more is
-    refused. A new version that does not fit evicts the unfinished version that gained a
-    chunk least recently, whatever its number: a stalled version (a replayed partial, a
-    far-future version that never completes) cannot block a version whose chunks keep
-    arriving. Unfinished versions are told apart by (version, sha256), so two signed
-    payloads under one number do not corrupt each other. Not thread-safe: feed it from one
-    thread, or under a lock.
-
-    Args:
-        key: The shared HMAC key.
-        max_chunk_bytes: Most ``data`` bytes of one chunk.
-        max_chunks: Most chunks held for unfinished versions (declared ``num_chunks``).
-        max_pending: Most unfinished versions assembled at once.
-    """
-
-    def __init__(
-        self,
-        key: bytes,
-        max_chunk_bytes: int = 8 * 2**20,
-        max_chunks: int = 512,
-        max_pending: int = 2,
-    ) -> None:
-        """Creates an assembler verifying with the shared HMAC ``key``."""
-        if not key:
-            raise ValueError("expected a non-empty HMAC key, got b''")
-        for name, value in (
-            ("max_chunk_bytes", max_chunk_bytes),
-            ("max_chunks", max_chunks),
-            ("max_pending", max_pending),
-        ):
-            if value < 1:
-                raise ValueError(f"{name}: expected >= 1, got {value}")
-        self._key = key
-        self.max_chunk_bytes, self.max_chunks, self.max_pending = (
-            max_chunk_bytes,
-            max_chunks,
-            max_pending,
-        )
-        self._pending: dict[tuple[int, str], _Partial] = {}
-        self._tick = 0
-        self.version: int | None = None  # the last completed version
-        self.evicted = 0  # unfinished versions dropped to make room for another
-
-    @property
-    def held_bytes(self) -> int:
-        """Verified bytes held for unfinished versions."""
-        return sum(p.received for p in self._pending.values())
-
-    @property
-    def pending(self) -> list[tuple[int, int, int]]:
-        """(version, chunks received, chunks declared) of each unfinished version."""
-        return [(v, len(p.chunks), p.head.num_chunks) for (v, _), p in self._pending.items()]
-
-    def add(self, chunk: WeightChunk) -> bytes | None:
-        """Verifies and adds a chunk; returns the payload when its version is complete.
-
-        Raises:
-            MessageError: The chunk exceeds a bound: ``data`` over ``max_chunk_bytes``,
-                ``num_chunks`` over ``max_chunks``, or ``total_bytes`` more than its chunks
-                can hold. Nothing of it is kept.
-            WeightVerificationError: The chunk is unsigned or its MAC does not match (it is
-                dropped, nothing else changes); or signed chunks of one payload disagree or
-                join to bytes that do not match its sha256 (that version is dropped).
-        """
-        if len(chunk.data) > self.max_chunk_bytes:
-            raise MessageError(
-                "data", f"expected at most {self.max_chunk_bytes} bytes, got {len(chunk.data)}"
-            )
-        if not chunk.hmac:
-            raise WeightVerificationError("hmac", "expected a signed chunk, got no HMAC")
-        if not hmac.compare_digest(sign_chunk(chunk, self._key), chunk.hmac):
-            raise WeightVerificationError(
-                "hmac",
-                f"expected an HMAC made with our key, got another (version {chunk.version}, "
-                f"chunk {chunk.chunk_index} of {chunk.num_chunks})",
-            )
-        v = chunk.version
-        if self.version is not None and v <= self.version:
-            return None
-        part = self._pending.get((v, chunk.sha256)) or self._start(chunk)
-        for name in ("num_chunks", "total_bytes"):
-            want, got = getattr(part.head, name), getattr(chunk, name)
-            if want != got:
-                del self._pending[(v, chunk.sha256)]
-                raise WeightVerificationError(
-                    name, f"expected {want!r} as in the other chunks of version {v}, got {got!r}"
-                )
-        if chunk.chunk_index in part.chunks:
-            return None
-        part.received += len(chunk.data)
-        if part.received > part.head.total_bytes:
-            del self._pending[(v, chunk.sha256)]
-            raise WeightVerificationError(
-                "data", f"expected {part.head.total_bytes} bytes in all, got {part.received}"
-            )
-        part.chunks[chunk.chunk_index] = chunk.data
-        self._tick += 1
-        part.last = self._tick
-        if len(part.chunks) < part.head.num_chunks:
-            return None
-        del self._pending[(v, chunk.sha256)]
-        payload = b"".join(part.chunks[i] for i in range(part.head.num_chunks))
-        if len(payload) != part.head.total_bytes:
-            raise WeightVerificationError(
-                "total_bytes", f"expected {part.head.total_bytes} bytes, got {len(payload)}"
-            )
-        sha = hashlib.sha256(payload).hexdigest()
-        if not hmac.compare_digest(sha, part.head.sha256):
-            raise WeightVerificationError("sha256", f"expected {part.head.sha256}, got {sha}")
-        self.version = v
-        self._pending = {k: p for k, p in self._pending.items() if k[0] > v}
-        return payload
-
-    def _start(self, chunk: WeightChunk) -> _Partial:
-        """Makes room for a new version (evicting the least recently progressed) and starts it."""
-        n = chunk.num_chunks
-        if n > self.max_chunks:
-            raise MessageError(
-                "num_chunks", f"expected at most {self.max_chunks} chunks in flight, got {n}"
-            )
-        if chunk.total_bytes > n * self.max_chunk_bytes:
-            raise MessageError(
-                "total_bytes",
-                f"expected at most {n} x {self.max_chunk_bytes} bytes in {n} chunks, "
-                f"got {chunk.total_bytes}",
-            )
-
-        def fits() -> bool:
-            declared = sum(p.head.num_chunks for p in self._pending.values())
-            return len(self._pending) < self.max_pending and declared + n <= self.max_chunks
-
-        while not fits():
-            del self._pending[min(self._pending, key=lambda k: self._pending[k].last)]
-            self.evicted += 1
-        part = self._pending[(chunk.version, chunk.sha256)] = _Partial(chunk, {})
-        return part
