@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import sys
 from pathlib import Path
@@ -217,30 +216,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
-    import signal
-    import threading
-
-    from rl_service.net.transport import open_session
+    from rl_service.net.router import RouterArgs
+    from rl_service.net.router import main as router_main
 
     cfg = load_config(args.config, args.overrides)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    listen = args.listen or list(cfg.transport.listen) or ["tcp/127.0.0.1:7447"]
-    acl = cfg.transport.acl_common_names
-    with open_session(
-        cfg.transport, mode="router", listen=listen, connect=args.connect, acl_common_names=acl
-    ):
-        joined = f", connecting to {', '.join(args.connect)}" if args.connect else ""
-        acl_on = f", access control for {', '.join(acl)}" if acl else ""
-        print(
-            f"navrl router listening on {', '.join(listen)}{joined}{acl_on} (pid {os.getpid()}, "
-            f"namespace {cfg.transport.namespace})",
-            file=sys.stderr,
-            flush=True,
-        )
-        stop.wait()
-    return 0
+    return router_main(cfg, RouterArgs(tuple(args.listen), tuple(args.connect)))
 
 
 def _cmd_sim_worker(args: argparse.Namespace) -> int:
