@@ -2,8 +2,8 @@
 
 A config is a tree of frozen dataclasses deriving from :class:`Section`, each field declared
 with :func:`param` (default, unit, doc, bounds) or :func:`section` (a nested section). The
-concrete navrl sections live in :mod:`rl_service.config` and
-:mod:`rl_service.config.learner`; nothing here knows them.
+concrete navrl sections live in the other modules of :mod:`rl_service.config` (the root in
+the package itself); nothing here knows them.
 
 Types follow the type hints: a bool is never an int, an int is accepted for a float, a list
 for a tuple (stored as a tuple), ``Literal[...]`` lists the choices, and a float written
