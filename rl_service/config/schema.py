@@ -2,8 +2,8 @@
 
 A config is a tree of frozen dataclasses deriving from :class:`Section`, each field declared
 with :func:`param` (default, unit, doc, bounds) or :func:`section` (a nested section). The
-concrete navrl sections live in :mod:`rl_service.config` and
-:mod:`rl_service.config.learner`; nothing here knows them.
+concrete navrl sections live in the other modules of :mod:`rl_service.config` (the root in
+the package itself); nothing here knows them.
 
 Types follow the type hints: a bool is never an int, an int is accepted for a float, a list
 for a tuple (stored as a tuple), ``Literal[...]`` lists the choices, and a float written
@@ -27,6 +27,7 @@ Offers:
     dump: a section as YAML, optionally with each field's doc and unit as comments.
     describe: (key path, value, unit, doc) rows, one per leaf field.
     NO_VALUE: the doc suffix of a default that is a design choice, not the paper's.
+    OPTIONAL_PATH: the ``pattern`` of a path field that may be '' (shared by the sections).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ import yaml
 S = TypeVar("S")  # a root section class
 
 NO_VALUE = "; the paper gives no value."  # appended to the doc of a default the paper lacks
+OPTIONAL_PATH = (r"(\S.*)?", "a path or ''")  # the pattern of a path field where '' = none
 
 
 class ConfigError(ValueError):
