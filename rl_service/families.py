@@ -3,13 +3,21 @@
 A task family is a kind of episode the simulators run and the learner trains on: its name
 (the ``--tasks`` choices, the ``task`` of a rollout job), its Gymnasium id, the task class a
 simulator builds (as a ``module:Class`` string, so that reading the registry imports no
-simulator), the section of ``rewards`` its terminal reward reads, and the metrics its
-evaluation table and the status view show, in order.
+simulator), the section of ``rewards`` its terminal reward reads, the metrics its
+evaluation table and the status view show, in order, and its colour in the plots.
 
 Adding a family is its task module under ``sim_worker/tasks/``, its reward and its
-``rewards`` config section, one :class:`Family` in :data:`FAMILIES`, and its tests; the CLI,
-the gym registration, the evaluation tables, the status columns, the pool and the trial read
-the list from here (``tests/test_families.py`` walks the registry through each of them).
+``rewards`` config section, one :class:`Family` at the END of :data:`FAMILIES`, and its
+tests; the CLI, the gym registration, the evaluation tables, the status columns, the pool,
+collection and the trial read the list from here (``tests/test_families.py`` walks the
+registry through each of them). The order is part of the data: collection gives family
+``j`` the episode seeds ``j * SEED_STRIDE + ...`` (:func:`learner.sft.collect.episode_seed`),
+so a family inserted before others would move their seeds.
+
+The learner makes envs by :attr:`Family.gym_entry` (``sim_worker:navrl/VLN-v0``):
+Gymnasium imports the simulator package from that string when the env is made. That string
+is the Gymnasium boundary, not an import: no module under ``learner/`` imports
+``sim_worker`` (``tests/test_layout.py`` checks).
 
 Offers:
     Family, FAMILIES, family_names, get_family.
@@ -32,7 +40,11 @@ class Family:
         gym_id: The Gymnasium id its env is registered under (``navrl/VLN-v0``).
         task_class: ``module:Class`` of its :class:`sim_worker.tasks.base.NavTask`.
         reward_section: The ``rewards.<section>`` its terminal reward reads.
-        metrics: The headline metrics of its evaluation table, in order.
+        metrics: The headline metrics of its evaluation table, in order (names of
+            :data:`learner.eval.tables.LEGEND`).
+        colour: Its colour in the status plots (a matplotlib colour name).
+        needs_target_seen: Collection drops its expert episodes that never see their target
+            (the paper's target filter; :func:`learner.sft.collect.quality_control`).
     """
 
     name: str
@@ -41,6 +53,8 @@ class Family:
     task_class: str
     reward_section: str
     metrics: tuple[str, ...]
+    colour: str = "tab:gray"
+    needs_target_seen: bool = False
 
     @property
     def gym_entry(self) -> str:
@@ -48,7 +62,7 @@ class Family:
         return f"sim_worker:{self.gym_id}"
 
 
-FAMILIES: tuple[Family, ...] = (  # in the paper's order
+FAMILIES: tuple[Family, ...] = (  # in the paper's order; a new family goes last
     Family(
         "vln",
         "VLN",
@@ -56,6 +70,8 @@ FAMILIES: tuple[Family, ...] = (  # in the paper's order
         "sim_worker.tasks.vln:VLNTask",
         "vln",
         ("NE", "OS", "SR", "SPL", "nDTW"),
+        colour="tab:blue",
+        needs_target_seen=True,
     ),
     Family(
         "objectnav",
@@ -64,6 +80,8 @@ FAMILIES: tuple[Family, ...] = (  # in the paper's order
         "sim_worker.tasks.objectnav:ObjectNavTask",
         "obj",
         ("SR", "SPL", "OS"),
+        colour="tab:orange",
+        needs_target_seen=True,
     ),
     Family(
         "tracking",
@@ -72,6 +90,7 @@ FAMILIES: tuple[Family, ...] = (  # in the paper's order
         "sim_worker.tasks.tracking:TrackingTask",
         "evt",
         ("SR", "TR", "CR", "CR (person)", "lost"),
+        colour="tab:green",
     ),
 )
 

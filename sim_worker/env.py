@@ -28,6 +28,7 @@ import numpy as np
 from gymnasium import spaces
 
 from rl_service.config import NavrlConfig, load_config
+from rl_service.families import FAMILIES
 from rl_service.net.messages import EVENT_NAMES
 from rl_service.tokens.rvq import RVQTokenizer
 from rl_service.tokens.vocab import Vocabulary
@@ -36,11 +37,7 @@ from sim_worker.scenes import scene_ids
 
 __all__ = ["ENV_IDS", "TASKS", "NavEnv", "register_envs"]
 
-ENV_IDS = {
-    "vln": "navrl/VLN-v0",
-    "objectnav": "navrl/ObjectNav-v0",
-    "tracking": "navrl/Tracking-v0",
-}
+ENV_IDS = {f.name: f.gym_id for f in FAMILIES}  # family name -> Gymnasium id
 CHARSET = string.printable
 
 
@@ -206,7 +203,7 @@ class NavEnv(gym.Env):
 
 
 def register_envs() -> None:
-    """Register the three envs with Gymnasium (idempotent)."""
+    """Register the env of every task family with Gymnasium (idempotent)."""
     for task, env_id in ENV_IDS.items():
         if env_id not in gym.registry:
             gym.register(env_id, entry_point="sim_worker.env:NavEnv", kwargs={"task": task})

@@ -6,24 +6,27 @@ with the task objects; the Gymnasium env and the simulator worker both drive thi
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 
 from rl_service.config import NavrlConfig
+from rl_service.families import FAMILIES
 from rl_service.interfaces import ExpertLabel, SimStep
 from rl_service.tokens.vocab import Vocabulary
 from sim_worker.simulator import MujocoSceneSimulator, SceneCache
 from sim_worker.tasks.base import NavTask
-from sim_worker.tasks.objectnav import ObjectNavTask
-from sim_worker.tasks.tracking import TrackingTask
-from sim_worker.tasks.vln import VLNTask
 
 __all__ = ["TASKS", "MujocoEpisodeSim"]
 
-TASKS: dict[str, type[NavTask]] = {
-    "vln": VLNTask,
-    "objectnav": ObjectNavTask,
-    "tracking": TrackingTask,
-}
+
+def _task_class(spec: str) -> type[NavTask]:
+    """The class a ``module:Class`` spec of the registry names."""
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+TASKS: dict[str, type[NavTask]] = {f.name: _task_class(f.task_class) for f in FAMILIES}
 
 
 class MujocoEpisodeSim:
