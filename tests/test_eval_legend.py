@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from learner.eval.evaluate import LEGEND, markdown
+from learner.eval.tables import LEGEND, markdown
 
 NAN = float("nan")
 

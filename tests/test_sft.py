@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from learner.eval.agent import PolicyAgent, random_agent
-from learner.eval.evaluate import evaluate, markdown, run_agent, write_report
+from learner.eval.evaluate import run_agent
+from learner.eval.tables import evaluate, markdown, write_report
 from learner.sft.collect import collect
 from learner.sft.data import ExpertDataset
 from learner.sft.train import decision_tokens, shift_stop_logit, stop_logit_shift, train_sft

@@ -1,9 +1,10 @@
 """``navrl pool``: K sampled rollouts per candidate with the SFT checkpoint, resumable.
 
-Candidates are train-split episodes spread over the three task families (seeds
-``1_000_000 + 0..n-1`` per family, apart from the SFT data's); envs are made by their
-Gymnasium ids. Each rollout's sampler is seeded by (family, seed, rollout), so a candidate's
-result depends neither on the order, the process nor a resume.
+Candidates are train-split episodes spread over the task families of
+:data:`rl_service.families.FAMILIES` (seeds ``1_000_000 + 0..n-1`` per family, apart from the
+SFT data's); envs are made by their Gymnasium ids. Each rollout's sampler is seeded by
+(family, seed, rollout), so a candidate's result depends neither on the order, the process
+nor a resume.
 
 Each family's results go to its part file ``<out stem>.<family>.part.jsonl`` beside
 ``out``: a header line (what the candidates are: family, first seed, count, K, the
@@ -40,8 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.eval.evaluate import ENV_IDS
 from learner.grpo.pool import PoolEntry, bin_counts, save_pool, score_candidate
+from rl_service.families import family_names, get_family
 from rl_service.interfaces import EpisodeSamplingError
 from rl_service.runtime.parallel import report_progress
 
@@ -54,7 +55,6 @@ __all__ = [
     "read_part",
 ]
 
-TASKS = ("vln", "objectnav", "tracking")
 PART_FORMAT = "navrl-pool-part-v1"
 FIRST_SEED = 1_000_000  # candidate seeds start here: apart from the SFT data's seeds
 STATUS_EVERY_S = 5.0  # s: the parent's progress lines, per family, at most this often
@@ -320,7 +320,7 @@ def build_from_checkpoint(
     out,
     candidates: int | None = None,
     k: int | None = None,
-    tasks: Iterable[str] = TASKS,
+    tasks: Iterable[str] | None = None,
     workers: int = 1,
     part_only: bool = False,
     progress: bool = True,
@@ -335,7 +335,8 @@ def build_from_checkpoint(
         candidates: Candidates over all ``tasks`` (``n // len(tasks)`` each); default the
             config's ``learner.pool.candidates``.
         k: Rollouts per candidate; default ``learner.pool.rollouts_per_candidate``.
-        tasks: Task families to draw candidates from, in this order.
+        tasks: Task families to draw candidates from, in this order; default every family
+            of the registry.
         workers: Processes at once, one task family each.
         part_only: Fill the families' part files and stop (what the per-family processes
             of ``workers > 1`` do); the pool file is not written.
@@ -350,10 +351,11 @@ def build_from_checkpoint(
         ValueError: An unknown task family; a part file of other candidates or K.
         WorkerFailed: A worker process failed (named, with the tail of its stderr).
     """
-    tasks = tuple(tasks)
-    unknown = [t for t in tasks if t not in ENV_IDS]
+    known = family_names()
+    tasks = known if tasks is None else tuple(tasks)
+    unknown = [t for t in tasks if t not in known]
     if unknown:
-        raise ValueError(f"pool: unknown task families {unknown}; expected some of {TASKS}")
+        raise ValueError(f"pool: unknown task families {unknown}; expected some of {known}")
     n = candidates if candidates is not None else cfg.learner.pool.candidates
     k = k if k is not None else cfg.learner.pool.rollouts_per_candidate
     per_task, out = max(1, n // len(tasks)), Path(out)
@@ -418,7 +420,7 @@ def _fill_here(cfg, checkpoint, tokenizer, out: Path, headers, todo, progress) -
     policy, tok = load_any(checkpoint, cfg), RVQTokenizer.load(tokenizer)
     scenes = cfg.learner.sft.train_scenes
     envs = {
-        t: gym.make(ENV_IDS[t], split="train", num_scenes=scenes, config=cfg).unwrapped
+        t: gym.make(get_family(t).gym_entry, split="train", num_scenes=scenes, config=cfg).unwrapped
         for t in todo
     }
     temp = cfg.inference.temperature  # bins are about the policy the fleet samples

@@ -30,6 +30,7 @@ import numpy as np
 
 from learner.sft.data import FORMAT, shard_paths, write_shard
 from rl_service.config import NavrlConfig
+from rl_service.families import FAMILIES, family_names, get_family
 from rl_service.interfaces import EpisodeSamplingError
 from rl_service.runtime.parallel import eta_s, format_duration, report_progress
 
@@ -47,8 +48,8 @@ __all__ = [
     "quality_control",
 ]
 
-TASK_ORDER = ("vln", "objectnav", "tracking")
-STOP_TASKS = ("vln", "objectnav")  # the paper's target filter applies to these
+TASK_ORDER = family_names()  # the registry's order fixes each family's episode seeds
+STOP_TASKS = tuple(f.name for f in FAMILIES if f.needs_target_seen)  # the target filter
 STATUS_EVERY_S = 10.0  # s: the parent's progress lines per family (not on a terminal)
 SEED_STRIDE = 10_000_000  # episode seeds of task j are j * SEED_STRIDE + seed + i
 
@@ -363,8 +364,6 @@ def collect(
     """
     import gymnasium as gym
 
-    from learner.eval.evaluate import ENV_IDS
-
     unknown = [t for t in tasks if t not in TASK_ORDER]
     if unknown or not tasks:
         raise ValueError(f"tasks: expected a non-empty subset of {list(TASK_ORDER)}, got {tasks}")
@@ -391,7 +390,7 @@ def collect(
     total, done, samples, t_start = n * len(tasks), 0, 0, time.perf_counter()
     for task in tasks:
         env = gym.make(  # by id: the learner imports no simulator module
-            ENV_IDS[task],
+            get_family(task).gym_entry,
             split=split,
             num_scenes=cfg.learner.sft.train_scenes,
             oracle_labels=True,

@@ -24,6 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from rl_service.config import NavrlConfig, dump_config, load_config
+from rl_service.families import family_names
 
 __all__ = ["run_quickstart"]
 
@@ -38,8 +39,8 @@ QUICKSTART_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "configs" /
 
 def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> dict:
     from learner.eval.agent import PolicyAgent
-    from learner.eval.evaluate import evaluate, run_families, write_report
-    from learner.sft.collect import TASK_ORDER
+    from learner.eval.evaluate import run_families
+    from learner.eval.tables import evaluate, write_report
     from rl_service.policy import load_any
     from rl_service.tokens.rvq import RVQTokenizer
 
@@ -50,7 +51,7 @@ def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> d
         policy, tok = load_any(checkpoint, cfg), RVQTokenizer.load(tokenizer)
         return PolicyAgent(policy, tok, greedy=True, greedy_l0=cfg.inference.greedy_l0)
 
-    workers = min(len(TASK_ORDER), os.cpu_count() or 1)  # the families side by side
+    workers = min(len(family_names()), os.cpu_count() or 1)  # the families side by side
     records = run_families(make_agent, cfg, tokenizer, checkpoint, out, workers, episodes=episodes)
     tables = evaluate(records)
     write_report(tables, records, out, str(checkpoint))
@@ -137,8 +138,8 @@ def run_quickstart(
     plots = plot_run(run)
     noise = noise_scale(read_metrics(run))
     summary = {
-        "before_sr": {t: before[t]["SR"] for t in ("vln", "objectnav", "tracking")},
-        "after_sr": {t: after[t]["SR"] for t in ("vln", "objectnav", "tracking")},
+        "before_sr": {t: before[t]["SR"] for t in family_names()},
+        "after_sr": {t: after[t]["SR"] for t in family_names()},
         "before_mean_sr": before["mean_SR"],
         "after_mean_sr": after["mean_SR"],
         "plots": [str(p) for p in plots],

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from rl_service.config import NavrlConfig
+from rl_service.families import family_names, get_family
 from rl_service.net.envelope import FleetAuth
 from rl_service.net.keys import Keys
 from rl_service.net.messages import MessageError, StatusRecord, decode
@@ -129,12 +130,10 @@ def read_metrics(run: str | Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-FAMILIES = ("vln", "objectnav", "tracking")  # task families, in the paper's order
+FAMILIES = family_names()  # task families, in the registry's (the paper's) order
 # One colour per series name, the same on every plot.
 COLOURS = {
-    "vln": "tab:blue",
-    "objectnav": "tab:orange",
-    "tracking": "tab:green",
+    **{name: get_family(name).colour for name in FAMILIES},
     "pointing": "tab:purple",
     "L0": "tab:red",
     "L1": "tab:brown",
@@ -197,7 +196,7 @@ def run_figures(run: str | Path) -> dict:
 
     Each plot has the iteration (integer ticks) on x and a labelled y axis; success rates
     are on [0, 1]. Reward and success show the mean over the iteration's rollouts (black)
-    and one line per task family, all three on both plots (one the run never rolled is
+    and one line per task family, every one on both plots (one the run never rolled is
     labelled "no rollouts"; a family found in the metrics beyond them too), each in its own
     colour everywhere; KL shows one line per token group. An iteration without a value
     (no rollouts of that family, or no record) is a gap in its line, not a line across it.
@@ -214,7 +213,7 @@ def run_figures(run: str | Path) -> dict:
     run = Path(run)
     its, rows = _by_iteration(read_metrics(run))
     found = {k.split("/", 1)[1] for r in rows for k in r if k.startswith(("reward_mean/", "sr/"))}
-    families = list(FAMILIES) + sorted(found - set(FAMILIES))  # all three, rolled or not
+    families = list(FAMILIES) + sorted(found - set(FAMILIES))  # all of them, rolled or not
     figures = {}
     for name, (prefix, ylabel, subs, total) in CURVES.items():
         if not any(prefix in r for r in rows):  # runs before the gradient noise metrics

@@ -42,11 +42,12 @@ from typing import Any
 import numpy as np
 
 from rl_service.config import NavrlConfig, dump_config
+from rl_service.families import family_names
 
 __all__ = ["ARMS", "analyse", "markdown", "paired", "run_trial"]
 
 ARMS = ("sft", "grpo", "placebo")
-TASKS = ("vln", "objectnav", "tracking")
+TASKS = family_names()
 METRICS = ("success", "reward")  # per episode: SR and the terminal reward
 CONTRASTS = (("grpo", "sft"), ("grpo", "placebo"), ("placebo", "sft"))
 
@@ -97,7 +98,8 @@ def _evaluate(
 ):
     """One arm's records in one mode (``greedy`` or ``sample<k>``), from disk if done."""
     from learner.eval.agent import PolicyAgent
-    from learner.eval.evaluate import evaluate, run_families, write_report
+    from learner.eval.evaluate import run_families
+    from learner.eval.tables import evaluate, write_report
     from rl_service.policy import load_any
     from rl_service.tokens.rvq import RVQTokenizer
 

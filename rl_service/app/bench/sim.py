@@ -12,10 +12,12 @@ import os
 import time
 from typing import Any
 
+from rl_service.families import family_names
+
 
 def run(
     episodes_per_scene: int = 4,
-    tasks: tuple[str, ...] = ("vln", "objectnav", "tracking"),
+    tasks: tuple[str, ...] = family_names(),
     single_core: bool = True,
 ) -> dict[str, Any]:
     """Benchmark the simulator; see the module docstring."""

@@ -178,7 +178,8 @@ def _cmd_stop_prior(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from learner.eval.agent import PolicyAgent, RandomAgent
-    from learner.eval.evaluate import evaluate, run_families, write_report
+    from learner.eval.evaluate import run_families
+    from learner.eval.tables import evaluate, write_report
     from rl_service.policy import load_any
     from rl_service.tokens.rvq import RVQTokenizer
 
