@@ -337,7 +337,7 @@ def test_stop_prior_shares_hand_computed(tmp_path):
     weights = build_index(ds, codes, stop_cap=0.02, cluster_cap=0.05)
 
     def sft(prior):
-        return load_config(None, [f"learner.sft.train.stop_prior={prior}"]).learner.sft
+        return load_config(None, [f"learner.sft.stop_prior={prior}"]).learner.sft
 
     got = stop_prior(ds, codes, weights, sft("expert"))
     assert got["trained"] == pytest.approx(0.02)

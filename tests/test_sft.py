@@ -114,9 +114,7 @@ def test_sft_saves_the_natural_stop_prior(tiny):
         stop_logit_shift(prior["natural"], prior["trained"])
     )
     assert result.stop_shift == pytest.approx(prior["logit_shift"])
-    capped = load_config(
-        None, [*SETS, "learner.sft.max_steps=1", "learner.sft.train.stop_prior=capped"]
-    )
+    capped = load_config(None, [*SETS, "learner.sft.max_steps=1", "learner.sft.stop_prior=capped"])
     _, kept = train_sft(capped, ds, tok, out / "capped.safetensors", progress=False)
     assert kept.stop_shift == 0.0
     # the shift multiplies the odds of <apos_stop> against any other apos token by exp(shift)
@@ -143,9 +141,7 @@ def test_stop_prior_cli_rewrites_a_checkpoint_once(tiny, tmp_path):
     from rl_service.app.cli.main import main
 
     cfg, ds, tok, out = tiny
-    capped = load_config(
-        None, [*SETS, "learner.sft.max_steps=1", "learner.sft.train.stop_prior=capped"]
-    )
+    capped = load_config(None, [*SETS, "learner.sft.max_steps=1", "learner.sft.stop_prior=capped"])
     _, result = train_sft(capped, ds, tok, tmp_path / "c.safetensors", progress=False)
     tok.save(tmp_path / "rvq.safetensors")
     data = ds.shards[0].parent

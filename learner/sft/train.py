@@ -9,7 +9,7 @@ ablation) the pointing tokens carry no spatial label: apos is only "stop" or "tu
 bit) and opos is always "not visible".
 
 The stop cap trains the policy under a stop prior of 2% while episodes end far more often
-(one stop per episode of ~15 decisions). With ``learner.sft.train.stop_prior = "natural"`` the saved
+(one stop per episode of ~15 decisions). With ``learner.sft.stop_prior = "natural"`` the saved
 policy has its stop logit shifted by the log-odds of the uncapped over the trained stop share
 (logit adjustment for a known prior shift): a fixed bias in the LM head, so sampling, teacher
 forcing and the RL reference all see the same policy. ``"expert"`` takes the uncapped
@@ -83,7 +83,7 @@ def stop_logit_shift(natural: float, trained: float) -> float:
 
 
 def stop_prior(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> dict[str, float]:
-    """The stop shares of a dataset and the shift ``learner.sft.train.stop_prior`` gives them.
+    """The stop shares of a dataset and the shift ``learner.sft.stop_prior`` gives them.
 
     ``trained`` is the stop mass under ``weights``, ``natural`` under the same mixture without
     the stop cap (:func:`learner.sft.index.build_index` with ``stop_cap = 1``) and ``expert`` under
@@ -106,7 +106,7 @@ def stop_prior(ds, codes_l0: np.ndarray, weights: np.ndarray, s) -> dict[str, fl
         expert = float(w_exp[stops].sum())
     elif s.stop_prior == "expert":
         raise ValueError(
-            "learner.sft.train.stop_prior=expert: the data hold no oracle episode (every shard is "
+            "learner.sft.stop_prior=expert: the data hold no oracle episode (every shard is "
             "DAgger rollouts, actor 'policy'); use 'natural' or add expert shards"
         )
     target = {"natural": natural, "expert": expert}.get(s.stop_prior)
