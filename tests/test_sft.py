@@ -171,7 +171,7 @@ def test_stop_prior_cli_rewrites_a_checkpoint_once(tiny, tmp_path):
 def test_run_sft_with_a_dagger_round(tiny, tmp_path):
     import shutil
 
-    from learner.sft.train import run_sft
+    from learner.sft.dagger import run_sft
 
     cfg, ds, tok, _ = tiny
     data = tmp_path / "data"
@@ -191,7 +191,7 @@ def test_run_sft_with_a_dagger_round(tiny, tmp_path):
 def test_dagger_rounds_from_a_checkpoint(tiny, one_step, tmp_path):
     import shutil
 
-    from learner.sft.train import run_sft
+    from learner.sft.dagger import run_sft
     from rl_service.app.cli.main import main
 
     cfg, ds, tok, _ = tiny

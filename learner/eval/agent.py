@@ -3,10 +3,12 @@
 Keeps the encoded frames of the running episode (each frame through the vision encoder
 once), builds the context, decodes the 5 tokens, and turns the RVQ codes into waypoints.
 Used by evaluation, DAgger rollouts and the benchmarks; the inference server does the same
-per episode id over the network.
+per episode id over the network. :func:`dagger_actor` wraps an agent as the actor of
+:func:`learner.sft.collect.collect` (here, not in :mod:`learner.sft.dagger`: every collection
+process builds it, and the DAgger rounds call collection, so the actor lives below both).
 
 Offers:
-    PolicyAgent, RandomAgent, random_agent, l0_cost.
+    PolicyAgent, RandomAgent, random_agent, l0_cost; dagger_actor, load_dagger_actor.
 """
 
 from __future__ import annotations
@@ -19,7 +21,14 @@ import torch
 from rl_service.policy import EpisodeInput, PolicyBackend, check_codebook
 from rl_service.tokens.rvq import RVQTokenizer, traj_distance
 
-__all__ = ["PolicyAgent", "RandomAgent", "l0_cost", "random_agent"]
+__all__ = [
+    "PolicyAgent",
+    "RandomAgent",
+    "dagger_actor",
+    "l0_cost",
+    "load_dagger_actor",
+    "random_agent",
+]
 
 
 class PolicyAgent:
@@ -126,3 +135,49 @@ class RandomAgent:
     def act(self, obs: dict[str, Any]) -> tuple[dict[str, Any], None]:  # noqa: ARG002
         """A uniform-random decision; no token ids."""
         return random_agent(self.rng, self.tokenizer, self.vocab), None
+
+
+def dagger_actor(
+    policy: PolicyBackend,
+    tokenizer: RVQTokenizer,
+    seed: int = 0,
+    greedy: bool = True,
+    greedy_l0: str = "argmax",
+    temperature: float = 1.0,
+):
+    """A ``policy(obs, info, env) -> action`` callable for :func:`learner.sft.collect.collect`.
+
+    The learner's policy acts (greedily as in evaluation, so the visited states are those
+    the evaluated policy meets, or sampling); the oracle still labels. A new episode is
+    recognised by the reset ``info`` (it carries ``episode_seed``).
+    """
+    agent = PolicyAgent(
+        policy, tokenizer, greedy, seed=seed, temperature=temperature, greedy_l0=greedy_l0
+    )
+
+    def act(obs, info, env):  # noqa: ARG001 - the env is not needed
+        if "episode_seed" in info:
+            agent.reset(obs["instruction"])
+        action, _ = agent.act(obs)
+        return action
+
+    return act
+
+
+def load_dagger_actor(cfg, checkpoint, tokenizer, seed: int):
+    """:func:`dagger_actor` of a checkpoint (either backend) and its RVQ tokenizer file.
+
+    Greedy as ``learner.sft.dagger_greedy``, at ``inference.greedy_l0`` and
+    ``inference.temperature``; the sampler seeded by ``seed``.
+    """
+    from rl_service.policy import load_any
+
+    s, inf = cfg.learner.sft, cfg.inference
+    return dagger_actor(
+        load_any(checkpoint, cfg),  # either backend's checkpoint
+        RVQTokenizer.load(tokenizer),
+        seed=seed,
+        greedy=s.dagger_greedy,
+        greedy_l0=inf.greedy_l0,
+        temperature=inf.temperature,
+    )

@@ -460,13 +460,15 @@ def collect_parallel(
         progress: Progress lines on stderr.
         workers: Subprocesses at once (one task family each).
         policy: ``(checkpoint, tokenizer)``: DAgger mode, the checkpoint acts
-            (:func:`learner.sft.train.dagger_actor` with ``learner.sft.dagger_greedy``, sampler
-            seeded by ``seed``) and the oracle labels; None: the oracle acts.
+            (:func:`learner.eval.agent.load_dagger_actor`: ``learner.sft.dagger_greedy``,
+            sampler seeded by ``seed``) and the oracle labels; None: the oracle acts.
     """
     from rl_service.runtime.parallel import run_per_task
 
     if workers <= 1 or len(tasks) <= 1:
-        actor = None if policy is None else _actor_from(cfg, *policy, seed)
+        from learner.eval.agent import load_dagger_actor
+
+        actor = None if policy is None else load_dagger_actor(cfg, *policy, seed)
         return collect(
             cfg, out_dir, tasks, episodes_per_task, seed=seed, policy=actor, progress=progress
         )
@@ -483,19 +485,3 @@ def collect_parallel(
 
     run_per_task(cfg, out_dir, tasks, argv_of, workers, "collect", progress, STATUS_EVERY_S)
     return out_dir
-
-
-def _actor_from(cfg: NavrlConfig, checkpoint: str | Path, tokenizer: str | Path, seed: int):
-    from learner.sft.train import dagger_actor
-    from rl_service.policy import load_any
-    from rl_service.tokens.rvq import RVQTokenizer
-
-    s, inf = cfg.learner.sft, cfg.inference
-    return dagger_actor(
-        load_any(checkpoint, cfg),  # either backend's checkpoint
-        RVQTokenizer.load(tokenizer),
-        seed=seed,
-        greedy=s.dagger_greedy,
-        greedy_l0=inf.greedy_l0,
-        temperature=inf.temperature,
-    )

@@ -1,4 +1,4 @@
-"""Supervised fine-tuning with the unified autoregressive objective, and DAgger rounds.
+"""Supervised fine-tuning with the unified autoregressive objective.
 
 Every sample is the same sequence: context (instruction, compressed history, current view)
 then ``<apos> <opos> <act_L0> <act_L1> <act_L2>``; the loss is the cross-entropy summed over
@@ -16,9 +16,11 @@ forcing and the RL reference all see the same policy. ``"expert"`` takes the unc
 share of the oracle's own episodes instead: DAgger episodes are the policy's, long and mostly
 driving, so each round lowers the aggregate's natural share (and the saved policy stops less).
 
+The DAgger rounds that continue a trained policy are :mod:`learner.sft.dagger`.
+
 Offers:
     decision_tokens, train_sft, SFTResult, stop_prior, stop_logit_shift, shift_stop_logit,
-    set_stop_prior.
+    set_stop_prior, recorded_shift; sft_eta, sft_progress_line.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from rl_service.tokens.vocab import Decision, Vocabulary
 __all__ = [
     "SFTResult",
     "decision_tokens",
+    "recorded_shift",
     "set_stop_prior",
     "sft_eta",
     "sft_progress_line",
@@ -369,128 +372,12 @@ def set_stop_prior(
     codes_l0 = tokenizer.encode(ds.z.astype(np.float64))[:, 0]
     weights = build_index(ds, codes_l0, s.stop_cap, s.cluster_cap, s.seed)
     prior = stop_prior(ds, codes_l0, weights, s)
-    shift_stop_logit(policy, prior["logit_shift"] - _recorded_shift(policy))
+    shift_stop_logit(policy, prior["logit_shift"] - recorded_shift(policy))
     keep = {k: v for k, v in policy.meta.items() if k in ("sft_steps", "pointing", "train_loss")}
     path = save_any(policy, out, tokenizer.codebook_hash, extra={**keep, "stop_prior": prior})
     return {"checkpoint": str(path), **prior}
 
 
-def _recorded_shift(policy: TorchPolicy) -> float:
+def recorded_shift(policy: TorchPolicy) -> float:
     """The stop-logit shift a checkpoint's sidecar records (0 before the option existed)."""
     return float(policy.meta.get("stop_prior", {}).get("logit_shift", 0.0))
-
-
-def dagger_actor(
-    policy: TorchPolicy,
-    tokenizer: RVQTokenizer,
-    seed: int = 0,
-    greedy: bool = True,
-    greedy_l0: str = "argmax",
-    temperature: float = 1.0,
-):
-    """A ``policy(obs, info, env) -> action`` callable for :func:`learner.sft.collect.collect`.
-
-    The learner's policy acts (greedily as in evaluation, so the visited states are those
-    the evaluated policy meets, or sampling); the oracle still labels. A new episode is
-    recognised by the reset ``info`` (it carries ``episode_seed``).
-    """
-    from learner.eval.agent import PolicyAgent
-
-    agent = PolicyAgent(
-        policy, tokenizer, greedy, seed=seed, temperature=temperature, greedy_l0=greedy_l0
-    )
-
-    def act(obs, info, env):  # noqa: ARG001 - the env is not needed
-        if "episode_seed" in info:
-            agent.reset(obs["instruction"])
-        action, _ = agent.act(obs)
-        return action
-
-    return act
-
-
-def _round_summary(r: int, samples: int, result: SFTResult) -> dict:
-    return {
-        "round": r,
-        "samples": samples,
-        "steps": result.steps,
-        "loss": result.final_loss,
-        "seconds": result.seconds,
-        "stop_logit_shift": result.stop_shift,
-    }
-
-
-def run_sft(
-    cfg: NavrlConfig,
-    data_dir: str | Path,
-    tokenizer_path: str | Path,
-    out: str | Path,
-    progress: bool = True,
-    init: str | Path | None = None,
-    workers: int = 1,
-    ranks: Ranks | None = None,
-) -> dict:
-    """SFT, then ``learner.sft.dagger_rounds`` DAgger rounds; returns a JSON-ready summary.
-
-    Round ``r < dagger_rounds`` writes ``<out>_r<r>``, the last round writes ``out``. Each
-    DAgger round rolls out the current policy on ``dagger_episodes`` new train episodes
-    per task family, labels every visited state with the oracle, adds the shards to
-    ``data_dir`` and trains on the aggregate for ``dagger_budget_min`` at ``dagger_lr``.
-    With ``init`` (a checkpoint trained with this tokenizer) the first SFT is skipped and
-    the rounds start from it. The rollouts of a round run the task families in ``workers``
-    processes, each loading the round's starting checkpoint. With ``ranks`` every rank
-    trains (:func:`train_sft`); rank 0 alone collects, writes and shows progress.
-    """
-    from learner.sft.collect import TASK_ORDER, collect_parallel, free_seed_offset
-    from learner.sft.data import ExpertDataset
-    from rl_service.policy import check_codebook, load_any
-
-    tokenizer = RVQTokenizer.load(tokenizer_path)
-    ds = ExpertDataset.load(data_dir)
-    out = Path(out)
-    s = cfg.learner.sft
-    ranks = ranks or Ranks()
-    progress = progress and ranks.leader
-    if init is not None:
-        if s.dagger_rounds == 0:
-            raise ValueError(
-                "init: continuing from a checkpoint needs learner.sft.dagger_rounds >= 1"
-            )
-        policy = load_any(init, cfg)
-        check_codebook(policy, tokenizer)
-        meta = policy.meta
-        steps, loss = int(meta.get("sft_steps", 0)), float(meta.get("train_loss", float("nan")))
-        result = SFTResult(Path(init), steps, 0.0, loss, 0, _recorded_shift(policy))
-    else:
-        first = out if s.dagger_rounds == 0 else out.with_name(f"{out.stem}_r0{out.suffix}")
-        policy, result = train_sft(cfg, ds, tokenizer, first, progress=progress, ranks=ranks)
-    rounds = [_round_summary(0, len(ds.z), result)]
-    for r in range(1, s.dagger_rounds + 1):
-        if ranks.leader:  # the other ranks wait for the round's shards
-            collect_parallel(
-                cfg,
-                data_dir,
-                episodes_per_task=s.dagger_episodes,
-                seed=free_seed_offset(
-                    data_dir, TASK_ORDER, s.dagger_episodes, s.seed + 100_000 * r
-                ),
-                workers=workers,
-                progress=progress,
-                policy=(result.checkpoint, tokenizer_path),
-            )
-        ranks.barrier()
-        ds = ExpertDataset.load(data_dir)
-        shift_stop_logit(policy, -result.stop_shift)  # train on, from the trained prior
-        policy, result = train_sft(
-            cfg,
-            ds,
-            tokenizer,
-            out if r == s.dagger_rounds else out.with_name(f"{out.stem}_r{r}{out.suffix}"),
-            init=policy,
-            progress=progress,
-            budget_min=s.dagger_budget_min,
-            lr=s.dagger_lr,
-            ranks=ranks,
-        )
-        rounds.append(_round_summary(r, len(ds.z), result))
-    return {"checkpoint": str(result.checkpoint), "pointing": s.pointing, "rounds": rounds}

@@ -83,9 +83,9 @@ def run_quickstart(
     from learner.grpo.process import read_iteration
     from learner.grpo.trainer import noise_scale
     from learner.sft.collect import collect_parallel
+    from learner.sft.dagger import run_sft
     from learner.sft.data import ExpertDataset
     from learner.sft.tokenizer_fit import fit_tokenizer
-    from learner.sft.train import run_sft
     from rl_service.app.fleet.launch import run_learner
     from rl_service.app.status import plot_run, read_metrics
     from rl_service.policy import checkpoint_exists

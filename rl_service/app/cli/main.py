@@ -148,7 +148,7 @@ def _cmd_fit_tokenizer(args: argparse.Namespace) -> int:
 
 def _cmd_sft(args: argparse.Namespace) -> int:
     from learner.distributed import launch
-    from learner.sft.train import run_sft
+    from learner.sft.dagger import run_sft
     from rl_service.policy import checkpoint_exists
     from rl_service.policy.store import checkpoint_target
 
