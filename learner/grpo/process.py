@@ -20,17 +20,17 @@ first start, and each start takes the next epoch, written (``epoch.json``, atomi
 before any weights go out; the learner publishes its current version on start, announces
 (run id, epoch, version), and republishes to an announced server that serves anything else.
 
+The fleet I/O (memberships, subscriptions, result intake, publishing weights and status) is
+:mod:`learner.grpo.fleet`; this module is the iteration loop over it.
+
 Offers:
-    main, LearnerArgs, read_iteration, collect_iteration (with the refill), Rolled,
-    start_epoch.
+    main, LearnerArgs, collect_iteration (with the refill), Rolled, start_epoch.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
-import queue
 import signal
 import sys
 import threading
@@ -43,9 +43,9 @@ import numpy as np
 
 from learner.distributed import Ranks
 from learner.grpo.dispatcher import Dispatcher
+from learner.grpo.fleet import Fleet, publish_status, publish_weights
 from learner.grpo.pool import PoolSampler, bin_counts, group_jobs, load_pool
 from learner.grpo.runstate import (
-    STATE_FILE,
     atomic_write,
     load_state,
     save_checkpoint,
@@ -53,31 +53,23 @@ from learner.grpo.runstate import (
 )
 from learner.grpo.trackers import open_trackers
 from learner.grpo.trainer import GRPOTrainer, group_shares, groups_by_job, iteration_metrics
-from learner.grpo.validate import check_result
 from rl_service.config import NavrlConfig
 from rl_service.net.envelope import FleetAuth
-from rl_service.net.keys import ROLE_INFER, ROLE_LEARNER, ROLE_SIM_WORKER, Keys
-from rl_service.net.membership import Announcer, Membership
+from rl_service.net.keys import ROLE_LEARNER, Keys
+from rl_service.net.membership import Announcer
 from rl_service.net.messages import (
-    JobFailure,
-    MessageError,
     RolloutResult,
-    StatusRecord,
-    decode,
-    split_weights,
 )
-from rl_service.net.transport import open_session, put_message, subscribe
+from rl_service.net.transport import open_session
 from rl_service.policy import (
     checkpoint_codebook,
     load_any,
     prepare_for_rl,
-    publishable,
     rl_reference,
 )
 from rl_service.runtime.startlog import log_start
-from rl_service.tokens.vocab import Vocabulary
 
-__all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "read_iteration", "start_epoch"]
+__all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "start_epoch"]
 
 EPOCH_FILE = "epoch.json"  # the run id and the epoch of the newest start, written first
 
@@ -110,31 +102,6 @@ def start_epoch(run: Path, state: dict | None, hint: str = "") -> tuple[str, int
     epoch = max(previous) + 1 if previous else 0
     atomic_write(path, json.dumps({"run_id": run_id, "epoch": epoch}).encode())
     return run_id, epoch
-
-
-def _weights_payload(policy) -> bytes:
-    from safetensors.torch import save
-
-    return save(publishable(policy))  # with LoRA: the adapter tensors only
-
-
-def read_iteration(run_dir: str | Path, from_metrics: bool = False) -> int:
-    """Iterations a run has finished: its checkpoint state's (0 without one).
-
-    With ``from_metrics`` the last row of ``metrics.jsonl`` instead (ahead of the checkpoint
-    between saves; for progress lines).
-    """
-    run = Path(run_dir)
-    if from_metrics:
-        from rl_service.app.status import read_metrics
-
-        try:
-            rows = read_metrics(run)
-        except (FileNotFoundError, ValueError):  # not written yet, or a line half-written
-            return 0
-        return int(rows[-1]["iteration"]) if rows else 0
-    state = run / STATE_FILE
-    return int(json.loads(state.read_text())["iteration"]) if state.is_file() else 0
 
 
 def _entry_key(entry) -> str:
@@ -183,129 +150,6 @@ def _report_dropped(disp: Dispatcher, it: int, quarantined: list[str]) -> list[s
             flush=True,
         )
     return out
-
-
-class _Fleet:
-    """The learner's side of the fleet: membership, job dispatch and the results coming back.
-
-    Callbacks only check and enqueue; :meth:`collect` runs one batch of jobs to completion
-    (or until ``stop``) through a fresh :class:`Dispatcher`, sending each job to the
-    announced worker that owns its scene, and republishing the weights (``republish``) to
-    announced servers that serve others.
-    """
-
-    def __init__(
-        self,
-        session,
-        keys: Keys,
-        cfg: NavrlConfig,
-        stop: threading.Event,
-        auth: FleetAuth | None,
-        current=lambda: ("", 0, 0),
-        republish=lambda: None,
-    ) -> None:
-        self.session, self.keys, self.cfg, self.stop, self.auth = session, keys, cfg, stop, auth
-        self.current, self.republish = current, republish
-        self.results: queue.Queue = queue.Queue()  # (message class, opened) from the fleet
-        timeout = cfg.transport.member_timeout_s
-
-        def log(line: str) -> None:
-            print(f"navrl learner: {line}", file=sys.stderr, flush=True)
-
-        self.workers = Membership(keys, ROLE_SIM_WORKER, timeout, log=log)
-        self.servers = Membership(keys, ROLE_INFER, timeout, log=log)
-        self.vocab = Vocabulary.from_config(cfg.tokens)
-        self.image_hw = (cfg.sim.image_height, cfg.sim.image_width)
-        self.max_steps = cfg.sim.max_steps
-        self.refused = 0  # opened results / failures that named another sender
-        self._published = time.monotonic()
-        self.workers.attach(session, auth)
-        self.servers.attach(session, auth)
-        for topic, cls in ((keys.results(), RolloutResult), (keys.failures(), JobFailure)):
-            subscribe(session, topic, auth, lambda o, cls=cls: self.results.put((cls, o)))
-
-    def settle(self, grace_s: float) -> None:
-        """Wait (at most ``grace_s``) until workers are members and every token announced.
-
-        Called once at start, so the first jobs are routed over all the workers already
-        up, not all sent to the first one whose announcement happened to arrive; a token
-        that never announces (a fake), or no worker at all, costs this wait once.
-        """
-        deadline = time.monotonic() + grace_s
-        while time.monotonic() < deadline and not self.stop.is_set():
-            if self.workers.members() and not self.workers.unannounced:
-                return
-            time.sleep(0.05)
-
-    def published(self) -> None:
-        """The weights went out now (the republish timer starts over)."""
-        self._published = time.monotonic()
-
-    def _check_servers(self) -> None:
-        """Republish when an announced server serves another (run, epoch, version)."""
-        if time.monotonic() - self._published < self.cfg.learner.republish_every_s:
-            return
-        want = self.current()
-        for sid in self.servers.members():
-            ann = self.servers.announcement(sid)
-            if ann is not None and (ann.run_id, ann.epoch, ann.policy_version) != want:
-                self.republish()
-                self.published()
-                return
-
-    def collect(self, jobs: list, it: int) -> tuple[list[RolloutResult], Dispatcher]:
-        """Run ``jobs`` of iteration ``it``; returns the results of complete groups only."""
-        lc = self.cfg.learner
-        disp = Dispatcher(
-            lc.job_timeout_s,
-            max_attempts=lc.max_job_attempts,
-            infra_backoff_s=lc.infra_backoff_s,
-            infra_backoff_max_s=lc.infra_backoff_max_s,
-            max_infra_retries=lc.max_infra_retries,
-        )
-        run_id, epoch, _ = self.current()
-        if run_id:  # only weights of this run and epoch may act in these rollouts
-            jobs = [dataclasses.replace(j, run_id=run_id, epoch=epoch) for j in jobs]
-        pending = list(disp.submit(jobs))
-        got: list[RolloutResult] = []
-        known: dict[str, int] = {}  # member -> its generation when it joined this dispatcher
-        while disp.outstanding and not self.stop.is_set():
-            live = self.workers.generations()  # membership first: assignments go to members
-            for wid in sorted(disp.workers):  # at once: a restarted worker lost its queue
-                if live.get(wid) != known.get(wid):
-                    pending += disp.worker_lost(wid)
-                    known.pop(wid, None)
-            if set(live) - disp.workers:  # all newcomers at once: waiting jobs meet owners
-                new = sorted(set(live) - disp.workers)
-                known.update({w: live[w] for w in new})
-                pending += disp.worker_joined(*new)
-            disp.servers_up(bool(self.servers.members()))
-            self._check_servers()
-            for a in [a for a in pending if a.worker]:
-                put_message(self.session, self.keys.jobs(a.worker), a.job, self.auth)
-            pending = [a for a in pending if not a.worker]
-            try:
-                cls, opened = self.results.get(timeout=0.2)
-                msg = decode(opened.body, cls)
-                if opened.sender and opened.sender != f"{ROLE_SIM_WORKER}/{msg.worker_id}":
-                    self.refused += 1  # a key holder's bug: a message naming another worker
-                elif msg.iteration != it:
-                    pass  # a late message of an earlier iteration
-                elif isinstance(msg, JobFailure):
-                    pending += disp.on_failure(msg)
-                elif (job := disp.job(msg.job_id)) is not None and (
-                    why := check_result(msg, job, self.vocab, self.image_hw, self.max_steps)
-                ):
-                    print(f"navrl learner: {msg.job_id}: {why}", file=sys.stderr, flush=True)
-                    pending += disp.on_invalid(msg, why)
-                elif disp.on_result(msg):
-                    got.append(msg)
-            except queue.Empty:
-                pass
-            except MessageError:
-                pass  # a malformed message is dropped; its job times out and runs again
-            pending += disp.check_timeouts()
-        return [r for r in got if r.job_id not in disp.dropped], disp  # no partial groups
 
 
 @dataclass
@@ -475,13 +319,11 @@ def main(
             iteration=f"{start_it}/{total}", policy_version=version, run_dir=run,
         )  # fmt: skip
 
-        def publish_weights() -> None:
-            payload = _weights_payload(policy)
-            for chunk in split_weights(payload, version, key, run_id=run_id, epoch=epoch):
-                put_message(session, keys.weights(), chunk, auth)
+        def publish() -> None:  # the current version (read at call time)
+            publish_weights(session, keys, auth, policy, version, key, run_id, epoch)
 
-        fleet = _Fleet(session, keys, cfg, stop, auth, served, publish_weights)
-        publish_weights()  # every start: the servers follow this run and epoch from now on
+        fleet = Fleet(session, keys, cfg, stop, auth, served, publish)
+        publish()  # every start: the servers follow this run and epoch from now on
         fleet.published()
         fleet.settle(2 * cfg.transport.announce_every_s + 0.5)
         it = start_it
@@ -512,7 +354,7 @@ def main(
             elif train:
                 version += 1
                 policy.policy_version = version
-                publish_weights()
+                publish()
                 fleet.published()
                 announcer.poke()
             it += 1
@@ -564,26 +406,7 @@ def main(
                         "saved": time.time(),
                     },
                 )
-            put_message(
-                session,
-                keys.status(ROLE_LEARNER, args.learner_id),
-                StatusRecord(
-                    role=ROLE_LEARNER,
-                    process_id=args.learner_id,
-                    seq=it,
-                    time=time.time(),
-                    metrics={
-                        **{k: v for k, v in record.items() if isinstance(v, int | float)},
-                        "run_id": run_id,
-                        "workers": len(fleet.workers.members()),
-                        "unannounced_workers": fleet.workers.unannounced,
-                        "infer_servers": len(fleet.servers.members()),
-                        "refused_results": fleet.refused,
-                        **(auth.stats.metrics() if auth is not None else {}),
-                    },
-                ),
-                auth,
-            )
+            publish_status(fleet, args.learner_id, it, record, run_id)
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):  # shutting down already: a late
                 signal.signal(sig, signal.SIG_IGN)  # stop request must not kill the exit

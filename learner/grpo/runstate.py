@@ -12,10 +12,11 @@ Older checkpoint folders are removed after the state moved on (the newest two ar
 
 ``metrics.jsonl`` is appended after each iteration; rows past the state's iteration (an
 iteration that ran after the last checkpoint, before a kill) are cut on resume
-(:func:`trim_metrics`), so the resumed run writes each iteration once.
+(:func:`trim_metrics`), so the resumed run writes each iteration once. :func:`read_iteration`
+tells how far a run got (for a supervisor that waits on it).
 
 Offers:
-    save_checkpoint, load_state, trim_metrics, atomic_write, STATE_FILE.
+    save_checkpoint, load_state, trim_metrics, read_iteration, atomic_write, STATE_FILE.
 """
 
 from __future__ import annotations
@@ -28,7 +29,14 @@ from typing import Any
 
 import torch
 
-__all__ = ["STATE_FILE", "atomic_write", "load_state", "save_checkpoint", "trim_metrics"]
+__all__ = [
+    "STATE_FILE",
+    "atomic_write",
+    "load_state",
+    "read_iteration",
+    "save_checkpoint",
+    "trim_metrics",
+]
 
 STATE_FILE = "learner_state.json"
 KEEP = 2  # checkpoint folders kept
@@ -179,3 +187,23 @@ def trim_metrics(run: Path, iteration: int) -> int:
     if cut:
         atomic_write(path, "".join(f"{x}\n" for x in keep).encode())
     return cut
+
+
+def read_iteration(run_dir: str | Path, from_metrics: bool = False) -> int:
+    """Iterations a run has finished: its checkpoint state's (0 without one).
+
+    With ``from_metrics`` the last row of ``metrics.jsonl`` instead (ahead of the checkpoint
+    between saves; for progress lines; 0 while it is missing, empty or a line half-written).
+    """
+    run = Path(run_dir)
+    if from_metrics:
+        path = run / "metrics.jsonl"
+        if not path.is_file():  # not written yet
+            return 0
+        try:
+            rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        except ValueError:  # a line half-written
+            return 0
+        return int(rows[-1]["iteration"]) if rows else 0
+    state = run / STATE_FILE
+    return int(json.loads(state.read_text())["iteration"]) if state.is_file() else 0

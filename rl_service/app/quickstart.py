@@ -80,7 +80,7 @@ def run_quickstart(
     Without ``config_path`` the quickstart preset ``deploy/configs/quickstart.yaml`` is used.
     """
     from learner.eval.poolbuild import build_from_checkpoint
-    from learner.grpo.process import read_iteration
+    from learner.grpo.runstate import read_iteration
     from learner.grpo.trainer import noise_scale
     from learner.sft.collect import collect_parallel
     from learner.sft.dagger import run_sft

@@ -58,7 +58,7 @@ def _log(msg: str) -> None:
 
 def _train(cfg: NavrlConfig, out: Path, arm: str, checkpoint, tokenizer, pool) -> Path:
     """Run one training arm on the fleet (resumes its learner state); returns its run folder."""
-    from learner.grpo.process import read_iteration
+    from learner.grpo.runstate import read_iteration
     from rl_service.app.fleet.launch import run_learner
 
     run = out / arm

@@ -1,0 +1,206 @@
+"""The learner's fleet I/O: membership, jobs out, results in, weights and status out.
+
+:class:`Fleet` holds the learner's side of the session: the memberships of simulator
+workers and inference servers (members once their signed announcements arrive,
+:mod:`rl_service.net.membership`), the subscriptions to results and failures (callbacks only
+check and enqueue), and :meth:`Fleet.collect`, which runs one batch of jobs to completion
+through a fresh :class:`~learner.grpo.dispatcher.Dispatcher`. :func:`publish_weights` sends
+the policy as signed weight chunks of its run and epoch, :func:`publish_status` one status
+record. Every message is sealed and opened under the fleet key
+(:mod:`rl_service.net.envelope`). The iteration loop that drives them is
+:mod:`learner.grpo.process`.
+
+Offers:
+    Fleet, publish_weights, publish_status, weights_payload.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import sys
+import threading
+import time
+
+from learner.grpo.dispatcher import Dispatcher
+from learner.grpo.validate import check_result
+from rl_service.config import NavrlConfig
+from rl_service.net.envelope import FleetAuth
+from rl_service.net.keys import ROLE_INFER, ROLE_LEARNER, ROLE_SIM_WORKER, Keys
+from rl_service.net.membership import Membership
+from rl_service.net.messages import (
+    JobFailure,
+    MessageError,
+    RolloutResult,
+    StatusRecord,
+    decode,
+    split_weights,
+)
+from rl_service.net.transport import put_message, subscribe
+from rl_service.policy import publishable
+from rl_service.tokens.vocab import Vocabulary
+
+__all__ = ["Fleet", "publish_status", "publish_weights", "weights_payload"]
+
+
+def weights_payload(policy) -> bytes:
+    """The policy's publishable tensors as safetensors bytes (with LoRA: the adapters only)."""
+    from safetensors.torch import save
+
+    return save(publishable(policy))  # with LoRA: the adapter tensors only
+
+
+def publish_weights(
+    session, keys: Keys, auth, policy, version: int, key: bytes, run_id: str, epoch: int
+) -> None:
+    """Send ``policy`` as ``version`` of ``run_id``, ``epoch``: chunks signed with ``key``."""
+    payload = weights_payload(policy)
+    for chunk in split_weights(payload, version, key, run_id=run_id, epoch=epoch):
+        put_message(session, keys.weights(), chunk, auth)
+
+
+def publish_status(fleet: Fleet, learner_id: str, seq: int, record: dict, run_id: str) -> None:
+    """One status record of the learner: an iteration's numbers and the fleet's counts."""
+    put_message(
+        fleet.session,
+        fleet.keys.status(ROLE_LEARNER, learner_id),
+        StatusRecord(
+            role=ROLE_LEARNER,
+            process_id=learner_id,
+            seq=seq,
+            time=time.time(),
+            metrics={
+                **{k: v for k, v in record.items() if isinstance(v, int | float)},
+                "run_id": run_id,
+                "workers": len(fleet.workers.members()),
+                "unannounced_workers": fleet.workers.unannounced,
+                "infer_servers": len(fleet.servers.members()),
+                "refused_results": fleet.refused,
+                **(fleet.auth.stats.metrics() if fleet.auth is not None else {}),
+            },
+        ),
+        fleet.auth,
+    )
+
+
+class Fleet:
+    """The learner's side of the fleet: membership, job dispatch and the results coming back.
+
+    Callbacks only check and enqueue; :meth:`collect` runs one batch of jobs to completion
+    (or until ``stop``) through a fresh :class:`Dispatcher`, sending each job to the
+    announced worker that owns its scene, and republishing the weights (``republish``) to
+    announced servers that serve others.
+    """
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        cfg: NavrlConfig,
+        stop: threading.Event,
+        auth: FleetAuth | None,
+        current=lambda: ("", 0, 0),
+        republish=lambda: None,
+    ) -> None:
+        self.session, self.keys, self.cfg, self.stop, self.auth = session, keys, cfg, stop, auth
+        self.current, self.republish = current, republish
+        self.results: queue.Queue = queue.Queue()  # (message class, opened) from the fleet
+        timeout = cfg.transport.member_timeout_s
+
+        def log(line: str) -> None:
+            print(f"navrl learner: {line}", file=sys.stderr, flush=True)
+
+        self.workers = Membership(keys, ROLE_SIM_WORKER, timeout, log=log)
+        self.servers = Membership(keys, ROLE_INFER, timeout, log=log)
+        self.vocab = Vocabulary.from_config(cfg.tokens)
+        self.image_hw = (cfg.sim.image_height, cfg.sim.image_width)
+        self.max_steps = cfg.sim.max_steps
+        self.refused = 0  # opened results / failures that named another sender
+        self._published = time.monotonic()
+        self.workers.attach(session, auth)
+        self.servers.attach(session, auth)
+        for topic, cls in ((keys.results(), RolloutResult), (keys.failures(), JobFailure)):
+            subscribe(session, topic, auth, lambda o, cls=cls: self.results.put((cls, o)))
+
+    def settle(self, grace_s: float) -> None:
+        """Wait (at most ``grace_s``) until workers are members and every token announced.
+
+        Called once at start, so the first jobs are routed over all the workers already
+        up, not all sent to the first one whose announcement happened to arrive; a token
+        that never announces (a fake), or no worker at all, costs this wait once.
+        """
+        deadline = time.monotonic() + grace_s
+        while time.monotonic() < deadline and not self.stop.is_set():
+            if self.workers.members() and not self.workers.unannounced:
+                return
+            time.sleep(0.05)
+
+    def published(self) -> None:
+        """The weights went out now (the republish timer starts over)."""
+        self._published = time.monotonic()
+
+    def _check_servers(self) -> None:
+        """Republish when an announced server serves another (run, epoch, version)."""
+        if time.monotonic() - self._published < self.cfg.learner.republish_every_s:
+            return
+        want = self.current()
+        for sid in self.servers.members():
+            ann = self.servers.announcement(sid)
+            if ann is not None and (ann.run_id, ann.epoch, ann.policy_version) != want:
+                self.republish()
+                self.published()
+                return
+
+    def collect(self, jobs: list, it: int) -> tuple[list[RolloutResult], Dispatcher]:
+        """Run ``jobs`` of iteration ``it``; returns the results of complete groups only."""
+        lc = self.cfg.learner
+        disp = Dispatcher(
+            lc.job_timeout_s,
+            max_attempts=lc.max_job_attempts,
+            infra_backoff_s=lc.infra_backoff_s,
+            infra_backoff_max_s=lc.infra_backoff_max_s,
+            max_infra_retries=lc.max_infra_retries,
+        )
+        run_id, epoch, _ = self.current()
+        if run_id:  # only weights of this run and epoch may act in these rollouts
+            jobs = [dataclasses.replace(j, run_id=run_id, epoch=epoch) for j in jobs]
+        pending = list(disp.submit(jobs))
+        got: list[RolloutResult] = []
+        known: dict[str, int] = {}  # member -> its generation when it joined this dispatcher
+        while disp.outstanding and not self.stop.is_set():
+            live = self.workers.generations()  # membership first: assignments go to members
+            for wid in sorted(disp.workers):  # at once: a restarted worker lost its queue
+                if live.get(wid) != known.get(wid):
+                    pending += disp.worker_lost(wid)
+                    known.pop(wid, None)
+            if set(live) - disp.workers:  # all newcomers at once: waiting jobs meet owners
+                new = sorted(set(live) - disp.workers)
+                known.update({w: live[w] for w in new})
+                pending += disp.worker_joined(*new)
+            disp.servers_up(bool(self.servers.members()))
+            self._check_servers()
+            for a in [a for a in pending if a.worker]:
+                put_message(self.session, self.keys.jobs(a.worker), a.job, self.auth)
+            pending = [a for a in pending if not a.worker]
+            try:
+                cls, opened = self.results.get(timeout=0.2)
+                msg = decode(opened.body, cls)
+                if opened.sender and opened.sender != f"{ROLE_SIM_WORKER}/{msg.worker_id}":
+                    self.refused += 1  # a key holder's bug: a message naming another worker
+                elif msg.iteration != it:
+                    pass  # a late message of an earlier iteration
+                elif isinstance(msg, JobFailure):
+                    pending += disp.on_failure(msg)
+                elif (job := disp.job(msg.job_id)) is not None and (
+                    why := check_result(msg, job, self.vocab, self.image_hw, self.max_steps)
+                ):
+                    print(f"navrl learner: {msg.job_id}: {why}", file=sys.stderr, flush=True)
+                    pending += disp.on_invalid(msg, why)
+                elif disp.on_result(msg):
+                    got.append(msg)
+            except queue.Empty:
+                pass
+            except MessageError:
+                pass  # a malformed message is dropped; its job times out and runs again
+            pending += disp.check_timeouts()
+        return [r for r in got if r.job_id not in disp.dropped], disp  # no partial groups
