@@ -1,1 +1,9 @@
-"""Evaluation: the policy agent, evaluation tables per task family, and pool building."""
+"""Evaluation.
+
+- :mod:`~learner.eval.agent`: a policy acting in an env (evaluation, DAgger's actor);
+- :mod:`~learner.eval.evaluate`: evaluation runs, per task family, in-process or one process
+  per family;
+- :mod:`~learner.eval.tables`: the records as the paper's tables, one per family of
+  :mod:`rl_service.families` (a generic one for a family without its own);
+- :mod:`~learner.eval.poolbuild`: building the difficulty-binned pool from a checkpoint.
+"""

@@ -1,5 +1,14 @@
-"""The online GRPO role.
+"""The online GRPO role: the ``navrl learner`` process.
 
-The online GRPO role: the learner process, fleet I/O, dispatcher, loss, trainer, episode pool,
-run state, result validation and trackers.
+- :mod:`~learner.grpo.process`: the iteration loop (draw, roll out, update, publish,
+  checkpoint) and its resume;
+- :mod:`~learner.grpo.fleet`: fleet I/O (memberships, subscriptions, result intake,
+  publishing weights and status);
+- :mod:`~learner.grpo.dispatcher`: jobs to workers by scene hash, re-dispatch, quarantine;
+- :mod:`~learner.grpo.loss` and :mod:`~learner.grpo.trainer`: the clipped surrogate with KL
+  and the update;
+- :mod:`~learner.grpo.pool`: the difficulty-binned episode pool and its sampler;
+- :mod:`~learner.grpo.runstate`: the run folder (checkpoints, state, metrics);
+- :mod:`~learner.grpo.validate`: checks of rollout results;
+- :mod:`~learner.grpo.trackers`: TensorBoard and other metric sinks.
 """
