@@ -113,7 +113,8 @@ def _cmd_stop_prior(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from learner.entrypoints import eval_agent, eval_title
-    from learner.eval.evaluate import evaluate, run_families, write_report
+    from learner.eval.evaluate import run_families
+    from learner.eval.tables import evaluate, write_report
 
     cfg = load_config(args.config, args.overrides)
     tasks = args.tasks.split(",")
