@@ -213,11 +213,6 @@ def test_the_cli_takes_each_family_for_tasks(name, tmp_path):
         assert parser.parse_args([*argv, "--tasks", name]).tasks == name
 
 
-@pytest.mark.xfail(
-    reason="rl_service.app.cli.checks.TASKS is a tuple of its own until the CLI slice makes "
-    "--tasks read rl_service.families.family_names() (issue 25, phase B)",
-    strict=False,
-)
 def test_the_cli_tasks_choices_follow_the_registry(monkeypatch, tmp_path):
     from rl_service.app.cli.main import build_parser
 
@@ -269,11 +264,6 @@ def test_no_consumer_writes_the_family_list_out():
     assert [hit for f in files for hit in _written_out_lists(f)] == []
 
 
-@pytest.mark.xfail(
-    reason="rl_service/app/cli/main.py still lists the families for --task and oracle-eval "
-    "until the CLI slice makes them read rl_service.families (issue 25, phase B)",
-    strict=False,
-)
 def test_the_cli_writes_no_family_list_out():
     files = sorted((ROOT / "rl_service/app/cli").rglob("*.py"))
     assert [hit for f in files for hit in _written_out_lists(f)] == []

@@ -99,7 +99,7 @@ def test_the_parser_sees_the_imports_it_should():
     assert "learner.grpo.pool" in GRAPH["learner.eval.poolbuild"]  # from ... import at the top
     assert "learner.eval.agent" in GRAPH["learner.sft.collect"]  # inside a function
     assert "rl_service.families" in GRAPH["learner.eval.tables"]
-    assert any(_within(m, "learner") for m in GRAPH["rl_service.app.cli.main"])
+    assert any(_within(m, "learner") for m in GRAPH["rl_service.app.cli.offline"])
 
 
 def test_only_the_app_imports_more_than_one_role_package():

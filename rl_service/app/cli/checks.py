@@ -103,11 +103,12 @@ def endpoint_arg(value: str) -> str:
 
 def task_list(value: str) -> str:
     """A comma-separated subset of the task families (kept as the string the commands split)."""
+    known = family_names()  # read when parsing: the registry is the one list
     tasks = [t.strip() for t in value.split(",") if t.strip()]
-    bad = [t for t in tasks if t not in TASKS]
+    bad = [t for t in tasks if t not in known]
     if not tasks or bad:
         raise argparse.ArgumentTypeError(
-            f"expected task families from {', '.join(TASKS)} (comma-separated), got {value!r}"
+            f"expected task families from {', '.join(known)} (comma-separated), got {value!r}"
         )
     return ",".join(tasks)
 
