@@ -438,3 +438,26 @@ fleet:  # Processes to launch.
   # `navrl up` waits at most this long for every program to write its start line (or go
   # FATAL); one that has not by then fails the up, which stops the fleet.
   ready_timeout_s: 180.0  # s
+  # What `navrl up` starts the programs under: supervisord on this host, or ray (actors on a
+  # Ray cluster, placed by fleet.ray; extra [ray]).
+  launcher: supervisord  # unitless
+  ray:  # Ray placement (fleet.launcher: ray).
+    # Ray cluster to join: '' = $RAY_ADDRESS, else the cluster running on this host (`ray
+    # start --head` first; navrl never starts one, as a cluster started by `navrl up` would
+    # end with it).
+    address: ''  # unitless
+    # Ray namespace of the run's supervisor actor (navrl-fleet-<run id>).
+    namespace: navrl  # unitless
+    # Resources of the router's actor; [] = the role's default (1 CPU).
+    router: []  # unitless
+    # Resources of each inference server's actor; [] = the role's default (1 CPU, and 1 GPU
+    # when policy.hf.device is cuda).
+    infer: []  # unitless
+    # Resources of each simulator worker's actor; [] = the role's default (1 CPU).
+    workers: []  # unitless
+    # Resources of the learner's actor; [] = the role's default (1 CPU, and 1 GPU when
+    # policy.hf.device is cuda).
+    learner: []  # unitless
+    # `navrl down` waits this long for a program to exit after SIGINT, then kills it
+    # (SIGKILL).
+    stop_timeout_s: 30.0  # s

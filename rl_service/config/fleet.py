@@ -17,7 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from rl_service.config.schema import OPTIONAL_PATH, ConfigError, Section, param, require
+from rl_service.config.fleet_ray import RayConfig
+from rl_service.config.schema import OPTIONAL_PATH, ConfigError, Section, param, require, section
 
 __all__ = ["ROLES", "STARTSECS", "FleetConfig", "TransportConfig"]
 
@@ -170,6 +171,11 @@ class FleetConfig(Section):
         "line (or go FATAL); one that has not by then fails the up, which stops the fleet.",
         gt=0,
     )  # fmt: skip
+    launcher: Literal["supervisord", "ray"] = param(  # unitless
+        "supervisord", "unitless", "What `navrl up` starts the programs under: supervisord on "
+        "this host, or ray (actors on a Ray cluster, placed by fleet.ray; extra [ray]).",
+    )  # fmt: skip
+    ray: RayConfig = section(RayConfig, "Ray placement (fleet.launcher: ray).")
 
     def _check(self) -> None:
         if not self.roles:
