@@ -162,7 +162,8 @@ class Supervision:
             up_for = now - rec.started_at
             if not exited:
                 if rec.state == "STARTING" and up_for >= self._startsecs(p):
-                    rec.state, rec.failed_starts, rec.said = "RUNNING", 0, f"up {up_for:.0f} s"
+                    rec.state, rec.failed_starts = "RUNNING", 0
+                    rec.said = f"running (outlasted startsecs {self._startsecs(p):g} s)"
                 continue
             self.handles.pop(p.name)
             rec.exit_status, rec.pid = status, None
