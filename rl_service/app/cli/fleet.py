@@ -55,9 +55,11 @@ def _cmd_learner(args: argparse.Namespace) -> int:
 
 def _cmd_up(args: argparse.Namespace) -> int:
     from rl_service.app.fleet.keys import RUN_ID_FILE, log_dir
-    from rl_service.app.fleet.launch import RESOLVED, up
+    from rl_service.app.fleet.launch import RESOLVED
+    from rl_service.app.fleet.launchers import up
 
-    cfg = load_config(args.config_file, args.overrides)
+    launcher = [f"fleet.launcher={args.launcher}"] if args.launcher else []
+    cfg = load_config(args.config_file, [*args.overrides, *launcher])
     path = up(cfg, args.config_file, args.iterations)
     run = path.parent
     run_id = (run / RUN_ID_FILE).read_text().strip()
@@ -70,7 +72,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
 
 
 def _cmd_down(args: argparse.Namespace) -> int:
-    from rl_service.app.fleet.supervisord import down
+    from rl_service.app.fleet.launchers import down
 
     run = args.run
     if run.is_file():  # the config given to up: its fleet.run_dir
@@ -82,7 +84,7 @@ def _cmd_down(args: argparse.Namespace) -> int:
 
 def _cmd_status(args: argparse.Namespace) -> int:
     from rl_service.app.fleet.keys import fleet_transport
-    from rl_service.app.fleet.supervisord import fleet_report
+    from rl_service.app.fleet.launchers import fleet_report
     from rl_service.app.status import follow
 
     cfg = load_config(args.config, args.overrides)

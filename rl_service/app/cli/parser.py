@@ -405,6 +405,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override one setting, e.g. --set learner.iterations=3 (repeatable)",
     )
+    p.add_argument(
+        "--launcher",
+        choices=("supervisord", "ray"),
+        default=None,
+        help="start the programs under supervisord or as actors on a Ray cluster (default "
+        "fleet.launcher; ray needs the [ray] extra)",
+    )
     p.set_defaults(func=fleet._cmd_up)
 
     p = sub.add_parser("down", help="stop the fleet of a run folder")
