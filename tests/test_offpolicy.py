@@ -342,13 +342,15 @@ def test_two_ranks_compute_their_own_proximal_policy(tmp_path: Path):
 def main(argv: list[str]) -> int:
     """The rank program: :func:`_rank_run` on ``--nproc`` ranks (over gloo)."""
     from learner.distributed import launch
+    from rl_service.runtime.child import FunctionSpec
 
     p = argparse.ArgumentParser(prog="python -m tests.test_offpolicy")
     p.add_argument("out", type=Path)
     p.add_argument("--nproc", type=int, default=2)
     args = p.parse_args(argv)
     dcfg = dataclasses.replace(_cfg().learner.distributed, timeout_s=60, wait_timeout_s=120)
-    with launch(args.nproc, argv, dcfg, "test", module="tests.test_offpolicy") as ranks:
+    spec = FunctionSpec("tests.test_offpolicy.main", {"argv": list(argv)})  # ranks 1..N-1 run it
+    with launch(args.nproc, spec, dcfg, "test") as ranks:
         _rank_run(ranks, args.out)
     return 0
 
