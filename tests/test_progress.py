@@ -18,6 +18,7 @@ from rl_service.runtime.parallel import WorkerFailed, run_per_task
 from rl_service.runtime.progress import (
     FamilyProgress,
     ProgressBoard,
+    StatusLine,
     eta_s,
 )
 
@@ -188,3 +189,25 @@ def test_sft_eta_is_whichever_limit_ends_first():
     assert sft_progress_line(100, 200, 60.0, 1500.0) == (
         "sft step 100/200, 1m00s (time budget 25m00s), ETA 1m00s (max_steps ends it)"
     )
+
+
+def test_status_line_prints_plain_lines_every_few_seconds_off_a_terminal():
+    """Off a terminal: the first update, then one every 10 s, then the held-back last one."""
+    out, now = io.StringIO(), [0.0]
+    line = StatusLine(out, every_s=10.0, clock=lambda: now[0])
+    assert not line.live  # a StringIO is no terminal
+    for t, text in [(0, "a"), (4, "b"), (10, "c"), (15, "d"), (18, "e")]:
+        now[0] = t
+        line.update(text)
+    line.close()
+    assert out.getvalue() == "a\nc\ne\n"  # b and d were superseded before their turn
+    assert "\r" not in out.getvalue()
+
+
+def test_status_line_rewrites_in_place_on_a_terminal():
+    out = io.StringIO()
+    line = StatusLine(out, live=True)
+    line.update("step 1, loss 18.80")
+    line.update("step 11")  # shorter: padded over the longer line
+    line.close()
+    assert out.getvalue() == "\rstep 1, loss 18.80\rstep 11           \n"

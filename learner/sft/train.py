@@ -24,7 +24,6 @@ Offers:
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -36,6 +35,7 @@ from learner.distributed import Ranks
 from rl_service.config import NavrlConfig
 from rl_service.policy import EpisodeInput, TorchPolicy, is_hf, save_any, trainable_parameters
 from rl_service.policy.store import new_policy
+from rl_service.runtime.progress import StatusLine
 from rl_service.tokens.rvq import RVQTokenizer
 from rl_service.tokens.vocab import Decision, Vocabulary
 
@@ -296,7 +296,8 @@ def train_sft(
     opt = torch.optim.AdamW(params, lr=base_lr, weight_decay=0.01)
     start = time.perf_counter()
     budget = 60.0 * (s.time_budget_min if budget_min is None else budget_min)
-    loss_ema, step, shown = float("nan"), 0, 0
+    loss_ema, step = float("nan"), 0
+    status = StatusLine() if progress else None  # in place on a terminal, plain lines elsewhere
     ranks.check_same(params)  # every rank starts from the same weights
     for step in range(s.max_steps):
         if ranks.clock(time.perf_counter() - start) > budget:
@@ -321,12 +322,11 @@ def train_sft(
         ranks.check_same(params)
         value = float(ranks.sum([loss.item()])[0])  # the batch mean
         loss_ema = value if math.isnan(loss_ema) else 0.98 * loss_ema + 0.02 * value
-        if progress and (step % 10 == 0):
+        if status is not None and (step % 10 == 0):
             line = sft_progress_line(step + 1, s.max_steps, time.perf_counter() - start, budget)
-            shown = max(shown, len(line := f"{line}, loss {loss_ema:.3f}"))
-            print(f"\r{line.ljust(shown)}", end="", file=sys.stderr, flush=True)
-    if progress:
-        print(file=sys.stderr)
+            status.update(f"{line}, loss {loss_ema:.3f}")
+    if status is not None:
+        status.close()
     model.eval()
     policy.policy_version = 0
     prior = stop_prior(ds, codes[:, 0], weights, s)

@@ -9,6 +9,10 @@ rate, ETA): on a terminal a block of lines redrawn in place; otherwise (a log fi
 under supervisord) plain lines every few seconds, for the families whose progress changed.
 A child that sends no report shows the last line it wrote to stderr instead.
 
+A single in-process loop (SFT's optimiser steps) shows its progress with a
+:class:`StatusLine`: one line rewritten in place on a terminal, and elsewhere one plain line
+per update (at most every few seconds), never a run of carriage returns in a log.
+
 Call sequence, child side (a no-op where no parent listens)::
 
     for i in range(n):
@@ -17,7 +21,7 @@ Call sequence, child side (a no-op where no parent listens)::
 
 Offers:
     report_progress, PROGRESS_FD_ENV (child side); ProgressBoard, FamilyProgress, eta_s,
-    format_duration, STATUS_EVERY_S (parent side).
+    format_duration, STATUS_EVERY_S (parent side); StatusLine, is_terminal (one loop's line).
 """
 
 from __future__ import annotations
@@ -37,8 +41,10 @@ __all__ = [
     "STATUS_EVERY_S",
     "FamilyProgress",
     "ProgressBoard",
+    "StatusLine",
     "eta_s",
     "format_duration",
+    "is_terminal",
     "report_progress",
 ]
 
@@ -228,9 +234,7 @@ class ProgressBoard:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.stream = sys.stderr if stream is None else stream
-        if live is None:
-            isatty = getattr(self.stream, "isatty", None)
-            live = bool(isatty and isatty()) and os.environ.get("TERM") != "dumb"
+        live = is_terminal(self.stream) if live is None else live
         self.live, self.what, self.every, self.clock = live, what, status_every_s, clock
         self.families = {t: FamilyProgress(t) for t in tasks}
         self._drawn = 0  # lines of the live block on screen
@@ -317,6 +321,67 @@ class ProgressBoard:
 
     def _print(self, line: str) -> None:
         print(line, file=self.stream, flush=True)
+
+
+def is_terminal(stream: TextIO) -> bool:
+    """Whether ``stream`` is a terminal that takes cursor moves (a tty, ``$TERM`` not dumb)."""
+    isatty = getattr(stream, "isatty", None)
+    return bool(isatty and isatty()) and os.environ.get("TERM") != "dumb"
+
+
+class StatusLine:
+    """The progress line of one loop: rewritten in place on a terminal, plain lines elsewhere.
+
+    Call sequence: ``update(text)`` as often as the loop likes, ``close()`` at the end. On a
+    terminal each update redraws the line (a carriage return, then the text padded over a
+    longer previous one) and ``close()`` ends it with a newline. Elsewhere (a pipe, a log
+    file) an update prints its text as one line when ``every_s`` seconds have passed since
+    the last line printed (the first update always prints), and ``close()`` prints the last
+    text if it was held back: a log gets a line every few seconds and the final state.
+
+    Args:
+        stream: Where the line goes (default: ``sys.stderr`` at construction).
+        live: Rewrite in place; default: :func:`is_terminal` of ``stream``.
+        every_s: Plain mode: seconds between printed lines.
+        clock: ``time.monotonic``; a test passes its own.
+    """
+
+    def __init__(
+        self,
+        stream: TextIO | None = None,
+        live: bool | None = None,
+        every_s: float = STATUS_EVERY_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.stream = sys.stderr if stream is None else stream
+        self.live = is_terminal(self.stream) if live is None else live
+        self.every, self.clock = every_s, clock
+        self._width = 0  # live: the longest line drawn, padded over
+        self._last_print = -math.inf
+        self._pending: str | None = None  # plain: the newest text not printed yet
+
+    def update(self, text: str) -> None:
+        """Show ``text`` as the loop's current state."""
+        if self.live:
+            self._width = max(self._width, len(text))
+            self.stream.write(f"\r{text.ljust(self._width)}")
+            self.stream.flush()
+            return
+        now = self.clock()
+        if now - self._last_print >= self.every:
+            self._last_print, self._pending = now, None
+            print(text, file=self.stream, flush=True)
+        else:
+            self._pending = text
+
+    def close(self) -> None:
+        """End the line (live) or print the last update if it was held back (plain)."""
+        if self.live:
+            if self._width:
+                print(file=self.stream, flush=True)
+        elif self._pending is not None:
+            print(self._pending, file=self.stream, flush=True)
+        self._width, self._pending = 0, None
 
 
 def _columns(stream) -> int:
