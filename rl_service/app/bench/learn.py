@@ -32,8 +32,14 @@ error), the first iteration at which the running mean of :data:`FINAL_WINDOW` it
 reached the target, the wall times and the exit statuses; and the chance level, the
 difference of the arms' final success with its standard error, and the config used.
 
+The small run (:func:`run_small`, :data:`SMALL_SETTINGS`): what ``navrl quickstart`` shows
+in its last stage, both arms side by side for :data:`SMALL_ITERATIONS` iterations at a
+higher learning rate with one simulator worker each (the settings of
+``tests/test_bench_learn.py``).
+
 Offers:
-    run, BENCH_SETTINGS, FINAL_WINDOW, TARGET_SR, PLACEBO_BAND.
+    run, run_small, BENCH_SETTINGS, SMALL_SETTINGS, SMALL_ITERATIONS, FINAL_WINDOW, TARGET_SR,
+    PLACEBO_BAND.
 """
 
 from __future__ import annotations
@@ -55,7 +61,16 @@ import numpy as np
 
 from rl_service.config import NavrlConfig, dump_config, load_config
 
-__all__ = ["BENCH_SETTINGS", "FINAL_WINDOW", "PLACEBO_BAND", "TARGET_SR", "run"]
+__all__ = [
+    "BENCH_SETTINGS",
+    "FINAL_WINDOW",
+    "PLACEBO_BAND",
+    "SMALL_ITERATIONS",
+    "SMALL_SETTINGS",
+    "TARGET_SR",
+    "run",
+    "run_small",
+]
 
 BENCH_SETTINGS = (
     "sim.simulator=probe",
@@ -75,6 +90,13 @@ BENCH_SETTINGS = (
     "fleet.num_infer_servers=1",
 )
 """The bench's defaults, applied over ``--config`` and under ``--set``."""
+
+SMALL_SETTINGS = ("learner.grpo.lr=1.0e-2", "fleet.num_sim_workers=1")
+"""The small run's settings over :data:`BENCH_SETTINGS`: lr 1e-2 leaves chance sooner than
+3e-3 (and swings later, past the small run's end); one worker per arm, the arms side by side."""
+
+SMALL_ITERATIONS = 16
+"""Iterations of the small run: see :func:`run_small` for the measurement behind it."""
 
 FINAL_WINDOW = 5  # iterations averaged for the final success and the target check
 TARGET_SR = 0.9  # success the GRPO arm should reach
@@ -451,3 +473,34 @@ def run(
     p = b["final_sr"]
     report["placebo_within_band"] = p is not None and bool(abs(p - CHANCE) <= PLACEBO_BAND)
     return report
+
+
+def run_small(
+    root: str | Path,
+    iterations: int = SMALL_ITERATIONS,
+    seed: int = 0,
+    progress: bool = True,
+    budget_s: float = 300.0,
+) -> dict[str, Any]:
+    """The small GRPO-vs-placebo run: both arms side by side; returns :func:`run`'s report.
+
+    Why 16 iterations (:data:`SMALL_ITERATIONS`): three runs of 20 (seeds 0, 1, 2, this
+    function's settings, the shared 2-core machine under load) left chance after 5, 7 and
+    10 iterations. The final success (mean of the last 5 iterations) of GRPO minus the
+    placebo's, after 10 / 12 / 14 / 16 iterations: seed 0 +0.46 / +0.64 / +0.78 / +0.76,
+    seed 1 +0.23 / +0.45 / +0.55 / +0.67, seed 2 +0.08 / +0.16 / +0.28 / +0.48 (a standard
+    error of about 0.03). At 16 every seed clears the quickstart's margin of 0.2 by more
+    than twice it; at 12 the slowest seed did not clear it. Each arm's learner took 3-5 s
+    an iteration there (the arms side by side); a run of 20 took 88-124 s in all.
+
+    Args:
+        root: Folder of the assets and the two arms' run folders.
+        iterations: Iterations of each arm.
+        seed: As :func:`run`'s.
+        progress: One line per iteration and arm on stderr.
+        budget_s: Wall-clock budget of each arm's learner (s).
+    """
+    settings = [*SMALL_SETTINGS, f"learner.iterations={iterations}"]
+    return run(
+        None, settings, root=root, budget_s=budget_s, seed=seed, progress=progress, parallel=True
+    )
