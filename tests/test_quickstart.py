@@ -1,4 +1,11 @@
-"""``navrl quickstart`` end to end on the tiny preset: every stage, the fleet, the report."""
+"""``navrl quickstart`` end to end on the tiny preset: every stage, the fleet, the probe, the table.
+
+The probe runs 3 iterations per arm here (the default, 12, is what separates GRPO from the
+placebo; ``tests/test_bench_learn.py`` checks the separation): this test checks that the
+stages run, the table reads, and that the output a user sees (stderr, not a terminal) has
+no warnings and no carriage-return runs. A second run finds every output in place, keeps
+it, and prints the JSON (``--json``).
+"""
 
 from __future__ import annotations
 
@@ -9,20 +16,58 @@ import sys
 
 from rl_service.net.transport import free_port
 
+STAGES = ["collect", "tokenizer", "sft", "pool", "eval sft", "grpo", "eval rl", "probe"]
 
-def test_tiny_quickstart_runs_every_stage_and_reports(tmp_path):
-    run = tmp_path / "qs"
+
+def _quickstart(run, *extra: str) -> subprocess.CompletedProcess:
     argv = [sys.executable, "-m", "rl_service.app.cli", "quickstart", "--eval-episodes", "1"]
     argv += ["--config", "deploy/configs/quickstart_tiny.yaml", "--set", f"fleet.run_dir={run}"]
-    argv += ["--set", f"fleet.router=tcp/127.0.0.1:{free_port()}"]
+    argv += ["--set", f"fleet.router=tcp/127.0.0.1:{free_port()}", "--probe-iterations", "3"]
     env = {k: v for k, v in os.environ.items() if k != "NAVRL_FLEET_KEY"}
-    done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=240)
+    return subprocess.run([*argv, *extra], env=env, capture_output=True, text=True, timeout=420)
+
+
+def test_tiny_quickstart_runs_every_stage_and_ends_in_a_table(tmp_path):
+    run = tmp_path / "qs"
+    done = _quickstart(run)
     assert done.returncode == 0, done.stderr[-3000:]
-    summary = json.loads(done.stdout)
-    assert summary == json.loads((run / "quickstart.json").read_text())
+    # what reaches the user: no warning, and one line per progress update (no '\r' runs)
+    assert "Warning" not in done.stderr and "warning" not in done.stderr, done.stderr[-3000:]
+    assert "\r" not in done.stderr and "\r" not in done.stdout
+    sft_lines = [x for x in done.stderr.splitlines() if x.startswith("sft ")]
+    assert sft_lines and all(x.count("of the time budget") == 1 for x in sft_lines), sft_lines
+
+    lines = done.stdout.splitlines()
+    assert lines[0].startswith(f"navrl quickstart: {run} (")
+    header = next(
+        i for i, x in enumerate(lines) if x.split() == ["stage", "time", "produced", "files"]
+    )
+    rows = lines[header + 1 : header + 1 + len(STAGES)]
+    for stage, row in zip(STAGES, rows, strict=True):
+        assert row.startswith(stage + " "), (stage, row)
+        assert row.split()[len(stage.split())] != "kept", row  # each stage ran this time
+    assert str(run / "sft.safetensors") in rows[2] and str(run / "probe") in rows[7]
+    assert "SR vln " in rows[4] and "1 iterations of 2 x 2 rollouts" in rows[5]
+    probe_at = lines.index("probe success (chance 0.125)")
+    assert lines[probe_at + 1].split() == ["arm", "before", "after"]
+    for arm, line in zip(("GRPO", "placebo"), lines[probe_at + 2 : probe_at + 4], strict=True):
+        words = line.split()
+        assert words[0] == arm and 0 <= float(words[1]) <= 1 and 0 <= float(words[2]) <= 1
+    verdict = lines[probe_at + 4].strip()
+    assert verdict.startswith(("RL works: ", "not separated: ")), verdict
+    assert f"learning curve: {run / 'probe.png'} " in done.stdout
+    assert f"json: {run / 'quickstart.json'} " in done.stdout
+
+    summary = json.loads((run / "quickstart.json").read_text())
+    assert [s["stage"] for s in summary["stages"]] == STAGES
+    assert all(s["seconds"] > 0 for s in summary["stages"])
     for key in ("before_sr", "after_sr"):
         assert set(summary[key]) == {"vln", "objectnav", "tracking"}
         assert all(0.0 <= v <= 1.0 for v in summary[key].values())
+    probe = summary["probe"]
+    assert probe["iterations"] == 3 and set(probe["arms"]) == {"grpo", "placebo"}
+    for arm in probe["arms"].values():
+        assert len(arm["sr"]) == 3 and arm["clean_shutdown"]
     for stage in (
         "data/rvq.safetensors",
         "sft.safetensors",
@@ -32,6 +77,8 @@ def test_tiny_quickstart_runs_every_stage_and_reports(tmp_path):
         "policy_latest.safetensors",
         "reward.png",
         "grad_snr.png",
+        "probe.png",
+        "probe/report.json",
     ):
         assert (run / stage).is_file(), stage  # fmt: skip
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
@@ -48,3 +95,12 @@ def test_tiny_quickstart_runs_every_stage_and_reports(tmp_path):
     pid = int((run / "supervisord.pid").read_text()) if (run / "supervisord.pid").exists() else 0
     if pid:
         assert not os.path.exists(f"/proc/{pid}"), "supervisord still running"
+
+    again = _quickstart(run, "--json")  # everything in place: kept, and the JSON on stdout
+    assert again.returncode == 0, again.stderr[-3000:]
+    second = json.loads(again.stdout)
+    assert second == json.loads((run / "quickstart.json").read_text())
+    assert [s["stage"] for s in second["stages"]] == STAGES
+    kept = [s["stage"] for s in second["stages"] if s["seconds"] is None]
+    assert kept == STAGES, second["stages"]
+    assert second["probe"] == summary["probe"] and second["after_sr"] == summary["after_sr"]

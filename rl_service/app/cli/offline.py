@@ -221,7 +221,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_quickstart(args: argparse.Namespace) -> int:
-    from rl_service.app.quickstart import run_quickstart
+    from rl_service.app.quickstart import format_table, run_quickstart
 
-    print(json.dumps(run_quickstart(args.config, args.overrides, args.eval_episodes), indent=2))
+    summary = run_quickstart(args.config, args.overrides, args.eval_episodes, args.probe_iterations)
+    print(json.dumps(summary, indent=2) if args.json else format_table(summary))
     return 0

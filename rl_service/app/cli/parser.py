@@ -66,6 +66,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=30,
         help="evaluation episodes per task family, before and after GRPO",
     )
+    p.add_argument(
+        "--probe-iterations",
+        type=int,
+        default=None,
+        help="iterations of each arm of the closing GRPO-vs-placebo probe (default: 16; 0: no "
+        "probe)",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the summary as JSON instead of the table (it is always in "
+        "<run_dir>/quickstart.json)",
+    )
     _add_config_args(p)
     p.set_defaults(func=offline._cmd_quickstart)
 
