@@ -3,8 +3,8 @@
 # and runs the tests (what CI runs: .ci/run is `bash setup.sh test`).
 #
 #   ./setup.sh quickstart [ARGS]  install, then `navrl quickstart ARGS` (default: the tiny
-#                                 preset, a few minutes; `./setup.sh quickstart
-#                                 --config deploy/configs/quickstart.yaml` is the full one)
+#                                 preset and the GRPO-vs-placebo probe, ~5 min on 2 cores;
+#                                 `--config deploy/configs/quickstart.yaml`: the full one)
 #   ./setup.sh test [PYTEST ARGS] install, then ruff check, ruff format --check and pytest
 #   ./setup.sh install            install only (.venv in this folder)
 #   ./setup.sh system             apt-get install the system libraries rendering needs (root)

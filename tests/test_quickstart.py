@@ -47,9 +47,10 @@ def test_tiny_quickstart_runs_every_stage_and_ends_in_a_table(tmp_path):
         assert row.startswith(stage + " "), (stage, row)
         assert row.split()[len(stage.split())] != "kept", row  # each stage ran this time
     assert str(run / "sft.safetensors") in rows[2] and str(run / "probe") in rows[7]
-    assert "SR vln " in rows[4] and "1 iterations of 2 x 2 rollouts" in rows[5]
-    probe_at = lines.index("probe success (chance 0.125)")
-    assert lines[probe_at + 1].split() == ["arm", "before", "after"]
+    assert "SR vln " in rows[4] and "1 iteration of 2 x 2 rollouts" in rows[5]
+    probe_at = next(i for i, x in enumerate(lines) if x.startswith("probe success, "))
+    assert lines[probe_at] == "probe success, 3 iterations per arm (chance 0.125)"
+    assert lines[probe_at + 1].split()[:3] == ["arm", "before", "(iteration"]
     for arm, line in zip(("GRPO", "placebo"), lines[probe_at + 2 : probe_at + 4], strict=True):
         words = line.split()
         assert words[0] == arm and 0 <= float(words[1]) <= 1 and 0 <= float(words[2]) <= 1

@@ -115,6 +115,11 @@ class _Stages:
         self.rows.append(row)
 
 
+def _count(n: int, what: str) -> str:
+    """``1 iteration``, ``16 iterations``."""
+    return f"{n} {what}{'' if n == 1 else 's'}"
+
+
 def _sr_text(table: dict, episodes: int) -> str:
     per = ", ".join(f"{t} {table[t]['SR']:.2f}" for t in family_names())
     return f"SR {per} ({episodes} episodes each)"
@@ -168,7 +173,8 @@ def plot_probe(report: dict, path: str | Path) -> Path:
     ax.set_ylim(-0.03, 1.03)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
     ax.set_xlabel("iteration (one policy update each)")
-    ax.set_ylabel("probe success rate (64 rollouts per iteration)")
+    rollouts = report["config"]["batch_seeds"] * report["config"]["group_size"]
+    ax.set_ylabel(f"probe success rate ({rollouts} rollouts per iteration)")
     ax.set_title("navrl quickstart probe: GRPO against a placebo, from a random policy")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
@@ -195,8 +201,8 @@ def _probe(run: Path, iterations: int, stages: _Stages) -> dict[str, Any] | None
             report_path.write_text(json.dumps(report, indent=2))
         plot = plot_probe(report, run / "probe.png")
         row["produced"] = (
-            f"GRPO and placebo arms, {report['config']['iterations']} iterations "
-            f"x {report['config']['batch_seeds']} x {report['config']['group_size']} rollouts"
+            f"GRPO and placebo arms, {report['config']['iterations']} iterations of "
+            f"{report['config']['batch_seeds']} x {report['config']['group_size']} rollouts each"
         )
     return _probe_summary(report, plot)
 
@@ -293,8 +299,8 @@ def run_quickstart(
         rows = read_metrics(run)
         reward = rows[-1].get("reward_mean", float("nan")) if rows else float("nan")
         row["produced"] = (
-            f"{len(rows)} iterations of {g.batch_seeds} x {g.group_size} rollouts over the "
-            f"fleet, last reward {reward:.3f}"
+            f"{_count(len(rows), 'iteration')} of {g.batch_seeds} x {g.group_size} rollouts "
+            f"over the fleet, last reward {reward:.3f}"
         )
     rl_ckpt = checkpoint_target(run / "policy_latest.safetensors", backend)
     kept = (run / "eval_rl" / "eval.json").is_file()
@@ -349,17 +355,20 @@ def format_table(summary: dict) -> str:
     ]
     out += _columns(cells)
     if summary["grpo_iterations"] < SMOKE_ITERATIONS:
+        its = _count(summary["grpo_iterations"], "GRPO iteration")
         out += [
             "",
-            f"{summary['grpo_iterations']} GRPO iteration(s) on the navigation tasks: a check "
-            "that every stage and the fleet run, too short for their SR to move (~0 is "
-            "expected on the tiny preset); the probe below is where RL shows.",
+            f"The navigation run ({its}) checks that every stage and the fleet run; it is",
+            "too short for its SR to move (~0 is expected on the tiny preset). The probe shows RL.",
         ]
     probe = summary.get("probe")
     if probe is not None:
-        n = probe["final_window"]
-        out += ["", f"probe success (chance {probe['chance_sr']:.3f})"]
-        cells = [["arm", "before", "after", ""]]
+        n, its = probe["final_window"], _count(probe["iterations"], "iteration")
+        out += [
+            "",
+            f"probe success, {its} per arm (chance {probe['chance_sr']:.3f})",
+        ]
+        cells = [["arm", "before (iteration 1)", f"after (last {n} iterations, ± SE)"]]
         for name, arm in probe["arms"].items():
             before, after = arm["before_sr"], arm["after_sr"]
             cells.append(
@@ -367,7 +376,6 @@ def format_table(summary: dict) -> str:
                     "GRPO" if name == "grpo" else name,
                     "-" if before is None else f"{before:.2f}",
                     "-" if after is None else f"{after:.2f} ± {arm['after_sr_se']:.2f}",
-                    f"(iteration 1; mean of the last {n} of {arm['iterations']})",
                 ]
             )
         out += ["  " + line for line in _columns(cells)]
@@ -375,16 +383,16 @@ def format_table(summary: dict) -> str:
         if probe["learned"]:
             verdict = (
                 f"RL works: GRPO ends {diff['final_sr']:+.2f} ± {diff['se']:.2f} above the "
-                "placebo, which had the same noise and no signal."
+                "placebo (same noise, no signal)."
             )
         elif diff is None:
             verdict = "no verdict: an arm had no episodes (see the probe's logs)."
         else:
             verdict = (
                 f"not separated: GRPO - placebo = {diff['final_sr']:+.2f} ± {diff['se']:.2f} "
-                f"(learning reads as >= {PROBE_MARGIN} and > 2 SE). With the default "
-                "iterations this means the loop is broken; `navrl bench learn` is the "
-                "longer check."
+                f"(learning reads as >= {PROBE_MARGIN} and > 2 SE).\n  With the default "
+                "iterations the loop has lost its signal; `navrl bench learn` is the longer "
+                "check."
             )
         out += ["  " + verdict]
     plots = [Path(p).name for p in summary["plots"]]
@@ -392,6 +400,6 @@ def format_table(summary: dict) -> str:
     if probe is not None and probe["plot"]:
         out += [f"learning curve: {probe['plot']} (probe success per iteration, both arms)"]
     if plots:
-        out += [f"plots: {', '.join(plots)} in {run}/ (navigation run: reward, success, KL)"]
+        out += [f"plots: {', '.join(plots)} in {run}/ (the navigation run)"]
     out += [f"json: {summary['json']} (or navrl quickstart --json)"]
     return "\n".join(out)
