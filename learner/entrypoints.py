@@ -141,7 +141,8 @@ def eval_part(
         sample: Sample the decision tokens instead of argmax.
         seed: Sampler seed.
     """
-    from learner.eval.evaluate import evaluate, run_agent, write_report
+    from learner.eval.evaluate import run_agent
+    from learner.eval.tables import evaluate, write_report
 
     cfg = load_config(config)
     agent = eval_agent(cfg, tokenizer, checkpoint, sample, seed)
@@ -173,7 +174,7 @@ def sft_ranks(
     """
     kwargs = dict(locals())  # the arguments, as the other ranks get them
     from learner.distributed import launch
-    from learner.sft.train import run_sft
+    from learner.sft.dagger import run_sft
 
     cfg = load_config(config, overrides)
     spec = FunctionSpec("learner.entrypoints.sft_ranks", kwargs)

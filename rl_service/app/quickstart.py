@@ -59,8 +59,8 @@ QUICKSTART_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "configs" /
 
 def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> dict:
     from learner.eval.agent import PolicyAgent
-    from learner.eval.evaluate import evaluate, run_families, write_report
-    from learner.sft.collect import TASK_ORDER
+    from learner.eval.evaluate import run_families
+    from learner.eval.tables import evaluate, write_report
     from rl_service.policy import load_any
     from rl_service.tokens.rvq import RVQTokenizer
 
@@ -71,7 +71,7 @@ def _eval(cfg, checkpoint: Path, tokenizer: Path, out: Path, episodes: int) -> d
         policy, tok = load_any(checkpoint, cfg), RVQTokenizer.load(tokenizer)
         return PolicyAgent(policy, tok, greedy=True, greedy_l0=cfg.inference.greedy_l0)
 
-    workers = min(len(TASK_ORDER), os.cpu_count() or 1)  # the families side by side
+    workers = min(len(family_names()), os.cpu_count() or 1)  # the families side by side
     records = run_families(make_agent, cfg, tokenizer, checkpoint, out, workers, episodes=episodes)
     tables = evaluate(records)
     write_report(tables, records, out, str(checkpoint))
@@ -220,12 +220,12 @@ def run_quickstart(
     :data:`rl_service.app.bench.learn.SMALL_ITERATIONS`; 0 leaves the probe out).
     """
     from learner.eval.poolbuild import build_from_checkpoint
-    from learner.grpo.process import read_iteration
+    from learner.grpo.runstate import read_iteration
     from learner.grpo.trainer import noise_scale
     from learner.sft.collect import collect_parallel
+    from learner.sft.dagger import run_sft
     from learner.sft.data import ExpertDataset
     from learner.sft.tokenizer_fit import fit_tokenizer
-    from learner.sft.train import run_sft
     from rl_service.app.bench.learn import SMALL_ITERATIONS
     from rl_service.app.fleet.launch import run_learner
     from rl_service.app.status import plot_run, read_metrics

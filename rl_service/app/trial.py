@@ -58,7 +58,7 @@ def _log(msg: str) -> None:
 
 def _train(cfg: NavrlConfig, out: Path, arm: str, checkpoint, tokenizer, pool) -> Path:
     """Run one training arm on the fleet (resumes its learner state); returns its run folder."""
-    from learner.grpo.process import read_iteration
+    from learner.grpo.runstate import read_iteration
     from rl_service.app.fleet.launch import run_learner
 
     run = out / arm
@@ -98,7 +98,8 @@ def _evaluate(
 ):
     """One arm's records in one mode (``greedy`` or ``sample<k>``), from disk if done."""
     from learner.eval.agent import PolicyAgent
-    from learner.eval.evaluate import evaluate, run_families, write_report
+    from learner.eval.evaluate import run_families
+    from learner.eval.tables import evaluate, write_report
     from rl_service.policy import load_any
     from rl_service.tokens.rvq import RVQTokenizer
 

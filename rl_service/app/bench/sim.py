@@ -29,6 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from rl_service.families import family_names
+
 __all__ = ["run", "worker_startup"]
 
 COMPARE_ENV = "NAVRL_BENCH_COMPARE_TREE"
@@ -99,7 +101,7 @@ def worker_startup(tree: str | Path = TREE, scene_id: str = "apartment-train-000
 
 def run(
     episodes_per_scene: int = 4,
-    tasks: tuple[str, ...] = ("vln", "objectnav", "tracking"),
+    tasks: tuple[str, ...] = family_names(),
     single_core: bool = True,
     compare_tree: str | Path | None = None,
 ) -> dict[str, Any]:
