@@ -188,8 +188,19 @@ def test_presets_and_conv_stem_encode_to_the_patch_grid(preset):
 
 def test_minimum_bayes_risk_l0_decoding_hand_computed():
     """The L0 distribution: 0.3 on code 0 (stand still), 0.1 on each of the near-duplicate
-    codes 1..7, ~0 elsewhere. Argmax takes code 0; the expected cost of code 0 is
-    0.7 x 1 = 0.7, of code 1 it is 0.3 x 1 + 6 x 0.1 x 0.1 = 0.36, so MBR takes code 1."""
+    codes 1..7, ~0 (e^-30 relative) elsewhere. Codes 1..7 lie on a line 0.1 apart
+    (C[i, j] = 0.1 |i - j|), each 1 from code 0, and 5 from everything else.
+
+    Argmax takes code 0. The expected cost R(c) = sum_j p_j C[c, j]:
+      R(0) = 7 x 0.1 x 1 = 0.7;
+      R(c), c in 1..7: 0.3 x 1 + 0.1 x 0.1 x S(c), S(c) = sum_{j=1..7} |c - j|, and
+      S = 21, 16, 13, 12, 13, 16, 21 for c = 1..7, so R = 0.51, 0.46, 0.43, 0.42, 0.43,
+      0.46, 0.51;
+      R(c), c >= 8: ~0.3 x 5 + 0.7 x 5 = 5.
+    MBR takes code 4, the median of the line, uniquely: the runner-up (codes 3 and 5) is
+    0.01 above it, and float32 rounding of a K-term sum of non-negative terms is at most
+    K x 6e-8 x the sum (K = 256: < 1e-5 x 0.5), so no summation order can reorder them.
+    (Before, codes 1..7 all had R = 0.36 and float rounding picked among them.)"""
     cfg = load_config()
     vocab = Vocabulary.from_config(cfg.tokens)
     torch.manual_seed(0)
@@ -203,12 +214,18 @@ def test_minimum_bayes_risk_l0_decoding_hand_computed():
         pol.model.head.bias[start : start + k] = bias
     cost = torch.full((k, k), 5.0)
     cost[0, 1:8] = cost[1:8, 0] = 1.0
-    cost[1:8, 1:8] = 0.1
+    line = torch.arange(1, 8, dtype=torch.float32)
+    cost[1:8, 1:8] = 0.1 * (line[:, None] - line[None, :]).abs()  # zero diagonal
     cost.fill_diagonal_(0.0)
+    p = torch.full((k,), 0.0)
+    p[0], p[1:8] = 0.3, 0.1
+    risk = cost @ p  # the hand values above (float32 sums of <= 8 non-zero terms: abs 1e-6)
+    want = [0.7, 0.51, 0.46, 0.43, 0.42, 0.43, 0.46, 0.51]
+    assert risk[:8].tolist() == pytest.approx(want, abs=1e-6)
     ctx = pol.context(_inputs(pol, steps=(0, 3)))
     arg, _ = pol.sample(ctx, 5, greedy=True)
     mbr, lp = pol.sample(ctx, 5, greedy=True, l0_cost=cost)
-    assert (arg[:, 2] == start).all() and (mbr[:, 2] == start + 1).all()
+    assert (arg[:, 2] == start).all() and (mbr[:, 2] == start + 4).all()
     assert lp[:, 2] == pytest.approx(math.log(0.1), abs=1e-4)  # the policy's log-prob of it
     assert torch.equal(arg[:, :2], mbr[:, :2])  # the pointing tokens stay argmax
     with pytest.raises(ValueError, match="l0_cost"):
