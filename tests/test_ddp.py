@@ -28,7 +28,17 @@ from tests.test_service_e2e import Fleet
 from tests.test_service_e2e import assets as fleet_assets  # noqa: F401 (a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
-ATOL = 1e-6  # fp32: parameters of one rank and of two
+U = 2.0**-24  # float32 unit roundoff
+# A gradient coordinate is a float32 sum whose order differs between one rank and two (the
+# groups' split, each rank's thread count blocking the matmul reductions, the all-reduce).
+# Two orders of an n-term sum differ by at most 2 (n - 1) u sum|t| (Higham, Accuracy and
+# Stability, 4.2), and sum|t| is not recorded; its scale is the tensor's: a coordinate's
+# terms are products of the same activations and output gradients as the tensor's largest
+# coordinate. With reduction depths of hundreds of terms (tokens x width) and sum|t| a few
+# times max|g|, 2 n u sum|t| ~ 1e-4 max|g|: the tolerance of every gradient coordinate is
+# GRAD_RTOL of its tensor's largest |g|. (Measured on AMD EPYC: 2.6e-6.) A scale error, the
+# defect the gradients are compared for (Adam's step hides it), is of order max|g| itself.
+GRAD_RTOL = 1e-4
 
 
 @pytest.fixture(scope="module", params=["navvlm", pytest.param("hf", marks=pytest.mark.slow)])
@@ -70,8 +80,51 @@ def _tensors(phases, phase: str, world: int, rank: int) -> dict[str, torch.Tenso
     return load_file(str(out / f"{phase}{world}{hf}_rank{rank}.safetensors"))
 
 
+# The optimiser steps that made each phase's parameters, from the gradients of those phases
+# (phase b resumed phase a's optimiser), and the learning rate and weight decay of the step:
+# the trainer's AdamW (torch's betas and eps) at learner.grpo.lr, and SFT's first step (its
+# warm-up's first lr, learner.sft.lr / 50) with weight decay 0.01.
+STEPS = {"a": ("a",), "b": ("a", "b"), "sft": ("sft",)}
+
+
+def _step_lr(phase: str) -> tuple[float, float]:
+    from learner.sft import _lr
+
+    cfg = config().learner
+    return (_lr(0, 0.0, cfg.sft.lr), 0.01) if phase == "sft" else (cfg.grpo.lr, 0.0)
+
+
+def _adamw_from_zero(grads: list[torch.Tensor], lr: float, wd: float) -> torch.Tensor:
+    """The parameter change of AdamW's steps on ``grads`` from zero, in float64."""
+    p = torch.zeros_like(grads[0], dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.AdamW([p], lr=lr, weight_decay=wd)
+    for g in grads:
+        p.grad = g.to(torch.float64)
+        opt.step()
+    return p.detach()
+
+
+def _ulp(x: torch.Tensor) -> torch.Tensor:
+    return (torch.nextafter(x.abs(), torch.tensor(float("inf"))) - x.abs()).to(torch.float64)
+
+
 @pytest.mark.parametrize("phase", ["a", "b", "sft"])
 def test_two_ranks_update_equals_one_rank(phases, phase: str) -> None:
+    """Two ranks' update equals one rank's up to what their gradients' float differences
+    imply through the optimiser's steps.
+
+    The ranks of one run all-reduce one gradient and take one step: bit-identical. Against
+    one rank, the gradients differ by the summation order (GRAD_RTOL above), and Adam turns
+    a gradient difference into a parameter difference that is not small where the
+    gradient is tiny: the first step is lr g / (|g| + eps), whose slope lr eps / (|g| +
+    eps)^2 is ~1000 at |g| ~ 1e-7 (a float-noise gradient, 0 in exact arithmetic, e.g. the
+    key biases, which softmax ignores); phase b inherits phase a's. So the bound is per
+    coordinate: D = |AdamW(one rank's gradients) - AdamW(two ranks' gradients)|, the
+    exact (float64) difference the steps make of the recorded gradients, plus the float32
+    rounding of the steps themselves: each step rounds p - update to half an ulp of p in
+    each of the two runs (1 ulp per step; one more for SFT's stop-logit shift, added after
+    its step), and computes the update, |update| <= ~lr (Adam's m_hat / sqrt(v_hat) is at
+    most 1.0013 over two steps, by Cauchy-Schwarz), to a few roundings (16 u lr a step)."""
     one = _tensors(phases, phase, 1, 0)
     r0, r1 = _tensors(phases, phase, 2, 0), _tensors(phases, phase, 2, 1)
     assert set(one) == set(r0) == set(r1)
@@ -79,23 +132,28 @@ def test_two_ranks_update_equals_one_rank(phases, phase: str) -> None:
     for k in one:  # the ranks hold the very same bits: one summed gradient, one step
         assert torch.equal(r0[k], r1[k]), k
     for k in (k for k in one if k.startswith("grad/")):  # scale errors hide in Adam's step
-        torch.testing.assert_close(r0[k], one[k], rtol=1e-4, atol=1e-7, msg=k)
-    # |g| < 1e-7: float noise of a gradient that is 0 in exact arithmetic (the key biases:
-    # softmax ignores them), which Adam normalises into a full step either way; elsewhere
-    # the parameters agree to ATOL
-    diff, small, total = 0.0, 0, 0
+        scale = float(one[k].abs().max())
+        torch.testing.assert_close(r0[k], one[k], rtol=0.0, atol=GRAD_RTOL * scale, msg=k)
+    lr, wd = _step_lr(phase)
+    steps = [(_tensors(phases, s, 1, 0), _tensors(phases, s, 2, 0)) for s in STEPS[phase]]
+    n = len(steps)
+    worst, name = 0.0, ""
     for k in (k for k in one if k.startswith("param/")):
-        g = one[k.replace("param/", "grad/", 1)]
-        real = g.abs() >= 1e-7
-        small += int((~real & (g != 0)).sum())
-        total += g.numel()
-        gap = (one[k] - r0[k]).abs()[real]
-        diff = max(diff, float(gap.max()) if gap.numel() else 0.0)
-    assert diff <= ATOL, f"max |param(1 rank) - param(2 ranks)| = {diff:.3g}"
-    assert small < 0.05 * total  # the comparison leaves out few coordinates
+        g = k.replace("param/", "grad/", 1)
+        if g in one:
+            implied = _adamw_from_zero([a[g] for a, _ in steps], lr, wd)
+            implied = (implied - _adamw_from_zero([b[g] for _, b in steps], lr, wd)).abs()
+        else:  # frozen: no step
+            implied = torch.zeros(one[k].shape, dtype=torch.float64)
+        rounding = (n + 1) * _ulp(torch.maximum(one[k].abs(), r0[k].abs())) + n * 16 * U * lr
+        gap = (one[k].to(torch.float64) - r0[k].to(torch.float64)).abs()
+        used = float(((gap - implied) / rounding).max())
+        if used > worst:
+            worst, name = used, k
+    assert worst <= 1.0, f"{name}: |param(1 rank) - param(2 ranks)| exceeds its bound {worst:.3g}x"
     start = tiny_policy(config(), phases[1]).model.named_parameters()
     moved = max(float((one[f"param/{k}"] - v.detach()).abs().max()) for k, v in start)
-    assert moved > 100 * ATOL  # the update moved the weights well above the tolerance
+    assert moved > 0.5 * lr  # the update moved the weights (Adam: ~lr per step)
 
 
 @pytest.mark.parametrize("phase", ["a", "b", "sft"])
