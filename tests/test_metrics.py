@@ -109,10 +109,21 @@ def _dtw_loops(q: np.ndarray, r: np.ndarray) -> float:
 
 
 def test_dtw_matches_the_double_loop():
+    """The sweep adds the same costs in the same order as the double loop, but its point
+    costs come from a vectorised norm and the loop's from a scalar one, which may differ in
+    the last bit (another summation or FMA path). The bound, float64 unit roundoff
+    u = eps / 2: a 2-D point cost sqrt(x^2 + y^2) is within 2u (relative) of the exact one
+    in either way; a DP value is the float sum, in path order, of the costs along its
+    best path (fl(a + c) is monotone in a, so the computed minimum is the minimum over
+    paths of the computed path sums), L <= n + m - 1 non-negative terms, within
+    (L - 1) u + 2u <= (n + m) u of the exact path sum. Both results are so within
+    (n + m) u of the exact DTW, and of each other within (n + m) eps, to first order (the
+    second-order terms, ~((n + m) u)^2, are covered by one more eps)."""
+    eps = np.finfo(np.float64).eps
     rng = np.random.default_rng(0)
     for n, m in [(1, 5), (5, 1), (7, 7), (13, 4), (30, 45)]:
         q, r = rng.normal(size=(n, 2)), rng.normal(size=(m, 2))
-        assert dtw(q, r) == _dtw_loops(q, r)  # same additions in the same order: exact
+        assert dtw(q, r) == pytest.approx(_dtw_loops(q, r), rel=(n + m + 1) * eps, abs=0)
 
 
 def test_dtw_few_hundred_points_is_fast():
