@@ -235,9 +235,9 @@ def test_collect_cli_with_a_policy_acting_in_worker_processes(tiny, one_step, tm
     assert all(e["actor"] == "policy" for e in ds.episodes)
 
 
-def test_eval_harness_on_a_tiny_model(tiny, tmp_path):
-    cfg, _, tok, out = tiny
-    policy = load_policy(out / "p.safetensors")
+def test_eval_harness_on_a_tiny_model(tiny, one_step, tmp_path):
+    cfg, _, tok, _ = tiny
+    policy = load_policy(one_step)  # the module's own checkpoint (this test runs alone too)
     agent = PolicyAgent(policy, tok, greedy=True)
     records = run_agent(agent, cfg, episodes=1, num_scenes=2, progress=False)
     tables = evaluate(records)
