@@ -111,8 +111,13 @@ def test_grpo_loss_hand_computed():
     assert stats.loss == pytest.approx(-0.85 + 0.01 * kl)
     assert stats.clip_fraction == pytest.approx(1.0)
     loss.backward()
-    # the clipped first token gives no surrogate gradient, only the KL's
-    assert new.grad is not None
+    # d loss / d new_lp by hand: loss = (1/2) sum_d (-s_d + beta kl_d) (2 credited tokens),
+    # and d kl / d new = 1 - exp(ref - new) = 1 - p_ref / p_new.
+    # Token 1 is clipped (s = 1.2 A, a constant): only the KL's, (1/2) 0.01 (1 - 0.5/0.75)
+    #   = 0.01 / 6 = 0.0016667.
+    # Token 2 is not (s = rho A, d s / d new = rho = 0.5): (1/2) (-0.5 + 0.01 (1 - 0.5/0.25))
+    #   = (1/2) (-0.5 - 0.01) = -0.255.
+    assert new.grad[:, 0].tolist() == pytest.approx([0.01 / 6, -0.255], rel=1e-5)
 
 
 def test_unchanged_policy_has_ratio_one_and_zero_kl():
