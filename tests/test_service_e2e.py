@@ -422,6 +422,10 @@ def test_kill_9_of_a_worker_mid_iteration_still_yields_every_group_once(assets, 
         assert learner.wait(timeout=150) == 0, fleet.log("learner")
         rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
         assert rec["episodes"] == 4  # B x G = 2 x 2, each exactly once
+        # the victim's job was re-dispatched: the learner saw it leave and sent the job on
+        learner_log = (tmp_path / "learner.log").read_text()
+        assert f"sim_worker {victim} left" in learner_log, fleet.log("learner")
+        assert rec["redispatches"] >= 1, rec
     finally:
         codes = fleet.stop()
     survivors = {k: v for k, v in codes.items() if k != victim}
