@@ -115,14 +115,17 @@ def _drain(q: queue.Queue) -> list:
     return out
 
 
-def _until_received(put, got: queue.Queue, want: bytes, what: str) -> None:
-    """``put()`` until ``want`` arrives in ``got`` (a subscription takes a moment to spread)."""
+def _until_received(put, got: queue.Queue, want: bytes, what: str) -> list:
+    """``put()`` until ``want`` arrives in ``got`` (a subscription takes a moment to spread);
+    returns what arrived before it (a negative check asserts on those: they are taken off
+    ``got``)."""
+    before = []
     for _ in range(100):
         put()
         try:
-            while got.get(timeout=0.1) != want:
-                pass
-            return
+            while (m := got.get(timeout=0.1)) != want:
+                before.append(m)
+            return before
         except queue.Empty:
             continue
     raise AssertionError(f"{what}: nothing arrived")
@@ -151,6 +154,7 @@ def test_two_acl_routers_carry_the_fleet_and_drop_a_certified_stranger(certs):
         )  # fmt: skip
         routers["b"] = _start([sys.executable, "-c", ROUTER_B, str(certs), ep_b, ep_a], "listening")
         a, b = client("hosta", ep_a), client("hostb", ep_b)  # the fleet, one on each host
+        a2 = client("hosta", ep_a)  # another of host A's: its puts to `a` cross router A
         # the intruder's certificate is of the fleet's CA: mutual TLS admits it on both
         x_a, x_b, x_sub = (
             client("intruder", ep_a),
@@ -198,11 +202,17 @@ def test_two_acl_routers_carry_the_fleet_and_drop_a_certified_stranger(certs):
             }
             assert seen <= {own[x]}, f"the intruder saw others' liveliness tokens: {seen}"
             tried += 2
-        # the fleet's own traffic keeps flowing, and still nothing of the intruder's
-        _until_received(lambda: b.put("navrl/results", b"after"), at_a, b"after", "after")
+        # the fleet's own traffic keeps flowing, and still nothing of the intruder's. No
+        # fixed wait: a fleet message sent after the forgeries on each path they took to
+        # `a` (x_b's: router B, the B-A link, router A; x_a's: router A), waited for. The
+        # forgeries preceded, on their own links, the intruder's queries that the routers
+        # handled above, and every link forwards in order, so a forgery a router had let
+        # through would be ahead of the sentinel on the link to `a`: in what came before.
+        came = _until_received(lambda: b.put("navrl/results", b"after"), at_a, b"after", "B")
+        came += _until_received(lambda: a2.put("navrl/results", b"after A"), at_a, b"after A", "A")
+        came += _drain(at_a)
+        assert not any(m.startswith(b"forged") for m in came), came
         _until_received(lambda: a.put("navrl/weights", b"after"), at_b, b"after", "after")
-        time.sleep(0.3)  # anything of the intruder's would be in at_a by now
-        assert not any(m.startswith(b"forged") for m in _drain(at_a))
         answers = {
             bytes(r.ok.payload.to_bytes()) for r in b.get("navrl/infer/*", timeout=2) if r.ok
         }
@@ -211,6 +221,9 @@ def test_two_acl_routers_carry_the_fleet_and_drop_a_certified_stranger(certs):
             str(r.ok.key_expr) for r in a.liveliness().get("navrl/alive/**", timeout=2) if r.ok
         }
         assert alive == {"navrl/alive/infer_server/s0"}, alive
+        # x_sub is router B's client as b is: router B would have handed it the fleet's
+        # messages b got (all of them before b's "after", which b has), and the A-side ones
+        # that crossed to B before it
         assert _drain(at_x) == [], "the intruder's subscription got the fleet's messages"
         # keys outside the namespace are no one's, not even the fleet's
         for _ in range(10):
@@ -293,7 +306,7 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
 
     status: queue.Queue = queue.Queue()
     run = tmp_path / "run"
-    attacker = watch = None
+    attacker = watch = fleet_b = None
     try:
         procs["router_a"] = _start(
             [sys.executable, str(ZENOH_DIR / "zenoh_router.py"),
@@ -324,22 +337,35 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
             time.sleep(1.0)
         assert learner.returncode == 0, (tmp_path / "learner.log").read_text()[-3000:]
         attacker.forge_everything()
-        sent_at = time.time()
         rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
         assert [(r["iteration"], r["episodes"]) for r in rows] == [(1, 4)], rows
+        # No fixed wait for the forgeries to have arrived: a sentinel after them on their
+        # path, from a client of router B (as the attacker is) with host B's certificate,
+        # which the routers carry: an unsigned payload to each process (router B -> w0, w1;
+        # router B -> router A -> s0's weights), which it refuses and counts. A process's
+        # status record that names the sentinel as its last refusal was published after it
+        # arrived, so after any forgery that went the same links before it (each forwards
+        # in order): the sentinel must be its only refusal.
+        sentinel = b"SENTINEL, after the forgeries"
+        to = {"w0": "navrl/jobs/w0", "w1": "navrl/jobs/w1", "s0": "navrl/weights"}
+        fleet_b = _client(certs, "hostb", ep_b)
+        for key in to.values():
+            fleet_b.put(key, sentinel)
         latest: dict[str, dict] = {}
         deadline = time.monotonic() + 30
-        while set(latest) < {"s0", "w0", "w1"} and time.monotonic() < deadline:
+        while set(latest) < set(to) and time.monotonic() < deadline:
             try:
                 opened = status.get(timeout=0.5)
             except queue.Empty:
                 continue
             rec = decode(opened.body, StatusRecord)
-            if rec.time > sent_at + 1.0:  # published after the last forgeries had arrived
+            last = str(rec.metrics.get("auth_last_refusal", ""))
+            if rec.process_id in to and last.startswith(to[rec.process_id]) and "SENT" in last:
                 latest[rec.process_id] = rec.metrics
-        assert set(latest) >= {"s0", "w0", "w1"}, latest
-        for pid in ("s0", "w0", "w1"):
-            assert latest[pid]["auth_refused"] == 0, (pid, latest[pid])  # nothing arrived
+        assert set(latest) == set(to), latest
+        for pid in to:  # the sentinel alone: none of the intruder's inputs arrived
+            assert latest[pid]["auth_refused"] == 1, (pid, latest[pid])
+            assert latest[pid]["auth_refused_unsigned"] == 1, (pid, latest[pid])
         assert latest["w0"]["unannounced_servers"] == 0  # the fake token never reached B's
         assert dict(attacker.captured) == {} and attacker.queries == [], "the intruder saw traffic"
         tried = attacker.total()
@@ -349,7 +375,7 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
             [n for n in procs if n != "learner"]
         )
     finally:
-        for closeable in (attacker, watch):
+        for closeable in (attacker, watch, fleet_b):
             if closeable is not None:
                 closeable.close()
         codes = _stop(procs)

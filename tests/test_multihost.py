@@ -198,7 +198,8 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
     run_a.mkdir()
     run_b.mkdir()
     tools: list[Watch] = []
-    logs = [open(tmp_path / f"{n}.log", "w") for n in ("watch", "echo", "probe_a", "probe_b")]
+    names = ("watch", "echo", "probe_a", "probe_b", "watch_b")
+    logs = [open(tmp_path / f"{n}.log", "w") for n in names]
     env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     env.pop("NAVRL_FLEET_KEY", None)  # each host's key is its run folder's fleet.key
     try:
@@ -242,6 +243,8 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         watch = _tool(hosts.a, env_t, logs[0], "watch", res_a, router_a)
         tools.append(watch)
         tools.append(_tool(hosts.a, env_t, logs[1], "echo", res_a, router_a))  # for the probes
+        watch_b = _tool(hosts.b, env_t, logs[4], "watch", res_b, router_b)  # B's side of the link
+        tools.append(watch_b)
 
         def is_(kind, **kw):
             return lambda r: r["kind"] == kind and all(r.get(k) == v for k, v in kw.items())
@@ -289,7 +292,13 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
             start=len(watch.records),
         )
         cut_it = job_b["iteration"]
-        time.sleep(0.1)  # B's workers have the jobs (a group takes them ~1 s)
+        # B's workers have the job: B's own watcher, a client of B's router as they are, got
+        # it from that router (no fixed wait; a group then takes them ~1 s)
+        watch_b.wait(
+            lambda r: r["kind"] == "job" and r["iteration"] == cut_it
+            and r["job_id"] == job_b["job_id"] and r["worker"] == job_b["worker"],
+            60,
+        )  # fmt: skip
         t_cut = time.time()
         hosts.cut()
         mark("cut")
