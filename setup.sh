@@ -6,6 +6,8 @@
 #                                 preset, a few minutes; `./setup.sh quickstart
 #                                 --config deploy/configs/quickstart.yaml` is the full one)
 #   ./setup.sh test [PYTEST ARGS] install, then ruff check, ruff format --check and pytest
+#   ./setup.sh test-all [ARGS]    the same with every test: the slow ones too (-m ''; without
+#                                 a CUDA device the gpu ones are deselected); not run by CI
 #   ./setup.sh install            install only (.venv in this folder)
 #   ./setup.sh system             apt-get install the system libraries rendering needs (root)
 #   ./setup.sh check              check those libraries and offscreen rendering, install nothing
@@ -43,7 +45,7 @@ die() {
 }
 
 usage() {
-    sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'
 }
 
 # pip install, its output shown only when it fails (on success it is build back-ends'
@@ -223,6 +225,21 @@ case "$cmd" in
         say "pytest $*"
         exec pytest "$@"
         ;;
+    test-all)
+        install
+        activate
+        say "ruff check ."
+        ruff check .
+        say "ruff format --check ."
+        ruff format --check .
+        marks=""  # every test: pyproject's default run leaves out -m 'slow or gpu'
+        if ! python -c 'import sys, torch; sys.exit(not torch.cuda.is_available())'; then
+            marks="not gpu"
+            say "no CUDA device: the gpu tests are deselected"
+        fi
+        say "pytest -m '$marks' $*"
+        exec pytest -m "$marks" "$@"
+        ;;
     system)
         install_system
         ;;
@@ -237,6 +254,6 @@ case "$cmd" in
         ;;
     *)
         usage >&2
-        die "unknown command '$cmd' (one of: quickstart, test, install, system, check)"
+        die "unknown command '$cmd' (one of: quickstart, test, test-all, install, system, check)"
         ;;
 esac

@@ -231,8 +231,8 @@ def test_the_readme_python_snippets_run(tmp_path):
 
 def test_setup_commands_exist_and_ci_runs_the_test_command():
     text = (ROOT / "setup.sh").read_text()
-    verbs = set(re.findall(r"^    ([a-z]+)\)$", text, re.M))
-    assert {"quickstart", "test", "install", "system", "check"} <= verbs
+    verbs = set(re.findall(r"^    ([a-z-]+)\)$", text, re.M))
+    assert {"quickstart", "test", "test-all", "install", "system", "check"} <= verbs
     used = [c for b in fenced(README, "bash") for c in shell_commands(b) if c[0] == "./setup.sh"]
     assert {"quickstart", "test"} <= {c[1] for c in used}
     for c in used:
@@ -240,6 +240,7 @@ def test_setup_commands_exist_and_ci_runs_the_test_command():
     assert run(["bash", "-n", "setup.sh"]).returncode == 0
     ci = [c for c in shell_commands((ROOT / ".ci" / "run").read_text()) if c[0] != "set"]
     assert ["bash", "setup.sh", "test"] in [c[-3:] for c in ci], ".ci/run must run setup.sh test"
+    assert all("test-all" not in c for c in ci), "CI runs the default run, not test-all"
 
 
 def test_setup_check_names_the_packages_of_missing_libraries(tmp_path):
