@@ -88,7 +88,7 @@ STEPS = {"a": ("a",), "b": ("a", "b"), "sft": ("sft",)}
 
 
 def _step_lr(phase: str) -> tuple[float, float]:
-    from learner.sft import _lr
+    from learner.sft.train import _lr
 
     cfg = config().learner
     return (_lr(0, 0.0, cfg.sft.lr), 0.01) if phase == "sft" else (cfg.grpo.lr, 0.0)
