@@ -35,7 +35,15 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import IO, Any
 
-__all__ = ["FunctionSpec", "child_argv", "main", "run_spec", "spec_stdin"]
+__all__ = ["FunctionSpec", "WorkerFailed", "child_argv", "main", "run_spec", "spec_stdin"]
+
+
+class WorkerFailed(RuntimeError):
+    """Some child process exited with an error (``navrl`` reports it, exit 2).
+
+    :mod:`rl_service.runtime.parallel` raises it for its per-task children and re-exports it.
+    """
+
 
 MODULE = "rl_service.runtime.child"  # what ``python -m`` runs in the child
 
@@ -118,8 +126,6 @@ def run_spec(spec: FunctionSpec) -> int:
 
 def main() -> int:
     """The child: read the spec on stdin, run it, report as ``navrl`` does (module docstring)."""
-    from rl_service.runtime.parallel import WorkerFailed
-
     try:
         return run_spec(FunctionSpec.from_json(sys.stdin.read()))
     except (FileNotFoundError, ValueError, WorkerFailed) as exc:  # ConfigError is a ValueError

@@ -29,14 +29,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TextIO
 
-from rl_service.runtime.child import FunctionSpec, child_argv, spec_stdin
+from rl_service.runtime.child import FunctionSpec, WorkerFailed, child_argv, spec_stdin
 from rl_service.runtime.progress import PROGRESS_FD_ENV, STATUS_EVERY_S, ProgressBoard
 
 __all__ = ["THREAD_VARS", "WorkerFailed", "run_per_task", "worker_env"]
-
-
-class WorkerFailed(RuntimeError):
-    """Some per-task subprocess exited with an error (``navrl`` reports it, exit 2)."""
 
 
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
