@@ -9,6 +9,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -158,3 +159,66 @@ def test_kill_at_each_fsync_and_write_of_a_checkpoint_leaves_it_resumable(tmp_pa
         while _kill_at(tmp_path, syscall, k):
             k += 1
         assert k > 3, syscall  # several points of each kind were hit
+
+
+def _iteration_draws(rng, it: int) -> None:
+    """What an iteration draws: a mix of 64-bit and an odd number of 32-bit draws."""
+    rng.random(3 + it)
+    rng.integers(0, 7, size=it + 1)  # bounded below 2**32: buffered 32-bit draws
+    rng.integers(0, 2**32, size=2 * it + 1, dtype=np.uint32)  # odd: leaves a half buffered
+    rng.permutation(5)
+
+
+def test_resume_restores_the_whole_generator_state_buffered_half_included(tmp_path):
+    """A 6-iteration run stopped after iteration 3 and resumed from its checkpoint draws what
+    an uninterrupted run draws: the trainer's and the sampler's generators come back with the
+    whole bit-generator state (has_uint32 and uinteger too), compared as dicts exactly and by
+    the next random(), integers() and 32-bit draws."""
+    from learner.grpo.pool import PoolEntry, PoolSampler
+    from learner.grpo.runstate import restore_rng, rng_state
+
+    pool = [PoolEntry("vln", f"s{i}", f"h{i}", i, 1, 2) for i in range(12)]
+    shares = {"mixed": 0.8, "always": 0.1, "never": 0.1}
+
+    def run(iterations: int, resume: bool) -> tuple[np.random.Generator, PoolSampler]:
+        t = _trainer()
+        t.rng = np.random.default_rng(5)
+        sampler = PoolSampler(pool, shares, 5)
+        start = 0
+        if resume:
+            state = load_state(tmp_path)
+            restore_rng(t.rng, state["trainer_rng"], "trainer_rng")
+            sampler = PoolSampler.from_state(pool, shares, state["sampler"])
+            start = state["iteration"]
+        for it in range(start, iterations):
+            sampler.draw(2)
+            _iteration_draws(t.rng, it)
+            state = {"iteration": it + 1, "policy_version": it + 1}
+            state |= {"trainer_rng": rng_state(t.rng), "sampler": sampler.state()}
+            save_checkpoint(tmp_path, t, state)
+        return t.rng, sampler
+
+    killed, _ = run(3, resume=False)
+    assert killed.bit_generator.state["has_uint32"] == 1  # the case the issue found
+    resumed, resumed_sampler = run(6, resume=True)
+    shutil.rmtree(tmp_path / "ckpt")
+    (tmp_path / "learner_state.json").unlink()
+    whole, whole_sampler = run(6, resume=False)
+    assert resumed.bit_generator.state == whole.bit_generator.state  # dicts, exactly
+    assert resumed_sampler.state() == whole_sampler.state()
+    assert resumed.random() == whole.random()
+    assert resumed.integers(0, 1000) == whole.integers(0, 1000)
+    assert resumed.integers(0, 2**32, dtype=np.uint32) == whole.integers(0, 2**32, dtype=np.uint32)
+    assert resumed.bit_generator.random_raw() == whole.bit_generator.random_raw()
+
+
+def test_a_generator_state_without_its_buffered_half_is_refused():
+    from learner.grpo.runstate import restore_rng, rng_state
+
+    rng = np.random.default_rng(1)
+    rng.integers(0, 2**32, dtype=np.uint32)
+    saved = rng_state(rng)
+    assert json.loads(json.dumps(saved)) == rng.bit_generator.state
+    partial = {k: v for k, v in saved.items() if k != "has_uint32"}
+    with pytest.raises(ValueError, match="has_uint32"):
+        restore_rng(np.random.default_rng(0), partial, "trainer_rng")

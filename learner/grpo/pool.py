@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from learner.grpo.rngstate import restore_rng, rng_state
 from rl_service.interfaces import EpisodeSamplingError
 from rl_service.net.messages import RolloutJob
 
@@ -361,7 +362,7 @@ class PoolSampler:
         return {
             "format": SAMPLER_FORMAT,
             "pool_sha256": self._fingerprint(),
-            "rng": _plain(self._rng.bit_generator.state),
+            "rng": rng_state(self._rng),  # whole: the buffered 32-bit half too
             "passes": {b: int(self._pass[b]) for b in BINS},
             "left": {b: [int(i) for i in self._left[b]] for b in BINS},
             "excluded": sorted(self._excluded),
@@ -390,7 +391,7 @@ class PoolSampler:
             self = cls(pool, shares, 0, exclude=state["excluded"])
             if state["pool_sha256"] != self._fingerprint():
                 raise ValueError("it was written for another pool (keys or bins differ)")
-            self._rng.bit_generator.state = state["rng"]
+            restore_rng(self._rng, state["rng"], "sampler rng")
             for b in BINS:
                 left, n = [int(i) for i in state["left"][b]], len(self._bins[b])
                 if int(state["passes"][b]) < 0 or len(set(left)) != len(left):
@@ -407,15 +408,6 @@ class PoolSampler:
 def _canonical(e: PoolEntry) -> tuple:
     """Sort key of entries within a bin: a sampler state indexes this order."""
     return (e.key, e.scene_hash, e.successes, e.rollouts)
-
-
-def _plain(obj):
-    """``obj`` with numpy scalars as Python ones (a bit generator's state is JSON then)."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    return obj.item() if isinstance(obj, np.generic) else obj
 
 
 def group_jobs(

@@ -48,6 +48,8 @@ from learner.grpo.pool import PoolSampler, bin_counts, group_jobs, load_pool
 from learner.grpo.runstate import (
     atomic_write,
     load_state,
+    restore_rng,
+    rng_state,
     save_checkpoint,
     trim_metrics,
 )
@@ -286,7 +288,7 @@ def main(
     if state is not None:
         load_state(run, trainer)  # the optimiser's moments
         if "trainer_rng" in state:
-            trainer.rng.bit_generator.state = state["trainer_rng"]
+            restore_rng(trainer.rng, state["trainer_rng"], "trainer_rng")  # has_uint32 too
     if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
         trainer.follow()
         return 0
@@ -399,7 +401,7 @@ def main(
                         "policy_version": version,
                         "pool": pool_path,
                         "sampler": sampler.state(),  # the draws resume where they were
-                        "trainer_rng": trainer.rng.bit_generator.state,  # subsets, placebo
+                        "trainer_rng": rng_state(trainer.rng),  # subsets, placebo; whole
                         "quarantined": quarantined,
                         "run_id": run_id,
                         "epoch": epoch,

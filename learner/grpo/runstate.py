@@ -15,8 +15,14 @@ iteration that ran after the last checkpoint, before a kill) are cut on resume
 (:func:`trim_metrics`), so the resumed run writes each iteration once. :func:`read_iteration`
 tells how far a run got (for a supervisor that waits on it).
 
+Generators (the trainer's, the sampler's) are saved whole by :func:`rng_state` and restored
+by :func:`restore_rng`: the bit generator's state including its buffered 32-bit half
+(``has_uint32``, ``uinteger``), so the next 32-bit draw of a resumed run is the uninterrupted
+run's; a restore is checked to reproduce the saved state exactly.
+
 Offers:
-    save_checkpoint, load_state, trim_metrics, read_iteration, atomic_write, STATE_FILE.
+    save_checkpoint, load_state, trim_metrics, read_iteration, atomic_write, rng_state,
+    restore_rng, STATE_FILE.
 """
 
 from __future__ import annotations
@@ -29,11 +35,15 @@ from typing import Any
 
 import torch
 
+from learner.grpo.rngstate import restore_rng, rng_state
+
 __all__ = [
     "STATE_FILE",
     "atomic_write",
     "load_state",
     "read_iteration",
+    "restore_rng",
+    "rng_state",
     "save_checkpoint",
     "trim_metrics",
 ]
