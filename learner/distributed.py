@@ -25,6 +25,11 @@ Call sequence (the GRPO learner; SFT is the same without the hand-off)::
 The iteration's rollouts go from rank 0 to the others as the fleet's own msgpack messages
 (:func:`pack_results`, never pickle) in a uint8 tensor: its length, then its bytes, on a
 gloo group whose timeout is ``wait_timeout_s`` (the others wait there while rank 0 collects).
+
+Rank 0 draws a secret per launch and gives it to its children in their environment
+(readable by the same user only): a rank proves it when it joins, and every hand-off is
+sealed under it (:mod:`learner.handoff`), so another local user's process that connects to
+the rendezvous port neither joins as a rank nor feeds the ranks rollouts.
 Gradients and statistics use ``learner.distributed.backend`` (NCCL on CUDA) with
 ``timeout_s``. A rank that dies fails the others at their next collective (gloo notices the
 closed connection at once), a rank that hangs after ``timeout_s``; rank 0 watches its
@@ -33,7 +38,8 @@ with rank 0 (``PR_SET_PDEATHSIG``) and ignore SIGINT / SIGTERM (rank 0 stops the
 failure is a :class:`RankFailed`: one line naming the rank.
 
 Offers:
-    Ranks, RankFailed, launch, backend_for, pack_results, unpack_results.
+    Ranks, RankFailed, launch, backend_for; pack_results, unpack_results (of
+    :mod:`learner.handoff`).
 """
 
 from __future__ import annotations
@@ -41,8 +47,9 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import datetime
-import json
+import hmac
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -51,12 +58,19 @@ import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 
-import msgpack
 import numpy as np
 import torch
 import torch.distributed as dist
 
-from rl_service.net.messages import MessageError, RolloutResult, decode, encode
+from learner.handoff import (
+    MAC_LEN,
+    join_proof,
+    open_handoff,
+    pack_results,
+    seal_handoff,
+    unpack_results,
+)
+from rl_service.net.messages import MessageError
 from rl_service.runtime.child import FunctionSpec, child_argv, spec_stdin
 from rl_service.runtime.parallel import WorkerFailed, worker_env
 
@@ -66,8 +80,8 @@ ENV_RANK = "NAVRL_RANK"  # set in ranks 1..N-1 only: the process is a rank, not 
 ENV_WORLD = "NAVRL_WORLD_SIZE"
 ENV_PORT = "NAVRL_STORE_PORT"  # rank 0's rendezvous store (a free port the kernel chose)
 ENV_PARENT = "NAVRL_PARENT_PID"
+ENV_SECRET = "NAVRL_RANK_SECRET"  # hex: the launch's secret (rendezvous proof, hand-off MAC)
 HOST = "127.0.0.1"
-PAYLOAD_SCHEMA = 1  # of pack_results
 BUCKET_ELEMENTS = 1 << 24  # gradient elements per all-reduce (64 MiB of float32)
 POLL_S = 0.1  # s: rank 0's check of its subprocesses while they join and while it runs
 EXIT_WAIT_S = 30.0  # s: how long rank 0 waits for the others to exit before killing them
@@ -88,40 +102,6 @@ def backend_for(name: str) -> str:
     return name
 
 
-def pack_results(results: Sequence[RolloutResult], rng_state: dict | None = None) -> bytes:
-    """One iteration's rollouts (and the trainer's RNG state) as bytes, without pickle.
-
-    Each result is its fleet message (:func:`rl_service.net.messages.encode`); the RNG state is
-    JSON (numpy's bit-generator state holds 128-bit integers, which msgpack cannot).
-    """
-    return msgpack.packb(
-        {
-            "schema": PAYLOAD_SCHEMA,
-            "rng": json.dumps(rng_state),
-            "results": [encode(r) for r in results],
-        },
-        use_bin_type=True,
-    )
-
-
-def unpack_results(data: bytes) -> tuple[list[RolloutResult], dict | None]:
-    """:func:`pack_results` undone: ``(results, rng_state)``.
-
-    Raises:
-        MessageError: Not a payload of this schema (each result is checked as a message).
-    """
-    try:
-        obj = msgpack.unpackb(data, raw=False)
-    except (ValueError, msgpack.UnpackException) as exc:
-        raise MessageError(
-            "payload", f"expected msgpack, got bytes it cannot read ({exc})"
-        ) from exc
-    if not isinstance(obj, dict) or obj.get("schema") != PAYLOAD_SCHEMA:
-        got = obj.get("schema") if isinstance(obj, dict) else type(obj).__name__
-        raise MessageError("schema", f"expected {PAYLOAD_SCHEMA}, got {got!r}", "rank payload")
-    return [decode(b, RolloutResult) for b in obj["results"]], json.loads(obj["rng"])
-
-
 class Ranks:
     """This process's place among the learner ranks, and the collectives the trainers use.
 
@@ -137,8 +117,10 @@ class Ranks:
         device: torch.device | None = None,
         wait_group=None,
         children: Sequence[subprocess.Popen] = (),
+        secret: bytes = b"",
     ) -> None:
         self.rank, self.world = rank, world
+        self._secret, self._seq = secret, 0  # the launch's secret; hand-offs so far
         self.device = device or torch.device("cpu")  # where collective tensors live
         self._wait = wait_group  # gloo, wait_timeout_s: the rollouts
         self._children = list(children)  # rank 0: ranks 1..N-1 (index + 1)
@@ -252,6 +234,9 @@ class Ranks:
                 dist.barrier(group=self._wait)
 
     def _share(self, data: bytes | None) -> bytes | None:
+        self._seq += 1
+        if self.leader and data:
+            data = seal_handoff(self._secret, self._seq, data)
         n = torch.tensor([len(data) if data else 0], dtype=torch.int64)  # [1]
         with self._collective("the hand-off of the rollouts"):
             dist.broadcast(n, 0, group=self._wait)
@@ -263,7 +248,12 @@ class Ranks:
             else:
                 buf = torch.empty(int(n), dtype=torch.uint8)
             dist.broadcast(buf, 0, group=self._wait)
-        return data if self.leader else buf.numpy().tobytes()
+        if self.leader:
+            return data[:-MAC_LEN]
+        try:
+            return open_handoff(self._secret, self._seq, buf.numpy().tobytes())
+        except MessageError as exc:
+            raise RankFailed(f"rank {self.rank}: refused the rollouts: {exc}") from None
 
     def _all_reduce(self, x: torch.Tensor, op) -> torch.Tensor:
         dist.all_reduce(x, op=op)
@@ -436,7 +426,9 @@ def launch(nproc: int, spec: FunctionSpec, dcfg, what: str = "learner") -> Ranks
     store = dist.TCPStore(
         HOST, 0, nproc, is_master=True, wait_for_workers=False, timeout=_timeout(dcfg.timeout_s)
     )
+    secret = secrets.token_bytes(32)  # this launch's: only its children are told it
     env = worker_env(nproc)
+    env[ENV_SECRET] = secret.hex()
     torch.set_num_threads(int(env["OMP_NUM_THREADS"]))  # this rank's share of the cores too
     env.update({ENV_WORLD: str(nproc), ENV_PORT: str(store.port), ENV_PARENT: str(os.getpid())})
     children = []
@@ -461,11 +453,17 @@ def launch(nproc: int, spec: FunctionSpec, dcfg, what: str = "learner") -> Ranks
                     f"learner.distributed.timeout_s = {dcfg.timeout_s:g} s"
                 )
             time.sleep(POLL_S)
+        for r in range(1, nproc):  # each joined with the secret: no other process is a rank
+            if not hmac.compare_digest(store.get(f"joined/{r}"), join_proof(secret, r)):
+                raise RankFailed(
+                    f"navrl {what}: rank {r} joined without this launch's secret (another "
+                    "process on this host connected to the rendezvous); not started"
+                )
         device, wait = _init(backend, store, 0, nproc, dcfg)
     except BaseException:
         _reap(children, 0.0)
         raise
-    return Ranks(0, nproc, device, wait, children)
+    return Ranks(0, nproc, device, wait, children, secret)
 
 
 def _join(dcfg) -> Ranks:
@@ -475,10 +473,11 @@ def _join(dcfg) -> Ranks:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     warnings.simplefilter("ignore")  # they repeat rank 0's own (the same computations)
+    secret = bytes.fromhex(os.environ.pop(ENV_SECRET, ""))  # not passed on to its children
     store = dist.TCPStore(HOST, port, world, is_master=False, timeout=_timeout(dcfg.timeout_s))
-    store.set(f"joined/{rank}", "1")
+    store.set(f"joined/{rank}", join_proof(secret, rank))
     device, wait = _init(backend_for(dcfg.backend), store, rank, world, dcfg)
-    return Ranks(rank, world, device, wait)
+    return Ranks(rank, world, device, wait, secret=secret)
 
 
 def _die_with_parent(parent: int) -> None:

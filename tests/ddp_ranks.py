@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -251,10 +252,15 @@ def main(argv: list[str]) -> int:
     p.add_argument("--nproc", type=int, default=2)
     p.add_argument("--backend", choices=["navvlm", "hf"], default="navvlm")
     p.add_argument("--die", action="store_true", help="rank 1 exits with status 3 at once")
+    p.add_argument(
+        "--stranger", action="store_true", help="rank 1 joins without the launch's secret"
+    )
     p.add_argument("--bench", type=int, default=0, help="time this many updates instead")
     args = p.parse_args(argv)
     dcfg = config().learner.distributed
     spec = FunctionSpec("tests.ddp_ranks.main", {"argv": list(argv)})  # what ranks 1..N-1 run
+    if args.stranger and os.environ.get("NAVRL_RANK") == "1":  # as another user's process
+        os.environ["NAVRL_RANK_SECRET"] = os.urandom(32).hex()
     with launch(args.nproc, spec, dcfg, "test") as ranks:
         if args.die and ranks.rank == 1:
             sys.exit(3)

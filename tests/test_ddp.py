@@ -142,6 +142,36 @@ def test_rollouts_cross_as_messages_not_pickles() -> None:
         unpack_results(b"\xc1 not msgpack")
 
 
+def test_a_hand_off_with_a_bad_mac_is_refused() -> None:
+    from learner.handoff import open_handoff, seal_handoff
+
+    secret = bytes(range(32))
+    data = pack_results(sampled_rollouts(tiny_policy(config()), (0,), t=3))
+    sealed = seal_handoff(secret, 3, data)
+    assert open_handoff(secret, 3, sealed) == data
+    flipped = sealed[:10] + bytes([sealed[10] ^ 1]) + sealed[11:]
+    for secret_, seq, payload, why in (
+        (b"another local user" * 2, 3, sealed, "another secret"),
+        (secret, 4, sealed, "a replay as the next hand-off"),
+        (secret, 3, flipped, "a changed byte"),
+        (secret, 3, data, "no MAC at all"),
+    ):
+        with pytest.raises(MessageError, match="sealed under this launch's secret"):
+            open_handoff(secret_, seq, payload)
+            pytest.fail(why)
+    with pytest.raises(MessageError, match="expected >= 32 bytes"):
+        open_handoff(secret, 1, b"short")
+
+
+def test_a_rank_without_the_launch_secret_is_not_let_in(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "tests.ddp_ranks", str(tmp_path), "--nproc", "2", "--stranger"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode != 0
+    assert "rank 1 joined without this launch's secret" in proc.stderr, proc.stderr[-2000:]
+
+
 def test_one_rank_collectives_are_identities() -> None:
     ranks = Ranks()
     assert ranks.leader and ranks.mine(5) == [0, 1, 2, 3, 4]
