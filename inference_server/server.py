@@ -22,7 +22,6 @@ Offers:
 from __future__ import annotations
 
 import collections
-import os
 import queue
 import signal
 import sys
@@ -37,6 +36,7 @@ from rl_service.net.envelope import AuthError, FleetAuth
 from rl_service.net.keys import ROLE_INFER, ROLE_LEARNER, Keys
 from rl_service.net.membership import Announcer, Membership
 from rl_service.net.messages import MessageError, StatusRecord, WeightChunk, decode
+from rl_service.net.signing import learner_verifier
 from rl_service.net.transport import (
     open_payload,
     open_session,
@@ -125,8 +125,8 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    key = os.environ.get(cfg.transport.shared_key_env, "").encode() or None
     auth = FleetAuth.from_config(cfg.transport, f"{ROLE_INFER}/{args.server_id}")
+    learner_key = learner_verifier(cfg.transport, "inference server")  # weights: its signature
     limits = ServiceLimits.from_config(cfg.inference)
     # Either backend, from what the checkpoint is; with LoRA the same base as the learner's.
     policy = prepare_for_rl(load_any(args.checkpoint, cfg), cfg)
@@ -139,7 +139,7 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
         )
     service = InferenceService(
         policy,
-        key,
+        learner_key,
         cfg.inference.cache_timeout_s,
         temperature=cfg.inference.temperature,
         limits=limits,

@@ -30,7 +30,6 @@ Offers:
 
 from __future__ import annotations
 
-import hmac
 import threading
 import time
 from collections.abc import Callable
@@ -51,7 +50,8 @@ from rl_service.net.messages import (
     decode,
     encode,
 )
-from rl_service.net.weights import WeightAssembler, WeightVerificationError, sign_chunk
+from rl_service.net.signing import LearnerVerifier
+from rl_service.net.weights import WeightAssembler, verify_chunk
 from rl_service.policy import EpisodeInput, apply_published, published_layout
 
 __all__ = ["InferenceService", "ServiceStats"]
@@ -97,7 +97,8 @@ class InferenceService:
 
     Args:
         policy: The policy (its ``policy_version`` is stamped on replies).
-        weight_key: Shared HMAC key for weight updates (None: updates are rejected).
+        learner_key: The learner's public key: weight updates must be signed by its
+            private key (None: updates are rejected).
         cache_timeout_s: Episode cache timeout.
         seed: Seed of the sampler.
         temperature: Sampling temperature of requests that sample (``inference.temperature``;
@@ -111,7 +112,7 @@ class InferenceService:
     def __init__(
         self,
         policy: PolicyBackend,
-        weight_key: bytes | None = None,
+        learner_key: LearnerVerifier | None = None,
         cache_timeout_s: float = 120.0,
         seed: int = 0,
         temperature: float = 1.0,
@@ -125,7 +126,7 @@ class InferenceService:
         self.cache = EpisodeCache(cache_timeout_s, capacity=self.limits.max_cached_episodes)
         self.stats = ServiceStats()
         self.gen = torch.Generator(getattr(policy, "device", "cpu")).manual_seed(seed)
-        self._key = weight_key
+        self._verifier = learner_key
         self._assembler = self._new_assembler()
         self._pending: tuple[str, int, int, bytes] | None = None  # run, epoch, version, bytes
         self._weights_lock = threading.Lock()  # chunks may be offered from another thread
@@ -332,10 +333,10 @@ class InferenceService:
     # --- weights ---------------------------------------------------------------------------
 
     def _new_assembler(self) -> WeightAssembler | None:
-        if not self._key:
+        if self._verifier is None:
             return None
         return WeightAssembler(
-            self._key,
+            self._verifier,
             max_chunk_bytes=self.limits.max_weight_chunk_bytes,
             max_chunks=self.limits.max_weight_chunks_in_flight,
             max_pending=self.limits.max_weight_versions_in_flight,
@@ -392,18 +393,11 @@ class InferenceService:
         with :meth:`apply_pending_weights`.
         """
         if self._assembler is None:
-            self.reject_weights("this server has no fleet key")
+            self.reject_weights("this server has no learner public key")
             return False
         with self._weights_lock:
             try:
-                if not chunk.hmac or not hmac.compare_digest(
-                    sign_chunk(chunk, self._key), chunk.hmac
-                ):
-                    raise WeightVerificationError(
-                        "hmac",
-                        f"expected a chunk signed with our key, got "
-                        f"{'another MAC' if chunk.hmac else 'none'} (version {chunk.version})",
-                    )
+                verify_chunk(chunk, self._verifier)  # the learner's, before anything else
                 why = self._refusal(chunk.run_id, chunk.epoch)
                 if why:
                     self.stats.weight_stale += 1

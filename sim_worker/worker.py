@@ -53,6 +53,7 @@ from rl_service.net.messages import (
     StatusRecord,
     decode,
 )
+from rl_service.net.signing import learner_verifier, verify_job
 from rl_service.net.transport import open_session, put_message, query_message, subscribe
 from rl_service.policy.meta import check_codebook
 from rl_service.runtime.startlog import log_start
@@ -278,6 +279,7 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
             signal.signal(sig, lambda *_: stop.set())
     keys = Keys(cfg.transport.namespace)
     auth = FleetAuth.from_config(cfg.transport, f"{ROLE_SIM_WORKER}/{args.worker_id}")
+    learner_key = learner_verifier(cfg.transport, "simulator worker")  # jobs: its signature
     vocab = Vocabulary.from_config(cfg.tokens)
     tokenizer = RVQTokenizer.load(args.tokenizer)
     make_sim = simulator_factory(cfg)
@@ -372,7 +374,7 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
                     opened = None
                 if opened is not None:
                     t0 = time.perf_counter()
-                    _serve_job(opened, session, keys, auth, args, stats, run)
+                    _serve_job(opened, session, keys, auth, args, stats, run, learner_key)
                     stats.busy_s += time.perf_counter() - t0
                 now = time.monotonic()
                 if now - last >= args.status_every_s:
@@ -383,8 +385,15 @@ def main(cfg: NavrlConfig, args: WorkerArgs, stop: threading.Event | None = None
     return 0
 
 
-def _serve_job(opened, session, keys: Keys, auth, args: WorkerArgs, stats: _Stats, run) -> None:
-    """Decode one opened job, run it, publish its results or its failure (with its cause)."""
+def _serve_job(
+    opened, session, keys: Keys, auth, args: WorkerArgs, stats: _Stats, run, learner_key=None
+) -> None:
+    """Decode one opened job, run it, publish its results or its failure (with its cause).
+
+    A job sealed by another role, or (with ``learner_key``) not signed by the learner, is
+    refused with a log line and no failure report: a forger holding the fleet key must not
+    be able to fail a real job's id either.
+    """
     if opened.sender and opened.role not in (ROLE_LEARNER, ROLE_DISPATCHER):
         stats.refused_jobs += 1
         stats.last_error = f"a job sealed by {opened.sender}, not a dispatcher: ignored"
@@ -392,6 +401,15 @@ def _serve_job(opened, session, keys: Keys, auth, args: WorkerArgs, stats: _Stat
     job = None
     try:
         job = decode(opened.body, RolloutJob)
+        if learner_key is not None:
+            verify_job(job, learner_key)
+    except MessageError as exc:
+        stats.errors, stats.refused_jobs = stats.errors + 1, stats.refused_jobs + 1
+        what = f"job {job.job_id}" if job is not None else "a malformed job"
+        stats.last_error = f"refused {what} from {opened.sender}: {exc}"[:300]
+        print(f"navrl sim-worker {args.worker_id}: {stats.last_error}", file=sys.stderr, flush=True)
+        return
+    try:
         for result in run(job):
             put_message(session, keys.results(), result, auth)
     except Exception as exc:  # noqa: BLE001 - report the job, keep serving
@@ -402,21 +420,14 @@ def _serve_job(opened, session, keys: Keys, auth, args: WorkerArgs, stats: _Stat
             else f"{type(exc).__name__}: {exc}"
         )
         stats.errors, stats.last_error = stats.errors + 1, why[:300]
-        if job is None:
-            stats.refused_jobs += 1
-        else:
-            stats.failures[cause] += 1
-        what = f"job {job.job_id}" if job is not None else "a malformed job"
+        stats.failures[cause] += 1
         print(
-            f"navrl sim-worker {args.worker_id}: {what} failed ({cause}): {why}",
+            f"navrl sim-worker {args.worker_id}: job {job.job_id} failed ({cause}): {why}",
             file=sys.stderr,
             flush=True,
         )
-        if job is not None:
-            failure = JobFailure(
-                job.job_id, job.iteration, job.seed, args.worker_id, why[:2000], cause
-            )
-            put_message(session, keys.failures(), failure, auth)
+        failure = JobFailure(job.job_id, job.iteration, job.seed, args.worker_id, why[:2000], cause)
+        put_message(session, keys.failures(), failure, auth)
 
 
 def _pick(worker_id: str, servers: set[str]) -> str:

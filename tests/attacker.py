@@ -211,8 +211,8 @@ class Attacker:
         payload = os.urandom(4096)
         chunk = message(
             "weight_chunk", version=10**9, chunk_index=0, num_chunks=1, total_bytes=4096,
-            sha256=hashlib.sha256(payload).hexdigest(), hmac=os.urandom(32).hex(), data=payload,
-            run_id="evil", epoch=10**6,
+            sha256=hashlib.sha256(payload).hexdigest(), signature=os.urandom(64).hex(),
+            data=payload, run_id="evil", epoch=10**6,
         )  # fmt: skip
         self._variants(f"{NS}/weights", chunk, "weight_chunk", "learner/learner0")
         for role, run_id, epoch in (("sim_worker", "", 0), ("infer_server", "", 0),

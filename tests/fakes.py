@@ -3,16 +3,50 @@
 ``FakeSceneSimulator`` implements :class:`rl_service.interfaces.SceneSimulator` with a point
 robot on an empty plane: the goal is a fixed point per seed, an episode ends on stop or after
 ``max_steps``, success is a stop within 1 m. Deterministic in (scene, task, seed).
+
+``LEARNER`` is the tests' learner key pair (it signs weights and jobs) and
+:func:`learner_sets` the ``--set`` overrides that give a fleet's processes its public key
+and the learner its private key file.
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
+import tempfile
+from pathlib import Path
 
 import numpy as np
 
 from rl_service.interfaces import ExpertLabel, SimStep
 from rl_service.net.messages import EVENT_STOP
+from rl_service.net.signing import LearnerSigner
+
+LEARNER = LearnerSigner.from_hex("5a" * 32)  # the tests' learner key pair
+_KEY_DIR: list[Path] = []
+
+
+def learner_key_file() -> Path:
+    """A file (mode 0600) holding ``LEARNER``'s private key, made once per test session."""
+    if not _KEY_DIR:
+        _KEY_DIR.append(Path(tempfile.mkdtemp(prefix="navrl-learner-key-")))
+        path = _KEY_DIR[0] / "learner.key"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o600)
+        os.write(fd, LEARNER.private_hex().encode())
+        os.close(fd)
+    return _KEY_DIR[0] / "learner.key"
+
+
+def learner_sets() -> list[str]:
+    """``--set`` overrides for every process of a test fleet: ``LEARNER``'s keys.
+
+    The public key for the workers and servers, the private key file for the learner (the
+    others do not read it).
+    """
+    return [
+        f"transport.learner_public_key={LEARNER.public_hex}",
+        f"transport.learner_key_file={learner_key_file()}",
+    ]
 
 
 class FakeSceneSimulator:

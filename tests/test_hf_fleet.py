@@ -50,9 +50,11 @@ from rl_service.policy.hf.checkpoint import add_lora, write_tiny_base  # noqa: E
 from rl_service.policy.hf.tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
 from rl_service.policy.meta import CheckpointError, checkpoint_digest  # noqa: E402
 from rl_service.tokens.vocab import Vocabulary  # noqa: E402
+from tests.fakes import LEARNER, learner_sets  # noqa: E402
 
 KEY = "test-fleet-key"
 SETS = [
+    *learner_sets(),  # the learner's key pair: only it signs weights and jobs
     "policy.backend=hf",
     "policy.hf.path=unused",  # set per test where a process reads it
     "policy.hf.device=cpu",
@@ -147,10 +149,10 @@ def test_importance_ratio_is_one_through_the_servers_batching_and_frame_cache(sf
     served = prepare_for_rl(load_any(sft_ckpt, cfg), cfg)
     assert learner.lora["reference_base"] and served.lora["reference_base"]
     _perturb(learner, 2, 0.5)
-    service = InferenceService(served, KEY.encode(), seed=3, temperature=1.0)
+    service = InferenceService(served, LEARNER.verifier, seed=3, temperature=1.0)
     from safetensors.torch import save
 
-    for chunk in split_weights(save(publishable(learner)), 1, KEY.encode(), run_id="r", epoch=0):
+    for chunk in split_weights(save(publishable(learner)), 1, LEARNER, run_id="r", epoch=0):
         service.offer_weights(chunk)
     assert service.apply_pending_weights() and served.policy_version == 1
 
@@ -225,7 +227,7 @@ def test_isolation_checks_hold_for_the_hf_server(sft_ckpt):
     """Frames of another shape and weights of another layout are refused alone."""
     cfg = _cfg()
     served = prepare_for_rl(load_any(sft_ckpt, cfg), cfg)
-    service = InferenceService(served, KEY.encode())
+    service = InferenceService(served, LEARNER.verifier)
     assert service.frame_shape == (32, 32, 3)  # policy.hf.image_size, not the navvlm 96
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 256, (1, 32, 32, 3), np.uint8)
@@ -247,7 +249,7 @@ def test_isolation_checks_hold_for_the_hf_server(sft_ckpt):
             {k: v.double() for k, v in adapters.items()},  # a dtype
         ]
     ):
-        for chunk in split_weights(save(state), i + 1, KEY.encode(), run_id="r", epoch=0):
+        for chunk in split_weights(save(state), i + 1, LEARNER, run_id="r", epoch=0):
             service.offer_weights(chunk)
         assert not service.apply_pending_weights()
     assert service.stats.weight_load_errors == 3 and served.policy_version == 0

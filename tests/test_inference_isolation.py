@@ -19,12 +19,15 @@ from inference_server.admission import ServiceLimits
 from inference_server.service import InferenceService
 from rl_service.config import InferenceConfig, load_config
 from rl_service.net.messages import InferenceReply, InferenceRequest, decode, encode
+from rl_service.net.signing import LearnerSigner
 from rl_service.net.weights import split_weights
 from rl_service.policy import NavVLM, TorchPolicy
 from rl_service.tokens.vocab import Vocabulary
+from tests.fakes import LEARNER, learner_sets
 
 SETS = ["policy.preset=tiny", "rvq.codebook_size=16", "tokens.codebook_size=16"]
-KEY = b"test-fleet-key"
+KEY = b"test-fleet-key"  # the fleet key: the envelope only
+INSIDER = LearnerSigner.generate()  # an insider's own key pair (it has the fleet key too)
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +185,7 @@ def _offer_all(service, chunks) -> bool:
 def test_signed_bytes_that_do_not_load_are_counted_and_the_old_weights_serve_on(policy):
     from safetensors.torch import save
 
-    service = InferenceService(policy, KEY)
+    service = InferenceService(policy, LEARNER.verifier)
     good = _request("g", "wa", ["a0"], seed=1)
     before = _serve(service, good)[0]
     snapshot = {k: v.clone() for k, v in policy.model.state_dict().items()}
@@ -196,7 +199,9 @@ def test_signed_bytes_that_do_not_load_are_counted_and_the_old_weights_serve_on(
         "non-finite": _state_bytes(policy, **{name: torch.full_like(tensor, float("nan"))}),
     }
     for version, (what, payload) in enumerate(bad_payloads.items(), start=5):
-        assert _offer_all(service, split_weights(payload, version, KEY, chunk_bytes=2**16)), what
+        assert _offer_all(service, split_weights(payload, version, LEARNER, chunk_bytes=2**16)), (
+            what
+        )
         assert not service.apply_pending_weights(), what
         assert service.stats.weight_load_errors == version - 4, what
         assert f"weight update v{version} not loadable" in service.stats.last_error
@@ -206,21 +211,21 @@ def test_signed_bytes_that_do_not_load_are_counted_and_the_old_weights_serve_on(
     (served,) = _serve(service, _request("g1", "wa", ["a0"], step=1, seed=2))
     assert served.ok and served.policy_version == 0  # the server serves on, old weights
     assert _same(_serve(InferenceService(policy), good)[0], before)
-    assert _offer_all(service, split_weights(_state_bytes(policy), 20, KEY, chunk_bytes=2**16))
+    assert _offer_all(service, split_weights(_state_bytes(policy), 20, LEARNER, chunk_bytes=2**16))
     assert service.apply_pending_weights() and policy.policy_version == 20
     policy.policy_version = 0
 
 
 def test_a_chunk_flood_is_rejected_on_arrival_and_a_legit_version_still_lands(policy):
     limits = _limits(max_weight_chunk_bytes=2**16, max_weight_chunks_in_flight=64)
-    service = InferenceService(policy, KEY, limits=limits)
-    legit = split_weights(_state_bytes(policy), 3, KEY, chunk_bytes=2**16)
-    forged = split_weights(b"\x00" * 2**20, 10**9, b"attacker's key", chunk_bytes=2**16)
+    service = InferenceService(policy, LEARNER.verifier, limits=limits)
+    legit = split_weights(_state_bytes(policy), 3, LEARNER, chunk_bytes=2**16)
+    forged = split_weights(b"\x00" * 2**20, 10**9, INSIDER, chunk_bytes=2**16)
     flood = [
         *forged,  # far-future version, another key
-        *(dataclasses.replace(c, hmac="") for c in forged),  # unsigned
-        *split_weights(b"\x01" * 2**17, 10**9 + 1, KEY, chunk_bytes=2**17),  # over the size
-        *split_weights(b"\x02" * 65 * 2**10, 10**9 + 2, KEY, chunk_bytes=2**10),  # 65 chunks
+        *(dataclasses.replace(c, signature="") for c in forged),  # unsigned
+        *split_weights(b"\x01" * 2**17, 10**9 + 1, LEARNER, chunk_bytes=2**17),  # over the size
+        *split_weights(b"\x02" * 65 * 2**10, 10**9 + 2, LEARNER, chunk_bytes=2**10),  # 65 chunks
     ]
     assert len(legit) > 1
     held = 0
@@ -250,7 +255,7 @@ def test_over_real_zenoh_a_bad_request_and_a_chunk_flood_leave_the_server_servin
     ckpt = tmp_path / "policy.safetensors"
     save_policy(policy, ckpt, "")
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cfg = load_config(None, SETS)
+    cfg = load_config(None, [*SETS, *learner_sets()])
     keys = Keys(cfg.transport.namespace)
     monkeypatch.setenv(cfg.transport.shared_key_env, KEY.decode())
     records: queue.Queue = queue.Queue()
@@ -297,16 +302,16 @@ def test_over_real_zenoh_a_bad_request_and_a_chunk_flood_leave_the_server_servin
             assert _same(rgood, _alone(policy, good)[0])
             assert "expected uint8 frames of shape [B, 96, 96, 3]" in rbad.error
             # a flood of forged far-future chunks, then signed garbage, then the real weights
-            publish(split_weights(b"\x00" * 2**20, 10**9, b"not the key", chunk_bytes=2**16))
-            publish(split_weights(b"signed, but not safetensors", 5, KEY))
+            publish(split_weights(b"\x00" * 2**20, 10**9, INSIDER, chunk_bytes=2**16))
+            publish(split_weights(b"signed, but not safetensors", 5, LEARNER))
             m = status(lambda m: m["weight_load_errors"] == 1)
             assert m["weight_rejections"] == 16 and m["policy_version"] == 0
             # an unsealed request and an unsealed chunk are dropped before decoding, counted
             assert not list(client.get(keys.infer("s0"), payload=encode(good), timeout=2))
-            client.put(keys.weights(), split_weights(_state_bytes(policy), 8, KEY)[0].encode())
+            client.put(keys.weights(), split_weights(_state_bytes(policy), 8, LEARNER)[0].encode())
             m = status(lambda m: m["auth_refused_unsigned"] == 2)
             assert m["weight_rejections"] == 16 and m["auth_refused"] == 2
-            publish(split_weights(_state_bytes(policy), 7, KEY, chunk_bytes=2**18))
+            publish(split_weights(_state_bytes(policy), 7, LEARNER, chunk_bytes=2**18))
             status(lambda m: m["policy_version"] == 7)
             (again,) = ask(_request("g1", "wa", ["a0"], step=1, seed=3))
             assert again.ok and again.policy_version == 7

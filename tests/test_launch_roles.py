@@ -380,6 +380,7 @@ def test_workers_without_a_router_go_fatal_and_up_shows_their_error(assets, shor
         f"fleet:\n  roles: [workers]\n  host: hb\n  num_sim_workers: 1\n  run_dir: {run}\n"
         f"  router: tcp/127.0.0.1:{port}\n  tokenizer: {assets / 'rvq.safetensors'}\n"
         "  startsecs: 4\n  startretries: 1\ntransport:\n  run_id: fromhosta\n"
+        f"  learner_public_key: {'ab' * 32}\n"
     )
     assert main(["up", str(conf)]) == 2
     err = capsys.readouterr().err
@@ -471,10 +472,12 @@ def test_two_hosts_on_loopback_run_an_iteration_on_host_b_workers(assets, short_
     )  # fmt: skip
     up(a, "a.yaml", iterations=1)
     run_id = (a_run / RUN_ID_FILE).read_text().strip()
+    public = (a_run / "learner.pub").read_text().strip()  # B's workers check A's jobs with it
     b = _cfg(
         assets, b_run, "fleet.roles=[router, workers]", "fleet.host=hb",
         f"fleet.router=tcp/127.0.0.1:{pb}", f"fleet.router_connect=[tcp/127.0.0.1:{pa}]",
         f"transport.run_id={run_id}", "fleet.num_sim_workers=2",
+        f"transport.learner_public_key={public}",
     )  # fmt: skip
     try:
         up(b, "b.yaml")

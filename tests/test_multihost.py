@@ -233,7 +233,11 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
             {"router": router_b, "router_connect": [router_a], "tokenizer": tokenizer_b},
             {"connect": [router_b]},
         )
-        up_b = _navrl(hosts.b, env, "up", str(cfg_b), "--set", f"transport.run_id={run_id}")
+        public = (run_a / "learner.pub").read_text().strip()  # the learner's, like the run id
+        up_b = _navrl(
+            hosts.b, env, "up", str(cfg_b), "--set", f"transport.run_id={run_id}",
+            "--set", f"transport.learner_public_key={public}",
+        )  # fmt: skip
         said_a = up_a.communicate(timeout=60)[0]
         assert up_a.returncode == 0, said_a + _tails(run_a)
         assert up_b.returncode == 0, up_b.stdout + up_b.stderr + _tails(run_b)

@@ -33,6 +33,7 @@ from rl_service.policy import NavVLM, TorchPolicy, save_policy
 from rl_service.tokens.motion import synthetic_chunks
 from rl_service.tokens.rvq import RVQTokenizer
 from rl_service.tokens.vocab import Vocabulary
+from tests.fakes import LEARNER, learner_sets
 
 SETS = [
     "policy.preset=tiny",
@@ -45,6 +46,7 @@ SETS = [
     "learner.grpo.decisions_per_episode=4",
     "inference.max_wait_ms=2",
     "learner.checkpoint_every=1",
+    *learner_sets(),  # the learner's key pair: only it signs weights and jobs
 ]
 KEY = "test-fleet-key"
 SCENES = ["apartment-train-0000", "house-train-0000"]
@@ -183,10 +185,11 @@ def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(ass
         decode,
         encode,
     )
+    from rl_service.net.signing import LearnerSigner
     from rl_service.net.weights import split_weights
     from rl_service.policy import load_policy
 
-    service = InferenceService(load_policy(assets / "sft.safetensors"), KEY.encode())
+    service = InferenceService(load_policy(assets / "sft.safetensors"), LEARNER.verifier)
     good = InferenceRequest(
         request_id="r1",
         worker_id="w",
@@ -230,16 +233,16 @@ def test_inference_server_survives_bad_requests_and_rejects_unsigned_weights(ass
         num_chunks=1,
         total_bytes=100,
         sha256=hashlib.sha256(payload).hexdigest(),
-        hmac="",
+        signature="",
         data=payload,
     )
     assert service.offer_weights(unsigned) is False and service.stats.weight_rejections == 1
-    (bad,) = split_weights(payload, 6, b"another key")
+    (bad,) = split_weights(payload, 6, LearnerSigner.generate())  # not the learner's
     assert service.offer_weights(bad) is False and service.stats.weight_rejections == 2
     from safetensors.torch import save
 
     state = save({k: v.contiguous() for k, v in service.policy.model.state_dict().items()})
-    for chunk in split_weights(state, 7, KEY.encode(), chunk_bytes=50_000):
+    for chunk in split_weights(state, 7, LEARNER, chunk_bytes=50_000):
         service.offer_weights(chunk)
     assert service.apply_pending_weights() and service.policy.policy_version == 7
 

@@ -1,19 +1,20 @@
-"""Signed weight updates: per-chunk MACs, chunking, reassembly and every way a bad one fails.
+"""Signed weight updates: per-chunk signatures, chunking, reassembly and every way a bad one fails.
 
-Each chunk carries its own HMAC (over every other field and the sha256 of its data), so the
+Each chunk carries its own Ed25519 signature by the learner's key pair (over every other
+field and the sha256 of its data), checked with the learner's public key, so the
 assembler verifies chunks one by one as they arrive and keeps only verified bytes; the
 joined payload must then match the sha256 every chunk names.
 """
 
 import dataclasses
 import hashlib
-import hmac
 import random
 
 import msgpack
 import pytest
 
 from rl_service.net.messages import MessageError, WeightChunk, decode
+from rl_service.net.signing import LearnerSigner
 from rl_service.net.weights import (
     WeightAssembler,
     WeightVerificationError,
@@ -22,18 +23,19 @@ from rl_service.net.weights import (
     split_weights,
 )
 
-KEY = b"shared secret"
+SIGNER = LearnerSigner.from_hex("11" * 32)  # the learner's key pair
+KEY = SIGNER.verifier  # what a server holds: the public key only
 PAYLOAD = bytes(range(256)) * 41 + b"tail"  # 10500 bytes
 
 
-def _chunks(payload=PAYLOAD, version=3, key=KEY, chunk_bytes=1000):
+def _chunks(payload=PAYLOAD, version=3, key=SIGNER, chunk_bytes=1000):
     return split_weights(payload, version, key, chunk_bytes=chunk_bytes)
 
 
-def _resigned(chunk, key=KEY, **changes):
+def _resigned(chunk, key=SIGNER, **changes):
     """``chunk`` with ``changes``, signed again: what a signer with a bug would send."""
     changed = dataclasses.replace(chunk, **changes)
-    return dataclasses.replace(changed, hmac=sign_chunk(changed, key))
+    return dataclasses.replace(changed, signature=sign_chunk(changed, key))
 
 
 def _add_all(asm, chunks):
@@ -43,10 +45,12 @@ def _add_all(asm, chunks):
     return out
 
 
-def test_chunk_mac_matches_hmac_computed_directly():
-    # The MAC input is msgpack([tag, [[field, value] for every field but hmac and data, in
-    # field order: the run id and epoch of the weights too], sha256(data)]) under
-    # HMAC-SHA256 with the fleet key.
+def test_chunk_signature_is_ed25519_over_the_documented_bytes():
+    # The signed bytes are tag + msgpack([[[field, value] for every field but signature and
+    # data, in field order: the run id and epoch of the weights too], sha256(data)]), signed
+    # with the learner's Ed25519 private key; the public key alone verifies it.
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
     chunk = _chunks(version=7)[4]
     header = [
         ["version", 7],
@@ -57,13 +61,13 @@ def test_chunk_mac_matches_hmac_computed_directly():
         ["run_id", ""],
         ["epoch", 0],
     ]
-    signed = msgpack.packb(
-        [b"navrl weight chunk v1", header, hashlib.sha256(PAYLOAD[4000:5000]).digest()],
-        use_bin_type=True,
+    signed = b"navrl weight chunk v2\x00" + msgpack.packb(
+        [header, hashlib.sha256(PAYLOAD[4000:5000]).digest()], use_bin_type=True
     )
-    assert chunk.hmac == hmac.new(KEY, signed, hashlib.sha256).hexdigest()
-    assert chunk.sha256 == sign_weights(PAYLOAD, 7, KEY)[0]
-    assert len({c.hmac for c in _chunks(version=7)}) == 11  # one MAC per chunk
+    public = Ed25519PublicKey.from_public_bytes(bytes.fromhex(SIGNER.public_hex))
+    public.verify(bytes.fromhex(chunk.signature), signed)  # raises when it does not match
+    assert chunk.sha256 == sign_weights(PAYLOAD, 7, SIGNER)[0]
+    assert len({c.signature for c in _chunks(version=7)}) == 11  # one signature per chunk
 
 
 def test_split_and_assemble_out_of_order_over_the_wire():
@@ -90,7 +94,7 @@ def test_a_tampered_chunk_is_rejected_on_arrival_and_never_kept():
     bad = bytes([chunks[4].data[0] ^ 1]) + chunks[4].data[1:]
     with pytest.raises(WeightVerificationError) as info:
         asm.add(dataclasses.replace(chunks[4], data=bad))
-    assert info.value.field == "hmac" and "chunk 4 of 11" in str(info.value)
+    assert info.value.field == "signature" and "chunk 4 of 11" in str(info.value)
     assert asm.held_bytes == len(chunks[0].data)  # only the verified chunk is held
     assert _add_all(asm, chunks[1:]) == PAYLOAD  # the version still completes
 
@@ -103,19 +107,22 @@ def test_a_tampered_chunk_is_rejected_on_arrival_and_never_kept():
 def test_the_mac_binds_every_header_field(change):
     with pytest.raises(WeightVerificationError) as info:
         WeightAssembler(KEY).add(dataclasses.replace(_chunks()[4], **change))
-    assert info.value.field == "hmac"
+    assert info.value.field == "signature"
 
 
-def test_wrong_key_is_rejected():
-    with pytest.raises(WeightVerificationError) as info:
-        WeightAssembler(b"another key").add(_chunks()[0])
-    assert info.value.field == "hmac"
+def test_another_key_pair_is_rejected():
+    # an insider with the fleet key but not the learner's private key signs with its own
+    with pytest.raises(WeightVerificationError, match="learner's key") as info:
+        WeightAssembler(KEY).add(_chunks(key=LearnerSigner.generate())[0])
+    assert info.value.field == "signature"
+    with pytest.raises(WeightVerificationError):  # a server holding another public key
+        WeightAssembler(LearnerSigner.generate().verifier).add(_chunks()[0])
 
 
 def test_unsigned_weights_are_rejected():
     with pytest.raises(WeightVerificationError, match="signed") as info:
-        WeightAssembler(KEY).add(dataclasses.replace(_chunks()[0], hmac=""))
-    assert info.value.field == "hmac"
+        WeightAssembler(KEY).add(dataclasses.replace(_chunks()[0], signature=""))
+    assert info.value.field == "signature"
 
 
 def test_signed_chunks_that_disagree_are_rejected():
@@ -201,11 +208,9 @@ def test_a_stalled_far_future_version_cannot_block_a_legit_one():
 
 
 def test_empty_keys_and_bounds_are_refused():
-    with pytest.raises(ValueError):
-        WeightAssembler(b"")
     with pytest.raises(ValueError, match="max_chunks"):
         WeightAssembler(KEY, max_chunks=0)
     with pytest.raises(ValueError):
-        sign_weights(b"x", 1, b"")
+        sign_weights(b"x", -1, SIGNER)
     with pytest.raises(ValueError):
-        split_weights(b"x", 1, b"")
+        split_weights(b"x", 1, SIGNER, chunk_bytes=0)

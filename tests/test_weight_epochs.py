@@ -15,8 +15,7 @@ from rl_service.config import load_config
 from rl_service.net.weights import split_weights
 from rl_service.policy import NavVLM, TorchPolicy
 from rl_service.tokens.vocab import Vocabulary
-
-KEY = b"test-fleet-key"
+from tests.fakes import LEARNER
 
 
 @pytest.fixture()
@@ -41,7 +40,7 @@ def _payload(policy, fill: float | None = None) -> bytes:
 
 
 def _send(service, payload, version, run_id, epoch) -> bool:
-    chunks = split_weights(payload, version, KEY, chunk_bytes=2**16, run_id=run_id, epoch=epoch)
+    chunks = split_weights(payload, version, LEARNER, chunk_bytes=2**16, run_id=run_id, epoch=epoch)
     done = [service.offer_weights(c) for c in chunks][-1]
     return done and service.apply_pending_weights()
 
@@ -51,7 +50,7 @@ def _served(service):
 
 
 def test_a_resumed_run_is_served_its_own_lower_version_and_older_epochs_are_refused(policy):
-    service = InferenceService(policy, KEY)
+    service = InferenceService(policy, LEARNER.verifier)
     assert _served(service) == ("", 0, 0)  # the checkpoint's own weights
     assert _send(service, _payload(policy, 0.1), 12, "runA", 0)
     assert _served(service) == ("runA", 0, 12)
@@ -72,7 +71,7 @@ def test_a_resumed_run_is_served_its_own_lower_version_and_older_epochs_are_refu
 
 
 def test_a_new_run_takes_over_once_its_learner_is_announced(policy):
-    service = InferenceService(policy, KEY)
+    service = InferenceService(policy, LEARNER.verifier)
     service.follow("runA", 3)
     assert _send(service, _payload(policy), 40, "runA", 3)
     assert not _send(service, _payload(policy), 0, "runB", 0)  # not announced yet
@@ -84,12 +83,12 @@ def test_a_new_run_takes_over_once_its_learner_is_announced(policy):
 
 
 def test_a_newer_epoch_is_taken_before_its_announcement_and_a_pending_stale_one_dropped(policy):
-    service = InferenceService(policy, KEY)
+    service = InferenceService(policy, LEARNER.verifier)
     service.follow("runA", 0)
     assert _send(service, _payload(policy), 5, "runA", 0)
     assert _send(service, _payload(policy), 2, "runA", 1)  # the restarted learner republishes
     assert _served(service) == ("runA", 1, 2)
-    chunks = split_weights(_payload(policy), 3, KEY, chunk_bytes=2**16, run_id="runA", epoch=1)
+    chunks = split_weights(_payload(policy), 3, LEARNER, chunk_bytes=2**16, run_id="runA", epoch=1)
     assert [service.offer_weights(c) for c in chunks][-1]  # verified, waiting for a batch gap
     service.follow("runA", 2)  # meanwhile the learner restarted again
     assert not service.apply_pending_weights() and _served(service) == ("runA", 1, 2)
@@ -118,7 +117,7 @@ def test_replies_name_the_run_and_epoch_of_the_weights_that_made_them(policy):
 
     from rl_service.net.messages import InferenceReply, InferenceRequest, decode, encode
 
-    service = InferenceService(policy, KEY)
+    service = InferenceService(policy, LEARNER.verifier)
     request = InferenceRequest(
         request_id="r", worker_id="w", episode_ids=("e",), step_index=np.zeros(1, np.int32),
         frames=np.zeros((1, 96, 96, 3), np.uint8), instructions=("go",), prefix_len=3,

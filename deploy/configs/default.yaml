@@ -21,7 +21,8 @@ transport:  # Zenoh session settings.
   listen: []  # unitless
   # Multicast discovery; off so only explicit endpoints are used.
   multicast_scouting: false  # unitless
-  # Env var with the fleet key: it seals every fleet message and signs the weights.
+  # Env var with the fleet key: it seals every fleet message (weights and jobs are also signed
+  # by the learner's own key pair, learner_public_key).
   shared_key_env: NAVRL_FLEET_KEY  # unitless
   # Seal every fleet message in an authenticated envelope (MAC under the fleet key over its
   # bytes, key and run id); false only to benchmark without it: any process on the network can
@@ -30,6 +31,14 @@ transport:  # Zenoh session settings.
   # Run id bound into every message MAC; messages of another run id do not open, even under
   # the same key. '' = the namespace.
   run_id: ''  # unitless
+  # Hex Ed25519 public key of the learner (64 hex digits): weights and jobs must carry its
+  # signature, so the fleet key alone cannot publish them. `navrl up` on the learner's host
+  # fills it from <run_dir>/learner.pub; a host without the learner must be given that file's
+  # contents. '' = the learner's (made by `navrl up`).
+  learner_public_key: ''  # unitless
+  # Learner only: file of its Ed25519 private key (hex, mode 0600) that signs weights and
+  # jobs; '' = <run dir>/learner.key, made on first start.
+  learner_key_file: ''  # unitless
   # A message sealed further than this from the receiver's clock is refused (clock skew plus
   # delivery delay); within it a replay is refused by sender sequence.
   replay_window_s: 120.0  # s

@@ -1,11 +1,13 @@
-# navrl up deploy/configs/multihost_b.yaml --set transport.run_id=$(cat hosta.run_id)
+# navrl up deploy/configs/multihost_b.yaml --set transport.run_id=$(cat hosta.run_id) --set transport.learner_public_key=$(cat hosta.learner.pub)
 #
 # Host B (10.77.0.2) of a two-host fleet over plain tcp (deploy/README.md, "Two or more
 # machines"): a router connected to host A's (multihost_a.yaml) and two simulator workers
 # connected to it. No learner, no inference server, no checkpoint, no pool here: the workers
 # need the RVQ tokenizer only, the fleet key and host A's run id, all copied from host A
 # (runs/qs_tiny/data/rvq.safetensors and runs/multihost_a/fleet.key into runs/multihost_b/,
-# runs/multihost_a/run_id as hosta.run_id): every message's MAC binds key and run id.
+# runs/multihost_a/run_id as hosta.run_id): every message's MAC binds key and run id; and
+# host A's learner public key (runs/multihost_a/learner.pub as hosta.learner.pub): the
+# workers run only jobs the learner's own key pair signed.
 # Every section but fleet and transport must be the same as host A's.
 policy:
   preset: tiny

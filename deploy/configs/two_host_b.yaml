@@ -1,9 +1,9 @@
-# navrl up deploy/configs/two_host_b.yaml --set transport.run_id=$(ssh 10.0.0.1 cat runs/rl/run_id)
+# navrl up deploy/configs/two_host_b.yaml --set transport.run_id=$(ssh 10.0.0.1 cat runs/rl/run_id) --set transport.learner_public_key=$(ssh 10.0.0.1 cat runs/rl/learner.pub)
 #
 # Host B (10.0.0.2) of a two-host fleet (see deploy/README.md): a router that connects to host
 # A's over mutual TLS, and four simulator workers connected to it, supervised like host A's
 # (navrl down runs/rl stops them; logs in runs/rl/logs/<run id>/). Start host A first: this
-# host takes A's run id (above, or set transport.run_id below) and A's fleet key
+# host takes A's run id and learner public key (set below, or --set) and A's fleet key
 # ($NAVRL_FLEET_KEY, or A's runs/rl/fleet.key copied to runs/rl/fleet.key here). The one input
 # file, the tokenizer, is A's runs/rl/rvq.safetensors copied to the same path here. Every
 # setting but fleet and transport must be host A's (here: the defaults, as in
@@ -19,6 +19,7 @@ fleet:
   tokenizer: runs/rl/rvq.safetensors  # copied from host A
 transport:
   run_id: ""  # host A's runs/rl/run_id (or --set transport.run_id=...)
+  learner_public_key: ""  # host A's runs/rl/learner.pub (or --set transport.learner_public_key=...)
   connect: ["tls/10.0.0.2:7447"]  # navrl status on this host
   tls_root_ca: deploy/certs/ca.pem
   tls_certificate: deploy/certs/hostb.pem

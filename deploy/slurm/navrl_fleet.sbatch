@@ -90,6 +90,7 @@ node_main() {
               --set "fleet.router_connect=['$HEAD']"
               --set "transport.connect=[tcp/127.0.0.1:$PORT]"
               --set "transport.run_id=$(cat "$ready")"
+              --set "transport.learner_public_key=$(cat "$ready.pub" 2>/dev/null)"
               --set "fleet.num_sim_workers=$workers")
     fi
     args=("$CONFIG" --set "fleet.host=$host" --set "fleet.run_dir=$run" "${args[@]}")
@@ -112,6 +113,8 @@ node_main() {
     fi
     trap '"$PY" -m rl_service.app.cli down "$run"; exit 143' TERM INT
     if [[ $id == 0 ]]; then
+        # the learner's public key first (workers check its jobs' signatures), then the run id
+        cat "$run/learner.pub" > "$ready.pub"
         cat "$run/run_id" > "$ready.tmp" && mv "$ready.tmp" "$ready"
         # the learner exits after its iterations (EXITED), or keeps crashing (FATAL)
         local state=""
@@ -153,7 +156,7 @@ HEAD_ADDR=${NAVRL_HEAD_ADDR:?cannot resolve node 0 ($head_node): set NAVRL_HEAD_
 [[ $HEAD_ADDR == *:* && $HEAD_ADDR != \[* ]] && HEAD_ADDR="[$HEAD_ADDR]"  # IPv6 in an endpoint
 HEAD="tcp/$HEAD_ADDR:$PORT"  # node 0's router, as every node reaches it
 export HEAD HEAD_ADDR PORT RUN LOCAL CONFIG PY
-rm -f "$RUN/ready.$JOB" "$RUN/done.$JOB"
+rm -f "$RUN/ready.$JOB" "$RUN/ready.$JOB.pub" "$RUN/done.$JOB"
 # sbatch runs a copy of this script that only the batch node has: the tasks run one on the
 # shared filesystem
 cp "$0" "$RUN/navrl_fleet.sbatch"

@@ -5,8 +5,9 @@ workers and inference servers (members once their signed announcements arrive,
 :mod:`rl_service.net.membership`), the subscriptions to results and failures (callbacks only
 check and enqueue), and :meth:`Fleet.collect`, which runs one batch of jobs to completion
 through a fresh :class:`~learner.grpo.dispatcher.Dispatcher`. :func:`publish_weights` sends
-the policy as signed weight chunks of its run and epoch, :func:`publish_status` one status
-record. Every message is sealed and opened under the fleet key
+the policy as weight chunks of its run and epoch signed with the learner's own key pair
+(:mod:`rl_service.net.signing`; jobs are signed with it too), :func:`publish_status` one
+status record. Every message is sealed and opened under the fleet key
 (:mod:`rl_service.net.envelope`). The iteration loop that drives them is
 :mod:`learner.grpo.process`.
 
@@ -35,6 +36,7 @@ from rl_service.net.messages import (
     StatusRecord,
     decode,
 )
+from rl_service.net.signing import LearnerSigner, sign_job
 from rl_service.net.transport import put_message, subscribe
 from rl_service.net.weights import split_weights
 from rl_service.policy import publishable
@@ -51,11 +53,11 @@ def weights_payload(policy) -> bytes:
 
 
 def publish_weights(
-    session, keys: Keys, auth, policy, version: int, key: bytes, run_id: str, epoch: int
+    session, keys: Keys, auth, policy, version: int, signer: LearnerSigner, run_id: str, epoch: int
 ) -> None:
-    """Send ``policy`` as ``version`` of ``run_id``, ``epoch``: chunks signed with ``key``."""
+    """Send ``policy`` as ``version`` of ``run_id``, ``epoch``: chunks signed by ``signer``."""
     payload = weights_payload(policy)
-    for chunk in split_weights(payload, version, key, run_id=run_id, epoch=epoch):
+    for chunk in split_weights(payload, version, signer, run_id=run_id, epoch=epoch):
         put_message(session, keys.weights(), chunk, auth)
 
 
@@ -87,8 +89,9 @@ class Fleet:
     """The learner's side of the fleet: membership, job dispatch and the results coming back.
 
     Callbacks only check and enqueue; :meth:`collect` runs one batch of jobs to completion
-    (or until ``stop``) through a fresh :class:`Dispatcher`, sending each job to the
-    announced worker that owns its scene, and republishing the weights (``republish``) to
+    (or until ``stop``) through a fresh :class:`Dispatcher`, sending each job, signed by
+    ``signer`` (the learner's key pair), to the announced worker that owns its scene, and
+    republishing the weights (``republish``) to
     announced servers that serve others.
     """
 
@@ -101,8 +104,10 @@ class Fleet:
         auth: FleetAuth | None,
         current=lambda: ("", 0, 0),
         republish=lambda: None,
+        signer: LearnerSigner | None = None,
     ) -> None:
         self.session, self.keys, self.cfg, self.stop, self.auth = session, keys, cfg, stop, auth
+        self.signer = signer  # None: jobs go unsigned (workers without the public key only)
         self.current, self.republish = current, republish
         self.results: queue.Queue = queue.Queue()  # (message class, opened) from the fleet
         timeout = cfg.transport.member_timeout_s
@@ -180,7 +185,8 @@ class Fleet:
             disp.servers_up(bool(self.servers.members()))
             self._check_servers()
             for a in [a for a in pending if a.worker]:
-                put_message(self.session, self.keys.jobs(a.worker), a.job, self.auth)
+                job = a.job if self.signer is None else sign_job(a.job, self.signer)
+                put_message(self.session, self.keys.jobs(a.worker), job, self.auth)
             pending = [a for a in pending if not a.worker]
             try:
                 cls, opened = self.results.get(timeout=0.2)

@@ -30,7 +30,6 @@ Offers:
 from __future__ import annotations
 
 import json
-import os
 import signal
 import sys
 import threading
@@ -62,6 +61,7 @@ from rl_service.net.membership import Announcer
 from rl_service.net.messages import (
     RolloutResult,
 )
+from rl_service.net.signing import learner_signer
 from rl_service.net.transport import open_session
 from rl_service.policy import (
     checkpoint_codebook,
@@ -240,14 +240,9 @@ def main(
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    key = os.environ.get(cfg.transport.shared_key_env, "").encode()
-    if not key:
-        raise RuntimeError(
-            f"environment variable {cfg.transport.shared_key_env} (fleet HMAC key) "
-            "is not set: weights cannot be signed"
-        )
     run = Path(args.run_dir)
     run.mkdir(parents=True, exist_ok=True)
+    signer = learner_signer(cfg.transport, run) if ranks.leader else None  # weights, jobs
     g = cfg.learner.grpo
     shares = {
         "mixed": cfg.learner.pool.share_mixed,
@@ -322,9 +317,9 @@ def main(
         )  # fmt: skip
 
         def publish() -> None:  # the current version (read at call time)
-            publish_weights(session, keys, auth, policy, version, key, run_id, epoch)
+            publish_weights(session, keys, auth, policy, version, signer, run_id, epoch)
 
-        fleet = Fleet(session, keys, cfg, stop, auth, served, publish)
+        fleet = Fleet(session, keys, cfg, stop, auth, served, publish, signer)
         publish()  # every start: the servers follow this run and epoch from now on
         fleet.published()
         fleet.settle(2 * cfg.transport.announce_every_s + 0.5)

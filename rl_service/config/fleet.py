@@ -58,7 +58,8 @@ class TransportConfig(Section):
     shared_key_env: str = param(  # unitless
         "NAVRL_FLEET_KEY",
         "unitless",
-        "Env var with the fleet key: it seals every fleet message and signs the weights.",
+        "Env var with the fleet key: it seals every fleet message (weights and jobs are "
+        "also signed by the learner's own key pair, learner_public_key).",
         pattern=_ENV_NAME,
     )
     authenticate: bool = param(  # unitless
@@ -69,6 +70,18 @@ class TransportConfig(Section):
     run_id: str = param(  # unitless
         "", "unitless", "Run id bound into every message MAC; messages of another run id do "
         "not open, even under the same key. '' = the namespace.", pattern=_OPTIONAL_ID,
+    )  # fmt: skip
+    learner_public_key: str = param(  # unitless
+        "", "unitless", "Hex Ed25519 public key of the learner (64 hex digits): weights and "
+        "jobs must carry its signature, so the fleet key alone cannot publish them. `navrl up` "
+        "on the learner's host fills it from <run_dir>/learner.pub; a host without the "
+        "learner must be given that file's contents. '' = the learner's (made by `navrl up`).",
+        pattern=(r"(?:[0-9a-f]{64})?", "64 lowercase hex digits, or ''"),
+    )  # fmt: skip
+    learner_key_file: str = param(  # unitless
+        "", "unitless", "Learner only: file of its Ed25519 private key (hex, mode 0600) that "
+        "signs weights and jobs; '' = <run dir>/learner.key, made on first start.",
+        pattern=OPTIONAL_PATH,
     )  # fmt: skip
     replay_window_s: float = param(  # s
         120.0, "s", "A message sealed further than this from the receiver's clock is refused "

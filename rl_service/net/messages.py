@@ -136,6 +136,7 @@ EVENT_NAMES = {
 EVENT_MASK = EVENT_STOP | EVENT_STUCK | EVENT_COLLISION | EVENT_LARGE_TURN
 
 _HEX64 = "[0-9a-f]{64}"
+_SIG_HEX = "(?:[0-9a-f]{128})?"  # an Ed25519 signature (rl_service.net.signing), or ""
 _RUN_ID = "[0-9A-Za-z_.-]{0,64}"  # a learner run id ("" = weights of no run, a checkpoint's)
 
 
@@ -184,6 +185,9 @@ class RolloutJob(Message, kind="rollout_job"):
     # only servers announcing them and refuses replies of other weights (an infra failure)
     run_id: str = str_field(pattern=_RUN_ID, default="")
     epoch: int = int_field(low=0, default=0)
+    # the learner's Ed25519 signature over every other field (rl_service.net.signing.sign_job);
+    # "" = unsigned: a worker given the learner's public key refuses the job
+    signature: str = str_field(pattern=_SIG_HEX, default="")
 
     def _check(self) -> None:
         g = self.group_indices
@@ -327,9 +331,10 @@ class InferenceReply(Message, kind="inference_reply"):
 class WeightChunk(Message, kind="weight_chunk"):
     """Learner -> inference servers: one chunk of a versioned, signed weights payload.
 
-    ``sha256`` is that of the whole payload, repeated in every chunk; ``hmac`` is the chunk's
-    own (see :func:`rl_service.net.weights.sign_chunk`), so each chunk is verified as it
-    arrives; :class:`rl_service.net.weights.WeightAssembler` verifies and joins them.
+    ``sha256`` is that of the whole payload, repeated in every chunk; ``signature`` is the
+    chunk's own, made with the learner's Ed25519 key (see
+    :func:`rl_service.net.weights.sign_chunk`), so each chunk is verified as it arrives;
+    :class:`rl_service.net.weights.WeightAssembler` verifies and joins them.
     ``(run_id, epoch, version)`` names the weights: a server follows the learner's current
     run and epoch and refuses older epochs.
     """
@@ -339,7 +344,7 @@ class WeightChunk(Message, kind="weight_chunk"):
     num_chunks: int = int_field(low=1)
     total_bytes: int = int_field(low=0)  # length of the whole payload, bytes
     sha256: str = str_field(pattern=_HEX64)  # hex digest of the whole payload
-    hmac: str = str_field(pattern=f"(?:{_HEX64})?")  # hex HMAC-SHA256; "" = unsigned
+    signature: str = str_field(pattern=_SIG_HEX)  # hex Ed25519 of the learner; "" = unsigned
     data: bytes = bytes_field()
     # the learner run these weights belong to and its epoch (one per start of the learner):
     # a version number means something only within one (run_id, epoch)

@@ -1,17 +1,20 @@
 """Signed, chunked transfer of policy weights: signing, splitting and reassembly.
 
 The learner signs a weights payload and splits it into
-:class:`~rl_service.net.messages.WeightChunk` messages, each with its own HMAC-SHA256 under
-the shared key (the fleet key), so an inference server verifies every chunk on its own as it
-arrives and buffers only verified bytes; the joined payload must then match the sha256 every
-chunk carries. The chunk message itself (its fields and their checks) is defined with the
-other messages in :mod:`rl_service.net.messages`.
+:class:`~rl_service.net.messages.WeightChunk` messages, each with its own Ed25519 signature
+made with the learner's private key (:mod:`rl_service.net.signing`), so an inference server
+verifies every chunk on its own as it arrives, with the learner's public key, and buffers
+only verified bytes; the joined payload must then match the sha256 every chunk carries. The
+fleet key (which every process holds) cannot sign weights. The chunk message itself (its
+fields and their checks) is defined with the other messages in
+:mod:`rl_service.net.messages`.
 
 Offers:
     WeightVerificationError: the error that weights failing verification raise (a
         :class:`~rl_service.net.specs.MessageError`).
-    sign_weights: (sha256, HMAC) of a whole payload under a version.
-    sign_chunk: the HMAC of one chunk over all its other fields and its data's digest.
+    sign_weights: (sha256, signature) of a whole payload under a version.
+    sign_chunk / verify_chunk: the signature of one chunk over all its other fields and its
+        data's digest, and its check.
     split_weights: a payload into signed chunks.
     WeightAssembler: verifies chunks one by one and joins them into payloads, within bounds.
 """
@@ -24,6 +27,7 @@ import math
 import msgpack
 
 from rl_service.net.messages import WeightChunk
+from rl_service.net.signing import LearnerSigner, LearnerVerifier, SignatureError
 from rl_service.net.specs import INT64_MAX, MessageError, field_specs
 
 __all__ = [
@@ -32,53 +36,66 @@ __all__ = [
     "sign_chunk",
     "sign_weights",
     "split_weights",
+    "verify_chunk",
 ]
 
 
 class WeightVerificationError(MessageError):
-    """Weights whose sha256 or HMAC does not match, or whose chunks disagree."""
+    """Weights whose sha256 or signature does not match, or whose chunks disagree."""
 
 
-_CHUNK_MAC_TAG = b"navrl weight chunk v1"  # domain separation of the chunk MAC
+_CHUNK_TAG = b"navrl weight chunk v2\x00"  # domain separation of the chunk signature
+_PAYLOAD_TAG = b"navrl weights v2\x00"  # of a whole payload's
 
 
-def sign_weights(payload: bytes, version: int, key: bytes) -> tuple[str, str]:
-    """Returns (sha256 hex of payload, HMAC-SHA256 hex of version + digest under ``key``).
+def sign_weights(payload: bytes, version: int, signer: LearnerSigner) -> tuple[str, str]:
+    """Returns (sha256 hex of payload, the learner's signature of version + digest).
 
-    The HMAC covers ``version.to_bytes(8, "big") + sha256(payload).digest()``, so a payload
-    cannot be replayed under another version. Chunks carry their own MAC instead (see
-    :func:`sign_chunk`); this one signs a whole payload kept in one piece.
+    The signature covers ``version.to_bytes(8, "big") + sha256(payload).digest()``, so a
+    payload cannot be replayed under another version. Chunks carry their own signature
+    instead (see :func:`sign_chunk`); this one signs a whole payload kept in one piece.
     """
-    if not key:
-        raise ValueError("expected a non-empty HMAC key, got b''")
     if not 0 <= version <= INT64_MAX:
         raise ValueError(f"expected version in [0, 2**63), got {version}")
     digest = hashlib.sha256(payload).digest()
-    mac = hmac.new(key, version.to_bytes(8, "big") + digest, hashlib.sha256)
-    return digest.hex(), mac.hexdigest()
+    return digest.hex(), signer.sign(_PAYLOAD_TAG, version.to_bytes(8, "big") + digest)
 
 
-def sign_chunk(chunk: WeightChunk, key: bytes) -> str:
-    """Returns the HMAC-SHA256 hex of one chunk under ``key``; its ``hmac`` field is not read.
+def _chunk_bytes(chunk: WeightChunk) -> bytes:
+    header = [
+        [n, getattr(chunk, n)] for n in field_specs(WeightChunk) if n not in ("signature", "data")
+    ]
+    return msgpack.packb([header, hashlib.sha256(chunk.data).digest()], use_bin_type=True)
 
-    The MAC covers every other field of :class:`WeightChunk` (version, chunk index, chunk
-    count, total size, the whole payload's sha256, and any field added later) and the
-    sha256 of the chunk's ``data``, so each chunk is verified on its own as it arrives and
-    cannot be moved to another version, position or payload.
+
+def sign_chunk(chunk: WeightChunk, signer: LearnerSigner) -> str:
+    """Returns the learner's signature (hex) of one chunk; its ``signature`` is not read.
+
+    The signature covers every other field of :class:`WeightChunk` (version, chunk index,
+    chunk count, total size, the whole payload's sha256, run id, epoch and any field added
+    later) and the sha256 of the chunk's ``data``, so each chunk is verified on its own as it
+    arrives and cannot be moved to another version, position, payload, run or epoch.
     """
-    if not key:
-        raise ValueError("expected a non-empty HMAC key, got b''")
-    header = [[n, getattr(chunk, n)] for n in field_specs(WeightChunk) if n not in ("hmac", "data")]
-    signed = msgpack.packb(
-        [_CHUNK_MAC_TAG, header, hashlib.sha256(chunk.data).digest()], use_bin_type=True
-    )
-    return hmac.new(key, signed, hashlib.sha256).hexdigest()
+    return signer.sign(_CHUNK_TAG, _chunk_bytes(chunk))
+
+
+def verify_chunk(chunk: WeightChunk, verifier: LearnerVerifier) -> None:
+    """Checks a chunk's signature against the learner's public key.
+
+    Raises:
+        WeightVerificationError: Unsigned, or not signed by the learner (field ``signature``).
+    """
+    what = f"weights chunk {chunk.chunk_index} of {chunk.num_chunks} of version {chunk.version}"
+    try:
+        verifier.verify(_CHUNK_TAG, _chunk_bytes(chunk), chunk.signature, what)
+    except SignatureError as exc:
+        raise WeightVerificationError("signature", exc.detail) from None
 
 
 def split_weights(
     payload: bytes,
     version: int,
-    key: bytes,
+    signer: LearnerSigner,
     chunk_bytes: int = 4 * 2**20,
     run_id: str = "",
     epoch: int = 0,
@@ -86,12 +103,10 @@ def split_weights(
     """Splits ``payload`` into chunks of at most ``chunk_bytes`` bytes, each signed.
 
     Every chunk carries the payload's sha256, the (``run_id``, ``epoch``) the version
-    belongs to, and its own MAC (:func:`sign_chunk`).
+    belongs to, and its own signature by ``signer`` (:func:`sign_chunk`).
     """
     if chunk_bytes < 1:
         raise ValueError(f"expected chunk_bytes >= 1, got {chunk_bytes}")
-    if not key:
-        raise ValueError("expected a non-empty HMAC key, got b''")
     sha = hashlib.sha256(payload).hexdigest()
     n = max(1, math.ceil(len(payload) / chunk_bytes))
     view = memoryview(payload)
@@ -108,7 +123,7 @@ def split_weights(
             run_id,
             epoch,
         )
-        chunks.append(dataclasses.replace(unsigned, hmac=sign_chunk(unsigned, key)))
+        chunks.append(dataclasses.replace(unsigned, signature=sign_chunk(unsigned, signer)))
     return chunks
 
 
@@ -141,7 +156,7 @@ class WeightAssembler:
     thread, or under a lock.
 
     Args:
-        key: The shared HMAC key.
+        verifier: The learner's public key.
         max_chunk_bytes: Most ``data`` bytes of one chunk.
         max_chunks: Most chunks held for unfinished versions (declared ``num_chunks``).
         max_pending: Most unfinished versions assembled at once.
@@ -149,14 +164,12 @@ class WeightAssembler:
 
     def __init__(
         self,
-        key: bytes,
+        verifier: LearnerVerifier,
         max_chunk_bytes: int = 8 * 2**20,
         max_chunks: int = 512,
         max_pending: int = 2,
     ) -> None:
-        """Creates an assembler verifying with the shared HMAC ``key``."""
-        if not key:
-            raise ValueError("expected a non-empty HMAC key, got b''")
+        """Creates an assembler verifying with the learner's public key."""
         for name, value in (
             ("max_chunk_bytes", max_chunk_bytes),
             ("max_chunks", max_chunks),
@@ -164,7 +177,7 @@ class WeightAssembler:
         ):
             if value < 1:
                 raise ValueError(f"{name}: expected >= 1, got {value}")
-        self._key = key
+        self._verifier = verifier
         self.max_chunk_bytes, self.max_chunks, self.max_pending = (
             max_chunk_bytes,
             max_chunks,
@@ -192,7 +205,7 @@ class WeightAssembler:
             MessageError: The chunk exceeds a bound: ``data`` over ``max_chunk_bytes``,
                 ``num_chunks`` over ``max_chunks``, or ``total_bytes`` more than its chunks
                 can hold. Nothing of it is kept.
-            WeightVerificationError: The chunk is unsigned or its MAC does not match (it is
+            WeightVerificationError: The chunk is unsigned or not signed by the learner (it is
                 dropped, nothing else changes); or signed chunks of one payload disagree or
                 join to bytes that do not match its sha256 (that version is dropped).
         """
@@ -200,14 +213,7 @@ class WeightAssembler:
             raise MessageError(
                 "data", f"expected at most {self.max_chunk_bytes} bytes, got {len(chunk.data)}"
             )
-        if not chunk.hmac:
-            raise WeightVerificationError("hmac", "expected a signed chunk, got no HMAC")
-        if not hmac.compare_digest(sign_chunk(chunk, self._key), chunk.hmac):
-            raise WeightVerificationError(
-                "hmac",
-                f"expected an HMAC made with our key, got another (version {chunk.version}, "
-                f"chunk {chunk.chunk_index} of {chunk.num_chunks})",
-            )
+        verify_chunk(chunk, self._verifier)
         v = chunk.version
         if self.version is not None and v <= self.version:
             return None

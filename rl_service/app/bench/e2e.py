@@ -45,6 +45,7 @@ from rl_service.net.messages import (
     decode,
     encode,
 )
+from rl_service.net.signing import LearnerSigner, sign_job
 from rl_service.net.transport import free_port, open_session, put_message, subscribe
 from rl_service.policy import EpisodeInput, NavVLM, TorchPolicy, save_policy
 from rl_service.tokens.rvq import RVQTokenizer
@@ -82,7 +83,12 @@ def _fleet(
     key = secrets.token_hex(32)
     env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     env[cfg.transport.shared_key_env] = key
-    sets = [*sets, f"transport.authenticate={str(authenticate).lower()}"]
+    signer = LearnerSigner.generate()  # the bench stands in for the learner: it signs jobs
+    sets = [
+        *sets,
+        f"transport.authenticate={str(authenticate).lower()}",
+        f"transport.learner_public_key={signer.public_hex}",
+    ]
     auth = (
         FleetAuth(key.encode(), cfg.transport.run_id or cfg.transport.namespace,
                   f"{ROLE_DISPATCHER}/bench", cfg.transport.replay_window_s)
@@ -149,7 +155,7 @@ def _fleet(
             def run_jobs(ks: list[int]) -> list[RolloutResult]:
                 for k in ks:
                     owner = rendezvous_owner(scenes[k % 2], workers)
-                    put_message(s, keys.jobs(owner), job(k), auth)
+                    put_message(s, keys.jobs(owner), sign_job(job(k), signer), auth)
                 return [
                     decode(results.get(timeout=600), RolloutResult) for _ in range(len(ks) * group)
                 ]

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from rl_service.config import NavrlConfig, dump_config, load_config
+from rl_service.net.signing import KEY_FILE, load_learner_key
 
 __all__ = ["BENCH_SETTINGS", "FINAL_WINDOW", "PLACEBO_BAND", "TARGET_SR", "run"]
 
@@ -191,6 +192,10 @@ def _run_arm(
         "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
     }
     ep = f"tcp/127.0.0.1:{free_port()}"
+    # the learner's key pair in its run folder (as `navrl up` makes it); the others get the
+    # public key, so only the learner's weights and jobs are acted on
+    run.mkdir(parents=True, exist_ok=True)
+    pub = [f"transport.learner_public_key={load_learner_key(run / KEY_FILE).public_hex}"]
     fleet = LocalFleet(run, env)
     total = cfg.learner.iterations
     t0 = time.perf_counter()
@@ -200,11 +205,13 @@ def _run_arm(
         fleet.spawn_router(router_argv(ep, config=cfg_path))
         for i in range(cfg.fleet.num_infer_servers):
             name = f"infer{i}"
-            fleet.spawn(name, infer_server_argv(name, assets["policy"], ep, cfg_path))
+            fleet.spawn(name, infer_server_argv(name, assets["policy"], ep, cfg_path, pub))
         for i in range(cfg.fleet.num_sim_workers):
             name = f"worker{i}"
-            fleet.spawn(name, sim_worker_argv(name, assets["tokenizer"], ep, cfg_path))
-        argv = learner_argv(run, assets["policy"], assets["pool"], ep, cfg_path, iterations=total)
+            fleet.spawn(name, sim_worker_argv(name, assets["tokenizer"], ep, cfg_path, pub))
+        argv = learner_argv(
+            run, assets["policy"], assets["pool"], ep, cfg_path, pub, iterations=total
+        )
         learner = fleet.spawn("learner", argv)
         t_learner = time.perf_counter()
         shown = 0

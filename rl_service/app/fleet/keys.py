@@ -14,9 +14,17 @@ the run the folder holds (a resumed learner run keeps it), else a new random one
 per run (:func:`log_dir`). A client of a running fleet on its host sees the run's id and
 key through :func:`fleet_transport`.
 
+The learner's key pair (:func:`learner_public_key`, :mod:`rl_service.net.signing`): only the
+learner signs weights and jobs, with a private key of its own in ``<run_dir>/learner.key``
+(mode 0600, or ``transport.learner_key_file``), made here on a host with the learner role and
+never given to any program but the learner; its public key (``<run_dir>/learner.pub``)
+reaches every program as ``transport.learner_public_key``, which a host without the learner
+must be given, like the run id.
+
 Offers:
-    fleet_key, write_private, check_fleet_key, exec_with_key, resolve_run_id, log_dir,
-    fleet_transport, KEY_FILE, RUN_ID_FILE, LEARNER_RUN_FILES, SERVING_ROLES.
+    fleet_key, write_private, check_fleet_key, exec_with_key, resolve_run_id,
+    learner_public_key, log_dir, fleet_transport, KEY_FILE, RUN_ID_FILE, LEARNER_RUN_FILES,
+    SERVING_ROLES.
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ __all__ = [
     "exec_with_key",
     "fleet_key",
     "fleet_transport",
+    "learner_public_key",
     "log_dir",
     "resolve_run_id",
     "write_private",
@@ -144,6 +153,33 @@ def resolve_run_id(cfg: NavrlConfig) -> str:
     if resumes and path.is_file() and _RUN_ID.fullmatch(old := path.read_text().strip()):
         return old
     return uuid.uuid4().hex
+
+
+def learner_public_key(cfg: NavrlConfig) -> str:
+    """The ``transport.learner_public_key`` every program of this ``up`` gets.
+
+    On a host with the learner: the public key of its key pair (made now, mode 0600, on the
+    first ``up`` of the run folder), which the config's, when set, must equal. Elsewhere: the
+    config's.
+
+    Raises:
+        ValueError: This host runs inference servers or workers without the learner and no
+            public key is given (it must be the learner's host's), or the learner's key file
+            cannot be used or is not the given public key's.
+    """
+    from rl_service.net.signing import learner_signer
+
+    f, given = cfg.fleet, cfg.transport.learner_public_key
+    if "learner" in f.roles:
+        return learner_signer(cfg.transport, Path(f.run_dir).resolve()).public_hex
+    if not given and set(f.roles) & set(SERVING_ROLES):
+        raise ValueError(
+            "transport.learner_public_key: a host without the learner must be given the "
+            "learner's public key (weights and jobs are checked against it): copy it from "
+            "that host's <run_dir>/learner.pub into this config, or pass --set "
+            "transport.learner_public_key=KEY"
+        )
+    return given
 
 
 def log_dir(run_dir: str | Path, run_id: str) -> Path:

@@ -19,7 +19,10 @@ The run id and the fleet key (:mod:`rl_service.app.fleet.keys`): every program o
 gets the same ``transport.run_id``; ``up`` writes it to ``<run_dir>/run_id`` and the resolved
 config every program loads to ``<run_dir>/fleet_resolved.yaml``. A host without the learner
 must be given the learner's host's run id (``--set transport.run_id=$(cat <run_dir>/run_id)``
-of that host) and its fleet key. Logs are per run: ``<run_dir>/logs/<run_id>/<program>.log``
+of that host), its fleet key and the learner's public key (``--set
+transport.learner_public_key=$(cat <run_dir>/learner.pub)``: only the learner's own key pair,
+in its run folder, signs weights and jobs; :func:`rl_service.app.fleet.keys
+.learner_public_key`). Logs are per run: ``<run_dir>/logs/<run_id>/<program>.log``
 (``logs/supervisord.log`` is the supervisor's own, of every ``up`` in the folder). The key
 reaches each program through the key shim, ``python -m rl_service.app.fleet.launch ENV_NAME
 KEY_FILE -- COMMAND...`` (:func:`rl_service.app.fleet.keys.exec_with_key`), never through
@@ -55,6 +58,7 @@ from rl_service.app.fleet.keys import (
     check_fleet_key,
     exec_with_key,
     fleet_key,
+    learner_public_key,
     log_dir,
     resolve_run_id,
 )
@@ -111,6 +115,8 @@ def up(
     env_name = cfg.transport.shared_key_env
     key = fleet_key(run, env_name, generate="learner" in f.roles)
     check_fleet_key(key, env_name)
+    public = learner_public_key(cfg)  # the learner's key pair: only it signs weights, jobs
+    cfg = replace(cfg, transport=replace(cfg.transport, learner_public_key=public))
     resolved = run / RESOLVED
     programs = fleet_programs(cfg, resolved, iterations)
     logs = log_dir(run, run_id)
