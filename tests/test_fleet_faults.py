@@ -5,7 +5,8 @@ processes (tiny config, short timeouts). The attacker (:mod:`tests.attacker`, no
 code) holds fake liveliness tokens for every role, answers the workers' inference queries
 with forged replies, and sends schema-valid forgeries of every message kind (unsigned, with
 a random MAC, sealed under a wrong key) and replays of everything genuine it captured. An
-insider with the fleet key sends an oversized job and an oversized request. Each test ends
+insider with the fleet key sends an oversized request and oversized jobs that the learner's
+key pair did not sign (refused unrun). Each test ends
 with every process alive (the learner exited 0 after its iterations), every iteration
 written once, no seed quarantined, and the run's own (run, epoch, version) served.
 
@@ -42,6 +43,7 @@ from rl_service.tokens.motion import synthetic_chunks
 from rl_service.tokens.rvq import RVQTokenizer
 from rl_service.tokens.vocab import Vocabulary
 from tests.attacker import Attacker, array, message, seal
+from tests.fakes import learner_sets
 
 KEY = "fault-suite-key"
 SETS = [
@@ -62,6 +64,7 @@ SETS = [
     "learner.infra_backoff_max_s=2",
     "learner.republish_every_s=1",
     "inference.request_timeout_s=4",
+    *learner_sets(),  # the learner's key pair: only it signs weights and jobs
 ]
 SCENES = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
 
@@ -186,14 +189,22 @@ def _run_checks(fleet: Fleet, run: Path, iterations: int) -> dict:
 
 
 def _insider_oversize(fleet: Fleet) -> str:
-    """A signed job over fleet.max_group_size to w0, and a signed request over max_batch."""
-    job = message(
-        "rollout_job", job_id="insider-oversize", iteration=0, seed=7, task="objectnav",
-        scene_id=SCENES[0], scene_hash="0" * 16, group_size=64, group_indices=list(range(64)),
-        policy_version=0, prefix_len=3, sample=True, codebook_hash="", run_id="", epoch=0,
+    """Jobs over fleet.max_group_size to w0, sealed under the fleet key but not signed by the
+    learner (unsigned, and signed with the insider's own key pair), and a sealed request
+    over max_batch."""
+    from rl_service.net.signing import JOB_TAG, LearnerSigner
+
+    fields = dict(
+        job_id="insider-oversize", iteration=0, seed=7, task="objectnav", scene_id=SCENES[0],
+        scene_hash="0" * 16, group_size=64, group_indices=list(range(64)), policy_version=0,
+        prefix_len=3, sample=True, codebook_hash="", run_id="", epoch=0,
     )  # fmt: skip
-    fleet.session.put("navrl/jobs/w0", seal(KEY.encode(), "navrl", "navrl/jobs/w0",
-                                            "dispatcher/insider", job, 1))  # fmt: skip
+    own = LearnerSigner.generate()  # the insider's key pair: not the learner's
+    forged = own.sign(JOB_TAG, message("rollout_job", **fields, signature=""))
+    for seq, sig in ((1, ""), (3, forged)):
+        job = message("rollout_job", **fields, signature=sig)
+        fleet.session.put("navrl/jobs/w0", seal(KEY.encode(), "navrl", "navrl/jobs/w0",
+                                                "dispatcher/insider", job, seq))  # fmt: skip
     n = 65
     req = message(
         "inference_request", request_id="big", worker_id="insider", episode_ids=[f"e{i}" for i in
@@ -233,7 +244,7 @@ def test_forgeries_replays_fake_tokens_and_oversize_inputs_leave_the_run_intact(
         assert rounds >= 1  # at least one round landed mid-run
         error = _insider_oversize(fleet)
         assert "expected at most inference.max_batch = 64 episodes per request, got 65" in error
-        fleet.wait_status(lambda pid, m: pid == "w0" and m["failed_worker"] >= 1, 30)
+        fleet.wait_status(lambda pid, m: pid == "w0" and m["refused_jobs"] >= 2, 30)
         attacker.forge_everything()  # and once more against the idle fleet
         attacker.replay_everything()
         end = _run_checks(fleet, run, 2)
@@ -241,7 +252,10 @@ def test_forgeries_replays_fake_tokens_and_oversize_inputs_leave_the_run_intact(
             m = fleet.wait_status(lambda p, m, pid=pid: p == pid, 30)
             assert m["auth_refused"] > 0, (pid, m)
             assert m["auth_refused_replay"] > 0 and m["auth_refused_mac"] > 0, (pid, m)
-        assert "fleet.max_group_size = 16" in fleet.log("w0")
+        w0 = fleet.log("w0")  # the fleet key does not suffice: refused before it runs
+        assert "refused job insider-oversize from dispatcher/insider" in w0, w0
+        assert "got no signature" in w0 and "got another signature" in w0, w0
+        assert fleet.latest["w0"]["failed_worker"] == 0  # nothing ran, nothing reported
         assert fleet.latest["w0"]["unannounced_servers"] == 1  # the fake token: no member
         learner_status = [r for r in end["rows"]]
         assert all(r["job_failures"] == 0 and r["invalid_results"] == 0 for r in learner_status)
