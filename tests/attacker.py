@@ -4,11 +4,13 @@ It speaks the wire format from its documentation (``rl_service/net/messages.py``
 with ``schema``, ``kind`` and the fields, arrays as dtype + shape + bytes;
 ``rl_service/net/envelope.py``: the envelope layout), so its forgeries are schema-valid, and
 :func:`seal` is an independent implementation of the envelope that an insider holding the
-fleet key uses (the attacker never has the key).
+fleet key uses (the attacker has the key only when a test hands it one: then it is an
+insider, :meth:`Attacker.insider_garbage` and :meth:`Attacker.insider_results`).
 
 Offers:
     Attacker: captures the fleet's traffic, answers inference queries with forgeries, holds
-        fake liveliness tokens, and sends forgeries and replays of every message kind.
+        fake liveliness tokens, and sends forgeries and replays of every message kind; as an
+        insider, sealed garbage on every key and sealed but invalid results.
     seal: the envelope, written from its documented layout.
     message: a schema-valid message body.
 """
@@ -95,6 +97,8 @@ class Attacker:
         self.queries: list[tuple[str, bytes]] = []  # inference requests seen (key, payload)
         self.job_ids: list[tuple[str, int, int]] = []  # (job id, iteration, seed) seen in clear
         self.sent: dict[str, int] = defaultdict(int)
+        self.boot = int.from_bytes(os.urandom(8), "big")  # the insider's own sender boot id
+        self.insider_replies: list[tuple[bytes, bytes]] = []  # (request, reply) envelopes
         self._lock = threading.Lock()
         self._seq = 0
         self._own: set[bytes] = set()  # digests of what it sent itself
@@ -241,6 +245,72 @@ class Attacker:
             for _ in self.session.get(key, payload=data, timeout=2.0, **REMOTE):
                 self.sent["replayed request answered (must not be)"] += 1
             self.sent["replay inference_request"] += 1
+
+    # --- an insider holding the fleet key -----------------------------------------------
+
+    def _sealed(self, key: bytes, run_id: str, where: str, sender: str, body: bytes, what: str):
+        self._seq += 1
+        data = seal(key, run_id, where, sender, body, self._seq, boot=self.boot)
+        self._put(where, data, what)
+
+    def insider_garbage(self, key: bytes, run_id: str) -> None:
+        """Sealed under the fleet key, in the right sender's name: bodies no decoder takes
+        (random bytes, a truncated message, short frames, msgpack that is no map) on every
+        key a process of the fleet subscribes to."""
+        good = message("job_failure", job_id="x", iteration=0, seed=1, worker_id="w0",
+                       error="e", cause="seed")  # fmt: skip
+        bodies = {
+            "garbage": os.urandom(300), "truncated": good[: len(good) // 2], "empty": b"",
+            "one byte": b"\x93", "not a map": msgpack.packb([1, 2]),
+        }  # fmt: skip
+        targets = [
+            ("jobs/w0", "learner/learner0"), ("jobs/w1", "learner/learner0"),
+            ("results", "sim_worker/w0"), ("failures", "sim_worker/w0"),
+            ("weights", "learner/learner0"), ("status/sim_worker/w0", "sim_worker/w0"),
+            ("announce/sim_worker/w0", "sim_worker/w0"),
+            ("announce/infer_server/s0", "infer_server/s0"),
+            ("announce/learner/learner0", "learner/learner0"),
+        ]  # fmt: skip
+        for where, sender in targets:
+            for name, body in bodies.items():
+                self._sealed(key, run_id, f"{NS}/{where}", sender, body, f"sealed {name}")
+        for name, body in bodies.items():  # an inference query: answered with an error
+            self._seq += 1
+            where = f"{NS}/infer/s0"
+            data = seal(key, run_id, where, "sim_worker/w0", body, self._seq, boot=self.boot)
+            self.insider_replies += [
+                (data, bytes(r.ok.payload.to_bytes()))
+                for r in self.session.get(where, payload=data, timeout=10.0, **REMOTE)
+                if r.ok is not None
+            ]
+            self.sent[f"sealed {name} request"] += 1
+
+    def insider_results(self, key: bytes, run_id: str, job_id: str, it: int, seed: int) -> None:
+        """Sealed results aimed at the learner that it must refuse: wrong frame shapes and
+        mismatched arrays, NaN log-probs, an unknown job id, a result naming another worker.
+        """
+
+        def result(frames=(96, 96), lp=0.0, t=2, lp_cols=5, **over) -> bytes:
+            fields = dict(
+                job_id=job_id, iteration=it, seed=seed, group_index=0, worker_id="w0",
+                task="objectnav", scene_hash="0" * 16, instruction="go",
+                tokens=array(np.zeros((t, 5), np.int32)),
+                logprobs=array(np.full((t, lp_cols), lp, np.float32)),
+                policy_versions=array(np.zeros(t, np.int64)), events=array(np.zeros(t, np.uint8)),
+                frames=array(np.zeros((t, *frames, 3), np.uint8)), metrics={}, reward=0.0,
+                reward_terms={}, success=False,
+            )  # fmt: skip
+            return message("rollout_result", **{**fields, **over})
+
+        where = f"{NS}/results"
+        for sender, body, what in (
+            ("sim_worker/w0", result(frames=(8, 8)), "result wrong frame shape"),
+            ("sim_worker/w0", result(lp_cols=4), "result mismatched shapes"),
+            ("sim_worker/w0", result(lp=float("nan")), "result NaN log-probs"),
+            ("sim_worker/w0", result(job_id="no-such-job"), "result unknown job id"),
+            ("sim_worker/w1", result(), "result wrong sender"),
+        ):
+            self._sealed(key, run_id, where, sender, body, what)
 
     def total(self) -> int:
         """Hostile inputs sent so far."""

@@ -36,7 +36,7 @@ from rl_service.app.fleet.programs import (
 )
 from rl_service.config import load_config
 from rl_service.net.envelope import AuthError, FleetAuth
-from rl_service.net.messages import InferenceReply, StatusRecord, decode
+from rl_service.net.messages import InferenceReply, MessageError, StatusRecord, decode
 from rl_service.net.transport import free_port, open_session, subscribe
 from rl_service.policy import NavVLM, TorchPolicy, save_policy
 from rl_service.tokens.motion import synthetic_chunks
@@ -152,7 +152,10 @@ class Fleet:
                 opened = self.status.get(timeout=0.2)
             except queue.Empty:
                 continue
-            rec = decode(opened.body, StatusRecord)
+            try:
+                rec = decode(opened.body, StatusRecord)
+            except MessageError:  # an insider's sealed garbage on a status key
+                continue
             self.latest[rec.process_id] = rec.metrics
             if pred(rec.process_id, rec.metrics):
                 return rec.metrics

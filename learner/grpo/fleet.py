@@ -61,6 +61,10 @@ def publish_weights(
         put_message(session, keys.weights(), chunk, auth)
 
 
+def _log(line: str) -> None:
+    print(f"navrl learner: {line}", file=sys.stderr, flush=True)
+
+
 def publish_status(fleet: Fleet, learner_id: str, seq: int, record: dict, run_id: str) -> None:
     """One status record of the learner: an iteration's numbers and the fleet's counts."""
     put_message(
@@ -193,6 +197,8 @@ class Fleet:
                 msg = decode(opened.body, cls)
                 if opened.sender and opened.sender != f"{ROLE_SIM_WORKER}/{msg.worker_id}":
                     self.refused += 1  # a key holder's bug: a message naming another worker
+                    _log(f"refused a {msg.KIND} of job {msg.job_id} naming worker "
+                         f"{msg.worker_id}, sealed by {opened.sender}")  # fmt: skip
                 elif msg.iteration != it:
                     pass  # a late message of an earlier iteration
                 elif isinstance(msg, JobFailure):
@@ -204,9 +210,12 @@ class Fleet:
                     pending += disp.on_invalid(msg, why)
                 elif disp.on_result(msg):
                     got.append(msg)
+                else:
+                    _log(f"ignored a result of job {msg.job_id} group {msg.group_index} from "
+                         f"{opened.sender}: a duplicate, or no job of iteration {it}")  # fmt: skip
             except queue.Empty:
                 pass
-            except MessageError:
-                pass  # a malformed message is dropped; its job times out and runs again
+            except MessageError as exc:  # dropped; its job times out and runs again
+                _log(f"dropped a malformed {cls.KIND} from {opened.sender}: {exc}"[:500])
             pending += disp.check_timeouts()
         return [r for r in got if r.job_id not in disp.dropped], disp  # no partial groups
