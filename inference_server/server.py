@@ -10,10 +10,11 @@ retries a failed batch request by request), replies to every query with a reply 
 bound to its request, applies verified weights between batches, and publishes status.
 Weight chunks that opened go from the subscriber through an inbox bounded in bytes (a chunk
 over ``inference.max_weight_chunk_bytes`` is dropped at once; a full inbox holds the
-publisher back, then drops) to a verifier thread that checks each chunk's MAC as it
-arrives. The server follows the (run, epoch) of the announced learner and announces the
-(run, epoch, version) it serves (:class:`~rl_service.net.membership.Announcer`), so the
-learner republishes to a server that serves anything else. SIGINT / SIGTERM stop it.
+publisher back, then drops) to a verifier thread that checks each chunk's signature (the
+learner's key pair's) as it arrives. The server follows the (run, epoch) of the announced
+learner and announces the (run, epoch, version) it serves
+(:class:`~rl_service.net.membership.Announcer`), so the learner republishes to a server that
+serves anything else. SIGINT / SIGTERM stop it.
 
 Offers:
     main, ServerArgs, WeightInbox.

@@ -140,7 +140,7 @@ class _Partial:
 class WeightAssembler:
     """Verifies weight chunks one by one as they arrive and joins them into payloads.
 
-    Feed every received chunk to :meth:`add`. A chunk is checked against its own MAC (and
+    Feed every received chunk to :meth:`add`. A chunk is checked against its own signature (and
     the size bound) before anything is kept, so only verified bytes are ever buffered; it
     returns the payload when the last chunk of a version arrives and the joined bytes match
     the payload's sha256. Chunks of a version not newer than the last completed one are

@@ -1,4 +1,4 @@
-"""A fleet's secrets and identity: its HMAC key, its run id, and the key shim of its programs.
+"""A fleet's secrets and identity: its keys, its run id, and the key shim of its programs.
 
 The fleet's HMAC key is taken from ``$NAVRL_FLEET_KEY`` or ``<run_dir>/fleet.key``, which a
 host that runs the learner generates (mode 0600) (:func:`fleet_key`). The key never enters
