@@ -90,7 +90,7 @@ node_main() {
               --set "fleet.router_connect=['$HEAD']"
               --set "transport.connect=[tcp/127.0.0.1:$PORT]"
               --set "transport.run_id=$(cat "$ready")"
-              --set "transport.learner_public_key=$(cat "$ready.pub" 2>/dev/null)"
+              --set "transport.learner_public_key='$(cat "$ready.pub" 2>/dev/null || true)'"
               --set "fleet.num_sim_workers=$workers")
     fi
     args=("$CONFIG" --set "fleet.host=$host" --set "fleet.run_dir=$run" "${args[@]}")
