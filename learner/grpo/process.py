@@ -30,7 +30,6 @@ Offers:
 from __future__ import annotations
 
 import json
-import os
 import signal
 import sys
 import threading
@@ -48,6 +47,8 @@ from learner.grpo.pool import PoolSampler, bin_counts, group_jobs, load_pool
 from learner.grpo.runstate import (
     atomic_write,
     load_state,
+    restore_rng,
+    rng_state,
     save_checkpoint,
     trim_metrics,
 )
@@ -60,6 +61,7 @@ from rl_service.net.membership import Announcer
 from rl_service.net.messages import (
     RolloutResult,
 )
+from rl_service.net.signing import learner_signer
 from rl_service.net.transport import open_session
 from rl_service.policy import (
     checkpoint_codebook,
@@ -238,14 +240,9 @@ def main(
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    key = os.environ.get(cfg.transport.shared_key_env, "").encode()
-    if not key:
-        raise RuntimeError(
-            f"environment variable {cfg.transport.shared_key_env} (fleet HMAC key) "
-            "is not set: weights cannot be signed"
-        )
     run = Path(args.run_dir)
     run.mkdir(parents=True, exist_ok=True)
+    signer = learner_signer(cfg.transport, run) if ranks.leader else None  # weights, jobs
     g = cfg.learner.grpo
     shares = {
         "mixed": cfg.learner.pool.share_mixed,
@@ -286,7 +283,7 @@ def main(
     if state is not None:
         load_state(run, trainer)  # the optimiser's moments
         if "trainer_rng" in state:
-            trainer.rng.bit_generator.state = state["trainer_rng"]
+            restore_rng(trainer.rng, state["trainer_rng"], "trainer_rng")  # has_uint32 too
     if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
         trainer.follow()
         return 0
@@ -320,9 +317,9 @@ def main(
         )  # fmt: skip
 
         def publish() -> None:  # the current version (read at call time)
-            publish_weights(session, keys, auth, policy, version, key, run_id, epoch)
+            publish_weights(session, keys, auth, policy, version, signer, run_id, epoch)
 
-        fleet = Fleet(session, keys, cfg, stop, auth, served, publish)
+        fleet = Fleet(session, keys, cfg, stop, auth, served, publish, signer)
         publish()  # every start: the servers follow this run and epoch from now on
         fleet.published()
         fleet.settle(2 * cfg.transport.announce_every_s + 0.5)
@@ -399,7 +396,7 @@ def main(
                         "policy_version": version,
                         "pool": pool_path,
                         "sampler": sampler.state(),  # the draws resume where they were
-                        "trainer_rng": trainer.rng.bit_generator.state,  # subsets, placebo
+                        "trainer_rng": rng_state(trainer.rng),  # subsets, placebo; whole
                         "quarantined": quarantined,
                         "run_id": run_id,
                         "epoch": epoch,
