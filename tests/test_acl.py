@@ -252,13 +252,6 @@ def test_access_control_settings_follow_the_namespace_and_refuse_no_names():
         access_control_settings("navrl", ["h1", ""])
 
 
-@pytest.fixture(scope="module")
-def assets(tmp_path_factory):
-    from tests.test_fleet_faults import make_assets
-
-    return make_assets(tmp_path_factory.mktemp("acl_fleet"))
-
-
 def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_of_it(
     certs, assets, tmp_path
 ):
@@ -272,7 +265,8 @@ def test_a_two_host_fleet_runs_through_acl_routers_and_an_intruder_reaches_none_
     from rl_service.net.messages import StatusRecord, decode
     from rl_service.net.transport import subscribe
     from tests.attacker import Attacker
-    from tests.test_fleet_faults import KEY, SETS
+    from tests.fleet import FAULT_SETS as SETS
+    from tests.fleet import KEY
 
     ep_a, ep_b = f"tls/localhost:{free_port()}", f"tls/localhost:{free_port()}"
     files = {h: {"root_ca_certificate": str(certs / "ca.pem"),

@@ -24,8 +24,7 @@ from safetensors.torch import load_file
 from learner.distributed import Ranks, pack_results, unpack_results
 from rl_service.net.messages import MessageError
 from tests.ddp_ranks import config, run, sampled_rollouts, synthetic_dataset, tiny_policy
-from tests.test_service_e2e import Fleet
-from tests.test_service_e2e import assets as fleet_assets  # noqa: F401 (a fixture)
+from tests.fleet import Fleet
 
 ROOT = Path(__file__).resolve().parents[1]
 ATOL = 1e-6  # fp32: parameters of one rank and of two
@@ -161,7 +160,7 @@ def test_a_rank_that_dies_stops_the_group_with_its_name(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_two_rank_learner_over_the_fleet_resumes_and_stops_on_sigterm(
-    fleet_assets: Path,  # noqa: F811 (the fixture imported above)
+    assets: Path,
     tmp_path: Path,
 ) -> None:
     """``navrl learner`` with ``learner.distributed.nproc=2`` over real processes: one
@@ -171,7 +170,7 @@ def test_two_rank_learner_over_the_fleet_resumes_and_stops_on_sigterm(
     import signal
     import time
 
-    fleet = Fleet(fleet_assets, tmp_path)
+    fleet = Fleet(assets, tmp_path)
     two = ["learner.distributed.nproc=2"]
     try:
         run = tmp_path / "run"

@@ -13,12 +13,7 @@ The default part runs one fleet under attack; the inference-server outages (shor
 timeouts, and one of 3 minutes) are ``slow``.
 """
 
-import hashlib
 import json
-import os
-import queue
-import signal
-import subprocess
 import time
 from pathlib import Path
 
@@ -26,148 +21,15 @@ import numpy as np
 import pytest
 import zenoh
 
-from learner.grpo.pool import PoolEntry, save_pool
-from rl_service.app.fleet.programs import (
-    infer_server_argv,
-    learner_argv,
-    router_argv,
-    sim_worker_argv,
-)
-from rl_service.config import load_config
-from rl_service.net.envelope import AuthError, FleetAuth
-from rl_service.net.messages import InferenceReply, StatusRecord, decode
-from rl_service.net.transport import free_port, open_session, subscribe
-from rl_service.policy import NavVLM, TorchPolicy, save_policy
-from rl_service.tokens.motion import synthetic_chunks
-from rl_service.tokens.rvq import RVQTokenizer
-from rl_service.tokens.vocab import Vocabulary
+from rl_service.net.envelope import AuthError
+from rl_service.net.messages import InferenceReply, decode
 from tests.attacker import Attacker, array, message, seal
-
-KEY = "fault-suite-key"
-SETS = [
-    "policy.preset=tiny",
-    "rvq.codebook_size=16",
-    "tokens.codebook_size=16",
-    "sim.max_steps=6",
-    "rewards.vln.t0=6",
-    "learner.grpo.group_size=2",
-    "learner.grpo.batch_seeds=2",
-    "learner.grpo.decisions_per_episode=4",
-    "inference.max_wait_ms=2",
-    "learner.checkpoint_every=1",
-    "transport.announce_every_s=0.25",
-    "transport.member_timeout_s=3",
-    "learner.job_timeout_s=60",
-    "learner.infra_backoff_s=0.5",
-    "learner.infra_backoff_max_s=2",
-    "learner.republish_every_s=1",
-    "inference.request_timeout_s=4",
-]
-SCENES = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
+from tests.fleet import FAULT_SETS, KEY, SCENES, Fleet
 
 
-@pytest.fixture(scope="module")
-def assets(tmp_path_factory):
-    return make_assets(tmp_path_factory.mktemp("faults"))
-
-
-def make_assets(d: Path) -> Path:
-    """The fleet's files in ``d``: RVQ tokenizer, tiny SFT policy, a pool of SCENES."""
-    cfg = load_config(None, SETS)
-    tok = RVQTokenizer.fit(synthetic_chunks(1000), codebook_size=16, iters=2, refine_rounds=0)
-    tok.save(d / "rvq.safetensors")
-    vocab = Vocabulary.from_config(cfg.tokens)
-    import torch
-
-    torch.manual_seed(0)
-    save_policy(
-        TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history),
-        d / "sft.safetensors",
-        tok.codebook_hash,
-    )
-    save_pool(
-        [
-            PoolEntry("objectnav", s, hashlib.sha256(s.encode()).hexdigest()[:16], 7 + i, 1, 2)
-            for i, s in enumerate(SCENES)
-        ],
-        d / "pool.json",
-    )
-    return d
-
-
-class Fleet:
-    """The processes of one fleet, and the insider's view of its status topic."""
-
-    def __init__(self, assets: Path, tmp: Path, extra=()) -> None:
-        self.ep = f"tcp/127.0.0.1:{free_port()}"
-        self.tmp, self.assets = tmp, assets
-        self.sets = [*SETS, *extra]
-        self.env = {**os.environ, "NAVRL_FLEET_KEY": KEY, "MUJOCO_GL": "egl"}
-        self.env["PYTHONUNBUFFERED"] = "1"
-        self.procs: dict[str, subprocess.Popen] = {}
-        router = self._spawn("router", router_argv(self.ep, sets=self.sets), pipe=True)
-        assert "listening" in router.stdout.readline()
-        cfg = load_config(None, [*SETS, *extra])
-        self.auth = FleetAuth(KEY.encode(), cfg.transport.namespace, "status/insider")
-        self.session = open_session(cfg.transport, mode="client", connect=[self.ep], listen=[])
-        self.status: queue.Queue = queue.Queue()
-        subscribe(self.session, "navrl/status/**", self.auth, self.status.put)
-        self.latest: dict[str, dict] = {}
-
-    def _spawn(self, name: str, argv: list[str], pipe: bool = False) -> subprocess.Popen:
-        out = subprocess.PIPE if pipe else open(self.tmp / f"{name}.log", "a")
-        self.procs[name] = subprocess.Popen(
-            argv,
-            env=self.env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            text=pipe,
-        )
-        return self.procs[name]
-
-    def server(self) -> subprocess.Popen:
-        ckpt = self.assets / "sft.safetensors"
-        return self._spawn("s0", infer_server_argv("s0", ckpt, self.ep, sets=self.sets))
-
-    def worker(self, wid: str) -> subprocess.Popen:
-        tok = self.assets / "rvq.safetensors"
-        return self._spawn(wid, sim_worker_argv(wid, tok, self.ep, sets=self.sets))
-
-    def learner(self, run: Path, iterations: int) -> subprocess.Popen:
-        ckpt, pool = self.assets / "sft.safetensors", self.assets / "pool.json"
-        argv = learner_argv(run, ckpt, pool, self.ep, sets=self.sets, iterations=iterations)
-        return self._spawn("learner", argv)
-
-    def log(self, name: str) -> str:
-        return (self.tmp / f"{name}.log").read_text()[-3000:]
-
-    def wait_status(self, pred, timeout: float) -> dict:
-        """The first status record (by process id) for which ``pred(pid, metrics)`` holds."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                opened = self.status.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            rec = decode(opened.body, StatusRecord)
-            self.latest[rec.process_id] = rec.metrics
-            if pred(rec.process_id, rec.metrics):
-                return rec.metrics
-        raise TimeoutError(f"no matching status record; latest: {self.latest}")
-
-    def stop(self) -> dict[str, int | str]:
-        self.session.close()
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        codes = {}
-        for name, p in self.procs.items():
-            try:
-                codes[name] = p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                codes[name] = "killed"
-        return codes
+def _fleet(assets: Path, tmp: Path, extra=()) -> Fleet:
+    """The suite's fleet: a router and the insider's watch; the server and workers by hand."""
+    return Fleet(assets, tmp, (), extra, server=False, sets=FAULT_SETS, watch=True, stop_timeout=30)
 
 
 def _run_checks(fleet: Fleet, run: Path, iterations: int) -> dict:
@@ -192,7 +54,7 @@ def _insider_oversize(fleet: Fleet) -> str:
         scene_id=SCENES[0], scene_hash="0" * 16, group_size=64, group_indices=list(range(64)),
         policy_version=0, prefix_len=3, sample=True, codebook_hash="", run_id="", epoch=0,
     )  # fmt: skip
-    fleet.session.put("navrl/jobs/w0", seal(KEY.encode(), "navrl", "navrl/jobs/w0",
+    fleet.watch.session.put("navrl/jobs/w0", seal(KEY.encode(), "navrl", "navrl/jobs/w0",
                                             "dispatcher/insider", job, 1))  # fmt: skip
     n = 65
     req = message(
@@ -204,9 +66,11 @@ def _insider_oversize(fleet: Fleet) -> str:
     key = "navrl/infer/s0"
     sealed = seal(KEY.encode(), "navrl", key, "sim_worker/insider", req, 2)
     all_ = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
-    for reply in fleet.session.get(key, payload=sealed, timeout=30, **all_):
+    for reply in fleet.watch.session.get(key, payload=sealed, timeout=30, **all_):
         try:  # the attacker's impostor queryable answers too: its replies do not open
-            opened = fleet.auth.open(key, bytes(reply.ok.payload.to_bytes()), bound_to=sealed[4:36])
+            opened = fleet.watch.auth.open(
+                key, bytes(reply.ok.payload.to_bytes()), bound_to=sealed[4:36]
+            )
         except AuthError:
             continue
         return decode(opened.body, InferenceReply).error
@@ -214,7 +78,7 @@ def _insider_oversize(fleet: Fleet) -> str:
 
 
 def test_forgeries_replays_fake_tokens_and_oversize_inputs_leave_the_run_intact(assets, tmp_path):
-    fleet = Fleet(assets, tmp_path)
+    fleet = _fleet(assets, tmp_path)
     attacker = Attacker(fleet.ep)  # fake tokens for every role before anyone starts
     run = tmp_path / "run"
     try:
@@ -242,7 +106,7 @@ def test_forgeries_replays_fake_tokens_and_oversize_inputs_leave_the_run_intact(
             assert m["auth_refused"] > 0, (pid, m)
             assert m["auth_refused_replay"] > 0 and m["auth_refused_mac"] > 0, (pid, m)
         assert "fleet.max_group_size = 16" in fleet.log("w0")
-        assert fleet.latest["w0"]["unannounced_servers"] == 1  # the fake token: no member
+        assert fleet.watch.latest["w0"]["unannounced_servers"] == 1  # the fake token: no member
         learner_status = [r for r in end["rows"]]
         assert all(r["job_failures"] == 0 and r["invalid_results"] == 0 for r in learner_status)
         assert end["served"]["weight_stale"] == 0 or end["served"]["following_run"] != "evil"
@@ -272,7 +136,7 @@ def test_an_inference_server_outage_quarantines_nothing_and_its_weights_come_bac
     infrastructure's: retried with backoff, no seed quarantined, the iteration completes,
     and the restarted server (from the SFT checkpoint) is republished the run's weights."""
     extra = ["sim.max_steps=20", "rewards.vln.t0=20", "learner.max_infra_retries=1000"]
-    fleet = Fleet(assets, tmp_path, extra)
+    fleet = _fleet(assets, tmp_path, extra)
     run = tmp_path / "run"
     try:
         fleet.server()

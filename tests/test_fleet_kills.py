@@ -32,7 +32,8 @@ from rl_service.config import load_config
 from rl_service.net.envelope import FleetAuth
 from rl_service.net.messages import RolloutJob, RolloutResult, StatusRecord, decode
 from rl_service.net.transport import free_port, open_session, subscribe
-from tests.test_fleet_faults import KEY, SETS, make_assets
+from tests.fleet import FAULT_SETS as SETS
+from tests.fleet import KEY
 
 EXTRA = [  # episodes long enough to be killed in; an outage is infrastructure for long
     "sim.max_steps=20",
@@ -41,11 +42,6 @@ EXTRA = [  # episodes long enough to be killed in; an outage is infrastructure f
 ]
 ITERATIONS = 4  # the worker dies in iteration 1 or 2, the server and the router later
 RUN_ID = "kill-suite"  # every program of the up seals under it
-
-
-@pytest.fixture(scope="module")
-def assets(tmp_path_factory):
-    return make_assets(tmp_path_factory.mktemp("kills"))
 
 
 def _config(sets: list[str]) -> dict:

@@ -12,9 +12,7 @@ learner) with LoRA on.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
-import os
 import signal
 import subprocess
 from pathlib import Path
@@ -50,8 +48,8 @@ from rl_service.policy.hf.checkpoint import add_lora, write_tiny_base  # noqa: E
 from rl_service.policy.hf.tiny import tiny_qwen_vl, tiny_tokenizer  # noqa: E402
 from rl_service.policy.meta import CheckpointError, checkpoint_digest  # noqa: E402
 from rl_service.tokens.vocab import Vocabulary  # noqa: E402
+from tests.fleet import KEY  # noqa: E402
 
-KEY = "test-fleet-key"
 SETS = [
     "policy.backend=hf",
     "policy.hf.path=unused",  # set per test where a process reads it
@@ -386,53 +384,44 @@ def test_sft_on_the_hf_backend_trains_only_the_adapters_and_saves_a_folder(tmp_p
 # --- one iteration over real processes ------------------------------------------------------
 
 
-def _spawn(argv, env, log):
-    return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT)
-
-
 def test_one_hf_fleet_iteration_over_real_processes(sft_ckpt, tmp_path):
     """Router, server, 2 workers, learner: one GRPO iteration with LoRA, weights applied."""
-    from learner.grpo.pool import PoolEntry, save_pool
     from rl_service.net.keys import ROLE_INFER
     from rl_service.net.transport import free_port
-    from rl_service.tokens.motion import synthetic_chunks
-    from rl_service.tokens.rvq import RVQTokenizer
-    from tests.test_service_e2e import StatusWatch, _start_router
+    from tests.fleet import (
+        StatusWatch,
+        fleet_env,
+        spawn,
+        start_router,
+        tiny_tokenizer,
+        write_pool,
+    )
 
-    tok = RVQTokenizer.fit(synthetic_chunks(1000), codebook_size=16, iters=2, refine_rounds=0)
-    tok.save(tmp_path / "rvq.safetensors")
+    tok = tiny_tokenizer(tmp_path / "rvq.safetensors")
     meta = json.loads((sft_ckpt / "navrl.json").read_text())
     ckpt = tmp_path / "sft"  # the fixture's checkpoint with this tokenizer's hash
     import shutil
 
     shutil.copytree(sft_ckpt, ckpt)
     (ckpt / "navrl.json").write_text(json.dumps({**meta, "rvq_codebook_hash": tok.codebook_hash}))
-    scenes = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
-    save_pool(
-        [
-            PoolEntry("objectnav", s, hashlib.sha256(s.encode()).hexdigest()[:16], 7 + i, 1, 2)
-            for i, s in enumerate(scenes)
-        ],
-        tmp_path / "pool.json",
-    )
+    write_pool(tmp_path / "pool.json")
     sets = [s for s in SETS if not s.startswith("policy.hf.path")] + [f"policy.hf.path={ckpt}"]
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    env = {**os.environ, "NAVRL_FLEET_KEY": KEY, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
-    env["OMP_NUM_THREADS"] = "1"
+    env = {**fleet_env(), "OMP_NUM_THREADS": "1"}
     names = ("router", "infer", "w0", "w1", "learner")
     logs = {n: open(tmp_path / f"{n}.log", "w") for n in names}
-    procs = {"router": _start_router(ep, env, logs["router"])}
+    procs = {"router": start_router(ep, env, logs["router"])}
     watch = None
     try:
-        procs["infer"] = _spawn(infer_server_argv("s0", ckpt, ep, sets=sets), env, logs["infer"])
+        procs["infer"] = spawn(infer_server_argv("s0", ckpt, ep, sets=sets), env, logs["infer"])
         for w in ("w0", "w1"):
             argv = sim_worker_argv(w, tmp_path / "rvq.safetensors", ep, sets=sets)
-            procs[w] = _spawn(argv, env, logs[w])
+            procs[w] = spawn(argv, env, logs[w])
         watch = StatusWatch(ep)
         run = tmp_path / "run"
         argv = learner_argv(run, ckpt, tmp_path / "pool.json", ep, sets=sets, iterations=1)
-        procs["learner"] = _spawn(argv, env, logs["learner"])
+        procs["learner"] = spawn(argv, env, logs["learner"])
         assert procs["learner"].wait(timeout=240) == 0, (tmp_path / "learner.log").read_text()
         rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
         assert len(rows) == 1 and rows[0]["iteration"] == 1 and rows[0]["policy_version"] == 1

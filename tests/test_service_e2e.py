@@ -24,115 +24,15 @@ from rl_service.app.fleet.programs import (
     infer_server_argv,
     learner_argv,
     navrl_argv,
-    router_argv,
     sim_worker_argv,
 )
-from rl_service.config import load_config
 from rl_service.net.transport import free_port
-from rl_service.policy import NavVLM, TorchPolicy, save_policy
 from rl_service.tokens.motion import synthetic_chunks
 from rl_service.tokens.rvq import RVQTokenizer
-from rl_service.tokens.vocab import Vocabulary
+from tests.fleet import KEY, SETS, Fleet, StatusWatch, spawn, start_router
+from tests.fleet import scene_hash as _scene_hash
 
-SETS = [
-    "policy.preset=tiny",
-    "rvq.codebook_size=16",
-    "tokens.codebook_size=16",
-    "sim.max_steps=6",
-    "rewards.vln.t0=6",
-    "learner.grpo.group_size=2",
-    "learner.grpo.batch_seeds=2",
-    "learner.grpo.decisions_per_episode=4",
-    "inference.max_wait_ms=2",
-    "learner.checkpoint_every=1",
-]
-KEY = "test-fleet-key"
 SCENES = ["apartment-train-0000", "house-train-0000"]
-
-
-def _scene_hash(scene_id: str) -> str:
-    return hashlib.sha256(scene_id.encode()).hexdigest()[:16]
-
-
-def _start_router(ep: str, env: dict, log) -> subprocess.Popen:
-    """Start a router and block until it says it listens (its first stderr line)."""
-    p = subprocess.Popen(
-        router_argv(ep, sets=SETS),
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    line = p.stdout.readline()
-    assert "listening" in line, line
-    log.write(line)
-    return p
-
-
-class StatusWatch:
-    """The test's own zenoh session on the status topic: wait for a matching record."""
-
-    def __init__(self, ep: str) -> None:
-        import queue as _queue
-
-        from rl_service.net.envelope import FleetAuth
-        from rl_service.net.transport import open_session, subscribe
-
-        self.q: _queue.Queue = _queue.Queue()
-        cfg = load_config(None, SETS)
-        self.auth = FleetAuth(KEY.encode(), cfg.transport.namespace, "status/test")
-        self.session = open_session(cfg.transport, mode="client", connect=[ep], listen=[])
-        self.sub = subscribe(self.session, "navrl/status/**", self.auth, self.q.put)
-
-    def wait(self, pred, timeout: float):
-        from rl_service.net.messages import StatusRecord, decode
-
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise TimeoutError("no matching status record")
-            rec = decode(self.q.get(timeout=left).body, StatusRecord)
-            if pred(rec):
-                return rec
-
-    def close(self) -> None:
-        self.session.close()
-
-
-@pytest.fixture(scope="module")
-def assets(tmp_path_factory):
-    d = tmp_path_factory.mktemp("fleet")
-    cfg = load_config(None, SETS)
-    tok = RVQTokenizer.fit(synthetic_chunks(1000), codebook_size=16, iters=2, refine_rounds=0)
-    tok.save(d / "rvq.safetensors")
-    vocab = Vocabulary.from_config(cfg.tokens)
-    import torch
-
-    torch.manual_seed(0)
-    save_policy(
-        TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history),
-        d / "sft.safetensors",
-        tok.codebook_hash,
-    )
-    scenes = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
-    save_pool(
-        [
-            PoolEntry("objectnav", s, hashlib.sha256(s.encode()).hexdigest()[:16], 7 + i, 1, 2)
-            for i, s in enumerate(scenes)
-        ],
-        d / "pool.json",
-    )
-    return d
-
-
-def _spawn(argv, env, log):
-    return subprocess.Popen(
-        argv,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
 
 
 def test_one_iteration_over_real_processes_and_clean_shutdown(assets, tmp_path):
@@ -140,16 +40,16 @@ def test_one_iteration_over_real_processes_and_clean_shutdown(assets, tmp_path):
     ep = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "NAVRL_FLEET_KEY": KEY, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("router", "infer", "w0", "w1", "learner")}
-    procs = {"router": _start_router(ep, env, logs["router"])}
+    procs = {"router": start_router(ep, env, logs["router"])}
     try:
         ckpt = assets / "sft.safetensors"
-        procs["infer"] = _spawn(infer_server_argv("s0", ckpt, ep, sets=SETS), env, logs["infer"])
+        procs["infer"] = spawn(infer_server_argv("s0", ckpt, ep, sets=SETS), env, logs["infer"])
         for w in ("w0", "w1"):
             argv = sim_worker_argv(w, assets / "rvq.safetensors", ep, sets=SETS)
-            procs[w] = _spawn(argv, env, logs[w])
+            procs[w] = spawn(argv, env, logs[w])
         run = tmp_path / "run"
         argv = learner_argv(run, ckpt, assets / "pool.json", ep, sets=SETS, iterations=1)
-        procs["learner"] = _spawn(argv, env, logs["learner"])
+        procs["learner"] = spawn(argv, env, logs["learner"])
         assert procs["learner"].wait(timeout=150) == 0, (tmp_path / "learner.log").read_text()
         lines = (run / "metrics.jsonl").read_text().splitlines()
         assert len(lines) == 1
@@ -292,60 +192,6 @@ def policy_input(policy, frames: np.ndarray, instruction: str):
     with torch.no_grad():
         feats = policy.encode_frames(torch.from_numpy(frames))
     return EpisodeInput(instruction, {0: feats[0]}, 0)
-
-
-class Fleet:
-    """Router + inference server + workers as real processes; stopped with SIGINT."""
-
-    def __init__(
-        self, assets: Path, tmp: Path, workers=("w0", "w1"), extra_sets=(), tokenizers=None
-    ):
-        self.port = free_port()
-        self.ep = f"tcp/127.0.0.1:{self.port}"
-        self.tmp, self.assets = tmp, assets
-        self.sets = [*SETS, *extra_sets]
-        self.env = {
-            **os.environ,
-            "NAVRL_FLEET_KEY": KEY,
-            "MUJOCO_GL": "egl",
-            "PYTHONUNBUFFERED": "1",
-        }
-        self.procs: dict[str, subprocess.Popen] = {}
-        with open(self.tmp / "router.log", "a") as log:
-            self.procs["router"] = _start_router(self.ep, self.env, log)
-        ckpt = assets / "sft.safetensors"
-        self.start("infer", infer_server_argv("s0", ckpt, self.ep, sets=self.sets))
-        for w in workers:
-            tok = (tokenizers or {}).get(w, assets / "rvq.safetensors")
-            self.start(w, sim_worker_argv(w, tok, self.ep, sets=self.sets))
-
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        log = open(self.tmp / f"{name}.log", "a")
-        self.procs[name] = _spawn(argv, self.env, log)
-        return self.procs[name]
-
-    def learner(self, run: Path, iterations: int, pool=None, sets=()) -> subprocess.Popen:
-        ckpt, pool = self.assets / "sft.safetensors", pool or self.assets / "pool.json"
-        argv = learner_argv(
-            run, ckpt, pool, self.ep, sets=[*self.sets, *sets], iterations=iterations
-        )
-        return self.start("learner", argv)
-
-    def log(self, name: str) -> str:
-        return (self.tmp / f"{name}.log").read_text()[-3000:]
-
-    def stop(self) -> dict[str, int | str]:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        codes = {}
-        for name, p in self.procs.items():
-            try:
-                codes[name] = p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                codes[name] = "killed"
-        return codes
 
 
 def test_kill_9_of_a_worker_mid_iteration_still_yields_every_group_once(assets, tmp_path):

@@ -207,11 +207,11 @@ def test_wandb_offline_writes_its_run_folder(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_the_learner_writes_event_files_and_a_restart_continues_them(tmp_path_factory, tmp_path):
-    """Real processes (tests/test_service_e2e.py's fleet): iteration 1, a restart runs 2."""
-    from tests import test_service_e2e as e2e
+def test_the_learner_writes_event_files_and_a_restart_continues_them(assets, tmp_path):
+    """Real processes (tests/fleet.py's fleet): iteration 1, a restart runs 2."""
+    from tests.fleet import Fleet
 
-    fleet = e2e.Fleet(e2e.assets.__wrapped__(tmp_path_factory), tmp_path)
+    fleet = Fleet(assets, tmp_path)
     try:
         run = tmp_path / "run"
         assert fleet.learner(run, 1).wait(timeout=150) == 0, fleet.log("learner")
