@@ -11,16 +11,13 @@ token each counted in the token mean, so the loss is minus the surrogate sum ove
 d/d(log pi_theta) of ``w min(r A, clip(r) A)`` is ``w r A`` where the unclipped term is the
 min, 0 where the clipped one is (``dr / dlog pi = r``).
 
-It also runs as the rank program of its data-parallel test:
-``python -m tests.test_offpolicy DIR --nproc 2``.
+Its data-parallel test runs the rank program ``python -m tests.offpolicy_ranks DIR --nproc 2``.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -31,6 +28,7 @@ import torch
 
 from learner.grpo.loss import behaviour_weights, grpo_loss
 from rl_service.config.learner import resolve_off_policy
+from tests.offpolicy_ranks import config, rank_run, rollouts, stale, tiny_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -180,61 +178,6 @@ def test_config_keys_are_validated_and_named():
 # --- the trainer ------------------------------------------------------------------------
 
 
-def _cfg():
-    from rl_service.config import load_config
-
-    return load_config(None, ["learner.grpo.decisions_per_episode=3"])
-
-
-def _policy(cfg):
-    from rl_service.policy import NavVLM, TorchPolicy
-    from rl_service.tokens.vocab import Vocabulary
-
-    torch.manual_seed(0)
-    vocab = Vocabulary.from_config(cfg.tokens)
-    return TorchPolicy(NavVLM.from_preset("tiny", vocab.size).eval(), vocab, cfg.history)
-
-
-def _rollouts(policy, seeds=(0, 1), g: int = 2, t: int = 3):
-    """Episodes sampled from ``policy`` (temperature 1) with the trainer's context assembly."""
-    from rl_service.net.messages import RolloutResult
-    from rl_service.policy import EpisodeInput
-
-    gen = torch.Generator().manual_seed(0)
-    out = []
-    for seed in seeds:
-        for k in range(g):
-            frames = torch.randint(0, 256, (t, 96, 96, 3), dtype=torch.uint8, generator=gen)
-            with torch.no_grad():
-                feats = policy.encode_frames(frames)
-            inputs = [
-                EpisodeInput("go", {s: feats[s] for s in policy.needed_steps(i)}, i)
-                for i in range(t)
-            ]
-            tokens, lp = policy.sample(policy.context(inputs), 5, False, gen, 1.0)
-            out.append(
-                RolloutResult(
-                    job_id=f"j{seed}", iteration=0, seed=seed, group_index=k, worker_id="w",
-                    task="vln", scene_hash="h", instruction="go",
-                    tokens=tokens.numpy().astype(np.int32), logprobs=lp.numpy(),
-                    policy_versions=np.zeros(t, np.int64), events=np.zeros(t, np.uint8),
-                    frames=frames.numpy(), metrics={}, reward=float(k + seed), reward_terms={},
-                    success=False,
-                )
-            )  # fmt: skip
-    return out
-
-
-def _stale(results, shift: float = math.log(3.0)):
-    """The same episodes as if a policy 3x less likely on the first token had sampled them."""
-    out = []
-    for r in results:
-        lp = r.logprobs.copy()
-        lp[:, 0] -= shift  # pi_prox / pi_behaviour = 3 on column 0 (above the cap 2)
-        out.append(dataclasses.replace(r, logprobs=lp))
-    return out
-
-
 def _grads(trainer, results):
     """The update's statistics and its (clipped-norm-free) gradient, without the step."""
     trainer.opt.step = lambda: None
@@ -247,15 +190,15 @@ def _grads(trainer, results):
 def test_trainer_with_none_scores_no_proximal_policy():
     from learner.grpo.trainer import GRPOTrainer
 
-    cfg = _cfg()
-    trainer = GRPOTrainer(_policy(cfg), _policy(cfg), cfg.learner.grpo)
+    cfg = config()
+    trainer = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), cfg.learner.grpo)
     assert trainer.off_policy == "none"
 
     def fail(*_):
         raise AssertionError("off_policy none must not score the proximal policy")
 
     trainer._proximal = fail
-    stats = trainer.update(_rollouts(_policy(cfg)))
+    stats = trainer.update(rollouts(tiny_policy(cfg)))
     assert "loss" in stats and not any(k.startswith("behaviour_") for k in stats)
 
 
@@ -265,10 +208,12 @@ def test_trainer_decoupled_on_fresh_rollouts_matches_none():
     # relative), so w_b = 1 and r = rho to that precision: the same gradient to 1e-4
     from learner.grpo.trainer import GRPOTrainer
 
-    cfg = _cfg()
-    results = _rollouts(_policy(cfg))
-    none, g_none = _grads(GRPOTrainer(_policy(cfg), _policy(cfg), cfg.learner.grpo), results)
-    dec = GRPOTrainer(_policy(cfg), _policy(cfg), cfg.learner.grpo, max_staleness=1)
+    cfg = config()
+    results = rollouts(tiny_policy(cfg))
+    none, g_none = _grads(
+        GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), cfg.learner.grpo), results
+    )
+    dec = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), cfg.learner.grpo, max_staleness=1)
     assert dec.off_policy == "decoupled"
     st, g_dec = _grads(dec, results)
     assert torch.allclose(g_dec, g_none, rtol=1e-4, atol=1e-7)
@@ -284,10 +229,10 @@ def test_trainer_weights_stale_tokens(variant: str):
     from learner.grpo.loss import token_credit
     from learner.grpo.trainer import GRPOTrainer
 
-    cfg = _cfg()
+    cfg = config()
     g = dataclasses.replace(cfg.learner.grpo, off_policy=variant)
-    trainer = GRPOTrainer(_policy(cfg), _policy(cfg), g, max_staleness=1)
-    results = _stale(_rollouts(_policy(cfg)))
+    trainer = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), g, max_staleness=1)
+    results = stale(rollouts(tiny_policy(cfg)))
     st = trainer.update(results)
     # the capped share is column 0's share of the credited tokens (every decision is kept:
     # T = 3 = decisions_per_episode, so the weights are 1)
@@ -302,32 +247,14 @@ def test_trainer_weights_stale_tokens(variant: str):
 # --- data-parallel ranks ------------------------------------------------------------------
 
 
-def _rank_run(ranks, out: Path) -> None:
-    """One decoupled update on stale rollouts; rank 0 writes its statistics and gradient."""
-    from learner.grpo.trainer import GRPOTrainer
-
-    cfg = _cfg()
-    g = dataclasses.replace(cfg.learner.grpo, lr=1e-3, max_grad_norm=1e6)
-    trainer = GRPOTrainer(_policy(cfg), _policy(cfg), g, seed=3, ranks=ranks, max_staleness=2)
-    if ranks.leader:
-        stats = trainer.update(_stale(_rollouts(_policy(cfg), seeds=(0, 1, 2))))
-        ranks.stop()
-        (out / f"stats{ranks.world}.json").write_text(json.dumps(stats))
-        params = trainer.policy.model.parameters()
-        flat = torch.cat([p.grad.reshape(-1) for p in params])  # summed over the ranks
-        np.save(out / f"grad{ranks.world}.npy", flat.numpy())
-    else:
-        assert trainer.follow() == 1
-
-
 def test_two_ranks_compute_their_own_proximal_policy(tmp_path: Path):
     # each rank scores its own groups under the proximal policy; the summed gradient and the
     # behaviour statistics are those of one rank (float32 sums in another order: the
     # tolerances of tests/test_ddp.py)
     from learner.distributed import Ranks
 
-    _rank_run(Ranks(), tmp_path)
-    cmd = [sys.executable, "-m", "tests.test_offpolicy", str(tmp_path), "--nproc", "2"]
+    rank_run(Ranks(), tmp_path)
+    cmd = [sys.executable, "-m", "tests.offpolicy_ranks", str(tmp_path), "--nproc", "2"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     one, two = (json.loads((tmp_path / f"stats{n}.json").read_text()) for n in (1, 2))
@@ -337,23 +264,3 @@ def test_two_ranks_compute_their_own_proximal_policy(tmp_path: Path):
     assert one["behaviour_capped_fraction"] > 0
     g1, g2 = (torch.from_numpy(np.load(tmp_path / f"grad{n}.npy")) for n in (1, 2))
     torch.testing.assert_close(g2, g1, rtol=1e-4, atol=1e-7)
-
-
-def main(argv: list[str]) -> int:
-    """The rank program: :func:`_rank_run` on ``--nproc`` ranks (over gloo)."""
-    from learner.distributed import launch
-    from rl_service.runtime.child import FunctionSpec
-
-    p = argparse.ArgumentParser(prog="python -m tests.test_offpolicy")
-    p.add_argument("out", type=Path)
-    p.add_argument("--nproc", type=int, default=2)
-    args = p.parse_args(argv)
-    dcfg = dataclasses.replace(_cfg().learner.distributed, timeout_s=60, wait_timeout_s=120)
-    spec = FunctionSpec("tests.test_offpolicy.main", {"argv": list(argv)})  # ranks 1..N-1 run it
-    with launch(args.nproc, spec, dcfg, "test") as ranks:
-        _rank_run(ranks, args.out)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

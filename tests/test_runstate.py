@@ -13,31 +13,16 @@ import pytest
 import torch
 
 from learner.grpo.runstate import load_state, save_checkpoint, trim_metrics
-from rl_service.config import load_config
-from rl_service.policy import NavVLM, TorchPolicy, load_policy
-from rl_service.tokens.vocab import Vocabulary
-
-
-def _trainer(seed: int = 0):
-    from types import SimpleNamespace
-
-    cfg = load_config(None, [])
-    vocab = Vocabulary.from_config(cfg.tokens)
-    torch.manual_seed(seed)
-    policy = TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history)
-    opt = torch.optim.AdamW(policy.model.parameters(), lr=1e-3)
-    loss = sum(p.square().sum() for p in policy.model.parameters())
-    loss.backward()
-    opt.step()
-    return SimpleNamespace(policy=policy, opt=opt)
+from rl_service.policy import load_policy
+from tests.fleet import tiny_trainer
 
 
 def test_checkpoint_round_trip_and_older_folders_pruned(tmp_path):
-    t = _trainer()
+    t = tiny_trainer()
     for it in (1, 2, 3):
         save_checkpoint(tmp_path, t, {"iteration": it, "policy_version": it})
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["it000002", "it000003"]
-    fresh = _trainer(seed=1)
+    fresh = tiny_trainer(seed=1)
     state = load_state(tmp_path, fresh)
     assert state["iteration"] == 3 and state["checkpoint"] == "ckpt/it000003"
     restored = load_policy(state["policy_path"])
@@ -51,7 +36,7 @@ def test_checkpoint_round_trip_and_older_folders_pruned(tmp_path):
 
 
 def test_non_finite_weights_are_never_checkpointed(tmp_path):
-    t = _trainer()
+    t = tiny_trainer()
     with torch.no_grad():
         next(t.policy.model.parameters())[0] = float("nan")
     with pytest.raises(ValueError, match="non-finite"):
@@ -71,12 +56,12 @@ def test_trim_metrics_cuts_rows_past_the_checkpoint_and_a_torn_line(tmp_path):
 CHILD = textwrap.dedent(
     """
     import sys
-    sys.path.insert(0, {tests!r})
+    sys.path.insert(0, {root!r})
     from pathlib import Path
-    from test_runstate import _trainer
+    from tests.fleet import tiny_trainer
     from learner.grpo.runstate import save_checkpoint
     run = Path({run!r})
-    t = _trainer()
+    t = tiny_trainer()
     save_checkpoint(run, t, {{"iteration": 1, "policy_version": 1}})
     with (run / "metrics.jsonl").open("a") as f:
         f.write('{{"iteration": 1}}\\n{{"iteration": 2}}\\n')  # iteration 2 ran, then...
@@ -96,7 +81,7 @@ def _kill_at(tmp_path: Path, syscall: str, when: int) -> bool:
     run = tmp_path / f"{syscall}{when}"
     shutil.rmtree(run, ignore_errors=True)
     run.mkdir()
-    code = CHILD.format(tests=str(Path(__file__).parent), run=str(run))
+    code = CHILD.format(root=str(Path(__file__).parents[1]), run=str(run))
     child = subprocess.Popen(
         [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
     )
@@ -125,7 +110,7 @@ def _kill_at(tmp_path: Path, syscall: str, when: int) -> bool:
     assert state["iteration"] in (1, 2)
     policy = load_policy(state["policy_path"])
     first = float(next(policy.model.parameters()).detach().flatten()[0])
-    ref = float(next(_trainer().policy.model.parameters()).detach().flatten()[0])
+    ref = float(next(tiny_trainer().policy.model.parameters()).detach().flatten()[0])
     assert first == pytest.approx(ref + (state["iteration"] - 1), abs=1e-5)
     trim_metrics(run, state["iteration"])
     lines = (run / "metrics.jsonl").read_text().splitlines()

@@ -1,0 +1,115 @@
+"""The rank program of tests/test_offpolicy.py, and the tiny trainer inputs it shares with it.
+
+``python -m tests.offpolicy_ranks DIR --nproc N``: one decoupled GRPO update on stale
+rollouts over N ranks (gloo); rank 0 writes its statistics (``stats<N>.json``) and the
+summed gradient (``grad<N>.npy``) to DIR. The test runs :func:`rank_run` on one rank in its
+own process and compares.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def config():
+    """The default config, 3 decisions kept per episode (the rollouts' length)."""
+    from rl_service.config import load_config
+
+    return load_config(None, ["learner.grpo.decisions_per_episode=3"])
+
+
+def tiny_policy(cfg):
+    """The tiny policy of :func:`tests.fleet.tiny_policy` (seed 0), in eval mode."""
+    from tests.fleet import tiny_policy as _tiny
+
+    policy = _tiny(cfg)
+    policy.model.eval()
+    return policy
+
+
+def rollouts(policy, seeds=(0, 1), g: int = 2, t: int = 3):
+    """Episodes sampled from ``policy`` (temperature 1) with the trainer's context assembly."""
+    from rl_service.net.messages import RolloutResult
+    from rl_service.policy import EpisodeInput
+
+    gen = torch.Generator().manual_seed(0)
+    out = []
+    for seed in seeds:
+        for k in range(g):
+            frames = torch.randint(0, 256, (t, 96, 96, 3), dtype=torch.uint8, generator=gen)
+            with torch.no_grad():
+                feats = policy.encode_frames(frames)
+            inputs = [
+                EpisodeInput("go", {s: feats[s] for s in policy.needed_steps(i)}, i)
+                for i in range(t)
+            ]
+            tokens, lp = policy.sample(policy.context(inputs), 5, False, gen, 1.0)
+            out.append(
+                RolloutResult(
+                    job_id=f"j{seed}", iteration=0, seed=seed, group_index=k, worker_id="w",
+                    task="vln", scene_hash="h", instruction="go",
+                    tokens=tokens.numpy().astype(np.int32), logprobs=lp.numpy(),
+                    policy_versions=np.zeros(t, np.int64), events=np.zeros(t, np.uint8),
+                    frames=frames.numpy(), metrics={}, reward=float(k + seed), reward_terms={},
+                    success=False,
+                )
+            )  # fmt: skip
+    return out
+
+
+def stale(results, shift: float = math.log(3.0)):
+    """The same episodes as if a policy 3x less likely on the first token had sampled them."""
+    out = []
+    for r in results:
+        lp = r.logprobs.copy()
+        lp[:, 0] -= shift  # pi_prox / pi_behaviour = 3 on column 0 (above the cap 2)
+        out.append(dataclasses.replace(r, logprobs=lp))
+    return out
+
+
+def rank_run(ranks, out: Path) -> None:
+    """One decoupled update on stale rollouts; rank 0 writes its statistics and gradient."""
+    from learner.grpo.trainer import GRPOTrainer
+
+    cfg = config()
+    g = dataclasses.replace(cfg.learner.grpo, lr=1e-3, max_grad_norm=1e6)
+    trainer = GRPOTrainer(
+        tiny_policy(cfg), tiny_policy(cfg), g, seed=3, ranks=ranks, max_staleness=2
+    )
+    if ranks.leader:
+        stats = trainer.update(stale(rollouts(tiny_policy(cfg), seeds=(0, 1, 2))))
+        ranks.stop()
+        (out / f"stats{ranks.world}.json").write_text(json.dumps(stats))
+        params = trainer.policy.model.parameters()
+        flat = torch.cat([p.grad.reshape(-1) for p in params])  # summed over the ranks
+        np.save(out / f"grad{ranks.world}.npy", flat.numpy())
+    else:
+        assert trainer.follow() == 1
+
+
+def main(argv: list[str]) -> int:
+    """The rank program: :func:`rank_run` on ``--nproc`` ranks (over gloo)."""
+    from learner.distributed import launch
+    from rl_service.runtime.child import FunctionSpec
+
+    p = argparse.ArgumentParser(prog="python -m tests.offpolicy_ranks")
+    p.add_argument("out", type=Path)
+    p.add_argument("--nproc", type=int, default=2)
+    args = p.parse_args(argv)
+    dcfg = dataclasses.replace(config().learner.distributed, timeout_s=60, wait_timeout_s=120)
+    spec = FunctionSpec("tests.offpolicy_ranks.main", {"argv": list(argv)})  # ranks 1..N-1 run it
+    with launch(args.nproc, spec, dcfg, "test") as ranks:
+        rank_run(ranks, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
