@@ -187,12 +187,19 @@ def stop_all(procs: dict[str, subprocess.Popen], timeout: float = 20) -> dict[st
 class StatusWatch:
     """The test's own zenoh client session on the status topic: wait for a matching record.
 
-    ``latest`` holds the metrics of the last record seen per process id; ``session`` and
-    ``auth`` are there for a test that sends as an insider (with the fleet key).
+    Records are opened under ``key`` and ``run_id`` (default: the transport namespace of
+    ``sets``, as a fleet without a run id of its own). ``latest`` holds the metrics of the last
+    record seen per process id; ``session`` and ``auth`` are there for a test that sends as
+    an insider (with the fleet key).
     """
 
     def __init__(
-        self, ep: str, key: str = KEY, sets: Sequence[str] = SETS, name: str = "status/test"
+        self,
+        ep: str,
+        key: str = KEY,
+        sets: Sequence[str] = SETS,
+        name: str = "status/test",
+        run_id: str | None = None,
     ) -> None:
         from rl_service.net.envelope import FleetAuth
         from rl_service.net.transport import open_session, subscribe
@@ -200,7 +207,7 @@ class StatusWatch:
         self.q: queue.Queue = queue.Queue()
         self.latest: dict[str, dict] = {}
         cfg = load_config(None, list(sets))
-        self.auth = FleetAuth(key.encode(), cfg.transport.namespace, name)
+        self.auth = FleetAuth(key.encode(), run_id or cfg.transport.namespace, name)
         self.session = open_session(cfg.transport, mode="client", connect=[ep], listen=[])
         self.sub = subscribe(self.session, "navrl/status/**", self.auth, self.q.put)
 

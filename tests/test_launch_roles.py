@@ -13,7 +13,6 @@ exit within ``fleet.startsecs`` and must go FATAL with their last error shown by
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import shutil
@@ -39,51 +38,7 @@ from rl_service.app.fleet.supervisord import (
 )
 from rl_service.config import load_config
 from rl_service.net.transport import free_port
-
-KEY = "roles-test-key"
-TINY = [
-    "policy.preset=tiny",
-    "rvq.codebook_size=16",
-    "tokens.codebook_size=16",
-    "sim.max_steps=6",
-    "rewards.vln.t0=6",
-    "learner.grpo.group_size=2",
-    "learner.grpo.batch_seeds=2",
-]
-
-
-@pytest.fixture(scope="module")
-def assets():
-    """A tiny policy checkpoint, its tokenizer, another tokenizer, and a pool (real files)."""
-    import torch
-
-    from learner.grpo.pool import PoolEntry, save_pool
-    from rl_service.policy import NavVLM, TorchPolicy, save_policy
-    from rl_service.tokens.motion import synthetic_chunks
-    from rl_service.tokens.rvq import RVQTokenizer
-    from rl_service.tokens.vocab import Vocabulary
-
-    d = Path(tempfile.mkdtemp(prefix="nra", dir="/tmp"))
-    cfg = load_config(None, TINY)
-    tok = RVQTokenizer.fit(synthetic_chunks(400), codebook_size=16, iters=2, refine_rounds=0)
-    tok.save(d / "rvq.safetensors")
-    other = RVQTokenizer.fit(synthetic_chunks(400, seed=1), codebook_size=16, iters=2)
-    other.save(d / "other_rvq.safetensors")
-    assert other.codebook_hash != tok.codebook_hash
-    vocab = Vocabulary.from_config(cfg.tokens)
-    torch.manual_seed(0)
-    policy = TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history)
-    save_policy(policy, d / "sft.safetensors", tok.codebook_hash)
-    scenes = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
-    digest = [hashlib.sha256(s.encode()).hexdigest()[:16] for s in scenes]
-    pool = [
-        PoolEntry("objectnav", s, h, 7 + i, 1, 2)
-        for i, (s, h) in enumerate(zip(scenes, digest, strict=True))
-    ]
-    save_pool(pool, d / "pool.json")
-    save_pool(pool[:1], d / "one_scene_pool.json")
-    yield d
-    shutil.rmtree(d, ignore_errors=True)
+from tests.fleet import KEY, TINY
 
 
 @pytest.fixture

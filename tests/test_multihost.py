@@ -27,7 +27,6 @@ namespace, a router and a link for no behaviour the test does not already show.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import statistics
@@ -40,8 +39,8 @@ import pytest
 import yaml
 
 from learner.grpo.dispatcher import rendezvous_owner
-from learner.grpo.pool import PoolEntry, save_pool
 from rl_service.config import load_config
+from tests.fleet import scene_hash, tiny_sft, tiny_tokenizer, write_pool
 from tests.netns import ADDR_A, TwoHosts, Watch, in_ns, netns_unavailable
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -62,10 +61,6 @@ FAST = {
 }
 
 
-def _scene_hash(scene_id: str) -> str:
-    return hashlib.sha256(scene_id.encode()).hexdigest()[:16]
-
-
 def b_scenes() -> list[str]:
     """Two scenes owned, over all three workers, one by each of B's workers."""
     from sim_worker.scenes import scene_ids
@@ -73,7 +68,7 @@ def b_scenes() -> list[str]:
     every = set(WORKERS_A + WORKERS_B)
     picked: dict[str, str] = {}
     for s in scene_ids("train", 60):
-        owner = rendezvous_owner(_scene_hash(s), every)
+        owner = rendezvous_owner(scene_hash(s), every)
         if owner in WORKERS_B and owner not in picked:
             picked[owner] = s
     assert len(picked) == 2, picked
@@ -82,25 +77,9 @@ def b_scenes() -> list[str]:
 
 def _assets(d: Path, cfg) -> None:
     """Host A's inputs: tokenizer, a random tiny SFT checkpoint, a pool of B's two scenes."""
-    import torch
-
-    from rl_service.policy import NavVLM, TorchPolicy, save_policy
-    from rl_service.tokens.motion import synthetic_chunks
-    from rl_service.tokens.rvq import RVQTokenizer
-    from rl_service.tokens.vocab import Vocabulary
-
-    tok = RVQTokenizer.fit(synthetic_chunks(1000), codebook_size=16, iters=2, refine_rounds=0)
-    tok.save(d / "rvq.safetensors")
-    torch.manual_seed(0)
-    vocab = Vocabulary.from_config(cfg.tokens)
-    policy = TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history)
-    save_policy(policy, d / "sft.safetensors", tok.codebook_hash)
-    entries = [
-        PoolEntry("objectnav", s, _scene_hash(s), seed, 1, 2)
-        for s in b_scenes()
-        for seed in range(1, 9)
-    ]
-    save_pool(entries, d / "pool.json")
+    tok = tiny_tokenizer(d / "rvq.safetensors")
+    tiny_sft(d / "sft.safetensors", tok.codebook_hash, cfg)
+    write_pool(d / "pool.json", b_scenes(), seeds=range(1, 9))
 
 
 def _merge(base: dict, extra: dict) -> dict:

@@ -16,10 +16,8 @@ Marked slow (about 1-2 min on 2 cores); skipped when Ray (the ``[ray]`` extra) i
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import queue
 import subprocess
 import sys
 import time
@@ -28,7 +26,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.test_launch_roles import KEY, assets  # noqa: F401  (the tiny assets fixture)
+from tests.fleet import KEY, StatusWatch, scene_hash, write_pool
 
 ray = pytest.importorskip("ray", reason='Ray is not installed (pip install -e ".[ray]")')
 pytestmark = pytest.mark.slow
@@ -37,10 +35,6 @@ pytestmark = pytest.mark.slow
 # worker0 and worker1), which runs their jobs one after the other: killed while the server
 # serves decisions, it holds an unfinished job, whatever the episodes' lengths
 SCENES = ["house-train-0000", "commercial-train-0000"]
-
-
-def _scene_hash(scene_id: str) -> str:
-    return hashlib.sha256(scene_id.encode()).hexdigest()[:16]
 
 
 @pytest.fixture
@@ -58,37 +52,6 @@ def cluster():
     if ray.is_initialized():
         ray.shutdown()
     c.shutdown()
-
-
-class StatusWatch:
-    """The test's own zenoh session on the status topic of run ``run_id``."""
-
-    def __init__(self, ep: str, run_id: str) -> None:
-        from rl_service.config import load_config
-        from rl_service.net.envelope import FleetAuth
-        from rl_service.net.transport import open_session, subscribe
-
-        self.q: queue.Queue = queue.Queue()
-        cfg = load_config(None, [])
-        auth = FleetAuth(KEY.encode(), run_id, "status/test")
-        self.session = open_session(cfg.transport, mode="client", connect=[ep], listen=[])
-        self.sub = subscribe(self.session, "navrl/status/**", auth, self.q.put)
-
-    def wait(self, pred, timeout: float):
-        from rl_service.net.messages import StatusRecord, decode
-
-        deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
-            try:
-                rec = decode(self.q.get(timeout=left).body, StatusRecord)
-            except queue.Empty:
-                break
-            if pred(rec):
-                return rec
-        raise TimeoutError("no matching status record")
-
-    def close(self) -> None:
-        self.session.close()
 
 
 def _navrl(*args: str, env: dict, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -122,17 +85,15 @@ def _alive(pid: int) -> bool:
 
 
 def test_fleet_on_two_ray_nodes_trains_restarts_a_killed_worker_and_stops(
-    assets,  # noqa: F811
+    assets,
     cluster,
     tmp_path,
 ):
     from learner.grpo.dispatcher import rendezvous_owner
-    from learner.grpo.pool import PoolEntry, save_pool
     from rl_service.net.transport import free_port
 
     t0 = time.monotonic()
-    pool = [PoolEntry("objectnav", s, _scene_hash(s), 7 + i, 1, 2) for i, s in enumerate(SCENES)]
-    save_pool(pool, tmp_path / "pool.json")
+    write_pool(tmp_path / "pool.json", SCENES)
     run, run_id, ep = tmp_path / "run", f"raytest{os.getpid()}", f"tcp/127.0.0.1:{free_port()}"
     data = yaml.safe_load(Path("deploy/configs/fleet_tiny.yaml").read_text())
     data["sim"], data["rewards"] = {"max_steps": 20}, {"vln": {"t0": 20}}  # iterations last
@@ -164,8 +125,8 @@ def test_fleet_on_two_ray_nodes_trains_restarts_a_killed_worker_and_stops(
         # the key reached the programs through the file, never on a command line
         assert KEY not in Path(f"/proc/{rows['router']['pid']}/cmdline").read_text()
 
-        (victim,) = {rendezvous_owner(_scene_hash(x), {"worker0", "worker1"}) for x in SCENES}
-        watch = StatusWatch(ep, run_id)
+        (victim,) = {rendezvous_owner(scene_hash(x), {"worker0", "worker1"}) for x in SCENES}
+        watch = StatusWatch(ep, run_id=run_id)
         try:
             watch.wait(lambda r: r.role == "infer_server" and r.metrics["decisions"] > 0, 120)
         finally:

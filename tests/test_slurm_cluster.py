@@ -395,11 +395,11 @@ def test_two_nodes_in_namespaces_train_their_iterations(two_nodes, inputs):
 
 
 def test_a_one_node_job_runs_the_workers_on_node_0(tmp_path):
-    """Not slow, no Slurm: the dry run of one node (the stand-in srun of test_slurm_script)."""
-    from tests.test_slurm_script import _config, _dry_run
+    """Not slow, no Slurm: the dry run of one node (the stand-in srun of tests/slurm_dry_run.py)."""
+    from tests.slurm_dry_run import dry_run, up_config
 
-    nodes = _dry_run(tmp_path, 1)
+    nodes = dry_run(tmp_path, 1)
     assert sorted(nodes) == ["n0"]
-    cfg, iterations = _config(nodes["n0"])
+    cfg, iterations = up_config(nodes["n0"])
     assert cfg.fleet.roles == ("router", "infer", "workers", "learner") and iterations == 7
     assert cfg.fleet.num_sim_workers == 4  # one per 2 CPUs of the task
