@@ -4,11 +4,16 @@ Imports are parsed with :mod:`ast` (every ``import`` statement, also those insid
 so a module counts as importing what it imports anywhere. Strings are not imports: a
 Gymnasium id ``sim_worker:navrl/VLN-v0`` or a ``python -m rl_service.app.cli`` command line
 is how a role reaches another without importing it.
+
+The tests have a rule of their own: no test module imports another one, nor runs one as a
+program (``python -m``, a function spec, a child's source); what they share is in the
+helper modules (``tests/fleet.py``, ``tests/fakes.py``, ...) and ``tests/conftest.py``.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -149,3 +154,68 @@ def test_the_learner_modules_import_each_other_without_a_circle():
         for deps in learner.values():
             deps.discard(pkg)
     assert _cycle(learner) is None, f"learner modules import in a circle: {_cycle(learner)}"
+
+
+# --- tests: no test module imports another -------------------------------------------------
+
+TESTS = ROOT / "tests"
+# a test module in a string: the whole string ("tests.test_x", "tests.test_x.main"), or after
+# `python -m`, `from` or `import` (a child's source); prose ("see test_x.py") is not
+_MODULE = re.compile(r"(?:tests\.)?test_\w+(?:\.\w+)*")
+_RUN_OR_IMPORT = re.compile(r"(?:-m|\bfrom|\bimport)\s+((?:tests\.)?test_\w+)")
+
+
+def _test_module_uses(source: str, test_modules: set[str]) -> set[str]:
+    """The test modules (``test_x`` of ``test_modules``) that ``source`` imports or runs."""
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative, from within the tests package
+                base = ".".join(["tests", *([base] if base else [])])
+            found.add(base)
+            found.update(f"{base}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            if _MODULE.fullmatch(node.value):
+                found.add(node.value)
+            found.update(_RUN_OR_IMPORT.findall(node.value))
+    out = set()
+    for name in found:
+        parts = name.split(".")
+        if parts[0] == "tests":
+            parts = parts[1:]
+        if parts and parts[0] in test_modules:
+            out.add(parts[0])
+    return out
+
+
+def test_the_test_import_check_sees_what_it_should():
+    known = {"test_a", "test_b"}
+    src = (
+        "from tests.test_a import x\n"
+        "def f():\n"
+        "    from tests import test_b as b\n"
+        "    import tests.test_a\n"
+        "    from . import test_b\n"
+        "    cmd = ['python', '-m', 'tests.test_b', 'DIR']\n"
+        "    code = 'import sys\\nfrom test_a import helper'\n"
+        "    spec = 'tests.test_a.main'\n"
+    )
+    assert _test_module_uses(src, known) == known
+    helpers = "from tests.fleet import Fleet\nimport tests.fakes\ndoc = 'see tests/test_a.py'\n"
+    assert _test_module_uses(helpers, known) == set()
+
+
+def test_no_test_module_imports_or_runs_another():
+    test_modules = {p.stem for p in TESTS.glob("test_*.py")}
+    wrong = {}
+    for path in sorted(TESTS.glob("*.py")):
+        uses = _test_module_uses(path.read_text(), test_modules)
+        if uses:
+            wrong[path.name] = sorted(uses)
+    assert wrong == {}, (
+        f"test modules import (or run) other test modules: {wrong}; move what they share "
+        "to a helper module (tests/fleet.py) or a fixture of tests/conftest.py"
+    )
