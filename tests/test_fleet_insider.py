@@ -15,12 +15,11 @@ import time
 
 from rl_service.net.messages import InferenceReply, decode
 from tests.attacker import Attacker
-from tests.test_fleet_faults import KEY, Fleet, _run_checks
-from tests.test_fleet_faults import assets as assets  # noqa: F401 (a fixture)
+from tests.fleet import KEY, fault_fleet, run_checks
 
 
 def test_sealed_garbage_and_invalid_results_are_refused_and_the_run_loses_nothing(assets, tmp_path):
-    fleet = Fleet(assets, tmp_path)
+    fleet = fault_fleet(assets, tmp_path)
     insider = Attacker(fleet.ep)
     run = tmp_path / "run"
     key = KEY.encode()
@@ -39,7 +38,7 @@ def test_sealed_garbage_and_invalid_results_are_refused_and_the_run_loses_nothin
             time.sleep(0.2)
         assert learner.returncode == 0, fleet.log("learner")
         assert rounds == 2
-        end = _run_checks(fleet, run, 2)  # every iteration once, complete, own weights served
+        end = run_checks(fleet, run, 2)  # every iteration once, complete, own weights served
         log = fleet.log("learner")
         for line in (
             "dropped a malformed rollout_result from sim_worker/w0",  # garbage, short frames
@@ -60,7 +59,7 @@ def test_sealed_garbage_and_invalid_results_are_refused_and_the_run_loses_nothin
         served = fleet.wait_status(lambda p, m: p == "s0", 30)
         assert served["weight_rejections"] >= 10, served  # sealed garbage on the weights key
         errors = [
-            decode(fleet.auth.open("navrl/infer/s0", reply, bound_to=req[4:36]).body,
+            decode(fleet.watch.auth.open("navrl/infer/s0", reply, bound_to=req[4:36]).body,
                    InferenceReply).error
             for req, reply in insider.insider_replies
         ]  # fmt: skip

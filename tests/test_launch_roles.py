@@ -13,13 +13,11 @@ exit within ``fleet.startsecs`` and must go FATAL with their last error shown by
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import shutil
 import socket
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -39,85 +37,7 @@ from rl_service.app.fleet.supervisord import (
 )
 from rl_service.config import load_config
 from rl_service.net.transport import free_port
-
-KEY = "roles-test-key"
-TINY = [
-    "policy.preset=tiny",
-    "rvq.codebook_size=16",
-    "tokens.codebook_size=16",
-    "sim.max_steps=6",
-    "rewards.vln.t0=6",
-    "learner.grpo.group_size=2",
-    "learner.grpo.batch_seeds=2",
-]
-
-
-@pytest.fixture(scope="module")
-def assets():
-    """A tiny policy checkpoint, its tokenizer, another tokenizer, and a pool (real files)."""
-    import torch
-
-    from learner.grpo.pool import PoolEntry, save_pool
-    from rl_service.policy import NavVLM, TorchPolicy, save_policy
-    from rl_service.tokens.motion import synthetic_chunks
-    from rl_service.tokens.rvq import RVQTokenizer
-    from rl_service.tokens.vocab import Vocabulary
-
-    d = Path(tempfile.mkdtemp(prefix="nra", dir="/tmp"))
-    cfg = load_config(None, TINY)
-    tok = RVQTokenizer.fit(synthetic_chunks(400), codebook_size=16, iters=2, refine_rounds=0)
-    tok.save(d / "rvq.safetensors")
-    other = RVQTokenizer.fit(synthetic_chunks(400, seed=1), codebook_size=16, iters=2)
-    other.save(d / "other_rvq.safetensors")
-    assert other.codebook_hash != tok.codebook_hash
-    vocab = Vocabulary.from_config(cfg.tokens)
-    torch.manual_seed(0)
-    policy = TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history)
-    save_policy(policy, d / "sft.safetensors", tok.codebook_hash)
-    scenes = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
-    digest = [hashlib.sha256(s.encode()).hexdigest()[:16] for s in scenes]
-    pool = [
-        PoolEntry("objectnav", s, h, 7 + i, 1, 2)
-        for i, (s, h) in enumerate(zip(scenes, digest, strict=True))
-    ]
-    save_pool(pool, d / "pool.json")
-    save_pool(pool[:1], d / "one_scene_pool.json")
-    yield d
-    shutil.rmtree(d, ignore_errors=True)
-
-
-@pytest.fixture
-def short_dir():
-    """A short folder: supervisord's unix socket path is limited to 107 bytes."""
-    d = Path(tempfile.mkdtemp(prefix="nr", dir="/tmp"))
-    yield d
-    for run in d.glob("*"):
-        if (run / "supervisor.sock").exists():
-            try:
-                down(run, timeout_s=30)
-            except (FleetError, FileNotFoundError):
-                pass
-    shutil.rmtree(d, ignore_errors=True)
-
-
-@pytest.fixture
-def key_env(monkeypatch):
-    monkeypatch.setenv("NAVRL_FLEET_KEY", KEY)
-
-
-def _cfg(assets: Path, run: Path, *sets: str):
-    return load_config(
-        None,
-        [
-            *TINY,
-            f"fleet.run_dir={run}",
-            f"fleet.router=tcp/127.0.0.1:{free_port()}",
-            f"fleet.sft_checkpoint={assets / 'sft.safetensors'}",
-            f"fleet.tokenizer={assets / 'rvq.safetensors'}",
-            f"fleet.pool={assets / 'pool.json'}",
-            *sets,
-        ],
-    )
+from tests.fleet import KEY, up_cfg
 
 
 def _arg(argv: list[str], flag: str) -> list[str]:
@@ -129,7 +49,7 @@ def _arg(argv: list[str], flag: str) -> list[str]:
 
 
 def test_all_roles_by_default_with_plain_names(assets, tmp_path):
-    cfg = _cfg(assets, tmp_path / "run", "fleet.num_sim_workers=2")
+    cfg = up_cfg(assets, tmp_path / "run", "fleet.num_sim_workers=2")
     progs = fleet_programs(cfg, tmp_path / "c.yaml")
     assert [(p.name, p.role) for p in progs] == [
         ("router", "router"),
@@ -150,7 +70,7 @@ def test_all_roles_by_default_with_plain_names(assets, tmp_path):
 
 
 def test_a_host_runs_only_its_roles_with_prefixed_names_and_ids(assets, tmp_path):
-    cfg = _cfg(
+    cfg = up_cfg(
         assets,
         tmp_path / "run",
         "fleet.roles=[router, workers]",
@@ -167,7 +87,7 @@ def test_a_host_runs_only_its_roles_with_prefixed_names_and_ids(assets, tmp_path
     assert _arg(by["hostb-router"], "--connect") == ["tcp/10.0.0.1:7447", "tls/10.0.0.3:7447"]
     assert _arg(by["hostb-worker2"], "--id") == ["hostb-worker2"]
     assert _arg(by["hostb-worker2"], "--connect") == [cfg.fleet.router]
-    learner_host = _cfg(assets, tmp_path / "run", "fleet.roles=[learner, infer]", "fleet.host=a")
+    learner_host = up_cfg(assets, tmp_path / "run", "fleet.roles=[learner, infer]", "fleet.host=a")
     names = [(p.name, _arg(p.argv, "--id")) for p in fleet_programs(learner_host, "c.yaml")]
     assert names == [("a-infer0", ["a-infer0"]), ("a-learner", ["a-learner0"])]  # by priority
 
@@ -176,7 +96,7 @@ def test_supervisord_reads_names_startsecs_and_per_run_logs(assets, tmp_path):
     from supervisor.options import ServerOptions
 
     run = tmp_path / "run"
-    cfg = _cfg(
+    cfg = up_cfg(
         assets, run, "fleet.roles=[router, infer]", "fleet.host=h1", "fleet.startsecs=7",
         "fleet.startretries=2", "transport.run_id=r123",
     )  # fmt: skip
@@ -258,7 +178,7 @@ def test_each_missing_or_wrong_input_is_named_before_anything_starts(assets, tmp
          "expected a file for role infer and learner"),
     ]  # fmt: skip
     for sets, says in cases:
-        _refused(_cfg(assets, run, *sets), says)
+        _refused(up_cfg(assets, run, *sets), says)
     damaged = run.parent / "damaged"
     damaged.mkdir()
     for name in ("sft.safetensors", "sft.json"):
@@ -269,13 +189,13 @@ def test_each_missing_or_wrong_input_is_named_before_anything_starts(assets, tmp
         f.seek(-1, os.SEEK_END)
         f.write(bytes([last ^ 1]))
     _refused(
-        _cfg(assets, run, f"fleet.sft_checkpoint={damaged / 'sft.safetensors'}"),
+        up_cfg(assets, run, f"fleet.sft_checkpoint={damaged / 'sft.safetensors'}"),
         "is not the one sft.json names",
     )
-    msg = _refused(_cfg(assets, run, f"fleet.tokenizer={assets / 'other_rvq.safetensors'}"), "")
+    msg = _refused(up_cfg(assets, run, f"fleet.tokenizer={assets / 'other_rvq.safetensors'}"), "")
     assert "is not the one fleet.sft_checkpoint" in msg and "was trained with" in msg
     # a workers-only host checks only the tokenizer: no checkpoint, pool or codebook check
-    workers = _cfg(
+    workers = up_cfg(
         assets, run, "fleet.roles=[workers]", "fleet.sft_checkpoint=/nonexistent",
         "fleet.pool=''", "fleet.tokenizer=/nonexistent/rvq.safetensors", "transport.run_id=r1",
     )  # fmt: skip
@@ -288,9 +208,9 @@ def test_a_router_port_in_use_is_refused(assets, tmp_path):
         taken.bind(("127.0.0.1", 0))
         taken.listen(1)
         port = taken.getsockname()[1]
-        cfg = _cfg(assets, tmp_path / "run", f"fleet.router=tcp/127.0.0.1:{port}")
+        cfg = up_cfg(assets, tmp_path / "run", f"fleet.router=tcp/127.0.0.1:{port}")
         _refused(cfg, f"fleet.router tcp/127.0.0.1:{port}: port {port} on 127.0.0.1 is in use")
-    cfg = _cfg(assets, tmp_path / "run", "fleet.router=tcp/192.0.2.7:7447")  # TEST-NET-1
+    cfg = up_cfg(assets, tmp_path / "run", "fleet.router=tcp/192.0.2.7:7447")  # TEST-NET-1
     _refused(cfg, "cannot listen on 192.0.2.7:7447 here")
 
 
@@ -298,12 +218,12 @@ def test_a_host_without_the_learner_needs_the_run_id_and_the_key(assets, tmp_pat
     run = tmp_path / "run"
     b = ["fleet.roles=[router, workers]", "fleet.host=hostb"]
     monkeypatch.setenv("NAVRL_FLEET_KEY", KEY)
-    msg = _refused(_cfg(assets, run, *b), "transport.run_id: a host without the learner")
+    msg = _refused(up_cfg(assets, run, *b), "transport.run_id: a host without the learner")
     assert "--set transport.run_id=ID" in msg
     monkeypatch.delenv("NAVRL_FLEET_KEY")
-    msg = _refused(_cfg(assets, run, *b, "transport.run_id=abc"), "fleet key: $NAVRL_FLEET_KEY")
+    msg = _refused(up_cfg(assets, run, *b, "transport.run_id=abc"), "fleet key: $NAVRL_FLEET_KEY")
     assert "key of the learner's host" in msg and not (run / "fleet.key").exists()
-    _refused(_cfg(assets, run, "transport.run_id=a/b"), "transport.run_id: expected 1-64")
+    _refused(up_cfg(assets, run, "transport.run_id=a/b"), "transport.run_id: expected 1-64")
 
 
 def test_navrl_up_prints_the_one_line_and_exits_2(assets, tmp_path, capsys, monkeypatch):
@@ -324,7 +244,7 @@ def test_navrl_up_prints_the_one_line_and_exits_2(assets, tmp_path, capsys, monk
 
 
 def test_run_id_new_per_run_kept_on_resume_config_wins(assets, tmp_path):
-    a, b = _cfg(assets, tmp_path / "a"), _cfg(assets, tmp_path / "b")
+    a, b = up_cfg(assets, tmp_path / "a"), up_cfg(assets, tmp_path / "b")
     ids = {resolve_run_id(a), resolve_run_id(a), resolve_run_id(b)}
     assert len(ids) == 3 and all(len(i) == 32 for i in ids)  # a new run never reuses an id
     run = tmp_path / "a"
@@ -333,7 +253,7 @@ def test_run_id_new_per_run_kept_on_resume_config_wins(assets, tmp_path):
     assert resolve_run_id(a) != "oldrun"  # an id file alone: a new run in an old folder
     (run / "learner_state.json").write_text("{}")
     assert resolve_run_id(a) == "oldrun"  # the folder's learner run resumes: the same run
-    given = _cfg(assets, run, "transport.run_id=from-host-a")
+    given = up_cfg(assets, run, "transport.run_id=from-host-a")
     assert resolve_run_id(given) == "from-host-a"
 
 
@@ -341,7 +261,7 @@ def test_run_id_new_per_run_kept_on_resume_config_wins(assets, tmp_path):
 
 
 def _router_only(assets: Path, run: Path, *sets: str):
-    return _cfg(assets, run, "fleet.roles=[router]", "fleet.startsecs=1", *sets)
+    return up_cfg(assets, run, "fleet.roles=[router]", "fleet.startsecs=1", *sets)
 
 
 @pytest.mark.usefixtures("key_env")

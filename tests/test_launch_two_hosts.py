@@ -14,10 +14,7 @@ from rl_service.app.fleet.keys import RUN_ID_FILE, log_dir
 from rl_service.app.fleet.launch import learner_state, up
 from rl_service.app.fleet.supervisord import FleetError, down, program_states
 from rl_service.net.transport import free_port
-from tests.test_launch_roles import _cfg
-from tests.test_launch_roles import assets as assets  # noqa: F401 (fixtures)
-from tests.test_launch_roles import key_env as key_env  # noqa: F401
-from tests.test_launch_roles import short_dir as short_dir  # noqa: F401
+from tests.fleet import up_cfg
 
 
 @pytest.mark.slow  # tests/test_multihost.py runs the same split in namespaces by default
@@ -29,7 +26,7 @@ def test_two_hosts_on_loopback_run_an_iteration_on_host_b_workers(assets, short_
 
     a_run, b_run = short_dir / "a", short_dir / "b"
     pa, pb = free_port(), free_port()
-    a = _cfg(
+    a = up_cfg(
         assets, a_run, "fleet.roles=[router, infer, learner]", "fleet.host=ha",
         f"fleet.router=tcp/127.0.0.1:{pa}", "learner.checkpoint_every=1",
         "learner.grpo.decisions_per_episode=4",
@@ -37,7 +34,7 @@ def test_two_hosts_on_loopback_run_an_iteration_on_host_b_workers(assets, short_
     up(a, "a.yaml", iterations=1)
     run_id = (a_run / RUN_ID_FILE).read_text().strip()
     public = (a_run / "learner.pub").read_text().strip()  # B's workers check A's jobs with it
-    b = _cfg(
+    b = up_cfg(
         assets, b_run, "fleet.roles=[router, workers]", "fleet.host=hb",
         f"fleet.router=tcp/127.0.0.1:{pb}", f"fleet.router_connect=[tcp/127.0.0.1:{pa}]",
         f"transport.run_id={run_id}", "fleet.num_sim_workers=2",
