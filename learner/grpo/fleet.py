@@ -11,7 +11,7 @@ record. Every message is sealed and opened under the fleet key
 :mod:`learner.grpo.process`.
 
 Offers:
-    Fleet, publish_weights, publish_status, weights_payload.
+    Fleet, Pump, publish_weights, publish_status, weights_payload.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from rl_service.net.weights import split_weights
 from rl_service.policy import publishable
 from rl_service.tokens.vocab import Vocabulary
 
-__all__ = ["Fleet", "publish_status", "publish_weights", "weights_payload"]
+__all__ = ["Fleet", "Pump", "publish_status", "publish_weights", "weights_payload"]
 
 
 def weights_payload(policy) -> bytes:
@@ -151,56 +151,88 @@ class Fleet:
                 self.published()
                 return
 
+    def seal(self, jobs: list) -> list:
+        """The jobs bound to the run and epoch served now (only their weights may act)."""
+        run_id, epoch, _ = self.current()
+        if run_id:  # only weights of this run and epoch may act in these rollouts
+            jobs = [dataclasses.replace(j, run_id=run_id, epoch=epoch) for j in jobs]
+        return jobs
+
     def collect(self, jobs: list, it: int) -> tuple[list[RolloutResult], Dispatcher]:
         """Run ``jobs`` of iteration ``it``; returns the results of complete groups only."""
+        disp = self.dispatcher()
+        pump = Pump(disp, list(disp.submit(self.seal(jobs))))
+        while disp.outstanding and not self.stop.is_set():
+            self.step(pump, lambda msg: msg.iteration == it)
+        return [r for r in pump.got if r.job_id not in disp.dropped], disp  # no partial groups
+
+    def dispatcher(self) -> Dispatcher:
+        """A fresh dispatcher with the learner's job timeout, attempts and backoffs."""
         lc = self.cfg.learner
-        disp = Dispatcher(
+        return Dispatcher(
             lc.job_timeout_s,
             max_attempts=lc.max_job_attempts,
             infra_backoff_s=lc.infra_backoff_s,
             infra_backoff_max_s=lc.infra_backoff_max_s,
             max_infra_retries=lc.max_infra_retries,
         )
-        run_id, epoch, _ = self.current()
-        if run_id:  # only weights of this run and epoch may act in these rollouts
-            jobs = [dataclasses.replace(j, run_id=run_id, epoch=epoch) for j in jobs]
-        pending = list(disp.submit(jobs))
-        got: list[RolloutResult] = []
-        known: dict[str, int] = {}  # member -> its generation when it joined this dispatcher
-        while disp.outstanding and not self.stop.is_set():
-            live = self.workers.generations()  # membership first: assignments go to members
-            for wid in sorted(disp.workers):  # at once: a restarted worker lost its queue
-                if live.get(wid) != known.get(wid):
-                    pending += disp.worker_lost(wid)
-                    known.pop(wid, None)
-            if set(live) - disp.workers:  # all newcomers at once: waiting jobs meet owners
-                new = sorted(set(live) - disp.workers)
-                known.update({w: live[w] for w in new})
-                pending += disp.worker_joined(*new)
-            disp.servers_up(bool(self.servers.members()))
-            self._check_servers()
-            for a in [a for a in pending if a.worker]:
-                put_message(self.session, self.keys.jobs(a.worker), a.job, self.auth)
-            pending = [a for a in pending if not a.worker]
-            try:
-                cls, opened = self.results.get(timeout=0.2)
-                msg = decode(opened.body, cls)
-                if opened.sender and opened.sender != f"{ROLE_SIM_WORKER}/{msg.worker_id}":
-                    self.refused += 1  # a key holder's bug: a message naming another worker
-                elif msg.iteration != it:
-                    pass  # a late message of an earlier iteration
-                elif isinstance(msg, JobFailure):
-                    pending += disp.on_failure(msg)
-                elif (job := disp.job(msg.job_id)) is not None and (
-                    why := check_result(msg, job, self.vocab, self.image_hw, self.max_steps)
-                ):
-                    print(f"navrl learner: {msg.job_id}: {why}", file=sys.stderr, flush=True)
-                    pending += disp.on_invalid(msg, why)
-                elif disp.on_result(msg):
-                    got.append(msg)
-            except queue.Empty:
-                pass
-            except MessageError:
-                pass  # a malformed message is dropped; its job times out and runs again
-            pending += disp.check_timeouts()
-        return [r for r in got if r.job_id not in disp.dropped], disp  # no partial groups
+
+    def step(self, pump: Pump, accept, wait_s: float = 0.2) -> None:
+        """One round: membership changes, jobs out, at most one message in, timeouts.
+
+        Args:
+            pump: The dispatcher and its unsent assignments and accepted results.
+            accept: ``accept(msg) -> bool``: False for a message of another iteration
+                (the synchronous loop's late results), which is ignored.
+            wait_s: Longest wait for a message, seconds.
+        """
+        disp = pump.disp
+        live = self.workers.generations()  # membership first: assignments go to members
+        for wid in sorted(disp.workers):  # at once: a restarted worker lost its queue
+            if live.get(wid) != pump.known.get(wid):
+                pump.pending += disp.worker_lost(wid)
+                pump.known.pop(wid, None)
+        if set(live) - disp.workers:  # all newcomers at once: waiting jobs meet owners
+            new = sorted(set(live) - disp.workers)
+            pump.known.update({w: live[w] for w in new})
+            pump.pending += disp.worker_joined(*new)
+        disp.servers_up(bool(self.servers.members()))
+        self._check_servers()
+        for a in [a for a in pump.pending if a.worker]:
+            put_message(self.session, self.keys.jobs(a.worker), a.job, self.auth)
+        pump.pending = [a for a in pump.pending if not a.worker]
+        try:
+            cls, opened = self.results.get(timeout=wait_s)
+            msg = decode(opened.body, cls)
+            if opened.sender and opened.sender != f"{ROLE_SIM_WORKER}/{msg.worker_id}":
+                self.refused += 1  # a key holder's bug: a message naming another worker
+            elif not accept(msg):
+                pass  # a late message of an earlier iteration
+            elif isinstance(msg, JobFailure):
+                pump.pending += disp.on_failure(msg)
+            elif (job := disp.job(msg.job_id)) is not None and (
+                why := check_result(msg, job, self.vocab, self.image_hw, self.max_steps)
+            ):
+                print(f"navrl learner: {msg.job_id}: {why}", file=sys.stderr, flush=True)
+                pump.pending += disp.on_invalid(msg, why)
+            elif disp.on_result(msg):
+                pump.got.append(msg)
+        except queue.Empty:
+            pass
+        except MessageError:
+            pass  # a malformed message is dropped; its job times out and runs again
+        pump.pending += disp.check_timeouts()
+
+
+@dataclasses.dataclass
+class Pump:
+    """A dispatcher driven by :meth:`Fleet.step`: its unsent assignments and results so far.
+
+    ``known`` maps each worker to its membership generation when it joined the dispatcher
+    (a changed generation is a restarted worker that lost its queue).
+    """
+
+    disp: Dispatcher
+    pending: list = dataclasses.field(default_factory=list)
+    got: list = dataclasses.field(default_factory=list)
+    known: dict = dataclasses.field(default_factory=dict)

@@ -21,7 +21,11 @@ before any weights go out; the learner publishes its current version on start, a
 (run id, epoch, version), and republishes to an announced server that serves anything else.
 
 The fleet I/O (memberships, subscriptions, result intake, publishing weights and status) is
-:mod:`learner.grpo.fleet`; this module is the iteration loop over it.
+:mod:`learner.grpo.fleet`; this module is the iteration loop over it. With
+``learner.max_staleness`` >= 1 the loop is :mod:`learner.grpo.asyncloop` instead (rollouts
+keep running while the learner updates, groups admitted by the staleness gate); at 0 it is
+the synchronous loop below, which only adds the staleness and busy-fraction keys to its
+metrics.
 
 Offers:
     main, LearnerArgs, collect_iteration (with the refill), Rolled, start_epoch.
@@ -42,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from learner.distributed import Ranks
+from learner.grpo.asyncloop import AsyncLoop
 from learner.grpo.dispatcher import Dispatcher
 from learner.grpo.fleet import Fleet, publish_status, publish_weights
 from learner.grpo.pool import PoolSampler, bin_counts, group_jobs, load_pool
@@ -51,6 +56,7 @@ from learner.grpo.runstate import (
     save_checkpoint,
     trim_metrics,
 )
+from learner.grpo.staleness import staleness_metrics
 from learner.grpo.trackers import open_trackers
 from learner.grpo.trainer import GRPOTrainer, group_shares, groups_by_job, iteration_metrics
 from rl_service.config import NavrlConfig
@@ -120,17 +126,43 @@ def _check_ratio(record: dict, epochs: int, it: int) -> None:
     """Warn when rollouts of the current policy do not score an importance ratio of 1.
 
     Then the fleet samples another distribution than the learner scores: an inference
-    server at another ``inference.temperature``, or serving other weights.
+    server at another ``inference.temperature``, or serving other weights. Under an
+    off-policy correction (``behaviour_weight_mean`` in the record) the ratio is 1 by
+    construction (the proximal policy is the one updated), so the behaviour weight
+    ``pi_prox / pi_behaviour`` is checked instead, where every trained decision was served
+    by the proximal policy itself (``staleness_max`` 0: lag-0 decisions only).
     """
-    ratio = record.get("ratio_mean")
+    name, ratio = "importance ratio", record.get("ratio_mean")
+    if "behaviour_weight_mean" in record:
+        name, ratio = "behaviour weight", record["behaviour_weight_mean"]
+        if record.get("staleness_max", 0.0) != 0:
+            return  # older decisions weigh in: their weight is not 1, by design
     if epochs == 1 and record["version_lag"] == 0 and ratio is not None and abs(ratio - 1) > 0.05:
         print(
-            f"navrl learner: iteration {it}: mean importance ratio {ratio:.3f} on rollouts of "
+            f"navrl learner: iteration {it}: mean {name} {ratio:.3f} on rollouts of "
             "the current policy (expected 1): do the inference servers run the learner's "
             "inference.temperature and weights?",
             file=sys.stderr,
             flush=True,
         )
+
+
+def _sync_loop_metrics(record: dict, train: list, before: int, stats: dict) -> dict:
+    """Staleness and busy fractions of a synchronous iteration (the asynchronous loop's keys).
+
+    The fleet is busy while the iteration rolls out and idle while it updates; the learner
+    the other way round.
+    """
+    wall = max(record["rollout_s"] + record["update_s"], 1e-9)
+    flat, hist = staleness_metrics(train, before, 0, stats)
+    return {
+        "max_staleness": 0,
+        "learner_busy_fraction": record["update_s"] / wall,
+        "fleet_busy_fraction": record["rollout_s"] / wall,
+        **flat,
+        "staleness_histogram": hist,
+        **{f"staleness_hist/{k}": n for k, n in enumerate(hist)},
+    }
 
 
 def _report_dropped(disp: Dispatcher, it: int, quarantined: list[str]) -> list[str]:
@@ -281,7 +313,13 @@ def main(
     codebook = checkpoint_codebook(args.sft_checkpoint)
     policy.policy_version = version
     trainer = GRPOTrainer(
-        policy, reference, g, cfg.learner.seed, cfg.inference.temperature, ranks=ranks
+        policy,
+        reference,
+        g,
+        cfg.learner.seed,
+        cfg.inference.temperature,
+        ranks=ranks,
+        max_staleness=cfg.learner.max_staleness,
     )
     if state is not None:
         load_state(run, trainer)  # the optimiser's moments
@@ -326,7 +364,49 @@ def main(
         publish()  # every start: the servers follow this run and epoch from now on
         fleet.published()
         fleet.settle(2 * cfg.transport.announce_every_s + 0.5)
+
+        def finish(it: int, record: dict) -> None:  # write, log, checkpoint, announce
+            _check_ratio(record, g.epochs, it)
+            with metrics_file.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            trackers.log(record, step=it)
+            if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced
+                save_checkpoint(
+                    run,
+                    trainer,
+                    {
+                        "iteration": it,
+                        "policy_version": version,
+                        "pool": pool_path,
+                        "sampler": sampler.state(),  # the draws resume where they were
+                        "trainer_rng": trainer.rng.bit_generator.state,  # subsets, placebo
+                        "quarantined": quarantined,
+                        "run_id": run_id,
+                        "epoch": epoch,
+                        "saved": time.time(),
+                    },
+                )
+            publish_status(fleet, args.learner_id, it, record, run_id)
+
+        def advance(v: int) -> None:  # the asynchronous loop's update went through
+            nonlocal version
+            version = v
+            policy.policy_version = version
+            publish()
+            fleet.published()
+            announcer.poke()
+
+        def report(disp, it: int) -> list[str]:
+            out = _report_dropped(disp, it, quarantined)
+            sampler.exclude(q for q in quarantined if q in pool_keys)
+            return out
+
         it = start_it
+        if cfg.learner.max_staleness >= 1:  # asynchronous: learner.grpo.asyncloop
+            loop = AsyncLoop(
+                cfg, fleet, sampler, trainer, codebook, epoch, version, advance, finish, report
+            )
+            it = loop.run(start_it, total)
         while it < total and not stop.is_set():
             t_start = time.perf_counter()
             roll = collect_iteration(fleet, sampler, cfg, it, version, codebook)
@@ -344,6 +424,7 @@ def main(
                 train = [r for r in got if r.job_id in keep]
             else:
                 train = got
+            before = version  # the proximal policy of this update
             stats = trainer.update(train) if train else {}  # {}: nothing to learn from
             if stats.get("update_skipped"):
                 print(
@@ -386,27 +467,8 @@ def main(
                 **{f"pool/{b}": float(n) for b, n in bin_counts(pool).items()},
                 **({"dropped": dropped} if dropped else {}),
             }
-            _check_ratio(record, g.epochs, it)
-            with metrics_file.open("a") as f:
-                f.write(json.dumps(record) + "\n")
-            trackers.log(record, step=it)
-            if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced
-                save_checkpoint(
-                    run,
-                    trainer,
-                    {
-                        "iteration": it,
-                        "policy_version": version,
-                        "pool": pool_path,
-                        "sampler": sampler.state(),  # the draws resume where they were
-                        "trainer_rng": trainer.rng.bit_generator.state,  # subsets, placebo
-                        "quarantined": quarantined,
-                        "run_id": run_id,
-                        "epoch": epoch,
-                        "saved": time.time(),
-                    },
-                )
-            publish_status(fleet, args.learner_id, it, record, run_id)
+            record.update(_sync_loop_metrics(record, train, before, stats))
+            finish(it, record)
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):  # shutting down already: a late
                 signal.signal(sig, signal.SIG_IGN)  # stop request must not kill the exit
