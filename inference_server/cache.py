@@ -2,19 +2,23 @@
 
 Each frame goes through the vision encoder once; the cache holds the encoded frames of
 each episode, at most ``inference.max_cached_episodes`` episodes, dropped at episode end
-(``finished_episodes``) or after ``inference.cache_timeout_s`` unused.
+(``finished_episodes``) or after ``inference.cache_timeout_s`` unused. With the encoded
+frames it keeps the frames themselves and the weights generation that encoded them, so an
+episode that spans a weight swap has its history encoded again by the new weights (its
+decisions after the swap are then exactly the new policy's).
 
 Offers:
-    EpisodeCache.
+    EpisodeCache, encode_again.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
-__all__ = ["EpisodeCache"]
+__all__ = ["EpisodeCache", "encode_again"]
 
 
 @dataclass
@@ -24,6 +28,8 @@ class _Entry:
     frames: dict[int, torch.Tensor] = field(default_factory=dict)
     last_used: float = 0.0
     last_step: int = 0  # the newest decision served
+    raw: dict[int, np.ndarray] = field(default_factory=dict)  # the frames, [H, W, 3] uint8
+    weights: int = 0  # the service's weights generation whose encoder made ``frames``
 
 
 class EpisodeCache:
@@ -80,3 +86,38 @@ class EpisodeCache:
             return True
         self.sweep(now)
         return len(self.entries) + new <= self.capacity
+
+
+def encode_again(cache: EpisodeCache, rows, encode, generation: int) -> int:
+    """Encode the cached frames of episodes that began before a weight swap again.
+
+    An episode's decisions after a swap must be the new policy's: its history's encoded
+    frames are those of the new vision encoder (the learner re-scores each decision with
+    the weights that served it). Every cached frame of such an episode is encoded in one
+    ``encode`` call and set on its row (``row.refresh``: all of them, ``row.history``: those
+    its context reads); the cache takes them only when the batch succeeds.
+
+    Args:
+        cache: The service's cache.
+        rows: The batch's rows (``episode``, ``step``, ``history``, ``refresh``).
+        encode: The served policy's ``encode_frames`` (``[N, H, W, 3]`` uint8 in).
+        generation: The service's weights generation now.
+
+    Returns:
+        The frames encoded again.
+    """
+    stale = []
+    for x in rows:
+        entry = cache.entries.get(x.episode) if x.step else None
+        if entry is not None and entry.weights != generation:
+            stale.append((x, entry, sorted(entry.raw)))
+    if not stale:
+        return 0
+    raws = np.stack([e.raw[s] for _, e, steps in stale for s in steps])  # [N, H, W, 3]
+    feats = encode(torch.from_numpy(raws))  # [N, P, d]
+    k = 0
+    for x, _, steps in stale:
+        x.refresh = {s: feats[k + i] for i, s in enumerate(steps)}
+        k += len(steps)
+        x.history = {s: x.refresh[s] for s in x.history}
+    return len(raws)

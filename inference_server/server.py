@@ -329,6 +329,7 @@ def _status(
             "following_run": target[0],
             "following_epoch": target[1],
             "weight_stale": s.weight_stale,
+            "frames_reencoded": s.frames_reencoded,
             "learners": len(learners.members()),
             **(auth.stats.metrics() if auth is not None else {}),
             "requests": s.requests,

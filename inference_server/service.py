@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from inference_server.admission import ServiceLimits, admit
-from inference_server.cache import EpisodeCache
+from inference_server.cache import EpisodeCache, encode_again
 from rl_service.config import InferenceConfig
 from rl_service.interfaces import PolicyBackend
 from rl_service.net.messages import (
@@ -71,6 +71,7 @@ class ServiceStats:
     weight_rejections: int = 0  # chunks that failed verification or a bound
     weight_load_errors: int = 0  # signed payloads that did not load into the model
     weight_stale: int = 0  # signed chunks of an older epoch or another run than followed
+    frames_reencoded: int = 0  # cached frames encoded again after a weight swap
     last_error: str = ""
     batch_sizes: list[int] = field(default_factory=list)
 
@@ -85,6 +86,7 @@ class _Row:
     step: int
     instruction: str
     history: dict[int, torch.Tensor]  # the cached frames the context of ``step`` reads
+    refresh: dict[int, torch.Tensor] | None = None  # every cached frame, encoded again
 
 
 class InferenceService:
@@ -132,6 +134,7 @@ class InferenceService:
         self.served_run, self.served_epoch = "", 0  # of the weights served ("": a checkpoint's)
         self._scope: tuple[str, int] | None = None  # (run, epoch) the assembler collects
         self.target: tuple[str, int] | None = None  # the learner's current (run, epoch)
+        self.weights_generation = 0  # weight swaps so far: the cache's frames name theirs
 
     # --- requests --------------------------------------------------------------------------
 
@@ -235,6 +238,8 @@ class InferenceService:
                     history = {s: entry.frames[s] for s in needed if s != step}
                 rows.append(_Row(i, b, ep, step, instruction, history))
         feat_of = {id(r): feats[k] for k, r in enumerate(rows)}
+        raw_of = {id(r): frames[k].numpy().copy() for k, r in enumerate(rows)}  # [H, W, 3]
+        self._encode_again(rows)
         out_tokens = {i: np.full((len(r.episode_ids), 5), -1, np.int32) for i, r in work}
         out_lp = {i: np.zeros((len(r.episode_ids), 5), np.float32) for i, r in work}
         req_of = dict(work)
@@ -280,13 +285,19 @@ class InferenceService:
             )
             for i, req in work
         ]  # built (and validated) before the cache changes
-        self._commit(rows, feat_of, work, now)
+        self._commit(rows, feat_of, work, now, raw_of)
         self.stats.batch_sizes.extend(sizes)
         self.stats.batches += 1
         self.stats.decisions += len(rows)
         return replies
 
-    def _commit(self, rows: list[_Row], feat_of, work, now: float) -> None:
+    def _encode_again(self, rows: list[_Row]) -> None:
+        """Episodes that began before a weight swap: their cached frames encoded again."""
+        with torch.no_grad():
+            n = encode_again(self.cache, rows, self.policy.encode_frames, self.weights_generation)
+        self.stats.frames_reencoded += n
+
+    def _commit(self, rows: list[_Row], feat_of, work, now: float, raw_of=None) -> None:
         """Stores the newest frames of a decoded batch and drops finished episodes."""
         worker = {i: req.worker_id for i, req in work}
         for x in rows:
@@ -294,11 +305,18 @@ class InferenceService:
             if entry is None:  # step 0, or an entry another request of the batch finished
                 entry = self.cache.start(x.episode, worker[x.request], x.instruction, now)
                 entry.frames.update(x.history)
+                entry.weights = self.weights_generation
+            elif x.refresh is not None:  # encoded again by the weights served now
+                entry.frames, entry.weights = dict(x.refresh), self.weights_generation
             entry.frames[x.step] = feat_of[id(x)]
+            if raw_of is not None:
+                entry.raw[x.step] = raw_of[id(x)]
             entry.last_step, entry.last_used = x.step, now
             keep = set(self.policy.needed_steps(x.step))
             for s in [s for s in entry.frames if s not in keep and s < x.step - self.cache.keep]:
                 del entry.frames[s]
+            for s in [s for s in entry.raw if s not in entry.frames]:
+                del entry.raw[s]
         for _, req in work:
             self.cache.evict(req.finished_episodes, now, req.worker_id)
 
@@ -447,6 +465,7 @@ class InferenceService:
         with self._weights_lock:
             self.served_run, self.served_epoch = run_id, epoch
         self.policy.policy_version = version
+        self.weights_generation += 1  # the cache's encoded frames are the old weights'
         self.stats.weight_updates += 1
         return True
 
