@@ -160,12 +160,16 @@ class AsyncLoop:
             self._buffer[job_id] = (entry, members)
 
     def _ready(self, gate: StalenessGate, win: _Window) -> bool:
-        """B admitted groups buffered, or (refill) its budget spent with some buffered."""
+        """B admitted groups buffered, or (refill) its budget of finished groups spent.
+
+        A spent budget trains the informative groups buffered, however few (none: the
+        iteration passes without an update, as in the synchronous loop), so a pool whose
+        groups never differ cannot stall the learner.
+        """
         g = self.cfg.learner.grpo
         if gate.buffered >= g.batch_seeds:
             return True
-        spent = win.finished >= g.refill_max_factor * g.batch_seeds
-        return g.refill and gate.buffered > 0 and spent
+        return g.refill and win.finished >= g.refill_max_factor * g.batch_seeds
 
     def _finish_update(self, update: _Update, gate: StalenessGate, win: _Window, it: int) -> None:
         """Publish a successful update, advance the gate, hand the iteration's record over."""
@@ -208,7 +212,11 @@ class AsyncLoop:
             "refill_rejected": win.rejected,
             "drawn": [e.key for e in win.entries],
             "trained": [e.key for e in update.entries],
+            "trained_jobs": sorted({r.job_id for r in train}),
             "groups_trained": len(update.entries),
+            "epoch": self.epoch,
+            "learner_ranks": self.trainer.ranks.world,  # processes the update ran on
+            "revisits": self.sampler.revisits,
             "max_staleness": gate.eta,
             "in_flight": gate.running,
             "buffered": gate.buffered,
