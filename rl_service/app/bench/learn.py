@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from rl_service.app.bench.staleness import staleness_table
 from rl_service.config import NavrlConfig, dump_config, load_config
 
 __all__ = ["BENCH_SETTINGS", "FINAL_WINDOW", "PLACEBO_BAND", "TARGET_SR", "run"]
@@ -296,6 +297,11 @@ def _summary(rows: list[dict]) -> dict[str, Any]:
         "iterations_without_episodes": len(rows) - len(have),
         "job_failures": int(sum(r.get("job_failures", 0) for r in rows)),
         "dropped_jobs": int(sum(r.get("dropped_jobs", 0) for r in rows)),
+        **{
+            f"{k}_mean": float(np.mean([r[k] for r in rows if k in r]))
+            for k in ("learner_busy_fraction", "fleet_busy_fraction", "staleness_mean")
+            if any(k in r for r in rows)
+        },
     }
 
 
@@ -310,8 +316,9 @@ def _arm_config(
         config_path,
         [
             *settings,
-            f"learner.grpo.placebo={str(arm == 'placebo').lower()}",
+            f"learner.grpo.placebo={str(arm.startswith('placebo')).lower()}",
             f"learner.iterations={iterations}",
+            *([f"learner.max_staleness={arm.split('-eta')[1]}"] if "-eta" in arm else []),
             f"transport.namespace={namespace}",
         ],
     )
@@ -326,6 +333,7 @@ def _run_arms(
     config_path, settings, root, names, assets, budget_s, iterations, progress, parallel
 ) -> dict[str, dict[str, Any]]:
     """Run the arms one after the other (or side by side); their reports by name."""
+    base_iterations = iterations
     if parallel:  # side by side: each arm runs learner.iterations and shares the machine
         from concurrent.futures import ThreadPoolExecutor
 
@@ -348,7 +356,10 @@ def _run_arms(
         if progress:
             _log(f"{arm} arm: {iterations} iterations or {budget_s:.0f} s, in {paths[2]}")
         arms[arm] = _run_arm(*paths, assets, budget_s, arm, progress)
-        iterations = max(1, arms[arm]["iterations"])  # the placebo runs as many as GRPO did
+        if arm.startswith("grpo"):  # its placebo runs as many iterations as it did
+            iterations = max(1, arms[arm]["iterations"])
+        else:
+            iterations = base_iterations
     return arms
 
 
@@ -361,6 +372,7 @@ def run(
     seed: int = 0,
     progress: bool = True,
     parallel: bool = False,
+    max_staleness: tuple[int, ...] | None = None,
 ) -> dict[str, Any]:
     """Run the GRPO arm and the placebo arm (or the placebo alone); returns the report.
 
@@ -376,6 +388,10 @@ def run(
         parallel: Run the two arms side by side (each ``learner.iterations`` iterations; the
             tests do, to halve their wall time). Default: GRPO, then the placebo for as many
             iterations as GRPO ran, each arm alone on the machine.
+        max_staleness: ``learner.max_staleness`` values (``--max-staleness 0,1,2``): a GRPO
+            arm and a placebo arm for each (``grpo-eta1``, ``placebo-eta1``, ...), each
+            pair as above, one pair after the other; the report's ``staleness`` compares
+            them with the first value (:func:`rl_service.app.bench.staleness.staleness_table`).
 
     Raises:
         ValueError: A bad setting, or ``sim.simulator`` set to another simulator.
@@ -400,6 +416,8 @@ def run(
     finally:
         torch.set_num_threads(threads)
     names = ("placebo",) if placebo_only else ("grpo", "placebo")
+    if max_staleness:
+        names = tuple(f"{a}-eta{k}" for k in max_staleness for a in names)
     with _sigterm_as_interrupt():
         arms = _run_arms(
             config_path, settings, root, names, assets, budget_s, base.learner.iterations,
@@ -440,6 +458,12 @@ def run(
         "root": str(root),
         "machine": {"cpus": os.cpu_count(), "load_avg_1m_at_end": os.getloadavg()[0]},
     }
+    if max_staleness:
+        report["staleness"] = staleness_table(arms, max_staleness)
+        first = max_staleness[0]
+        arms = {
+            a: arms[f"{a}-eta{first}"] for a in ("grpo", "placebo") if f"{a}-eta{first}" in arms
+        }
     a, b = arms.get("grpo"), arms["placebo"]
     if a is not None and a["final_sr"] is not None and b["final_sr"] is not None:
         report["grpo_minus_placebo"] = {

@@ -50,7 +50,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         emit(
             learn.run(
-                args.config, args.overrides, args.placebo, args.budget_s, args.root, args.seed
+                args.config,
+                args.overrides,
+                args.placebo,
+                args.budget_s,
+                args.root,
+                args.seed,
+                max_staleness=args.max_staleness,
             ),
             args,
         )

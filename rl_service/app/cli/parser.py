@@ -39,6 +39,17 @@ EPILOG = (
 )
 
 
+def _int_list(text: str) -> tuple[int, ...]:
+    """``0,1,2`` -> ``(0, 1, 2)``, each an int >= 0."""
+    try:
+        out = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ints, got {text!r}") from None
+    if not out or min(out) < 0:
+        raise argparse.ArgumentTypeError(f"expected ints >= 0, got {text!r}")
+    return out
+
+
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="YAML config (default: built-in)")
     p.add_argument(
@@ -127,6 +138,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--budget-s", type=float, default=600.0, help="wall-clock budget of each arm (learn)"
     )
     p.add_argument("--root", type=Path, default=None, help="run folders (learn)")
+    p.add_argument(
+        "--max-staleness",
+        type=_int_list,
+        default=None,
+        help="(learn) comma-separated learner.max_staleness values: a GRPO and a placebo arm "
+        "for each, one after the other in one run (e.g. 0,1,2)",
+    )
     _add_config_args(p)
     p.set_defaults(func=bench._cmd_bench)
 
