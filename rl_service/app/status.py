@@ -250,7 +250,41 @@ def run_figures(run: str | Path) -> dict:
         ax.legend(fontsize=7, title=subs or None, title_fontsize=7, loc="best")
         fig.tight_layout(rect=(0, 0.15 if note else 0, 1, 1))
         figures[name] = fig
+    if any("staleness_mean" in r for r in rows):  # runs of the loop that records it
+        figures["staleness"] = _staleness_figure(plt, run, its, rows)
     return figures
+
+
+STALENESS_PANELS = (
+    ("policy versions", ("staleness_mean", "staleness_max", "stale_groups_discarded")),
+    ("pi_prox / pi_behaviour", ("behaviour_weight_mean", "behaviour_weight_max")),
+    ("fraction", ("behaviour_capped_fraction", "learner_busy_fraction", "fleet_busy_fraction")),
+)
+
+
+def _staleness_figure(plt, run: Path, its: list, rows: list[dict]):
+    """Staleness of the trained decisions, the behaviour weights, and the busy fractions.
+
+    ``stale_groups_discarded`` is a count of groups (on the versions panel's axis); a panel
+    whose keys no iteration has (the behaviour weights of an uncorrected loss) is empty.
+    """
+    from matplotlib.ticker import MaxNLocator
+
+    fig, axes = plt.subplots(len(STALENESS_PANELS), 1, figsize=(7.5, 8.4), sharex=True)
+    for ax, (ylabel, keys) in zip(axes, STALENESS_PANELS, strict=True):
+        for key in keys:
+            if any(key in r for r in rows):
+                ax.plot(its, _series(rows, key), label=key, marker="o", ms=3, lw=1.2)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7, loc="best")
+    axes[-1].set_ylim(-0.03, 1.03)
+    axes[-1].xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+    axes[-1].set_xlabel("GRPO iteration (one policy update each)")
+    axes[0].set_title(f"staleness (learner.max_staleness): {run.name}")
+    fig.tight_layout()
+    return fig
 
 
 def plot_run(run: str | Path) -> list[Path]:

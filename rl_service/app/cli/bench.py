@@ -23,7 +23,7 @@ def emit(report: dict, args: argparse.Namespace) -> None:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    """``navrl bench {rvq,infer,e2e,sim,learn}``."""
+    """``navrl bench {rvq,infer,e2e,sim,learn,loop}``."""
     cfg = load_config(args.config, args.overrides)
     if args.which == "rvq":
         from rl_service.app.bench import rvq
@@ -45,6 +45,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from rl_service.app.bench import sim
 
         emit(sim.run(episodes_per_scene=args.episodes), args)
+    elif args.which == "loop":
+        from rl_service.app.bench import loop
+
+        etas = args.max_staleness or (0, 1)
+        emit(loop.run(args.config, args.overrides, etas, args.budget_s, args.root, args.seed), args)
     elif args.which == "learn":
         from rl_service.app.bench import learn
 

@@ -102,9 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
     p.add_argument(
         "which",
-        choices=["rvq", "sim", "infer", "e2e", "learn"],
+        choices=["rvq", "sim", "infer", "e2e", "learn", "loop"],
         help="rvq: tokenizer precision and speed; sim: decisions/s of one scene; infer: the "
-        "policy's decisions/s; e2e: the fleet end to end; learn: GRPO vs placebo on a probe task",
+        "policy's decisions/s; e2e: the fleet end to end; learn: GRPO vs placebo on a probe "
+        "task; loop: episodes trained per second, synchronous vs asynchronous",
     )
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
@@ -142,8 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-staleness",
         type=_int_list,
         default=None,
-        help="(learn) comma-separated learner.max_staleness values: a GRPO and a placebo arm "
-        "for each, one after the other in one run (e.g. 0,1,2)",
+        help="(learn, loop) comma-separated learner.max_staleness values: learn runs a GRPO and "
+        "a placebo arm for each, loop one arm each (default 0,1), one after the other",
     )
     _add_config_args(p)
     p.set_defaults(func=bench._cmd_bench)
