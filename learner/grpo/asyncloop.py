@@ -105,9 +105,10 @@ class AsyncLoop:
                 by_job.setdefault(r.job_id, []).append(r)
             pump.got.clear()
             self._intake(gate, disp, by_job, win)
+            for job_id in gate.purge():  # too stale since an update: counted, scene free
+                del self._buffer[job_id]
             if update is None and self._ready(gate, win):
-                ids = gate.batch()
-                batch = [self._buffer.pop(j) for j in ids]
+                batch = [self._buffer.pop(j) for j in gate.batch()]
                 update = _Update(self, gate.version, [e for e, _ in batch], batch)
                 update.start()
             elif update is not None and not update.is_alive():

@@ -175,14 +175,23 @@ class StalenessGate:
         leave the buffer.
         """
         n = self.batch_groups if n is None else n
-        for job_id, oldest in list(self._buffer.items()):
-            if not admissible(oldest, self.version, self.eta):
-                del self._buffer[job_id]
-                self._discard()
+        self.purge()
         take = list(self._buffer)[:n]
         for job_id in take:
             del self._buffer[job_id]
         return take
+
+    def purge(self) -> list[str]:
+        """Discard (and count) the buffered groups an update has made too stale; their ids.
+
+        :meth:`batch` does it first; a loop that waits for ``B`` admissible groups calls it
+        before it counts :attr:`buffered`.
+        """
+        gone = [j for j, old in self._buffer.items() if not admissible(old, self.version, self.eta)]
+        for job_id in gone:
+            del self._buffer[job_id]
+            self._discard()
+        return gone
 
     def updated(self) -> None:
         """The update at the current version is done: the learner is at ``version + 1``."""
