@@ -190,3 +190,21 @@ def test_staleness_metrics_hand_computed():
     )
     with pytest.raises(ValueError, match="policy_versions"):
         staleness_metrics(_group([4]), 3)
+
+
+def test_the_update_in_progress_holds_its_room_until_it_is_done():
+    # eta 1, B 2: a, b go to the update at v = 0; until it is done they still count, so c, d
+    # (served by 0) plus nothing new fill the bound: no group starts at v = 0 that only the
+    # update at v = 2 could take (it would be 2 versions old there)
+    gate = StalenessGate(max_staleness=1, batch_groups=2)
+    for j in "abcd":
+        gate.dispatched(j)
+    gate.finished("a", 0)
+    gate.finished("b", 0)
+    assert gate.batch() == ["a", "b"] and gate.training == 2
+    assert gate.capacity() == 0  # the update at v = 0 is still running
+    gate.finished("c", 0)
+    gate.finished("d", 0)
+    assert gate.capacity() == 0
+    gate.updated()
+    assert gate.training == 0 and gate.capacity() == 2

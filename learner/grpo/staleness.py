@@ -9,13 +9,19 @@ starts from, its proximal policy), two rules hold:
   its decisions is ``>= v - eta``; a group that fails it is discarded as too stale (counted,
   never trained). The check is made when a group enters an update, so a group that waited in
   the buffer across an update is checked again.
-- Dispatch bound: a new group may start only while ``buffered + running < (eta + 1) B``
-  (``B`` = groups per update, ``buffered`` = finished and admitted, not yet trained,
-  ``running`` = dispatched, not finished). This is AReaL's rule (Fu et al. 2025, section
-  5.1: a rollout may start while ``accepted + running < (eta + v + 1) B``) with its running
-  total of accepted groups written as ``v B + buffered`` (each update trains B): the same
-  bound, but of what is in memory now, so a resume (nothing running, nothing buffered)
-  restores it without a counter. At eta = 0 it is B: the synchronous loop.
+- Dispatch bound: a new group may start only while
+  ``training + buffered + running < (eta + 1) B`` (``B`` = groups per update, ``training``
+  = taken by the update in progress, until it is done, ``buffered`` = finished and
+  admitted, not yet trained, ``running`` = dispatched, not finished). This is AReaL's rule
+  (Fu et al. 2025, section 5.1: a rollout may start while
+  ``accepted + running < (eta + v + 1) B``) with its running total of accepted groups
+  written as ``v B + training + buffered`` (each update trains B; ``v`` moves only when
+  an update is done, so the groups of the one in progress are still accepted ones): the
+  same bound, but of what is in memory now, so a resume (nothing running, nothing
+  buffered) restores it without a counter. At eta = 0 it is B: the synchronous loop.
+  Without ``training``, an update that overlaps rollouts lets B more groups start at ``v``
+  that only the update at ``v + 2`` can take: at eta = 1 about a third of the groups were
+  discarded (``navrl bench learn --max-staleness 0,1``, 233 of 713).
 
 Why the bound bounds staleness: a group dispatched at learner version ``u`` has at most
 ``(eta + 1) B - 1`` groups ahead of it in the system; if groups finish in the order they
@@ -99,6 +105,7 @@ class StalenessGate:
         self._buffer: OrderedDict[str, int] = OrderedDict()  # job id -> oldest, finish order
         self.discarded = 0  # groups discarded as too stale, over the run
         self.discarded_now = 0  # of them, since the last update (for its metrics)
+        self.training = 0  # groups taken by batch() whose update is not done yet
 
     @property
     def limit(self) -> int:
@@ -117,7 +124,7 @@ class StalenessGate:
 
     def capacity(self) -> int:
         """Groups that may start now (>= 0)."""
-        return max(0, self.limit - self.running - self.buffered)
+        return max(0, self.limit - self.training - self.running - self.buffered)
 
     def can_dispatch(self) -> bool:
         """Whether one more group may start now."""
@@ -179,6 +186,7 @@ class StalenessGate:
         take = list(self._buffer)[:n]
         for job_id in take:
             del self._buffer[job_id]
+        self.training += len(take)  # they hold their room until updated()
         return take
 
     def purge(self) -> list[str]:
@@ -197,6 +205,7 @@ class StalenessGate:
         """The update at the current version is done: the learner is at ``version + 1``."""
         self.version += 1
         self.discarded_now = 0
+        self.training = 0
 
     def _discard(self) -> None:
         self.discarded += 1
