@@ -3,7 +3,8 @@
 :class:`learner.grpo.asyncloop.AsyncLoop` drives a fake :class:`Fleet` whose one worker
 finishes each job a few steps after it was sent, with every decision stamped by the version
 the fake servers hold (they swap to a published version a few steps after it went out, so
-episodes span swaps and some groups arrive too stale). The fake trainer's update is slow:
+episodes span swaps and some groups arrive too stale, unless the servers announce their
+swap and new groups wait for it). The fake trainer's update is slow:
 the loop must keep stepping the fleet while it runs. Checked: the work in memory never
 exceeds ``(eta + 1) B``, every trained decision is at most eta versions old, no job is
 trained twice, discards are counted, and each iteration is handed over once, in order.
@@ -36,7 +37,10 @@ class FakeFleet:
         self.published: list[tuple[int, int]] = []  # (version, step it went out)
         self.sent: list[tuple[int, object, int]] = []  # (due step, job, version at start)
         self.peak = 0
-        self.gate = None
+        self.announce = False  # servers that do not announce: the loop cannot wait for them
+
+    def served_versions(self) -> list[int]:
+        return [self.served] if self.announce else []
 
     def seal(self, jobs):
         return jobs
@@ -104,8 +108,8 @@ class FakeTrainer:
         return {"loss": 0.0, "behaviour_weight_mean": 1.0}
 
 
-@pytest.mark.parametrize("eta", [1, 2])
-def test_async_loop_keeps_the_bound_and_overlaps_the_update(eta):
+@pytest.mark.parametrize(("eta", "announce"), [(1, False), (1, True), (2, False)])
+def test_async_loop_keeps_the_bound_and_overlaps_the_update(eta, announce):
     cfg = load_config(
         None,
         [
@@ -117,6 +121,7 @@ def test_async_loop_keeps_the_bound_and_overlaps_the_update(eta):
     pool = [PoolEntry("objectnav", f"s{i}", f"{i:016x}", 100 + i, 1, 2) for i in range(12)]
     sampler = PoolSampler(pool, {"mixed": 1.0, "always": 0.0, "never": 0.0}, 0)
     fleet = FakeFleet(lag=3, swap_delay=8)
+    fleet.announce = announce
     trainer = FakeTrainer(fleet, 0.05)
     records: list[tuple[int, dict]] = []
 
@@ -141,5 +146,7 @@ def test_async_loop_keeps_the_bound_and_overlaps_the_update(eta):
     assert len(jobs) == len(set(jobs))
     assert any(rec["staleness_max"] >= 1 for _, rec in records)  # episodes spanned swaps
     discarded = sum(rec["stale_groups_discarded"] for _, rec in records)
-    if eta == 1:  # servers that swap late leave some groups too stale: counted, not trained
+    if eta == 1 and not announce:  # servers swap late: some groups too stale, counted
         assert discarded > 0
+    if announce:  # new groups wait for the servers' swap: none is too stale
+        assert discarded == 0

@@ -6,6 +6,7 @@ which may be trained. The loop, on the learner's main thread::
 
     while iterations remain:
         while gate.can_dispatch():     draw one seed (a scene not running nor buffered), send
+                                       (once the servers announce the new weights, or 2 s)
         fleet.step(...)                results in, re-dispatches, timeouts (at most 0.2 s)
         finished groups -> gate.finished(job, oldest served version)   (or discarded)
         no update running and B admitted groups buffered -> gate.batch(), update in a thread
@@ -82,6 +83,7 @@ class AsyncLoop:
     finish: Callable[[int, dict], None]
     report_dropped: Callable
     _seq: int = 0
+    _published_at: float = 0.0  # monotonic s of the last publish
     _running: dict = field(default_factory=dict)  # job id -> pool entry
     _buffer: dict = field(default_factory=dict)  # job id -> (entry, members), admitted
 
@@ -121,8 +123,25 @@ class AsyncLoop:
             update.join()  # its result is not published: the stop came first
         return it
 
+    def _servers_caught_up(self) -> bool:
+        """Whether new groups may start: the servers serve a version they can be trained at.
+
+        A group started now is trained at the next update's version ``v + 1`` at the latest
+        if the bound is full, so its first decision must be served by ``v + 1 - eta`` or
+        newer. Right after a publish the servers may still serve ``v - 1``; new groups wait
+        for their announcement of the swap (they announce at once), at most
+        ``2 x transport.announce_every_s`` after the publish (a server that does not swap
+        is the republish's business, and then the gate's admission still holds).
+        """
+        want = self.version + 1 - self.cfg.learner.max_staleness
+        if time.monotonic() - self._published_at > 2 * self.cfg.transport.announce_every_s:
+            return True
+        return all(v >= want for v in self.fleet.served_versions())
+
     def _dispatch(self, gate: StalenessGate, pump: Pump, it: int) -> None:
         """Start groups while the gate has room and the pool has a scene not in use."""
+        if not self._servers_caught_up():
+            return
         while gate.can_dispatch() and not self.fleet.stop.is_set():
             busy = {e.scene_id for e in self._running.values()}
             busy |= {e.scene_id for e, _ in self._buffer.values()}
@@ -185,6 +204,7 @@ class AsyncLoop:
         elif train:
             self.version += 1
             self.publish(self.version)
+            self._published_at = time.monotonic()
         gate.updated()  # the gate's version follows the trainer's proximal policy
         if self.version != gate.version:  # a skipped update: the weights did not move
             gate.version = self.version

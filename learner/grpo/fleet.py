@@ -151,6 +151,16 @@ class Fleet:
                 self.published()
                 return
 
+    def served_versions(self) -> list[int]:
+        """Versions the announced servers serve, of those that serve this run and epoch."""
+        run_id, epoch, _ = self.current()
+        out = []
+        for sid in self.servers.members():
+            ann = self.servers.announcement(sid)
+            if ann is not None and (ann.run_id, ann.epoch) == (run_id, epoch):
+                out.append(int(ann.policy_version))
+        return out
+
     def seal(self, jobs: list) -> list:
         """The jobs bound to the run and epoch served now (only their weights may act)."""
         run_id, epoch, _ = self.current()
