@@ -39,6 +39,17 @@ EPILOG = (
 )
 
 
+def _int_list(text: str) -> tuple[int, ...]:
+    """``0,1,2`` -> ``(0, 1, 2)``, each an int >= 0."""
+    try:
+        out = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ints, got {text!r}") from None
+    if not out or min(out) < 0:
+        raise argparse.ArgumentTypeError(f"expected ints >= 0, got {text!r}")
+    return out
+
+
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="YAML config (default: built-in)")
     p.add_argument(
@@ -104,9 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
     p.add_argument(
         "which",
-        choices=["rvq", "sim", "infer", "e2e", "learn"],
+        choices=["rvq", "sim", "infer", "e2e", "learn", "loop"],
         help="rvq: tokenizer precision and speed; sim: decisions/s of one scene; infer: the "
-        "policy's decisions/s; e2e: the fleet end to end; learn: GRPO vs placebo on a probe task",
+        "policy's decisions/s; e2e: the fleet end to end; learn: GRPO vs placebo on a probe "
+        "task; loop: episodes trained per second, synchronous vs asynchronous",
     )
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
@@ -140,6 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--budget-s", type=float, default=600.0, help="wall-clock budget of each arm (learn)"
     )
     p.add_argument("--root", type=Path, default=None, help="run folders (learn)")
+    p.add_argument(
+        "--max-staleness",
+        type=_int_list,
+        default=None,
+        help="(learn, loop) comma-separated learner.max_staleness values: learn runs a GRPO and "
+        "a placebo arm for each, loop one arm each (default 0,1), one after the other",
+    )
     _add_config_args(p)
     p.set_defaults(func=bench._cmd_bench)
 
