@@ -33,7 +33,7 @@ def test_summary_by_hand():
         {"iteration": i + 1, "sr/probe": sr, "episodes": 10, "rollout_s": 1.0, "update_s": 0.5}
         for i, sr in enumerate([0.1, 0.2, 0.9, 0.9, 1.0, 0.9, 0.8])
     ]
-    s = learn._summary(rows)
+    s = learn.summary(rows)
     assert s["iterations"] == 7 and s["sr"][0] == 0.1
     # final: mean of the last 5 = (0.9 + 0.9 + 1.0 + 0.9 + 0.8) / 5 = 0.9 over 50 episodes,
     # SE = sqrt(0.9 * 0.1 / 50) = 0.04243
@@ -42,7 +42,7 @@ def test_summary_by_hand():
     # running means of 5: 0.62, 0.78, 0.90 -> the window ending at iteration 7 reaches 0.9
     assert s["reached_target"] == {"iteration": 7, "train_s": pytest.approx(10.5)}
     assert s["train_s_at_iteration"][:2] == [1.5, 3.0]
-    assert learn._summary(rows[:4])["reached_target"] is None
+    assert learn.summary(rows[:4])["reached_target"] is None
 
 
 def test_cli_parses_the_learn_bench():
