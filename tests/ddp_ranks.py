@@ -49,7 +49,10 @@ def config():
     """The tests' config (:data:`SETS`)."""
     from rl_service.config import load_config
 
-    return load_config(None, SETS)
+    # gloo unless a test asks for NCCL (tests/test_gpu.py): a CUDA machine's "auto" would
+    # otherwise put the CPU tests' ranks on NCCL, two of them on one GPU
+    backend = os.environ.get("NAVRL_TEST_DIST_BACKEND", "gloo")
+    return load_config(None, [*SETS, f"learner.distributed.backend={backend}"])
 
 
 def tiny_policy(cfg, backend: str = "navvlm"):

@@ -8,9 +8,9 @@ NCCL test). What each checks:
   behaviour log-probs (the importance ratio is 1 for an unchanged policy);
 - the inference server (:class:`inference_server.service.InferenceService`) serving a
   request from a policy on CUDA;
-
-Data-parallel equality over NCCL is not here yet: :mod:`learner.distributed` places every
-rank's policy on the CPU, and NCCL needs one GPU per rank (see README, "GPU").
+- data-parallel equality over NCCL: ``tests/ddp_ranks.py`` on two ranks (one GPU each; the
+  collectives run on the GPUs) against one rank: the ranks bit-identical, the summed
+  gradients those of one rank within the summation-order bound of ``tests/test_ddp.py``.
 """
 
 from __future__ import annotations
@@ -89,3 +89,41 @@ def test_inference_service_serves_a_cuda_policy():
     assert not reply.error, reply.error
     assert np.isfinite(np.asarray(reply.logprobs)).all()
     assert np.asarray(reply.tokens).shape[0] == 2
+
+
+@pytest.mark.skipif(torch.cuda.device_count() < 2, reason="NCCL equality needs two GPUs")
+def test_two_nccl_ranks_update_equals_one_rank(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    from learner.distributed import Ranks, pack_results
+    from rl_service.tokens.rvq import RVQTokenizer
+    from tests.ddp_ranks import config, run, sampled_rollouts, synthetic_dataset, tiny_policy
+
+    cfg = config()
+    policy = tiny_policy(cfg, "navvlm")
+    a, b = sampled_rollouts(policy, (0, 1, 2)), sampled_rollouts(policy, (3, 4, 5), first=1)
+    (tmp_path / "rollouts_a.bin").write_bytes(pack_results(a))
+    (tmp_path / "rollouts_b.bin").write_bytes(pack_results(b))
+    z = synthetic_dataset(cfg).z.astype(np.float64)
+    tok = RVQTokenizer.fit(z, codebook_size=16, iters=3, refine_rounds=0)
+    tok.save(tmp_path / "tokenizer.safetensors")
+    env = {**os.environ, "NAVRL_TEST_DIST_BACKEND": "nccl"}
+    cmd = [sys.executable, "-m", "tests.ddp_ranks", str(tmp_path), "--nproc", "2"]
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run(Ranks(), tmp_path, "navvlm")  # one rank
+    for phase in ("a", "b", "sft"):
+        one = load_file(str(tmp_path / f"{phase}1_rank0.safetensors"))
+        r0 = load_file(str(tmp_path / f"{phase}2_rank0.safetensors"))
+        r1 = load_file(str(tmp_path / f"{phase}2_rank1.safetensors"))
+        for k in one:
+            assert torch.equal(r0[k], r1[k]), (phase, k)  # one all-reduce, one step
+        for k in (k for k in one if k.startswith("grad/")):  # test_ddp.py's GRAD_RTOL bound
+            scale = float(one[k].abs().max())
+            torch.testing.assert_close(r0[k], one[k], rtol=0.0, atol=1e-4 * scale)
