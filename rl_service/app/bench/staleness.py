@@ -35,7 +35,7 @@ def staleness_table(arms: dict[str, dict], etas: tuple[int, ...]) -> dict[str, A
                 grpo_iterations=g["iterations"],
                 grpo_learner_busy=g.get("learner_busy_fraction_mean"),
                 grpo_fleet_busy=g.get("fleet_busy_fraction_mean"),
-                grpo_staleness_mean=g.get("staleness_mean"),
+                grpo_staleness_mean=g.get("staleness_mean_mean"),
             )
             b = base["reached_target"] if base else None
             if reached and b:
