@@ -20,9 +20,9 @@ from rl_service.net.messages import InferenceReply, InferenceRequest, RolloutRes
 from rl_service.net.weights import split_weights
 from rl_service.policy import NavVLM, TorchPolicy
 from rl_service.tokens.vocab import Vocabulary
+from tests.fakes import LEARNER
 
 SETS = ["policy.preset=tiny", "rvq.codebook_size=16", "tokens.codebook_size=16"]
-KEY = b"test-fleet-key"
 T, SWAP = 6, 3  # decisions; the first one served by the new weights
 
 
@@ -46,7 +46,7 @@ def _send(service, policy, version: int) -> None:
     from safetensors.torch import save
 
     state = {k: v.detach().clone().contiguous() for k, v in policy.model.state_dict().items()}
-    chunks = split_weights(save(state), version, KEY, chunk_bytes=2**16, run_id="r", epoch=0)
+    chunks = split_weights(save(state), version, LEARNER, chunk_bytes=2**16, run_id="r", epoch=0)
     assert [service.offer_weights(c) for c in chunks][-1]
     assert service.apply_pending_weights()  # the server calls it between batches
 
@@ -58,7 +58,7 @@ def test_an_episode_served_by_two_versions_is_rescored_exactly():
     v2 = _moved(v1, 1)
     v2.policy_version = 2
     served = copy.deepcopy(v1)
-    service = InferenceService(served, KEY, seed=3)
+    service = InferenceService(served, LEARNER.verifier, seed=3)
     service.follow("r", 0)
     h, w, _ = served.frame_shape
     frames = np.random.default_rng(0).integers(0, 256, (T, h, w, 3), dtype=np.uint8)
