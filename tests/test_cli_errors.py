@@ -236,8 +236,11 @@ def test_waiting_for_a_router_stops_on_ctrl_c_and_sigterm(sig):
         )
         t0 = time.monotonic()
         proc.send_signal(sig)
-        rc = proc.wait(timeout=10)
-        assert time.monotonic() - t0 < 5
+        # "at once" against the 60 s the wait would otherwise last (zenoh's own connect blocks
+        # Ctrl-C until its timeout): on a loaded 2-core machine the exit took over 10 s in 3
+        # full-suite runs of one day (it takes 0.04 s on a quiet one), so the bound is 30 s
+        rc = proc.wait(timeout=40)
+        assert time.monotonic() - t0 < 30
         rest = proc.stderr.read()
     finally:
         if proc.poll() is None:
