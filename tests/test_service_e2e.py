@@ -197,12 +197,14 @@ def policy_input(policy, frames: np.ndarray, instruction: str):
 
 
 def test_kill_9_of_a_worker_mid_iteration_still_yields_every_group_once(assets, tmp_path):
-    fleet = Fleet(assets, tmp_path, extra_sets=["sim.max_steps=20", "rewards.vln.t0=20"])
+    fleet = Fleet(assets, tmp_path, extra_sets=["sim.max_steps=60", "rewards.vln.t0=60"])
     try:
         run = tmp_path / "run"
         watch = StatusWatch(fleet.ep)
         learner = fleet.learner(run, 1)
-        # both pool scenes are drawn (B = 2); kill the worker that owns the first one as soon
+        # both pool scenes are drawn (B = 2; episodes of up to 60 decisions, so that on a quiet
+        # machine the job outlasts the server's status period); kill the worker that owns the
+        # first one as soon
         # as the inference server reports served decisions: the rollouts are under way
         from learner.grpo.dispatcher import rendezvous_owner
 
