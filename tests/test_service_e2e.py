@@ -204,8 +204,8 @@ def test_kill_9_of_a_worker_mid_iteration_still_yields_every_group_once(assets, 
         learner = fleet.learner(run, 1)
         # both pool scenes are drawn (B = 2; episodes of up to 60 decisions, so that on a quiet
         # machine the job outlasts the server's status period); kill the worker that owns the
-        # first one as soon
-        # as the inference server reports served decisions: the rollouts are under way
+        # first one as soon as the inference server reports served decisions: the rollouts are
+        # under way
         from learner.grpo.dispatcher import rendezvous_owner
 
         victim = rendezvous_owner(_scene_hash(SCENES[0]), {"w0", "w1"})
