@@ -239,16 +239,18 @@ def test_waiting_for_a_router_stops_on_ctrl_c_and_sigterm(sig):
         # "at once" against the 60 s the wait would otherwise last (zenoh's own connect blocks
         # Ctrl-C until its timeout): on a loaded 2-core machine the exit took over 10 s in 3
         # full-suite runs of one day (it takes 0.04 s on a quiet one), so the bound is 30 s
-        rc = proc.wait(timeout=40)
+        # communicate, not wait: the child's stderr is read meanwhile, so a child that writes
+        # more than a pipe holds (a log level left in the environment) cannot block on it
+        _, rest = proc.communicate(timeout=40)
+        rc = proc.returncode
         assert time.monotonic() - t0 < 30
-        rest = proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert "Traceback" not in rest
     if sig == signal.SIGINT:
-        assert rc == 130 and rest.strip() == "navrl status: interrupted"
+        assert rc == 130 and rest.strip().splitlines()[-1] == "navrl status: interrupted", rest
     else:
         assert rc == -signal.SIGTERM
 
