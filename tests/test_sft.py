@@ -458,3 +458,102 @@ def test_eval_skips_a_seed_that_makes_no_episode(tiny, monkeypatch):
     records = run_agent(agent, cfg, ("vln",), episodes=3, num_scenes=2, progress=False)
     assert [r["seed"] for r in records["vln"]] == [0, 2]
     assert evaluate(records)["vln"]["episodes"] == 2
+
+
+def test_a_killed_sft_run_resumes_to_the_uninterrupted_weights(tiny, tmp_path, monkeypatch):
+    import learner.sft.train as train_mod
+    from learner.sft.resume import resume_dir
+
+    cfg, ds, tok, _ = tiny
+    sets = [*SETS, "learner.sft.max_steps=12"]
+    whole, _ = train_sft(
+        load_config(None, sets), ds, tok, tmp_path / "a.safetensors", progress=False
+    )
+
+    saving = load_config(None, [*sets, "learner.sft.checkpoint_min=1e-9"])  # before every step
+    real, calls = train_mod._batch_inputs, []
+
+    def dies_at_step_7(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 8:  # steps 0..6 ran, the state before step 7 is saved
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "_batch_inputs", dies_at_step_7)
+    out = tmp_path / "b.safetensors"
+    with pytest.raises(KeyboardInterrupt):
+        train_sft(saving, ds, tok, out, progress=False)
+    assert not out.exists()
+    state = json.loads((resume_dir(out) / "state.json").read_text())
+    assert state["step"] == 7
+    monkeypatch.setattr(train_mod, "_batch_inputs", real)
+    resumed, result = train_sft(saving, ds, tok, out, progress=False)
+    assert result.steps == 12 and not resume_dir(out).exists()  # spent once the checkpoint is whole
+    for a, b in zip(whole.model.parameters(), resumed.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_an_sft_state_of_another_run_is_refused_by_name(tiny, tmp_path, monkeypatch):
+    import learner.sft.train as train_mod
+
+    cfg, ds, tok, _ = tiny
+    sets = [*SETS, "learner.sft.max_steps=5", "learner.sft.checkpoint_min=1e-9"]
+    real, calls = train_mod._batch_inputs, []
+
+    def dies_at_step_2(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "_batch_inputs", dies_at_step_2)
+    out = tmp_path / "c.safetensors"
+    with pytest.raises(KeyboardInterrupt):
+        train_sft(load_config(None, sets), ds, tok, out, progress=False)
+    monkeypatch.setattr(train_mod, "_batch_inputs", real)
+    other = load_config(None, [*sets, "learner.sft.batch_size=4"])
+    with pytest.raises(ValueError, match=r"batch_size: saved 8, now 4.*remove the folder"):
+        train_sft(other, ds, tok, out, progress=False)
+
+
+def test_a_rerun_dagger_skips_the_finished_collection_and_rounds(tiny, tmp_path, monkeypatch):
+    import shutil
+
+    import learner.sft.dagger as dagger_mod
+    from learner.sft.data import shard_paths
+
+    cfg, ds, tok, _ = tiny
+    data = tmp_path / "data"
+    shutil.copytree(ds.shards[0].parent, data)
+    tok.save(tmp_path / "rvq.safetensors")
+    sets = [*SETS, "learner.sft.max_steps=2", "learner.sft.dagger_rounds=2"]
+    cfg2 = load_config(None, [*sets, "learner.sft.dagger_episodes=1"])
+    rvq, out = tmp_path / "rvq.safetensors", tmp_path / "p.safetensors"
+    real_collect, collected = dagger_mod.collect_parallel, []
+
+    def counted(*args, **kwargs):
+        collected.append(kwargs["seed"])
+        return real_collect(*args, **kwargs)
+
+    monkeypatch.setattr(dagger_mod, "collect_parallel", counted)
+    real_train = dagger_mod.train_sft
+
+    def dies_in_round_2(*args, **kwargs):
+        if str(args[3]).endswith("p.safetensors"):  # the last round's training
+            raise KeyboardInterrupt
+        return real_train(*args, **kwargs)
+
+    monkeypatch.setattr(dagger_mod, "train_sft", dies_in_round_2)
+    with pytest.raises(KeyboardInterrupt):
+        dagger_mod.run_sft(cfg2, data, rvq, out, False)
+    assert len(collected) == 2 and (tmp_path / "p_r1.safetensors").is_file()
+    shards = len(shard_paths(data))
+    r1 = json.loads((data / "dagger_p_r1.json").read_text())
+    assert r1["done"] is True and r1["seed"] == collected[0]
+
+    monkeypatch.setattr(dagger_mod, "train_sft", real_train)
+    summary = dagger_mod.run_sft(cfg2, data, rvq, out, False)
+    assert len(collected) == 2  # both rounds' rollouts were collected before: none again
+    assert len(shard_paths(data)) == shards
+    assert [r["round"] for r in summary["rounds"]] == [0, 1, 2] and out.is_file()
+    assert summary["rounds"][1]["seconds"] == 0.0  # round 1 read back, not trained again

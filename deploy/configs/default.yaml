@@ -339,6 +339,9 @@ learner:  # GRPO learner.
     time_budget_min: 25.0  # min
     # Supervise the pointing tokens; False is the paper's ablation.
     pointing: true  # unitless
+    # Minutes of training between saves of the resume state (<out>.resume/: weights,
+    # optimiser, sampler); a rerun of the same command resumes from it. 0: never.
+    checkpoint_min: 5.0  # min
     # Stop prior of the saved policy: 'capped' keeps the stop logit as trained on the capped
     # mixture; 'natural' shifts it by the log-odds of the uncapped stop share over the
     # trained share (logit adjustment), so decoding sees the stop as often as episodes end;

@@ -26,6 +26,7 @@ Offers:
 from __future__ import annotations
 
 import math
+import shutil
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -34,6 +35,7 @@ import numpy as np
 import torch
 
 from learner.distributed import Ranks
+from learner.sft.resume import fingerprint, load_resume, resume_dir, save_resume
 from rl_service.config import NavrlConfig
 from rl_service.policy import EpisodeInput, TorchPolicy, is_hf, save_any, trainable_parameters
 from rl_service.policy.store import new_policy
@@ -297,14 +299,31 @@ def train_sft(
     base_lr = s.lr if lr is None else lr
     params = trainable_parameters(policy)  # with LoRA: the adapters and token deltas
     opt = torch.optim.AdamW(params, lr=base_lr, weight_decay=0.01)
-    start = time.perf_counter()
     budget = 60.0 * (s.time_budget_min if budget_min is None else budget_min)
-    loss_ema, step = float("nan"), 0
+    loss_ema, first = float("nan"), 0
+    state_dir = resume_dir(out)
+    fp = fingerprint(s, len(ds.z), tokenizer.codebook_hash, base_lr, budget)
+    saved = load_resume(state_dir, model, params, opt, rng, fp)
+    spent = 0.0
+    if saved is not None:  # every rank reads the same state (rank 0 wrote it)
+        first, loss_ema, spent = int(saved["step"]), float(saved["loss_ema"]), saved["seconds"]
+        if progress:
+            print(f"sft: resuming {state_dir} at step {first} ({spent:.0f} s trained)", flush=True)
+    start = time.perf_counter() - spent
+    last_save = time.perf_counter()
     status = StatusLine() if progress else None  # in place on a terminal, plain lines elsewhere
     ranks.check_same(params)  # every rank starts from the same weights
-    for step in range(s.max_steps):
+    step = first - 1
+    for step in range(first, s.max_steps):
         if ranks.clock(time.perf_counter() - start) > budget:
+            step -= 1  # the last step run
             break
+        if s.checkpoint_min > 0 and time.perf_counter() - last_save > 60.0 * s.checkpoint_min:
+            if ranks.leader:  # the state before this step: it resumes here
+                state = {"step": step, "loss_ema": loss_ema, "fingerprint": fp}
+                state["seconds"] = time.perf_counter() - start
+                save_resume(state_dir, model, params, opt, rng, state)
+            last_save = time.perf_counter()
         batch = rng.choice(len(weights), size=s.batch_size, p=weights)  # the same on every rank
         idx = batch[ranks.mine(len(batch))]  # this rank's samples of it
         inputs = _batch_inputs(policy, ds, idx, s.history_grad)
@@ -338,6 +357,8 @@ def train_sft(
     extra["stop_prior"] = prior
     # rank 0 alone writes the checkpoint (the others hold the same weights)
     path = save_any(policy, out, tokenizer.codebook_hash, extra=extra) if ranks.leader else None
+    if ranks.leader:  # the checkpoint is whole: its resume state is spent
+        shutil.rmtree(state_dir, ignore_errors=True)
     seconds = time.perf_counter() - start
     shift = prior["logit_shift"]
     result = SFTResult(path, step + 1, seconds, loss_ema, (step + 1) * s.batch_size, shift)

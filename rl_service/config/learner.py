@@ -196,6 +196,13 @@ class SFTConfig(Section):
     pointing: bool = param(  # unitless
         True, "unitless", "Supervise the pointing tokens; False is the paper's ablation."
     )
+    checkpoint_min: float = param(  # min
+        5.0,
+        "min",
+        "Minutes of training between saves of the resume state (<out>.resume/: weights,"
+        " optimiser, sampler); a rerun of the same command resumes from it. 0: never.",
+        ge=0,
+    )
     stop_prior: Literal["capped", "natural", "expert"] = param(  # unitless
         "natural",
         "unitless",
