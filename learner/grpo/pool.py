@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from learner.grpo.rngstate import restore_rng, rng_state
+from learner.grpo.seeds import generator
 from rl_service.interfaces import EpisodeSamplingError
 from rl_service.net.messages import RolloutJob
 
@@ -207,7 +208,9 @@ class PoolSampler:
     Args:
         pool: The entries (any order; a state does not depend on it).
         shares: Weight per bin name (``always`` / ``mixed`` / ``never``; missing: 0).
-        seed: Seed of the sampler's generator (pass orders and bin choices).
+        seed: The run's seed (``learner.seed``): the generator of pass orders and bin
+            choices is its ``sampler`` stream (:mod:`learner.grpo.seeds`), apart from the
+            trainer's.
         exclude: Keys (:attr:`PoolEntry.key`) of entries never to draw (quarantined).
 
     Attributes:
@@ -236,7 +239,7 @@ class PoolSampler:
         for b in BINS:
             for i, e in enumerate(self._bins[b]):
                 self._index.setdefault(e.key, []).append((b, i))
-        self._rng = np.random.default_rng(seed)
+        self._rng = generator(seed, "sampler")
         self._pass = dict.fromkeys(BINS, 0)  # current pass per bin; 0: none started
         self._left: dict[str, list[int]] = {b: [] for b in BINS}  # current pass, in order
         self._excluded: set[str] = set()

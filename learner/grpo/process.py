@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from learner.distributed import Ranks
 from learner.grpo.asyncloop import AsyncLoop
@@ -53,10 +54,13 @@ from learner.grpo.runstate import (
     atomic_write,
     load_state,
     restore_rng,
+    restore_torch_rng,
     rng_state,
     save_checkpoint,
+    torch_rng_state,
     trim_metrics,
 )
+from learner.grpo.seeds import SEEDING, torch_seed
 from learner.grpo.staleness import staleness_metrics
 from learner.grpo.trackers import open_trackers
 from learner.grpo.trainer import GRPOTrainer, group_shares, groups_by_job, iteration_metrics
@@ -246,6 +250,17 @@ def _informative(results: list[RolloutResult]) -> list[str]:
     return [j for j, members in groups if np.ptp([m.reward for m in members]) > 0]
 
 
+def _seeding(trainer: GRPOTrainer) -> dict:
+    """The state's ``seeding`` (and ``placebo_rng``), or none for a run of the old scheme.
+
+    A run begun before :mod:`learner.grpo.seeds` drew its placebo permutations from the
+    subsets' generator: it keeps that one shared generator, and its state says nothing new.
+    """
+    if trainer.placebo_rng is trainer.rng:
+        return {}
+    return {"seeding": SEEDING, "placebo_rng": rng_state(trainer.placebo_rng)}
+
+
 def main(
     cfg: NavrlConfig,
     args: LearnerArgs,
@@ -260,6 +275,12 @@ def main(
     not used, until ``batch_seeds`` groups differ or ``refill_max_factor x batch_seeds``
     seeds were rolled out; the update then uses the informative groups only (DAPO's dynamic
     sampling).
+
+    Every generator of the run comes from ``learner.seed`` by :mod:`learner.grpo.seeds` (one
+    ``SeedSequence``, one child each: the sampler, the trainer's subsets and placebo
+    permutations, the global torch generator); a resume restores each one's saved state.
+    A state written before that scheme (no ``seeding`` key) resumes as it ran: the placebo
+    permutations then share the subsets' generator.
 
     With ``ranks`` of several processes (``--nproc N``, :mod:`learner.distributed`) every
     rank loads the same checkpoint (or resume state); rank 0 runs the loop below, and each
@@ -318,10 +339,17 @@ def main(
         ranks=ranks,
         max_staleness=cfg.learner.max_staleness,
     )
+    torch.manual_seed(torch_seed(cfg.learner.seed))  # every rank alike (LoRA dropout, ...)
     if state is not None:
         load_state(run, trainer)  # the optimiser's moments
         if "trainer_rng" in state:
             restore_rng(trainer.rng, state["trainer_rng"], "trainer_rng")  # has_uint32 too
+        if state.get("seeding") == SEEDING:
+            restore_rng(trainer.placebo_rng, state["placebo_rng"], "placebo_rng")
+        else:  # the run began with one trainer generator for both: it keeps it so
+            trainer.placebo_rng = trainer.rng
+        if "torch_rng" in state:
+            restore_torch_rng(state["torch_rng"])
     if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
         trainer.follow()
         return 0
@@ -376,7 +404,9 @@ def main(
                         "policy_version": version,
                         "pool": pool_path,
                         "sampler": sampler.state(),  # the draws resume where they were
-                        "trainer_rng": rng_state(trainer.rng),  # subsets, placebo; whole
+                        "trainer_rng": rng_state(trainer.rng),  # subsets; whole
+                        "torch_rng": torch_rng_state(),
+                        **_seeding(trainer),  # the placebo's generator and how it was seeded
                         "quarantined": quarantined,
                         "run_id": run_id,
                         "epoch": epoch,

@@ -18,15 +18,17 @@ tells how far a run got (for a supervisor that waits on it).
 Generators (the trainer's, the sampler's) are saved whole by :func:`rng_state` and restored
 by :func:`restore_rng`: the bit generator's state including its buffered 32-bit half
 (``has_uint32``, ``uinteger``), so the next 32-bit draw of a resumed run is the uninterrupted
-run's; a restore is checked to reproduce the saved state exactly.
+run's; a restore is checked to reproduce the saved state exactly. The process's global torch
+generator (CPU) is saved as base64 bytes by :func:`torch_rng_state`.
 
 Offers:
     save_checkpoint, load_state, trim_metrics, read_iteration, atomic_write, rng_state,
-    restore_rng, STATE_FILE.
+    restore_rng, torch_rng_state, restore_torch_rng, STATE_FILE.
 """
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import shutil
@@ -44,7 +46,9 @@ __all__ = [
     "read_iteration",
     "restore_rng",
     "rng_state",
+    "restore_torch_rng",
     "save_checkpoint",
+    "torch_rng_state",
     "trim_metrics",
 ]
 
@@ -173,6 +177,26 @@ def load_state(run: Path, trainer=None) -> dict[str, Any] | None:
                     "step": saved[f"{i}.step"][0].clone(),
                 }
     return state
+
+
+def torch_rng_state() -> str:
+    """The global torch (CPU) generator's whole state, base64 (JSON-able)."""
+    return base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode("ascii")
+
+
+def restore_torch_rng(saved: str) -> None:
+    """Set the global torch (CPU) generator to a :func:`torch_rng_state`, checked to read back.
+
+    Raises:
+        ValueError: ``saved`` is not base64 of a torch generator state.
+    """
+    try:
+        raw = base64.b64decode(saved.encode("ascii"), validate=True)
+        torch.set_rng_state(torch.frombuffer(bytearray(raw), dtype=torch.uint8))
+    except (ValueError, RuntimeError, AttributeError) as exc:
+        raise ValueError(f"torch rng state: expected base64 of a generator state ({exc})") from exc
+    if torch_rng_state() != saved:
+        raise ValueError("torch rng state: did not read back as saved")
 
 
 def trim_metrics(run: Path, iteration: int) -> int:

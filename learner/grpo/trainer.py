@@ -46,6 +46,8 @@ from learner.grpo.loss import (
     token_credit,
 )
 from learner.grpo.noise import GradientNoise, flat_grad, noise_scale
+from learner.grpo.rngstate import restore_rng, rng_state
+from learner.grpo.seeds import generator
 from rl_service.config.learner import resolve_off_policy
 from rl_service.interfaces import PolicyBackend
 from rl_service.net.messages import RolloutResult
@@ -83,8 +85,10 @@ class GRPOTrainer:
         grpo: ``learner.grpo`` config (clip_eps, kl_beta, lr, adv_eps, advantage_norm,
             decisions_per_episode, decision_weights, stop_mask, token_weights, placebo,
             epochs, max_grad_norm, off_policy, behaviour_cap).
-        seed: Seed of the stratified sampling and the placebo's permutations (its state is
-            ``trainer.rng``, which a checkpoint saves).
+        seed: The run's seed (``learner.seed``). The stratified subsets draw from its
+            ``subsets`` stream (``trainer.rng``), the placebo's permutations from its
+            ``placebo`` stream (``trainer.placebo_rng``; :mod:`learner.grpo.seeds`); a
+            checkpoint saves both.
         temperature: The inference servers' ``inference.temperature``: new, old and reference
             log-probs are all of the tempered distributions, so the ratio of an unchanged
             policy is 1. Must be > 0: greedy rollouts have no policy gradient.
@@ -93,6 +97,9 @@ class GRPOTrainer:
         max_staleness: ``learner.max_staleness`` (eta, policy versions): resolves
             ``grpo.off_policy: auto`` (:func:`rl_service.config.learner.resolve_off_policy`);
             the resolved variant is ``trainer.off_policy``.
+        keep_gradient: Keep each update's (first-epoch, unclipped) gradient as
+            ``trainer.last_gradient`` (flat float32; None after a skipped update), for
+            :class:`learner.grpo.noise.CrossIteration`. Off: no copy is held between updates.
     """
 
     def __init__(
@@ -104,6 +111,7 @@ class GRPOTrainer:
         temperature: float = 1.0,
         ranks: Ranks | None = None,
         max_staleness: int = 0,
+        keep_gradient: bool = False,
     ) -> None:
         if not temperature > 0:
             raise ValueError(
@@ -116,7 +124,8 @@ class GRPOTrainer:
             for p in reference.model.parameters():
                 p.requires_grad_(False)
         self.opt = torch.optim.AdamW(trainable_parameters(policy), lr=grpo.lr, weight_decay=0.0)
-        self.rng = np.random.default_rng(seed)
+        self.rng = generator(seed, "subsets")
+        self.placebo_rng = generator(seed, "placebo")
         v = policy.vocab
         self.stop_tokens = (
             v.token("apos", v.reserved("stop")),
@@ -127,6 +136,8 @@ class GRPOTrainer:
         self.ranks.check_same(list(policy.model.parameters()))  # every rank loaded the same
         self.off_policy = resolve_off_policy(grpo.off_policy, max_staleness)
         self._stat_keys = STAT_KEYS + (_BEHAVIOUR_STATS if self.off_policy != "none" else ())
+        self.keep_gradient = keep_gradient
+        self.last_gradient: torch.Tensor | None = None
 
     def _reference(self):
         """A context manager giving the reference policy (see ``reference`` above)."""
@@ -154,7 +165,7 @@ class GRPOTrainer:
                 a = group_advantages(r, self.cfg.adv_eps)[0]
             else:
                 a = (r - r.mean())[0]
-            out.append(self.rng.permutation(a) if self.cfg.placebo else a)
+            out.append(self.placebo_rng.permutation(a) if self.cfg.placebo else a)
         return out
 
     @staticmethod
@@ -236,8 +247,9 @@ class GRPOTrainer:
         ``behaviour_capped_fraction`` (share-weighted means, as the other statistics) and
         ``behaviour_weight_max`` (before the cap, the largest over every rank).
         """
+        self.last_gradient = None
         if self.ranks.world > 1 and self.ranks.leader:
-            self.ranks.share(pack_results(results, self.rng.bit_generator.state))
+            self.ranks.share(pack_results(results, self.rng_states()))
         groups = [members for _, members in sorted(groups_by_job(results).items())]
         adv = self.advantages(groups)
         reweight = self.cfg.decision_weights == "inverse_inclusion"
@@ -308,10 +320,28 @@ class GRPOTrainer:
         n_ep = self.cfg.epochs
         out = {k: v / n_ep for k, v in totals.items()}
         out.update(noise.result())
+        if self.keep_gradient:
+            self.last_gradient = noise.mean()
         out.update(group_shares(groups))
         if self.off_policy != "none":
             out["behaviour_weight_max"] = self._max(weight_max)
         return out
+
+    def rng_states(self) -> dict[str, dict]:
+        """The whole states of the trainer's generators: ``{"subsets": ..., "placebo": ...}``."""
+        return {"subsets": rng_state(self.rng), "placebo": rng_state(self.placebo_rng)}
+
+    def set_rng_states(self, states: dict[str, dict]) -> None:
+        """Restore :meth:`rng_states` exactly (each checked to read back).
+
+        Raises:
+            ValueError: A state is missing or does not restore exactly.
+        """
+        missing = [k for k in ("subsets", "placebo") if k not in states]
+        if missing:
+            raise ValueError(f"trainer rng states: expected subsets and placebo, missing {missing}")
+        restore_rng(self.rng, states["subsets"], "trainer subsets rng")
+        restore_rng(self.placebo_rng, states["placebo"], "trainer placebo rng")
 
     def _max(self, value: float) -> float:
         """``value``'s maximum over the ranks (a sum of one-hot rows: ``Ranks`` only sums)."""
@@ -324,13 +354,14 @@ class GRPOTrainer:
     def follow(self) -> int:
         """Ranks 1..N-1: run rank 0's updates on the rollouts it hands over, until it stops.
 
-        Each update starts from rank 0's RNG state, so the decision subsets and the
-        placebo's permutations are those one rank would draw. Returns the updates run.
+        Each update starts from rank 0's generator states (subsets and placebo), so the
+        decision subsets and the placebo's permutations are those one rank would draw.
+        Returns the updates run.
         """
         done = 0
         while (data := self.ranks.share(None)) is not None:
             results, rng = unpack_results(data)
-            self.rng.bit_generator.state = rng
+            self.set_rng_states(rng)
             self.update(results)
             done += 1
         return done
