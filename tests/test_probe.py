@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -113,3 +114,27 @@ def test_probe_refuses_variants_when_training(assets, capsys):
         main([*argv, "--lr", "1e-3", "--variant", "l0 learner.grpo.token_weights=[0,1,0,0]"]) == 2
     )
     assert "lr 0" in capsys.readouterr().err
+
+
+def test_probe_reports_the_cross_iteration_signal_beside_the_in_iteration_one(assets, tmp_path):
+    out = tmp_path / "probe.json"
+    argv = _args(assets, "--tokenizer", str(assets / "rvq.safetensors"), "--iterations", "3")
+    assert main([*argv, "--bins", "mixed,never", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    gram, rows = np.array(report["gram"]), report["rows"]
+    assert gram.shape == (3, 3) and np.allclose(gram, gram.T)
+    # |m_t|^2 of an update of n groups is signal + noise / n (the update's gradient is the
+    # mean of its groups' estimates): the kept gradient is the measured one
+    for t, r in enumerate(rows):
+        n = r["grad_groups"]
+        assert gram[t, t] == pytest.approx(r["grad_signal"] + r["grad_noise"] / n, rel=1e-3)
+    cross = report["summary"]["cross_iteration"]
+    off = gram[~np.eye(3, dtype=bool)]
+    assert cross["iterations"] == 3 and cross["signal_mean"] == pytest.approx(off.mean())
+    assert cross["signal_se"] is not None and cross["noise_mean"] == pytest.approx(
+        report["summary"]["noise_mean"]
+    )
+    assert cross["in_minus_cross"] == pytest.approx(
+        report["summary"]["signal_mean"] - cross["signal_mean"]
+    )
+    assert report["variants"]["base"]["gram"] == report["gram"]

@@ -18,6 +18,20 @@ should be compared with. With the seeds fixed, the signal measures how far those
 gradients agree. ``lr > 0`` trains
 on the same seeds (an overfitting check: does their reward rise?).
 
+The in-iteration signal is unbiased only for independent groups within an update. Beside
+it the summary reports ``cross_iteration``
+(:func:`~learner.grpo.noise.cross_noise_scale`): ``|E g|^2`` from the products of the
+update gradients of DIFFERENT iterations (independent at lr 0 with fresh seeds), with its
+jackknife SE, the noise scale it gives, and ``in_minus_cross`` (in-iteration minus
+cross-iteration signal, 0 in expectation without within-update dependence) with its SE.
+The Gram matrix of the update gradients (``gram``, per variant) is in the report. Holding
+the iterations' gradients costs ``4 x iterations x parameters`` bytes per variant.
+
+Every generator comes from ``seed`` by :mod:`learner.grpo.seeds` (the sampler's draws,
+the trainers' subsets and permutations, the in-process inference service's sampling:
+the ``rollouts`` stream); the loss variants share the trainer's streams, so they score the
+same decision subsets.
+
 Offers:
     probe_gradient.
 """
@@ -28,7 +42,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from learner.grpo.noise import CrossIteration, cross_noise_scale
 from learner.grpo.pool import BINS, PoolSampler, group_jobs, load_pool
+from learner.grpo.seeds import torch_seed
 from learner.grpo.trainer import GRPOTrainer, iteration_metrics, noise_scale
 from rl_service.config import NavrlConfig
 from rl_service.net.messages import InferenceReply, decode, encode
@@ -119,9 +137,13 @@ def probe_gradient(
     check_codebook(policy, tok, str(checkpoint))
     vocab = Vocabulary.from_config(cfg.tokens)
     temp = cfg.inference.temperature
-    service = InferenceService(policy, seed=seed, temperature=temp)
+    service = InferenceService(policy, seed=torch_seed(seed, "rollouts"), temperature=temp)
     losses = {"base": g, **{n: _variant_cfg(cfg, o) for n, o in (variants or {}).items()}}
-    trainers = {n: GRPOTrainer(policy, reference, c, seed, temp) for n, c in losses.items()}
+    trainers = {
+        n: GRPOTrainer(policy, reference, c, seed, temp, keep_gradient=True)
+        for n, c in losses.items()
+    }
+    cross = {n: CrossIteration() for n in trainers}
     for trainer in trainers.values():  # the config refuses lr 0; the optimiser takes it
         for group in trainer.opt.param_groups:
             group["lr"] = lr
@@ -143,6 +165,8 @@ def probe_gradient(
         t1 = time.perf_counter()
         for name, trainer in trainers.items():
             stats = trainer.update(results)
+            if trainer.last_gradient is not None:  # None: the update was skipped
+                cross[name].add(trainer.last_gradient)
             rows[name].append(
                 {
                     "iteration": it + 1,
@@ -161,12 +185,38 @@ def probe_gradient(
             reward = rows["base"][-1]["reward_mean"]
             print(f"probe-grad {it + 1}/{iterations} reward {reward:.3f} {line}", file=sys.stderr)
     shape = {"batch_seeds": g.batch_seeds, "group_size": g.group_size, "lr": lr}
+    summaries = {n: _summary(r, cross[n]) for n, r in rows.items()}
     return {
         "seeds": drawn,
         "rows": rows["base"],
-        "summary": {**noise_scale(rows["base"]), **shape, "fresh": fresh},
+        "summary": {**summaries["base"], **shape, "fresh": fresh},
+        "gram": cross["base"].gram().tolist(),
         "variants": {
-            n: {"overrides": (variants or {}).get(n, []), "rows": r, "summary": noise_scale(r)}
+            n: {
+                "overrides": (variants or {}).get(n, []),
+                "rows": r,
+                "summary": summaries[n],
+                "gram": cross[n].gram().tolist(),
+            }
             for n, r in rows.items()
         },
     }
+
+
+def _summary(rows: list[dict], cross: CrossIteration) -> dict:
+    """:func:`noise_scale` of the rows (in-iteration), ``cross_iteration`` beside it.
+
+    ``cross_iteration`` uses the iterations whose update measured its groups (a row with
+    ``grad_signal``, and a gradient kept): the same iterations as the in-iteration estimate
+    when no update was skipped.
+    """
+    gram = cross.gram()
+    kept = [r for r in rows if "grad_signal" in r]
+    out = noise_scale(rows)
+    if len(kept) == len(gram):
+        noise = np.array([r["grad_noise"] for r in kept])
+        signal = np.array([r["grad_signal"] for r in kept])
+        out["cross_iteration"] = cross_noise_scale(gram, noise, signal)
+    else:  # an update skipped (no gradient kept) or one of a single group (no in-iteration)
+        out["cross_iteration"] = None
+    return out
