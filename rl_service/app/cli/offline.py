@@ -207,7 +207,7 @@ def _cmd_trial(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
     report = run_trial(
         cfg, args.checkpoint, args.tokenizer, args.pool, args.out, args.episodes,
-        args.samples, args.workers, args.scenes,
+        args.samples, args.workers, args.scenes, args.train_seeds,
     )  # fmt: skip
     print((args.out / "trial.md").read_text())
     return 0 if report["arms"] else 1

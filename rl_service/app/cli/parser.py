@@ -416,6 +416,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=positive_int, default=4, help="sampled rollouts per episode")
     p.add_argument("--scenes", type=positive_int, default=25, help="val-unseen scenes in rotation")
     p.add_argument("--workers", type=positive_int, default=3, help="evaluation processes")
+    p.add_argument(
+        "--train-seeds",
+        type=positive_int,
+        default=3,
+        help="training runs per trained arm, training seeds 0..N-1 (default: 3; a larger N "
+        "adds runs to a finished trial)",
+    )
     _add_config_args(p)
     p.set_defaults(func=offline._cmd_trial)
 
