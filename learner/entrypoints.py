@@ -106,13 +106,19 @@ def eval_agent(cfg, tokenizer: str | Path, checkpoint: str | Path | None, sample
     )  # fmt: skip
 
 
-def eval_title(cfg, checkpoint: str | Path | None, sample: bool, seed: int) -> str:
-    """The title of an evaluation report: what acted, and how it chose its tokens."""
+def eval_title(
+    cfg, checkpoint: str | Path | None, sample: bool, seed: int, samples: int = 1
+) -> str:
+    """The title of an evaluation report: what acted, how it chose its tokens, the camera."""
+    camera = "randomised camera" if cfg.sim.randomize_camera else "fixed camera"
     if checkpoint is None:
-        return "uniform-random token policy"
+        return f"uniform-random token policy, {camera}"
     how = " (L0 by minimum Bayes risk)" if cfg.inference.greedy_l0 == "mbr" else ""
     temp = cfg.inference.temperature
-    return str(checkpoint) + (how if not sample else f" (sampled at T {temp:g}, seed {seed})")
+    per = f", {samples} samples per episode" if samples > 1 else ""
+    if sample:
+        how = f" (sampled at T {temp:g}, seed {seed}{per})"
+    return f"{checkpoint}{how}, {camera}"
 
 
 def eval_part(
@@ -126,6 +132,7 @@ def eval_part(
     scenes: int,
     sample: bool,
     seed: int,
+    samples: int = 1,
 ) -> None:
     """One family's evaluation report in the folder ``out`` (a process of ``eval --workers``).
 
@@ -140,14 +147,16 @@ def eval_part(
         scenes: Scenes the episodes spread over.
         sample: Sample the decision tokens instead of argmax.
         seed: Sampler seed.
+        samples: Rollouts per episode.
     """
     from learner.eval.evaluate import run_agent
     from learner.eval.tables import evaluate, write_report
 
     cfg = load_config(config)
     agent = eval_agent(cfg, tokenizer, checkpoint, sample, seed)
-    records = run_agent(agent, cfg, [task], split, episodes, scenes)
-    write_report(evaluate(records), records, out, eval_title(cfg, checkpoint, sample, seed))
+    records = run_agent(agent, cfg, [task], split, episodes, scenes, samples=samples)
+    title = eval_title(cfg, checkpoint, sample, seed, samples)
+    write_report(evaluate(records), records, out, title)
 
 
 def sft_ranks(

@@ -162,10 +162,16 @@ class PolicyBackend(Protocol):
         greedy: bool = False,
         generator: torch.Generator | None = None,
         temperature: float = 1.0,
+        l0_cost: torch.Tensor | None = None,
+        noise_keys: list[tuple[int, ...]] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Constrained decoding: token ids and their behaviour log-probs, ``[B, n]`` each.
 
-        Sampling draws from ``softmax(logits / temperature)`` (0: greedy).
+        Sampling draws from ``softmax(logits / temperature)`` (0: greedy): from
+        ``generator``, or, with ``noise_keys`` (one tuple of non-negative ints per row),
+        by Gumbel-max with noise keyed by the row's key and the token position
+        (:func:`rl_service.policy.decoding.keyed_gumbel`: common random numbers). Greedy
+        with ``l0_cost`` picks the level-0 code by minimum Bayes risk.
         """
         ...
 

@@ -53,7 +53,9 @@ class NavEnv(gym.Env):
         tokenizer: RVQ tokenizer (object or safetensors path) for token mode; None for
             waypoint mode.
         config: Config (path, object or None for defaults).
-        randomize_camera: The paper's per-episode camera randomisation.
+        randomize_camera: The paper's per-episode camera randomisation; None:
+            ``sim.randomize_camera`` of the config (what the sim workers, ``navrl pool``,
+            ``navrl collect`` and ``navrl eval`` use, so a seed is the same episode in each).
         oracle_labels: Put the expert's labels for each new state in ``info``.
     """
 
@@ -68,7 +70,7 @@ class NavEnv(gym.Env):
         embodiment: str | None = None,
         tokenizer: RVQTokenizer | str | None = None,
         config: NavrlConfig | str | None = None,
-        randomize_camera: bool = True,
+        randomize_camera: bool | None = None,
         oracle_labels: bool = False,
         render_mode: str | None = "rgb_array",
     ) -> None:

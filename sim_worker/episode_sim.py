@@ -36,7 +36,8 @@ class MujocoEpisodeSim:
         cfg: Config (rendering size, decision period, rewards, camera randomisation).
         embodiment: ``"wheeled"`` or ``"legged"``; default ``cfg.sim.embodiment``.
         cache: Scene assets shared with the worker's other simulators.
-        randomize_camera: The paper's per-episode camera randomisation.
+        randomize_camera: The paper's per-episode camera randomisation; None (the sim
+            workers' setting): ``cfg.sim.randomize_camera``.
     """
 
     def __init__(
@@ -44,7 +45,7 @@ class MujocoEpisodeSim:
         cfg: NavrlConfig,
         embodiment: str | None = None,
         cache: SceneCache | None = None,
-        randomize_camera: bool = True,
+        randomize_camera: bool | None = None,
     ) -> None:
         s = cfg.sim
         self.cfg = cfg

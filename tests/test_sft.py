@@ -330,9 +330,17 @@ def test_eval_cli_policy_sampled_and_random(tiny, one_step, tmp_path):
         assert main(["eval", *ckpt, "--out", str(tmp_path / "pol"), *common]) == 0
         assert main(["eval", "--random", "--out", str(tmp_path / "rnd"), *common]) == 0
     pol = json.loads((tmp_path / "pol" / "eval.json").read_text())
-    assert set(pol["records"]) == {"vln", "tracking"} and len(pol["records"]["vln"]) == 1
-    assert "(sampled at T 1, seed 3)" in (tmp_path / "pol" / "eval.md").read_text()
+    assert set(pol["records"]) == {"vln", "tracking"}
+    assert [r["sample"] for r in pol["records"]["vln"]] == [0, 1, 2, 3]  # --sample: 4 each
+    assert pol["settings"]["samples"] == 4 and pol["settings"]["randomize_camera"] is True
+    assert pol["clustered"]["all"]["rows"] == 8 and pol["clustered"]["all"]["episodes"] == 2
+    text = (tmp_path / "pol" / "eval.md").read_text()
+    assert "(sampled at T 1, seed 3, 4 samples per episode), randomised camera" in text
+    rnd = json.loads((tmp_path / "rnd" / "eval.json").read_text())
+    assert rnd["settings"]["decoding"] == "greedy" and len(rnd["records"]["vln"]) == 1
     assert "uniform-random" in (tmp_path / "rnd" / "eval.md").read_text()
+    with pytest.raises(SystemExit, match="--samples 2 needs --sample"):
+        main(["eval", "--checkpoint", str(one_step), "--samples", "2", "--out", "x", *common])
 
 
 def test_eval_workers_give_the_records_of_one_process(tiny, one_step, tmp_path):

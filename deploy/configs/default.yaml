@@ -162,6 +162,11 @@ sim:  # Simulation and camera randomisation.
   height_range: [0.5, 1.5]  # m
   # Camera pitch sampled per episode (paper: -15..15).
   pitch_range: [-15.0, 15.0]  # deg
+  # Sample each episode's camera from fov_range, height_range and pitch_range (the paper's
+  # randomisation); false: the embodiment's fixed camera. One setting for the sim workers,
+  # navrl collect, navrl pool and navrl eval, so an episode seed is the same episode (and
+  # first view) in each.
+  randomize_camera: true  # unitless
   # Episode budget T0 (paper: 300).
   max_steps: 300  # decision steps
   # VLN starts where the target is in view at one of this many evenly spaced headings (paper,

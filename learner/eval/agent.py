@@ -2,6 +2,11 @@
 
 Keeps the encoded frames of the running episode (each frame through the vision encoder
 once), builds the context, decodes the 5 tokens, and turns the RVQ codes into waypoints.
+A sampling agent reset with an episode key draws each token by Gumbel-max with noise keyed
+by ``(seed, *key, decision step, token position)``
+(:func:`rl_service.policy.decoding.keyed_gumbel`): two policies evaluated on the same
+episode keys share their random numbers decision by decision (common random numbers),
+however long the episodes before were; without a key it draws from its generator.
 Used by evaluation, DAgger rollouts and the benchmarks; the inference server does the same
 per episode id over the network. :func:`dagger_actor` wraps an agent as the actor of
 :func:`learner.sft.collect.collect` (here, not in :mod:`learner.sft.dagger`: every collection
@@ -40,7 +45,8 @@ class PolicyAgent:
         tokenizer: Decodes the RVQ codes.
         greedy: Argmax decoding (evaluation) instead of sampling.
         prefix_len: RVQ levels to decode (1..3).
-        seed: Seed of the sampler.
+        seed: Seed of the sampler: the first element of every noise key (then a
+            non-negative integer), and the seed of the generator of unkeyed episodes.
         temperature: Sampling temperature (``inference.temperature``; unused when greedy).
         greedy_l0: ``argmax``, or ``mbr`` (``inference.greedy_l0``): greedy decoding takes
             the level-0 RVQ code of least expected trajectory distance (the tokenizer's
@@ -69,12 +75,28 @@ class PolicyAgent:
         self.policy, self.tokenizer, self.temperature = policy, tokenizer, temperature
         self.greedy, self.prefix_len = greedy, prefix_len
         self.l0_cost = l0_cost(tokenizer) if greedy_l0 == "mbr" else None
+        self.seed = seed
         self.gen = torch.Generator(getattr(policy, "device", "cpu")).manual_seed(seed)
         self.reset("")
 
-    def reset(self, instruction: str) -> None:
-        """Forget the previous episode."""
-        self.instruction = instruction
+    def reset(self, instruction: str, key: tuple[int, ...] | None = None) -> None:
+        """Forget the previous episode.
+
+        Args:
+            instruction: The new episode's instruction.
+            key: Non-negative integers naming the episode and sample (evaluation: family
+                hash, episode seed, sample index); sampled tokens are then keyed by
+                ``(seed, *key, step, position)``. None: drawn from the generator.
+
+        Raises:
+            ValueError: A key (or, with a key, the seed) that is not non-negative integers.
+        """
+        if key is not None:
+            ints = (self.seed, *key)
+            if not all(isinstance(x, int | np.integer) and x >= 0 for x in ints):
+                raise ValueError(f"episode key: expected non-negative integers, got {ints}")
+            key = tuple(int(x) for x in key)
+        self.instruction, self.key = instruction, key
         self.frames: dict[int, torch.Tensor] = {}
         self.step = 0
 
@@ -88,9 +110,11 @@ class PolicyAgent:
         keep = set(self.policy.needed_steps(self.step))
         self.frames = {s: f for s, f in self.frames.items() if s in keep or s > self.step - 64}
         ctx = self.policy.context([EpisodeInput(self.instruction, self.frames, self.step)])
+        keys = None if self.key is None else [(self.seed, *self.key, self.step)]
         tokens, _ = self.policy.sample(
-            ctx, 2 + self.prefix_len, self.greedy, self.gen, self.temperature, self.l0_cost
-        )
+            ctx, 2 + self.prefix_len, self.greedy, self.gen, self.temperature, self.l0_cost,
+            noise_keys=keys,
+        )  # fmt: skip
         ids = tokens[0].cpu().numpy()
         decision = self.policy.vocab.decode_decision(ids)
         stop_idx = self.policy.vocab.reserved("stop")
@@ -127,11 +151,13 @@ class RandomAgent:
     """:func:`random_agent` behind the :class:`PolicyAgent` interface (``reset`` / ``act``)."""
 
     def __init__(self, tokenizer: RVQTokenizer, vocab, seed: int = 0) -> None:
-        self.tokenizer, self.vocab = tokenizer, vocab
+        self.tokenizer, self.vocab, self.seed = tokenizer, vocab, seed
         self.rng = np.random.default_rng(seed)
 
-    def reset(self, instruction: str) -> None:  # noqa: ARG002 - no memory to forget
-        """Nothing to forget."""
+    def reset(self, instruction: str, key: tuple[int, ...] | None = None) -> None:  # noqa: ARG002
+        """No memory to forget; with an episode ``key`` the draws restart from ``(seed, *key)``."""
+        if key is not None:
+            self.rng = np.random.default_rng([self.seed, *key])
 
     def act(self, obs: dict[str, Any]) -> tuple[dict[str, Any], None]:  # noqa: ARG002
         """A uniform-random decision; no token ids."""

@@ -1,20 +1,25 @@
 """Evaluation runs: a policy in the simulator, one record per episode, per task family.
 
 Episodes are seeds ``0..n-1`` of the split's scene rotation, so every policy meets the same
-episodes; :mod:`learner.eval.tables` turns the records into the paper's tables. The families
+episodes, each ``samples`` times (sample index ``k``); :mod:`learner.eval.tables` turns the
+records (one per episode and sample) into the paper's tables and the scene-clustered
+standard errors. A sampling agent's draws are keyed by (family, episode, sample, decision),
+so two policies meet the same random numbers on the same rows (:func:`episode_key`). The
+camera follows ``sim.randomize_camera``, the setting the pool and the fleet use. The families
 and their envs come from :data:`rl_service.families.FAMILIES`; envs are made from their
 Gymnasium ids (``sim_worker:navrl/VLN-v0`` ...), so the learner depends on no simulator
 module.
 
 Offers:
-    ENV_IDS, run_episodes, run_agent, run_parallel (one process per family) with eval_spec,
-    run_families (either).
+    ENV_IDS, episode_key, run_episodes, run_agent, run_parallel (one process per family)
+    with eval_spec, run_families (either).
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -27,28 +32,45 @@ from rl_service.interfaces import EpisodeSamplingError
 from rl_service.runtime.child import FunctionSpec
 from rl_service.runtime.progress import report_progress
 
-__all__ = ["ENV_IDS", "eval_spec", "run_agent", "run_episodes", "run_families", "run_parallel"]
+__all__ = ["ENV_IDS", "SAMPLES_PER_EPISODE", "episode_key", "eval_spec", "run_agent"]
+__all__ += ["run_episodes", "run_families", "run_parallel"]
 
 ENV_IDS = {f.name: f.gym_entry for f in FAMILIES}  # family name -> ``gymnasium.make`` id
+SAMPLES_PER_EPISODE = 4  # count: ``navrl eval --sample``'s rollouts per episode by default
+
+
+def episode_key(task: str, seed: int, sample: int) -> tuple[int, int, int]:
+    """The noise key of one evaluation rollout: ``(crc32(family), episode seed, sample)``.
+
+    A sampling agent keys its draws by ``(its seed, *this key, decision step, position)``
+    (:class:`learner.eval.agent.PolicyAgent`), so every arm evaluated with the same seed
+    meets the same random numbers on the same (family, episode, sample).
+    """
+    return zlib.crc32(task.encode()), int(seed), int(sample)
 
 
 def run_episodes(
     task: str,
     act: Callable[[dict, dict], dict],
-    begin: Callable[[dict], None],
+    begin: Callable[[dict, tuple[int, ...]], None],
     cfg,
     split: str = "val_unseen",
     episodes: int = 50,
     num_scenes: int = 25,
     seed_offset: int = 0,
     progress: bool = True,
+    samples: int = 1,
 ) -> list[dict[str, Any]]:
-    """Run ``episodes`` episodes of one task; returns one record per episode.
+    """Run ``episodes`` episodes of one task, ``samples`` times each; one record per rollout.
+
+    The env's camera follows ``sim.randomize_camera``, as the pool's and training's do, so an
+    episode seed is the same episode here as there.
 
     Args:
         task: A task family (:func:`rl_service.families.family_names`).
         act: ``act(obs, info) -> action`` for the env.
-        begin: Called with the first observation of each episode (agents reset there).
+        begin: ``begin(obs, key)`` with the first observation of each rollout and its noise
+            key (:func:`episode_key`; agents reset there).
         cfg: Config passed to the env.
         split: Scene split.
         episodes: Episodes (seeds ``seed_offset .. seed_offset + episodes - 1``); a seed that
@@ -57,36 +79,47 @@ def run_episodes(
         num_scenes: Scenes in the rotation.
         seed_offset: First seed.
         progress: Progress line on stderr.
+        samples: Rollouts per episode (sample index ``k = 0..samples-1`` in the record).
+
+    Returns:
+        Records in (seed, k) order: ``family``, ``seed`` (the episode seed), ``sample`` (k),
+        ``scene_id``, ``scene_type``, ``episode_type``, the episode's metrics (``success``,
+        ``steps``, ...) and ``reward`` (the terminal reward).
     """
+    if samples < 1:
+        raise ValueError(f"samples: expected >= 1, got {samples}")
     entry = get_family(task).gym_entry  # by id: Gymnasium imports the simulator
-    env = gym.make(
-        entry, split=split, num_scenes=num_scenes, config=cfg, randomize_camera=False
-    ).unwrapped
+    env = gym.make(entry, split=split, num_scenes=num_scenes, config=cfg).unwrapped
     records, skipped = [], []
     report_progress(task, 0, episodes, "episodes")  # to a parent run_per_task, if any
-    for k in range(episodes):
-        try:
-            obs, info = env.reset(seed=seed_offset + k)
-        except EpisodeSamplingError as exc:  # the same seeds for every agent: comparable
-            skipped.append(f"seed {seed_offset + k} ({exc})")
-            report_progress(task, k + 1, episodes, "episodes", f"{len(skipped)} skipped")
-            continue
-        begin(obs)
-        meta = {
-            "scene_type": info["scene_type"],
-            "episode_type": info["episode_type"],
-            "scene_id": info["scene_id"],
-            "seed": seed_offset + k,
-        }
-        while True:
-            obs, _, term, trunc, info = env.step(act(obs, info))
-            if term or trunc:
+    for n in range(episodes):
+        seed = seed_offset + n
+        for k in range(samples):
+            try:
+                obs, info = env.reset(seed=seed)
+            except EpisodeSamplingError as exc:  # the same seeds for every agent: comparable
+                skipped.append(f"seed {seed} ({exc})")
                 break
-        records.append({**meta, **info["metrics"], "reward": info["reward_terms"]["reward_total"]})
-        sr = np.mean([r["success"] for r in records])
-        report_progress(task, k + 1, episodes, "episodes", f"SR {sr:.3f}")
+            begin(obs, episode_key(task, seed, k))
+            meta = {
+                "family": task,
+                "seed": seed,
+                "sample": k,
+                "scene_id": info["scene_id"],
+                "scene_type": info["scene_type"],
+                "episode_type": info["episode_type"],
+            }
+            while True:
+                obs, _, term, trunc, info = env.step(act(obs, info))
+                if term or trunc:
+                    break
+            reward = info["reward_terms"]["reward_total"]
+            records.append({**meta, **info["metrics"], "reward": reward})
+        sr = np.mean([r["success"] for r in records]) if records else float("nan")
+        note = f"SR {sr:.3f}" + (f", {len(skipped)} skipped" if skipped else "")
+        report_progress(task, n + 1, episodes, "episodes", note)
         if progress:
-            print(f"\r{task} {k + 1}/{episodes} SR {sr:.3f}", end="", file=sys.stderr, flush=True)
+            print(f"\r{task} {n + 1}/{episodes} {note}", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
     if skipped:
@@ -103,12 +136,13 @@ def run_agent(
     episodes: int = 50,
     num_scenes: int = 25,
     progress: bool = True,
+    samples: int = 1,
 ) -> dict[str, list[dict[str, Any]]]:
     """:func:`run_episodes` of an agent on each task, by task.
 
     The agent is a :class:`~learner.eval.agent.PolicyAgent` or
-    :class:`~learner.eval.agent.RandomAgent`:
-    ``reset(instruction)`` at each episode start, ``act(obs) -> (action, ids)`` per decision.
+    :class:`~learner.eval.agent.RandomAgent`: ``reset(instruction, key)`` at each rollout's
+    start (``key``: :func:`episode_key`), ``act(obs) -> (action, ids)`` per decision.
     ``tasks`` None: every family of the registry.
     """
     tasks = family_names() if tasks is None else tasks
@@ -116,12 +150,13 @@ def run_agent(
         t: run_episodes(
             t,
             lambda obs, info: agent.act(obs)[0],
-            lambda obs: agent.reset(obs["instruction"]),
+            lambda obs, key: agent.reset(obs["instruction"], key),
             cfg,
             split,
             episodes,
             num_scenes,
             progress=progress,
+            samples=samples,
         )
         for t in tasks
     }
@@ -135,6 +170,7 @@ def eval_spec(
     scenes: int = 25,
     sample: bool = False,
     seed: int = 0,
+    samples: int = 1,
 ) -> Callable[[str, Path, Path], FunctionSpec]:
     """The ``spec_of`` of :func:`run_parallel`: one family's :func:`learner.entrypoints.eval_part`.
 
@@ -147,6 +183,7 @@ def eval_spec(
         kwargs |= {"checkpoint": None if checkpoint is None else str(checkpoint)}
         random = checkpoint is None  # the baseline: argmax of nothing, seed 0 (as --random)
         kwargs |= {"scenes": scenes, "sample": sample and not random, "seed": 0 if random else seed}
+        kwargs |= {"samples": samples}
         return FunctionSpec("learner.entrypoints.eval_part", kwargs)
 
     return spec_of
@@ -214,17 +251,21 @@ def run_families(
     num_scenes: int = 25,
     sample: bool = False,
     seed: int = 0,
+    samples: int = 1,
 ) -> dict[str, list[dict[str, Any]]]:
     """The records of ``navrl eval``, in this process or one process per family.
 
     :func:`run_agent` here, or with ``workers > 1`` and several families
     :func:`run_parallel` (the same records). ``make_agent()`` builds the in-process agent of
     ``checkpoint`` at ``tokenizer`` (None: the random baseline), only when it runs here; the
-    processes load the same files with the same ``sample`` and ``seed``. ``tasks`` None:
-    every family of the registry.
+    processes load the same files with the same ``sample`` and ``seed``. ``samples``
+    rollouts per episode (records per episode and sample index). ``tasks`` None: every
+    family of the registry.
     """
     tasks = family_names() if tasks is None else tasks
     if workers > 1 and len(tasks) > 1:
-        spec_of = eval_spec(tokenizer, checkpoint, split, episodes, num_scenes, sample, seed)
+        spec_of = eval_spec(
+            tokenizer, checkpoint, split, episodes, num_scenes, sample, seed, samples
+        )
         return run_parallel(cfg, out, tasks, spec_of, workers)
-    return run_agent(make_agent(), cfg, tasks, split, episodes, num_scenes)
+    return run_agent(make_agent(), cfg, tasks, split, episodes, num_scenes, samples=samples)

@@ -15,7 +15,12 @@ torn last line (a kill mid-write) is dropped and that candidate redone. A rerun 
 candidates or K (or checkpoint, temperature, train scenes) differ from what a part file
 recorded is a ``ValueError`` that names the key, both values and the part file (rerun with
 the recorded values, or delete the part to start that family over). Once every family is
-complete the pool file is written atomically (tmp + rename) and the part files are removed.
+complete the pool file is written atomically (tmp + rename), the part files are removed, and
+the summary goes to ``<out stem>.report.json`` beside it: bin counts and shares overall and
+per family, each family's histogram of successes out of K, and the mixed share the same
+candidates would have shown with fewer rollouts (:func:`bin_report`), the measure that
+picks K and the pool's mixed share. K defaults to ``learner.pool.rollouts_per_candidate``;
+below :data:`MIN_K` the build warns.
 
 ``workers > 1`` fills each unfinished family's part in its own
 :func:`learner.entrypoints.pool_part` process
@@ -24,13 +29,15 @@ and shows each family's progress (count, rate, ETA, bins so far) as the processe
 (:func:`rl_service.runtime.progress.report_progress`).
 
 Offers:
-    build_from_checkpoint, fill_part, join_parts, part_header, part_path, read_part.
+    build_from_checkpoint, bin_report, mixed_chance, fill_part, join_parts, part_header,
+    part_path, read_part, report_path; MIN_K.
 """
 
 from __future__ import annotations
 
 import fcntl
 import json
+import math
 import os
 import sys
 import time
@@ -47,16 +54,21 @@ from rl_service.interfaces import EpisodeSamplingError
 from rl_service.runtime.progress import report_progress
 
 __all__ = [
+    "MIN_K",
+    "bin_report",
     "build_from_checkpoint",
     "fill_part",
     "join_parts",
     "part_header",
+    "mixed_chance",
     "part_path",
     "read_part",
+    "report_path",
 ]
 
 PART_FORMAT = "navrl-pool-part-v1"
 FIRST_SEED = 1_000_000  # candidate seeds start here: apart from the SFT data's seeds
+MIN_K = 4  # count: fewer rollouts per candidate miss most mixed ones (a warning names them)
 STATUS_EVERY_S = 5.0  # s: the parent's progress lines, per family, at most this often
 # What a part header's keys are, for errors that say how to rerun.
 HEADER_KEYS = {
@@ -343,9 +355,12 @@ def build_from_checkpoint(
         progress: Progress lines on stderr.
 
     Returns:
-        ``{"pool", "entries", "bins", "k", "unsampleable", "resumed"}``: the pool file, its
-        entry count and bin counts, K, seeds without an episode, candidates found already
-        scored in part files. With ``part_only`` the same over the parts (``pool``: None).
+        ``{"pool", "entries", "bins", "k", "unsampleable", "resumed", "shares",
+        "mixed_share", "families"}``: the pool file, its entry count and bin counts, K,
+        seeds without an episode, candidates found already scored in part files, and
+        :func:`bin_report` (bin shares, per family the successes histogram and the mixed
+        share at smaller K). Also written to :func:`report_path`. With ``part_only`` the
+        same over the parts (``pool``: None; no report file).
 
     Raises:
         ValueError: An unknown task family; a part file of other candidates or K.
@@ -358,6 +373,13 @@ def build_from_checkpoint(
         raise ValueError(f"pool: unknown task families {unknown}; expected some of {known}")
     n = candidates if candidates is not None else cfg.learner.pool.candidates
     k = k if k is not None else cfg.learner.pool.rollouts_per_candidate
+    if k < MIN_K and progress:
+        print(
+            f"pool: warning: K = {k} rollouts per candidate; with fewer than {MIN_K} most "
+            "candidates the policy solves now and then land in 'never' (see the report's "
+            "mixed_share_at_k)",
+            file=sys.stderr,
+        )
     per_task, out = max(1, n // len(tasks)), Path(out)
     meta = {
         "policy": _weights_sha256(checkpoint),
@@ -377,7 +399,15 @@ def build_from_checkpoint(
         skipped = sum(len(done[t]) for t in tasks) - len(entries)
         return _summary(None, entries, skipped, k, resumed)
     pool, skipped = join_parts(out, headers, progress)
-    return _summary(out, pool, len(skipped), k, resumed)
+    summary = _summary(out, pool, len(skipped), k, resumed)
+    report_path(out).write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def report_path(out: str | Path) -> Path:
+    """The pool's report beside it: ``<stem>.report.json`` (the summary ``navrl pool`` prints)."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}.report.json")
 
 
 def _summary(out, pool, skipped: int, k: int, resumed: int) -> dict:
@@ -388,7 +418,58 @@ def _summary(out, pool, skipped: int, k: int, resumed: int) -> dict:
         "k": k,
         "unsampleable": skipped,
         "resumed": resumed,
+        **bin_report(pool, k),
     }
+
+
+def mixed_chance(successes: int, k: int, k_sub: int) -> float:
+    """P(mixed) of a candidate with ``successes`` of ``k`` rollouts, had it had ``k_sub``.
+
+    ``k_sub`` of its ``k`` rollouts drawn without replacement are mixed unless all succeed
+    or all fail: ``1 - [C(s, k') + C(k - s, k')] / C(k, k')`` (hypergeometric).
+    """
+    if not 1 <= k_sub <= k or not 0 <= successes <= k:
+        raise ValueError(f"expected 1 <= k_sub <= k and 0 <= successes <= k, got {successes}, "
+                         f"{k}, {k_sub}")  # fmt: skip
+    total = math.comb(k, k_sub)
+    return 1.0 - (math.comb(successes, k_sub) + math.comb(k - successes, k_sub)) / total
+
+
+def bin_report(pool: list[PoolEntry], k: int) -> dict:
+    """What the bins say, overall and per family: the measure that picks the mixed share.
+
+    Returns:
+        ``{"shares": {bin: share of entries}, "mixed_share": share of mixed entries,
+        "families": {family: {"entries", "bins", "shares", "mixed_share", "successes",
+        "mixed_share_at_k"}}}``. ``successes[j]`` counts the entries with ``j`` of ``k``
+        successes; ``mixed_share_at_k[k']`` is the mixed share the same candidates would
+        have shown with ``k'`` rollouts each (:func:`mixed_chance`, averaged), for
+        ``k' = 2..k``: how much of the mixed bin a smaller K would have missed.
+    """
+
+    def shares(entries: list[PoolEntry]) -> dict[str, float]:
+        counts = bin_counts(entries)
+        return {b: n / len(entries) if entries else float("nan") for b, n in counts.items()}
+
+    families: dict[str, dict] = {}
+    for task in dict.fromkeys(e.task for e in pool):
+        entries = [e for e in pool if e.task == task]
+        hist = [sum(e.successes == j for e in entries) for j in range(k + 1)]
+        at_k = {
+            str(kk): sum(n * mixed_chance(j, k, kk) for j, n in enumerate(hist)) / len(entries)
+            for kk in range(2, k + 1)
+        }
+        own = shares(entries)
+        families[task] = {
+            "entries": len(entries),
+            "bins": bin_counts(entries),
+            "shares": own,
+            "mixed_share": own["mixed"],
+            "successes": hist,
+            "mixed_share_at_k": at_k,
+        }
+    every = shares(pool)
+    return {"shares": every, "mixed_share": every["mixed"], "families": families}
 
 
 def _weights_sha256(checkpoint) -> str:

@@ -12,8 +12,15 @@ other family gets the generic table: episodes, SR, mean terminal reward and the 
 registry entry names. Plus the scene-type x instruction-type success matrix of VLN as a PNG
 heatmap with counts in every cell (the paper's INSIGHT-Bench figure).
 
+The records are rows, one per episode and sample (``navrl eval --sample`` runs 4 samples per
+episode); every mean is over rows. The report adds SR and mean terminal reward per family and
+overall with standard errors clustered by scene, and :func:`paired_contrast` (from
+:mod:`learner.eval.stats`) gives the paired difference of two arms evaluated on the same
+rows with its clustered SE, per family and overall.
+
 Offers:
     evaluate, markdown with the LEGEND of its metrics (legend), heatmap, write_report;
+    clustered_mean, paired_contrast, summary (scene-clustered SEs, from learner.eval.stats);
     METRIC_KEYS (table metric -> record key, table key), SPECIAL.
 """
 
@@ -27,10 +34,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from learner.eval.stats import clustered_mean, paired_contrast, summary
 from rl_service.families import Family, family_names, get_family
 
 __all__ = ["LEGEND", "METRIC_KEYS", "SPECIAL", "evaluate", "heatmap", "legend", "markdown"]
-__all__ += ["write_report"]
+__all__ += ["clustered_mean", "paired_contrast", "summary", "write_report"]
 
 SCENE_ORDER = ("apartment", "house", "commercial", "institution", "outdoor")
 INSTR_ORDER = ("base", "direction", "relation", "extremum", "ordinal")
@@ -352,15 +360,58 @@ def heatmap(matrix: dict[str, list[float]], path: Path, title: str = "") -> None
     plt.close(fig)
 
 
+def clustered_lines(clustered: dict[str, Any]) -> list[str]:
+    """Markdown of :func:`summary`: SR and reward ± scene-clustered SE per family and overall."""
+    lines = [
+        "SR (%) and mean terminal reward, ± SE clustered by scene (rows: episodes x samples):",
+        "",
+        "| family | rows | episodes | samples | scenes | SR | reward |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, t in clustered.items():
+        label = get_family(name).label if name in family_names() else name
+        sr, rw = t["SR"], t["reward"]
+        lines.append(
+            f"| {label} | {t['rows']} | {t['episodes']} | {t['samples']} | {t['scenes']} | "
+            f"{_fmt(sr['mean'])} ± {_fmt(sr['se'])} | "
+            f"{_fmt(rw['mean'], False)} ± {_fmt(rw['se'], False)} |"
+        )
+    return [*lines, ""]
+
+
+def _clusterable(records: dict[str, list[dict]]) -> bool:
+    keys = ("seed", "scene_id", "success", "reward")
+    rows = [r for rs in records.values() for r in rs]
+    return bool(rows) and all(k in r for r in rows for k in keys)
+
+
 def write_report(
-    tables: dict[str, Any], records: dict[str, list[dict]], out_dir: str | Path, title: str = ""
+    tables: dict[str, Any],
+    records: dict[str, list[dict]],
+    out_dir: str | Path,
+    title: str = "",
+    settings: dict[str, Any] | None = None,
 ) -> dict[str, Path]:
-    """Write ``eval.md``, ``eval.json`` (tables and records) and, with VLN, ``vln_matrix.png``."""
+    """Write ``eval.md``, ``eval.json`` and, with VLN, ``vln_matrix.png``.
+
+    ``eval.json`` holds ``tables``, ``records`` (family -> rows, one per episode and sample:
+    ``seed``, ``sample``, ``scene_id``, ``success``, ``reward``, ``steps``, ...), ``clustered``
+    (:func:`summary`: SR and reward with scene-clustered SEs, when the rows carry scenes) and
+    ``settings`` (how the rows were made: decoding, samples, seed, temperature, camera).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out / "eval.md", "json": out / "eval.json"}
-    paths["markdown"].write_text(markdown(tables, title))
-    paths["json"].write_text(json.dumps({"tables": tables, "records": records}, indent=2))
+    clustered = summary(records) if _clusterable(records) else None
+    text = markdown(tables, title)
+    if clustered is not None:
+        text += "\n" + "\n".join(clustered_lines(clustered))
+    if settings:
+        text += "\nSettings: " + ", ".join(f"{k} {v}" for k, v in settings.items()) + "\n"
+    paths["markdown"].write_text(text)
+    report = {"tables": tables, "records": records, "clustered": clustered}
+    report["settings"] = settings or {}
+    paths["json"].write_text(json.dumps(report, indent=2))
     if "vln" in tables:  # VLN's own figure
         paths["heatmap"] = out / "vln_matrix.png"
         heatmap(tables["vln"]["matrix"], paths["heatmap"], title)

@@ -394,8 +394,7 @@ def collect(
             split=split,
             num_scenes=cfg.learner.sft.train_scenes,
             oracle_labels=True,
-            config=cfg,
-            randomize_camera=True,
+            config=cfg,  # the camera: sim.randomize_camera, as the pool, the fleet and eval
         ).unwrapped
         writer = _ShardWriter(out_dir, task, shard_episodes, actor)
         task_done, task_samples = 0, 0

@@ -2,7 +2,7 @@
 
 Offers:
     SimConfig: the ``sim`` section (rendering, decision period, embodiment, simulator,
-        camera randomisation, episode budget).
+        camera randomisation and whether it is on, episode budget).
     RewardsConfig: the ``rewards`` section, with VLNRewardConfig (``rewards.vln``),
         OBJRewardConfig (``rewards.obj``) and EVTRewardConfig (``rewards.evt``): the
         task-specific terminal rewards, at the paper's values.
@@ -58,6 +58,14 @@ class SimConfig(Section):
     )
     pitch_range: tuple[float, float] = param(  # deg
         (-15.0, 15.0), "deg", "Camera pitch sampled per episode (paper: -15..15).", ge=-90, le=90
+    )
+    randomize_camera: bool = param(  # unitless
+        True,
+        "unitless",
+        "Sample each episode's camera from fov_range, height_range and pitch_range (the"
+        " paper's randomisation); false: the embodiment's fixed camera. One setting for the"
+        " sim workers, navrl collect, navrl pool and navrl eval, so an episode seed is the"
+        " same episode (and first view) in each.",
     )
     max_steps: int = param(  # decision steps
         300, "decision steps", "Episode budget T0 (paper: 300).", ge=1

@@ -26,6 +26,7 @@ from rl_service.policy.decoding import (
     decoding_mode,
     family_log_softmax,
     family_mask,
+    keyed_gumbel,
 )
 from rl_service.policy.history import grid_pool, select_history
 from rl_service.policy.navvlm.model import NavVLM
@@ -211,6 +212,7 @@ class TorchPolicy:
         generator: torch.Generator | None = None,
         temperature: float = 1.0,
         l0_cost: torch.Tensor | None = None,
+        noise_keys: list[tuple[int, ...]] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Constrained decoding of ``n_tokens`` (2 + RVQ prefix length) per row.
 
@@ -228,6 +230,10 @@ class TorchPolicy:
                 L0 token is then the minimum-Bayes-risk code ``argmin_k sum_j p_j C[k, j]``
                 under the policy's L0 distribution ``p`` instead of its argmax; the other
                 tokens stay argmax.
+            noise_keys: One key of non-negative integers per row (sampling only): the
+                token at position ``p`` is the Gumbel-max draw with the noise
+                ``keyed_gumbel(noise_keys, p, ...)`` of its family, instead of a draw from
+                ``generator`` (common random numbers, :mod:`rl_service.policy.decoding`).
 
         Returns:
             ``(tokens [B, n] int64 ids, logprobs [B, n] float32)`` under the masked policy.
@@ -238,13 +244,20 @@ class TorchPolicy:
         l0_start, k = self.vocab.offsets["act_L0"]  # the L0 family: ids l0_start + code
         if l0_cost is not None and l0_cost.shape != (k, k):
             raise ValueError(f"l0_cost: expected [{k}, {k}], got {tuple(l0_cost.shape)}")
+        if noise_keys is not None and len(noise_keys) != ctx.batch:
+            raise ValueError(f"noise_keys: expected {ctx.batch} keys, got {len(noise_keys)}")
         logits, cache = self.model.prefill(ctx.emb, ctx.pos, _causal_mask(ctx.valid))
         pos = ctx.pos[:, -1]
         key_mask = ctx.valid
         tokens, logps = [], []
         for p in range(n_tokens):
+            family = DECISION_FAMILIES[p]
             lp = self._logprobs(logits, p, temperature)  # [B, V]
-            tok = choose_token(lp, DECISION_FAMILIES[p], greedy, generator, l0_cost, l0_start)
+            gumbel = None
+            if noise_keys is not None and not greedy:
+                start, width = self.vocab.offsets[family]
+                gumbel = keyed_gumbel(noise_keys, p, width, start, lp.shape[-1])  # [B, V]
+            tok = choose_token(lp, family, greedy, generator, l0_cost, l0_start, gumbel)
             tokens.append(tok)
             logps.append(lp.gather(1, tok[:, None])[:, 0])
             if p + 1 < n_tokens:

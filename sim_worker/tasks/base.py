@@ -98,7 +98,10 @@ class NavTask:
         sim: The resident-scene simulator (scene loaded before ``reset``).
         cfg: Config: rewards, budget (``sim.max_steps``), camera randomisation.
         vocab: Pointing grid for the oracle's labels.
-        randomize_camera: Sample the camera per episode (the paper's randomisation).
+        randomize_camera: Sample the camera per episode (the paper's randomisation); None:
+            ``cfg.sim.randomize_camera``. The camera is drawn from the episode's generator
+            either way, so a seed gives the same draws after it (start, goal, route) with
+            and without the randomisation.
     """
 
     name: ClassVar[str] = "base"
@@ -108,10 +111,12 @@ class NavTask:
         sim: MujocoSceneSimulator,
         cfg: NavrlConfig,
         vocab: Vocabulary,
-        randomize_camera: bool = True,
+        randomize_camera: bool | None = None,
     ) -> None:
         self.sim, self.cfg, self.vocab = sim, cfg, vocab
-        self.randomize_camera = randomize_camera
+        if randomize_camera is None:
+            randomize_camera = cfg.sim.randomize_camera
+        self.randomize_camera = bool(randomize_camera)
         self.rng = np.random.default_rng(0)
         self.instruction = ""
         self.steps = 0
@@ -131,10 +136,9 @@ class NavTask:
             [self.seed, _stable(self.sim.spec.scene_id), _stable(self.name)]
         )
         s = self.cfg.sim
-        cam_rng = self.rng if self.randomize_camera else None
-        self.sim.set_camera(
-            sample_camera(cam_rng, self.sim.embodiment, s.fov_range, s.height_range, s.pitch_range)
-        )
+        body = self.sim.embodiment
+        drawn = sample_camera(self.rng, body, s.fov_range, s.height_range, s.pitch_range)
+        self.sim.set_camera(drawn if self.randomize_camera else sample_camera(None, body))
         self.steps = 0
         self.collided = self.stopped = self.done = False
         pose = self._sample()

@@ -81,6 +81,17 @@ def positive_int(value: str) -> int:
     return n
 
 
+def non_negative_int(value: str) -> int:
+    """An integer >= 0 (a sampler seed: the first element of the decisions' noise keys)."""
+    try:
+        n = int(value)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value!r}")
+    return n
+
+
 def non_negative(value: str) -> float:
     """A number of seconds >= 0."""
     try:

@@ -113,24 +113,46 @@ def _cmd_stop_prior(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from learner.entrypoints import eval_agent, eval_title
-    from learner.eval.evaluate import run_families
+    from learner.eval.evaluate import SAMPLES_PER_EPISODE, run_families
     from learner.eval.tables import evaluate, write_report
 
     cfg = load_config(args.config, args.overrides)
     tasks = args.tasks.split(",")
     ckpt = None if args.random else args.checkpoint
+    if args.samples is not None and args.samples > 1 and not args.sample:
+        raise SystemExit(
+            f"navrl eval: --samples {args.samples} needs --sample (greedy decoding gives the "
+            "same rollout every time: one per episode)"
+        )
+    samples = args.samples or (SAMPLES_PER_EPISODE if args.sample else 1)
 
     def make_agent():  # built only when the families run in this process
         return eval_agent(cfg, args.tokenizer, ckpt, args.sample, args.seed)
 
     records = run_families(
         make_agent, cfg, args.tokenizer, ckpt, args.out, args.workers, tasks,
-        args.split, args.episodes, args.scenes, args.sample, args.seed,
+        args.split, args.episodes, args.scenes, args.sample, args.seed, samples,
     )  # fmt: skip
     tables = evaluate(records)
-    paths = write_report(tables, records, args.out, eval_title(cfg, ckpt, args.sample, args.seed))
+    title = eval_title(cfg, ckpt, args.sample, args.seed, samples)
+    paths = write_report(tables, records, args.out, title, _eval_settings(cfg, args, samples))
     print(paths["markdown"].read_text())
     return 0
+
+
+def _eval_settings(cfg, args: argparse.Namespace, samples: int) -> dict:
+    """How ``navrl eval`` scored: decoding, samples, seed, temperature, camera (in eval.json)."""
+    return {
+        "decoding": "sample" if args.sample and not args.random else "greedy",
+        "samples": samples,
+        "seed": args.seed,
+        "temperature": cfg.inference.temperature,
+        "greedy_l0": cfg.inference.greedy_l0,
+        "randomize_camera": cfg.sim.randomize_camera,
+        "split": args.split,
+        "episodes": args.episodes,
+        "scenes": args.scenes,
+    }
 
 
 def _cmd_pool(args: argparse.Namespace) -> int:

@@ -22,6 +22,7 @@ from rl_service.app.cli.checks import (
     SUPERVISED_ROUTER_WAIT_S,
     endpoint_arg,
     non_negative,
+    non_negative_int,
     positive_int,
     split_name,
     task_list,
@@ -262,7 +263,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--sample", action="store_true", help="sample the decision tokens instead of argmax"
     )
-    p.add_argument("--seed", type=int, default=0, help="sampler seed (with --sample)")
+    p.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=0,
+        help="sampler seed (with --sample): the first element of every decision's noise key",
+    )
+    p.add_argument(
+        "--samples",
+        type=positive_int,
+        default=None,
+        help="sampled rollouts per episode (with --sample; default 4; greedy: 1), a record "
+        "each, paired across checkpoints by (family, episode, sample)",
+    )
     p.add_argument(
         "--workers",
         type=positive_int,

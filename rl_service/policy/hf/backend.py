@@ -42,7 +42,12 @@ import torch
 import torch.nn.functional as F
 
 from rl_service.policy.backend import EpisodeInput
-from rl_service.policy.decoding import choose_token, decoding_mode, family_log_softmax
+from rl_service.policy.decoding import (
+    choose_token,
+    decoding_mode,
+    family_log_softmax,
+    keyed_gumbel,
+)
 from rl_service.policy.hf.inputs import IMAGE_NORM, frames_to_patches, mrope_positions
 from rl_service.policy.hf.vocab import extend_vocabulary
 from rl_service.policy.history import grid_pool, select_history
@@ -355,6 +360,7 @@ class HFPolicy:
         generator: torch.Generator | None = None,
         temperature: float = 1.0,
         l0_cost: torch.Tensor | None = None,
+        noise_keys: list[tuple[int, ...]] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Constrained decoding of ``n_tokens`` (2 + RVQ prefix length) per row.
 
@@ -366,6 +372,8 @@ class HFPolicy:
             temperature: Sampling temperature (0: greedy).
             l0_cost: ``[K, K]`` level-0 codeword distances (greedy only): the L0 token is the
                 minimum-Bayes-risk code instead of the argmax, as the built-in backend.
+            noise_keys: One key of non-negative integers per row (sampling only):
+                Gumbel-max draws with keyed noise, as the built-in backend.
 
         Returns:
             ``(tokens [B, n] int64 navrl ids, logprobs [B, n] float32)``.
@@ -375,13 +383,18 @@ class HFPolicy:
         if not 3 <= n_tokens <= len(self._fam_cols):
             raise ValueError(f"n_tokens: expected 3..{len(self._fam_cols)}, got {n_tokens}")
         greedy, temperature = decoding_mode(greedy, temperature)
+        if noise_keys is not None and len(noise_keys) != ctx.batch:
+            raise ValueError(f"noise_keys: expected {ctx.batch} keys, got {len(noise_keys)}")
         cache = DynamicCache(config=self._hf.config.get_text_config())
         h, cache = self._hidden(ctx.emb, ctx.pos, ctx.valid, ctx.visual, ctx.deepstack, cache)
         h, valid, b = h[:, -1], ctx.valid, ctx.batch  # [B, d]
         tokens, logps = [], []
         for p in range(n_tokens):
             lp = self._logprobs(h, p, temperature)  # [B, K_p]
-            idx = choose_token(lp, DECISION_FAMILIES[p], greedy, generator, l0_cost)  # [B]
+            gumbel = None
+            if noise_keys is not None and not greedy:
+                gumbel = keyed_gumbel(noise_keys, p, lp.shape[-1])  # [B, K_p]
+            idx = choose_token(lp, DECISION_FAMILIES[p], greedy, generator, l0_cost, 0, gumbel)
             tokens.append(idx + self._fam_start[p])
             logps.append(lp.gather(1, idx[:, None])[:, 0])
             if p + 1 < n_tokens:
