@@ -202,3 +202,36 @@ def test_part_lines_are_one_json_object_per_candidate(tmp_path):
     )
     assert recs[4] == {"seed": FIRST_SEED + 3, "unsampleable": "scene-3: no route"}
     assert set(recs[1]) == {"task", "scene_id", "scene_hash", "seed", "successes", "rollouts"}
+
+
+def test_mixed_chance_at_fewer_rollouts_by_hand():
+    from learner.eval.poolbuild import mixed_chance
+
+    # 2 successes of 4, two rollouts drawn: all-success C(2,2)/C(4,2) = 1/6, all-fail 1/6.
+    assert mixed_chance(2, 4, 2) == pytest.approx(1 - 2 / 6)
+    # 1 of 4: all-success C(1,2) = 0, all-fail C(3,2)/C(4,2) = 3/6.
+    assert mixed_chance(1, 4, 2) == pytest.approx(0.5)
+    assert mixed_chance(1, 4, 4) == 1.0 and mixed_chance(4, 4, 3) == 0.0
+    with pytest.raises(ValueError, match="k_sub"):
+        mixed_chance(1, 4, 5)
+
+
+def test_the_report_has_bin_shares_and_the_mixed_share_per_family():
+    from learner.eval.poolbuild import bin_report
+    from learner.grpo.pool import PoolEntry
+
+    def entry(task, seed, wins):
+        return PoolEntry(task, "s", "h", seed, wins, 4)
+
+    pool = [entry("vln", 0, 0), entry("vln", 1, 1), entry("vln", 2, 2), entry("vln", 3, 4)]
+    pool += [entry("tracking", 0, 0), entry("tracking", 1, 0)]
+    got = bin_report(pool, 4)
+    vln = got["families"]["vln"]
+    assert vln["bins"] == {"always": 1, "mixed": 2, "never": 1} and vln["mixed_share"] == 0.5
+    assert vln["successes"] == [1, 1, 1, 0, 1]
+    # at K' 2: the 1-of-4 entry is mixed with chance 1/2, the 2-of-4 one 2/3 (above):
+    # (0 + 1/2 + 2/3 + 0) / 4 = 7/24; at K' 4 the observed share
+    assert vln["mixed_share_at_k"]["2"] == pytest.approx(7 / 24)
+    assert vln["mixed_share_at_k"]["4"] == pytest.approx(0.5)
+    assert got["families"]["tracking"]["mixed_share"] == 0.0
+    assert got["mixed_share"] == pytest.approx(2 / 6) and got["shares"]["never"] == 0.5

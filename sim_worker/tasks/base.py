@@ -100,8 +100,9 @@ class NavTask:
         vocab: Pointing grid for the oracle's labels.
         randomize_camera: Sample the camera per episode (the paper's randomisation); None:
             ``cfg.sim.randomize_camera``. The camera is drawn from the episode's generator
-            either way, so a seed gives the same draws after it (start, goal, route) with
-            and without the randomisation.
+            either way, so the draws after it (start, goal, route) are the same with and
+            without the randomisation (a sampling step that looks through the camera, such
+            as VLN's start headings, may still choose differently).
     """
 
     name: ClassVar[str] = "base"
