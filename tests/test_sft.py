@@ -431,7 +431,11 @@ def test_pool_cli_builds_the_same_candidates_in_one_process_or_one_per_family(
     key = [(e.task, e.seed, e.scene_hash, e.rollouts) for e in seq]
     assert key == [(e.task, e.seed, e.scene_hash, e.rollouts) for e in par]
     assert [e.task for e in par] == ["vln", "vln", "tracking", "tracking"]
-    assert sorted(p.name for p in tmp_path.glob("*.json")) == ["par.json", "seq.json"]
+    names = sorted(p.name for p in tmp_path.glob("*.json*"))  # no part file left
+    assert names == ["par.json", "par.report.json", "seq.json", "seq.report.json"]
+    report = json.loads((tmp_path / "seq.report.json").read_text())
+    assert report["k"] == 2 and set(report["families"]) == {"vln", "tracking"}
+    assert sum(report["families"]["vln"]["successes"]) == 2  # 2 vln candidates, 0..K wins each
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         bad = [*args[:-1], "vln,swimming", "--out", str(tmp_path / "x.json"), *OVERRIDES]
