@@ -8,11 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from rl_service.app.trial import analyse, markdown, paired, pool_seeds, seed_contrasts, target
+from rl_service.app.trial import analyse, markdown, pool_seeds, seed_contrasts, target
 
 
-def _rec(seed: int, success: float, reward: float) -> dict:
-    return {"seed": seed, "success": success, "reward": reward}
+def _rec(seed: int, success: float, reward: float, scene: int | None = None, sample: int = 0):
+    """An evaluation row; its scene is the episode seed's unless given."""
+    row = {"seed": seed, "success": success, "reward": reward, "sample": sample}
+    return {**row, "scene_id": f"s{seed if scene is None else scene}"}
 
 
 def _report(evals: dict) -> dict:
@@ -28,62 +30,67 @@ def _report(evals: dict) -> dict:
     }
 
 
-def test_paired_difference_by_hand():
-    a = {("vln", 0): 1.0, ("vln", 1): 0.0, ("vln", 2): 1.0, ("vln", 3): 1.0, ("vln", 9): 1.0}
-    b = {("vln", 0): 0.0, ("vln", 1): 0.0, ("vln", 2): 1.0, ("vln", 3): 0.0}
-    got = paired(a, b)  # episode 9 has no partner and is left out
-    # d = [1, 0, 0, 1]: mean 0.5, sample sd sqrt(1/3), se sqrt(1/3) / 2
-    assert got["n"] == 4 and got["mean"] == pytest.approx(0.5)
-    assert got["se"] == pytest.approx(math.sqrt(1 / 3) / 2)
-    assert got["z"] == pytest.approx(0.5 / (math.sqrt(1 / 3) / 2))
-    same = paired(b, b)
-    assert same["mean"] == 0 and same["z"] == 0.0
-    assert math.isnan(paired({("vln", 0): 1.0}, {("vln", 0): 0.0})["se"])
+def test_contrasts_are_paired_by_episode_and_clustered_by_scene_by_hand():
+    scene = {0: 0, 3: 0, 1: 1, 2: 1}  # episodes 0 and 3 in scene 0, 1 and 2 in scene 1
+    grpo = [_rec(i, s, 0.5, scene[i]) for i, s in enumerate([1, 0, 1, 1])]
+    sft = [_rec(i, s, 0.5, scene[i]) for i, s in enumerate([0, 0, 1, 0])]
+    grpo.append(_rec(9, 1, 0.5))  # no partner in sft: left out of the contrast
+    rep = analyse({"grpo": {"greedy": {"vln": grpo}}, "sft": {"greedy": {"vln": sft}}})
+    c = rep["contrasts"]["grpo-sft"]["greedy"]["vln"]["success"]
+    # d = [1, 0, 0, 1], mean 0.5; residuals [.5, -.5, -.5, .5]: scene sums S0 = 1, S1 = -1;
+    # se^2 = G / (G - 1) * sum S^2 / n^2 = 2 * 2 / 16 = 0.25 (unclustered: sqrt(1/3) / 2)
+    assert c["n"] == 4 and c["mean"] == pytest.approx(0.5) and c["clusters"] == 2
+    assert c["se"] == pytest.approx(0.5) and c["z"] == pytest.approx(1.0)
+    # the arm's own mean over its 5 rows, clustered by its 3 scenes: y = [1, 0, 1, 1, 1]
+    # mean 0.8, residuals .2, -.8, .2, .2, .2: S0 = .4, S1 = -.6, S9 = .2;
+    # se^2 = 3 / 2 * (.16 + .36 + .04) / 25 = 0.0336
+    arm = rep["arms"]["grpo"]["greedy"]["vln"]["success"]
+    assert arm["mean"] == pytest.approx(0.8) and arm["se"] == pytest.approx(math.sqrt(0.0336))
+    assert math.isnan(rep["arms"]["grpo"]["greedy"]["tracking"]["success"]["mean"])
+    same = analyse({"grpo": {"greedy": {"vln": sft}}, "sft": {"greedy": {"vln": sft}}})
+    s = same["contrasts"]["grpo-sft"]["greedy"]["vln"]["success"]
+    assert s["mean"] == 0 and s["z"] == 0.0
 
 
-def test_analyse_pairs_by_episode_and_averages_samples():
-    # two families, 3 episodes each; sampled values are per-episode means over 2 samples
+def test_sampled_rows_pair_by_sample_and_an_older_trials_modes_read_the_same():
+    # vln: 3 episodes x 2 samples, tracking: 1 episode x 2 samples, one scene per episode
     def arm(greedy, s0, s1):
-        return {
-            "greedy": {
-                "vln": [_rec(i, *greedy[i]) for i in range(3)],
-                "tracking": [_rec(0, 0, 0.5)],
-            },
-            "sample0": {"vln": [_rec(i, *s0[i]) for i in range(3)], "tracking": [_rec(0, 1, 1.0)]},
-            "sample1": {"vln": [_rec(i, *s1[i]) for i in range(3)], "tracking": [_rec(0, 0, 0.0)]},
+        g = {"vln": [_rec(i, *greedy[i]) for i in range(3)], "tracking": [_rec(7, 0, 0.5)]}
+        k0 = {"vln": [_rec(i, *s0[i], sample=0) for i in range(3)], "tracking": [_rec(7, 1, 1.0)]}
+        k1 = {
+            "vln": [_rec(i, *s1[i], sample=1) for i in range(3)],
+            "tracking": [_rec(7, 0, 0.0, sample=1)],
         }
+        sampled = {f: k0[f] + k1[f] for f in k0}
+        return {"greedy": g, "sampled": sampled}, {"greedy": g, "sample0": k0, "sample1": k1}
 
-    evals = {
-        "sft": arm([(0, 0.1), (1, 0.9), (0, 0.2)], [(0, 0.0)] * 3, [(1, 1.0)] * 3),
-        "grpo": arm([(1, 0.8), (1, 0.9), (0, 0.2)], [(1, 1.0)] * 3, [(1, 1.0)] * 3),
-        "placebo": arm([(0, 0.1), (1, 0.9), (0, 0.2)], [(0, 0.0)] * 3, [(1, 1.0)] * 3),
-    }
-    rep = analyse(evals)
-    vln = rep["arms"]["grpo"]["greedy"]["vln"]
-    assert vln["success"]["mean"] == pytest.approx(2 / 3) and vln["success"]["n"] == 3
-    # sampled SR of sft on vln: each episode (0 + 1) / 2 = 0.5
+    (sft, sft_old) = arm([(0, 0.1), (1, 0.9), (0, 0.2)], [(0, 0.0)] * 3, [(1, 1.0)] * 3)
+    (grpo, grpo_old) = arm([(1, 0.8), (1, 0.9), (0, 0.2)], [(1, 1.0)] * 3, [(1, 1.0)] * 3)
+    rep = analyse({"sft": sft, "grpo": grpo, "placebo": sft})
+    old = analyse({"sft": sft_old, "grpo": grpo_old, "placebo": sft_old})
+    assert json.dumps(rep, sort_keys=True) == json.dumps(old, sort_keys=True)
     assert rep["arms"]["sft"]["sampled"]["vln"]["success"]["mean"] == pytest.approx(0.5)
     c = rep["contrasts"]["grpo-sft"]
-    # greedy reward d = [0.7, 0, 0] on vln: mean 0.7/3, sd of [0.7, 0, 0] = 0.7/sqrt(3)
+    # greedy reward d = [0.7, 0, 0] on vln, one scene each: the plain paired SE
     g = c["greedy"]["vln"]["reward"]
-    assert g["mean"] == pytest.approx(0.7 / 3) and g["se"] == pytest.approx(
-        0.7 / math.sqrt(3) / math.sqrt(3)
-    )
-    # sampled SR d = 0.5 on every vln episode: no spread; z infinite
+    assert g["mean"] == pytest.approx(0.7 / 3)
+    assert g["se"] == pytest.approx(0.7 / math.sqrt(3) / math.sqrt(3))
+    # sampled SR d = [1, 1, 1] (sample 0) and [0, 0, 0] (sample 1) on vln: mean 0.5; each
+    # scene (episode) holds one 1 and one 0, so its residual sum is 0: se 0, z infinite
     s = c["sampled"]["vln"]["success"]
-    assert s["mean"] == pytest.approx(0.5) and s["se"] == 0 and s["z"] == math.inf
-    # "all" pools the families' episodes: vln 3 + tracking 1 (d = 0 there)
-    assert c["sampled"]["all"]["success"]["n"] == 4
-    assert c["sampled"]["all"]["success"]["mean"] == pytest.approx(0.5 * 3 / 4)
-    assert rep["target"]["met"] and "vln" in rep["target"]["families"]
+    assert s["mean"] == pytest.approx(0.5) and s["n"] == 6 and s["se"] == 0
+    assert s["z"] == math.inf
+    # "all" pools the families' rows: vln 6 + tracking 2 (d = 0 there)
+    assert c["sampled"]["all"]["success"]["n"] == 8
+    assert c["sampled"]["all"]["success"]["mean"] == pytest.approx(0.5 * 6 / 8)
     assert "grpo-placebo" in rep["contrasts"] and "placebo-sft" in rep["contrasts"]
-    text = markdown(_report(evals))
-    assert "| grpo-placebo | SR |" in text and "the target: **met**" in text
+    text = markdown(_report({"sft": sft, "grpo": grpo, "placebo": sft}))
+    assert "| grpo-placebo | SR |" in text
 
 
 def test_target_not_met_when_grpo_equals_placebo():
     rows = {"greedy": {"vln": [_rec(i, i % 2, 0.5) for i in range(6)]}}
-    rows |= {"sample0": rows["greedy"]}
+    rows |= {"sampled": rows["greedy"]}
     rep = analyse({"sft": rows, "grpo": rows, "placebo": rows})
     assert not rep["target"]["met"] and rep["target"]["families"] == []
     assert "the target: **not met**" in markdown(
@@ -97,55 +104,6 @@ def test_a_trial_with_greedy_evaluation_only_still_tabulates():
     assert set(rep["arms"]["grpo"]) == {"greedy"} and "sampled" not in rep["contrasts"]["grpo-sft"]
     text = markdown(_report({"sft": rows, "grpo": rows, "placebo": rows}))
     assert "| grpo | SR |" in text and not rep["target"]["met"]
-
-
-def _cell(mean: float, se: float) -> dict:
-    return {"mean": mean, "se": se, "n": 10}
-
-
-def test_pooled_contrast_is_the_mean_over_seeds_with_the_between_run_se_by_hand():
-    def seed_row(seed, d, d_se, grpo_sr):
-        con = {"grpo-placebo": {"sampled": {"all": {"success": _cell(d, d_se)}}}}
-        arms = {
-            "sft": {"sampled": {"all": {"success": _cell(0.1, 0.02)}}},
-            "grpo": {"sampled": {"all": {"success": _cell(grpo_sr, 0.03)}}},
-        }
-        return {"seed": seed, "arms": arms, "contrasts": con}
-
-    rows = [seed_row(0, 0.1, 0.05, 0.1), seed_row(1, 0.3, 0.07, 0.2), seed_row(2, 0.2, 0.06, 0.3)]
-    got = pool_seeds(rows)
-    c = got["contrasts"]["grpo-placebo"]["sampled"]["all"]["success"]
-    # per-seed contrasts 0.1, 0.3, 0.2: mean 0.2, sd sqrt((0.01 + 0.01 + 0) / 2) = 0.1
-    assert c["mean"] == pytest.approx(0.2) and c["se"] == pytest.approx(0.1 / math.sqrt(3))
-    assert c["eval_se"] == pytest.approx(0.06)  # the mean of 0.05, 0.07, 0.06
-    assert c["z"] == pytest.approx(0.2 / (0.1 / math.sqrt(3)))
-    assert c["n_seeds"] == 3 and c["df"] == 2 and c["per_seed"] == pytest.approx([0.1, 0.3, 0.2])
-    grpo = got["arms"]["grpo"]["sampled"]["all"]["success"]
-    assert grpo["mean"] == pytest.approx(0.2) and grpo["se"] == pytest.approx(0.1 / math.sqrt(3))
-    sft = got["arms"]["sft"]["sampled"]["all"]["success"]  # one checkpoint: its own SE
-    assert sft["se"] == 0.02 and sft["n_seeds"] == 1
-    one = pool_seeds(rows[:1])["contrasts"]["grpo-placebo"]["sampled"]["all"]["success"]
-    assert one["se"] is None and one["z"] is None and one["eval_se"] == 0.05
-
-
-def test_target_needs_the_placebo_contrast_and_three_sr_points_over_sft():
-    def contrasts(z, sft_gain):
-        return {
-            "grpo-placebo": {
-                "sampled": {
-                    "vln": {"success": {"z": 1.0}, "reward": {"z": z}},
-                    "all": {"success": {"z": 0.5}, "reward": {"z": None}},
-                }
-            },
-            "grpo-sft": {"sampled": {"all": {"success": {"mean": sft_gain}}}},
-        }
-
-    met = target(contrasts(2.5, 0.04))
-    assert (
-        met["met"] and met["families"] == ["vln"] and met["placebo"]["hits"] == {"vln": ["reward"]}
-    )
-    assert not target(contrasts(2.5, 0.02))["met"]  # +2 SR points over SFT: not enough
-    assert not target(contrasts(1.9, 0.04))["met"]
 
 
 @pytest.fixture

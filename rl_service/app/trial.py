@@ -14,11 +14,15 @@ GRPO and placebo are each trained ``train_seeds`` times, with training seeds
 :mod:`learner.grpo.seeds`); the GRPO and placebo runs of one seed draw the same pool
 entries. Every arm (SFT once, each run) is then scored on the same val-unseen episodes (the
 same episode seeds, ``episodes`` per task family), greedily and with ``samples`` sampled
-rollouts per episode (sampler seeds ``0..samples-1``), in task-family processes.
+rollouts per episode, in task-family processes. The sampling noise of every token is keyed
+by (episode, sample index, decision step, position) (common random numbers,
+:func:`rl_service.policy.decoding.keyed_gumbel`): two arms that agree on a decision draw
+the same tokens there, so their paired difference carries only what their policies change.
 
 Per training seed s the paired contrasts ``grpo_s - placebo_s``, ``grpo_s - sft`` and
-``placebo_s - sft`` come from :func:`seed_contrasts` (paired by episode; its SE is the
-evaluation's noise only). Pooled over seeds (:func:`pool_seeds`): the mean of the per-seed
+``placebo_s - sft`` come from :func:`seed_contrasts`: rows paired by (family, episode seed,
+sample index), SEs clustered by scene (:mod:`learner.eval.stats`; the evaluation's noise
+only). Pooled over seeds (:func:`pool_seeds`): the mean of the per-seed
 contrasts, with ``se = sd(per-seed contrasts, ddof 1) / sqrt(N)`` (the spread between
 training runs, which already holds each run's evaluation noise) and, beside it, ``eval_se``:
 the mean of the per-seed evaluation SEs. The target rule is read on the pooled contrasts.
@@ -38,7 +42,7 @@ Layout of ``out``::
                                 the training runs (metrics.jsonl, learner_state.json, ckpt/,
                                 policy_latest.safetensors, fleet.yaml, logs)
     eval/sft/<mode>/, eval/<arm>/seed<s>/<mode>/
-                                eval.json, eval.md per arm and mode (greedy, sample0, ...)
+                                eval.json, eval.md per arm and mode (greedy, sampled<K>)
     trial.json, trial.md        the analysis (rewritten after each seed); reward.png, sr.png
 
 ``trial.json`` (``schema`` :data:`SCHEMA`)::
@@ -57,7 +61,7 @@ with ``POOLED = {mean, se, eval_se, z, n_seeds, df, per_seed: [mean of each seed
 ``success`` or ``reward``, contrast names ``grpo-sft``, ``grpo-placebo``, ``placebo-sft``.
 
 Offers:
-    run_trial, analyse, paired, seed_contrasts, pool_seeds, target, markdown, ARMS, SCHEMA.
+    run_trial, analyse, seed_contrasts, pool_seeds, target, markdown, ARMS, SCHEMA.
 """
 
 from __future__ import annotations
@@ -78,7 +82,6 @@ __all__ = [
     "SCHEMA",
     "analyse",
     "markdown",
-    "paired",
     "pool_seeds",
     "run_trial",
     "seed_contrasts",
@@ -147,7 +150,12 @@ def _train(cfg: NavrlConfig, out: Path, arm: str, seed: int, checkpoint, tokeniz
 def _evaluate(
     cfg, label: str, checkpoint, tokenizer, folder: Path, mode: str, episodes, scenes, workers
 ):
-    """One arm's records in one mode (``greedy`` or ``sample<k>``), from disk if done."""
+    """One arm's records in one mode, from disk if done.
+
+    ``greedy``, or ``sampled<K>``: K sampled rollouts per episode with keyed sampling noise
+    (:func:`rl_service.policy.decoding.keyed_gumbel`: the same random numbers for every arm
+    on the same episode, sample index and decision).
+    """
     from learner.eval.agent import PolicyAgent
     from learner.eval.evaluate import run_families
     from learner.eval.tables import evaluate, write_report
@@ -158,7 +166,8 @@ def _evaluate(
     if done.is_file():
         return json.loads(done.read_text())["records"]
     sample = mode != "greedy"
-    seed = int(mode.removeprefix("sample")) if sample else 0
+    samples = int(mode.removeprefix("sampled")) if sample else 1
+    seed = 0
 
     def make_agent():
         return PolicyAgent(
@@ -173,103 +182,86 @@ def _evaluate(
     _log(f"evaluating {label} ({mode}) on {episodes} val-unseen episodes per family")
     records = run_families(
         make_agent, cfg, tokenizer, checkpoint, folder, workers, TASKS, "val_unseen",
-        episodes, scenes, sample, seed,
+        episodes, scenes, sample, seed, samples,
     )  # fmt: skip
     write_report(evaluate(records), records, folder, f"{label} ({mode})")
     return records
 
 
-def paired(a: dict[tuple, float], b: dict[tuple, float]) -> dict[str, float]:
-    """Paired difference ``a - b`` over the episodes both have: mean, SE, n, z.
+def _decoding_rows(modes: dict[str, dict[str, list[dict]]], dec: str) -> list[dict] | None:
+    """One arm's flat rows of one decoding (``greedy`` or ``sampled``), None if not evaluated.
 
-    ``se = sd(d, ddof=1) / sqrt(n)``; ``z = mean / se`` (inf for a nonzero mean with no
-    spread, 0 for none at all).
+    ``sampled`` is the ``sampled`` mode's rows (one per episode and sample index, keyed
+    sampling noise); a trial folder from before keeps one mode per sample (``sample<k>``),
+    whose rows get ``sample = k``.
     """
-    keys = sorted(set(a) & set(b))
-    d = np.array([a[k] - b[k] for k in keys], float)
-    if len(d) < 2:
-        return {
-            "mean": float(d.mean()) if len(d) else float("nan"),
-            "se": float("nan"),
-            "n": len(d),
-        }
-    mean, se = float(d.mean()), float(d.std(ddof=1) / np.sqrt(len(d)))
-    z = mean / se if se > 0 else (0.0 if mean == 0 else float("inf"))
-    return {"mean": mean, "se": se, "n": len(d), "z": z}
+    if dec == "greedy":
+        rec = modes.get("greedy")
+        return None if rec is None else [{"family": f, **r} for f, rs in rec.items() for r in rs]
+    if "sampled" in modes:
+        return [{"family": f, **r} for f, rs in modes["sampled"].items() for r in rs]
+    old = sorted(
+        (int(k.removeprefix("sample")), m) for k, m in modes.items() if k.startswith("sample")
+    )
+    if not old:
+        return None
+    return [{"family": f, **r, "sample": k} for k, m in old for f, rs in m.items() for r in rs]
 
 
-def _values(records: dict[str, list[dict]], metric: str) -> dict[tuple, float]:
-    """``(task, seed) -> value`` of one evaluation's records."""
-    return {(t, r["seed"]): float(r[metric]) for t, rs in records.items() for r in rs}
-
-
-def _sampled(runs: list[dict[str, list[dict]]], metric: str) -> dict[tuple, float]:
-    """Per episode, the mean over the sampled runs that have it."""
-    acc: dict[tuple, list[float]] = {}
-    for rec in runs:
-        for k, v in _values(rec, metric).items():
-            acc.setdefault(k, []).append(v)
-    return {k: float(np.mean(v)) for k, v in acc.items()}
+def _cell(res: dict[str, Any]) -> dict[str, Any]:
+    """A table cell from :func:`learner.eval.stats.clustered_mean` (or a paired contrast)."""
+    keep = ("mean", "se", "n", "z", "clusters")
+    return {k: res[k] for k in keep if k in res}
 
 
 def analyse(evals: dict[str, dict[str, dict[str, list[dict]]]]) -> dict[str, Any]:
     """Per arm, decoding and family (and ``all``): SR and mean reward; paired contrasts.
 
+    Every mean's SE is clustered by scene (:mod:`learner.eval.stats`); a contrast pairs the
+    rows of two arms by (family, episode seed, sample index), which with keyed sampling noise
+    share their random numbers, and clusters the per-row differences by scene.
+
     Args:
-        evals: ``arm -> mode -> task -> records`` (modes ``greedy``, ``sample0``, ...).
+        evals: ``arm -> mode -> task -> records`` (modes ``greedy`` and ``sampled``; an
+            older trial's ``sample0``, ``sample1``, ... are read as one sampled set).
 
     Returns:
-        ``{"arms": {arm: {decoding: {family: {metric: {"mean", "se", "n"}}}}},
-        "contrasts": {"grpo-sft": {decoding: {family: {metric: paired(...)}}}, ...}}``
-        with decoding ``greedy`` or ``sampled``.
+        ``{"arms": {arm: {decoding: {family: {metric: {"mean", "se", "n", "z", "clusters"}}}}},
+        "contrasts": {"grpo-sft": {decoding: {family: {metric: {..., "z"}}}}, ...},
+        "target"}`` with decoding ``greedy`` or ``sampled``, family each task family and
+        ``all`` (NaN where a family has no rows).
     """
-    values: dict[str, dict[str, dict[str, dict[tuple, float]]]] = {}
-    for arm, modes in evals.items():
-        samples = [m for k, m in sorted(modes.items()) if k.startswith("sample")]
-        values[arm] = {
-            "greedy": {m: _values(modes["greedy"], m) for m in METRICS}
-            if "greedy" in modes
-            else {},
-            "sampled": {m: _sampled(samples, m) for m in METRICS} if samples else {},
-        }
+    from learner.eval.stats import clustered_mean, paired_contrast, summary
+
+    metrics = {m: m for m in METRICS}
     families = (*TASKS, "all")
-
-    def subset(v: dict[tuple, float], fam: str) -> dict[tuple, float]:
-        return v if fam == "all" else {k: x for k, x in v.items() if k[0] == fam}
-
+    nan = _cell(clustered_mean([], []))
+    rows = {
+        arm: {d: r for d in ("greedy", "sampled") if (r := _decoding_rows(modes, d))}
+        for arm, modes in evals.items()
+    }
     arms = {}
-    for arm, by_dec in values.items():
+    for arm, by_dec in rows.items():
         arms[arm] = {}
-        for dec, by_metric in by_dec.items():
-            if not by_metric:  # that decoding was not evaluated
-                continue
-            arms[arm][dec] = {}
-            for fam in families:
-                row = {}
-                for m, v in by_metric.items():
-                    x = np.array(list(subset(v, fam).values()))
-                    se = float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
-                    row[m] = {
-                        "mean": float(x.mean()) if len(x) else float("nan"),
-                        "se": se,
-                        "n": len(x),
-                    }
-                arms[arm][dec][fam] = row
-    contrasts = {}
-    for a, b in CONTRASTS:
-        if a not in values or b not in values:
-            continue
-        contrasts[f"{a}-{b}"] = {
-            dec: {
-                fam: {
-                    m: paired(subset(values[a][dec][m], fam), subset(values[b][dec][m], fam))
-                    for m in METRICS
-                }
+        for dec, rs in by_dec.items():
+            s = summary(rs, metrics)
+            arms[arm][dec] = {
+                fam: {m: _cell(s[fam][m]) if fam in s else dict(nan) for m in METRICS}
                 for fam in families
             }
-            for dec in ("greedy", "sampled")
-            if values[a][dec] and values[b][dec]
-        }
+    contrasts = {}
+    for a, b in CONTRASTS:
+        if a not in rows or b not in rows:
+            continue
+        contrasts[f"{a}-{b}"] = {}
+        for dec in ("greedy", "sampled"):
+            if dec not in rows[a] or dec not in rows[b]:
+                continue
+            by = paired_contrast(rows[a][dec], rows[b][dec], metrics)["by"]
+            contrasts[f"{a}-{b}"][dec] = {
+                fam: {m: _cell(by[fam][m]) if fam in by else dict(nan) for m in METRICS}
+                for fam in families
+            }
     return {"arms": arms, "contrasts": contrasts, "target": target(contrasts)}
 
 
@@ -277,9 +269,8 @@ def seed_contrasts(evals: dict[str, dict[str, dict[str, list[dict]]]]) -> dict[s
     """One training seed's paired contrasts: ``name -> decoding -> family -> metric -> row``.
 
     ``evals`` is ``arm -> mode -> task -> records`` of that seed's GRPO and placebo runs and
-    the SFT checkpoint; a row is :func:`paired` (``mean``, ``se``, ``n``, ``z``), its SE the
-    evaluation's noise (episodes) only. The one place a trial turns a run's records into its
-    contrasts: a better paired estimator (scene-clustered SE) goes in here.
+    the SFT checkpoint; a row is :func:`learner.eval.stats.paired_contrast`'s (``mean``,
+    ``se`` clustered by scene, ``n`` rows, ``z``, ``clusters``): the evaluation's noise only.
     """
     return analyse(evals)["contrasts"]
 
@@ -458,8 +449,9 @@ def markdown(report: dict[str, Any]) -> str:
     lines = [f"# GRPO trial: {report.get('title', '')}", ""]
     lines += [
         f"Training seeds {seeds} per trained arm. SR in %, reward the mean terminal reward. "
-        "Per seed, contrasts are paired by episode (the same val-unseen episode seeds in "
-        "every arm), ± their evaluation SE; sampled: the mean of the samples per episode. "
+        "Per seed, contrasts are paired by episode and sample (the same val-unseen episode "
+        "seeds in every arm; sampled: keyed sampling noise, the same random numbers in every "
+        "arm), ± their evaluation SE clustered by scene. "
         "Pooled: the mean of the per-seed contrasts ± sd(per-seed) / sqrt(N) (between "
         "training runs, evaluation noise included), beside it the mean per-seed evaluation "
         "SE; z = mean / SE.",
@@ -669,14 +661,14 @@ def run_trial(
         f"--tokenizer {tokenizer} --pool {pool} --out {out} --episodes {episodes} "
         f"--samples {samples} --scenes {scenes} --train-seeds {train_seeds}\n" + text
     )
-    modes = ["greedy", *(f"sample{k}" for k in range(samples))]
+    modes = {"greedy": "greedy", "sampled": f"sampled{samples}"}  # mode -> folder and kind
 
     def score(label: str, ckpt, folder: Path) -> dict[str, dict]:
         return {
             mode: evaluate(
-                cfg, label, ckpt, tokenizer, folder / mode, mode, episodes, scenes, workers
+                cfg, label, ckpt, tokenizer, folder / kind, kind, episodes, scenes, workers
             )
-            for mode in modes
+            for mode, kind in modes.items()
         }
 
     sft = score("sft", Path(checkpoint), out / "eval" / "sft")
