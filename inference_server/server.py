@@ -32,11 +32,18 @@ from dataclasses import dataclass
 
 from inference_server.admission import ServiceLimits
 from inference_server.service import InferenceService
+from inference_server.weights import VersionFloor
 from rl_service.config import NavrlConfig
 from rl_service.net.envelope import AuthError, FleetAuth
 from rl_service.net.keys import ROLE_INFER, ROLE_LEARNER, Keys
 from rl_service.net.membership import Announcer, Membership
-from rl_service.net.messages import MessageError, StatusRecord, WeightChunk, decode
+from rl_service.net.messages import (
+    InferenceReply,
+    MessageError,
+    StatusRecord,
+    WeightChunk,
+    decode,
+)
 from rl_service.net.signing import learner_verifier
 from rl_service.net.transport import (
     open_payload,
@@ -46,6 +53,7 @@ from rl_service.net.transport import (
     subscribe,
 )
 from rl_service.policy import is_hf, load_any, prepare_for_rl
+from rl_service.runtime.ratelog import RateLimitedLog
 from rl_service.runtime.startlog import log_start
 
 __all__ = ["ServerArgs", "WeightInbox", "main"]
@@ -62,6 +70,7 @@ class ServerArgs:
     checkpoint: str
     connect: tuple[str, ...] = ()
     status_every_s: float = 2.0
+    floor_file: str = ""  # where the version floor is kept across restarts ("": in memory)
 
 
 class WeightInbox:
@@ -138,14 +147,19 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
             f"{policy.frame_shape[1]} (policy.hf.image_size of {args.checkpoint}), got "
             f"{sim_hw[0]} x {sim_hw[1]}; the server admits only frames of the policy's size"
         )
+    log = RateLimitedLog(
+        lambda line: print(f"navrl infer-server {args.server_id}: {line}", file=sys.stderr)
+    )  # refused requests and weights: one line per reason per 10 s, the rest counted
     service = InferenceService(
         policy,
         learner_key,
         cfg.inference.cache_timeout_s,
         temperature=cfg.inference.temperature,
         limits=limits,
+        log=log,
+        floor=VersionFloor(policy.policy_version, args.floor_file or None),
     )
-    queries: queue.Queue = queue.Queue()
+    queries: queue.Queue = queue.Queue(maxsize=cfg.inference.max_queued_requests)
     item_bytes = limits.max_weight_chunk_bytes + _CHUNK_SLACK
     inbox = WeightInbox(4 * item_bytes, item_bytes)
     done = threading.Event()  # the verifier thread's own stop: set however main ends
@@ -180,11 +194,27 @@ def _serve(
         log=lambda line: print(f"navrl infer-server {args.server_id}: {line}", file=sys.stderr),
     )
 
+    busy = [0]  # requests refused because the queue was full
+
     def on_query(q) -> None:  # opened here, so only verified requests are queued
         try:
-            queries.put((q, open_payload(auth, str(q.key_expr), _payload(q))))
-        except AuthError:
+            opened = open_payload(auth, str(q.key_expr), _payload(q))
+        except AuthError as exc:
+            service.log("unopened query", f"dropped a query that did not open: {exc}"[:300])
             q.drop()  # counted on auth.stats; no reply to a message that is not ours
+            return
+        try:
+            queries.put_nowait((q, opened))
+        except queue.Full:  # past capacity: a clear refusal now, never an unbounded wait
+            busy[0] += 1
+            text = (
+                f"server busy: {queries.maxsize} requests already wait "
+                "(inference.max_queued_requests); retry later or add inference servers"
+            )
+            service.log("server busy", f"refused a request of {opened.sender}: {text}")
+            rid = service.request_id_of(opened.body)
+            with q:
+                reply_message(q, opened, InferenceReply.failure(rid or "unknown", text), auth)
 
     with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
         session.declare_queryable(keys.infer(args.server_id), on_query)
@@ -236,7 +266,16 @@ def _serve(
                     put_message(
                         session,
                         keys.status(ROLE_INFER, args.server_id),
-                        _status(service, inbox, args.server_id, seq, auth, learners),
+                        _status(
+                            service,
+                            inbox,
+                            args.server_id,
+                            seq,
+                            auth,
+                            learners,
+                            busy[0],
+                            queries.qsize(),
+                        ),  # fmt: skip
                         auth,
                     )
         if held is not None:  # a query left for a window that never came
@@ -314,6 +353,8 @@ def _status(
     seq: int,
     auth: FleetAuth | None,
     learners: Membership,
+    busy: int = 0,
+    queued: int = 0,
 ) -> StatusRecord:
     s = service.stats
     sizes = s.batch_sizes[-200:]
@@ -330,8 +371,15 @@ def _status(
             "following_run": target[0],
             "following_epoch": target[1],
             "weight_stale": s.weight_stale,
+            "weight_below_floor": s.weight_below_floor,
+            "vision_unchanged": s.vision_unchanged,
+            "version_floor": service.floor.served[2] if service.floor.served else -1,
+            "busy_refusals": busy,
+            "queued_requests": queued,
             "frames_reencoded": s.frames_reencoded,
             "learners": len(learners.members()),
+            "membership_entries": learners.table_entries,
+            "replay_guard_entries": auth.replay_entries if auth is not None else 0,
             **(auth.stats.metrics() if auth is not None else {}),
             "requests": s.requests,
             "decisions": s.decisions,

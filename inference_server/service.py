@@ -40,6 +40,7 @@ import torch
 
 from inference_server.admission import ServiceLimits, admit
 from inference_server.cache import EpisodeCache, encode_again
+from inference_server.weights import VersionFloor, loadable, vision_digest
 from rl_service.config import InferenceConfig
 from rl_service.interfaces import PolicyBackend
 from rl_service.net.messages import (
@@ -52,7 +53,7 @@ from rl_service.net.messages import (
 )
 from rl_service.net.signing import LearnerVerifier
 from rl_service.net.weights import WeightAssembler, verify_chunk
-from rl_service.policy import EpisodeInput, apply_published, published_layout
+from rl_service.policy import EpisodeInput, apply_published
 
 __all__ = ["InferenceService", "ServiceStats"]
 
@@ -71,6 +72,8 @@ class ServiceStats:
     weight_rejections: int = 0  # chunks that failed verification or a bound
     weight_load_errors: int = 0  # signed payloads that did not load into the model
     weight_stale: int = 0  # signed chunks of an older epoch or another run than followed
+    weight_below_floor: int = 0  # signed chunks older than the version floor (replays)
+    vision_unchanged: int = 0  # swaps that left the vision encoder as it was (no re-encode)
     frames_reencoded: int = 0  # cached frames encoded again after a weight swap
     last_error: str = ""
     batch_sizes: list[int] = field(default_factory=list)
@@ -109,6 +112,9 @@ class InferenceService:
         limits: The bounds on requests, the cache and weight chunks (default: those of the
             default ``inference`` config).
         clock: Seconds of a monotonic clock (the cache's timeouts; tests pass their own).
+        log: ``log(reason, line)`` for each refused request and weight chunk (the server
+            passes a :class:`~rl_service.runtime.ratelog.RateLimitedLog`; default: none).
+        floor: The oldest weights taken (default: the policy's version, kept in memory).
     """
 
     def __init__(
@@ -120,10 +126,13 @@ class InferenceService:
         temperature: float = 1.0,
         limits: ServiceLimits | None = None,
         clock: Callable[[], float] = time.monotonic,
+        log: Callable[[str, str], object] | None = None,
+        floor: VersionFloor | None = None,
     ) -> None:
         if not temperature >= 0:
             raise ValueError(f"temperature: expected >= 0, got {temperature}")
         self.policy, self.temperature, self.clock = policy, temperature, clock
+        self.log = log or (lambda reason, line: None)
         self.limits = limits or ServiceLimits.from_config(InferenceConfig())
         self.cache = EpisodeCache(cache_timeout_s, capacity=self.limits.max_cached_episodes)
         self.stats = ServiceStats()
@@ -135,7 +144,9 @@ class InferenceService:
         self.served_run, self.served_epoch = "", 0  # of the weights served ("": a checkpoint's)
         self._scope: tuple[str, int] | None = None  # (run, epoch) the assembler collects
         self.target: tuple[str, int] | None = None  # the learner's current (run, epoch)
-        self.weights_generation = 0  # weight swaps so far: the cache's frames name theirs
+        self.weights_generation = 0  # vision-encoder changes so far: the cache's frames name theirs
+        self.floor = floor or VersionFloor(policy.policy_version)
+        self._vision = vision_digest(policy)  # of the encoder that made the cached frames
 
     # --- requests --------------------------------------------------------------------------
 
@@ -196,8 +207,10 @@ class InferenceService:
                 work.append((i, req))
             except Exception as exc:  # noqa: BLE001 - a bad request fails alone
                 self.stats.refused += 1
-                rid = req.request_id if req is not None else self._request_id(parsed.data)
+                rid = req.request_id if req is not None else self.request_id_of(parsed.data)
                 text = str(exc) if isinstance(exc, MessageError) else f"request refused: {exc!r}"
+                field = exc.field if isinstance(exc, MessageError) else type(exc).__name__
+                self.log(f"refused request ({field})", f"refused request {rid!r}: {text}"[:500])
                 replies[i] = self._error(rid, text)
         if work:
             try:
@@ -329,7 +342,7 @@ class InferenceService:
         )
 
     @staticmethod
-    def _request_id(data: bytes) -> str:
+    def request_id_of(data: bytes) -> str:
         """Best-effort request id of an undecodable request (for the error reply)."""
         try:
             import msgpack
@@ -370,6 +383,7 @@ class InferenceService:
         with self._weights_lock:
             self.stats.weight_rejections += 1
             self.stats.last_error = f"weight update rejected: {reason}"[:300]
+        self.log("undecodable weight chunk", f"weight update rejected: {reason}"[:300])
 
     def follow(self, run_id: str, epoch: int) -> None:
         """Follow the learner's current (run, epoch) (from its signed announcement).
@@ -420,6 +434,13 @@ class InferenceService:
                 if why:
                     self.stats.weight_stale += 1
                     self.stats.last_error = f"weight update refused: {why}"[:300]
+                    self.log("stale weights", self.stats.last_error)
+                    return False
+                why = self.floor.refusal(chunk.run_id, chunk.epoch, chunk.version)
+                if why:  # genuine but old: a replay, or a republish overtaken by a newer one
+                    self.stats.weight_below_floor += 1
+                    self.stats.last_error = f"weight update refused: {why}"[:300]
+                    self.log("weights below the version floor", self.stats.last_error)
                     return False
                 scope = (chunk.run_id, chunk.epoch)
                 if scope != self._scope:  # a new run or epoch: its versions start afresh
@@ -428,6 +449,7 @@ class InferenceService:
             except MessageError as exc:
                 self.stats.weight_rejections += 1
                 self.stats.last_error = f"weight update rejected: {exc}"[:300]
+                self.log(f"rejected weight chunk ({exc.field})", self.stats.last_error)
                 return False
             if payload is None:
                 return False
@@ -448,7 +470,12 @@ class InferenceService:
             run_id, epoch, version, payload = self._pending
             self._pending = None
         try:
-            state = self._loadable(payload)
+            why = self.floor.refusal(run_id, epoch, version)  # a newer one may have come first
+            if why:
+                self.stats.weight_below_floor += 1
+                self.stats.last_error = f"weight update refused: {why}"[:300]
+                return False
+            state = loadable(self.policy, payload)
             apply_published(self.policy, state)
         except Exception as exc:  # noqa: BLE001 - SafetensorError and every other load error
             self.stats.weight_load_errors += 1
@@ -459,33 +486,12 @@ class InferenceService:
         with self._weights_lock:
             self.served_run, self.served_epoch = run_id, epoch
         self.policy.policy_version = version
-        self.weights_generation += 1  # the cache's encoded frames are the old weights'
+        self.floor.raise_to(run_id, epoch, version)
+        vision = vision_digest(self.policy)
+        if vision is None or vision != self._vision:
+            self._vision = vision
+            self.weights_generation += 1  # the cache's encoded frames are the old encoder's
+        else:
+            self.stats.vision_unchanged += 1  # cached frames stay exact: nothing to re-encode
         self.stats.weight_updates += 1
         return True
-
-    def _loadable(self, payload: bytes) -> dict[str, torch.Tensor]:
-        """The tensors of ``payload``, checked against the served model before any is copied.
-
-        Raises:
-            ValueError: other names, shapes or dtypes than the model's, or non-finite values.
-            Exception: whatever safetensors raises on bytes that are not safetensors.
-        """
-        from safetensors.torch import load as load_tensors
-
-        state = load_tensors(payload)
-        want = published_layout(self.policy)
-        if set(state) != set(want):
-            extra, lacking = sorted(set(state) - set(want)), sorted(set(want) - set(state))
-            raise ValueError(
-                f"expected the served model's {len(want)} tensors, got {len(state)} "
-                f"(unexpected {extra[:3]}, missing {lacking[:3]})"
-            )
-        for name, t in state.items():
-            w = want[name]
-            if t.shape != w.shape or t.dtype != w.dtype:
-                raise ValueError(
-                    f"{name}: expected {w.dtype} {list(w.shape)}, got {t.dtype} {list(t.shape)}"
-                )
-            if t.is_floating_point() and not torch.isfinite(t).all():
-                raise ValueError(f"{name}: expected finite values, got NaN or inf")
-        return state

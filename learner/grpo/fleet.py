@@ -40,6 +40,7 @@ from rl_service.net.signing import LearnerSigner, sign_job
 from rl_service.net.transport import put_message, subscribe
 from rl_service.net.weights import split_weights
 from rl_service.policy import publishable
+from rl_service.runtime.ratelog import RateLimitedLog
 from rl_service.tokens.vocab import Vocabulary
 
 __all__ = ["Fleet", "Pump", "publish_status", "publish_weights", "weights_payload"]
@@ -65,6 +66,9 @@ def _log(line: str) -> None:
     print(f"navrl learner: {line}", file=sys.stderr, flush=True)
 
 
+_limited = RateLimitedLog(_log)  # refused / malformed messages: one line per reason per 10 s
+
+
 def publish_status(fleet: Fleet, learner_id: str, seq: int, record: dict, run_id: str) -> None:
     """One status record of the learner: an iteration's numbers and the fleet's counts."""
     put_message(
@@ -82,6 +86,8 @@ def publish_status(fleet: Fleet, learner_id: str, seq: int, record: dict, run_id
                 "unannounced_workers": fleet.workers.unannounced,
                 "infer_servers": len(fleet.servers.members()),
                 "refused_results": fleet.refused,
+                "membership_entries": fleet.workers.table_entries + fleet.servers.table_entries,
+                "replay_guard_entries": fleet.auth.replay_entries if fleet.auth else 0,
                 **(fleet.auth.stats.metrics() if fleet.auth is not None else {}),
             },
         ),
@@ -226,8 +232,8 @@ class Fleet:
             msg = decode(opened.body, cls)
             if opened.sender and opened.sender != f"{ROLE_SIM_WORKER}/{msg.worker_id}":
                 self.refused += 1  # a key holder's bug: a message naming another worker
-                _log(f"refused a {msg.KIND} of job {msg.job_id} naming worker "
-                     f"{msg.worker_id}, sealed by {opened.sender}")  # fmt: skip
+                _limited(f"wrong-sender {msg.KIND}", f"refused a {msg.KIND} of job {msg.job_id} "
+                         f"naming worker {msg.worker_id}, sealed by {opened.sender}")  # fmt: skip
             elif not accept(msg):
                 pass  # a late message of an earlier iteration
             elif isinstance(msg, JobFailure):
@@ -235,17 +241,21 @@ class Fleet:
             elif (job := disp.job(msg.job_id)) is not None and (
                 why := check_result(msg, job, self.vocab, self.image_hw, self.max_steps)
             ):
-                print(f"navrl learner: {msg.job_id}: {why}", file=sys.stderr, flush=True)
+                _limited("invalid result", f"{msg.job_id}: {why}")
                 pump.pending += disp.on_invalid(msg, why)
             elif disp.on_result(msg):
                 pump.got.append(msg)
             else:
-                _log(f"ignored a result of job {msg.job_id} group {msg.group_index} from "
-                     f"{opened.sender}: a duplicate, or no job of this iteration")  # fmt: skip
+                _limited("ignored result", f"ignored a result of job {msg.job_id} group "
+                         f"{msg.group_index} from {opened.sender}: a duplicate, or no job of "
+                         "this iteration")  # fmt: skip
         except queue.Empty:
             pass
         except MessageError as exc:  # dropped; its job times out and runs again
-            _log(f"dropped a malformed {cls.KIND} from {opened.sender}: {exc}"[:500])
+            _limited(
+                f"malformed {cls.KIND} ({exc.field})",
+                f"dropped a malformed {cls.KIND} from {opened.sender}: {exc}"[:500],
+            )
         pump.pending += disp.check_timeouts()
 
 

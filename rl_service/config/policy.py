@@ -67,6 +67,11 @@ class InferenceConfig(Section):
         "for its reply; then the job fails as an infrastructure failure (retried with backoff, "
         "never the seed's fault).", gt=0,
     )  # fmt: skip
+    max_queued_requests: int = param(  # count
+        1024, "count", "Most requests one server holds waiting for a batch; a request past it "
+        "gets an immediate 'server busy' error reply (the job fails as an infrastructure "
+        "failure and is retried with backoff), never an unbounded wait.", ge=1,
+    )  # fmt: skip
     max_weight_versions_in_flight: int = param(  # count
         2, "count", "Unfinished weight versions a server assembles at once; a new one evicts "
         "the one that gained a chunk least recently.", ge=1,

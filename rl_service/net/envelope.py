@@ -275,6 +275,12 @@ class FleetAuth:
         self._lock = threading.Lock()
         self.stats = AuthStats()
 
+    @property
+    def replay_entries(self) -> int:
+        """Senders the replay guard holds a window for (bounded by its capacity)."""
+        with self._lock:
+            return len(self._guard)
+
     @classmethod
     def from_config(cls, transport, sender: str) -> FleetAuth | None:
         """The process's auth for a ``transport`` config section; None when it is off.

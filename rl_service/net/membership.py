@@ -142,6 +142,12 @@ class Membership:
                 self.log(f"{self.role} {pid} left")
         return live
 
+    @property
+    def table_entries(self) -> int:
+        """Entries of every table this view keeps (tokens, announcements, boots, generations)."""
+        with self._lock:
+            return len(self._tokens) + len(self._announced) + len(self._boot) + len(self._gen)
+
     def generations(self) -> dict[str, int]:
         """Each member's generation: it changes when the member restarts (token or boot)."""
         members = self.members()

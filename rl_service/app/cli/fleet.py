@@ -39,7 +39,11 @@ def _cmd_infer_server(args: argparse.Namespace) -> int:
     from inference_server.server import main as server_main
 
     cfg = load_config(args.config, args.overrides)
-    return server_main(cfg, ServerArgs(args.id, str(args.checkpoint), tuple(args.connect)))
+    floor = str(args.floor_file) if args.floor_file else ""
+    return server_main(
+        cfg,
+        ServerArgs(args.id, str(args.checkpoint), tuple(args.connect), floor_file=floor),
+    )
 
 
 def _cmd_learner(args: argparse.Namespace) -> int:

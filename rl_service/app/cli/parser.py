@@ -318,6 +318,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint", type=Path, required=True, help="policy served until the learner publishes"
     )
+    p.add_argument(
+        "--floor-file",
+        type=Path,
+        default=None,
+        help="JSON file keeping the newest weights served, so a restarted server refuses "
+        "older (replayed) weights (written after each swap; default: kept in memory)",
+    )
     endpoints(p)
     p.set_defaults(func=fleet._cmd_infer_server)
 

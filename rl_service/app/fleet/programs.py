@@ -96,6 +96,7 @@ def infer_server_argv(
     config: PathLike | None = None,
     sets: Sequence[str] = (),
     router_wait: float | None = None,
+    floor_file: PathLike | None = None,
 ) -> list[str]:
     """``navrl infer-server``: serves ``checkpoint`` until the learner publishes.
 
@@ -106,8 +107,11 @@ def infer_server_argv(
         config: The config file.
         sets: ``KEY=VALUE`` overrides.
         router_wait: Seconds to wait for the router (None: the CLI's default).
+        floor_file: Where the server keeps its version floor across restarts (None: none).
     """
     argv = navrl_argv("infer-server", "--id", id, "--checkpoint", checkpoint)
+    if floor_file is not None:
+        argv += ["--floor-file", str(floor_file)]
     return argv + _tail(connect, config, sets, router_wait)
 
 
@@ -230,7 +234,8 @@ def fleet_programs(
     if "infer" in f.roles:
         for i in range(f.num_infer_servers):
             name = f"{pre}infer{i}"
-            argv = infer_server_argv(name, sft, f.router, conf, router_wait=wait)
+            floor = run / "servers" / f"{name}.floor.json"  # kept across its restarts
+            argv = infer_server_argv(name, sft, f.router, conf, router_wait=wait, floor_file=floor)
             progs.append(Program(name, argv, 10, "true", "infer"))
     if "workers" in f.roles:
         tokenizer = str(Path(f.tokenizer).resolve())
