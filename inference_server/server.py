@@ -372,6 +372,7 @@ def _status(
             "following_epoch": target[1],
             "weight_stale": s.weight_stale,
             "weight_below_floor": s.weight_below_floor,
+            "weights_digest": service.weights_digest,
             "vision_unchanged": s.vision_unchanged,
             "version_floor": service.floor.served[2] if service.floor.served else -1,
             "busy_refusals": busy,

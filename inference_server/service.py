@@ -30,6 +30,7 @@ Offers:
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 from collections.abc import Callable
@@ -147,6 +148,7 @@ class InferenceService:
         self.weights_generation = 0  # vision-encoder changes so far: the cache's frames name theirs
         self.floor = floor or VersionFloor(policy.policy_version)
         self._vision = vision_digest(policy)  # of the encoder that made the cached frames
+        self.weights_digest = ""  # BLAKE2b of the payload served ("": the checkpoint's)
 
     # --- requests --------------------------------------------------------------------------
 
@@ -487,6 +489,7 @@ class InferenceService:
             self.served_run, self.served_epoch = run_id, epoch
         self.policy.policy_version = version
         self.floor.raise_to(run_id, epoch, version)
+        self.weights_digest = hashlib.blake2b(payload, digest_size=16).hexdigest()
         vision = vision_digest(self.policy)
         if vision is None or vision != self._vision:
             self._vision = vision

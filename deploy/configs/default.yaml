@@ -249,6 +249,10 @@ inference:  # Inference server.
   # Longest a simulator worker waits for an announced inference server and for its reply; then
   # the job fails as an infrastructure failure (retried with backoff, never the seed's fault).
   request_timeout_s: 60.0  # s
+  # Most requests one server holds waiting for a batch; a request past it gets an immediate
+  # 'server busy' error reply (the job fails as an infrastructure failure and is retried with
+  # backoff), never an unbounded wait.
+  max_queued_requests: 1024  # count
   # Unfinished weight versions a server assembles at once; a new one evicts the one that
   # gained a chunk least recently.
   max_weight_versions_in_flight: 2  # count

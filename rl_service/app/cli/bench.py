@@ -23,7 +23,7 @@ def emit(report: dict, args: argparse.Namespace) -> None:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    """``navrl bench {rvq,infer,e2e,sim,learn,loop}``."""
+    """``navrl bench {rvq,infer,e2e,sim,learn,loop,load,soak,chaos}``."""
     cfg = load_config(args.config, args.overrides)
     if args.which == "rvq":
         from rl_service.app.bench import rvq
@@ -50,6 +50,24 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         etas = args.max_staleness or (0, 1)
         emit(loop.run(args.config, args.overrides, etas, args.budget_s, args.root, args.seed), args)
+    elif args.which == "load":
+        from rl_service.app.bench import load
+
+        workers = tuple(args.workers or (64, 256))
+        emit(
+            load.run(workers, args.duration, args.think_ms, args.root, True, args.overrides),
+            args,
+        )
+    elif args.which == "soak":
+        from rl_service.app.bench import soak
+
+        minutes = 60.0 if args.minutes is None else args.minutes
+        emit(soak.run(minutes * 60.0, args.root, tuple(args.overrides)), args)
+    elif args.which == "chaos":
+        from rl_service.app.bench import chaos
+
+        minutes = 20.0 if args.minutes is None else args.minutes
+        emit(chaos.run(minutes * 60.0, args.seed, args.root, tuple(args.overrides)), args)
     elif args.which == "learn":
         from rl_service.app.bench import learn
 

@@ -115,16 +115,36 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
     p.add_argument(
         "which",
-        choices=["rvq", "sim", "infer", "e2e", "learn", "loop"],
+        choices=["rvq", "sim", "infer", "e2e", "learn", "loop", "load", "soak", "chaos"],
         help="rvq: tokenizer precision and speed; sim: decisions/s of one scene; infer: the "
         "policy's decisions/s; e2e: the fleet end to end; learn: GRPO vs placebo on a probe "
-        "task; loop: episodes trained per second, synchronous vs asynchronous",
+        "task; loop: episodes trained per second, synchronous vs asynchronous; load: many "
+        "synthetic workers against one server; soak: a fleet's resources over time; chaos: "
+        "a fleet under seeded random faults, invariants checked",
+    )
+    p.add_argument(
+        "--workers",
+        type=_int_list,
+        default=None,
+        help="(load) comma-separated synthetic worker counts, one run each (default 64,256)",
+    )
+    p.add_argument(
+        "--duration", type=float, default=30.0, help="(load) seconds of each run (default 30)"
+    )
+    p.add_argument(
+        "--think-ms", type=float, default=0.0, help="(load) a worker's pause per decision, ms"
+    )
+    p.add_argument(
+        "--minutes",
+        type=float,
+        default=None,
+        help="(soak, chaos) minutes of the run (default: soak 60, chaos 20)",
     )
     p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the report here")
     p.add_argument("--train", type=positive_int, default=100_000, help="training chunks (rvq)")
     p.add_argument("--test", type=positive_int, default=10_000, help="held-out chunks (rvq)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (rvq, learn)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (rvq, learn, chaos)")
     p.add_argument("--episodes", type=positive_int, default=4, help="episodes per scene (sim)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="(infer)")
     p.add_argument(
@@ -151,7 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--budget-s", type=float, default=600.0, help="wall-clock budget of each arm (learn)"
     )
-    p.add_argument("--root", type=Path, default=None, help="run folders (learn)")
+    p.add_argument(
+        "--root", type=Path, default=None, help="run folders (learn, loop, load, soak, chaos)"
+    )
     p.add_argument(
         "--max-staleness",
         type=_int_list,

@@ -1,0 +1,136 @@
+"""The long-running benches' fleet: probe assets, a LocalFleet of roles, its status topic.
+
+``navrl bench soak`` and ``navrl bench chaos`` run the real GRPO loop on the tiny preset
+with the probe simulator (:mod:`sim_worker.probe_sim`, whose episodes are short, so an
+iteration takes seconds on a CPU): routers, simulator workers, inference servers and the
+learner, each its own ``navrl`` process on loopback (:class:`~rl_service.app.fleet.local.
+LocalFleet`), every message sealed under a fresh fleet key, jobs and weights signed by the
+learner's key pair in its run folder. :class:`StatusTap` keeps every process's latest
+status metrics.
+
+Offers:
+    SETTINGS, Roles, StatusTap, prepare, metrics_rows.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rl_service.config import NavrlConfig, dump_config, load_config
+
+__all__ = ["SETTINGS", "Roles", "StatusTap", "metrics_rows", "prepare"]
+
+SETTINGS = (
+    "sim.simulator=probe",
+    "policy.preset=tiny",
+    "rvq.codebook_size=16",
+    "tokens.codebook_size=16",
+    "learner.grpo.lr=3.0e-3",
+    "learner.grpo.batch_seeds=4",
+    "learner.grpo.group_size=4",
+    "learner.iterations=1000000",  # the bench stops it (SIGINT) when its time is up
+    "learner.checkpoint_every=1",
+    "inference.cache_timeout_s=10",
+    "transport.announce_every_s=0.5",
+    "transport.member_timeout_s=4",
+    "learner.job_timeout_s=30",
+    "learner.infra_backoff_s=0.5",
+    "learner.infra_backoff_max_s=2",
+    "learner.republish_every_s=1",
+    "inference.request_timeout_s=5",
+)
+"""Over the defaults, under ``--set``: a tiny, quick GRPO fleet with short fault timeouts."""
+
+
+@dataclass
+class Roles:
+    """What the processes of a bench fleet are started with."""
+
+    cfg: NavrlConfig
+    cfg_path: Path
+    run: Path
+    env: dict[str, str]
+    assets: dict[str, Any]
+    pub: list[str] = field(default_factory=list)  # the learner's public key setting
+
+
+def prepare(root: Path, overrides: tuple[str, ...] = (), name: str = "bench") -> Roles:
+    """Assets, config file, run folder (with the learner's key pair) and environment."""
+    from rl_service.app.bench import learn
+    from rl_service.net.signing import KEY_FILE, load_learner_key
+
+    namespace = f"{name}{os.getpid()}{secrets.token_hex(3)}"
+    settings = [*SETTINGS, f"transport.namespace={namespace}", *overrides]
+    cfg = load_config(None, settings)
+    assets = learn._assets(cfg, root / "assets", 0)
+    run = root / "run"
+    run.mkdir(parents=True, exist_ok=True)
+    cfg_path = root / "config.yaml"
+    cfg_path.write_text(f"# navrl bench {name} (written by the bench)\n" + dump_config(cfg))
+    env = {
+        **os.environ,
+        cfg.transport.shared_key_env: secrets.token_hex(32),
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        "PYTHONUNBUFFERED": "1",
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+    }
+    pub = [f"transport.learner_public_key={load_learner_key(run / KEY_FILE).public_hex}"]
+    return Roles(cfg, cfg_path, run, env, assets, pub)
+
+
+class StatusTap:
+    """A client session on ``<ns>/status/**``: each process's latest metrics, by process id.
+
+    Args:
+        roles: The fleet's.
+        endpoint: A router of the fleet.
+    """
+
+    def __init__(self, roles: Roles, endpoint: str) -> None:
+        self.roles, self.endpoint = roles, endpoint
+        self.latest: dict[str, dict[str, Any]] = {}
+        self._lock = threading.Lock()
+        self._session = None
+
+    def __enter__(self) -> StatusTap:
+        from rl_service.net.envelope import FleetAuth
+        from rl_service.net.keys import Keys
+        from rl_service.net.messages import StatusRecord, decode
+        from rl_service.net.transport import open_session, subscribe
+
+        t = self.roles.cfg.transport
+        key = self.roles.env[t.shared_key_env].encode()
+        auth = FleetAuth(key, t.run_id or t.namespace, "dispatcher/benchtap", t.replay_window_s)
+        self._session = open_session(t, mode="client", connect=[self.endpoint], listen=[])
+        session = self._session.__enter__()
+
+        def on(opened) -> None:
+            rec = decode(opened.body, StatusRecord)
+            with self._lock:
+                self.latest[rec.process_id] = dict(rec.metrics)
+
+        subscribe(session, Keys(t.namespace).status_all(), auth, on)
+        return self
+
+    def get(self, process_id: str) -> dict[str, Any]:
+        """The latest metrics of a process ({} if none came)."""
+        with self._lock:
+            return dict(self.latest.get(process_id, {}))
+
+    def __exit__(self, *exc) -> None:
+        if self._session is not None:
+            self._session.__exit__(None, None, None)
+
+
+def metrics_rows(run: Path) -> list[dict]:
+    """The complete lines of the run's ``metrics.jsonl`` (a half-written last line left out)."""
+    path = run / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().split("\n")[:-1] if line.strip()]

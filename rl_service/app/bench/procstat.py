@@ -1,0 +1,48 @@
+"""What a bench reads of a running process from ``/proc``: memory, open files, threads.
+
+Offers:
+    proc_sample, ols_slope.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+__all__ = ["ols_slope", "proc_sample"]
+
+
+def proc_sample(pid: int) -> dict[str, float] | None:
+    """``rss_mb``, ``fds`` and ``threads`` of process ``pid``; None if it is gone.
+
+    Linux only (``/proc/<pid>/status`` and ``/proc/<pid>/fd``).
+    """
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            status = dict(line.split(":", 1) for line in f if ":" in line)
+        fds = len(os.listdir(f"/proc/{pid}/fd"))
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        return None
+    if status.get("State", "").strip().startswith("Z"):  # exited, not reaped yet
+        return None
+    rss_kb = float(status.get("VmRSS", "0 kB").split()[0])
+    return {"rss_mb": rss_kb / 1024.0, "fds": float(fds), "threads": float(status["Threads"])}
+
+
+def ols_slope(ts: list[float], ys: list[float]) -> tuple[float, float] | None:
+    """The least-squares slope of ``ys`` on ``ts`` and its standard error; None under 3 points.
+
+    ``slope = sum((t - t_mean)(y - y_mean)) / sum((t - t_mean)^2)``, ``se = sqrt(s^2 / Sxx)``
+    with ``s^2`` the residual variance on ``n - 2`` degrees of freedom.
+    """
+    n = len(ts)
+    if n < 3 or n != len(ys):
+        return None
+    tm, ym = sum(ts) / n, sum(ys) / n
+    sxx = sum((t - tm) ** 2 for t in ts)
+    if sxx <= 0:
+        return None
+    slope = sum((t - tm) * (y - ym) for t, y in zip(ts, ys, strict=True)) / sxx
+    resid = [y - ym - slope * (t - tm) for t, y in zip(ts, ys, strict=True)]
+    s2 = sum(r * r for r in resid) / (n - 2)
+    return slope, math.sqrt(s2 / sxx)

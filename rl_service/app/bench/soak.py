@@ -1,0 +1,176 @@
+"""``navrl bench soak``: a real fleet running GRPO for a while, its resources sampled over time.
+
+The fleet of :mod:`rl_service.app.bench.fleetrun` (a router, an inference server, 2
+simulator workers and the learner, tiny preset, probe simulator) runs GRPO for
+``--minutes``. Every ``every_s`` seconds (default :data:`EVERY_S`) the bench samples each
+process's RSS, open file descriptors and threads (``/proc``) and, from its status record,
+the frame cache (``cached_episodes``), the replay guard (``replay_guard_entries``) and the
+membership tables (``membership_entries``); the learner's iteration time comes from
+``metrics.jsonl`` (``rollout_s + update_s`` of each iteration, timed by the first sample
+that sees it; the first iteration, which holds the start-up, is left out).
+
+The report has, per process and metric, the samples' count, first, last and mean, the
+least-squares slope per hour with its standard error, the growth it projects over a week
+(168 h), and ``grows_in_a_week``: the slope is more than 2 SE above 0 and a week of it
+would add more than :data:`WEEK_LIMIT` of the metric (a share of its mean, or an absolute
+floor for metrics near 0). A short run's slopes are noise (the start-up's allocation
+dominates); the figures that count are those of an hour or more.
+
+Offers:
+    run, slopes, EVERY_S, WEEK_LIMIT.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare
+from rl_service.app.bench.procstat import ols_slope, proc_sample
+
+__all__ = ["EVERY_S", "WEEK_LIMIT", "run", "slopes"]
+
+EVERY_S = 20.0  # seconds between samples
+WEEK_H = 168.0
+WEEK_LIMIT = {  # metric: (share of its mean, absolute floor) a week may add before it matters
+    "rss_mb": (0.5, 64.0),
+    "fds": (0.5, 32.0),
+    "threads": (0.5, 16.0),
+    "cached_episodes": (1.0, 64.0),
+    "replay_guard_entries": (1.0, 64.0),
+    "membership_entries": (1.0, 16.0),
+    "iteration_s": (0.5, 1.0),
+}
+STATUS_METRICS = ("cached_episodes", "replay_guard_entries", "membership_entries")
+PROCESSES = ("router", "infer0", "worker0", "worker1", "learner")
+
+
+def slopes(series: dict[str, dict[str, list[tuple[float, float]]]]) -> dict[str, Any]:
+    """Per process and metric: the OLS slope per hour, its SE and the week's flag.
+
+    Args:
+        series: ``process -> metric -> [(seconds since start, value), ...]``.
+    """
+    out: dict[str, Any] = {}
+    for proc, metrics in series.items():
+        out[proc] = {}
+        for metric, points in metrics.items():
+            ts, ys = [t / 3600.0 for t, _ in points], [y for _, y in points]
+            row: dict[str, Any] = {"n": len(points)}
+            if ys:
+                row.update(first=ys[0], last=ys[-1], mean=sum(ys) / len(ys))
+            fit = ols_slope(ts, ys)
+            if fit is not None:
+                slope, se = fit
+                share, floor = WEEK_LIMIT.get(metric, (0.5, 1.0))
+                week = slope * WEEK_H
+                row.update(
+                    slope_per_h=slope,
+                    se_per_h=se,
+                    week_growth=week,
+                    grows_in_a_week=bool(
+                        slope > 2 * se and week > max(share * abs(row["mean"]), floor)
+                    ),
+                )
+            out[proc][metric] = row
+    return out
+
+
+def run(
+    duration_s: float = 3600.0,
+    root: str | Path | None = None,
+    overrides: tuple[str, ...] = (),
+    every_s: float = EVERY_S,
+) -> dict[str, Any]:
+    """Run the soak for ``duration_s`` seconds of GRPO; returns the report.
+
+    Args:
+        duration_s: Seconds from the learner's start to its SIGINT.
+        root: Folder of the assets, the run and the logs (default ``runs/bench/soak-<stamp>``).
+        overrides: ``KEY=VALUE`` settings over the bench's.
+        every_s: Seconds between samples.
+    """
+    from rl_service.app.fleet.local import LocalFleet
+    from rl_service.app.fleet.programs import (
+        infer_server_argv,
+        learner_argv,
+        router_argv,
+        sim_worker_argv,
+    )
+    from rl_service.net.transport import free_port
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    root = Path(root) if root is not None else Path("runs") / "bench" / f"soak-{stamp}"
+    roles = prepare(root, overrides, "soak")
+    a, c, pub = roles.assets, roles.cfg_path, roles.pub
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    fleet = LocalFleet(roles.run, roles.env)
+    series: dict[str, dict[str, list]] = {p: {} for p in PROCESSES}
+    t0 = time.time()
+    samples, seen = 0, 0
+    its: list[tuple[float, float]] = []  # (sample time, iteration wall s)
+    try:
+        fleet.spawn_router(router_argv(ep, config=c))
+        fleet.spawn("infer0", infer_server_argv("infer0", a["policy"], ep, c, pub))
+        for w in ("worker0", "worker1"):
+            fleet.spawn(w, sim_worker_argv(w, a["tokenizer"], ep, c, pub))
+        learner = fleet.spawn(
+            "learner", learner_argv(roles.run, a["policy"], a["pool"], ep, c, pub)
+        )
+        with StatusTap(roles, ep) as tap:
+            t0 = time.time()
+            next_at = t0
+            while time.time() - t0 < duration_s:
+                if fleet.dead() or learner.poll() is not None:
+                    name = (fleet.dead() or ["learner"])[0]
+                    raise RuntimeError(f"{name} exited during the soak:\n{fleet.tail(name)}")
+                time.sleep(max(0.0, min(next_at, t0 + duration_s) - time.time()))
+                if time.time() - t0 >= duration_s:
+                    break
+                next_at += every_s
+                now = time.time() - t0
+                samples += 1
+                for name in PROCESSES:
+                    s = proc_sample(fleet.procs[name].pid)
+                    for k, v in (s or {}).items():
+                        series[name].setdefault(k, []).append((now, v))
+                    m = tap.get(name if name != "learner" else "learner0")
+                    for k in STATUS_METRICS:
+                        if isinstance(m.get(k), int | float):
+                            series[name].setdefault(k, []).append((now, float(m[k])))
+                rows = metrics_rows(roles.run)  # iterations ended since: timed by this sample
+                for r in rows[seen:]:
+                    its.append((now, r["rollout_s"] + r["update_s"]))
+                seen = len(rows)
+        learner.send_signal(signal.SIGINT)
+        try:
+            learner.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            pass
+    finally:
+        fleet.stop()
+    rows = metrics_rows(roles.run)
+    series["learner"]["iteration_s"] = its[1:]  # the first iteration holds the start-up
+    missing = [p for p in PROCESSES if not series[p].get("rss_mb")]
+    return {
+        "bench": "soak",
+        "duration_s": duration_s,
+        "every_s": every_s,
+        "samples": samples,
+        "iterations": len(rows),
+        "processes": list(PROCESSES),
+        "sampled_every_process": not missing,
+        "not_sampled": missing,
+        "slopes": slopes(series),
+        "any_growth_in_a_week": any(
+            m.get("grows_in_a_week") for p in slopes(series).values() for m in p.values()
+        ),
+        "exit_codes": fleet.exit_codes,
+        "clean_shutdown": all(v == 0 for v in fleet.exit_codes.values()),
+        "root": str(root),
+        "machine": {"cpus": os.cpu_count(), "load_avg_1m_at_end": os.getloadavg()[0]},
+    }
