@@ -2,7 +2,8 @@
 
 The fleet of :mod:`rl_service.app.bench.fleetrun` (a router, an inference server, 2
 simulator workers and the learner, tiny preset, probe simulator) runs GRPO for
-``--minutes``. Every ``every_s`` seconds (default :data:`EVERY_S`) the bench samples each
+``--minutes``. From the learner's first iteration on (the start-up is left out), every
+``every_s`` seconds (default :data:`EVERY_S`) the bench samples each
 process's RSS, open file descriptors and threads (``/proc``) and, from its status record,
 the frame cache (``cached_episodes``), the replay guard (``replay_guard_entries``) and the
 membership tables (``membership_entries``); the learner's iteration time comes from
@@ -133,6 +134,9 @@ def run(
                     break
                 next_at += every_s
                 now = time.time() - t0
+                rows = metrics_rows(roles.run)
+                if not rows:  # warming up (start-up's allocations): not sampled
+                    continue
                 samples += 1
                 for name in PROCESSES:
                     s = proc_sample(fleet.procs[name].pid)
@@ -142,8 +146,7 @@ def run(
                     for k in STATUS_METRICS:
                         if isinstance(m.get(k), int | float):
                             series[name].setdefault(k, []).append((now, float(m[k])))
-                rows = metrics_rows(roles.run)  # iterations ended since: timed by this sample
-                for r in rows[seen:]:
+                for r in rows[seen:]:  # iterations ended since: timed by this sample
                     its.append((now, r["rollout_s"] + r["update_s"]))
                 seen = len(rows)
         learner.send_signal(signal.SIGINT)

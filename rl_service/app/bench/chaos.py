@@ -1,0 +1,293 @@
+"""``navrl bench chaos``: a fleet under a seeded schedule of faults, then its invariants checked.
+
+Two "hosts" on loopback, each with its own router (host B's connects to host A's), two
+simulator workers and an inference server; the learner on host A (the fleet of
+:mod:`rl_service.app.bench.fleetrun`: tiny preset, probe simulator, GRPO). A schedule drawn
+from ``--seed`` (:func:`schedule`: the same seed, the same schedule) brings a fault every
+10-40 s: ``kill`` (SIGKILL of a random worker, server or the learner; the bench restarts it
+a second later, as supervisord's autorestart would, and the learner resumes from its run
+folder), ``stop`` (SIGSTOP, SIGCONT 1-5 s later) and ``cut`` (host B's router stopped for
+2-5 s: the link between the hosts is down). The last :data:`QUIET_S` seconds are quiet;
+then the learner gets SIGINT and the fleet is stopped.
+
+Invariants checked from the run folder, the logs and the servers' status: every iteration
+written exactly once in ``metrics.jsonl`` (1..K, in order); every row's epoch one of the
+run's starts, never going back (``own_epoch``); its trained decisions' staleness within
+``learner.max_staleness`` (``version_bound``; the synchronous loop does not wait for the
+servers' swap, so a server slow to swap serves lag-1 decisions there); no job
+dropped (nothing lost) and no seed quarantined (every fault here is the infrastructure's);
+the weights every server serves at the end are the learner's latest checkpoint (version,
+run and the digest of its published tensors); the learner's state loads and names the last
+iteration and a checkpoint that opens; no process left behind.
+
+Offers:
+    run, schedule, check_invariants, KINDS, QUIET_S.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import random
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare
+
+__all__ = ["KINDS", "QUIET_S", "check_invariants", "run", "schedule"]
+
+KINDS = ("kill", "stop", "cut")
+QUIET_S = 20.0  # seconds without faults at the end (the servers catch up)
+WORKERS = ("worker0", "worker1", "worker2", "worker3")
+SERVERS = ("infer0", "infer1")
+TARGETS = (*WORKERS, *SERVERS, "learner")
+
+
+def schedule(
+    seed: int, duration_s: float, gap_s: tuple[float, float] = (10.0, 40.0),
+    quiet_s: float = QUIET_S,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """The faults of a run: ``[{"t", "kind", "target", "hold_s"}, ...]`` in time order.
+
+    A fault every ``gap_s`` seconds (uniform), none in the last ``quiet_s``; the kind
+    uniform over :data:`KINDS`, the target uniform over :data:`TARGETS` (``cut`` is host B's
+    router). Depends on ``seed`` alone (its own ``random.Random``).
+    """
+    rng = random.Random(seed)
+    out, t = [], rng.uniform(*gap_s)
+    while t < duration_s - quiet_s:
+        kind = rng.choice(KINDS)
+        target = "routerB" if kind == "cut" else rng.choice(TARGETS)
+        hold = {"kill": 1.0, "stop": rng.uniform(1.0, 5.0), "cut": rng.uniform(2.0, 5.0)}[kind]
+        out.append({"t": round(t, 3), "kind": kind, "target": target, "hold_s": round(hold, 3)})
+        t += rng.uniform(*gap_s)
+    return out
+
+
+def _respawn(fleet, name: str, argv: list[str]) -> None:
+    """Start ``name`` again with its argv, its output appended to its log."""
+    fleet.logs[name].close()
+    fleet.logs[name] = open(fleet.run / "logs" / f"{name}.log", "a")  # noqa: SIM115
+    fleet.procs[name] = subprocess.Popen(
+        argv, env=fleet.env, stdout=fleet.logs[name], stderr=subprocess.STDOUT
+    )
+
+
+def _published_digest(policy_path: str) -> str:
+    """BLAKE2b of what the learner publishes for the checkpoint at ``policy_path``."""
+    from learner.grpo.fleet import weights_payload
+    from rl_service.policy import load_any
+
+    return hashlib.blake2b(weights_payload(load_any(policy_path)), digest_size=16).hexdigest()
+
+
+def check_invariants(run: Path, cfg, servers: dict[str, dict], pids: list[int]) -> dict[str, Any]:
+    """The invariants of a finished run: ``{name: {"ok": bool, "detail": str}}``.
+
+    Args:
+        run: The learner's run folder.
+        cfg: The fleet's config.
+        servers: Each server's last status metrics, by id.
+        pids: Every process the bench started (all must be gone).
+    """
+    from learner.grpo.runstate import load_state
+
+    rows = metrics_rows(run)
+    its = [r["iteration"] for r in rows]
+    inv: dict[str, Any] = {}
+
+    def put(name: str, ok: bool, detail: str) -> None:
+        inv[name] = {"ok": bool(ok), "detail": detail}
+
+    put("iterations_once", its == list(range(1, len(its) + 1)) and bool(its),
+        f"{len(its)} rows, iterations {its[:3]}...{its[-3:]}")  # fmt: skip
+    epochs = [r.get("epoch", 0) for r in rows]
+    eta = cfg.learner.max_staleness
+    stale = [r.get("staleness_max", 0) for r in rows]
+    final_epoch = _final_epoch(run)
+    put(
+        "own_epoch",
+        epochs == sorted(epochs) and all(0 <= e <= final_epoch for e in epochs),
+        f"row epochs {sorted(set(epochs))}, the run's starts 0..{final_epoch}",
+    )
+    put(
+        "version_bound",
+        all(s <= eta for s in stale),
+        f"trained decisions at most {max(stale, default=0):g} versions old, bound "
+        f"learner.max_staleness = {eta}",
+    )
+    lost = sum(r.get("dropped_jobs", 0) for r in rows)
+    state = load_state(run)
+    quarantined = (state or {}).get("quarantined", [])
+    put("nothing_lost", lost == 0, f"{lost} jobs dropped")
+    put("no_quarantine", not quarantined and all(r.get("quarantined", 0) == 0 for r in rows),
+        f"quarantined {quarantined[:3]}")  # fmt: skip
+    if state is None:
+        put("resumable", False, "no state.json")
+        put("served_is_latest", False, "no state.json")
+    else:
+        from safetensors import safe_open
+
+        path = state["policy_path"]
+        try:
+            with safe_open(path, "pt") as f:
+                n = len(list(f.keys()))
+            opens = True
+        except Exception as exc:  # noqa: BLE001 - reported as the invariant's detail
+            opens, n = False, f"{type(exc).__name__}: {exc}"
+        put(
+            "resumable",
+            opens and state["iteration"] == len(rows),
+            f"state at iteration {state['iteration']} of {len(rows)}, checkpoint {n} tensors",
+        )
+        want = _published_digest(path) if opens else ""
+        got = {
+            s: (m.get("policy_version"), m.get("run_id"), m.get("weights_digest"))
+            for s, m in servers.items()
+        }
+        put("served_is_latest",
+            bool(got) and all(v == (state["policy_version"], state["run_id"], want)
+                              for v in got.values()),
+            f"latest v{state['policy_version']} {want[:12]}; served "
+            + ", ".join(f"{s} v{v[0]} {str(v[2])[:12]}" for s, v in got.items()))  # fmt: skip
+    alive = [p for p in pids if Path(f"/proc/{p}").exists() and _not_zombie(p)]
+    put("no_process_left", not alive, f"alive: {alive}")
+    return inv
+
+
+def _final_epoch(run: Path) -> int:
+    """The epoch of the learner's last start (``epoch.json``), -1 without one."""
+    import json
+
+    from learner.grpo.process import EPOCH_FILE
+
+    path = run / EPOCH_FILE
+    return int(json.loads(path.read_text())["epoch"]) if path.is_file() else -1
+
+
+def _not_zombie(pid: int) -> bool:
+    try:
+        return "State:\tZ" not in Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+
+
+def run(
+    duration_s: float = 1200.0,
+    seed: int = 0,
+    root: str | Path | None = None,
+    overrides: tuple[str, ...] = (),
+    gap_s: tuple[float, float] = (10.0, 40.0),
+    quiet_s: float = QUIET_S,
+) -> dict[str, Any]:
+    """Run the chaos bench; returns the schedule, what was done, the invariants.
+
+    Args:
+        duration_s: Seconds from the learner's start to its SIGINT.
+        seed: Seed of the schedule.
+        root: Folder of the assets, the run and the logs (default ``runs/bench/chaos-<stamp>``).
+        overrides: ``KEY=VALUE`` settings over the bench's.
+        gap_s: Range of seconds between faults.
+        quiet_s: Seconds without faults at the end.
+    """
+    from rl_service.app.fleet.local import LocalFleet
+    from rl_service.app.fleet.programs import (
+        infer_server_argv,
+        learner_argv,
+        router_argv,
+        sim_worker_argv,
+    )
+    from rl_service.net.transport import free_port
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    root = Path(root) if root is not None else Path("runs") / "bench" / f"chaos-{stamp}"
+    roles = prepare(root, overrides, "chaos")
+    a, c, pub, run_dir = roles.assets, roles.cfg_path, roles.pub, roles.run
+    ep_a, ep_b = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    plan = schedule(seed, duration_s, gap_s, quiet_s)
+    fleet = LocalFleet(run_dir, roles.env)
+    argvs: dict[str, list[str]] = {"routerB": router_argv(ep_b, [ep_a], c)}
+    for i, s in enumerate(SERVERS):
+        floor = run_dir / "servers" / f"{s}.floor.json"
+        argvs[s] = infer_server_argv(s, a["policy"], ep_a if i == 0 else ep_b, c, pub,
+                                     floor_file=floor)  # fmt: skip
+    for i, w in enumerate(WORKERS):
+        argvs[w] = sim_worker_argv(w, a["tokenizer"], ep_a if i < 2 else ep_b, c, pub)
+    argvs["learner"] = learner_argv(run_dir, a["policy"], a["pool"], ep_a, c, pub)
+    done: list[dict[str, Any]] = []
+    unexpected: list[str] = []
+    pids: list[int] = []
+    servers: dict[str, dict] = {}
+    try:
+        fleet.spawn_router(router_argv(ep_a, config=c))
+        for name in ("routerB", *SERVERS, *WORKERS, "learner"):
+            fleet.spawn(name, argvs[name])
+        pids += [p.pid for p in fleet.procs.values()]
+        with StatusTap(roles, ep_a) as tap:
+            t0 = time.time()
+            actions: list[tuple[float, str, str]] = []  # (when, what, target): cont / restart
+            k = 0
+            while time.time() - t0 < duration_s:
+                now = time.time() - t0
+                while k < len(plan) and plan[k]["t"] <= now:
+                    f = plan[k]
+                    k += 1
+                    p = fleet.procs[f["target"]]
+                    if p.poll() is not None:
+                        done.append({**f, "done": "skipped (not running)"})
+                        continue
+                    sig = signal.SIGKILL if f["kind"] == "kill" else signal.SIGSTOP
+                    p.send_signal(sig)
+                    done.append({**f, "done": f"{sig.name} at {now:.1f} s"})
+                    what = "restart" if f["kind"] == "kill" else "cont"
+                    actions.append((now + f["hold_s"], what, f["target"]))
+                for when, what, target in sorted(actions):
+                    if when > now:
+                        continue
+                    actions.remove((when, what, target))
+                    if what == "cont":
+                        fleet.procs[target].send_signal(signal.SIGCONT)
+                    else:
+                        fleet.procs[target].wait()
+                        _respawn(fleet, target, argvs[target])
+                        pids.append(fleet.procs[target].pid)
+                for name, p in fleet.procs.items():  # exits nobody asked for: noted, restarted
+                    pending = any(t == name for _, _, t in actions)
+                    if name != "router" and p.poll() is not None and not pending:
+                        unexpected.append(f"{name} exited with {p.returncode} at {now:.1f} s")
+                        _respawn(fleet, name, argvs[name])
+                        pids.append(fleet.procs[name].pid)
+                time.sleep(0.2)
+            for _, what, target in actions:  # the end came first
+                if what == "cont":
+                    fleet.procs[target].send_signal(signal.SIGCONT)
+            learner = fleet.procs["learner"]
+            learner.send_signal(signal.SIGINT)
+            try:
+                learner.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                unexpected.append("the learner still ran 120 s after SIGINT")
+            time.sleep(2 * roles.cfg.transport.announce_every_s + 2.5)  # a fresh status each
+            servers = {s: tap.get(s) for s in SERVERS}
+    finally:
+        fleet.stop()
+    invariants = check_invariants(run_dir, roles.cfg, servers, pids)
+    by_kind = {kind: sum(1 for f in plan if f["kind"] == kind) for kind in KINDS}
+    return {
+        "bench": "chaos",
+        "seed": seed,
+        "duration_s": duration_s,
+        "schedule": plan,
+        "faults_by_kind": by_kind,
+        "faults_done": done,
+        "unexpected_exits": unexpected,
+        "iterations": len(metrics_rows(run_dir)),
+        "invariants": invariants,
+        "all_invariants_hold": all(v["ok"] for v in invariants.values()),
+        "exit_codes": fleet.exit_codes,
+        "root": str(root),
+        "machine": {"cpus": os.cpu_count(), "load_avg_1m_at_end": os.getloadavg()[0]},
+    }
