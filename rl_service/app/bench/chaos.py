@@ -8,7 +8,9 @@ from ``--seed`` (:func:`schedule`: the same seed, the same schedule) brings a fa
 a second later, as supervisord's autorestart would, and the learner resumes from its run
 folder), ``stop`` (SIGSTOP, SIGCONT 1-5 s later) and ``cut`` (host B's router stopped for
 2-5 s: the link between the hosts is down). The last :data:`QUIET_S` seconds are quiet;
-then the learner gets SIGINT and the fleet is stopped.
+then the learner gets SIGINT and the fleet is stopped. The clock (``--minutes`` and the
+schedule's times) starts when the learner has written its first iteration: the fleet's
+start-up is not under faults.
 
 Invariants checked from the run folder, the logs and the servers' status: every iteration
 written exactly once in ``metrics.jsonl`` (1..K, in order); every row's epoch one of the
@@ -158,6 +160,19 @@ def check_invariants(run: Path, cfg, servers: dict[str, dict], pids: list[int]) 
     return inv
 
 
+def _warm(fleet, run: Path, timeout_s: float = 300.0) -> None:
+    """Wait for the learner's first iteration (the fleet's start-up is not under faults)."""
+    deadline = time.time() + timeout_s
+    while not metrics_rows(run):
+        dead = [n for n, p in fleet.procs.items() if p.poll() is not None]
+        if dead or time.time() > deadline:
+            name = dead[0] if dead else "learner"
+            raise RuntimeError(
+                f"the chaos fleet did not start ({name}, {timeout_s:g} s):\n{fleet.tail(name)}"
+            )
+        time.sleep(0.5)
+
+
 def _final_epoch(run: Path) -> int:
     """The epoch of the learner's last start (``epoch.json``), -1 without one."""
     import json
@@ -186,7 +201,7 @@ def run(
     """Run the chaos bench; returns the schedule, what was done, the invariants.
 
     Args:
-        duration_s: Seconds from the learner's start to its SIGINT.
+        duration_s: Seconds from the learner's first iteration to its SIGINT.
         seed: Seed of the schedule.
         root: Folder of the assets, the run and the logs (default ``runs/bench/chaos-<stamp>``).
         overrides: ``KEY=VALUE`` settings over the bench's.
@@ -227,6 +242,7 @@ def run(
             fleet.spawn(name, argvs[name])
         pids += [p.pid for p in fleet.procs.values()]
         with StatusTap(roles, ep_a) as tap:
+            _warm(fleet, run_dir)  # the schedule's clock starts at the first iteration's end
             t0 = time.time()
             actions: list[tuple[float, str, str]] = []  # (when, what, target): cont / restart
             k = 0
