@@ -43,6 +43,7 @@ from rl_service.net.messages import (
     StatusRecord,
     WeightChunk,
     decode,
+    encode,
 )
 from rl_service.net.signing import learner_verifier
 from rl_service.net.transport import (
@@ -212,9 +213,11 @@ def _serve(
                 "(inference.max_queued_requests); retry later or add inference servers"
             )
             service.log("server busy", f"refused a request of {opened.sender}: {text}")
-            rid = service.request_id_of(opened.body)
+            parsed = service.parse(opened.body)  # its id, so the refusal reaches its worker
+            rid = parsed.request.request_id if parsed.request else parsed.worker_id
             with q:
-                reply_message(q, opened, InferenceReply.failure(rid or "unknown", text), auth)
+                reply = InferenceReply.failure(rid or "unknown", text)
+                reply_message(q, opened, encode(reply), auth)
 
     with open_session(cfg.transport, mode="client", connect=connect, listen=[]) as session:
         session.declare_queryable(keys.infer(args.server_id), on_query)
