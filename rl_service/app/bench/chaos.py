@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare
+from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare, wait_first_iteration
 
 __all__ = ["KINDS", "QUIET_S", "check_invariants", "run", "schedule"]
 
@@ -160,19 +160,6 @@ def check_invariants(run: Path, cfg, servers: dict[str, dict], pids: list[int]) 
     return inv
 
 
-def _warm(fleet, run: Path, timeout_s: float = 300.0) -> None:
-    """Wait for the learner's first iteration (the fleet's start-up is not under faults)."""
-    deadline = time.time() + timeout_s
-    while not metrics_rows(run):
-        dead = [n for n, p in fleet.procs.items() if p.poll() is not None]
-        if dead or time.time() > deadline:
-            name = dead[0] if dead else "learner"
-            raise RuntimeError(
-                f"the chaos fleet did not start ({name}, {timeout_s:g} s):\n{fleet.tail(name)}"
-            )
-        time.sleep(0.5)
-
-
 def _final_epoch(run: Path) -> int:
     """The epoch of the learner's last start (``epoch.json``), -1 without one."""
     import json
@@ -242,7 +229,7 @@ def run(
             fleet.spawn(name, argvs[name])
         pids += [p.pid for p in fleet.procs.values()]
         with StatusTap(roles, ep_a) as tap:
-            _warm(fleet, run_dir)  # the schedule's clock starts at the first iteration's end
+            wait_first_iteration(fleet, run_dir)  # the schedule's clock starts here
             t0 = time.time()
             actions: list[tuple[float, str, str]] = []  # (when, what, target): cont / restart
             k = 0

@@ -9,7 +9,7 @@ learner's key pair in its run folder. :class:`StatusTap` keeps every process's l
 status metrics.
 
 Offers:
-    SETTINGS, Roles, StatusTap, prepare, metrics_rows.
+    SETTINGS, Roles, StatusTap, prepare, metrics_rows, wait_first_iteration.
 """
 
 from __future__ import annotations
@@ -18,13 +18,14 @@ import json
 import os
 import secrets
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from rl_service.config import NavrlConfig, dump_config, load_config
 
-__all__ = ["SETTINGS", "Roles", "StatusTap", "metrics_rows", "prepare"]
+__all__ = ["SETTINGS", "Roles", "StatusTap", "metrics_rows", "prepare", "wait_first_iteration"]
 
 SETTINGS = (
     "sim.simulator=probe",
@@ -134,3 +135,16 @@ def metrics_rows(run: Path) -> list[dict]:
     if not path.is_file():
         return []
     return [json.loads(line) for line in path.read_text().split("\n")[:-1] if line.strip()]
+
+
+def wait_first_iteration(fleet, run: Path, timeout_s: float = 300.0) -> None:
+    """Wait for the learner's first iteration (the benches' clocks start there)."""
+    deadline = time.time() + timeout_s
+    while not metrics_rows(run):
+        dead = [n for n, p in fleet.procs.items() if p.poll() is not None]
+        if dead or time.time() > deadline:
+            name = dead[0] if dead else "learner"
+            raise RuntimeError(
+                f"the bench fleet did not start ({name}, {timeout_s:g} s):\n{fleet.tail(name)}"
+            )
+        time.sleep(0.5)

@@ -2,7 +2,7 @@
 
 The fleet of :mod:`rl_service.app.bench.fleetrun` (a router, an inference server, 2
 simulator workers and the learner, tiny preset, probe simulator) runs GRPO for
-``--minutes``. From the learner's first iteration on (the start-up is left out), every
+``--minutes``, counted from the learner's first iteration (the start-up is left out). Every
 ``every_s`` seconds (default :data:`EVERY_S`) the bench samples each
 process's RSS, open file descriptors and threads (``/proc``) and, from its status record,
 the frame cache (``cached_episodes``), the replay guard (``replay_guard_entries``) and the
@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare
+from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare, wait_first_iteration
 from rl_service.app.bench.procstat import ols_slope, proc_sample
 
 __all__ = ["EVERY_S", "WEEK_LIMIT", "run", "slopes"]
@@ -90,7 +90,7 @@ def run(
     """Run the soak for ``duration_s`` seconds of GRPO; returns the report.
 
     Args:
-        duration_s: Seconds from the learner's start to its SIGINT.
+        duration_s: Seconds from the learner's first iteration to its SIGINT.
         root: Folder of the assets, the run and the logs (default ``runs/bench/soak-<stamp>``).
         overrides: ``KEY=VALUE`` settings over the bench's.
         every_s: Seconds between samples.
@@ -123,6 +123,7 @@ def run(
             "learner", learner_argv(roles.run, a["policy"], a["pool"], ep, c, pub)
         )
         with StatusTap(roles, ep) as tap:
+            wait_first_iteration(fleet, roles.run)  # the clock starts after the start-up
             t0 = time.time()
             next_at = t0
             while time.time() - t0 < duration_s:
@@ -135,8 +136,6 @@ def run(
                 next_at += every_s
                 now = time.time() - t0
                 rows = metrics_rows(roles.run)
-                if not rows:  # warming up (start-up's allocations): not sampled
-                    continue
                 samples += 1
                 for name in PROCESSES:
                     s = proc_sample(fleet.procs[name].pid)
