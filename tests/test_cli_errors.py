@@ -221,20 +221,33 @@ def test_wait_for_router_returns_once_something_listens():
     cli_checks.wait_for_router(["udp/127.0.0.1:1"], 0.0)  # not probed: zenoh's to wait on
 
 
-# SIGINT is `slow` for now: in the full default run (after the async-loop, bench and CLI
-# tests) its child does not exit within 40 s of Ctrl-C, on a quiet machine too (4 of 4 runs
-# on 2026-12-24), while it passes alone, in test-all's order of its own file, and after each
-# half of the files before it (0.04 s); the leak is not found yet. SIGTERM stays in CI.
+def _start_with_sigint(disposition):
+    """For the child, before exec: SIGINT as a foreground start leaves it, or ignored.
+
+    A program started with ``cmd &`` from a script or a CI job (a non-interactive shell)
+    inherits SIGINT ignored; so did this suite's children whenever pytest was started that
+    way (``./setup.sh test &``), which is why this test once failed only in such full runs.
+    """
+    return lambda: signal.signal(signal.SIGINT, disposition)
+
+
 @pytest.mark.parametrize(
-    "sig", [pytest.param(signal.SIGINT, marks=pytest.mark.slow), signal.SIGTERM]
+    ("sig", "inherited"),
+    [
+        (signal.SIGINT, signal.SIG_DFL),
+        (signal.SIGINT, signal.SIG_IGN),  # a background start: navrl hears Ctrl-C anyway
+        (signal.SIGTERM, signal.SIG_DFL),
+    ],
+    ids=["sigint", "sigint-started-ignored", "sigterm"],
 )
-def test_waiting_for_a_router_stops_on_ctrl_c_and_sigterm(sig):
+def test_waiting_for_a_router_stops_on_ctrl_c_and_sigterm(sig, inherited):
     ep = f"tcp/127.0.0.1:{free_port()}"
     env = {k: v for k, v in os.environ.items() if k != "SUPERVISOR_ENABLED"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "rl_service.app.cli", "status", "--connect", ep,
          "--router-wait", "60"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        preexec_fn=_start_with_sigint(inherited),
     )  # fmt: skip
     try:
         assert proc.stderr.readline().startswith(
@@ -259,6 +272,23 @@ def test_waiting_for_a_router_stops_on_ctrl_c_and_sigterm(sig):
         assert rc == 130 and rest.strip().splitlines()[-1] == "navrl status: interrupted", rest
     else:
         assert rc == -signal.SIGTERM
+
+
+def test_main_hears_ctrl_c_when_sigint_arrived_ignored_and_keeps_a_callers_handler():
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        cli.hear_ctrl_c()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+        def mine(*_):
+            pass
+
+        signal.signal(signal.SIGINT, mine)
+        cli.hear_ctrl_c()
+        assert signal.getsignal(signal.SIGINT) is mine
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_a_zenoh_error_is_one_line_without_the_rust_location(capsys, monkeypatch, tmp_path):

@@ -6,22 +6,40 @@ starts (argument types, input files, the router) is :mod:`.checks`; the handlers
 :mod:`.offline`, :mod:`.fleet` and :mod:`.bench`.
 
 Exit codes: 2 for a bad config, argument, input file or failed worker (``navrl: error:
-...``), 1 for no router or a zenoh error, 130 on Ctrl-C.
+...``), 1 for no router or a zenoh error, 130 on Ctrl-C (SIGINT), also when the command was
+started with SIGINT ignored (see :func:`hear_ctrl_c`).
 
 Offers:
-    main, build_parser (re-exported from :mod:`.parser` for the entry point's callers).
+    main, hear_ctrl_c, build_parser (re-exported from :mod:`.parser` for the entry point's callers).
 """
 
 from __future__ import annotations
 
 import re
+import signal
 import sys
+import threading
 
 from rl_service.app.cli.checks import NEEDS_ROUTER, check_args, router_wait_s, wait_for_router
 from rl_service.app.cli.parser import build_parser
 from rl_service.config import ConfigError, load_config
 
-__all__ = ["build_parser", "main"]
+__all__ = ["build_parser", "hear_ctrl_c", "main"]
+
+
+def hear_ctrl_c() -> None:
+    """Make SIGINT raise KeyboardInterrupt again where it arrived ignored.
+
+    A program started in the background of a non-interactive shell (``cmd &`` in a script or
+    a CI job) inherits SIGINT ignored, across exec, and CPython then installs no
+    KeyboardInterrupt handler: ``navrl status`` would sit out its router wait and a fleet's
+    ``navrl bench learn`` could not stop its children with SIGINT. Every navrl command stops
+    on SIGINT whoever started it (the role processes install their own handlers the same
+    way). A handler someone else installed (a caller of :func:`main` in-process) is kept.
+    """
+    if threading.current_thread() is threading.main_thread():
+        if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     from rl_service.app.fleet.supervisord import FleetError
     from rl_service.runtime.parallel import WorkerFailed
 
+    hear_ctrl_c()
     args = build_parser().parse_args(argv)
     try:
         check_args(args)
