@@ -52,6 +52,7 @@ pytestmark = pytest.mark.skipif(bool(WHY), reason=f"no network namespaces here: 
 WORKERS_A = ("hosta-worker0",)
 WORKERS_B = ("hostb-worker0", "hostb-worker1")
 NETEM_MS = 5.0  # ms: a delay on B's end of the link, where tc netem is there to add it
+ITERATIONS = 100_000  # the learner's budget: never reached, the test stops the learner
 PORT = 7447  # each namespace has its own ports: the recipe's port, free in every run
 # the test's own timings: a member lost after 2 s of silence (default 10), a cut-off worker's
 # inference request given up after 4 s (default 60); everything else is the recipe's
@@ -109,6 +110,18 @@ def _navrl(ns: str, env: dict, *args: str, timeout: float = 60) -> subprocess.Co
         text=True,
         timeout=timeout,
     )
+
+
+def _status_until(ns: str, env: dict, cfg: Path, names, tries: int = 8) -> str:
+    """``navrl status --seconds 3`` in ``ns`` again until it listed every name (or ``tries``)."""
+    seen = ""
+    for _ in range(tries):
+        status = _navrl(ns, env, "status", "--config", str(cfg), "--seconds", "3")
+        assert status.returncode == 0, status.stderr
+        seen += status.stdout
+        if all(n in seen for n in names):
+            break
+    return seen
 
 
 def _tails(*runs: Path) -> str:
@@ -189,9 +202,11 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         cfg_a = _host_config("a", run_a, {"router": router_a, **inputs}, {"connect": [router_a]})
         _assets(run_a, load_config(cfg_a))
         # step 2: start host A (its `navrl up` makes the fleet key and the run id) ---------
+        # iterations without an end in sight: the test stops the learner itself (a budget of
+        # 60 can run out before B's rejoin where iterations are fast: 6-step episodes)
         up_a = subprocess.Popen(
             in_ns(hosts.a, [PY, "-m", "rl_service.app.cli", "up", str(cfg_a),
-                            "--iterations", "60"]),
+                            "--iterations", str(ITERATIONS)]),
             env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         deadline = time.monotonic() + 60
@@ -245,16 +260,12 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
 
         # step 4: host B joined: `navrl status` on A lists B's workers, and an iteration
         # runs wholly on them ----------------------------------------------------------------
-        seen = ""  # a worker publishes status between jobs: listen until both have
-        for _ in range(5):
-            status = _navrl(hosts.a, env, "status", "--config", str(cfg_a), "--seconds", "3")
-            assert status.returncode == 0, status.stderr
-            seen += status.stdout
-            if all(w in seen for w in WORKERS_B):
-                break
+        # each program publishes status every few seconds (a worker between jobs, later
+        # under load): listen until every awaited name was listed, not for one fixed window
+        seen = _status_until(hosts.a, env, cfg_a, WORKERS_B)
         assert all(w in seen for w in WORKERS_B), seen
-        status = _navrl(hosts.b, env, "status", "--config", str(cfg_b), "--seconds", "3")
-        assert "hosta-infer0" in status.stdout, status  # the same fleet, through B's router
+        seen = _status_until(hosts.b, env, cfg_b, ("hosta-infer0",))
+        assert "hosta-infer0" in seen, seen  # the same fleet, through B's router
         try:
             full = None  # the first wire iteration (0-based; metrics row full + 1) wholly on B
             for it in range(1, 15):
@@ -275,23 +286,32 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
             60,
             start=len(watch.records),
         )
-        cut_it = job_b["iteration"]
         # B's workers have the job: B's own watcher, a client of B's router as they are, got
         # it from that router (no fixed wait; a group then takes them ~1 s)
         watch_b.wait(
-            lambda r: r["kind"] == "job" and r["iteration"] == cut_it
-            and r["job_id"] == job_b["job_id"] and r["worker"] == job_b["worker"],
+            lambda r: r["kind"] == "job" and r["job_id"] == job_b["job_id"]
+            and r["worker"] == job_b["worker"],
             60,
         )  # fmt: skip
+        cut_at = len(watch.records)
         t_cut = time.time()
         hosts.cut()
         mark("cut")
+
+        def to_b(job_id: str) -> bool:
+            return bool(watch.select(lambda r: r["kind"] == "job" and r["job_id"] == job_id
+                                     and r["worker"] in WORKERS_B))  # fmt: skip
+
+        # the re-dispatch is a job sent to B, sent again to A: on the wire, not by iteration
+        # (B may finish a short job before the link goes; then the next one is re-sent)
         redispatched = watch.wait(
-            lambda r: r["kind"] == "job" and r["worker"] in WORKERS_A and r["iteration"] == cut_it,
+            lambda r: r["kind"] == "job" and r["worker"] in WORKERS_A and to_b(r["job_id"]),
             60,
+            start=cut_at,
         )
+        cut_it = redispatched["iteration"]
         mark("redispatched")
-        # --- restore once the cut iteration's groups are all back (from A) -------------
+        # --- restore once the cut iteration's groups are all back ------------------------
         try:
             cut_done = watch.wait(
                 lambda r: r["kind"] == "result" and r["iteration"] == cut_it
@@ -301,9 +321,16 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
             )  # fmt: skip
         except TimeoutError as exc:
             raise AssertionError(f"{exc}\n{_tails(run_a, run_b)}") from None
+        resent = {
+            (r["job_id"], g)
+            for r in watch.select(lambda r: r["kind"] == "job" and r["iteration"] == cut_it
+                                  and r["worker"] in WORKERS_A and to_b(r["job_id"]))
+            for g in r["group_indices"]
+        }  # fmt: skip
         cut_results = watch.select(lambda r: r["kind"] == "result" and r["iteration"] == cut_it
                                    and r["t"] <= cut_done["t"])  # fmt: skip
-        assert {r["worker"] for r in cut_results} == set(WORKERS_A), cut_results  # ran on A
+        ran = {(r["job_id"], r["group_index"]): r["worker"] for r in cut_results}
+        assert resent and all(ran.get(m) in WORKERS_A for m in resent), cut_results  # ran on A
         t_restore = time.time()
         hosts.restore()
         mark("restored")
@@ -311,7 +338,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
                           and r["t"] > t_restore, 60)  # fmt: skip
         mark("b_announced_again")
         rejob = watch.wait(lambda r: r["kind"] == "result" and r["worker"] in WORKERS_B
-                           and r["iteration"] > cut_it, 60)  # fmt: skip
+                           and r["iteration"] > cut_it and r["t"] > t_restore, 60)  # fmt: skip
         learner_at(rejob["iteration"] + 1)
         mark("iteration_on_b_again")
 
