@@ -50,15 +50,68 @@ def _int_list(text: str) -> tuple[int, ...]:
     return out
 
 
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None, help="YAML config (default: built-in)")
+def _add_set_arg(p: argparse.ArgumentParser, example: str = "rvq.beam_width=32") -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.overrides``; ``example`` is its help's."""
     p.add_argument(
         "--set",
         dest="overrides",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override one setting, e.g. --set rvq.beam_width=32 (repeatable)",
+        help=f"override one setting, e.g. --set {example} (repeatable)",
+    )
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    """``--config FILE`` and ``--set KEY=VALUE``: what every config-reading command takes."""
+    p.add_argument("--config", type=Path, default=None, help="YAML config (default: built-in)")
+    _add_set_arg(p)
+
+
+def _add_endpoint_args(
+    p: argparse.ArgumentParser, client: bool = True, listen: bool = False
+) -> None:
+    """A fleet program's endpoints, then ``--config`` and ``--set``.
+
+    Args:
+        p: The subcommand's parser.
+        client: Also ``--router-wait`` (a client of a router waits for it; the router not).
+        listen: Also ``--listen`` (the router's own endpoints).
+    """
+    if listen:
+        p.add_argument(
+            "--listen",
+            action="append",
+            default=[],
+            type=endpoint_arg,
+            metavar="ENDPOINT",
+            help="endpoint to listen on (repeatable; default transport.listen, else "
+            "tcp/127.0.0.1:7447)",
+        )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        type=endpoint_arg,
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    if client:
+        p.add_argument(
+            "--router-wait",
+            type=non_negative,
+            default=None,
+            metavar="S",
+            help=f"seconds to wait for the router before giving up (default "
+            f"{ROUTER_WAIT_S:g}; {SUPERVISED_ROUTER_WAIT_S:g} under supervisord)",
+        )
+    _add_config_args(p)
+
+
+def _add_iterations_arg(p: argparse.ArgumentParser) -> None:
+    """``--iterations N`` of the GRPO loop (``learner`` and ``up``)."""
+    p.add_argument(
+        "--iterations", type=int, default=None, help="GRPO iterations (default learner.iterations)"
     )
 
 
@@ -102,14 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "file", nargs="?", type=Path, default=None, help="YAML config (default: built-in settings)"
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one setting, e.g. --set learner.grpo.lr=2e-6 (repeatable)",
-    )
+    _add_set_arg(p, "learner.grpo.lr=2e-6")
     p.set_defaults(func=offline._cmd_config)
 
     p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
@@ -272,37 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.set_defaults(func=offline._cmd_eval)
 
-    def endpoints(p: argparse.ArgumentParser, client: bool = True) -> None:
-        p.add_argument(
-            "--connect",
-            action="append",
-            default=[],
-            type=endpoint_arg,
-            metavar="ENDPOINT",
-            help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-        )
-        if client:
-            p.add_argument(
-                "--router-wait",
-                type=non_negative,
-                default=None,
-                metavar="S",
-                help=f"seconds to wait for the router before giving up (default "
-                f"{ROUTER_WAIT_S:g}; {SUPERVISED_ROUTER_WAIT_S:g} under supervisord)",
-            )
-        _add_config_args(p)
-
     p = sub.add_parser("router", help="a zenoh router (PyPI's zenoh has no zenohd)")
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        type=endpoint_arg,
-        metavar="ENDPOINT",
-        help="endpoint to listen on (repeatable; default transport.listen, else "
-        "tcp/127.0.0.1:7447)",
-    )
-    endpoints(p, client=False)
+    _add_endpoint_args(p, client=False, listen=True)
     p.set_defaults(func=fleet._cmd_router)
 
     p = sub.add_parser("sim-worker", help="a simulator worker process")
@@ -310,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--tokenizer", type=Path, required=True, help="RVQ tokenizer of the served policy"
     )
-    endpoints(p)
+    _add_endpoint_args(p)
     p.set_defaults(func=fleet._cmd_sim_worker)
 
     p = sub.add_parser("infer-server", help="an inference server process")
@@ -318,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint", type=Path, required=True, help="policy served until the learner publishes"
     )
-    endpoints(p)
+    _add_endpoint_args(p)
     p.set_defaults(func=fleet._cmd_infer_server)
 
     p = sub.add_parser("learner", help="the GRPO learner process")
@@ -331,16 +348,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--checkpoint", type=Path, required=True, help="SFT checkpoint (reference)")
     p.add_argument("--pool", type=Path, required=True, help="episode pool (navrl pool)")
-    p.add_argument(
-        "--iterations", type=int, default=None, help="GRPO iterations (default learner.iterations)"
-    )
+    _add_iterations_arg(p)
     p.add_argument(
         "--nproc",
         type=positive_int,
         default=None,
         help="data-parallel learner ranks on this host (default learner.distributed.nproc)",
     )
-    endpoints(p)
+    _add_endpoint_args(p)
     p.set_defaults(func=fleet._cmd_learner)
 
     p = sub.add_parser("pool", help="build the difficulty-binned episode pool")
@@ -426,17 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="CONFIG",
         help="fleet config, e.g. deploy/configs/fleet_tiny.yaml",
     )
-    p.add_argument(
-        "--iterations", type=int, default=None, help="GRPO iterations (default learner.iterations)"
-    )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one setting, e.g. --set learner.iterations=3 (repeatable)",
-    )
+    _add_iterations_arg(p)
+    _add_set_arg(p, "learner.iterations=3")
     p.add_argument(
         "--launcher",
         choices=("supervisord", "ray"),
@@ -457,7 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--seconds", type=non_negative, default=3.0, help="listen this long (no --follow)"
     )
-    endpoints(p)
+    _add_endpoint_args(p)
     p.set_defaults(func=fleet._cmd_status)
 
     p = sub.add_parser("plot", help="reward / success / KL / grad_snr curves of a run as PNG")
