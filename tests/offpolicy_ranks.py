@@ -1,4 +1,4 @@
-"""The rank program of tests/test_offpolicy.py, and the tiny trainer inputs it shares with it.
+"""The rank program of tests/test_offpolicy.py, and the stale rollouts and config it shares.
 
 ``python -m tests.offpolicy_ranks DIR --nproc N``: one decoupled GRPO update on stale
 rollouts over N ranks (gloo); rank 0 writes its statistics (``stats<N>.json``) and the
@@ -18,51 +18,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tests.rollouts import rollouts, tiny_policy
+
+__all__ = ["config", "main", "rank_run", "rollouts", "stale", "tiny_policy"]
+
 
 def config():
     """The default config, 3 decisions kept per episode (the rollouts' length)."""
     from rl_service.config import load_config
 
     return load_config(None, ["learner.grpo.decisions_per_episode=3"])
-
-
-def tiny_policy(cfg):
-    """The tiny policy of :func:`tests.fleet.tiny_policy` (seed 0), in eval mode."""
-    from tests.fleet import tiny_policy as _tiny
-
-    policy = _tiny(cfg)
-    policy.model.eval()
-    return policy
-
-
-def rollouts(policy, seeds=(0, 1), g: int = 2, t: int = 3):
-    """Episodes sampled from ``policy`` (temperature 1) with the trainer's context assembly."""
-    from rl_service.net.messages import RolloutResult
-    from rl_service.policy import EpisodeInput
-
-    gen = torch.Generator().manual_seed(0)
-    out = []
-    for seed in seeds:
-        for k in range(g):
-            frames = torch.randint(0, 256, (t, 96, 96, 3), dtype=torch.uint8, generator=gen)
-            with torch.no_grad():
-                feats = policy.encode_frames(frames)
-            inputs = [
-                EpisodeInput("go", {s: feats[s] for s in policy.needed_steps(i)}, i)
-                for i in range(t)
-            ]
-            tokens, lp = policy.sample(policy.context(inputs), 5, False, gen, 1.0)
-            out.append(
-                RolloutResult(
-                    job_id=f"j{seed}", iteration=0, seed=seed, group_index=k, worker_id="w",
-                    task="vln", scene_hash="h", instruction="go",
-                    tokens=tokens.numpy().astype(np.int32), logprobs=lp.numpy(),
-                    policy_versions=np.zeros(t, np.int64), events=np.zeros(t, np.uint8),
-                    frames=frames.numpy(), metrics={}, reward=float(k + seed), reward_terms={},
-                    success=False,
-                )
-            )  # fmt: skip
-    return out
 
 
 def stale(results, shift: float = math.log(3.0)):

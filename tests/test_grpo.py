@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from learner.grpo.loss import group_advantages, grpo_loss, stratified_decisions
+from tests.rollouts import rollouts, tiny_policy
 
 
 def test_group_advantages_hand_computed():
@@ -146,36 +147,6 @@ def test_behaviour_entropy_is_the_mean_negative_logprob_per_group():
     assert out["entropy/L2"] == pytest.approx((4.0 + 0.2) / 2)
 
 
-def _rollouts(policy, temperature: float, seeds=(0, 1), g: int = 2, t: int = 3):
-    """Episodes sampled from ``policy`` at ``temperature`` with the trainer's context assembly."""
-    from rl_service.net.messages import RolloutResult
-    from rl_service.policy import EpisodeInput
-
-    gen = torch.Generator().manual_seed(0)
-    out = []
-    for seed in seeds:
-        for k in range(g):
-            frames = torch.randint(0, 256, (t, 96, 96, 3), dtype=torch.uint8, generator=gen)
-            with torch.no_grad():
-                feats = policy.encode_frames(frames)
-            inputs = [
-                EpisodeInput("go", {s: feats[s] for s in policy.needed_steps(i)}, i)
-                for i in range(t)
-            ]
-            tokens, lp = policy.sample(policy.context(inputs), 5, False, gen, temperature)
-            out.append(
-                RolloutResult(
-                    job_id=f"j{seed}", iteration=0, seed=seed, group_index=k, worker_id="w",
-                    task="vln", scene_hash="h", instruction="go",
-                    tokens=tokens.numpy().astype(np.int32), logprobs=lp.numpy(),
-                    policy_versions=np.zeros(t, np.int64), events=np.zeros(t, np.uint8),
-                    frames=frames.numpy(), metrics={}, reward=float(k + seed), reward_terms={},
-                    success=False,
-                )
-            )  # fmt: skip
-    return out
-
-
 def test_trainer_scores_rollouts_at_the_servers_temperature():
     from learner.grpo.trainer import GRPOTrainer
     from rl_service.config import load_config
@@ -194,22 +165,13 @@ def test_trainer_scores_rollouts_at_the_servers_temperature():
         return TorchPolicy(model, vocab, cfg.history)
 
     policy = tiny()
-    results = _rollouts(policy, 0.5)
+    results = rollouts(policy, 0.5)
     stats = GRPOTrainer(tiny(), tiny(), cfg.learner.grpo, temperature=0.5).update(results)
     assert stats["ratio_mean"] == pytest.approx(1.0, abs=1e-4) and stats["kl"] < 1e-6
     wrong = GRPOTrainer(tiny(), tiny(), cfg.learner.grpo, temperature=1.0).update(results)
     assert abs(wrong["ratio_mean"] - 1.0) > 1e-2  # scored at another temperature: not 1
     with pytest.raises(ValueError, match="inference.temperature"):
         GRPOTrainer(tiny(), tiny(), cfg.learner.grpo, temperature=0.0)
-
-
-def _tiny_policy(cfg):
-    from rl_service.policy import NavVLM, TorchPolicy
-    from rl_service.tokens.vocab import Vocabulary
-
-    torch.manual_seed(0)
-    model = NavVLM.from_preset("tiny", Vocabulary.from_config(cfg.tokens).size).eval()
-    return TorchPolicy(model, Vocabulary.from_config(cfg.tokens), cfg.history)
 
 
 def test_gradient_noise_hand_computed():
@@ -241,18 +203,18 @@ def test_trainer_measures_each_groups_gradient():
     from rl_service.config import load_config
 
     cfg = load_config(None, ["learner.grpo.decisions_per_episode=3"])
-    same = _rollouts(_tiny_policy(cfg), 1.0, seeds=(0,))
+    same = rollouts(tiny_policy(cfg), 1.0, seeds=(0,))
     twins = same + [dataclasses.replace(r, seed=1, job_id="j1") for r in same]  # group again
-    st = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo).update(twins)
+    st = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), cfg.learner.grpo).update(twins)
     assert st["grad_noise"] == pytest.approx(0.0, abs=1e-6 * st["grad_signal"])  # no spread (fp32)
     assert st["grad_signal"] > 0 and st.get("grad_snr", float("inf")) > 1e6
     # each group's gradient alone: the signal of the pair is their dot product
-    one = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo)
-    other = _rollouts(_tiny_policy(cfg), 1.0, seeds=(0, 1))
+    one = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), cfg.learner.grpo)
+    other = rollouts(tiny_policy(cfg), 1.0, seeds=(0, 1))
     st = one.update(other)
     grads = []
     for seed in (0, 1):
-        t = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo)
+        t = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), cfg.learner.grpo)
         t.opt.step = lambda: None  # keep the gradient, skip the step
         t.cfg = dataclasses.replace(cfg.learner.grpo, max_grad_norm=1e12)
         t.update([r for r in other if r.seed == seed])
@@ -268,7 +230,7 @@ def test_trainer_measures_each_groups_gradient():
     g = [2 * grads[k].double() * n_tok[k] / sum(n_tok) for k in (0, 1)]
     assert st["grad_signal"] == pytest.approx(float(g[0] @ g[1]), rel=1e-4)
     assert st["grad_noise"] == pytest.approx(float((g[0] - g[1]).square().sum()) / 2, rel=1e-4)
-    alone = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo).update(same)
+    alone = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), cfg.learner.grpo).update(same)
     assert "grad_signal" not in alone  # one group: no spread to measure
 
 
@@ -362,7 +324,7 @@ def test_advantage_norm_and_placebo_permute_within_groups():
         [SimpleNamespace(reward=r) for r in (1.0, 0.0, 0.0, 1.0)],
         [SimpleNamespace(reward=r) for r in (0.2, 0.4, 0.9, 0.5)],
     ]
-    t = GRPOTrainer(_tiny_policy(cfg), _tiny_policy(cfg), cfg.learner.grpo)
+    t = GRPOTrainer(tiny_policy(cfg), tiny_policy(cfg), cfg.learner.grpo)
     a = t.advantages(groups)
     assert a[0] == pytest.approx([1, -1, -1, 1], abs=1e-5)
     t.cfg = dataclasses.replace(cfg.learner.grpo, advantage_norm="none")
@@ -393,7 +355,7 @@ def test_mean_statistics_are_normalised_by_the_kept_decisions_shares(monkeypatch
         torch.manual_seed(0)
         return TorchPolicy(NavVLM.from_preset("tiny", vocab.size).eval(), vocab, cfg.history)
 
-    results = _rollouts(tiny(), 1.0, seeds=(0, 1, 2), t=10)  # 10 steps, 4 kept: weights > 1
+    results = rollouts(tiny(), 1.0, seeds=(0, 1, 2), t=10)  # 10 steps, 4 kept: weights > 1
     import learner.grpo.trainer as trainer_mod
 
     credit_of = trainer_mod.token_credit
