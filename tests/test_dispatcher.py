@@ -246,3 +246,33 @@ def test_a_job_without_any_worker_waits_without_using_its_attempts():
         assert d.check_timeouts() == []
     assert not d.dropped and d.infra_waits == 3
     assert [a.worker for a in d.worker_joined("w0")] == ["w0"]
+
+
+def _remembered(d: Dispatcher) -> dict[str, int]:
+    """Sizes of the dispatcher's non-empty tables (what it keeps between calls)."""
+    return {k: len(v) for k, v in vars(d).items() if isinstance(v, (dict, set, list)) and v}
+
+
+def test_a_long_lived_dispatcher_remembers_only_the_jobs_in_flight():
+    # the asynchronous loop keeps one dispatcher for a whole start: 3000 jobs of 2 members,
+    # two in flight at a time, one seed failure among them; duplicates of a member arrive
+    # while its job is in flight and after it finished: both refused
+    d = Dispatcher(max_attempts=3)
+    d.worker_joined("w0")
+    jobs = [_job(s, f"sc{s % 7}", g=2, it=s) for s in range(3000)]
+    d.submit(jobs[:2])
+    most = 0
+    for i, job in enumerate(jobs):
+        if i == 10:  # a reported seed failure, then the job runs again and finishes
+            d.on_failure(JobFailure(job.job_id, job.iteration, job.seed, "w0", "boom", "seed"))
+        assert d.on_result(_result(job, 0)) is True
+        assert d.on_result(_result(job, 0)) is False  # in flight: member 0 is done
+        assert d.on_result(_result(job, 1)) is True
+        assert d.on_result(_result(job, 1)) is False  # the job finished
+        if i + 2 < len(jobs):
+            d.submit([jobs[i + 2]])
+        most = max(most, max(_remembered(d).values()))
+    assert d.duplicates == 2 * len(jobs) and d.outstanding == 0 and d.failures == 1
+    assert most <= 2  # two jobs in flight (and one worker), at every point
+    assert _remembered(d) == {"workers": 1}  # nothing left of the 3000 jobs
+    assert d.on_result(_result(jobs[0], 0)) is False  # the first job's late duplicate

@@ -5,7 +5,10 @@ highest ``sha256(worker | scene)``: all G rollouts of a seed go to the worker ho
 scene, and losing a worker moves only the scenes it held. The dispatcher tracks every
 outstanding group member; a job whose worker vanishes, or that times out, is re-dispatched
 (only its missing group members); a duplicate result (same job id, which names the
-iteration, and group index; seed numbers repeat across task families) is ignored.
+iteration, and group index; seed numbers repeat across task families) is ignored. A result
+is taken only while its job is outstanding and that member still missing, so what a
+dispatcher remembers is bounded by the jobs in flight, however many it has seen (the
+asynchronous loop keeps one for a whole start); job ids are never reused.
 
 Failures are told apart by whose fault they are (``JobFailure.cause``). A failure of the
 seed itself (an unknown scene, a simulator error) or of the worker (another tokenizer, a
@@ -110,7 +113,6 @@ class Dispatcher:
         self._jobs: dict[str, RolloutJob] = {}  # job id -> job (with its missing members)
         self._owner: dict[str, str] = {}
         self._sent_at: dict[str, float] = {}
-        self._done: set[tuple[str, int]] = set()
         self._failed: dict[str, list[str]] = {}  # job id -> why each failed attempt failed
         self._reported: set[str] = set()  # jobs with at least one worker-reported failure
         self._avoid: dict[str, set[str]] = {}  # job id -> workers it failed on
@@ -162,16 +164,17 @@ class Dispatcher:
         return out
 
     def on_result(self, result: RolloutResult) -> bool:
-        """Record a result; False for a duplicate (ignored) or a result of no known job."""
-        key = (result.job_id, result.group_index)  # seeds repeat across task families
-        if key in self._done:
-            self.duplicates += 1
-            return False
+        """Record a result; False for a duplicate (ignored) or a result of no known job.
+
+        A job keeps only its missing members (by job id and group index: seeds repeat
+        across task families) and is forgotten once none is missing or it is dropped, so a
+        second result of a member, in flight or after its job, is refused without a record
+        of every member ever returned.
+        """
         job = self._jobs.get(result.job_id)
         if job is None or result.group_index not in job.group_indices:
             self.duplicates += 1
             return False
-        self._done.add(key)
         missing = tuple(g for g in job.group_indices if g != result.group_index)
         if missing:
             self._jobs[job.job_id] = replace(job, group_indices=missing)
@@ -293,6 +296,7 @@ class Dispatcher:
         tables = (self._jobs, self._owner, self._sent_at, self._failed, self._avoid)
         for table in (*tables, self._retry_at, self._infra):
             table.pop(job_id, None)
+        self._reported.discard(job_id)  # read when it is dropped, which came first
 
     def _send(self, job: RolloutJob, again: bool = False) -> Assignment:
         if again:
