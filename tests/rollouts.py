@@ -3,8 +3,7 @@
 :func:`tiny_policy` is the tiny policy of :func:`tests.fleet.tiny_policy` in eval mode (no
 dropout: two builds score alike); :func:`rollouts` samples episodes from a policy with the
 trainer's own context assembly, so a trainer scoring them at the same temperature sees a
-ratio of 1. Used by tests/test_grpo.py, tests/test_offpolicy.py, tests/offpolicy_ranks.py
-and tests/ddp_ranks.py's off-policy rank run.
+ratio of 1. Used by tests/test_grpo.py, tests/test_offpolicy.py and tests/offpolicy_ranks.py.
 
 Offers:
     tiny_policy, rollouts.
@@ -27,17 +26,21 @@ def tiny_policy(cfg):
     return policy
 
 
-def rollouts(policy, temperature: float = 1.0, seeds=(0, 1), g: int = 2, t: int = 3):
+def rollouts(
+    policy, temperature: float = 1.0, seeds=(0, 1), g: int = 2, t: int = 3, first: int = 0
+):
     """Groups of ``g`` episodes of ``t`` decisions per seed, sampled from ``policy``.
 
-    Random frames (one generator, seed 0), the instruction "go", every decision sampled at
-    ``temperature`` from the policy's own context of that step; policy version 0 on every
-    decision, reward ``k + seed`` for member ``k``.
+    Random frames (one generator, seed ``first``), the instruction "go", every decision
+    sampled at ``temperature`` from the policy's own context of that step; the policy's
+    ``policy_version`` on every decision (0 where it has none), reward ``k + seed`` for
+    member ``k``.
     """
     from rl_service.net.messages import RolloutResult
     from rl_service.policy import EpisodeInput
 
-    gen = torch.Generator().manual_seed(0)
+    gen = torch.Generator().manual_seed(first)
+    version = int(getattr(policy, "policy_version", 0) or 0)
     out = []
     for seed in seeds:
         for k in range(g):
@@ -54,7 +57,7 @@ def rollouts(policy, temperature: float = 1.0, seeds=(0, 1), g: int = 2, t: int 
                     job_id=f"j{seed}", iteration=0, seed=seed, group_index=k, worker_id="w",
                     task="vln", scene_hash="h", instruction="go",
                     tokens=tokens.numpy().astype(np.int32), logprobs=lp.numpy(),
-                    policy_versions=np.zeros(t, np.int64), events=np.zeros(t, np.uint8),
+                    policy_versions=np.full(t, version, np.int64), events=np.zeros(t, np.uint8),
                     frames=frames.numpy(), metrics={}, reward=float(k + seed), reward_terms={},
                     success=False,
                 )

@@ -264,3 +264,24 @@ def test_two_ranks_compute_their_own_proximal_policy(tmp_path: Path):
     assert one["behaviour_capped_fraction"] > 0
     g1, g2 = (torch.from_numpy(np.load(tmp_path / f"grad{n}.npy")) for n in (1, 2))
     torch.testing.assert_close(g2, g1, rtol=1e-4, atol=1e-7)
+
+
+def test_two_ranks_at_staleness_one_stay_bit_identical_and_train(tmp_path: Path):
+    # issue 26: data-parallel ranks at eta = 1 (decoupled): 4 updates, each on rollouts the
+    # weights one version older sampled; the ranks apply one all-reduced step, so their
+    # weights are bit-identical after every update (exact by construction, not a tolerance)
+    steps = 4
+    cmd = [sys.executable, "-m", "tests.offpolicy_ranks", str(tmp_path), "--nproc", "2",
+           "--train", str(steps)]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    d0, d1 = (json.loads((tmp_path / f"digests_rank{r}.json").read_text()) for r in (0, 1))
+    assert len(d0) == steps + 1 and d0 == d1  # the start and every update, on both ranks
+    assert len(set(d0)) == steps + 1  # every update moved the weights
+    stats = json.loads((tmp_path / "train_stats.json").read_text())
+    assert not any(s.get("update_skipped") for s in stats)
+    assert all(np.isfinite(s["loss"]) for s in stats)
+    # the first batch is on-policy (behaviour = proximal: weight 1); from the second on the
+    # behaviour policy is one update old, and the decoupled weight pi_prox / pi_behav moves
+    assert stats[0]["behaviour_weight_mean"] == pytest.approx(1.0, abs=1e-5)
+    assert all(abs(s["behaviour_weight_max"] - 1.0) > 1e-4 for s in stats[1:])
