@@ -99,34 +99,20 @@ def synthetic_dataset(cfg, episodes: int = 4, steps: int = 4):
 
 
 def sampled_rollouts(policy, seeds, g: int = 2, t: int = 6, first: int = 0) -> list:
-    """Episodes sampled from ``policy`` (the trainer's context assembly), rewards spread."""
-    from rl_service.net.messages import RolloutResult
-    from rl_service.policy import EpisodeInput
+    """Episodes of :func:`tests.rollouts.rollouts`, rewards spread and one stuck decision each.
 
-    gen = torch.Generator().manual_seed(first)
+    Member ``k`` is stuck at decision ``k + 1`` (the stratified subset draws around it),
+    its reward is ``(k + 1) x (seed % 3 + 1)`` and it succeeds when ``k`` > 0.
+    """
+    from tests.rollouts import rollouts
+
     out = []
-    for seed in seeds:
-        for k in range(g):
-            frames = torch.randint(0, 256, (t, 96, 96, 3), dtype=torch.uint8, generator=gen)
-            with torch.no_grad():
-                feats = policy.encode_frames(frames)
-            inputs = [
-                EpisodeInput("go", {s: feats[s] for s in policy.needed_steps(i)}, i)
-                for i in range(t)
-            ]
-            tokens, lp = policy.sample(policy.context(inputs), 5, False, gen, 1.0)
-            events = np.zeros(t, np.uint8)
-            events[k + 1] = 2  # a stuck decision: the stratified subset draws around it
-            out.append(
-                RolloutResult(
-                    job_id=f"j{seed}", iteration=0, seed=seed, group_index=k, worker_id="w",
-                    task="vln", scene_hash="h", instruction="go",
-                    tokens=tokens.numpy().astype(np.int32), logprobs=lp.numpy(),
-                    policy_versions=np.zeros(t, np.int64), events=events,
-                    frames=frames.numpy(), metrics={}, reward=float((k + 1) * (seed % 3 + 1)),
-                    reward_terms={}, success=bool(k),
-                )
-            )  # fmt: skip
+    for r in rollouts(policy, 1.0, seeds, g, t, first):
+        k = r.group_index
+        events = np.zeros(t, np.uint8)
+        events[k + 1] = 2
+        reward = float((k + 1) * (r.seed % 3 + 1))
+        out.append(dataclasses.replace(r, events=events, reward=reward, success=bool(k)))
     return out
 
 
