@@ -59,8 +59,10 @@ from typing import Any
 
 import numpy as np
 
+from rl_service.app.bench.cpu import CpuMeter
 from rl_service.app.bench.learn_summary import FINAL_WINDOW, PLACEBO_BAND, TARGET_SR, summary
-from rl_service.app.bench.staleness import staleness_table
+from rl_service.app.bench.learn_summary import read_rows as _read_rows
+from rl_service.app.bench.staleness import arm_names, arm_settings, seeds_table, staleness_table
 from rl_service.config import NavrlConfig, dump_config, load_config
 from rl_service.net.signing import KEY_FILE, load_learner_key
 
@@ -172,14 +174,6 @@ def _sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, previous)
 
 
-def _read_rows(path: Path) -> list[dict]:
-    """The complete lines of a ``metrics.jsonl`` (a half-written last line is left out)."""
-    if not path.is_file():
-        return []
-    text = path.read_text()
-    return [json.loads(line) for line in text.split("\n")[:-1] if line.strip()]
-
-
 def _run_arm(
     cfg_path: Path,
     cfg: NavrlConfig,
@@ -218,6 +212,7 @@ def _run_arm(
     run.mkdir(parents=True, exist_ok=True)
     pub = [f"transport.learner_public_key={load_learner_key(run / KEY_FILE).public_hex}"]
     fleet = LocalFleet(run, env)
+    meter = CpuMeter()  # CPU seconds of the learner, workers, server and router
     total = cfg.learner.iterations
     t0 = time.perf_counter()
     stopped_by = "iterations"
@@ -243,6 +238,7 @@ def _run_arm(
             except subprocess.TimeoutExpired:
                 pass
             rows = _read_rows(run / "metrics.jsonl")
+            meter.tick({n: p.pid for n, p in fleet.procs.items()}, len(rows), time.perf_counter())
             if progress:
                 for row in rows[shown:]:
                     _log(
@@ -271,15 +267,18 @@ def _run_arm(
     finally:
         fleet.stop()
     rows = _read_rows(run / "metrics.jsonl")
-    return {
+    report = {
         **summary(rows),
         "stopped_by": stopped_by,
         "train_s": train_s,
         "wall_s": time.perf_counter() - t0,
         "exit_codes": fleet.exit_codes,
         "clean_shutdown": all(c == 0 for c in fleet.exit_codes.values()),
+        "cpu": meter.window(),
         "run_dir": str(run),
     }
+    (run / "arm.json").write_text(json.dumps(report, indent=1) + "\n")  # kept if the run ends
+    return report
 
 
 def _arm_config(
@@ -293,9 +292,8 @@ def _arm_config(
         config_path,
         [
             *settings,
-            f"learner.grpo.placebo={str(arm.startswith('placebo')).lower()}",
+            *arm_settings(arm),  # placebo, eta and training seed by the arm's name
             f"learner.iterations={iterations}",
-            *([f"learner.max_staleness={arm.split('-eta')[1]}"] if "-eta" in arm else []),
             f"transport.namespace={namespace}",
         ],
     )
@@ -310,7 +308,6 @@ def _run_arms(
     config_path, settings, root, names, assets, budget_s, iterations, progress, parallel
 ) -> dict[str, dict[str, Any]]:
     """Run the arms one after the other (or side by side); their reports by name."""
-    base_iterations = iterations
     if parallel:  # side by side: each arm runs learner.iterations and shares the machine
         from concurrent.futures import ThreadPoolExecutor
 
@@ -329,14 +326,12 @@ def _run_arms(
                 raise
     arms = {}
     for arm in names:
-        paths = _arm_config(config_path, settings, root, arm, iterations)
+        grpo = arms.get(arm.replace("placebo", "grpo", 1))  # a placebo's GRPO arm, run before
+        n = max(1, grpo["iterations"]) if grpo else iterations  # as many iterations as it ran
+        paths = _arm_config(config_path, settings, root, arm, n)
         if progress:
-            _log(f"{arm} arm: {iterations} iterations or {budget_s:.0f} s, in {paths[2]}")
+            _log(f"{arm} arm: {n} iterations or {budget_s:.0f} s, in {paths[2]}")
         arms[arm] = _run_arm(*paths, assets, budget_s, arm, progress)
-        if arm.startswith("grpo"):  # its placebo runs as many iterations as it did
-            iterations = max(1, arms[arm]["iterations"])
-        else:
-            iterations = base_iterations
     return arms
 
 
@@ -350,6 +345,8 @@ def run(
     progress: bool = True,
     parallel: bool = False,
     max_staleness: tuple[int, ...] | None = None,
+    seeds: int | None = None,
+    placebo_seeds: int | None = None,
 ) -> dict[str, Any]:
     """Run the GRPO arm and the placebo arm (or the placebo alone); returns the report.
 
@@ -369,6 +366,12 @@ def run(
             arm and a placebo arm for each (``grpo-eta1``, ``placebo-eta1``, ...), each
             pair as above, one pair after the other; the report's ``staleness`` compares
             them with the first value (:func:`rl_service.app.bench.staleness.staleness_table`).
+        seeds: Training seeds (``--seeds N``, ``learner.seed`` 0..N-1; the assets keep
+            ``seed``): every eta's pair once per seed, the etas' order rotated from seed to
+            seed (:func:`~rl_service.app.bench.staleness.arm_names`); the report's ``seeds``
+            has per eta the means and SEs over the seeds and the ratios to the first eta
+            paired by seed (:func:`~rl_service.app.bench.staleness.seeds_table`).
+        placebo_seeds: With ``seeds``: the placebo arms of the first this many seeds only.
 
     Raises:
         ValueError: A bad setting, or ``sim.simulator`` set to another simulator.
@@ -393,8 +396,10 @@ def run(
     finally:
         torch.set_num_threads(threads)
     names = ("placebo",) if placebo_only else ("grpo", "placebo")
+    if seeds and not max_staleness:
+        max_staleness = (base.learner.max_staleness,)
     if max_staleness:
-        names = tuple(f"{a}-eta{k}" for k in max_staleness for a in names)
+        names = arm_names(names, max_staleness, seeds, placebo_seeds)
     with _sigterm_as_interrupt():
         arms = _run_arms(
             config_path, settings, root, names, assets, budget_s, base.learner.iterations,
@@ -427,6 +432,7 @@ def run(
             "codebook_size": base.rvq.codebook_size,
             "sim_workers": base.fleet.num_sim_workers,
             "seed": seed,
+            "training_seeds": seeds,
             "arms_in_parallel": parallel,
             "settings": settings,
             "config_file": str(config_path) if config_path else None,
@@ -436,12 +442,13 @@ def run(
         "machine": {"cpus": os.cpu_count(), "load_avg_1m_at_end": os.getloadavg()[0]},
     }
     if max_staleness:
-        report["staleness"] = staleness_table(arms, max_staleness)
-        first = max_staleness[0]
-        arms = {
-            a: arms[f"{a}-eta{first}"] for a in ("grpo", "placebo") if f"{a}-eta{first}" in arms
-        }
-    a, b = arms.get("grpo"), arms["placebo"]
+        tag = f"-eta{max_staleness[0]}" + ("-s0" if seeds else "")  # the pair compared below
+        if seeds:
+            report["seeds"] = seeds_table(arms, max_staleness, seeds)
+        else:
+            report["staleness"] = staleness_table(arms, max_staleness)
+        arms = {a: arms[f"{a}{tag}"] for a in ("grpo", "placebo") if f"{a}{tag}" in arms}
+    a, b = arms.get("grpo"), arms.get("placebo", {"final_sr": None})  # none: --placebo-seeds 0
     if a is not None and a["final_sr"] is not None and b["final_sr"] is not None:
         report["grpo_minus_placebo"] = {
             "final_sr": a["final_sr"] - b["final_sr"],

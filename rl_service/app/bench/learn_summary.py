@@ -1,20 +1,30 @@
 """One arm's ``metrics.jsonl`` rows of ``navrl bench learn`` as curves and a final success.
 
 Offers:
-    summary, FINAL_WINDOW, TARGET_SR, PLACEBO_BAND.
+    summary, read_rows, FINAL_WINDOW, TARGET_SR, PLACEBO_BAND.
 """
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["FINAL_WINDOW", "PLACEBO_BAND", "TARGET_SR", "summary"]
+__all__ = ["FINAL_WINDOW", "PLACEBO_BAND", "TARGET_SR", "read_rows", "summary"]
 
 FINAL_WINDOW = 5  # iterations averaged for the final success and the target check
 TARGET_SR = 0.9  # success the GRPO arm should reach
 PLACEBO_BAND = 0.15  # the placebo's final success should stay this close to chance
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The complete lines of a ``metrics.jsonl`` (a half-written last line is left out)."""
+    if not path.is_file():
+        return []
+    text = path.read_text()
+    return [json.loads(line) for line in text.split("\n")[:-1] if line.strip()]
 
 
 def summary(rows: list[dict]) -> dict[str, Any]:
@@ -23,6 +33,9 @@ def summary(rows: list[dict]) -> dict[str, Any]:
     An iteration whose jobs all failed has no episodes: its success is None, and the final
     window and the target check take the last iterations that have episodes. The final
     success pools their episodes (successes / episodes); its standard error is binomial.
+    ``<key>_mean`` are the means over the rows of the busy fractions, the staleness and the
+    rollout and update seconds of an iteration (wall; at eta >= 1 they overlap, and
+    ``rollout_s`` is the iteration's wall minus its update).
     """
 
     def value(row: dict, *keys: str) -> float | None:
@@ -59,9 +72,16 @@ def summary(rows: list[dict]) -> dict[str, Any]:
         "iterations_without_episodes": len(rows) - len(have),
         "job_failures": int(sum(r.get("job_failures", 0) for r in rows)),
         "dropped_jobs": int(sum(r.get("dropped_jobs", 0) for r in rows)),
+        "stale_groups_discarded": int(sum(r.get("stale_groups_discarded", 0) for r in rows)),
         **{
             f"{k}_mean": float(np.mean([r[k] for r in rows if k in r]))
-            for k in ("learner_busy_fraction", "fleet_busy_fraction", "staleness_mean")
+            for k in (
+                "learner_busy_fraction",
+                "fleet_busy_fraction",
+                "staleness_mean",
+                "rollout_s",
+                "update_s",
+            )
             if any(k in r for r in rows)
-        },
+        },  # fmt: skip
     }

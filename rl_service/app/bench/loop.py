@@ -7,7 +7,9 @@ the other in one run so each has the machine to itself. Per eta the report has t
 trained per second of the learner's loop (``groups_trained x G`` summed over the
 iterations, over the summed iteration wall times), the mean busy fractions of the learner
 (update time / wall) and of the fleet (time with jobs in flight / wall), the mean update and
-rollout times, the staleness of the trained decisions, and the speed-up over the first eta.
+rollout times, the staleness of the trained decisions, the CPU seconds and cores used by the
+learner, the workers, the server and the router (:mod:`rl_service.app.bench.cpu`), and the
+speed-up over the first eta.
 Short by default (:data:`LOOP_ITERATIONS` iterations); ``--set learner.iterations=N`` runs
 more.
 
@@ -100,6 +102,7 @@ def run(
             **_arm_numbers(rows, base.learner.grpo.group_size),
             "final_sr": arm["final_sr"],
             "clean_shutdown": arm["clean_shutdown"],
+            "cpu": arm["cpu"],  # CPU seconds per process group (bench/cpu.py)
             "run_dir": arm["run_dir"],
         }
     first = arms[f"grpo-eta{max_staleness[0]}"]["episodes_trained_per_s"]

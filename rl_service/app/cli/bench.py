@@ -62,6 +62,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                 args.root,
                 args.seed,
                 max_staleness=args.max_staleness,
+                seeds=args.seeds,
+                placebo_seeds=args.placebo_seeds,
             ),
             args,
         )

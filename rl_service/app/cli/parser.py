@@ -159,6 +159,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="(learn, loop) comma-separated learner.max_staleness values: learn runs a GRPO and "
         "a placebo arm for each, loop one arm each (default 0,1), one after the other",
     )
+    p.add_argument(
+        "--seeds",
+        type=positive_int,
+        default=None,
+        help="(learn) training seeds (learner.seed 0..N-1): every --max-staleness value's "
+        "pair once per seed, the order rotated per seed; means and SEs over the seeds",
+    )
+    p.add_argument(
+        "--placebo-seeds",
+        type=int,
+        default=None,
+        help="(learn, with --seeds) the placebo arms of the first K seeds only (default all)",
+    )
     _add_config_args(p)
     p.set_defaults(func=bench._cmd_bench)
 
