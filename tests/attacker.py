@@ -98,7 +98,9 @@ class Attacker:
         self.job_ids: list[tuple[str, int, int]] = []  # (job id, iteration, seed) seen in clear
         self.sent: dict[str, int] = defaultdict(int)
         self.boot = int.from_bytes(os.urandom(8), "big")  # the insider's own sender boot id
-        self.insider_replies: list[tuple[bytes, bytes]] = []  # (request, reply) envelopes
+        # (request, reply, unix time the reply arrived): opened later against that time, so a
+        # check at the end of a long run does not find the reply stale by the replay window
+        self.insider_replies: list[tuple[bytes, bytes, float]] = []
         self._lock = threading.Lock()
         self._seq = 0
         self._own: set[bytes] = set()  # digests of what it sent itself
@@ -278,11 +280,9 @@ class Attacker:
             self._seq += 1
             where = f"{NS}/infer/s0"
             data = seal(key, run_id, where, "sim_worker/w0", body, self._seq, boot=self.boot)
-            self.insider_replies += [
-                (data, bytes(r.ok.payload.to_bytes()))
-                for r in self.session.get(where, payload=data, timeout=10.0, **REMOTE)
-                if r.ok is not None
-            ]
+            for r in self.session.get(where, payload=data, timeout=10.0, **REMOTE):
+                if r.ok is not None:
+                    self.insider_replies.append((data, bytes(r.ok.payload.to_bytes()), time.time()))
             self.sent[f"sealed {name} request"] += 1
 
     def insider_results(self, key: bytes, run_id: str, job_id: str, it: int, seed: int) -> None:

@@ -58,10 +58,10 @@ def test_sealed_garbage_and_invalid_results_are_refused_and_the_run_loses_nothin
             assert m["refused_jobs"] >= 10 and m["failed_seed"] == 0, m  # 5 bodies x 2 rounds
         served = fleet.wait_status(lambda p, m: p == "s0", 30)
         assert served["weight_rejections"] >= 10, served  # sealed garbage on the weights key
-        errors = [
-            decode(fleet.watch.auth.open("navrl/infer/s0", reply, bound_to=req[4:36]).body,
-                   InferenceReply).error
-            for req, reply in insider.insider_replies
+        errors = [  # each opened against its arrival: the window is the envelope's, not the run's
+            decode(fleet.watch.auth.open("navrl/infer/s0", reply, received=at,
+                                         bound_to=req[4:36]).body, InferenceReply).error
+            for req, reply, at in insider.insider_replies
         ]  # fmt: skip
         assert errors and all(errors), errors  # every garbage query: an error reply
         assert all(r["dropped_jobs"] == 0 and r["job_failures"] == 0 for r in end["rows"])
