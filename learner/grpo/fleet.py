@@ -4,7 +4,9 @@
 workers and inference servers (members once their signed announcements arrive,
 :mod:`rl_service.net.membership`), the subscriptions to results and failures (callbacks only
 check and enqueue), and :meth:`Fleet.collect`, which runs one batch of jobs to completion
-through a fresh :class:`~learner.grpo.dispatcher.Dispatcher`. :func:`publish_weights` sends
+through a fresh :class:`~learner.grpo.dispatcher.Dispatcher` once the servers serve the
+jobs' version (the synchronous loop: every decision it trains is of the current version, see
+:meth:`Fleet.collect`). :func:`publish_weights` sends
 the policy as weight chunks of its run and epoch signed with the learner's own key pair
 (:mod:`rl_service.net.signing`; jobs are signed with it too), :func:`publish_status` one
 status record. Every message is sealed and opened under the fleet key
@@ -30,6 +32,7 @@ from rl_service.net.envelope import FleetAuth
 from rl_service.net.keys import ROLE_INFER, ROLE_LEARNER, ROLE_SIM_WORKER, Keys
 from rl_service.net.membership import Membership
 from rl_service.net.messages import (
+    CAUSE_INFRA,
     JobFailure,
     MessageError,
     RolloutResult,
@@ -131,6 +134,8 @@ class Fleet:
         self.image_hw = (cfg.sim.image_height, cfg.sim.image_width)
         self.max_steps = cfg.sim.max_steps
         self.refused = 0  # opened results / failures that named another sender
+        self.stale_refused = 0  # results of collect() with decisions older than their job's
+        self.swap_wait_s = 0.0  # seconds collect() waited for servers to swap, over the start
         self._published = time.monotonic()
         self.workers.attach(session, auth)
         self.servers.attach(session, auth)
@@ -176,6 +181,59 @@ class Fleet:
                 out.append(int(ann.policy_version))
         return out
 
+    def lagging_servers(self, version: int) -> dict[str, int]:
+        """Announced servers of this run and epoch that serve an older version than ``version``.
+
+        Servers of another run or epoch are left out: no worker queries them for this run's
+        jobs (until the republish brings them this epoch's current weights).
+        """
+        run_id, epoch, _ = self.current()
+        out = {}
+        for sid in sorted(self.servers.members()):
+            ann = self.servers.announcement(sid)
+            if ann is not None and (ann.run_id, ann.epoch) == (run_id, epoch):
+                if int(ann.policy_version) < version:
+                    out[sid] = int(ann.policy_version)
+        return out
+
+    def swap_timeout_s(self) -> float:
+        """Longest :meth:`await_servers` waits: a member timeout and two announcements.
+
+        By then a server either announced the new version (it swaps between batches and
+        announces at once), or stopped announcing and is no member (stopped, killed, cut
+        off), or is alive and stays behind (it cannot load the weights, or missed them: the
+        republish's business, and :meth:`collect` refuses what it serves).
+        """
+        t = self.cfg.transport
+        return t.member_timeout_s + 2 * t.announce_every_s
+
+    def await_servers(self, version: int, timeout_s: float | None = None) -> float:
+        """Wait until no announced server of this run and epoch serves below ``version``.
+
+        Bounded by ``timeout_s`` (default :meth:`swap_timeout_s`) and ``stop``; meanwhile a
+        lagging server is republished to (``learner.republish_every_s``). On the timeout a
+        log line names each lagging server and the version it serves, and the jobs go out
+        anyway (:meth:`collect` refuses results of older decisions). Returns the seconds
+        waited (also added to ``swap_wait_s``).
+        """
+        timeout_s = self.swap_timeout_s() if timeout_s is None else timeout_s
+        t0 = time.monotonic()
+        while (lagging := self.lagging_servers(version)) and not self.stop.is_set():
+            if time.monotonic() - t0 >= timeout_s:
+                names = ", ".join(f"{s} (v{v})" for s, v in lagging.items())
+                _log(
+                    f"inference server{'s' * (len(lagging) > 1)} {names} still announce an "
+                    f"older version than v{version} {timeout_s:g} s after it was published; "
+                    f"sending the jobs of v{version} anyway: results with decisions older than "
+                    f"v{version} are refused and run again"
+                )
+                break
+            self._check_servers()
+            time.sleep(0.02)
+        waited = time.monotonic() - t0
+        self.swap_wait_s += waited
+        return waited
+
     def seal(self, jobs: list) -> list:
         """The jobs bound to the run and epoch served now (only their weights may act)."""
         run_id, epoch, _ = self.current()
@@ -184,11 +242,21 @@ class Fleet:
         return jobs
 
     def collect(self, jobs: list, it: int) -> tuple[list[RolloutResult], Dispatcher]:
-        """Run ``jobs`` of iteration ``it``; returns the results of complete groups only."""
+        """Run ``jobs`` of iteration ``it``; returns the results of complete groups only.
+
+        The synchronous loop's collect (``learner.max_staleness`` 0): every decision of a
+        result it returns was served by the jobs' ``policy_version`` (the current one). The
+        jobs go out once the servers announce that version (:meth:`await_servers`, bounded),
+        and a result with an older decision (a server that swapped late: stopped, or cut
+        off, while the weights went out) is refused and its job run again as an
+        infrastructure failure (backoff, never an attempt of the seed).
+        """
+        if jobs:
+            self.await_servers(max(j.policy_version for j in jobs))
         disp = self.dispatcher()
         pump = Pump(disp, list(disp.submit(self.seal(jobs))))
         while disp.outstanding and not self.stop.is_set():
-            self.step(pump, lambda msg: msg.iteration == it)
+            self.step(pump, lambda msg: msg.iteration == it, require_version=True)
         return [r for r in pump.got if r.job_id not in disp.dropped], disp  # no partial groups
 
     def dispatcher(self) -> Dispatcher:
@@ -202,7 +270,7 @@ class Fleet:
             max_infra_retries=lc.max_infra_retries,
         )
 
-    def step(self, pump: Pump, accept, wait_s: float = 0.2) -> None:
+    def step(self, pump: Pump, accept, wait_s: float = 0.2, require_version: bool = False) -> None:
         """One round: membership changes, jobs out, at most one message in, timeouts.
 
         Args:
@@ -210,6 +278,10 @@ class Fleet:
             accept: ``accept(msg) -> bool``: False for a message of another iteration
                 (the synchronous loop's late results), which is ignored.
             wait_s: Longest wait for a message, seconds.
+            require_version: Refuse a result whose oldest decision is older than its job's
+                ``policy_version`` (counted in ``stale_refused``, the job run again as an
+                infrastructure failure); the asynchronous loop's staleness gate judges
+                those itself.
         """
         disp = pump.disp
         live = self.workers.generations()  # membership first: assignments go to members
@@ -243,6 +315,21 @@ class Fleet:
             ):
                 _limited("invalid result", f"{msg.job_id}: {why}")
                 pump.pending += disp.on_invalid(msg, why)
+            elif job is not None and require_version and (old := _oldest(msg)) < job.policy_version:
+                self.stale_refused += 1
+                why = (
+                    f"decisions served by v{old}, older than the job's v{job.policy_version} "
+                    "(an inference server that swapped late)"
+                )
+                _limited(
+                    "stale result",
+                    f"refused a result of job {msg.job_id} group {msg.group_index} from "
+                    f"{opened.sender}: {why}; the job runs again",
+                )
+                failure = JobFailure(
+                    msg.job_id, msg.iteration, msg.seed, msg.worker_id, why, CAUSE_INFRA
+                )
+                pump.pending += disp.on_failure(failure)  # a retry with backoff, no attempt
             elif disp.on_result(msg):
                 pump.got.append(msg)
             else:
@@ -257,6 +344,12 @@ class Fleet:
                 f"dropped a malformed {cls.KIND} from {opened.sender}: {exc}"[:500],
             )
         pump.pending += disp.check_timeouts()
+
+
+def _oldest(result: RolloutResult) -> int:
+    """The oldest policy version among a result's decisions (none: a version no job exceeds)."""
+    v = result.policy_versions
+    return int(v.min()) if v.size else 2**62
 
 
 @dataclasses.dataclass

@@ -25,7 +25,10 @@ The fleet I/O (memberships, subscriptions, result intake, publishing weights and
 ``learner.max_staleness`` >= 1 the loop is :mod:`learner.grpo.asyncloop` instead (rollouts
 keep running while the learner updates, groups admitted by the staleness gate); at 0 it is
 the synchronous loop below, which only adds the staleness and busy-fraction keys to its
-metrics.
+metrics. Its jobs go out once the servers announce the current version, and a result with an
+older decision is refused and run again (:meth:`~learner.grpo.fleet.Fleet.collect`), so every
+decision it trains is of the current version (``swap_wait_s`` and ``stale_results_refused``
+per iteration say what that took).
 
 Offers:
     main, LearnerArgs, collect_iteration (with the refill), Rolled, start_epoch.
@@ -436,6 +439,7 @@ def main(
             it = loop.run(start_it, total)
         while it < total and not stop.is_set():
             t_start = time.perf_counter()
+            waited0, stale0 = fleet.swap_wait_s, fleet.stale_refused  # this iteration's below
             roll = collect_iteration(fleet, sampler, cfg, it, version, codebook)
             got, entries, counts = roll.results, roll.entries, roll.counts
             dropped = []
@@ -482,6 +486,8 @@ def main(
                 "epoch": epoch,
                 "quarantined": len(quarantined),
                 "version_lag": _version_lag(got, version),
+                "swap_wait_s": fleet.swap_wait_s - waited0,  # servers swapping to this version
+                "stale_results_refused": fleet.stale_refused - stale0,  # older decisions
                 "seeds_rolled": len(entries),
                 "refill_rounds": roll.refills,
                 "drawn": [e.key for e in entries],
