@@ -14,7 +14,9 @@ publisher back, then drops) to a verifier thread that checks each chunk's signat
 learner's key pair's) as it arrives. The server follows the (run, epoch) of the announced
 learner and announces the (run, epoch, version) it serves
 (:class:`~rl_service.net.membership.Announcer`), so the learner republishes to a server that
-serves anything else. SIGINT / SIGTERM stop it.
+serves anything else. SIGINT / SIGTERM stop it. ``$NAVRL_INFER_SWAP_DELAY_S`` (seconds,
+default 0) holds each verified version that long before the swap while batches go on with
+the old weights: a server slow to swap, for tests and ``navrl bench chaos``.
 
 Offers:
     main, ServerArgs, WeightInbox.
@@ -23,6 +25,7 @@ Offers:
 from __future__ import annotations
 
 import collections
+import os
 import queue
 import signal
 import sys
@@ -61,6 +64,19 @@ __all__ = ["ServerArgs", "WeightInbox", "main"]
 
 
 _CHUNK_SLACK = 2**20  # bytes a weight chunk's message may carry beyond its data
+SWAP_DELAY_ENV = "NAVRL_INFER_SWAP_DELAY_S"  # a slow swap, for tests (InferenceService)
+
+
+def _swap_delay_s() -> float:
+    """``$NAVRL_INFER_SWAP_DELAY_S`` as seconds >= 0 (unset or empty: 0)."""
+    raw = os.environ.get(SWAP_DELAY_ENV, "").strip()
+    try:
+        delay = float(raw) if raw else 0.0
+    except ValueError:
+        delay = -1.0
+    if not delay >= 0:
+        raise ValueError(f"${SWAP_DELAY_ENV}: expected seconds >= 0, got {raw!r}")
+    return delay
 
 
 @dataclass(frozen=True)
@@ -159,6 +175,7 @@ def main(cfg: NavrlConfig, args: ServerArgs, stop: threading.Event | None = None
         limits=limits,
         log=log,
         floor=VersionFloor(policy.policy_version, args.floor_file or None),
+        swap_delay_s=_swap_delay_s(),
     )
     queries: queue.Queue = queue.Queue(maxsize=cfg.inference.max_queued_requests)
     item_bytes = limits.max_weight_chunk_bytes + _CHUNK_SLACK

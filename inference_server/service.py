@@ -116,6 +116,10 @@ class InferenceService:
         log: ``log(reason, line)`` for each refused request and weight chunk (the server
             passes a :class:`~rl_service.runtime.ratelog.RateLimitedLog`; default: none).
         floor: The oldest weights taken (default: the policy's version, kept in memory).
+        swap_delay_s: Seconds a verified version waits before :meth:`apply_pending_weights`
+            swaps it in, while batches go on with the old weights: a stand-in for a large
+            model's slow load, for tests and the chaos bench (``$NAVRL_INFER_SWAP_DELAY_S``
+            of ``navrl infer-server``); 0 swaps at the first call.
     """
 
     def __init__(
@@ -129,9 +133,14 @@ class InferenceService:
         clock: Callable[[], float] = time.monotonic,
         log: Callable[[str, str], object] | None = None,
         floor: VersionFloor | None = None,
+        swap_delay_s: float = 0.0,
     ) -> None:
         if not temperature >= 0:
             raise ValueError(f"temperature: expected >= 0, got {temperature}")
+        if not swap_delay_s >= 0:
+            raise ValueError(f"swap_delay_s: expected >= 0 seconds, got {swap_delay_s}")
+        self.swap_delay_s = swap_delay_s
+        self._pending_since = 0.0  # clock() when the pending version was verified
         self.policy, self.temperature, self.clock = policy, temperature, clock
         self.log = log or (lambda reason, line: None)
         self.limits = limits or ServiceLimits.from_config(InferenceConfig())
@@ -456,6 +465,7 @@ class InferenceService:
             if payload is None:
                 return False
             self._pending = (chunk.run_id, chunk.epoch, chunk.version, payload)
+            self._pending_since = self.clock()
             return True
 
     def apply_pending_weights(self) -> bool:
@@ -469,6 +479,8 @@ class InferenceService:
         with self._weights_lock:
             if self._pending is None:
                 return False
+            if self.clock() - self._pending_since < self.swap_delay_s:
+                return False  # a slow load (swap_delay_s): the old weights serve meanwhile
             run_id, epoch, version, payload = self._pending
             self._pending = None
         try:

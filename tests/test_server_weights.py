@@ -144,3 +144,20 @@ def test_only_a_swap_that_changes_the_vision_encoder_encodes_cached_frames_again
         want = with_vision.encode_frames(torch.from_numpy(frames[:4]))  # [4, P, d]
     for s in range(4):
         torch.testing.assert_close(cached[s], want[s], rtol=1e-5, atol=1e-6)
+
+
+def test_a_slow_swap_holds_verified_weights_for_its_delay_then_swaps():
+    cfg = load_config(None, SETS)
+    served = tiny_policy(cfg)
+    now = [100.0]
+    service = InferenceService(
+        served, LEARNER.verifier, seed=0, clock=lambda: now[0], swap_delay_s=1.5
+    )
+    service.follow("r", 0)
+    assert [service.offer_weights(c) for c in _chunks(served, 1)][-1]  # verified, pending
+    now[0] += 1.0  # 1.0 s < 1.5 s: the old weights still serve
+    assert not service.apply_pending_weights() and served.policy_version == 0
+    now[0] += 0.5  # 1.5 s after it was verified: swapped
+    assert service.apply_pending_weights() and served.policy_version == 1
+    with pytest.raises(ValueError, match="swap_delay_s"):
+        InferenceService(served, LEARNER.verifier, swap_delay_s=-1.0)
