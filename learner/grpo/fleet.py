@@ -221,8 +221,9 @@ class Fleet:
         while (lagging := self.lagging_servers(version)) and not self.stop.is_set():
             if time.monotonic() - t0 >= timeout_s:
                 names = ", ".join(f"{s} (v{v})" for s, v in lagging.items())
+                many = len(lagging) > 1
                 _log(
-                    f"inference server{'s' * (len(lagging) > 1)} {names} still announce an "
+                    f"inference server{'s' * many} {names} still announce{'s' * (not many)} an "
                     f"older version than v{version} {timeout_s:g} s after it was published; "
                     f"sending the jobs of v{version} anyway: results with decisions older than "
                     f"v{version} are refused and run again"
