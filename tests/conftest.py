@@ -1,5 +1,8 @@
 """The tests' shared fixtures: the tiny fleet assets, built once from :mod:`tests.fleet`.
 
+``short_chaos`` is the report of the one short chaos run (with the soak's samples) that the
+chaos and soak tests share.
+
 A test asks for ``assets`` (a folder of real files) instead of importing another test
 module; a module with its own ``assets`` fixture (``tests/test_probe.py``) overrides it.
 """
@@ -13,13 +16,25 @@ from pathlib import Path
 import pytest
 
 from rl_service.app.fleet.supervisord import FleetError, down
-from tests.fleet import KEY, make_assets
+from tests.fleet import KEY, SHORT_CHAOS, make_assets
 
 
 @pytest.fixture(scope="session")
 def assets(tmp_path_factory) -> Path:
     """The tiny fleet's files of :func:`tests.fleet.make_assets` (read-only: shared)."""
     return make_assets(tmp_path_factory.mktemp("fleet"))
+
+
+@pytest.fixture(scope="session")
+def short_chaos(tmp_path_factory) -> dict:
+    """One short ``navrl bench chaos`` run with the soak's samples (:data:`SHORT_CHAOS`).
+
+    ``tests/test_chaos.py`` and ``tests/test_soak.py`` check its report: one fleet start-up
+    for both benches' short checks.
+    """
+    from rl_service.app.bench import chaos
+
+    return chaos.run(root=tmp_path_factory.mktemp("chaos"), **SHORT_CHAOS)
 
 
 @pytest.fixture

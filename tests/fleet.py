@@ -1,6 +1,7 @@
 """The tests' one fleet harness: tiny assets, real fleet processes, and their status topic.
 
-Offers the tiny settings (:data:`TINY`, :data:`SETS`, :data:`FAULT_SETS`), the fleet key
+Offers the tiny settings (:data:`TINY`, :data:`SETS`, :data:`FAULT_SETS`; the short chaos
+run's :data:`SHORT_CHAOS`), the fleet key
 :data:`KEY`, the tiny-asset builders (:func:`tiny_tokenizer`, :func:`tiny_policy`,
 :func:`tiny_sft`, :func:`tiny_trainer`, :func:`write_pool`, :func:`make_assets`), and the
 fleet of real processes over zenoh on loopback: :func:`start_router`, :func:`spawn`,
@@ -59,6 +60,16 @@ FAULT_SETS = [  # the fault suites' short timeouts on top
     "inference.request_timeout_s=4",
 ]
 SCENES = ["apartment-train-0000", "house-train-0000", "commercial-train-0000"]
+SHORT_CHAOS = dict(  # the default suite's one bench fleet: chaos faults, the soak's samples
+    duration_s=20.0,
+    seed=49,  # infer0 stopped at the first publish after 4.1 s for 2.3 s; worker0 killed at 9.2 s
+    gap_s=(4.0, 6.0),
+    quiet_s=7.0,
+    per_host=1,  # routers A and B, worker0 on A, worker1 on B
+    servers=1,  # infer0 on A: six processes, two of them (infer0, the learner) import torch
+    sample_every_s=2.0,
+    slow_swap_s=1.0,  # infer0 serves the old weights 1 s after each publish before it swaps
+)
 
 
 # --- tiny assets ---------------------------------------------------------------------------

@@ -1,9 +1,10 @@
-"""``navrl bench soak``: slopes by hand, and a short real soak whose sampler saw every process.
+"""``navrl bench soak``: slopes by hand, and short real soaks whose sampler saw every process.
 
-The short run (about 40 s) checks completeness, never timing: every process of the fleet
-was sampled (RSS, fds, threads), the status metrics of the server and the learner arrived
-(frame cache, replay guard, membership tables), the learner's iteration time is there, and
-each series has its slope, SE and flag.
+The short checks test completeness, never timing: every process of the fleet was sampled
+(RSS, fds, threads), the status metrics of the server and the learner arrived (frame cache,
+replay guard, membership tables), the learner's iteration time is there, and each series has
+its slope, SE and flag. The default one samples the short chaos run's fleet (the
+``short_chaos`` fixture: one start-up for both benches); ``soak.run``'s own fleet is ``slow``.
 """
 
 import pytest
@@ -33,12 +34,8 @@ def test_a_steady_growth_is_flagged_and_a_flat_series_is_not():
     assert out["p"]["fds"]["grows_in_a_week"] is False
 
 
-def test_a_short_soak_samples_every_process(tmp_path):
-    from rl_service.app.bench import soak
-
-    report = soak.run(35.0, tmp_path, every_s=3.0)
+def _check_samples(report: dict, soak) -> None:
     assert report["sampled_every_process"], report["not_sampled"]
-    assert report["clean_shutdown"], report["exit_codes"]
     s = report["slopes"]
     for proc in soak.PROCESSES:
         for metric in ("rss_mb", "fds", "threads"):
@@ -49,3 +46,21 @@ def test_a_short_soak_samples_every_process(tmp_path):
         assert metric in s["learner"], s["learner"]
     full = [m for p in s.values() for m in p.values() if m["n"] >= 3]
     assert full and all({"slope_per_h", "se_per_h", "grows_in_a_week"} <= set(m) for m in full)
+
+
+def test_the_sampler_saw_every_process_of_the_short_chaos_fleet(short_chaos):
+    from rl_service.app.bench import soak
+
+    assert short_chaos["clean_shutdown"], short_chaos["exit_codes"]
+    report = short_chaos["soak"]
+    assert set(soak.PROCESSES) <= set(report["processes"]), report["processes"]
+    _check_samples(report, soak)
+
+
+@pytest.mark.slow  # its own fleet: about 110 s on a loaded machine
+def test_a_short_soak_samples_every_process(tmp_path):
+    from rl_service.app.bench import soak
+
+    report = soak.run(35.0, tmp_path, every_s=3.0)
+    assert report["clean_shutdown"], report["exit_codes"]
+    _check_samples(report, soak)

@@ -1,13 +1,17 @@
 """``navrl bench chaos``: a fleet under a seeded schedule of faults, then its invariants checked.
 
 Two "hosts" on loopback, each with its own router (host B's connects to host A's), two
-simulator workers and an inference server; the learner on host A (the fleet of
-:mod:`rl_service.app.bench.fleetrun`: tiny preset, probe simulator, GRPO). A schedule drawn
-from ``--seed`` (:func:`schedule`: the same seed, the same schedule) brings a fault every
-10-40 s: ``kill`` (SIGKILL of a random worker, server or the learner; the bench restarts it
-a second later, as supervisord's autorestart would, and the learner resumes from its run
-folder), ``stop`` (SIGSTOP, SIGCONT 1-5 s later) and ``cut`` (host B's router stopped for
-2-5 s: the link between the hosts is down). The last :data:`QUIET_S` seconds are quiet;
+simulator workers (``per_host``) and an inference server (``servers`` 1: host A's alone);
+the learner on host A (the
+fleet of :mod:`rl_service.app.bench.fleetrun`: tiny preset, probe simulator, GRPO). A
+schedule drawn from ``--seed`` (:func:`schedule`: the same seed, the same schedule) brings a
+fault every 10-40 s: ``kill`` (SIGKILL of a random worker, server or the learner; the bench
+restarts it a second later, as supervisord's autorestart would, and the learner resumes from
+its run folder), ``stop`` (SIGSTOP, SIGCONT 1-5 s later), ``cut`` (host B's router stopped
+for 2-5 s: the link between the hosts is down) and ``swap`` (a random inference server
+SIGSTOPped the moment the learner's next new weights arrive, if they come before the quiet
+end, SIGCONT 1-5 s later: a server slow to swap, which then serves the old version a while).
+The last :data:`QUIET_S` seconds are quiet;
 then the learner gets SIGINT and the fleet is stopped. The clock (``--minutes`` and the
 schedule's times) starts when the learner has written its first iteration: the fleet's
 start-up is not under faults.
@@ -15,12 +19,19 @@ start-up is not under faults.
 Invariants checked from the run folder, the logs and the servers' status: every iteration
 written exactly once in ``metrics.jsonl`` (1..K, in order); every row's epoch one of the
 run's starts, never going back (``own_epoch``); its trained decisions' staleness within
-``learner.max_staleness`` (``version_bound``; the synchronous loop does not wait for the
-servers' swap, so a server slow to swap serves lag-1 decisions there); no job
+``learner.max_staleness`` (``version_bound``: the staleness the learner computed from the
+version each trained decision was served by; at 0 every trained decision is of the
+iteration's version, a late swap included); no job
 dropped (nothing lost) and no seed quarantined (every fault here is the infrastructure's);
 the weights every server serves at the end are the learner's latest checkpoint (version,
 run and the digest of its published tensors); the learner's state loads and names the last
 iteration and a checkpoint that opens; no process left behind.
+
+With ``slow_swap_s`` every server holds each new version that long before its swap, serving
+the old weights meanwhile, so each publish meets a server slow to swap. With
+``sample_every_s`` the soak's :class:`~rl_service.app.bench.soak.Sampler` samples every
+process of the fleet meanwhile (the report's ``soak``): the default tests check both benches
+on this one fleet.
 
 Offers:
     run, schedule, check_invariants, KINDS, QUIET_S.
@@ -30,9 +41,11 @@ from __future__ import annotations
 
 import hashlib
 import os
+import queue
 import random
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -41,29 +54,45 @@ from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare, wait
 
 __all__ = ["KINDS", "QUIET_S", "check_invariants", "run", "schedule"]
 
-KINDS = ("kill", "stop", "cut")
+KINDS = ("kill", "stop", "cut", "swap")
 QUIET_S = 20.0  # seconds without faults at the end (the servers catch up)
-WORKERS = ("worker0", "worker1", "worker2", "worker3")
 SERVERS = ("infer0", "infer1")
+
+
+def workers(per_host: int = 2) -> tuple[str, ...]:
+    """The workers' names: ``worker0..`` on host A, then as many on host B."""
+    return tuple(f"worker{i}" for i in range(2 * per_host))
+
+
+WORKERS = workers()
 TARGETS = (*WORKERS, *SERVERS, "learner")
 
 
 def schedule(
     seed: int, duration_s: float, gap_s: tuple[float, float] = (10.0, 40.0),
-    quiet_s: float = QUIET_S,
+    quiet_s: float = QUIET_S, per_host: int = 2, servers: int = 2,
 ) -> list[dict[str, Any]]:  # fmt: skip
     """The faults of a run: ``[{"t", "kind", "target", "hold_s"}, ...]`` in time order.
 
     A fault every ``gap_s`` seconds (uniform), none in the last ``quiet_s``; the kind
-    uniform over :data:`KINDS`, the target uniform over :data:`TARGETS` (``cut`` is host B's
-    router). Depends on ``seed`` alone (its own ``random.Random``).
+    uniform over :data:`KINDS`, the target uniform over the fleet's workers (``per_host``
+    on each host), its ``servers`` (the first of :data:`SERVERS`) and the learner (``cut``
+    is host B's router, ``swap`` a server). Depends on ``seed`` and the fleet alone (its
+    own ``random.Random``).
     """
     rng = random.Random(seed)
+    hosts_servers = SERVERS[:servers]
+    targets = (*workers(per_host), *hosts_servers, "learner")
     out, t = [], rng.uniform(*gap_s)
     while t < duration_s - quiet_s:
         kind = rng.choice(KINDS)
-        target = "routerB" if kind == "cut" else rng.choice(TARGETS)
-        hold = {"kill": 1.0, "stop": rng.uniform(1.0, 5.0), "cut": rng.uniform(2.0, 5.0)}[kind]
+        if kind == "cut":
+            target = "routerB"
+        elif kind == "swap":
+            target = rng.choice(hosts_servers)
+        else:
+            target = rng.choice(targets)
+        hold = 1.0 if kind == "kill" else rng.uniform(2.0 if kind == "cut" else 1.0, 5.0)
         out.append({"t": round(t, 3), "kind": kind, "target": target, "hold_s": round(hold, 3)})
         t += rng.uniform(*gap_s)
     return out
@@ -76,6 +105,77 @@ def _respawn(fleet, name: str, argv: list[str]) -> None:
     fleet.procs[name] = subprocess.Popen(
         argv, env=fleet.env, stdout=fleet.logs[name], stderr=subprocess.STDOUT
     )
+
+
+class _SwapStops:
+    """``swap`` faults: a server SIGSTOPped the moment the learner's next new weights arrive.
+
+    Listens on the weights key (the tap's session, under the fleet key); the first chunk of a
+    newer (epoch, version) than seen stops every armed server at once, on the subscriber's
+    thread, before its own swap between batches can come. ``fired`` gets
+    ``(fault, version or None)`` for each (None: the target was not running).
+    """
+
+    def __init__(self, tap, fleet, roles) -> None:
+        from rl_service.net.keys import Keys
+        from rl_service.net.transport import subscribe
+
+        self.fleet = fleet
+        self.fired: queue.Queue = queue.Queue()
+        self._armed: list[dict[str, Any]] = []
+        self._newest: tuple[int, int] | None = None
+        self._lock = threading.Lock()
+        keys = Keys(roles.cfg.transport.namespace)
+        self._sub = subscribe(tap.session, keys.weights(), tap.auth, self._on)
+
+    def arm(self, fault: dict[str, Any]) -> None:
+        with self._lock:
+            self._armed.append(fault)
+
+    def disarm(self) -> list[dict[str, Any]]:
+        """The faults still waiting for a publish (no more fire)."""
+        with self._lock:
+            left, self._armed = self._armed, []
+        return left
+
+    def _on(self, opened) -> None:
+        from rl_service.net.messages import MessageError, WeightChunk, decode
+
+        try:
+            chunk = decode(opened.body, WeightChunk)
+        except MessageError:
+            return
+        with self._lock:
+            if self._newest is not None and (chunk.epoch, chunk.version) <= self._newest:
+                return  # a later chunk of the version, or a republish
+            self._newest = (chunk.epoch, chunk.version)
+            armed, self._armed = self._armed, []
+        for fault in armed:
+            p = self.fleet.procs[fault["target"]]
+            if p.poll() is None:
+                p.send_signal(signal.SIGSTOP)
+                self.fired.put((fault, chunk.version))
+            else:
+                self.fired.put((fault, None))
+
+
+def _final_status(tap, infers, run: Path, timeout_s: float) -> dict[str, dict]:
+    """Each server's status once it reports the learner's last checkpoint (or after the timeout).
+
+    The learner has exited: a status naming its last (run, version) is final; a server still
+    behind is reported as it stands after ``timeout_s``.
+    """
+    from learner.grpo.runstate import load_state
+
+    state = load_state(run) or {}
+    want = (state.get("run_id"), state.get("policy_version"))
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        got = {s: tap.get(s) for s in infers}
+        if all((m.get("run_id"), m.get("policy_version")) == want for m in got.values()):
+            return got
+        time.sleep(0.1)
+    return {s: tap.get(s) for s in infers}
 
 
 def _published_digest(policy_path: str) -> str:
@@ -115,11 +215,24 @@ def check_invariants(run: Path, cfg, servers: dict[str, dict], pids: list[int]) 
         epochs == sorted(epochs) and all(0 <= e <= final_epoch for e in epochs),
         f"row epochs {sorted(set(epochs))}, the run's starts 0..{final_epoch}",
     )
+    over = [r["iteration"] for r in rows if r.get("staleness_max", eta + 1) > eta]
+    older = [
+        r["iteration"]
+        for r in rows
+        if any(
+            int(k.split("/")[1]) > eta and n
+            for k, n in r.items()
+            if k.startswith("staleness_hist/")
+        )
+    ]
     put(
         "version_bound",
-        all(s <= eta for s in stale),
+        bool(rows) and not over and not older,
         f"trained decisions at most {max(stale, default=0):g} versions old, bound "
-        f"learner.max_staleness = {eta}",
+        f"learner.max_staleness = {eta}; rows over it (or without staleness): {over[:5]}, "
+        f"with decisions over it in the histogram: {older[:5]}; "
+        f"{sum(r.get('stale_results_refused', 0) for r in rows)} results of older decisions "
+        f"refused, {sum(r.get('swap_wait_s', 0.0) for r in rows):.1f} s waited for swaps",
     )
     lost = sum(r.get("dropped_jobs", 0) for r in rows)
     state = load_state(run)
@@ -184,6 +297,10 @@ def run(
     overrides: tuple[str, ...] = (),
     gap_s: tuple[float, float] = (10.0, 40.0),
     quiet_s: float = QUIET_S,
+    per_host: int = 2,
+    servers: int = 2,
+    sample_every_s: float | None = None,
+    slow_swap_s: float = 0.0,
 ) -> dict[str, Any]:
     """Run the chaos bench; returns the schedule, what was done, the invariants.
 
@@ -194,7 +311,16 @@ def run(
         overrides: ``KEY=VALUE`` settings over the bench's.
         gap_s: Range of seconds between faults.
         quiet_s: Seconds without faults at the end.
+        per_host: Simulator workers on each host.
+        servers: Inference servers: 2 (one on each host) or 1 (on host A).
+        sample_every_s: Seconds between the soak's samples of every process (the report's
+            ``soak``); None: no sampling.
+        slow_swap_s: Seconds every server holds new weights before its swap, serving the
+            old ones meanwhile (``$NAVRL_INFER_SWAP_DELAY_S``): servers slow to swap at every
+            publish, not only at a ``swap`` fault; 0: as fast as they can.
     """
+    from inference_server.server import SWAP_DELAY_ENV
+    from rl_service.app.bench.soak import Sampler
     from rl_service.app.fleet.local import LocalFleet
     from rl_service.app.fleet.programs import (
         infer_server_argv,
@@ -206,38 +332,63 @@ def run(
 
     stamp = time.strftime("%Y%m%d-%H%M%S")
     root = Path(root) if root is not None else Path("runs") / "bench" / f"chaos-{stamp}"
+    if servers not in (1, 2):
+        raise ValueError(f"servers: expected 1 or 2 inference servers, got {servers}")
+    names, infers = workers(per_host), SERVERS[:servers]
     roles = prepare(root, overrides, "chaos")
+    if slow_swap_s:
+        roles.env[SWAP_DELAY_ENV] = f"{slow_swap_s:g}"
     a, c, pub, run_dir = roles.assets, roles.cfg_path, roles.pub, roles.run
     ep_a, ep_b = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
-    plan = schedule(seed, duration_s, gap_s, quiet_s)
+    plan = schedule(seed, duration_s, gap_s, quiet_s, per_host, servers)
     fleet = LocalFleet(run_dir, roles.env)
     argvs: dict[str, list[str]] = {"routerB": router_argv(ep_b, [ep_a], c)}
-    for i, s in enumerate(SERVERS):
+    for i, s in enumerate(infers):
         floor = run_dir / "servers" / f"{s}.floor.json"
         argvs[s] = infer_server_argv(s, a["policy"], ep_a if i == 0 else ep_b, c, pub,
                                      floor_file=floor)  # fmt: skip
-    for i, w in enumerate(WORKERS):
-        argvs[w] = sim_worker_argv(w, a["tokenizer"], ep_a if i < 2 else ep_b, c, pub)
+    for i, w in enumerate(names):
+        argvs[w] = sim_worker_argv(w, a["tokenizer"], ep_a if i < per_host else ep_b, c, pub)
     argvs["learner"] = learner_argv(run_dir, a["policy"], a["pool"], ep_a, c, pub)
     done: list[dict[str, Any]] = []
     unexpected: list[str] = []
     pids: list[int] = []
-    servers: dict[str, dict] = {}
+    served: dict[str, dict] = {}
+    soak: dict[str, Any] = {}
     try:
         fleet.spawn_router(router_argv(ep_a, config=c))
-        for name in ("routerB", *SERVERS, *WORKERS, "learner"):
+        for name in ("routerB", *infers, *names, "learner"):
             fleet.spawn(name, argvs[name])
         pids += [p.pid for p in fleet.procs.values()]
         with StatusTap(roles, ep_a) as tap:
+            swaps = _SwapStops(tap, fleet, roles)
+            sampler = Sampler(fleet, tap, run_dir, ("router", *argvs))
             wait_first_iteration(fleet, run_dir)  # the schedule's clock starts here
             t0 = time.time()
+            next_sample = 0.0
             actions: list[tuple[float, str, str]] = []  # (when, what, target): cont / restart
             k = 0
             while time.time() - t0 < duration_s:
                 now = time.time() - t0
+                if sample_every_s is not None and now >= next_sample:
+                    sampler.sample(now)
+                    next_sample += sample_every_s
+                while not swaps.fired.empty():  # stopped at a publish: SIGCONT after its hold
+                    f, version = swaps.fired.get()
+                    if version is None:
+                        done.append({**f, "done": "skipped (not running at the publish)"})
+                        continue
+                    done.append({**f, "done": f"SIGSTOP at the publish of v{version}, {now:.1f} s"})
+                    actions.append((now + f["hold_s"], "cont", f["target"]))
+                if now >= duration_s - quiet_s:  # the quiet: a swap not fired yet never fires
+                    for f in swaps.disarm():
+                        done.append({**f, "done": "skipped (no new weights before the quiet)"})
                 while k < len(plan) and plan[k]["t"] <= now:
                     f = plan[k]
                     k += 1
+                    if f["kind"] == "swap":
+                        swaps.arm(f)  # fires at the learner's next new weights
+                        continue
                     p = fleet.procs[f["target"]]
                     if p.poll() is not None:
                         done.append({**f, "done": "skipped (not running)"})
@@ -264,6 +415,11 @@ def run(
                         _respawn(fleet, name, argvs[name])
                         pids.append(fleet.procs[name].pid)
                 time.sleep(0.2)
+            while not swaps.fired.empty():
+                f, version = swaps.fired.get()
+                if version is not None:
+                    done.append({**f, "done": f"SIGSTOP at the publish of v{version}, at the end"})
+                    actions.append((0.0, "cont", f["target"]))
             for _, what, target in actions:  # the end came first
                 if what == "cont":
                     fleet.procs[target].send_signal(signal.SIGCONT)
@@ -273,16 +429,19 @@ def run(
                 learner.wait(timeout=120)
             except subprocess.TimeoutExpired:
                 unexpected.append("the learner still ran 120 s after SIGINT")
-            time.sleep(2 * roles.cfg.transport.announce_every_s + 2.5)  # a fresh status each
-            servers = {s: tap.get(s) for s in SERVERS}
+            last_s = 2 * roles.cfg.transport.announce_every_s + 2.5  # a fresh status each
+            served = _final_status(tap, infers, run_dir, last_s)
+            if sample_every_s is not None:
+                soak = {"every_s": sample_every_s, **sampler.report()}
     finally:
         fleet.stop()
-    invariants = check_invariants(run_dir, roles.cfg, servers, pids)
+    invariants = check_invariants(run_dir, roles.cfg, served, pids)
     by_kind = {kind: sum(1 for f in plan if f["kind"] == kind) for kind in KINDS}
     return {
         "bench": "chaos",
         "seed": seed,
         "duration_s": duration_s,
+        "slow_swap_s": slow_swap_s,
         "schedule": plan,
         "faults_by_kind": by_kind,
         "faults_done": done,
@@ -291,6 +450,8 @@ def run(
         "invariants": invariants,
         "all_invariants_hold": all(v["ok"] for v in invariants.values()),
         "exit_codes": fleet.exit_codes,
+        "clean_shutdown": all(v == 0 for v in fleet.exit_codes.values()),
+        **({"soak": soak} if soak else {}),
         "root": str(root),
         "machine": {"cpus": os.cpu_count(), "load_avg_1m_at_end": os.getloadavg()[0]},
     }

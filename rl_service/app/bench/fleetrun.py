@@ -88,6 +88,8 @@ def prepare(root: Path, overrides: tuple[str, ...] = (), name: str = "bench") ->
 class StatusTap:
     """A client session on ``<ns>/status/**``: each process's latest metrics, by process id.
 
+    ``session`` and ``auth`` (set while open) let a bench listen on other keys of the fleet.
+
     Args:
         roles: The fleet's.
         endpoint: A router of the fleet.
@@ -98,6 +100,7 @@ class StatusTap:
         self.latest: dict[str, dict[str, Any]] = {}
         self._lock = threading.Lock()
         self._session = None
+        self.session = self.auth = None
 
     def __enter__(self) -> StatusTap:
         from rl_service.net.envelope import FleetAuth
@@ -109,7 +112,8 @@ class StatusTap:
         key = self.roles.env[t.shared_key_env].encode()
         auth = FleetAuth(key, t.run_id or t.namespace, "dispatcher/benchtap", t.replay_window_s)
         self._session = open_session(t, mode="client", connect=[self.endpoint], listen=[])
-        session = self._session.__enter__()
+        session = self.session = self._session.__enter__()
+        self.auth = auth
 
         def on(opened) -> None:
             rec = decode(opened.body, StatusRecord)

@@ -17,8 +17,11 @@ would add more than :data:`WEEK_LIMIT` of the metric (a share of its mean, or an
 floor for metrics near 0). A short run's slopes are noise (the start-up's allocation
 dominates); the figures that count are those of an hour or more.
 
+The sampling itself is :class:`Sampler`, which ``navrl bench chaos`` also runs over its own
+fleet (``sample_every_s``), so the default tests check both benches on one fleet.
+
 Offers:
-    run, slopes, EVERY_S, WEEK_LIMIT.
+    run, slopes, Sampler, EVERY_S, WEEK_LIMIT.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from typing import Any
 from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare, wait_first_iteration
 from rl_service.app.bench.procstat import ols_slope, proc_sample
 
-__all__ = ["EVERY_S", "WEEK_LIMIT", "run", "slopes"]
+__all__ = ["EVERY_S", "WEEK_LIMIT", "Sampler", "run", "slopes"]
 
 EVERY_S = 20.0  # seconds between samples
 WEEK_H = 168.0
@@ -81,6 +84,57 @@ def slopes(series: dict[str, dict[str, list[tuple[float, float]]]]) -> dict[str,
     return out
 
 
+class Sampler:
+    """The soak's samples of a running fleet: ``/proc`` figures, status metrics, iterations.
+
+    Args:
+        fleet: The :class:`~rl_service.app.fleet.local.LocalFleet` (each name's current
+            process is sampled: a restarted one under its new pid).
+        tap: The fleet's :class:`~rl_service.app.bench.fleetrun.StatusTap`.
+        run: The learner's run folder (``metrics.jsonl``).
+        processes: The process names to sample.
+    """
+
+    def __init__(self, fleet, tap, run: Path, processes) -> None:
+        self.fleet, self.tap, self.run, self.processes = fleet, tap, run, tuple(processes)
+        self.series: dict[str, dict[str, list]] = {p: {} for p in self.processes}
+        self.samples, self._seen = 0, 0
+        self._its: list[tuple[float, float]] = []  # (sample time, iteration wall s)
+
+    def sample(self, now: float) -> None:
+        """One sample of every process, ``now`` seconds since the clock started."""
+        rows = metrics_rows(self.run)
+        self.samples += 1
+        for name in self.processes:
+            s = proc_sample(self.fleet.procs[name].pid)
+            for k, v in (s or {}).items():
+                self.series[name].setdefault(k, []).append((now, v))
+            m = self.tap.get(name if name != "learner" else "learner0")
+            for k in STATUS_METRICS:
+                if isinstance(m.get(k), int | float):
+                    self.series[name].setdefault(k, []).append((now, float(m[k])))
+        for r in rows[self._seen :]:  # iterations ended since: timed by this sample
+            self._its.append((now, r["rollout_s"] + r["update_s"]))
+        self._seen = len(rows)
+
+    def report(self) -> dict[str, Any]:
+        """Samples, completeness and the slopes (the first iteration, the start-up's, left out)."""
+        if "learner" in self.series:
+            self.series["learner"]["iteration_s"] = self._its[1:]
+        missing = [p for p in self.processes if not self.series[p].get("rss_mb")]
+        fits = slopes(self.series)
+        return {
+            "samples": self.samples,
+            "processes": list(self.processes),
+            "sampled_every_process": not missing,
+            "not_sampled": missing,
+            "slopes": fits,
+            "any_growth_in_a_week": any(
+                m.get("grows_in_a_week") for p in fits.values() for m in p.values()
+            ),
+        }
+
+
 def run(
     duration_s: float = 3600.0,
     root: str | Path | None = None,
@@ -110,10 +164,7 @@ def run(
     a, c, pub = roles.assets, roles.cfg_path, roles.pub
     ep = f"tcp/127.0.0.1:{free_port()}"
     fleet = LocalFleet(roles.run, roles.env)
-    series: dict[str, dict[str, list]] = {p: {} for p in PROCESSES}
-    t0 = time.time()
-    samples, seen = 0, 0
-    its: list[tuple[float, float]] = []  # (sample time, iteration wall s)
+    sampler = None
     try:
         fleet.spawn_router(router_argv(ep, config=c))
         fleet.spawn("infer0", infer_server_argv("infer0", a["policy"], ep, c, pub))
@@ -123,6 +174,7 @@ def run(
             "learner", learner_argv(roles.run, a["policy"], a["pool"], ep, c, pub)
         )
         with StatusTap(roles, ep) as tap:
+            sampler = Sampler(fleet, tap, roles.run, PROCESSES)
             wait_first_iteration(fleet, roles.run)  # the clock starts after the start-up
             t0 = time.time()
             next_at = t0
@@ -134,20 +186,7 @@ def run(
                 if time.time() - t0 >= duration_s:
                     break
                 next_at += every_s
-                now = time.time() - t0
-                rows = metrics_rows(roles.run)
-                samples += 1
-                for name in PROCESSES:
-                    s = proc_sample(fleet.procs[name].pid)
-                    for k, v in (s or {}).items():
-                        series[name].setdefault(k, []).append((now, v))
-                    m = tap.get(name if name != "learner" else "learner0")
-                    for k in STATUS_METRICS:
-                        if isinstance(m.get(k), int | float):
-                            series[name].setdefault(k, []).append((now, float(m[k])))
-                for r in rows[seen:]:  # iterations ended since: timed by this sample
-                    its.append((now, r["rollout_s"] + r["update_s"]))
-                seen = len(rows)
+                sampler.sample(time.time() - t0)
         learner.send_signal(signal.SIGINT)
         try:
             learner.wait(timeout=120)
@@ -156,21 +195,12 @@ def run(
     finally:
         fleet.stop()
     rows = metrics_rows(roles.run)
-    series["learner"]["iteration_s"] = its[1:]  # the first iteration holds the start-up
-    missing = [p for p in PROCESSES if not series[p].get("rss_mb")]
     return {
         "bench": "soak",
         "duration_s": duration_s,
         "every_s": every_s,
-        "samples": samples,
         "iterations": len(rows),
-        "processes": list(PROCESSES),
-        "sampled_every_process": not missing,
-        "not_sampled": missing,
-        "slopes": slopes(series),
-        "any_growth_in_a_week": any(
-            m.get("grows_in_a_week") for p in slopes(series).values() for m in p.values()
-        ),
+        **(sampler.report() if sampler is not None else {}),
         "exit_codes": fleet.exit_codes,
         "clean_shutdown": all(v == 0 for v in fleet.exit_codes.values()),
         "root": str(root),
