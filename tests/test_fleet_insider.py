@@ -53,7 +53,8 @@ def test_sealed_garbage_and_invalid_results_are_refused_and_the_run_loses_nothin
         # an invalid result is a failed attempt of its job (run again), never a quarantine
         assert sum(r["invalid_results"] for r in end["rows"]) >= 1, end["rows"]
         for wid in ("w0", "w1"):
-            assert "refused a malformed job from learner/learner0" in fleet.log(wid)
+            whole = (tmp_path / f"{wid}.log").read_text()  # not the tail: under load, infra
+            assert "refused a malformed job from learner/learner0" in whole  # retries follow
             m = fleet.wait_status(lambda p, m, wid=wid: p == wid, 30)
             assert m["refused_jobs"] >= 10 and m["failed_seed"] == 0, m  # 5 bodies x 2 rounds
         served = fleet.wait_status(lambda p, m: p == "s0", 30)
