@@ -311,26 +311,37 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         )
         cut_it = redispatched["iteration"]
         mark("redispatched")
-        # --- restore once the cut iteration's groups are all back ------------------------
+
+        # --- restore once the cut iteration's groups are all back, the re-sent ones from A --
+        def resent_now() -> set[tuple[str, int]]:
+            return {
+                (r["job_id"], g)
+                for r in watch.select(lambda r: r["kind"] == "job" and r["iteration"] == cut_it
+                                      and r["worker"] in WORKERS_A and to_b(r["job_id"]))
+                for g in r["group_indices"]
+            }  # fmt: skip
+
+        def back_from_a() -> set[tuple[str, int]]:
+            rows = watch.select(is_("result", iteration=cut_it))
+            return {(x["job_id"], x["group_index"]) for x in rows if x["worker"] in WORKERS_A}
+
         try:
             cut_done = watch.wait(
                 lambda r: r["kind"] == "result" and r["iteration"] == cut_it
                 and len({(x["job_id"], x["group_index"]) for x in watch.select(
-                    is_("result", iteration=cut_it))}) == 4,
+                    is_("result", iteration=cut_it))}) == 4
+                and resent_now() <= back_from_a(),
                 60,
             )  # fmt: skip
         except TimeoutError as exc:
-            raise AssertionError(f"{exc}\n{_tails(run_a, run_b)}") from None
-        resent = {
-            (r["job_id"], g)
-            for r in watch.select(lambda r: r["kind"] == "job" and r["iteration"] == cut_it
-                                  and r["worker"] in WORKERS_A and to_b(r["job_id"]))
-            for g in r["group_indices"]
-        }  # fmt: skip
+            raise AssertionError(
+                f"{exc}: re-sent {sorted(resent_now())}, back from A {sorted(back_from_a())}\n"
+                f"{_tails(run_a, run_b)}"
+            ) from None
+        resent = resent_now()
         cut_results = watch.select(lambda r: r["kind"] == "result" and r["iteration"] == cut_it
                                    and r["t"] <= cut_done["t"])  # fmt: skip
-        ran = {(r["job_id"], r["group_index"]): r["worker"] for r in cut_results}
-        assert resent and all(ran.get(m) in WORKERS_A for m in resent), cut_results  # ran on A
+        assert resent and resent <= back_from_a(), cut_results  # the re-sent groups ran on A
         t_restore = time.time()
         hosts.restore()
         mark("restored")
