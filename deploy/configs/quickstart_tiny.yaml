@@ -12,7 +12,7 @@ learner:
   iterations: 1
   checkpoint_every: 1
   grpo: {group_size: 2, batch_seeds: 2, decisions_per_episode: 4}
-  pool: {candidates: 6, rollouts_per_candidate: 2}
+  pool: {candidates: 6, rollouts_per_candidate: 4}
   # cluster_cap: 16 L0 codes cannot each stay under the paper's 5% (that needs 20 codes);
   # 0.125 is twice the uniform share of 16 and holds with 8 or more codes in use
   sft: {episodes_per_task: 6, train_scenes: 4, time_budget_min: 0.3, batch_size: 8,
