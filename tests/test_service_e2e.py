@@ -196,6 +196,11 @@ def policy_input(policy, frames: np.ndarray, instruction: str):
     return EpisodeInput(instruction, {0: feats[0]}, 0)
 
 
+@pytest.mark.slow(
+    reason="on a quiet machine the victim's job can end before the server's first status "
+    "record, the kill trigger (fresh-clone CI 2026-12-24: no 'left'); the default run's short "
+    "chaos run kills a process mid-run and checks that nothing is lost"
+)
 def test_kill_9_of_a_worker_mid_iteration_still_yields_every_group_once(assets, tmp_path):
     fleet = Fleet(assets, tmp_path, extra_sets=["sim.max_steps=60", "rewards.vln.t0=60"])
     try:
