@@ -178,6 +178,11 @@ def _per_decision_wait(watch: Watch, worker: str, since: float, until: float) ->
     return (last["infer_wait_s"] - first["infer_wait_s"]) / decisions
 
 
+@pytest.mark.slow(
+    reason="timing-dependent on a quiet machine (fresh-clone CI 2026-12-24 at 2596406: no full "
+    "iteration on B seen in time); the default run keeps the two-host fleet in namespaces "
+    "through ACL routers (test_acl) and a router cut with re-dispatch (the short chaos run)"
+)
 def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
     t0 = time.monotonic()
     phases: dict[str, float] = {}  # seconds since the start, per step
