@@ -20,12 +20,15 @@ by (episode, sample index, decision step, position) (common random numbers,
 the same tokens there, so their paired difference carries only what their policies change.
 
 Per training seed s the paired contrasts ``grpo_s - placebo_s``, ``grpo_s - sft`` and
-``placebo_s - sft`` come from :func:`seed_contrasts`: rows paired by (family, episode seed,
-sample index), SEs clustered by scene (:mod:`learner.eval.stats`; the evaluation's noise
-only). Pooled over seeds (:func:`pool_seeds`): the mean of the per-seed
-contrasts, with ``se = sd(per-seed contrasts, ddof 1) / sqrt(N)`` (the spread between
-training runs, which already holds each run's evaluation noise) and, beside it, ``eval_se``:
-the mean of the per-seed evaluation SEs. The target rule is read on the pooled contrasts.
+``placebo_s - sft`` come from :func:`~rl_service.app.trial_analysis.seed_contrasts`: rows
+paired by (family, episode seed, sample index), SEs clustered by scene
+(:mod:`learner.eval.stats`; the evaluation's noise only). Pooled over seeds
+(:func:`~rl_service.app.trial_analysis.pool_seeds`): the mean of the per-seed contrasts,
+with ``se = sd(per-seed contrasts, ddof 1) / sqrt(N)`` (the spread between training runs,
+which already holds each run's evaluation noise) and, beside it, ``eval_se``: the mean of
+the per-seed evaluation SEs. The target rule is read on the pooled contrasts. The numbers
+are :mod:`rl_service.app.trial_analysis`'s; ``trial.md`` and the plots are
+:mod:`rl_service.app.trial_report`'s. This module runs the stages and writes the files.
 
 Every stage (each training run, each evaluation of each arm and mode) writes its output
 before the next starts and is skipped when that output exists; an interrupted training
@@ -61,7 +64,8 @@ with ``POOLED = {mean, se, eval_se, z, n_seeds, df, per_seed: [mean of each seed
 ``success`` or ``reward``, contrast names ``grpo-sft``, ``grpo-placebo``, ``placebo-sft``.
 
 Offers:
-    run_trial, analyse, seed_contrasts, pool_seeds, target, markdown, ARMS, SCHEMA.
+    run_trial, SCHEMA; analyse, seed_contrasts, pool_seeds, target, ARMS, TASKS (re-exported
+    from :mod:`.trial_analysis`) and markdown (from :mod:`.trial_report`) for their callers.
 """
 
 from __future__ import annotations
@@ -74,12 +78,21 @@ from typing import Any
 
 import numpy as np
 
+from rl_service.app.trial_analysis import (
+    ARMS,
+    TASKS,
+    analyse,
+    pool_seeds,
+    seed_contrasts,
+    target,
+)
+from rl_service.app.trial_report import curves, markdown
 from rl_service.config import NavrlConfig, dump_config
-from rl_service.families import family_names
 
 __all__ = [
     "ARMS",
     "SCHEMA",
+    "TASKS",
     "analyse",
     "markdown",
     "pool_seeds",
@@ -88,13 +101,8 @@ __all__ = [
     "target",
 ]
 
-ARMS = ("sft", "grpo", "placebo")
-TASKS = family_names()
-METRICS = ("success", "reward")  # per episode: SR and the terminal reward
-CONTRASTS = (("grpo", "sft"), ("grpo", "placebo"), ("placebo", "sft"))
 TRAINED = ("grpo", "placebo")
 SCHEMA = "navrl-trial-2"
-SFT_GAIN = 0.03  # the target's sampled GRPO - SFT SR overall (3 points)
 STAMP_KEYS = ("config", "checkpoint", "tokenizer", "pool", "episodes", "scenes")
 
 
@@ -186,373 +194,6 @@ def _evaluate(
     )  # fmt: skip
     write_report(evaluate(records), records, folder, f"{label} ({mode})")
     return records
-
-
-def _decoding_rows(modes: dict[str, dict[str, list[dict]]], dec: str) -> list[dict] | None:
-    """One arm's flat rows of one decoding (``greedy`` or ``sampled``), None if not evaluated.
-
-    ``sampled`` is the ``sampled`` mode's rows (one per episode and sample index, keyed
-    sampling noise); a trial folder from before keeps one mode per sample (``sample<k>``),
-    whose rows get ``sample = k``.
-    """
-    if dec == "greedy":
-        rec = modes.get("greedy")
-        return None if rec is None else [{"family": f, **r} for f, rs in rec.items() for r in rs]
-    if "sampled" in modes:
-        return [{"family": f, **r} for f, rs in modes["sampled"].items() for r in rs]
-    old = sorted(
-        (int(k.removeprefix("sample")), m) for k, m in modes.items() if k.startswith("sample")
-    )
-    if not old:
-        return None
-    return [{"family": f, **r, "sample": k} for k, m in old for f, rs in m.items() for r in rs]
-
-
-def _cell(res: dict[str, Any]) -> dict[str, Any]:
-    """A table cell from :func:`learner.eval.stats.clustered_mean` (or a paired contrast)."""
-    keep = ("mean", "se", "n", "z", "clusters")
-    return {k: res[k] for k in keep if k in res}
-
-
-def analyse(evals: dict[str, dict[str, dict[str, list[dict]]]]) -> dict[str, Any]:
-    """Per arm, decoding and family (and ``all``): SR and mean reward; paired contrasts.
-
-    Every mean's SE is clustered by scene (:mod:`learner.eval.stats`); a contrast pairs the
-    rows of two arms by (family, episode seed, sample index), which with keyed sampling noise
-    share their random numbers, and clusters the per-row differences by scene.
-
-    Args:
-        evals: ``arm -> mode -> task -> records`` (modes ``greedy`` and ``sampled``; an
-            older trial's ``sample0``, ``sample1``, ... are read as one sampled set).
-
-    Returns:
-        ``{"arms": {arm: {decoding: {family: {metric: {"mean", "se", "n", "z", "clusters"}}}}},
-        "contrasts": {"grpo-sft": {decoding: {family: {metric: {..., "z"}}}}, ...},
-        "target"}`` with decoding ``greedy`` or ``sampled``, family each task family and
-        ``all`` (NaN where a family has no rows).
-    """
-    from learner.eval.stats import clustered_mean, paired_contrast, summary
-
-    metrics = {m: m for m in METRICS}
-    families = (*TASKS, "all")
-    nan = _cell(clustered_mean([], []))
-    rows = {
-        arm: {d: r for d in ("greedy", "sampled") if (r := _decoding_rows(modes, d))}
-        for arm, modes in evals.items()
-    }
-    arms = {}
-    for arm, by_dec in rows.items():
-        arms[arm] = {}
-        for dec, rs in by_dec.items():
-            s = summary(rs, metrics)
-            arms[arm][dec] = {
-                fam: {m: _cell(s[fam][m]) if fam in s else dict(nan) for m in METRICS}
-                for fam in families
-            }
-    contrasts = {}
-    for a, b in CONTRASTS:
-        if a not in rows or b not in rows:
-            continue
-        contrasts[f"{a}-{b}"] = {}
-        for dec in ("greedy", "sampled"):
-            if dec not in rows[a] or dec not in rows[b]:
-                continue
-            by = paired_contrast(rows[a][dec], rows[b][dec], metrics)["by"]
-            contrasts[f"{a}-{b}"][dec] = {
-                fam: {m: _cell(by[fam][m]) if fam in by else dict(nan) for m in METRICS}
-                for fam in families
-            }
-    return {"arms": arms, "contrasts": contrasts, "target": target(contrasts)}
-
-
-def seed_contrasts(evals: dict[str, dict[str, dict[str, list[dict]]]]) -> dict[str, Any]:
-    """One training seed's paired contrasts: ``name -> decoding -> family -> metric -> row``.
-
-    ``evals`` is ``arm -> mode -> task -> records`` of that seed's GRPO and placebo runs and
-    the SFT checkpoint; a row is :func:`learner.eval.stats.paired_contrast`'s (``mean``,
-    ``se`` clustered by scene, ``n`` rows, ``z``, ``clusters``): the evaluation's noise only.
-    """
-    return analyse(evals)["contrasts"]
-
-
-def _spread(values: list[float]) -> tuple[float, float]:
-    """``(mean, sd(ddof 1) / sqrt(N))`` of per-seed values (SE nan below 2 seeds)."""
-    x = np.array(values, float)
-    if not len(x):
-        return float("nan"), float("nan")
-    se = float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
-    return float(x.mean()), se
-
-
-def pool_seeds(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
-    """The contrasts and arms pooled over training seeds.
-
-    Per contrast, decoding, family and metric: ``mean`` the mean of the per-seed contrasts,
-    ``se = sd(per-seed contrasts, ddof 1) / sqrt(N)`` (between training runs: it holds each
-    run's evaluation noise too), ``eval_se`` the mean of the per-seed (evaluation) SEs,
-    ``z = mean / se`` (None without a finite SE), ``n_seeds``, ``df = N - 1`` and
-    ``per_seed`` (each seed's mean). Arms: the mean over seeds of each run's value with the
-    same between-run SE; ``sft``, one checkpoint, keeps its evaluation SE (``n_seeds`` 1).
-
-    Args:
-        per_seed: ``[{"seed", "arms", "contrasts"}, ...]``, each as :func:`run_trial` builds
-            it (``arms`` from :func:`analyse`, ``contrasts`` from :func:`seed_contrasts`).
-    """
-    contrasts: dict[str, Any] = {}
-    names = sorted({n for row in per_seed for n in row["contrasts"]})
-    for name in names:
-        rows = [row["contrasts"][name] for row in per_seed if name in row["contrasts"]]
-        decs = [d for d in ("greedy", "sampled") if all(d in r for r in rows)]
-        contrasts[name] = {}
-        for dec in decs:
-            contrasts[name][dec] = {}
-            for fam in rows[0][dec]:
-                contrasts[name][dec][fam] = {}
-                for m in rows[0][dec][fam]:
-                    cells = [r[dec][fam][m] for r in rows]
-                    mean, se = _spread([c["mean"] for c in cells])
-                    evals = [c["se"] for c in cells if np.isfinite(c.get("se", np.nan))]
-                    z = mean / se if np.isfinite(se) and se > 0 else None
-                    contrasts[name][dec][fam][m] = _finite(
-                        {
-                            "mean": mean,
-                            "se": se,
-                            "eval_se": float(np.mean(evals)) if evals else float("nan"),
-                            "z": z,
-                            "n_seeds": len(cells),
-                            "df": len(cells) - 1,
-                            "per_seed": [c["mean"] for c in cells],
-                        }
-                    )
-    arms: dict[str, Any] = {}
-    for arm in ARMS:
-        runs = [row["arms"][arm] for row in per_seed if arm in row["arms"]]
-        if not runs:
-            continue
-        if arm == "sft":  # one checkpoint, one evaluation: its own SE
-            arms[arm] = {
-                dec: {
-                    fam: {m: {**c, "n_seeds": 1} for m, c in by_m.items()}
-                    for fam, by_m in by_fam.items()
-                }
-                for dec, by_fam in runs[0].items()
-            }
-            continue
-        arms[arm] = {}
-        for dec in [d for d in ("greedy", "sampled") if all(d in r for r in runs)]:
-            arms[arm][dec] = {}
-            for fam in runs[0][dec]:
-                arms[arm][dec][fam] = {}
-                for m in runs[0][dec][fam]:
-                    mean, se = _spread([r[dec][fam][m]["mean"] for r in runs])
-                    arms[arm][dec][fam][m] = _finite({"mean": mean, "se": se, "n_seeds": len(runs)})
-    return {"arms": arms, "contrasts": contrasts}
-
-
-def _finite(row: dict[str, Any]) -> dict[str, Any]:
-    """``row`` with its non-finite floats as None (JSON has no nan)."""
-    return {k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in row.items()}
-
-
-def target(contrasts: dict[str, Any]) -> dict[str, Any]:
-    """The issue's target on (pooled or one run's) contrasts.
-
-    A gain is sampled GRPO - placebo above 2 SE (``z > 2``) in SR or terminal reward,
-    overall or in one family, and sampled GRPO - SFT of at least +3 SR points overall.
-    """
-    c = contrasts.get("grpo-placebo", {}).get("sampled", {})
-    hits = {fam: [m for m in METRICS if (row[m].get("z") or 0.0) > 2] for fam, row in c.items()}
-    hits = {fam: ms for fam, ms in hits.items() if ms}
-    sft = contrasts.get("grpo-sft", {}).get("sampled", {}).get("all", {}).get("success", {})
-    gain = sft.get("mean")
-    sft_met = gain is not None and np.isfinite(gain) and gain >= SFT_GAIN
-    return {
-        "met": bool(hits) and bool(sft_met),
-        "families": sorted(hits),
-        "placebo": {"met": bool(hits), "hits": hits},
-        "sft": {"met": bool(sft_met), "sr_gain": gain, "needed": SFT_GAIN},
-        "rule": "sampled grpo-placebo z > 2 in SR or reward (overall or one family) and "
-        "sampled grpo-sft SR overall >= +3 points",
-    }
-
-
-def _fmt(d: dict[str, float], pct: bool) -> str:
-    scale = 100 if pct else 1
-    mean, se = d.get("mean"), d.get("se")
-    if mean is None or not np.isfinite(mean):
-        return "-"
-    if se is None or not np.isfinite(se):
-        return f"{scale * mean:.1f}" if pct else f"{mean:.3f}"
-    return f"{scale * mean:.1f} ± {scale * se:.1f}" if pct else f"{mean:.3f} ± {se:.3f}"
-
-
-def _z(d: dict[str, float]) -> str:
-    z = d.get("z")
-    return "-" if z is None else f"{z:.1f}"
-
-
-def _pm_of(n: dict[str, Any]):
-    """``k -> "mean ± se"`` of a noise_scale summary."""
-
-    def pm(k: str) -> str:
-        v, se = n.get(f"{k}_mean"), n.get(f"{k}_se")
-        if v is None:
-            return "-"
-        return f"{v:.4g}" if se is None else f"{v:.4g} ± {se:.2g}"
-
-    return pm
-
-
-def _met(part: dict[str, Any]) -> str:
-    return "met" if part["met"] else "not met"
-
-
-def _metric_name(m: str) -> str:
-    return "SR" if m == "success" else "reward"
-
-
-def _arm_table(arms: dict[str, Any], dec: str, families) -> list[str]:
-    lines = ["| arm | metric | " + " | ".join(families) + " |"]
-    lines.append("|---|---|" + "---|" * len(families))
-    for arm, by_dec in arms.items():
-        if not by_dec.get(dec):
-            continue
-        for m in METRICS:
-            cells = [_fmt(by_dec[dec][f][m], m == "success") for f in families]
-            lines.append(f"| {arm} | {_metric_name(m)} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def _contrast_table(contrasts: dict[str, Any], dec: str, families, pooled: bool) -> list[str]:
-    lines = ["| contrast | metric | " + " | ".join(families) + " |"]
-    lines.append("|---|---|" + "---|" * len(families))
-    for name, by_dec in contrasts.items():
-        if dec not in by_dec:
-            continue
-        for m in METRICS:
-            cells = []
-            for f in families:
-                d = by_dec[dec][f][m]
-                extra = ""
-                if pooled and d.get("eval_se") is not None:
-                    scale = 100 if m == "success" else 1
-                    digits = 1 if m == "success" else 3
-                    extra = f", eval ± {scale * d['eval_se']:.{digits}f}"
-                cells.append(f"{_fmt(d, m == 'success')} (z {_z(d)}{extra})")
-            lines.append(f"| {name} | {_metric_name(m)} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def markdown(report: dict[str, Any]) -> str:
-    """``trial.md``: pooled arms and contrasts, each seed's contrasts, the target, training."""
-    seeds = report.get("seeds", [])
-    lines = [f"# GRPO trial: {report.get('title', '')}", ""]
-    lines += [
-        f"Training seeds {seeds} per trained arm. SR in %, reward the mean terminal reward. "
-        "Per seed, contrasts are paired by episode and sample (the same val-unseen episode "
-        "seeds in every arm; sampled: keyed sampling noise, the same random numbers in every "
-        "arm), ± their evaluation SE clustered by scene. "
-        "Pooled: the mean of the per-seed contrasts ± sd(per-seed) / sqrt(N) (between "
-        "training runs, evaluation noise included), beside it the mean per-seed evaluation "
-        "SE; z = mean / SE.",
-        "",
-    ]
-    families = (*TASKS, "all")
-    pooled = report.get("pooled", {"arms": {}, "contrasts": {}})
-    for dec in ("greedy", "sampled"):
-        lines += [f"## Pooled over seeds: {dec}", ""]
-        lines += _arm_table(pooled["arms"], dec, families)
-        lines.append("")
-        lines += _contrast_table(pooled["contrasts"], dec, families, pooled=True)
-        lines.append("")
-    for row in report.get("per_seed", []):
-        lines += [f"## Seed {row['seed']}", ""]
-        for dec in ("greedy", "sampled"):
-            if any(dec in c for c in row["contrasts"].values()):
-                lines += [f"{dec.capitalize()}:", ""]
-                lines += _contrast_table(row["contrasts"], dec, families, pooled=False)
-                lines.append("")
-    t = report.get("target")
-    if t is not None:
-        hits = "; ".join(
-            f"{f}: {', '.join(map(_metric_name, ms))}" for f, ms in t["placebo"]["hits"].items()
-        )
-        gain = t["sft"]["sr_gain"]
-        lines += [
-            "## Target",
-            "",
-            f"Rule (fixed before the run): {t['rule']}.",
-            "",
-            f"- sampled GRPO - placebo above 2 SE: **{_met(t['placebo'])}**"
-            + (f" ({hits})" if hits else ""),
-            f"- sampled GRPO - SFT SR overall >= +3 points: "
-            f"**{_met(t['sft'])}** "
-            f"({'-' if gain is None else f'{100 * gain:+.1f}'} points)",
-            f"- the target: **{_met(t)}**",
-            "",
-        ]
-    if report.get("per_seed"):
-        lines += [
-            "## Training",
-            "",
-            "Gradient signal and noise per group (in-iteration estimate), jackknife SE over "
-            "iterations.",
-            "",
-            "| arm | seed | iterations | signal | noise | noise scale (groups) | lower bound |",
-        ]
-        lines.append("|---|---|---|---|---|---|---|")
-        for row in report["per_seed"]:
-            for arm, n in row.get("training", {}).items():
-                pm = _pm_of(n)
-                groups = (
-                    "-"
-                    if n.get("groups") is None
-                    else f"{n['groups']:.0f} ± {n.get('groups_se') or float('nan'):.0f}"
-                )
-                low = "-" if n.get("groups_low") is None else f"{n['groups_low']:.0f}"
-                lines.append(
-                    f"| {arm} | {row['seed']} | {n['iterations']} | {pm('signal')} | "
-                    f"{pm('noise')} | {groups} | {low} |"
-                )
-        lines.append("")
-    return "\n".join(lines)
-
-
-def _curves(runs: dict[str, Path], out: Path) -> list[Path]:
-    """Training reward and SR per iteration of every run (``label -> run``), one PNG each."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from rl_service.app.status import read_metrics
-
-    paths = []
-    for key, label, name in (
-        ("reward_mean", "mean terminal reward", "reward"),
-        ("sr", "success rate", "sr"),
-    ):
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        for arm, run in runs.items():
-            rows = read_metrics(run)
-            ax.plot(
-                [r["iteration"] for r in rows if key in r],
-                [r[key] for r in rows if key in r],
-                label=arm,
-            )
-        ax.set_xlabel("GRPO iteration")
-        ax.set_ylabel(f"training {label} (sampled)")
-        if key == "sr":
-            ax.set_ylim(0, 1)
-        ax.xaxis.get_major_locator().set_params(integer=True)
-        ax.legend()
-        ax.set_title(f"training {label}: GRPO vs placebo, per training seed")
-        fig.tight_layout()
-        path = out / f"{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
-    return paths
 
 
 def _plain(obj):
@@ -712,7 +353,7 @@ def run_trial(
         )
         report["pooled"] = pool_seeds(report["per_seed"])
         report["target"] = target(report["pooled"]["contrasts"])
-        report["plots"] = [str(p) for p in _curves(runs, out)]
+        report["plots"] = [str(p) for p in curves(runs, out)]
         (out / "trial.json").write_text(json.dumps(_plain(report), indent=2, allow_nan=False))
         (out / "trial.md").write_text(markdown(report))
         _log(f"seed {seed}: written {out / 'trial.md'} ({seed + 1}/{train_seeds} seeds)")
