@@ -4,7 +4,8 @@
 --help`` their options; every option carries a help string (tests/test_cli_help.py). The
 handlers are in :mod:`.offline` (offline stages and one-process tools), :mod:`.fleet` (role
 processes, ``up`` / ``down`` / ``status``) and :mod:`.bench`; the task-family choices come
-from :func:`rl_service.families.family_names`.
+from :func:`rl_service.families.family_names`. The option groups several subcommands share
+are :mod:`.options`; ``navrl bench``'s many options are :mod:`.bench_options`.
 
 Offers:
     build_parser, DESCRIPTION, EPILOG.
@@ -15,17 +16,21 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rl_service.app.cli import bench, fleet, offline
+from rl_service.app.cli import fleet, offline
+from rl_service.app.cli.bench_options import add_bench
 from rl_service.app.cli.checks import (
-    ROUTER_WAIT_S,
     SPLITS,
-    SUPERVISED_ROUTER_WAIT_S,
-    endpoint_arg,
     non_negative,
     non_negative_int,
     positive_int,
     split_name,
     task_list,
+)
+from rl_service.app.cli.options import (
+    add_config_args,
+    add_endpoint_args,
+    add_iterations_arg,
+    add_set_arg,
 )
 from rl_service.families import family_names
 
@@ -38,82 +43,6 @@ EPILOG = (
     "`navrl COMMAND --help` lists a command's options; `navrl quickstart` runs the whole "
     "pipeline on one machine; README.md shows every command in use."
 )
-
-
-def _int_list(text: str) -> tuple[int, ...]:
-    """``0,1,2`` -> ``(0, 1, 2)``, each an int >= 0."""
-    try:
-        out = tuple(int(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated ints, got {text!r}") from None
-    if not out or min(out) < 0:
-        raise argparse.ArgumentTypeError(f"expected ints >= 0, got {text!r}")
-    return out
-
-
-def _add_set_arg(p: argparse.ArgumentParser, example: str = "rvq.beam_width=32") -> None:
-    """``--set KEY=VALUE`` (repeatable) into ``args.overrides``; ``example`` is its help's."""
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help=f"override one setting, e.g. --set {example} (repeatable)",
-    )
-
-
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    """``--config FILE`` and ``--set KEY=VALUE``: what every config-reading command takes."""
-    p.add_argument("--config", type=Path, default=None, help="YAML config (default: built-in)")
-    _add_set_arg(p)
-
-
-def _add_endpoint_args(
-    p: argparse.ArgumentParser, client: bool = True, listen: bool = False
-) -> None:
-    """A fleet program's endpoints, then ``--config`` and ``--set``.
-
-    Args:
-        p: The subcommand's parser.
-        client: Also ``--router-wait`` (a client of a router waits for it; the router not).
-        listen: Also ``--listen`` (the router's own endpoints).
-    """
-    if listen:
-        p.add_argument(
-            "--listen",
-            action="append",
-            default=[],
-            type=endpoint_arg,
-            metavar="ENDPOINT",
-            help="endpoint to listen on (repeatable; default transport.listen, else "
-            "tcp/127.0.0.1:7447)",
-        )
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        type=endpoint_arg,
-        metavar="ENDPOINT",
-        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    if client:
-        p.add_argument(
-            "--router-wait",
-            type=non_negative,
-            default=None,
-            metavar="S",
-            help=f"seconds to wait for the router before giving up (default "
-            f"{ROUTER_WAIT_S:g}; {SUPERVISED_ROUTER_WAIT_S:g} under supervisord)",
-        )
-    _add_config_args(p)
-
-
-def _add_iterations_arg(p: argparse.ArgumentParser) -> None:
-    """``--iterations N`` of the GRPO loop (``learner`` and ``up``)."""
-    p.add_argument(
-        "--iterations", type=int, default=None, help="GRPO iterations (default learner.iterations)"
-    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -144,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="print the summary as JSON instead of the table (it is always in "
         "<run_dir>/quickstart.json)",
     )
-    _add_config_args(p)
+    add_config_args(p)
     p.set_defaults(func=offline._cmd_quickstart)
 
     p = sub.add_parser("config", help="show or check a config")
@@ -156,93 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "file", nargs="?", type=Path, default=None, help="YAML config (default: built-in settings)"
     )
-    _add_set_arg(p, "learner.grpo.lr=2e-6")
+    add_set_arg(p, "learner.grpo.lr=2e-6")
     p.set_defaults(func=offline._cmd_config)
 
-    p = sub.add_parser("bench", help="performance benchmarks (JSON out)")
-    p.add_argument(
-        "which",
-        choices=["rvq", "sim", "infer", "e2e", "learn", "loop", "load", "soak", "chaos"],
-        help="rvq: tokenizer precision and speed; sim: decisions/s of one scene; infer: the "
-        "policy's decisions/s; e2e: the fleet end to end; learn: GRPO vs placebo on a probe "
-        "task; loop: episodes trained per second, synchronous vs asynchronous; load: many "
-        "synthetic workers against one server; soak: a fleet's resources over time; chaos: "
-        "a fleet under seeded random faults, invariants checked",
-    )
-    p.add_argument(
-        "--workers",
-        type=_int_list,
-        default=None,
-        help="(load) comma-separated synthetic worker counts, one run each (default 64,256)",
-    )
-    p.add_argument(
-        "--duration", type=float, default=30.0, help="(load) seconds of each run (default 30)"
-    )
-    p.add_argument(
-        "--think-ms", type=float, default=0.0, help="(load) a worker's pause per decision, ms"
-    )
-    p.add_argument(
-        "--minutes",
-        type=float,
-        default=None,
-        help="(soak, chaos) minutes of the run (default: soak 60, chaos 20)",
-    )
-    p.add_argument("--json", action="store_true", help="print the JSON report to stdout")
-    p.add_argument("--out", type=Path, default=None, help="also write the report here")
-    p.add_argument("--train", type=positive_int, default=100_000, help="training chunks (rvq)")
-    p.add_argument("--test", type=positive_int, default=10_000, help="held-out chunks (rvq)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (rvq, learn, chaos)")
-    p.add_argument("--episodes", type=positive_int, default=4, help="episodes per scene (sim)")
-    p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="(infer)")
-    p.add_argument(
-        "--hf",
-        action="append",
-        default=[],
-        choices=["tiny", "2b-shape", "config"],
-        help="(infer, repeatable) also time a Hugging Face model: tiny, 2b-shape (random "
-        "weights of Qwen3-VL-2B's shape) or config (policy.hf.path; the default with "
-        "--set policy.backend=hf)",
-    )
-    p.add_argument(
-        "--max-row-s",
-        type=float,
-        default=120.0,
-        help="(infer) skip an HF batch size predicted to take longer than this per step (s)",
-    )
-    p.add_argument(
-        "--server-path",
-        action="store_true",
-        help="(infer) also time the HF models through the inference server's request handling",
-    )
-    p.add_argument("--placebo", action="store_true", help="the placebo arm alone (learn)")
-    p.add_argument(
-        "--budget-s", type=float, default=600.0, help="wall-clock budget of each arm (learn)"
-    )
-    p.add_argument(
-        "--root", type=Path, default=None, help="run folders (learn, loop, load, soak, chaos)"
-    )
-    p.add_argument(
-        "--max-staleness",
-        type=_int_list,
-        default=None,
-        help="(learn, loop) comma-separated learner.max_staleness values: learn runs a GRPO and "
-        "a placebo arm for each, loop one arm each (default 0,1), one after the other",
-    )
-    p.add_argument(
-        "--seeds",
-        type=positive_int,
-        default=None,
-        help="(learn) training seeds (learner.seed 0..N-1): every --max-staleness value's "
-        "pair once per seed, the order rotated per seed; means and SEs over the seeds",
-    )
-    p.add_argument(
-        "--placebo-seeds",
-        type=int,
-        default=None,
-        help="(learn, with --seeds) the placebo arms of the first K seeds only (default all)",
-    )
-    _add_config_args(p)
-    p.set_defaults(func=bench._cmd_bench)
+    add_bench(sub)
 
     tasks = list(family_names())
     p = sub.add_parser("render-episode", help="an oracle episode as a PNG sheet or a GIF")
@@ -282,13 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--policy", type=Path, help="DAgger: this checkpoint acts, the oracle labels")
     p.add_argument("--tokenizer", type=Path, help="the RVQ tokenizer of --policy")
-    _add_config_args(p)
+    add_config_args(p)
     p.set_defaults(func=offline._cmd_collect)
 
     p = sub.add_parser("fit-tokenizer", help="fit the RVQ tokenizer on expert data")
     p.add_argument("--data", type=Path, required=True, help="data directory from navrl collect")
     p.add_argument("--out", type=Path, required=True, help="tokenizer file (.safetensors)")
-    _add_config_args(p)
+    add_config_args(p)
     p.set_defaults(func=offline._cmd_fit_tokenizer)
     p = sub.add_parser("sft", help="supervised fine-tuning (+ DAgger rounds) of the policy")
     p.add_argument("--data", type=Path, required=True, help="expert shards (navrl collect)")
@@ -310,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="data-parallel training ranks on this host (default learner.distributed.nproc)",
     )
-    _add_config_args(p)
+    add_config_args(p)
     p.set_defaults(func=offline._cmd_sft)
 
     p = sub.add_parser(
@@ -320,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, required=True, help="the shards it was trained on")
     p.add_argument("--tokenizer", type=Path, required=True, help="its RVQ tokenizer")
     p.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
-    _add_config_args(p)
+    add_config_args(p)
     p.set_defaults(func=offline._cmd_stop_prior)
 
     p = sub.add_parser("eval", help="run a policy on a split and tabulate the metrics")
@@ -363,11 +209,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="processes, one task family each (same records)",
     )
-    _add_config_args(p)
+    add_config_args(p)
     p.set_defaults(func=offline._cmd_eval)
 
     p = sub.add_parser("router", help="a zenoh router (PyPI's zenoh has no zenohd)")
-    _add_endpoint_args(p, client=False, listen=True)
+    add_endpoint_args(p, client=False, listen=True)
     p.set_defaults(func=fleet._cmd_router)
 
     p = sub.add_parser("sim-worker", help="a simulator worker process")
@@ -375,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--tokenizer", type=Path, required=True, help="RVQ tokenizer of the served policy"
     )
-    _add_endpoint_args(p)
+    add_endpoint_args(p)
     p.set_defaults(func=fleet._cmd_sim_worker)
 
     p = sub.add_parser("infer-server", help="an inference server process")
@@ -390,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="JSON file keeping the newest weights served, so a restarted server refuses "
         "older (replayed) weights (written after each swap; default: kept in memory)",
     )
-    _add_endpoint_args(p)
+    add_endpoint_args(p)
     p.set_defaults(func=fleet._cmd_infer_server)
 
     p = sub.add_parser("learner", help="the GRPO learner process")
@@ -403,14 +249,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--checkpoint", type=Path, required=True, help="SFT checkpoint (reference)")
     p.add_argument("--pool", type=Path, required=True, help="episode pool (navrl pool)")
-    _add_iterations_arg(p)
+    add_iterations_arg(p)
     p.add_argument(
         "--nproc",
         type=positive_int,
         default=None,
         help="data-parallel learner ranks on this host (default learner.distributed.nproc)",
     )
-    _add_endpoint_args(p)
+    add_endpoint_args(p)
     p.set_defaults(func=fleet._cmd_learner)
 
     p = sub.add_parser("pool", help="build the difficulty-binned episode pool")
@@ -444,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="fill the families' resumable part files beside --out and stop (the per-family "
         "processes of --workers run this); a rerun without it writes --out",
     )
-    _add_config_args(p)
+    add_config_args(p)
     p.set_defaults(func=offline._cmd_pool)
 
     p = sub.add_parser(
@@ -470,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a loss variant scored on the same rollouts, e.g. "
         "'l0 learner.grpo.token_weights=[0,1,0,0]' (repeatable; lr 0 only)",
     )
-    _add_config_args(p)
+    add_config_args(p)
     p.set_defaults(func=offline._cmd_probe_grad)
 
     p = sub.add_parser(
@@ -493,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="training runs per trained arm, training seeds 0..N-1 (default: 3; a larger N "
         "adds runs to a finished trial)",
     )
-    _add_config_args(p)
+    add_config_args(p)
     p.set_defaults(func=offline._cmd_trial)
 
     p = sub.add_parser("up", help="start a fleet under supervisord from a config")
@@ -503,8 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="CONFIG",
         help="fleet config, e.g. deploy/configs/fleet_tiny.yaml",
     )
-    _add_iterations_arg(p)
-    _add_set_arg(p, "learner.iterations=3")
+    add_iterations_arg(p)
+    add_set_arg(p, "learner.iterations=3")
     p.add_argument(
         "--launcher",
         choices=("supervisord", "ray"),
@@ -525,7 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--seconds", type=non_negative, default=3.0, help="listen this long (no --follow)"
     )
-    _add_endpoint_args(p)
+    add_endpoint_args(p)
     p.set_defaults(func=fleet._cmd_status)
 
     p = sub.add_parser("plot", help="reward / success / KL / grad_snr curves of a run as PNG")
