@@ -32,30 +32,37 @@ def test_one_row_per_cluster_is_the_usual_se():
         clustered_mean([1, 2], ["a"])
 
 
-def _row(fam, seed, k, scene, success, reward):
-    return {"seed": seed, "sample": k, "scene_id": scene, "success": success, "reward": reward}
+def _rows(*cells) -> list[dict]:
+    """Evaluation rows from ``(seed, sample, scene_id, success, reward)`` tuples."""
+    keys = ("seed", "sample", "scene_id", "success", "reward")
+    return [dict(zip(keys, c, strict=True)) for c in cells]
+
+
+def _flat(by_family: dict[str, list[dict]]) -> list[dict]:
+    """``family -> rows`` as one list of rows, each naming its family."""
+    return [{"family": f, **r} for f, rs in by_family.items() for r in rs]
 
 
 def test_paired_contrast_by_hand_per_family_and_overall():
-    # Arm a and arm b on the same rows (family, seed, sample); scene in the 4th column.
+    # Arm a and arm b on the same rows (family, seed, sample); scene in the 3rd column.
     a = {
-        "vln": [
-            _row("vln", 0, 0, "s0", 1, 1.0),
-            _row("vln", 0, 1, "s0", 1, 0.8),
-            _row("vln", 1, 0, "s1", 0, 0.2),
-            _row("vln", 1, 1, "s1", 1, 0.6),
-        ],
-        "tracking": [_row("tracking", 0, 0, "s0", 0, 0.5), _row("tracking", 1, 0, "s1", 1, 0.9)],
+        "vln": _rows(
+            (0, 0, "s0", 1, 1.0),
+            (0, 1, "s0", 1, 0.8),
+            (1, 0, "s1", 0, 0.2),
+            (1, 1, "s1", 1, 0.6),
+        ),
+        "tracking": _rows((0, 0, "s0", 0, 0.5), (1, 0, "s1", 1, 0.9)),
     }
     b = {
-        "vln": [
-            _row("vln", 0, 0, "s0", 0, 0.4),
-            _row("vln", 0, 1, "s0", 1, 0.8),
-            _row("vln", 1, 0, "s1", 0, 0.2),
-            _row("vln", 1, 1, "s1", 0, 0.1),
-            _row("vln", 2, 0, "s0", 1, 1.0),  # only in b: left out of the pairs
-        ],
-        "tracking": [_row("tracking", 0, 0, "s0", 0, 0.3), _row("tracking", 1, 0, "s1", 0, 0.3)],
+        "vln": _rows(
+            (0, 0, "s0", 0, 0.4),
+            (0, 1, "s0", 1, 0.8),
+            (1, 0, "s1", 0, 0.2),
+            (1, 1, "s1", 0, 0.1),
+            (2, 0, "s0", 1, 1.0),  # only in b: left out of the pairs
+        ),
+        "tracking": _rows((0, 0, "s0", 0, 0.3), (1, 0, "s1", 0, 0.3)),
     }
     got = paired_contrast(a, b)
     assert got["rows"] == 6 and got["unpaired"] == {"a": 0, "b": 1}
@@ -75,15 +82,13 @@ def test_paired_contrast_by_hand_per_family_and_overall():
     assert asr["mean"] == 0.5 and asr["clusters"] == 2 and asr["n"] == 6
     assert asr["se"] == pytest.approx(1 / 6)
     # a flat row list (with families) gives the same
-    flat_a = [{"family": f, **r} for f, rs in a.items() for r in rs]
-    flat_b = [{"family": f, **r} for f, rs in b.items() for r in rs]
-    assert paired_contrast(flat_a, flat_b) == got
+    assert paired_contrast(_flat(a), _flat(b)) == got
 
 
 def test_paired_contrast_refuses_rows_of_other_episodes():
-    a = {"vln": [_row("vln", 0, 0, "s0", 1, 1.0)]}
+    a = {"vln": _rows((0, 0, "s0", 1, 1.0))}
     with pytest.raises(ValueError, match="scene_id 's0' in rows_a but 's9'"):
-        paired_contrast(a, {"vln": [_row("vln", 0, 0, "s9", 1, 1.0)]})
+        paired_contrast(a, {"vln": _rows((0, 0, "s9", 1, 1.0))})
     with pytest.raises(ValueError, match="twice"):
         paired_contrast({"vln": a["vln"] * 2}, a)
     with pytest.raises(ValueError, match="'family'"):
@@ -92,9 +97,7 @@ def test_paired_contrast_refuses_rows_of_other_episodes():
 
 def test_summary_counts_episodes_samples_and_scenes():
     recs = {
-        "vln": [
-            _row("vln", s, k, f"s{s % 2}", (s + k) % 2, 0.1 * k) for s in range(3) for k in (0, 1)
-        ]
+        "vln": _rows(*((s, k, f"s{s % 2}", (s + k) % 2, 0.1 * k) for s in range(3) for k in (0, 1)))
     }
     got = summary(recs)
     assert got["vln"]["rows"] == 6 and got["vln"]["episodes"] == 3
