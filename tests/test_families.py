@@ -228,6 +228,8 @@ CONSUMERS = (
     "sim_worker/episode_sim.py",
     "rl_service/app/status.py",
     "rl_service/app/trial.py",
+    "rl_service/app/trial_analysis.py",
+    "rl_service/app/trial_report.py",
     "rl_service/app/quickstart.py",
     "rl_service/app/bench/sim.py",
 )

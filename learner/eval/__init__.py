@@ -7,5 +7,6 @@
   :mod:`rl_service.families` (a generic one for a family without its own);
 - :mod:`~learner.eval.stats`: scene-clustered standard errors of means and of paired
   differences between two evaluations on the same rows (episode, sample);
-- :mod:`~learner.eval.poolbuild`: building the difficulty-binned pool from a checkpoint.
+- :mod:`~learner.eval.poolbuild`: building the difficulty-binned pool from a checkpoint, its
+  part files in :mod:`~learner.eval.poolparts`.
 """
