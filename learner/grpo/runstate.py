@@ -19,7 +19,8 @@ Generators (the trainer's, the sampler's) are saved whole by :func:`rng_state` a
 by :func:`restore_rng`: the bit generator's state including its buffered 32-bit half
 (``has_uint32``, ``uinteger``), so the next 32-bit draw of a resumed run is the uninterrupted
 run's; a restore is checked to reproduce the saved state exactly. The process's global torch
-generator (CPU) is saved as base64 bytes by :func:`torch_rng_state`.
+generator (CPU) is saved as base64 bytes by :func:`torch_rng_state`. The atomic writes are
+:mod:`rl_service.runtime.atomic`'s (``atomic_write`` is offered here too, for the learner).
 
 Offers:
     save_checkpoint, load_state, trim_metrics, read_iteration, atomic_write, rng_state,
@@ -30,7 +31,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,7 @@ from typing import Any
 import torch
 
 from learner.grpo.rngstate import restore_rng, rng_state
+from rl_service.runtime.atomic import atomic_write, fsync_path, fsync_tree
 
 __all__ = [
     "STATE_FILE",
@@ -54,30 +55,6 @@ __all__ = [
 
 STATE_FILE = "learner_state.json"
 KEEP = 2  # checkpoint folders kept
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
-    with path.open("rb+") as f:
-        os.fsync(f.fileno())
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Replace ``path`` with ``data``: temporary file, fsync, rename, fsync of the folder."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
-    _fsync_dir(path.parent)
 
 
 def _optimizer_tensors(policy, opt) -> dict[str, torch.Tensor]:
@@ -115,13 +92,11 @@ def save_checkpoint(run: Path, trainer, state: dict[str, Any]) -> Path:
     saved = save_any(policy, tmp / "policy.safetensors")  # a Hugging Face policy: tmp/policy/
     folder = saved.is_dir()
     save_file(_optimizer_tensors(policy, trainer.opt), str(tmp / "optimizer.safetensors"))
-    for f in tmp.rglob("*"):
-        _fsync_dir(f) if f.is_dir() else _fsync_file(f)
-    _fsync_dir(tmp)
+    fsync_tree(tmp)
     if final.exists():  # the same iteration saved before a kill, its state not yet moved
         shutil.rmtree(final)
     tmp.rename(final)
-    _fsync_dir(root)
+    fsync_path(root)
     atomic_write(run / STATE_FILE, json.dumps({**state, "checkpoint": f"ckpt/{name}"}).encode())
     if folder:  # a Hugging Face folder: copied beside, swapped in
         _export_folder(final / saved.name, run / "policy_latest")
@@ -144,7 +119,7 @@ def _export_folder(src: Path, dst: Path) -> None:
     shutil.copytree(src, tmp)
     shutil.rmtree(dst, ignore_errors=True)
     tmp.rename(dst)
-    _fsync_dir(dst.parent)
+    fsync_path(dst.parent)
 
 
 def load_state(run: Path, trainer=None) -> dict[str, Any] | None:

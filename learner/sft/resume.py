@@ -13,7 +13,8 @@ An SFT run writing ``out`` (``runs/x/sft.safetensors``) keeps its state in the f
   state (:func:`learner.grpo.rngstate.rng_state`) and the run's fingerprint.
 
 The folder is written as a temporary folder, every file fsynced, renamed into place, parent
-fsynced, so a kill at any instruction leaves either the previous state or the new one. A
+fsynced (:func:`rl_service.runtime.atomic.replace_folder`), so a kill at any instruction
+leaves either the previous state or the new one. A
 rerun of the same command with the state present resumes from it; a state whose fingerprint
 (data size, tokenizer, the ``learner.sft`` settings that shape the run, learning rate, time
 budget) differs from the new run's is an error that names the differing keys, never a silent
@@ -26,7 +27,6 @@ Offers:
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from learner.grpo.rngstate import restore_rng, rng_state
+from rl_service.runtime.atomic import aside, replace_folder
 
 __all__ = ["fingerprint", "load_resume", "resume_dir", "save_resume"]
 
@@ -55,14 +56,6 @@ def fingerprint(s, num_samples: int, codebook_hash: str, lr: float, budget_s: fl
     fp.update(num_samples=int(num_samples), codebook=codebook_hash, lr=float(lr))
     fp["budget_s"] = float(budget_s)
     return fp
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def save_resume(
@@ -98,16 +91,7 @@ def save_resume(
     save_file(tensors, str(tmp / "optimizer.safetensors"))
     meta = {"format": FORMAT, **state, "rng": rng_state(rng)}
     (tmp / "state.json").write_text(json.dumps(meta, indent=1))
-    for f in tmp.iterdir():
-        _fsync(f)
-    _fsync(tmp)
-    old = folder.with_name(f".{folder.name}.old")
-    shutil.rmtree(old, ignore_errors=True)
-    if folder.exists():  # rename aside, then into place: one of the two is always whole
-        folder.rename(old)
-    tmp.rename(folder)
-    _fsync(folder.parent)
-    shutil.rmtree(old, ignore_errors=True)
+    replace_folder(tmp, folder)
 
 
 def load_resume(
@@ -130,7 +114,7 @@ def load_resume(
     """
     from safetensors.torch import load_file, load_model
 
-    old = folder.with_name(f".{folder.name}.old")
+    old = aside(folder)
     if not folder.exists() and old.exists():
         folder = old
     if not (folder / "state.json").exists():
