@@ -50,7 +50,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare, wait_first_iteration
+from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, set_up, wait_first_iteration
 
 __all__ = ["KINDS", "QUIET_S", "check_invariants", "run", "schedule"]
 
@@ -321,27 +321,21 @@ def run(
     """
     from inference_server.server import SWAP_DELAY_ENV
     from rl_service.app.bench.soak import Sampler
-    from rl_service.app.fleet.local import LocalFleet
     from rl_service.app.fleet.programs import (
         infer_server_argv,
         learner_argv,
         router_argv,
         sim_worker_argv,
     )
-    from rl_service.net.transport import free_port
 
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    root = Path(root) if root is not None else Path("runs") / "bench" / f"chaos-{stamp}"
     if servers not in (1, 2):
         raise ValueError(f"servers: expected 1 or 2 inference servers, got {servers}")
     names, infers = workers(per_host), SERVERS[:servers]
-    roles = prepare(root, overrides, "chaos")
-    if slow_swap_s:
-        roles.env[SWAP_DELAY_ENV] = f"{slow_swap_s:g}"
+    env = {SWAP_DELAY_ENV: f"{slow_swap_s:g}"} if slow_swap_s else {}
+    bench = set_up("chaos", root, overrides, routers=2, env=env)
+    root, roles, fleet, (ep_a, ep_b) = bench.root, bench.roles, bench.fleet, bench.endpoints
     a, c, pub, run_dir = roles.assets, roles.cfg_path, roles.pub, roles.run
-    ep_a, ep_b = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     plan = schedule(seed, duration_s, gap_s, quiet_s, per_host, servers)
-    fleet = LocalFleet(run_dir, roles.env)
     argvs: dict[str, list[str]] = {"routerB": router_argv(ep_b, [ep_a], c)}
     for i, s in enumerate(infers):
         floor = run_dir / "servers" / f"{s}.floor.json"

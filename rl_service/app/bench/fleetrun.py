@@ -5,11 +5,13 @@ with the probe simulator (:mod:`sim_worker.probe_sim`, whose episodes are short,
 iteration takes seconds on a CPU): routers, simulator workers, inference servers and the
 learner, each its own ``navrl`` process on loopback (:class:`~rl_service.app.fleet.local.
 LocalFleet`), every message sealed under a fresh fleet key, jobs and weights signed by the
-learner's key pair in its run folder. :class:`StatusTap` keeps every process's latest
-status metrics.
+learner's key pair in its run folder. :func:`set_up` is the start both share (root folder,
+:func:`prepare`, router endpoints, an empty fleet); :class:`StatusTap` keeps every process's
+latest status metrics.
 
 Offers:
-    SETTINGS, Roles, StatusTap, prepare, metrics_rows, wait_first_iteration.
+    SETTINGS, Roles, BenchFleet, StatusTap, prepare, set_up, metrics_rows,
+    wait_first_iteration.
 """
 
 from __future__ import annotations
@@ -25,7 +27,16 @@ from typing import Any
 
 from rl_service.config import NavrlConfig, dump_config, load_config
 
-__all__ = ["SETTINGS", "Roles", "StatusTap", "metrics_rows", "prepare", "wait_first_iteration"]
+__all__ = [
+    "SETTINGS",
+    "BenchFleet",
+    "Roles",
+    "StatusTap",
+    "metrics_rows",
+    "prepare",
+    "set_up",
+    "wait_first_iteration",
+]
 
 SETTINGS = (
     "sim.simulator=probe",
@@ -83,6 +94,44 @@ def prepare(root: Path, overrides: tuple[str, ...] = (), name: str = "bench") ->
     }
     pub = [f"transport.learner_public_key={load_learner_key(run / KEY_FILE).public_hex}"]
     return Roles(cfg, cfg_path, run, env, assets, pub)
+
+
+@dataclass
+class BenchFleet:
+    """A bench run set up, nothing started yet (:func:`set_up`)."""
+
+    root: Path  # assets, config, run folder and logs
+    roles: Roles
+    endpoints: list[str]  # a free loopback endpoint for each router
+    fleet: Any  # the empty LocalFleet the bench spawns its processes into
+
+
+def set_up(
+    name: str,
+    root: str | Path | None = None,
+    overrides: tuple[str, ...] = (),
+    routers: int = 1,
+    env: dict[str, str] | None = None,
+) -> BenchFleet:
+    """The start of a bench run: root folder, :func:`prepare`, router endpoints, a fleet.
+
+    Args:
+        name: The bench's name (``soak``, ``chaos``): the default root
+            ``runs/bench/<name>-<stamp>``, the namespace's and the config file's.
+        root: Folder of the assets, the run and the logs (None: the default).
+        overrides: ``KEY=VALUE`` settings over :data:`SETTINGS`.
+        routers: Endpoints to draw (``tcp/127.0.0.1:<free port>`` each).
+        env: Variables over the processes' environment (``Roles.env``).
+    """
+    from rl_service.app.fleet.local import LocalFleet
+    from rl_service.net.transport import free_port
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    root = Path(root) if root is not None else Path("runs") / "bench" / f"{name}-{stamp}"
+    roles = prepare(root, overrides, name)
+    roles.env.update(env or {})
+    endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in range(routers)]
+    return BenchFleet(root, roles, endpoints, LocalFleet(roles.run, roles.env))
 
 
 class StatusTap:

@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, prepare, wait_first_iteration
+from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, set_up, wait_first_iteration
 from rl_service.app.bench.procstat import ols_slope, proc_sample
 
 __all__ = ["EVERY_S", "WEEK_LIMIT", "Sampler", "run", "slopes"]
@@ -149,21 +149,16 @@ def run(
         overrides: ``KEY=VALUE`` settings over the bench's.
         every_s: Seconds between samples.
     """
-    from rl_service.app.fleet.local import LocalFleet
     from rl_service.app.fleet.programs import (
         infer_server_argv,
         learner_argv,
         router_argv,
         sim_worker_argv,
     )
-    from rl_service.net.transport import free_port
 
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    root = Path(root) if root is not None else Path("runs") / "bench" / f"soak-{stamp}"
-    roles = prepare(root, overrides, "soak")
+    bench = set_up("soak", root, overrides)
+    root, roles, fleet, (ep,) = bench.root, bench.roles, bench.fleet, bench.endpoints
     a, c, pub = roles.assets, roles.cfg_path, roles.pub
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    fleet = LocalFleet(roles.run, roles.env)
     sampler = None
     try:
         fleet.spawn_router(router_argv(ep, config=c))
