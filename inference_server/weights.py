@@ -6,25 +6,26 @@ oldest version a server still takes: genuine, signed weights of an earlier versi
 replay of old chunks to a freshly started server) are refused, whether older than the
 checkpoint it started from, or older than the newest version of the same run and epoch it
 has served, this start or an earlier one (the floor is kept in a small JSON file when the
-server has one, ``--floor-file``). :func:`vision_digest` hashes the vision encoder's
-tensors, so a swap that leaves them unchanged keeps the frame cache's encoded frames.
+server has one, ``--floor-file``; a file there that holds no floor stops the server).
+:func:`vision_digest` hashes the vision encoder's tensors, so a swap that leaves them
+unchanged keeps the frame cache's encoded frames.
 
 Offers:
-    loadable, VersionFloor, vision_digest.
+    loadable, VersionFloor, FLOOR_FILE_MAX_BYTES, vision_digest.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import torch
 
 from rl_service.policy import published_layout
+from rl_service.runtime.atomic import atomic_write
 
-__all__ = ["VersionFloor", "loadable", "vision_digest"]
+__all__ = ["FLOOR_FILE_MAX_BYTES", "VersionFloor", "loadable", "vision_digest"]
 
 
 def loadable(policy, payload: bytes) -> dict[str, torch.Tensor]:
@@ -90,14 +91,28 @@ def vision_digest(policy) -> str | None:
     return h.hexdigest()
 
 
+FLOOR_FILE_MAX_BYTES = 64 * 1024
+"""The most a floor file may hold (one JSON object of three fields is under 200 bytes)."""
+
+_FLOOR_KEYS = ("run_id", "epoch", "version")
+
+
 class VersionFloor:
     """The oldest weights a server takes: its checkpoint's version and the newest it served.
 
     ``(run_id, epoch, version)`` of the newest weights served is kept in ``path`` (a JSON
-    file written atomically after each swap; None: in memory only), so a restarted server
-    has the floor it had. A newer epoch of the same run, or another run, is not bounded by
-    the served version (a restarted learner republishes from its checkpoint; a new run
-    starts over), but nothing older than the checkpoint's version is taken.
+    object of exactly those three keys, replaced atomically after each swap by
+    :func:`rl_service.runtime.atomic.atomic_write`; None: in memory only), so a restarted
+    server has the floor it had. A newer epoch of the same run, or another run, is not
+    bounded by the served version (a restarted learner republishes from its checkpoint; a
+    new run starts over), but nothing older than the checkpoint's version is taken.
+
+    At start-up a missing file means no floor but the checkpoint's (a first start). A file
+    that is there but does not hold a floor (not a regular file, over
+    :data:`FLOOR_FILE_MAX_BYTES`, not UTF-8 JSON, other keys, a run id that is not a
+    string, an epoch or version that is not an integer >= 0: a bool, a float, NaN) stops
+    the server: starting with no floor would take a replay of old weights the floor was
+    kept to refuse. Fix or remove the file to start.
 
     Args:
         checkpoint_version: ``policy_version`` of the checkpoint the server started from.
@@ -111,25 +126,52 @@ class VersionFloor:
         self.checkpoint_version = int(checkpoint_version)
         self.path = Path(path) if path else None
         self.served: tuple[str, int, int] | None = None  # (run_id, epoch, version)
-        if self.path is not None and self.path.is_file():
-            self.served = self._read(self.path)
+        if self.path is not None and (self.path.exists() or self.path.is_symlink()):
+            self.served = self.read(self.path)
 
     @staticmethod
-    def _read(path: Path) -> tuple[str, int, int]:
+    def read(path: Path) -> tuple[str, int, int]:
+        """``(run_id, epoch, version)`` of a floor file (see the class docstring).
+
+        Raises:
+            ValueError: The file does not hold a floor; the message names the file, what
+                was expected and what it holds.
+        """
         try:
-            obj = json.loads(path.read_text())
-            run, epoch, version = obj["run_id"], obj["epoch"], obj["version"]
-        except (ValueError, KeyError, TypeError) as exc:
+            return VersionFloor._parse(path)
+        except ValueError as exc:
             raise ValueError(
-                f"{path}: expected a version floor (JSON with run_id, epoch, version), got "
-                f"{type(exc).__name__}: {exc}"
+                f"{exc}; a server does not start on a bad floor file (remove it to start "
+                f"with the checkpoint's version as the only floor)"
             ) from exc
-        if not (isinstance(run, str) and type(epoch) is int and type(version) is int):
-            raise ValueError(
-                f"{path}: expected run_id str, epoch int, version int, got {obj!r}"[:300]
-            )
-        if epoch < 0 or version < 0:
-            raise ValueError(f"{path}: expected epoch, version >= 0, got {epoch}, {version}")
+
+    @staticmethod
+    def _parse(path: Path) -> tuple[str, int, int]:
+        what = f"{path}: expected a version floor (a JSON object of {', '.join(_FLOOR_KEYS)})"
+        if not path.is_file():
+            raise ValueError(f"{what}, got something that is not a regular file")
+        with path.open("rb") as f:
+            raw = f.read(FLOOR_FILE_MAX_BYTES + 1)
+        if len(raw) > FLOOR_FILE_MAX_BYTES:
+            raise ValueError(f"{what}, got a file over {FLOOR_FILE_MAX_BYTES} bytes")
+
+        def constant(name: str):
+            raise ValueError(f"{name} is not a version")
+
+        try:
+            obj = json.loads(raw.decode("utf-8"), parse_constant=constant)
+        except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError too
+            raise ValueError(f"{what}, got {type(exc).__name__}: {exc}"[:500]) from None
+        if not isinstance(obj, dict):
+            raise ValueError(f"{what}, got a JSON {type(obj).__name__}")
+        if sorted(obj) != sorted(_FLOOR_KEYS):
+            raise ValueError(f"{what}, got the keys {sorted(obj)}"[:500])
+        run, epoch, version = (obj[k] for k in _FLOOR_KEYS)
+        if not isinstance(run, str):
+            raise ValueError(f"{path}: run_id: expected a string, got {run!r}"[:500])
+        for name, v in (("epoch", epoch), ("version", version)):
+            if type(v) is not int or v < 0:
+                raise ValueError(f"{path}: {name}: expected an integer >= 0, got {v!r}"[:500])
         return run, epoch, version
 
     def refusal(self, run_id: str, epoch: int, version: int) -> str:
@@ -157,6 +199,5 @@ class VersionFloor:
         if self.path is None:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(json.dumps({"run_id": run_id, "epoch": epoch, "version": version}))
-        os.replace(tmp, self.path)
+        floor = {"run_id": run_id, "epoch": int(epoch), "version": int(version)}
+        atomic_write(self.path, json.dumps(floor).encode())

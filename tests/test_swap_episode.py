@@ -11,51 +11,23 @@ scoring as the update's) with the weights of the version the decision records.
 import copy
 
 import numpy as np
-import torch
 
 from inference_server.service import InferenceService
 from learner.grpo.trainer import GRPOTrainer
 from rl_service.config import load_config
-from rl_service.net.messages import InferenceReply, InferenceRequest, RolloutResult, decode, encode
-from rl_service.net.weights import split_weights
-from rl_service.policy import NavVLM, TorchPolicy
-from rl_service.tokens.vocab import Vocabulary
+from rl_service.net.messages import RolloutResult
 from tests.fakes import LEARNER
+from tests.fleet import tiny_policy
+from tests.weights_helpers import SETS, moved, offer, serve_step
 
-SETS = ["policy.preset=tiny", "rvq.codebook_size=16", "tokens.codebook_size=16"]
 T, SWAP = 6, 3  # decisions; the first one served by the new weights
-
-
-def _policy(cfg):
-    vocab = Vocabulary.from_config(cfg.tokens)
-    torch.manual_seed(0)
-    return TorchPolicy(NavVLM.from_preset("tiny", vocab.size), vocab, cfg.history)
-
-
-def _moved(policy, seed: int):
-    """A copy with every float tensor moved (vision encoder included): the next version."""
-    out = copy.deepcopy(policy)
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in out.model.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=g))
-    return out
-
-
-def _send(service, policy, version: int) -> None:
-    from safetensors.torch import save
-
-    state = {k: v.detach().clone().contiguous() for k, v in policy.model.state_dict().items()}
-    chunks = split_weights(save(state), version, LEARNER, chunk_bytes=2**16, run_id="r", epoch=0)
-    assert [service.offer_weights(c) for c in chunks][-1]
-    assert service.apply_pending_weights()  # the server calls it between batches
 
 
 def test_an_episode_served_by_two_versions_is_rescored_exactly():
     cfg = load_config(None, SETS)
-    v1 = _policy(cfg)
+    v1 = tiny_policy(cfg)
     v1.policy_version = 1
-    v2 = _moved(v1, 1)
+    v2 = moved(v1, 1)  # every tensor, the vision encoder's included
     v2.policy_version = 2
     served = copy.deepcopy(v1)
     service = InferenceService(served, LEARNER.verifier, seed=3)
@@ -65,20 +37,8 @@ def test_an_episode_served_by_two_versions_is_rescored_exactly():
     tokens, lps, versions = [], [], []
     for t in range(T):
         if t == SWAP:
-            _send(service, v2, 2)
-        req = InferenceRequest(
-            request_id=f"q{t}",
-            worker_id="w0",
-            episode_ids=("ep",),
-            step_index=np.array([t], np.int32),
-            frames=frames[t : t + 1],
-            instructions=("go to the sofa",),
-            prefix_len=3,
-            sample=True,
-            finished_episodes=(),
-        )
-        (reply,) = [decode(r, InferenceReply) for r in service.handle([encode(req)])]
-        assert not reply.error, reply.error
+            assert offer(service, v2, 2)  # swapped in between batches, as the server does
+        reply = serve_step(service, t, frames)
         tokens.append(reply.tokens[0])
         lps.append(reply.logprobs[0])
         versions.append(reply.policy_version)
