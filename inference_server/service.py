@@ -22,7 +22,8 @@ another run, so a resumed or new run is served its own weights even where its ve
 numbers are lower than those served before.
 
 Admission (the bounds and the checks of one request) is :mod:`inference_server.admission`,
-the frame cache :mod:`inference_server.cache`.
+the frame cache :mod:`inference_server.cache`, which weight chunks are taken (verification,
+run and epoch, version floor, the version pending) :mod:`inference_server.intake`.
 
 Offers:
     InferenceService, ServiceStats.
@@ -31,7 +32,6 @@ Offers:
 from __future__ import annotations
 
 import hashlib
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,6 +41,7 @@ import torch
 
 from inference_server.admission import ServiceLimits, admit
 from inference_server.cache import EpisodeCache, encode_again
+from inference_server.intake import WeightIntake
 from inference_server.weights import VersionFloor, loadable, vision_digest
 from rl_service.config import InferenceConfig
 from rl_service.interfaces import PolicyBackend
@@ -53,7 +54,6 @@ from rl_service.net.messages import (
     encode,
 )
 from rl_service.net.signing import LearnerVerifier
-from rl_service.net.weights import WeightAssembler, verify_chunk
 from rl_service.policy import EpisodeInput, apply_published
 
 __all__ = ["InferenceService", "ServiceStats"]
@@ -137,25 +137,22 @@ class InferenceService:
     ) -> None:
         if not temperature >= 0:
             raise ValueError(f"temperature: expected >= 0, got {temperature}")
-        if not swap_delay_s >= 0:
-            raise ValueError(f"swap_delay_s: expected >= 0 seconds, got {swap_delay_s}")
-        self.swap_delay_s = swap_delay_s
-        self._pending_since = 0.0  # clock() when the pending version was verified
         self.policy, self.temperature, self.clock = policy, temperature, clock
         self.log = log or (lambda reason, line: None)
         self.limits = limits or ServiceLimits.from_config(InferenceConfig())
         self.cache = EpisodeCache(cache_timeout_s, capacity=self.limits.max_cached_episodes)
         self.stats = ServiceStats()
         self.gen = torch.Generator(getattr(policy, "device", "cpu")).manual_seed(seed)
-        self._verifier = learner_key
-        self._assembler = self._new_assembler()
-        self._pending: tuple[str, int, int, bytes] | None = None  # run, epoch, version, bytes
-        self._weights_lock = threading.Lock()  # chunks may be offered from another thread
-        self.served_run, self.served_epoch = "", 0  # of the weights served ("": a checkpoint's)
-        self._scope: tuple[str, int] | None = None  # (run, epoch) the assembler collects
-        self.target: tuple[str, int] | None = None  # the learner's current (run, epoch)
+        self.intake = WeightIntake(  # which weight chunks are taken; the version pending
+            learner_key,
+            self.limits,
+            self.stats,
+            floor or VersionFloor(policy.policy_version),
+            clock,
+            self.log,
+            swap_delay_s,
+        )
         self.weights_generation = 0  # vision-encoder changes so far: the cache's frames name theirs
-        self.floor = floor or VersionFloor(policy.policy_version)
         self._vision = vision_digest(policy)  # of the encoder that made the cached frames
         self.weights_digest = ""  # BLAKE2b of the payload served ("": the checkpoint's)
 
@@ -374,27 +371,39 @@ class InferenceService:
 
     # --- weights ---------------------------------------------------------------------------
 
-    def _new_assembler(self) -> WeightAssembler | None:
-        if self._verifier is None:
-            return None
-        return WeightAssembler(
-            self._verifier,
-            max_chunk_bytes=self.limits.max_weight_chunk_bytes,
-            max_chunks=self.limits.max_weight_chunks_in_flight,
-            max_pending=self.limits.max_weight_versions_in_flight,
-        )
+    @property
+    def floor(self) -> VersionFloor:
+        """The oldest weights taken."""
+        return self.intake.floor
+
+    @property
+    def served_run(self) -> str:
+        """The run id of the weights served ("": the checkpoint's)."""
+        return self.intake.served_run
+
+    @property
+    def served_epoch(self) -> int:
+        """The epoch of the weights served (0: the checkpoint's)."""
+        return self.intake.served_epoch
+
+    @property
+    def target(self) -> tuple[str, int] | None:
+        """The learner's current (run, epoch), once announced (:meth:`follow`)."""
+        return self.intake.target
+
+    @property
+    def _assembler(self):
+        """The intake's chunk assembler (tests read the bytes it holds)."""
+        return self.intake.assembler
 
     @property
     def weight_evictions(self) -> int:
         """Unfinished weight versions dropped to make room for another."""
-        return self._assembler.evicted if self._assembler is not None else 0
+        return self.intake.evictions
 
     def reject_weights(self, reason: str) -> None:
         """Count a weight chunk refused before it reached :meth:`offer_weights` (undecodable)."""
-        with self._weights_lock:
-            self.stats.weight_rejections += 1
-            self.stats.last_error = f"weight update rejected: {reason}"[:300]
-        self.log("undecodable weight chunk", f"weight update rejected: {reason}"[:300])
+        self.intake.reject(reason)
 
     def follow(self, run_id: str, epoch: int) -> None:
         """Follow the learner's current (run, epoch) (from its signed announcement).
@@ -402,71 +411,18 @@ class InferenceService:
         Chunks of another run or an older epoch are refused from now on; a verified version
         of another scope that waits to be applied is dropped.
         """
-        with self._weights_lock:
-            if self.target == (run_id, epoch):
-                return
-            self.target = (run_id, epoch)
-            if self._pending is not None and self._pending[:2] != self.target:
-                self._pending = None
-
-    def _refusal(self, run_id: str, epoch: int) -> str:
-        """Why weights of (run_id, epoch) are refused, or "" when they may be taken."""
-        ref = self.target or ((self.served_run, self.served_epoch) if self.served_run else None)
-        if ref is None or (run_id, epoch) == ref:
-            return ""
-        what = "the learner's current" if self.target else "the served"
-        if run_id != ref[0]:
-            if self.target is None:
-                return ""  # no learner to follow yet: a new run's weights are taken
-            return f"expected weights of {what} run {ref[0]!r}, got run {run_id!r}"
-        if epoch < ref[1]:
-            return (
-                f"expected epoch >= {ref[1]} ({what} one) of run {run_id!r}, got an older "
-                f"epoch {epoch}"
-            )
-        return ""  # a newer epoch of the run: the learner restarted and republishes
+        self.intake.follow(run_id, epoch)
 
     def offer_weights(self, chunk: WeightChunk) -> bool:
         """Feed a weight chunk; True when a complete, verified version is pending.
 
-        Each chunk is verified on arrival; one that fails verification or a bound is
-        counted as a rejection (and reported on status), and nothing of it is kept. A
-        signed chunk of another run or an older epoch than followed is counted in
-        ``weight_stale``; a newer epoch of the run starts a fresh assembly. Thread-safe
-        with :meth:`apply_pending_weights`.
+        Each chunk is verified on arrival (:class:`~inference_server.intake.WeightIntake`);
+        one that fails verification or a bound is counted as a rejection (and reported on
+        status), and nothing of it is kept. A signed chunk of another run or an older epoch
+        than followed is counted in ``weight_stale``; a newer epoch of the run starts a
+        fresh assembly. Thread-safe with :meth:`apply_pending_weights`.
         """
-        if self._assembler is None:
-            self.reject_weights("this server has no learner public key")
-            return False
-        with self._weights_lock:
-            try:
-                verify_chunk(chunk, self._verifier)  # the learner's, before anything else
-                why = self._refusal(chunk.run_id, chunk.epoch)
-                if why:
-                    self.stats.weight_stale += 1
-                    self.stats.last_error = f"weight update refused: {why}"[:300]
-                    self.log("stale weights", self.stats.last_error)
-                    return False
-                why = self.floor.refusal(chunk.run_id, chunk.epoch, chunk.version)
-                if why:  # genuine but old: a replay, or a republish overtaken by a newer one
-                    self.stats.weight_below_floor += 1
-                    self.stats.last_error = f"weight update refused: {why}"[:300]
-                    self.log("weights below the version floor", self.stats.last_error)
-                    return False
-                scope = (chunk.run_id, chunk.epoch)
-                if scope != self._scope:  # a new run or epoch: its versions start afresh
-                    self._scope, self._assembler = scope, self._new_assembler()
-                payload = self._assembler.add(chunk)
-            except MessageError as exc:
-                self.stats.weight_rejections += 1
-                self.stats.last_error = f"weight update rejected: {exc}"[:300]
-                self.log(f"rejected weight chunk ({exc.field})", self.stats.last_error)
-                return False
-            if payload is None:
-                return False
-            self._pending = (chunk.run_id, chunk.epoch, chunk.version, payload)
-            self._pending_since = self.clock()
-            return True
+        return self.intake.offer(chunk)
 
     def apply_pending_weights(self) -> bool:
         """Swap in verified weights (call between batches); True if the version changed.
@@ -476,19 +432,11 @@ class InferenceService:
         anything else (not safetensors, a truncated file, other tensors) is counted in
         ``weight_load_errors`` and the old weights keep serving.
         """
-        with self._weights_lock:
-            if self._pending is None:
-                return False
-            if self.clock() - self._pending_since < self.swap_delay_s:
-                return False  # a slow load (swap_delay_s): the old weights serve meanwhile
-            run_id, epoch, version, payload = self._pending
-            self._pending = None
+        pending = self.intake.due()  # after swap_delay_s; not below the floor
+        if pending is None:
+            return False
+        run_id, epoch, version, payload = pending
         try:
-            why = self.floor.refusal(run_id, epoch, version)  # a newer one may have come first
-            if why:
-                self.stats.weight_below_floor += 1
-                self.stats.last_error = f"weight update refused: {why}"[:300]
-                return False
             state = loadable(self.policy, payload)
             apply_published(self.policy, state)
         except Exception as exc:  # noqa: BLE001 - SafetensorError and every other load error
@@ -497,8 +445,7 @@ class InferenceService:
                 f"weight update v{version} not loadable: {type(exc).__name__}: {exc}"
             )[:300]
             return False
-        with self._weights_lock:
-            self.served_run, self.served_epoch = run_id, epoch
+        self.intake.served(run_id, epoch)
         self.policy.policy_version = version
         self.floor.raise_to(run_id, epoch, version)
         self.weights_digest = hashlib.blake2b(payload, digest_size=16).hexdigest()
