@@ -10,6 +10,7 @@ frames (nothing encoded again); one that moves them has every cached frame encod
 
 import copy
 import json
+import subprocess
 
 import numpy as np
 import pytest
@@ -17,9 +18,10 @@ import torch
 
 from inference_server.service import InferenceService
 from inference_server.weights import FLOOR_FILE_MAX_BYTES, VersionFloor, vision_digest
+from rl_service.app.fleet.programs import infer_server_argv
 from rl_service.config import load_config
 from tests.fakes import LEARNER
-from tests.fleet import tiny_policy
+from tests.fleet import fleet_env, tiny_policy
 from tests.weights_helpers import SETS, chunks, moved, offer, serve_step
 
 
@@ -175,3 +177,18 @@ def test_a_slow_swap_holds_verified_weights_for_its_delay_then_swaps():
     assert service.apply_pending_weights() and served.policy_version == 1
     with pytest.raises(ValueError, match="swap_delay_s"):
         InferenceService(served, LEARNER.verifier, swap_delay_s=-1.0)
+
+
+def test_navrl_infer_server_with_a_bad_floor_file_exits_naming_it(assets, tmp_path):
+    """The real ``navrl infer-server``: a corrupt floor file ends the start with status 2 and
+    an error naming the file, before the policy is loaded and before any router is waited
+    for (the endpoint below has no router)."""
+    floor = tmp_path / "infer0.floor.json"
+    floor.write_bytes(b'{"run_id": "r", "epoch": 1}')
+    argv = infer_server_argv(
+        "infer0", assets / "sft.safetensors", "tcp/127.0.0.1:9", floor_file=floor
+    )
+    done = subprocess.run(argv, env=fleet_env(), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert "infer0.floor.json: expected a version floor" in done.stderr
+    assert "a server does not start on a bad floor file" in done.stderr

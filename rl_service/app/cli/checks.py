@@ -215,6 +215,10 @@ def check_args(args: argparse.Namespace) -> None:
         value = getattr(args, dest, None)
         if value is not None:
             check_input(f"{args.command}: --{dest.replace('_', '-')}", Path(value), want)
+    if args.command == "infer-server" and args.floor_file:  # before the router wait and load
+        from inference_server.weights import VersionFloor
+
+        VersionFloor(0, args.floor_file)  # a bad file: ValueError naming it (exit 2)
 
 
 def host_port(endpoint: str) -> tuple[str, int] | None:
