@@ -21,7 +21,9 @@ before any weights go out; the learner publishes its current version on start, a
 (run id, epoch, version), and republishes to an announced server that serves anything else.
 
 The fleet I/O (memberships, subscriptions, result intake, publishing weights and status) is
-:mod:`learner.grpo.fleet`; this module is the iteration loop over it. With
+:mod:`learner.grpo.fleet`, and a start (where it resumes, its epoch, the state restored and
+the state each checkpoint saves) is :mod:`learner.grpo.resume`; this module is the iteration
+loop over them. With
 ``learner.max_staleness`` >= 1 the loop is :mod:`learner.grpo.asyncloop` instead (rollouts
 keep running while the learner updates, groups admitted by the staleness gate); at 0 it is
 the synchronous loop below, which only adds the staleness and busy-fraction keys to its
@@ -31,7 +33,8 @@ decision it trains is of the current version (``swap_wait_s`` and ``stale_result
 per iteration say what that took).
 
 Offers:
-    main, LearnerArgs, collect_iteration (with the refill), Rolled, start_epoch.
+    main, LearnerArgs, collect_iteration (with the refill), Rolled; start_epoch and EPOCH_FILE
+    of :mod:`learner.grpo.resume`, where their importers find them.
 """
 
 from __future__ import annotations
@@ -41,7 +44,6 @@ import signal
 import sys
 import threading
 import time
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -53,17 +55,16 @@ from learner.grpo.asyncloop import AsyncLoop
 from learner.grpo.dispatcher import Dispatcher
 from learner.grpo.fleet import Fleet, publish_status, publish_weights
 from learner.grpo.pool import PoolSampler, bin_counts, group_jobs, load_pool
-from learner.grpo.runstate import (
-    atomic_write,
-    load_state,
-    restore_rng,
-    restore_torch_rng,
-    rng_state,
-    save_checkpoint,
-    torch_rng_state,
-    trim_metrics,
+from learner.grpo.resume import (
+    EPOCH_FILE,
+    checkpoint_state,
+    pool_sampler,
+    restore_trainer,
+    resume_point,
+    start_epoch,
 )
-from learner.grpo.seeds import SEEDING, torch_seed
+from learner.grpo.runstate import save_checkpoint
+from learner.grpo.seeds import torch_seed
 from learner.grpo.staleness import staleness_metrics
 from learner.grpo.trackers import open_trackers
 from learner.grpo.trainer import GRPOTrainer, group_shares, groups_by_job, iteration_metrics
@@ -84,9 +85,7 @@ from rl_service.policy import (
 )
 from rl_service.runtime.startlog import log_start
 
-__all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main", "start_epoch"]
-
-EPOCH_FILE = "epoch.json"  # the run id and the epoch of the newest start, written first
+__all__ = ["EPOCH_FILE", "LearnerArgs", "Rolled", "collect_iteration", "main", "start_epoch"]
 
 
 @dataclass(frozen=True)
@@ -99,24 +98,6 @@ class LearnerArgs:
     pool: str
     connect: tuple[str, ...] = ()
     iterations: int | None = None
-
-
-def start_epoch(run: Path, state: dict | None, hint: str = "") -> tuple[str, int]:
-    """The run id and this start's epoch, written to ``epoch.json`` before it is used.
-
-    The run id is the state's (or ``epoch.json``'s); for a new run ``hint`` (the fleet's
-    ``transport.run_id``, which ``navrl up`` sets, so weights and envelopes name one run),
-    else a new random one. The epoch is one more than the last start's (0 for the first).
-    Written atomically before any weights are published, so no two starts of a run publish
-    under one epoch, also when one was killed before its first checkpoint.
-    """
-    path = run / EPOCH_FILE
-    last = json.loads(path.read_text()) if path.is_file() else {}
-    run_id = (state or {}).get("run_id") or last.get("run_id") or hint or uuid.uuid4().hex
-    previous = [e for e in (last.get("epoch"), (state or {}).get("epoch")) if e is not None]
-    epoch = max(previous) + 1 if previous else 0
-    atomic_write(path, json.dumps({"run_id": run_id, "epoch": epoch}).encode())
-    return run_id, epoch
 
 
 def _entry_key(entry) -> str:
@@ -253,17 +234,6 @@ def _informative(results: list[RolloutResult]) -> list[str]:
     return [j for j, members in groups if np.ptp([m.reward for m in members]) > 0]
 
 
-def _seeding(trainer: GRPOTrainer) -> dict:
-    """The state's ``seeding`` (and ``placebo_rng``), or none for a run of the old scheme.
-
-    A run begun before :mod:`learner.grpo.seeds` drew its placebo permutations from the
-    subsets' generator: it keeps that one shared generator, and its state says nothing new.
-    """
-    if trainer.placebo_rng is trainer.rng:
-        return {}
-    return {"seeding": SEEDING, "placebo_rng": rng_state(trainer.placebo_rng)}
-
-
 def main(
     cfg: NavrlConfig,
     args: LearnerArgs,
@@ -305,31 +275,14 @@ def main(
         "always": cfg.learner.pool.share_always,
         "never": cfg.learner.pool.share_never,
     }
-    start_it, version, pool_path = 0, 0, args.pool
-    latest = args.sft_checkpoint
-    quarantined: list[str] = []  # pool entries (_entry_key) whose job failed for good
-    state = load_state(run)
-    if state is not None:  # resume
-        start_it, version, pool_path = state["iteration"], state["policy_version"], state["pool"]
-        quarantined = list(state.get("quarantined", []))
-        latest = state["policy_path"]
-    # iterations run after the checkpoint, before a kill (rank 0 alone writes the run folder)
-    cut = trim_metrics(run, start_it) if ranks.leader else 0
-    if cut:
-        print(
-            f"navrl learner: resuming at iteration {start_it}: {cut} metrics rows of a run "
-            "killed after its last checkpoint are redone",
-            file=sys.stderr,
-            flush=True,
-        )
+    begin = resume_point(run, args.pool, args.sft_checkpoint, ranks.leader)
+    state, start_it, version = begin.state, begin.iteration, begin.version
+    pool_path = begin.pool_path
+    quarantined = begin.quarantined  # pool entries (_entry_key) whose job failed for good
     pool = load_pool(pool_path)
-    if state is not None and "sampler" in state:
-        sampler = PoolSampler.from_state(pool, shares, state["sampler"])
-    else:
-        sampler = PoolSampler(pool, shares, cfg.learner.seed)
+    sampler = pool_sampler(pool, shares, begin, cfg.learner.seed)
     pool_keys = {e.key for e in pool}
-    sampler.exclude(q for q in quarantined if q in pool_keys)
-    policy = prepare_for_rl(load_any(latest, cfg), cfg)  # either backend, from the files
+    policy = prepare_for_rl(load_any(begin.policy_path, cfg), cfg)  # either backend
     reference = rl_reference(policy, args.sft_checkpoint, cfg)  # None: adapters disabled
     codebook = checkpoint_codebook(args.sft_checkpoint)
     policy.policy_version = version
@@ -344,15 +297,7 @@ def main(
     )
     torch.manual_seed(torch_seed(cfg.learner.seed))  # every rank alike (LoRA dropout, ...)
     if state is not None:
-        load_state(run, trainer)  # the optimiser's moments
-        if "trainer_rng" in state:
-            restore_rng(trainer.rng, state["trainer_rng"], "trainer_rng")  # has_uint32 too
-        if state.get("seeding") == SEEDING:
-            restore_rng(trainer.placebo_rng, state["placebo_rng"], "placebo_rng")
-        else:  # the run began with one trainer generator for both: it keeps it so
-            trainer.placebo_rng = trainer.rng
-        if "torch_rng" in state:
-            restore_torch_rng(state["torch_rng"])
+        restore_trainer(run, trainer, state)
     if not ranks.leader:  # ranks 1..N-1 score their share of rank 0's updates, then leave
         trainer.follow()
         return 0
@@ -399,23 +344,10 @@ def main(
                 f.write(json.dumps(record) + "\n")
             trackers.log(record, step=it)
             if it % cfg.learner.checkpoint_every == 0 or it == total:  # saved before announced
-                save_checkpoint(
-                    run,
-                    trainer,
-                    {
-                        "iteration": it,
-                        "policy_version": version,
-                        "pool": pool_path,
-                        "sampler": sampler.state(),  # the draws resume where they were
-                        "trainer_rng": rng_state(trainer.rng),  # subsets; whole
-                        "torch_rng": torch_rng_state(),
-                        **_seeding(trainer),  # the placebo's generator and how it was seeded
-                        "quarantined": quarantined,
-                        "run_id": run_id,
-                        "epoch": epoch,
-                        "saved": time.time(),
-                    },
+                saved = checkpoint_state(
+                    it, version, pool_path, sampler, trainer, quarantined, run_id, epoch
                 )
+                save_checkpoint(run, trainer, saved)
             publish_status(fleet, args.learner_id, it, record, run_id)
 
         def advance(v: int) -> None:  # the asynchronous loop's update went through
