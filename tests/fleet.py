@@ -5,7 +5,8 @@ run's :data:`SHORT_CHAOS`), the fleet key
 :data:`KEY`, the tiny-asset builders (:func:`tiny_tokenizer`, :func:`tiny_policy`,
 :func:`tiny_sft`, :func:`tiny_trainer`, :func:`write_pool`, :func:`make_assets`), and the
 fleet of real processes over zenoh on loopback: :func:`start_router`, :func:`spawn`,
-:class:`StatusWatch` (a client session on ``navrl/status/**``) and :class:`Fleet` (router,
+:class:`StatusWatch` (a client session on ``navrl/status/**``), :class:`Tap` (one on any
+key, e.g. a worker's jobs) and :class:`Fleet` (router,
 inference server, workers and learner, stopped with SIGINT). ``tests/conftest.py`` builds its
 asset fixtures from here; test modules import this module, never each other.
 """
@@ -243,6 +244,60 @@ class StatusWatch:
             if pred(rec):
                 return rec
         raise TimeoutError(f"no matching status record; latest: {self.latest}")
+
+    def close(self) -> None:
+        self.session.close()
+
+
+class Tap:
+    """The test's own zenoh client session on one key expression, as a fleet insider.
+
+    Every sample that opens under the fleet key goes to a queue; :meth:`wait` decodes them
+    as ``message`` (a class of :mod:`rl_service.net.messages`) until one matches. For a test
+    that waits on what the fleet sends (a job put to a worker, a result), not on a status
+    period.
+    """
+
+    def __init__(
+        self,
+        ep: str,
+        keyexpr: str,
+        message: type,
+        key: str = KEY,
+        sets: Sequence[str] = SETS,
+        name: str = "status/test-tap",
+    ) -> None:
+        from rl_service.net.envelope import FleetAuth
+        from rl_service.net.transport import open_session, subscribe
+
+        self.message = message
+        self.q: queue.Queue = queue.Queue()
+        cfg = load_config(None, list(sets))
+        auth = FleetAuth(key.encode(), cfg.transport.namespace, name)
+        self.session = open_session(cfg.transport, mode="client", connect=[ep], listen=[])
+        self.sub = subscribe(self.session, keyexpr, auth, self.q.put)
+
+    def wait(self, pred: Callable, timeout: float) -> tuple[str, object]:
+        """``(key, message)`` of the first one for which ``pred(key, message)`` holds.
+
+        Raises:
+            TimeoutError: None matched within ``timeout`` seconds.
+        """
+        from rl_service.net.messages import MessageError, decode
+
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                opened = self.q.get(timeout=min(left, 0.2))
+            except queue.Empty:
+                continue
+            try:
+                msg = decode(opened.body, self.message)
+            except MessageError:
+                continue
+            if pred(opened.key_expr, msg):
+                return opened.key_expr, msg
+        raise TimeoutError(f"no matching {self.message.__name__} within {timeout:g} s")
 
     def close(self) -> None:
         self.session.close()

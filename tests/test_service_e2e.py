@@ -30,10 +30,8 @@ from rl_service.net.transport import free_port
 from rl_service.tokens.motion import synthetic_chunks
 from rl_service.tokens.rvq import RVQTokenizer
 from tests.fakes import LEARNER
-from tests.fleet import KEY, SETS, Fleet, StatusWatch, spawn, start_router
+from tests.fleet import KEY, SETS, Fleet, StatusWatch, Tap, spawn, start_router
 from tests.fleet import scene_hash as _scene_hash
-
-SCENES = ["apartment-train-0000", "house-train-0000"]
 
 
 def test_one_iteration_over_real_processes_and_clean_shutdown(assets, tmp_path):
@@ -196,34 +194,33 @@ def policy_input(policy, frames: np.ndarray, instruction: str):
     return EpisodeInput(instruction, {0: feats[0]}, 0)
 
 
-@pytest.mark.slow(
-    reason="on a quiet machine the victim's job can end before the server's first status "
-    "record, the kill trigger (fresh-clone CI 2026-12-24: no 'left'); the default run's short "
-    "chaos run kills a process mid-run and checks that nothing is lost"
-)
 def test_kill_9_of_a_worker_mid_iteration_still_yields_every_group_once(assets, tmp_path):
-    fleet = Fleet(assets, tmp_path, extra_sets=["sim.max_steps=60", "rewards.vln.t0=60"])
+    from rl_service.config import load_config
+    from rl_service.net.keys import Keys
+    from rl_service.net.messages import RolloutJob
+
+    fleet = Fleet(assets, tmp_path)
+    ns = Keys(load_config(None, fleet.sets).transport.namespace).namespace
+    victim = None
     try:
         run = tmp_path / "run"
-        watch = StatusWatch(fleet.ep)
+        # the trigger is the first job put to a worker, seen on the wire as that worker gets
+        # it: the worker is killed with the job in hand (its first scene still to build, 6
+        # decisions to run), on a quiet machine as on a loaded one (not a status period,
+        # which a quiet machine's job can finish within)
+        jobs = Tap(fleet.ep, f"{ns}/jobs/*", RolloutJob, sets=fleet.sets)
         learner = fleet.learner(run, 1)
-        # both pool scenes are drawn (B = 2; episodes of up to 60 decisions, so that on a quiet
-        # machine the job outlasts the server's status period); kill the worker that owns the
-        # first one as soon as the inference server reports served decisions: the rollouts are
-        # under way
-        from learner.grpo.dispatcher import rendezvous_owner
-
-        victim = rendezvous_owner(_scene_hash(SCENES[0]), {"w0", "w1"})
-        watch.wait(lambda r: r.role == "infer_server" and r.metrics["decisions"] > 0, 120)
-        watch.close()
+        key, job = jobs.wait(lambda key, job: job.iteration == 0, 120)
+        victim = key.rsplit("/", 1)[1]
         fleet.procs[victim].kill()
+        jobs.close()
         assert learner.wait(timeout=150) == 0, fleet.log("learner")
         rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
         assert rec["episodes"] == 4  # B x G = 2 x 2, each exactly once
         # the victim's job was re-dispatched: the learner saw it leave and sent the job on
         learner_log = (tmp_path / "learner.log").read_text()
         assert f"sim_worker {victim} left" in learner_log, fleet.log("learner")
-        assert rec["redispatches"] >= 1, rec
+        assert rec["redispatches"] >= 1, (job.job_id, rec)
     finally:
         codes = fleet.stop()
     survivors = {k: v for k, v in codes.items() if k != victim}
