@@ -54,12 +54,11 @@ WORKERS_B = ("hostb-worker0", "hostb-worker1")
 NETEM_MS = 5.0  # ms: a delay on B's end of the link, where tc netem is there to add it
 ITERATIONS = 100_000  # the learner's budget: never reached, the test stops the learner
 PORT = 7447  # each namespace has its own ports: the recipe's port, free in every run
-# the test's own timings: a member lost after 2 s of silence (default 10), a cut-off worker's
-# inference request given up after 4 s (default 60); everything else is the recipe's
-FAST = {
-    "transport": {"announce_every_s": 0.5, "member_timeout_s": 2.0},
-    "inference": {"request_timeout_s": 4.0},
-}
+# the test's own timings: a member lost after 2 s of silence (default 10); everything else is
+# the recipe's (a cut-off worker's inference request is given up after its 10 s: a loaded
+# machine's server can take seconds a request: at 4 s every job failed at load 12)
+FAST = {"transport": {"announce_every_s": 0.5, "member_timeout_s": 2.0}}
+WAIT_S = 180  # s: the deadline of each wait on the fleet's messages; only a failure waits it out
 
 
 def b_scenes() -> list[str]:
@@ -253,7 +252,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         def is_(kind, **kw):
             return lambda r: r["kind"] == kind and all(r.get(k) == v for k, v in kw.items())
 
-        def learner_at(it: int, timeout: float = 60) -> dict:
+        def learner_at(it: int, timeout: float = WAIT_S) -> dict:
             return watch.wait(
                 lambda r: (
                     r["kind"] == "status"
@@ -271,24 +270,31 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         assert all(w in seen for w in WORKERS_B), seen
         seen = _status_until(hosts.b, env, cfg_b, ("hosta-infer0",))
         assert "hosta-infer0" in seen, seen  # the same fleet, through B's router
+
+        # the first iteration whose B x G = 4 group members the watcher saw come back, all
+        # from B's two workers: a wait on the results themselves, whatever iteration the
+        # learner is at when the watcher comes up (on a quiet machine it is past iteration 14
+        # by then, so counting from iteration 1 found no whole one in the watcher's records)
+        def whole_on_b(r: dict) -> bool:
+            if r["kind"] != "result" or r["worker"] not in WORKERS_B:
+                return False
+            got = watch.select(is_("result", iteration=r["iteration"]))
+            members = {(x["job_id"], x["group_index"]) for x in got}
+            return len(members) == 4 and {x["worker"] for x in got} == set(WORKERS_B)
+
         try:
-            full = None  # the first wire iteration (0-based; metrics row full + 1) wholly on B
-            for it in range(1, 15):
-                learner_at(it)
-                got = watch.select(is_("result", iteration=it - 1))
-                members = {(r["job_id"], r["group_index"]) for r in got}
-                if len(members) == 4 and {r["worker"] for r in got} == set(WORKERS_B):
-                    full = it - 1
-                    break
+            full = watch.wait(whole_on_b, WAIT_S)["iteration"]  # wire iteration: metrics row + 1
         except TimeoutError as exc:
-            raise AssertionError(f"{exc}\n{_tails(run_a, run_b)}") from None
-        assert full is not None, watch.select(is_("result"))
+            raise AssertionError(
+                f"{exc}: no iteration wholly on B; results {watch.select(is_('result'))[-12:]}"
+                f"\n{_tails(run_a, run_b)}"
+            ) from None
         mark("iteration_on_b")
 
         # --- cut the link right after the next iteration's jobs went to B ----------------
         job_b = watch.wait(
             lambda r: r["kind"] == "job" and r["worker"] in WORKERS_B and r["iteration"] > full,
-            60,
+            WAIT_S,
             start=len(watch.records),
         )
         # B's workers have the job: B's own watcher, a client of B's router as they are, got
@@ -296,7 +302,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         watch_b.wait(
             lambda r: r["kind"] == "job" and r["job_id"] == job_b["job_id"]
             and r["worker"] == job_b["worker"],
-            60,
+            WAIT_S,
         )  # fmt: skip
         cut_at = len(watch.records)
         t_cut = time.time()
@@ -311,7 +317,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         # (B may finish a short job before the link goes; then the next one is re-sent)
         redispatched = watch.wait(
             lambda r: r["kind"] == "job" and r["worker"] in WORKERS_A and to_b(r["job_id"]),
-            60,
+            WAIT_S,
             start=cut_at,
         )
         cut_it = redispatched["iteration"]
@@ -336,7 +342,7 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
                 and len({(x["job_id"], x["group_index"]) for x in watch.select(
                     is_("result", iteration=cut_it))}) == 4
                 and resent_now() <= back_from_a(),
-                60,
+                WAIT_S,
             )  # fmt: skip
         except TimeoutError as exc:
             raise AssertionError(
@@ -351,10 +357,10 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         hosts.restore()
         mark("restored")
         back = watch.wait(lambda r: r["kind"] == "announce" and r["id"] in WORKERS_B
-                          and r["t"] > t_restore, 60)  # fmt: skip
+                          and r["t"] > t_restore, WAIT_S)  # fmt: skip
         mark("b_announced_again")
         rejob = watch.wait(lambda r: r["kind"] == "result" and r["worker"] in WORKERS_B
-                           and r["iteration"] > cut_it and r["t"] > t_restore, 60)  # fmt: skip
+                           and r["iteration"] > cut_it and r["t"] > t_restore, WAIT_S)  # fmt: skip
         learner_at(rejob["iteration"] + 1)
         mark("iteration_on_b_again")
 
