@@ -3,7 +3,8 @@
 A router, an inference server and simulator workers run as real processes on loopback
 (:class:`tests.fleet.Fleet`); the learner runs in this process
 (:func:`learner.grpo.process.main` on a thread) with ``learner.max_staleness = 1``, so its
-update can be made slow by wrapping :meth:`GRPOTrainer.update`. A slow worker is a worker
+update can be made slow by wrapping :meth:`GRPOTrainer.update`: it waits for the next groups'
+results on the wire (a :class:`tests.fleet.Tap`), not for a fixed time. A slow worker is a worker
 in this process whose jobs wait before they start. In both: every iteration is written
 once, no job is dropped, every trained decision is at most eta versions old, and the work
 in flight never exceeds ``(eta + 1) B`` groups. Also: a learner killed mid-run and restarted
@@ -15,13 +16,15 @@ import json
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from learner.grpo.pool import PoolEntry, save_pool
 from rl_service.config import load_config
-from tests.fleet import KEY, Fleet, StatusWatch
+from tests.fleet import KEY, Fleet, StatusWatch, Tap
 
 ETA, B = 1, 2
+ITERATIONS = 4  # of the slow learner's run
 ASYNC = [f"learner.max_staleness={ETA}", f"learner.grpo.batch_seeds={B}"]
 SCENES = [f"{t}-train-000{i}" for i in range(2) for t in ("apartment", "house", "commercial")]
 
@@ -74,28 +77,54 @@ def _check_bounds(rows: list[dict], iterations: list[int]) -> None:
 
 def test_slow_learner_keeps_the_bound_and_the_fleet_busy(assets, tmp_path, pool, monkeypatch):
     from learner.grpo.trainer import GRPOTrainer
+    from rl_service.net.messages import RolloutResult
 
     monkeypatch.setenv("NAVRL_FLEET_KEY", KEY)
+    fleet = Fleet(assets, tmp_path)
+    results = Tap(fleet.ep, "navrl/results", RolloutResult, sets=fleet.sets)
+    g = load_config(None, fleet.sets).learner.grpo.group_size
+    seen: dict[str, dict[int, RolloutResult]] = {}  # job id -> group index -> result
+    updates: list[int] = []
     slow = GRPOTrainer.update
 
-    def update(self, results):
-        time.sleep(1.5)  # the learner is the bottleneck: results keep arriving meanwhile
-        return slow(self, results)
+    def update(self, batch):
+        """The learner is the bottleneck: an update (all but the last) ends only once a group
+        it does not train came back whole and informative, every decision served by the
+        version being updated. That group is trained by the next update, one version on
+        (the gate trains in finishing order; at most (eta + 1) B groups exist, B of them
+        this batch), so a one-version-old decision is trained on any machine's speed."""
+        updates.append(len(batch))
+        version, mine = self.policy.policy_version, {r.job_id for r in batch}
+
+        def next_wave(_key, r) -> bool:
+            seen.setdefault(r.job_id, {})[r.group_index] = r
+            return any(
+                job not in mine
+                and len(members) == g
+                and all((m.policy_versions == version).all() for m in members.values())
+                and np.ptp([m.reward for m in members.values()]) > 0
+                for job, members in seen.items()
+            )
+
+        if len(updates) < ITERATIONS:  # the last one: no update after it trains what comes
+            results.wait(next_wave, 120)
+        return slow(self, batch)
 
     monkeypatch.setattr(GRPOTrainer, "update", update)
-    fleet = Fleet(assets, tmp_path)
     try:
-        rows = _run_learner(fleet, tmp_path / "run", pool, 4, ["learner.grpo.refill=true"])
+        run = tmp_path / "run"
+        rows = _run_learner(fleet, run, pool, ITERATIONS, ["learner.grpo.refill=true"])
     finally:
+        results.close()
         fleet.stop()
-    _check_bounds(rows, [1, 2, 3, 4])
+    _check_bounds(rows, list(range(1, ITERATIONS + 1)))
     assert rows[-1]["policy_version"] == sum(r["groups_trained"] > 0 for r in rows)
-    # rollouts ran while it updated: some decisions trained were served by the older weights
-    assert any(r["staleness_max"] == 1 for r in rows[1:]), rows
+    # rollouts ran while it updated: decisions trained one version after they were served
+    assert all(r["staleness_max"] == 1 for r in rows[1:] if r["groups_trained"]), rows
     # how much the busy fractions overlap depends on the machine (under load their sum was
-    # 1.4-1.8; on a quiet one the fleet's 0.2 s of rollouts leave it idle through most of a
-    # 1.6 s update: fresh-clone CI), so the overlap is shown by the one-version-old decisions
-    # above; _check_bounds checks each fraction is in [0, 1]
+    # 1.4-1.8; on a quiet one the fleet idles through most of a slow update: fresh-clone
+    # CI), so the overlap is shown by the one-version-old decisions above; _check_bounds
+    # checks each fraction is in [0, 1]
 
 
 @pytest.mark.slow  # ~70 s on 2 shared cores
