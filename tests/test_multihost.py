@@ -178,9 +178,10 @@ def _per_decision_wait(watch: Watch, worker: str, since: float, until: float) ->
 
 
 @pytest.mark.slow(
-    reason="timing-dependent on a quiet machine (fresh-clone CI 2026-12-24 at 2596406: no full "
-    "iteration on B seen in time); the default run keeps the two-host fleet in namespaces "
-    "through ACL routers (test_acl) and a router cut with re-dispatch (the short chaos run)"
+    reason="two supervised fleets, a link cut and a rejoin, and the hop's round trips: about "
+    "2 min under load (113 s at load 10 on 2 cores); the default run keeps the two-host fleet "
+    "in namespaces through ACL routers (test_acl) and a router cut with re-dispatch (the short "
+    "chaos run)"
 )
 def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
     t0 = time.monotonic()
@@ -273,8 +274,8 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
 
         # the first iteration whose B x G = 4 group members the watcher saw come back, all
         # from B's two workers: a wait on the results themselves, whatever iteration the
-        # learner is at when the watcher comes up (on a quiet machine it is past iteration 14
-        # by then, so counting from iteration 1 found no whole one in the watcher's records)
+        # learner is at when the watcher comes up (on a quiet machine it can be past
+        # iteration 14 by then; counting from iteration 1 then found none in its records)
         def whole_on_b(r: dict) -> bool:
             if r["kind"] != "result" or r["worker"] not in WORKERS_B:
                 return False
