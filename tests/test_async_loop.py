@@ -41,8 +41,12 @@ def pool(tmp_path):
     return path
 
 
-def _run_learner(fleet, run, pool, iterations, sets=(), timeout=150.0) -> list[dict]:
-    """The learner in this process until it finishes ``iterations``; its metrics rows."""
+def _run_learner(fleet, run, pool, iterations, sets=(), timeout=300.0) -> list[dict]:
+    """The learner in this process until it finishes ``iterations``; its metrics rows.
+
+    ``timeout`` is generous: at load 11 on 2 cores the server once left a request 60 s
+    unanswered (an infrastructure failure: waited out and retried, not a dropped job).
+    """
     from learner.grpo.process import LearnerArgs, main
 
     cfg = load_config(None, [*fleet.sets, *ASYNC, *sets])
