@@ -366,6 +366,10 @@ def test_two_hosts_cut_link_redispatch_and_rejoin(tmp_path):
         mark("iteration_on_b_again")
 
         # --- stop the learner; on the idle fleet, the hop's round trip from either host ----
+        # as an iteration ends (its status record: the update and the checkpoint are behind
+        # it), so SIGINT finds it rolling out the next one, not in an update, which at load
+        # 11-13 took 13-25 s, past supervisord's 20 s stop wait (SIGKILL, no clean exit)
+        watch.wait(is_("status", role="learner"), WAIT_S, start=len(watch.records))
         said = _supervisorctl(run_a, "stop", "hosta-learner")
         assert "stopped" in said, said
         probes = {"a": _tool(hosts.a, env_t, logs[2], "probe", res_a, router_a),
