@@ -309,15 +309,15 @@ def test_navrl_up_runs_one_iteration_and_down_stops_cleanly(assets, tmp_path):
     cfg_file = tmp_path / "fleet.yaml"
     cfg_file.write_text(yaml.safe_dump(data))
     env = {**os.environ, "NAVRL_FLEET_KEY": KEY}
-    up = subprocess.run(
-        navrl_argv("up", cfg_file, "--iterations", "1"),
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert up.returncode == 0, up.stderr
-    try:
+    try:  # navrl down runs whatever happens: a timed-out up may have started programs
+        up = subprocess.run(
+            navrl_argv("up", cfg_file, "--iterations", "1"),
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=240,  # a hang guard: at load 13 up's start-up checks took over 60 s
+        )
+        assert up.returncode == 0, up.stderr
         conf = (run / "supervisord.conf").read_text()
         for program in ("router", "infer0", "worker0", "worker1", "learner"):
             assert f"[program:{program}]" in conf

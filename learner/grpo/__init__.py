@@ -1,7 +1,9 @@
 """The online GRPO role: the ``navrl learner`` process.
 
 - :mod:`~learner.grpo.process`: the iteration loop (draw, roll out, update, publish,
-  checkpoint) and its resume;
+  checkpoint);
+- :mod:`~learner.grpo.resume`: where a start resumes (epoch, state, sampler, trainer) and the
+  state a checkpoint keeps;
 - :mod:`~learner.grpo.fleet`: fleet I/O (memberships, subscriptions, result intake,
   publishing weights and status);
 - :mod:`~learner.grpo.dispatcher`: jobs to workers by scene hash, re-dispatch, quarantine;
