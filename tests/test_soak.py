@@ -2,15 +2,18 @@
 
 The short checks test completeness, never timing: every process of the fleet was sampled
 (RSS, fds, threads), the status metrics of the server and the learner arrived (frame cache,
-replay guard, membership tables), the learner's iteration time is there, and each series has
-its slope, SE and flag. The default one samples the short chaos run's fleet (the
+replay guard, membership tables), the learner's iteration times (wall and CPU) are there, and
+each series has its slope, SE and flag. CPU seconds per iteration and the second half's fit
+are checked by hand. The default one samples the short chaos run's fleet (the
 ``short_chaos`` fixture: one start-up for both benches); ``soak.run``'s own fleet is ``slow``.
 """
 
+import os
+
 import pytest
 
-from rl_service.app.bench.procstat import ols_slope
-from rl_service.app.bench.soak import slopes
+from rl_service.app.bench.procstat import ols_slope, proc_cpu_s
+from rl_service.app.bench.soak import CpuPerIteration, slopes
 
 
 def test_ols_slope_by_hand():
@@ -34,6 +37,50 @@ def test_a_steady_growth_is_flagged_and_a_flat_series_is_not():
     assert out["p"]["fds"]["grows_in_a_week"] is False
 
 
+def test_the_second_half_fit_leaves_the_start_up_out():
+    hour = 3600.0
+    # a start-up step (0 -> 50 MB at t = 0.1 h), then flat: the full fit sees a slope, the
+    # second half (t >= 0.5 h: the points at 0.5 ... 1.0 h, all 150) sees none
+    ys = [100.0] + [150.0] * 10
+    out = slopes({"p": {"rss_mb": [(k * hour / 10, y) for k, y in enumerate(ys)]}})["p"]["rss_mb"]
+    assert out["slope_per_h"] > 10
+    assert out["second_half_slope_per_h"] == pytest.approx(0.0)
+    assert out["second_half_se_per_h"] == pytest.approx(0.0)
+    # 1, 3, 2, 4 at t = 0.7 ... 1.0 h after three points before the middle: by hand (above),
+    # slope 0.8 per 0.1 h = 8 per h
+    ts = [0.1, 0.2, 0.3, 0.7, 0.8, 0.9, 1.0]  # span 0.1 .. 1.0 h: the middle is 0.55 h
+    ys = [9.0, 9.0, 9.0, 1.0, 3.0, 2.0, 4.0]
+    pts = [(t * hour, y) for t, y in zip(ts, ys, strict=True)]
+    assert slopes({"p": {"x": pts}})["p"]["x"]["second_half_slope_per_h"] == pytest.approx(8.0)
+
+
+def test_cpu_seconds_per_iteration_between_samples_by_hand():
+    meter = CpuPerIteration()
+    assert meter.add(100, 5.0, 1) is None  # a new process: no mark yet (its start-up)
+    assert meter.add(100, 6.0, 1) is None  # no new iteration: still no mark
+    assert meter.add(100, 7.0, 3) is None  # the mark: 7 s at 3 iterations
+    assert meter.add(100, 8.5, 6) == pytest.approx(0.5)  # 1.5 s over 3 iterations
+    assert meter.add(100, 9.0, 6) is None  # none completed: the mark stays at 8.5 s, 6
+    assert meter.add(100, 10.5, 7) == pytest.approx(2.0)  # 2 s over 1 iteration
+    assert meter.add(200, 1.0, 8) is None  # restarted: its CPU count started over
+    assert meter.add(200, 3.0, 9) is None  # its first iteration: the mark
+    assert meter.add(200, 4.0, 11) == pytest.approx(0.5)
+    assert meter.add(200, 5.0, 10) is None  # rows trimmed (a resume): starts over
+    assert meter.add(200, None, 12) is None  # gone
+    assert meter.add(200, 6.0, 12) is None  # back: a new mark first
+    assert meter.add(200, 7.0, 14) is None
+    assert meter.add(200, 8.0, 16) == pytest.approx(0.5)
+
+
+def test_proc_cpu_s_reads_this_process():
+    sum(k * k for k in range(200_000))  # some CPU time of our own
+    t = os.times()
+    cpu = proc_cpu_s(os.getpid())
+    # /proc and times() count the same clock ticks; the read itself may add a tick or two
+    assert t.user + t.system - 0.02 <= cpu <= t.user + t.system + 0.5
+    assert proc_cpu_s(2**22 + 12345) is None  # above pid_max's default: no such process
+
+
 def _check_samples(report: dict, soak) -> None:
     assert report["sampled_every_process"], report["not_sampled"]
     s = report["slopes"]
@@ -42,7 +89,7 @@ def _check_samples(report: dict, soak) -> None:
             assert s[proc][metric]["n"] >= 2, (proc, metric, s[proc])
     for metric in ("cached_episodes", "replay_guard_entries", "membership_entries"):
         assert s["infer0"][metric]["n"] >= 1, (metric, s["infer0"])
-    for metric in ("replay_guard_entries", "membership_entries", "iteration_s"):
+    for metric in ("replay_guard_entries", "membership_entries", "iteration_s", "iteration_cpu_s"):
         assert metric in s["learner"], s["learner"]
     full = [m for p in s.values() for m in p.values() if m["n"] >= 3]
     assert full and all({"slope_per_h", "se_per_h", "grows_in_a_week"} <= set(m) for m in full)

@@ -1,7 +1,7 @@
-"""What a bench reads of a running process from ``/proc``: memory, open files, threads.
+"""What a bench reads of a running process from ``/proc``: memory, open files, threads, CPU.
 
 Offers:
-    proc_sample, ols_slope.
+    proc_sample, proc_cpu_s, ols_slope.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import os
 
-__all__ = ["ols_slope", "proc_sample"]
+__all__ = ["ols_slope", "proc_cpu_s", "proc_sample"]
 
 
 def proc_sample(pid: int) -> dict[str, float] | None:
@@ -27,6 +27,24 @@ def proc_sample(pid: int) -> dict[str, float] | None:
         return None
     rss_kb = float(status.get("VmRSS", "0 kB").split()[0])
     return {"rss_mb": rss_kb / 1024.0, "fds": float(fds), "threads": float(status["Threads"])}
+
+
+def proc_cpu_s(pid: int) -> float | None:
+    """CPU seconds process ``pid`` has used so far (user + system, all its threads); None if gone.
+
+    ``utime`` and ``stime`` of ``/proc/<pid>/stat`` (fields 14 and 15, in clock ticks; read
+    after the last ``)``, since the command name in between may hold spaces or parentheses).
+    Linux only.
+    """
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            stat = f.read()
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        return None
+    fields = stat.rsplit(")", 1)[1].split()  # from field 3 (state) on
+    if fields[0] == "Z":  # exited, not reaped yet
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def ols_slope(ts: list[float], ys: list[float]) -> tuple[float, float] | None:

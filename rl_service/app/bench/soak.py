@@ -6,22 +6,28 @@ simulator workers and the learner, tiny preset, probe simulator) runs GRPO for
 ``every_s`` seconds (default :data:`EVERY_S`) the bench samples each
 process's RSS, open file descriptors and threads (``/proc``) and, from its status record,
 the frame cache (``cached_episodes``), the replay guard (``replay_guard_entries``) and the
-membership tables (``membership_entries``); the learner's iteration time comes from
-``metrics.jsonl`` (``rollout_s + update_s`` of each iteration, timed by the first sample
-that sees it; the first iteration, which holds the start-up, is left out).
+membership tables (``membership_entries``). The learner has two iteration times:
+``iteration_s``, the wall time from ``metrics.jsonl`` (``rollout_s + update_s`` of each
+iteration, timed by the first sample that sees it; the first iteration, which holds the
+start-up, is left out), and ``iteration_cpu_s``, the learner process's CPU seconds (user +
+system, all threads: ``/proc/<pid>/stat``) between two samples over the iterations completed
+between them (:class:`CpuPerIteration`). Wall time grows when other jobs load the machine;
+CPU time per iteration grows only when the learner's own work per iteration does.
 
 The report has, per process and metric, the samples' count, first, last and mean, the
-least-squares slope per hour with its standard error, the growth it projects over a week
-(168 h), and ``grows_in_a_week``: the slope is more than 2 SE above 0 and a week of it
-would add more than :data:`WEEK_LIMIT` of the metric (a share of its mean, or an absolute
-floor for metrics near 0). A short run's slopes are noise (the start-up's allocation
-dominates); the figures that count are those of an hour or more.
+least-squares slope per hour with its standard error, the same fit over the second half of
+the samples (``second_half_slope_per_h``, ``second_half_se_per_h``: the start-up's
+allocation, which a short run's full fit mixes in, left out), the growth the full slope
+projects over a week (168 h), and ``grows_in_a_week``: the slope is more than 2 SE above 0
+and a week of it would add more than :data:`WEEK_LIMIT` of the metric (a share of its mean,
+or an absolute floor for metrics near 0). A short run's slopes are noise (the start-up's
+allocation dominates); the figures that count are those of an hour or more.
 
 The sampling itself is :class:`Sampler`, which ``navrl bench chaos`` also runs over its own
 fleet (``sample_every_s``), so the default tests check both benches on one fleet.
 
 Offers:
-    run, slopes, Sampler, EVERY_S, WEEK_LIMIT.
+    run, slopes, Sampler, CpuPerIteration, EVERY_S, WEEK_LIMIT.
 """
 
 from __future__ import annotations
@@ -34,9 +40,9 @@ from pathlib import Path
 from typing import Any
 
 from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, set_up, wait_first_iteration
-from rl_service.app.bench.procstat import ols_slope, proc_sample
+from rl_service.app.bench.procstat import ols_slope, proc_cpu_s, proc_sample
 
-__all__ = ["EVERY_S", "WEEK_LIMIT", "Sampler", "run", "slopes"]
+__all__ = ["EVERY_S", "WEEK_LIMIT", "CpuPerIteration", "Sampler", "run", "slopes"]
 
 EVERY_S = 20.0  # seconds between samples
 WEEK_H = 168.0
@@ -48,6 +54,7 @@ WEEK_LIMIT = {  # metric: (share of its mean, absolute floor) a week may add bef
     "replay_guard_entries": (1.0, 64.0),
     "membership_entries": (1.0, 16.0),
     "iteration_s": (0.5, 1.0),
+    "iteration_cpu_s": (0.5, 1.0),
 }
 STATUS_METRICS = ("cached_episodes", "replay_guard_entries", "membership_entries")
 PROCESSES = ("router", "infer0", "worker0", "worker1", "learner")
@@ -68,6 +75,8 @@ def slopes(series: dict[str, dict[str, list[tuple[float, float]]]]) -> dict[str,
             if ys:
                 row.update(first=ys[0], last=ys[-1], mean=sum(ys) / len(ys))
             fit = ols_slope(ts, ys)
+            if ts and (late := ols_slope(*_second_half(ts, ys))) is not None:
+                row.update(second_half_slope_per_h=late[0], second_half_se_per_h=late[1])
             if fit is not None:
                 slope, se = fit
                 share, floor = WEEK_LIMIT.get(metric, (0.5, 1.0))
@@ -82,6 +91,44 @@ def slopes(series: dict[str, dict[str, list[tuple[float, float]]]]) -> dict[str,
                 )
             out[proc][metric] = row
     return out
+
+
+def _second_half(ts: list[float], ys: list[float]) -> tuple[list[float], list[float]]:
+    """The points at or after the middle of the series' time span."""
+    mid = (ts[0] + ts[-1]) / 2
+    keep = [k for k, t in enumerate(ts) if t >= mid]
+    return [ts[k] for k in keep], [ys[k] for k in keep]
+
+
+class CpuPerIteration:
+    """A process's CPU seconds per iteration, between samples that saw iterations complete.
+
+    :meth:`add` takes each sample's pid, CPU seconds so far and iterations written so far
+    (rows of ``metrics.jsonl``). Between two samples that saw the count rise, the point is
+    the CPU seconds used over the iterations completed. A new pid (a restarted learner: its
+    CPU count starts over, and its first iteration holds its start-up) or fewer rows (a
+    resume trimmed them) starts over: the first sample that then sees a new iteration is the
+    next mark, so a process's start-up is never in a point.
+    """
+
+    def __init__(self) -> None:
+        self._pid: int | None = None
+        self._cpu: float | None = None  # CPU seconds at the mark; None: no mark yet
+        self._rows = 0  # iterations written at the mark
+
+    def add(self, pid: int, cpu_s: float | None, rows: int) -> float | None:
+        """One sample; returns CPU seconds per iteration since the mark (None: no point)."""
+        if cpu_s is None:  # the process is gone: its successor starts over
+            self._pid = None
+            return None
+        if pid != self._pid or rows < self._rows:
+            self._pid, self._cpu, self._rows = pid, None, rows
+            return None
+        if rows == self._rows:  # no iteration completed: the mark stays where it is
+            return None
+        point = None if self._cpu is None else (cpu_s - self._cpu) / (rows - self._rows)
+        self._cpu, self._rows = cpu_s, rows
+        return point
 
 
 class Sampler:
@@ -100,6 +147,8 @@ class Sampler:
         self.series: dict[str, dict[str, list]] = {p: {} for p in self.processes}
         self.samples, self._seen = 0, 0
         self._its: list[tuple[float, float]] = []  # (sample time, iteration wall s)
+        self._cpu: list[tuple[float, float]] = []  # (sample time, learner CPU s per iteration)
+        self._cpu_meter = CpuPerIteration()
 
     def sample(self, now: float) -> None:
         """One sample of every process, ``now`` seconds since the clock started."""
@@ -116,11 +165,17 @@ class Sampler:
         for r in rows[self._seen :]:  # iterations ended since: timed by this sample
             self._its.append((now, r["rollout_s"] + r["update_s"]))
         self._seen = len(rows)
+        if "learner" in self.processes:
+            pid = self.fleet.procs["learner"].pid
+            per_it = self._cpu_meter.add(pid, proc_cpu_s(pid), len(rows))
+            if per_it is not None:
+                self._cpu.append((now, per_it))
 
     def report(self) -> dict[str, Any]:
         """Samples, completeness and the slopes (the first iteration, the start-up's, left out)."""
         if "learner" in self.series:
             self.series["learner"]["iteration_s"] = self._its[1:]
+            self.series["learner"]["iteration_cpu_s"] = list(self._cpu)
         missing = [p for p in self.processes if not self.series[p].get("rss_mb")]
         fits = slopes(self.series)
         return {
