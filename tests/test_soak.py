@@ -54,6 +54,22 @@ def test_the_second_half_fit_leaves_the_start_up_out():
     assert slopes({"p": {"x": pts}})["p"]["x"]["second_half_slope_per_h"] == pytest.approx(8.0)
 
 
+def test_a_warm_up_that_levels_off_is_not_flagged_and_a_leak_in_both_halves_is():
+    hour = 3600.0
+    # +40 MB over the first 0.2 h, then flat: the full fit's slope (23.4 MB/h, SE 6.3) is
+    # significant and its week (3,927 MB) far past 0.5 x mean, but the second half is flat
+    warm = [(k * hour / 20, 100.0 + 40.0 * min(k, 4) / 4) for k in range(21)]
+    out = slopes({"p": {"rss_mb": warm}})["p"]["rss_mb"]
+    assert out["slope_per_h"] > 2 * out["se_per_h"] and out["week_growth"] > 0.5 * out["mean"]
+    assert out["second_half_slope_per_h"] == pytest.approx(0.0)
+    assert out["grows_in_a_week"] is False
+    # the same warm-up, then +1 MB per 0.05 h (20 MB/h) to the end: flagged
+    leak = [(t, y + 20.0 * max(0.0, t / hour - 0.2)) for t, y in warm]
+    out = slopes({"p": {"rss_mb": leak}})["p"]["rss_mb"]
+    assert out["second_half_slope_per_h"] == pytest.approx(20.0)
+    assert out["grows_in_a_week"] is True
+
+
 def test_cpu_seconds_per_iteration_between_samples_by_hand():
     meter = CpuPerIteration()
     assert meter.add(100, 5.0, 1) is None  # a new process: no mark yet (its start-up)

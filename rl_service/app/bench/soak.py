@@ -20,8 +20,13 @@ the samples (``second_half_slope_per_h``, ``second_half_se_per_h``: the start-up
 allocation, which a short run's full fit mixes in, left out), the growth the full slope
 projects over a week (168 h), and ``grows_in_a_week``: the slope is more than 2 SE above 0
 and a week of it would add more than :data:`WEEK_LIMIT` of the metric (a share of its mean,
-or an absolute floor for metrics near 0). A short run's slopes are noise (the start-up's
-allocation dominates); the figures that count are those of an hour or more.
+or an absolute floor for metrics near 0), and so is the second half's (where it has 3 points
+or more). The second condition keeps a warm-up that levels off from being flagged: a
+process's RSS climbs for its first minutes (the heap reaching its working size: allocator
+caches, fragmentation of glibc's heap under tensors of varying shapes) and then stays, which
+an hour's full fit still reads as a slope; a leak grows in both halves. A short run's slopes
+are noise (the start-up's allocation dominates); the figures that count are those of an hour
+or more.
 
 The sampling itself is :class:`Sampler`, which ``navrl bench chaos`` also runs over its own
 fleet (``sample_every_s``), so the default tests check both benches on one fleet.
@@ -75,20 +80,17 @@ def slopes(series: dict[str, dict[str, list[tuple[float, float]]]]) -> dict[str,
             if ys:
                 row.update(first=ys[0], last=ys[-1], mean=sum(ys) / len(ys))
             fit = ols_slope(ts, ys)
-            if ts and (late := ols_slope(*_second_half(ts, ys))) is not None:
+            late = ols_slope(*_second_half(ts, ys)) if ts else None
+            if late is not None:
                 row.update(second_half_slope_per_h=late[0], second_half_se_per_h=late[1])
             if fit is not None:
                 slope, se = fit
                 share, floor = WEEK_LIMIT.get(metric, (0.5, 1.0))
-                week = slope * WEEK_H
-                row.update(
-                    slope_per_h=slope,
-                    se_per_h=se,
-                    week_growth=week,
-                    grows_in_a_week=bool(
-                        slope > 2 * se and week > max(share * abs(row["mean"]), floor)
-                    ),
-                )
+                limit, week = max(share * abs(row["mean"]), floor), slope * WEEK_H
+                grows = slope > 2 * se and week > limit
+                if late is not None:  # a warm-up that levels off (caches, the heap) is no growth
+                    grows = grows and late[0] > 2 * late[1] and late[0] * WEEK_H > limit
+                row.update(slope_per_h=slope, se_per_h=se, week_growth=week, grows_in_a_week=grows)
             out[proc][metric] = row
     return out
 
