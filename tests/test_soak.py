@@ -107,6 +107,7 @@ def _check_samples(report: dict, soak) -> None:
         assert s["infer0"][metric]["n"] >= 1, (metric, s["infer0"])
     for metric in ("replay_guard_entries", "membership_entries", "iteration_s", "iteration_cpu_s"):
         assert metric in s["learner"], s["learner"]
+    assert len(report["series"]["learner"]["rss_mb"]) == s["learner"]["rss_mb"]["n"]
     full = [m for p in s.values() for m in p.values() if m["n"] >= 3]
     assert full and all({"slope_per_h", "se_per_h", "grows_in_a_week"} <= set(m) for m in full)
 

@@ -24,9 +24,10 @@ or an absolute floor for metrics near 0), and so is the second half's (where it 
 or more). The second condition keeps a warm-up that levels off from being flagged: a
 process's RSS climbs for its first minutes (the heap reaching its working size: allocator
 caches, fragmentation of glibc's heap under tensors of varying shapes) and then stays, which
-an hour's full fit still reads as a slope; a leak grows in both halves. A short run's slopes
-are noise (the start-up's allocation dominates); the figures that count are those of an hour
-or more.
+an hour's full fit still reads as a slope; a leak grows in both halves. ``series`` has the
+samples themselves (``[seconds, value]`` per process and metric), so any window can be
+refitted. A short run's slopes are noise (the start-up's allocation dominates); the figures
+that count are those of an hour or more.
 
 The sampling itself is :class:`Sampler`, which ``navrl bench chaos`` also runs over its own
 fleet (``sample_every_s``), so the default tests check both benches on one fleet.
@@ -189,6 +190,10 @@ class Sampler:
             "any_growth_in_a_week": any(
                 m.get("grows_in_a_week") for p in fits.values() for m in p.values()
             ),
+            "series": {  # the samples themselves, to refit any window: [[s, value], ...]
+                p: {k: [[round(t, 1), round(v, 4)] for t, v in pts] for k, pts in m.items()}
+                for p, m in self.series.items()
+            },
         }
 
 
