@@ -199,63 +199,15 @@ def stop_all(procs: dict[str, subprocess.Popen], timeout: float = 20) -> dict[st
     return codes
 
 
-class StatusWatch:
-    """The test's own zenoh client session on the status topic: wait for a matching record.
-
-    Records are opened under ``key`` and ``run_id`` (default: the transport namespace of
-    ``sets``, as a fleet without a run id of its own). ``latest`` holds the metrics of the last
-    record seen per process id; ``session`` and ``auth`` are there for a test that sends as
-    an insider (with the fleet key).
-    """
-
-    def __init__(
-        self,
-        ep: str,
-        key: str = KEY,
-        sets: Sequence[str] = SETS,
-        name: str = "status/test",
-        run_id: str | None = None,
-    ) -> None:
-        from rl_service.net.envelope import FleetAuth
-        from rl_service.net.transport import open_session, subscribe
-
-        self.q: queue.Queue = queue.Queue()
-        self.latest: dict[str, dict] = {}
-        cfg = load_config(None, list(sets))
-        self.auth = FleetAuth(key.encode(), run_id or cfg.transport.namespace, name)
-        self.session = open_session(cfg.transport, mode="client", connect=[ep], listen=[])
-        self.sub = subscribe(self.session, "navrl/status/**", self.auth, self.q.put)
-
-    def wait(self, pred: Callable, timeout: float):
-        """The first status record for which ``pred(record)`` holds (TimeoutError after)."""
-        from rl_service.net.messages import MessageError, StatusRecord, decode
-
-        deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
-            try:
-                opened = self.q.get(timeout=min(left, 0.2))
-            except queue.Empty:
-                continue
-            try:
-                rec = decode(opened.body, StatusRecord)
-            except MessageError:  # an insider's sealed garbage on a status key
-                continue
-            self.latest[rec.process_id] = rec.metrics
-            if pred(rec):
-                return rec
-        raise TimeoutError(f"no matching status record; latest: {self.latest}")
-
-    def close(self) -> None:
-        self.session.close()
-
-
 class Tap:
     """The test's own zenoh client session on one key expression, as a fleet insider.
 
-    Every sample that opens under the fleet key goes to a queue; :meth:`wait` decodes them
-    as ``message`` (a class of :mod:`rl_service.net.messages`) until one matches. For a test
-    that waits on what the fleet sends (a job put to a worker, a result), not on a status
-    period.
+    Every sample that opens under the fleet key (and ``run_id``, default: the transport
+    namespace of ``sets``) goes to a queue; :meth:`wait` decodes them as ``message`` (a class
+    of :mod:`rl_service.net.messages`) until one matches, skipping what does not decode (an
+    insider's sealed garbage). For a test that waits on what the fleet sends (a job put to a
+    worker, a result), not on a status period. ``session`` and ``auth`` are there for a test
+    that sends as an insider.
     """
 
     def __init__(
@@ -266,6 +218,7 @@ class Tap:
         key: str = KEY,
         sets: Sequence[str] = SETS,
         name: str = "status/test-tap",
+        run_id: str | None = None,
     ) -> None:
         from rl_service.net.envelope import FleetAuth
         from rl_service.net.transport import open_session, subscribe
@@ -273,16 +226,12 @@ class Tap:
         self.message = message
         self.q: queue.Queue = queue.Queue()
         cfg = load_config(None, list(sets))
-        auth = FleetAuth(key.encode(), cfg.transport.namespace, name)
+        self.auth = FleetAuth(key.encode(), run_id or cfg.transport.namespace, name)
         self.session = open_session(cfg.transport, mode="client", connect=[ep], listen=[])
-        self.sub = subscribe(self.session, keyexpr, auth, self.q.put)
+        self.sub = subscribe(self.session, keyexpr, self.auth, self.q.put)
 
-    def wait(self, pred: Callable, timeout: float) -> tuple[str, object]:
-        """``(key, message)`` of the first one for which ``pred(key, message)`` holds.
-
-        Raises:
-            TimeoutError: None matched within ``timeout`` seconds.
-        """
+    def decoded(self, timeout: float):
+        """``(key, message)`` of each sample that decodes, until ``timeout`` seconds pass."""
         from rl_service.net.messages import MessageError, decode
 
         deadline = time.monotonic() + timeout
@@ -292,15 +241,51 @@ class Tap:
             except queue.Empty:
                 continue
             try:
-                msg = decode(opened.body, self.message)
+                yield opened.key_expr, decode(opened.body, self.message)
             except MessageError:
                 continue
-            if pred(opened.key_expr, msg):
-                return opened.key_expr, msg
+
+    def wait(self, pred: Callable, timeout: float) -> tuple[str, object]:
+        """``(key, message)`` of the first one for which ``pred(key, message)`` holds.
+
+        Raises:
+            TimeoutError: None matched within ``timeout`` seconds.
+        """
+        for key_expr, msg in self.decoded(timeout):
+            if pred(key_expr, msg):
+                return key_expr, msg
         raise TimeoutError(f"no matching {self.message.__name__} within {timeout:g} s")
 
     def close(self) -> None:
         self.session.close()
+
+
+class StatusWatch(Tap):
+    """A :class:`Tap` on the status topic: wait for a matching record.
+
+    ``latest`` holds the metrics of the last record seen per process id.
+    """
+
+    def __init__(
+        self,
+        ep: str,
+        key: str = KEY,
+        sets: Sequence[str] = SETS,
+        name: str = "status/test",
+        run_id: str | None = None,
+    ) -> None:
+        from rl_service.net.messages import StatusRecord
+
+        self.latest: dict[str, dict] = {}
+        super().__init__(ep, "navrl/status/**", StatusRecord, key, sets, name, run_id)
+
+    def wait(self, pred: Callable, timeout: float):
+        """The first status record for which ``pred(record)`` holds (TimeoutError after)."""
+        for _, rec in self.decoded(timeout):
+            self.latest[rec.process_id] = rec.metrics
+            if pred(rec):
+                return rec
+        raise TimeoutError(f"no matching status record; latest: {self.latest}")
 
 
 class Fleet:
