@@ -10,7 +10,7 @@ import zlib
 
 import pytest
 
-from learner.eval.poolbuild import (
+from learner.eval.poolparts import (
     FIRST_SEED,
     fill_part,
     join_parts,

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from rl_service.app.trial import analyse, markdown, pool_seeds, seed_contrasts, target
+from rl_service.app.trial_analysis import analyse, pool_seeds, seed_contrasts, target
+from rl_service.app.trial_report import markdown
 
 
 def _rec(seed: int, success: float, reward: float, scene: int | None = None, sample: int = 0):

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from inference_server.service import InferenceService
-from learner.grpo.process import EPOCH_FILE, start_epoch
+from learner.grpo.resume import EPOCH_FILE, start_epoch
 from rl_service.config import load_config
 from rl_service.net.weights import split_weights
 from rl_service.policy import NavVLM, TorchPolicy

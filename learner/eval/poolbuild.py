@@ -22,9 +22,8 @@ and shows each family's progress (count, rate, ETA, bins so far) as the processe
 (:func:`rl_service.runtime.progress.report_progress`).
 
 Offers:
-    build_from_checkpoint, bin_report, mixed_chance, report_path; MIN_K; FIRST_SEED,
-    fill_part, join_parts, part_header, part_path, read_part (re-exported from
-    :mod:`.poolparts` for their callers).
+    build_from_checkpoint, bin_report, mixed_chance, report_path; MIN_K. The part files are
+    :mod:`.poolparts`.
 """
 
 from __future__ import annotations
@@ -38,30 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.eval.poolparts import (
-    FIRST_SEED,
-    fill_part,
-    join_parts,
-    part_header,
-    part_path,
-    read_part,
-)
+from learner.eval.poolparts import fill_part, join_parts, part_header, part_path, read_part
 from learner.grpo.pool import PoolEntry, bin_counts
 from rl_service.families import family_names, get_family
 
-__all__ = [
-    "FIRST_SEED",
-    "MIN_K",
-    "bin_report",
-    "build_from_checkpoint",
-    "fill_part",
-    "join_parts",
-    "part_header",
-    "mixed_chance",
-    "part_path",
-    "read_part",
-    "report_path",
-]
+__all__ = ["MIN_K", "bin_report", "build_from_checkpoint", "mixed_chance", "report_path"]
 
 MIN_K = 4  # count: fewer rollouts per candidate miss most mixed ones (a warning names them)
 STATUS_EVERY_S = 5.0  # s: the parent's progress lines, per family, at most this often

@@ -33,8 +33,7 @@ decision it trains is of the current version (``swap_wait_s`` and ``stale_result
 per iteration say what that took).
 
 Offers:
-    main, LearnerArgs, collect_iteration (with the refill), Rolled; start_epoch and EPOCH_FILE
-    of :mod:`learner.grpo.resume`, where their importers find them.
+    main, LearnerArgs, collect_iteration (with the refill), Rolled.
 """
 
 from __future__ import annotations
@@ -56,7 +55,6 @@ from learner.grpo.dispatcher import Dispatcher
 from learner.grpo.fleet import Fleet, publish_status, publish_weights
 from learner.grpo.pool import PoolSampler, bin_counts, group_jobs, load_pool
 from learner.grpo.resume import (
-    EPOCH_FILE,
     checkpoint_state,
     pool_sampler,
     restore_trainer,
@@ -85,7 +83,7 @@ from rl_service.policy import (
 )
 from rl_service.runtime.startlog import log_start
 
-__all__ = ["EPOCH_FILE", "LearnerArgs", "Rolled", "collect_iteration", "main", "start_epoch"]
+__all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main"]
 
 
 @dataclass(frozen=True)

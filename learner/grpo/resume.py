@@ -24,7 +24,6 @@ from pathlib import Path
 
 from learner.grpo.pool import PoolSampler
 from learner.grpo.runstate import (
-    atomic_write,
     load_state,
     restore_rng,
     restore_torch_rng,
@@ -33,6 +32,7 @@ from learner.grpo.runstate import (
     trim_metrics,
 )
 from learner.grpo.seeds import SEEDING
+from rl_service.runtime.atomic import atomic_write
 
 __all__ = [
     "EPOCH_FILE",

@@ -20,10 +20,10 @@ by :func:`restore_rng`: the bit generator's state including its buffered 32-bit 
 (``has_uint32``, ``uinteger``), so the next 32-bit draw of a resumed run is the uninterrupted
 run's; a restore is checked to reproduce the saved state exactly. The process's global torch
 generator (CPU) is saved as base64 bytes by :func:`torch_rng_state`. The atomic writes are
-:mod:`rl_service.runtime.atomic`'s (``atomic_write`` is offered here too, for the learner).
+:mod:`rl_service.runtime.atomic`'s.
 
 Offers:
-    save_checkpoint, load_state, trim_metrics, read_iteration, atomic_write, rng_state,
+    save_checkpoint, load_state, trim_metrics, read_iteration, rng_state,
     restore_rng, torch_rng_state, restore_torch_rng, STATE_FILE.
 """
 
@@ -42,7 +42,6 @@ from rl_service.runtime.atomic import atomic_write, fsync_path, fsync_tree
 
 __all__ = [
     "STATE_FILE",
-    "atomic_write",
     "load_state",
     "read_iteration",
     "restore_rng",

@@ -64,8 +64,7 @@ with ``POOLED = {mean, se, eval_se, z, n_seeds, df, per_seed: [mean of each seed
 ``success`` or ``reward``, contrast names ``grpo-sft``, ``grpo-placebo``, ``placebo-sft``.
 
 Offers:
-    run_trial, SCHEMA; analyse, seed_contrasts, pool_seeds, target, ARMS, TASKS (re-exported
-    from :mod:`.trial_analysis`) and markdown (from :mod:`.trial_report`) for their callers.
+    run_trial, SCHEMA.
 """
 
 from __future__ import annotations
@@ -79,7 +78,6 @@ from typing import Any
 import numpy as np
 
 from rl_service.app.trial_analysis import (
-    ARMS,
     TASKS,
     analyse,
     pool_seeds,
@@ -89,17 +87,7 @@ from rl_service.app.trial_analysis import (
 from rl_service.app.trial_report import curves, markdown
 from rl_service.config import NavrlConfig, dump_config
 
-__all__ = [
-    "ARMS",
-    "SCHEMA",
-    "TASKS",
-    "analyse",
-    "markdown",
-    "pool_seeds",
-    "run_trial",
-    "seed_contrasts",
-    "target",
-]
+__all__ = ["SCHEMA", "run_trial"]
 
 TRAINED = ("grpo", "placebo")
 SCHEMA = "navrl-trial-2"

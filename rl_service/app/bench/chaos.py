@@ -277,7 +277,7 @@ def _final_epoch(run: Path) -> int:
     """The epoch of the learner's last start (``epoch.json``), -1 without one."""
     import json
 
-    from learner.grpo.process import EPOCH_FILE
+    from learner.grpo.resume import EPOCH_FILE
 
     path = run / EPOCH_FILE
     return int(json.loads(path.read_text())["epoch"]) if path.is_file() else -1
