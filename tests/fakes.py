@@ -11,8 +11,10 @@ and the learner its private key file.
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -27,9 +29,14 @@ _KEY_DIR: list[Path] = []
 
 
 def learner_key_file() -> Path:
-    """A file (mode 0600) holding ``LEARNER``'s private key, made once per test session."""
+    """A file (mode 0600) holding ``LEARNER``'s private key, made once per test session.
+
+    Its folder is removed when the process that made it exits (not a forked child).
+    """
     if not _KEY_DIR:
         _KEY_DIR.append(Path(tempfile.mkdtemp(prefix="navrl-learner-key-")))
+        owner = os.getpid()
+        atexit.register(lambda: os.getpid() == owner and shutil.rmtree(_KEY_DIR[0], True))
         path = _KEY_DIR[0] / "learner.key"
         fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o600)
         os.write(fd, LEARNER.private_hex().encode())
