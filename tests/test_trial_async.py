@@ -57,7 +57,7 @@ def test_async_trial_trains_resumes_and_reports(assets, tmp_path, monkeypatch):
     _probe_pool(pool)
     fleet = Fleet(assets, tmp_path, extra_sets=PROBE)
     starts: list[tuple[str, int, int, int]] = []  # arm, seed, eta, iteration it started at
-    interrupt = {"at": ("placebo", 0)}  # the first start of this run is stopped after 1
+    interrupt = {"at": ("placebo", 0)}  # the placebo's first start is stopped after 1
 
     def run_learner(cfg, path, progress):  # the learner of the arm's fleet, in this process
         run = Path(cfg.fleet.run_dir)
@@ -69,7 +69,9 @@ def test_async_trial_trains_resumes_and_reports(assets, tmp_path, monkeypatch):
         stop, out = threading.Event(), {}
         t = threading.Thread(target=lambda: out.update(rc=main(cfg, args, stop)), daemon=True)
         t.start()
-        cut = interrupt.pop("at", None) == (arm, cfg.learner.seed)
+        cut = interrupt.get("at") == (arm, cfg.learner.seed)  # once: the resume runs on
+        if cut:
+            del interrupt["at"]
         while t.is_alive():
             t.join(0.2)
             if cut and read_iteration(run) >= 1:
@@ -81,7 +83,8 @@ def test_async_trial_trains_resumes_and_reports(assets, tmp_path, monkeypatch):
     def evaluate(cfg, label, ckpt, tokenizer, folder, mode, episodes, scenes, workers):
         assert Path(ckpt).is_file(), ckpt  # the trained run's exported policy
         bonus = 0.1 if label.startswith("grpo") else 0.0
-        return {"vln": [{"seed": i, "success": i % 2, "reward": 0.2 + bonus} for i in range(4)]}
+        rows = [{"seed": i, "scene_id": f"s{i % 2}", "success": i % 2} for i in range(4)]
+        return {"vln": [{**r, "reward": 0.2 + bonus} for r in rows]}
 
     monkeypatch.setattr(launch, "run_learner", run_learner)
     cfg = load_config(
