@@ -8,7 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from rl_service.app.trial_analysis import analyse, pool_seeds, seed_contrasts, target
+from rl_service.app.trial_analysis import (
+    analyse,
+    episode_spread,
+    pool_seeds,
+    seed_contrasts,
+    target,
+)
 from rl_service.app.trial_report import markdown
 
 
@@ -29,6 +35,39 @@ def _report(evals: dict) -> dict:
         "pooled": pooled,
         "target": target(rep["contrasts"]),
     }
+
+
+def test_pooled_se_adds_the_shared_episodes_to_the_spread_between_seeds_by_hand():
+    scene = [0, 0, 1, 1]  # episodes 0, 1 in scene 0; 2, 3 in scene 1
+    diffs = {0: [1, 0, 0, 1], 1: [1, 1, 1, 0]}  # GRPO - placebo success per episode and seed
+    seed_evals, per_seed = [], []
+    for s, d in diffs.items():
+        evals = {
+            "grpo": {"greedy": {"vln": [_rec(i, v, 0.0, scene[i]) for i, v in enumerate(d)]}},
+            "placebo": {"greedy": {"vln": [_rec(i, 0, 0.0, scene[i]) for i in range(4)]}},
+        }
+        seed_evals.append(evals)
+        per_seed.append(
+            {"seed": s, "arms": analyse(evals)["arms"], "contrasts": seed_contrasts(evals)}
+        )
+    episode = episode_spread(seed_evals)["grpo-placebo"]["greedy"]
+    # averaged over seeds: 1, .5, .5, .5 (mean .625); residuals .375, -.125, -.125, -.125;
+    # scene sums .25, -.25: se^2 = G / (G - 1) * sum S_g^2 / n^2 = 2 * .125 / 16
+    assert episode["vln"]["success"] == pytest.approx(0.125)
+    assert episode["all"]["success"] == pytest.approx(0.125)
+    assert episode["vln"]["reward"] == pytest.approx(0.0)
+    pooled = pool_seeds(per_seed, {"grpo-placebo": {"greedy": episode}})
+    c = pooled["contrasts"]["grpo-placebo"]["greedy"]["vln"]["success"]
+    # seed means .5 and .75: between = sd(ddof 1) / sqrt(2) = (.25 / sqrt 2) / sqrt 2 = .125
+    assert c["mean"] == pytest.approx(0.625) and c["between_se"] == pytest.approx(0.125)
+    assert c["episode_se"] == pytest.approx(0.125)
+    assert c["se"] == pytest.approx(math.sqrt(0.125**2 + 0.125**2))
+    assert c["z"] == pytest.approx(0.625 / math.sqrt(2 * 0.125**2))
+    # without the episodes' part the SE is the spread between seeds alone (as before)
+    alone = pool_seeds(per_seed)["contrasts"]["grpo-placebo"]["greedy"]["vln"]["success"]
+    assert alone["se"] == pytest.approx(0.125) and alone["episode_se"] is None
+    # a seed that lacks one arm's evaluation leaves the contrast out
+    assert "grpo-placebo" not in episode_spread([*seed_evals, {"grpo": seed_evals[0]["grpo"]}])
 
 
 def test_contrasts_are_paired_by_episode_and_clustered_by_scene_by_hand():

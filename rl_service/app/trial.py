@@ -24,11 +24,14 @@ Per training seed s the paired contrasts ``grpo_s - placebo_s``, ``grpo_s - sft`
 paired by (family, episode seed, sample index), SEs clustered by scene
 (:mod:`learner.eval.stats`; the evaluation's noise only). Pooled over seeds
 (:func:`~rl_service.app.trial_analysis.pool_seeds`): the mean of the per-seed contrasts,
-with ``se = sd(per-seed contrasts, ddof 1) / sqrt(N)`` (the spread between training runs,
-which already holds each run's evaluation noise) and, beside it, ``eval_se``: the mean of
-the per-seed evaluation SEs. The target rule is read on the pooled contrasts. The numbers
-are :mod:`rl_service.app.trial_analysis`'s; ``trial.md`` and the plots are
-:mod:`rl_service.app.trial_report`'s. This module runs the stages and writes the files.
+with ``se = sqrt(between_se^2 + episode_se^2)``: ``between_se = sd(per-seed contrasts,
+ddof 1) / sqrt(N)`` (the spread between training runs, their rollouts' noise included)
+and ``episode_se``, the scene-clustered SE of the per-row differences averaged over seeds
+(the episodes every seed shares; :func:`~rl_service.app.trial_analysis.episode_spread`),
+and beside them ``eval_se``: the mean of the per-seed evaluation SEs. The target rule is
+read on the pooled contrasts. The numbers are :mod:`rl_service.app.trial_analysis`'s;
+``trial.md`` and the plots are :mod:`rl_service.app.trial_report`'s. This module runs
+the stages and writes the files.
 
 Every stage (each training run, each evaluation of each arm and mode) writes its output
 before the next starts and is skipped when that output exists; an interrupted training
@@ -58,7 +61,8 @@ Layout of ``out``::
                 "contrasts": {name: {decoding: {family: {metric: POOLED}}}}},
      "target": {"met", "placebo": {...}, "sft": {...}, "rule"}, "plots": [...]}
 
-with ``POOLED = {mean, se, eval_se, z, n_seeds, df, per_seed: [mean of each seed]}``
+with ``POOLED = {mean, se, between_se, episode_se, eval_se, z, n_seeds, df, per_seed}``
+(``per_seed``: the mean of each seed)
 (strict JSON: a value that is not finite, such as the SE of one seed, is null),
 ``decoding`` ``greedy`` or ``sampled``, ``family`` a task family or ``all``, ``metric``
 ``success`` or ``reward``, contrast names ``grpo-sft``, ``grpo-placebo``, ``placebo-sft``.
@@ -80,6 +84,7 @@ import numpy as np
 from rl_service.app.trial_analysis import (
     TASKS,
     analyse,
+    episode_spread,
     pool_seeds,
     seed_contrasts,
     target,
@@ -319,6 +324,7 @@ def run_trial(
         "per_seed": [],
     }
     runs: dict[str, Path] = {}
+    seed_evals: list[dict] = []  # every seed's evaluations, for the episodes' share of the SE
     for seed in range(train_seeds):
         arms = {arm: train(cfg, out, arm, seed, checkpoint, tokenizer, pool) for arm in TRAINED}
         evals = {"sft": sft}
@@ -329,6 +335,7 @@ def run_trial(
                 run / "policy_latest.safetensors",
                 out / "eval" / arm / f"seed{seed}",
             )
+        seed_evals.append(evals)
         report["seeds"].append(seed)
         report["per_seed"].append(
             {
@@ -339,7 +346,7 @@ def run_trial(
                 "runs": {a: str(r) for a, r in arms.items()},
             }
         )
-        report["pooled"] = pool_seeds(report["per_seed"])
+        report["pooled"] = pool_seeds(report["per_seed"], episode_spread(seed_evals))
         report["target"] = target(report["pooled"]["contrasts"])
         report["plots"] = [str(p) for p in curves(runs, out)]
         (out / "trial.json").write_text(json.dumps(_plain(report), indent=2, allow_nan=False))

@@ -6,17 +6,29 @@ and mean terminal reward with SEs clustered by scene (:mod:`learner.eval.stats`)
 paired contrasts ``grpo - sft``, ``grpo - placebo`` and ``placebo - sft``, rows paired by
 (family, episode seed, sample index); :func:`seed_contrasts` is one training seed's contrasts
 (the evaluation's noise only). :func:`pool_seeds` pools them over training seeds: the mean of
-the per-seed contrasts, with ``se = sd(per-seed contrasts, ddof 1) / sqrt(N)`` (the spread
-between training runs, which already holds each run's evaluation noise) and, beside it,
-``eval_se``: the mean of the per-seed evaluation SEs. :func:`target` reads the rule fixed
-before the run on (pooled) contrasts.
+the per-seed contrasts ``d = mean_s d_s``, whose SE has two parts::
+
+    se^2 = between_se^2 + episode_se^2
+    between_se = sd(d_1..d_N, ddof 1) / sqrt(N)       (training runs)
+    episode_se = clustered SE of the per-row differences averaged over seeds (episodes)
+
+Every seed is scored on the same episodes, so the spread between seeds holds the training
+runs' variance and the rows' sampling noise (rollouts) but not the variance of drawing those
+episodes, which all seeds share; :func:`episode_spread` measures that part (the scene-
+clustered SE, :mod:`learner.eval.stats`, of ``(1/N) sum_s d_s(row)``). With a two-way model
+(seed, episode, their interaction) the sum is the variance of ``d`` plus the interaction's
+share once more: conservative by that term. Beside them ``eval_se``, the mean of the
+per-seed evaluation SEs. :func:`target` reads the rule fixed before the run on (pooled)
+contrasts.
 
 Offers:
-    analyse, seed_contrasts, pool_seeds, target; ARMS, TASKS, METRICS, CONTRASTS, SFT_GAIN.
+    analyse, seed_contrasts, episode_spread, pool_seeds, target; ARMS, TASKS, METRICS,
+    CONTRASTS, SFT_GAIN.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -30,6 +42,7 @@ __all__ = [
     "SFT_GAIN",
     "TASKS",
     "analyse",
+    "episode_spread",
     "pool_seeds",
     "seed_contrasts",
     "target",
@@ -138,20 +151,73 @@ def _spread(values: list[float]) -> tuple[float, float]:
     return float(x.mean()), se
 
 
-def pool_seeds(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+def episode_spread(seed_evals: list[dict[str, dict[str, dict[str, list[dict]]]]]) -> dict:
+    """The episodes' share of a pooled contrast's SE: ``name -> decoding -> family -> metric``.
+
+    Per contrast ``a - b`` and decoding, each row (family, episode seed, sample index) that
+    every seed's two arms have gets its difference averaged over seeds, ``(1/N) sum_s
+    (a_s - b_s)``; the value is the scene-clustered SE of those averages
+    (:func:`learner.eval.stats.clustered_mean`, clusters pooled across families for ``all``
+    as in :func:`learner.eval.stats.paired_contrast`). NaN without rows or below 2 scenes.
+
+    Args:
+        seed_evals: One ``evals`` per training seed, each ``arm -> mode -> task -> records``
+            as :func:`analyse` takes it (``sft`` repeated in every seed).
+    """
+    from learner.eval.stats import clustered_mean, row_key
+
+    out: dict[str, Any] = {}
+    for a, b in CONTRASTS:
+        for dec in ("greedy", "sampled"):
+            per_seed = []  # per seed: row key -> (scene, {metric: a - b})
+            for evals in seed_evals:
+                ra = _decoding_rows(evals.get(a, {}), dec)
+                rb = _decoding_rows(evals.get(b, {}), dec)
+                if ra is None or rb is None:
+                    break
+                ib = {row_key(r): r for r in rb}
+                per_seed.append(
+                    {
+                        k: (r["scene_id"], {m: float(r[m]) - float(ib[k][m]) for m in METRICS})
+                        for r in ra
+                        if (k := row_key(r)) in ib
+                    }
+                )
+            if not per_seed or len(per_seed) < len(seed_evals):
+                continue
+            keys = [k for k in per_seed[0] if all(k in d for d in per_seed[1:])]
+            cells = {}
+            for fam in (*TASKS, "all"):
+                ks = keys if fam == "all" else [k for k in keys if k[0] == fam]
+                scenes = [per_seed[0][k][0] for k in ks]
+                cells[fam] = {
+                    m: clustered_mean(
+                        [np.mean([d[k][1][m] for d in per_seed]) for k in ks], scenes
+                    )["se"]
+                    for m in METRICS
+                }
+            out.setdefault(f"{a}-{b}", {})[dec] = cells
+    return out
+
+
+def pool_seeds(per_seed: list[dict[str, Any]], episode: dict | None = None) -> dict[str, Any]:
     """The contrasts and arms pooled over training seeds.
 
     Per contrast, decoding, family and metric: ``mean`` the mean of the per-seed contrasts,
-    ``se = sd(per-seed contrasts, ddof 1) / sqrt(N)`` (between training runs: it holds each
-    run's evaluation noise too), ``eval_se`` the mean of the per-seed (evaluation) SEs,
-    ``z = mean / se`` (None without a finite SE), ``n_seeds``, ``df = N - 1`` and
-    ``per_seed`` (each seed's mean). Arms: the mean over seeds of each run's value with the
-    same between-run SE; ``sft``, one checkpoint, keeps its evaluation SE (``n_seeds`` 1).
+    ``between_se = sd(per-seed contrasts, ddof 1) / sqrt(N)`` (between training runs: it
+    holds each run's rollout noise too), ``episode_se`` from ``episode`` (the episodes all
+    seeds share, :func:`episode_spread`), ``se = sqrt(between_se^2 + episode_se^2)`` (the
+    module docstring; ``between_se`` alone without ``episode``), ``eval_se`` the mean of the
+    per-seed (evaluation) SEs, ``z = mean / se`` (None without a finite SE), ``n_seeds``,
+    ``df = N - 1`` and ``per_seed`` (each seed's mean). Arms: the mean over seeds of each
+    run's value with the between-run SE; ``sft``, one checkpoint, keeps its evaluation SE
+    (``n_seeds`` 1).
 
     Args:
         per_seed: ``[{"seed", "arms", "contrasts"}, ...]``, each as
             :func:`rl_service.app.trial.run_trial` builds it (``arms`` from :func:`analyse`,
             ``contrasts`` from :func:`seed_contrasts`).
+        episode: :func:`episode_spread` of the same seeds' evaluations, or None.
     """
     contrasts: dict[str, Any] = {}
     names = sorted({n for row in per_seed for n in row["contrasts"]})
@@ -165,13 +231,18 @@ def pool_seeds(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
                 contrasts[name][dec][fam] = {}
                 for m in rows[0][dec][fam]:
                     cells = [r[dec][fam][m] for r in rows]
-                    mean, se = _spread([c["mean"] for c in cells])
+                    mean, between = _spread([c["mean"] for c in cells])
                     evals = [c["se"] for c in cells if np.isfinite(c.get("se", np.nan))]
+                    ep = (episode or {}).get(name, {}).get(dec, {}).get(fam, {}).get(m)
+                    ep = float("nan") if ep is None else float(ep)
+                    se = math.hypot(between, ep) if episode is not None else between
                     z = mean / se if np.isfinite(se) and se > 0 else None
                     contrasts[name][dec][fam][m] = _finite(
                         {
                             "mean": mean,
                             "se": se,
+                            "between_se": between,
+                            "episode_se": ep,
                             "eval_se": float(np.mean(evals)) if evals else float("nan"),
                             "z": z,
                             "n_seeds": len(cells),

@@ -79,10 +79,19 @@ def _contrast_table(contrasts: dict[str, Any], dec: str, families, pooled: bool)
             for f in families:
                 d = by_dec[dec][f][m]
                 extra = ""
-                if pooled and d.get("eval_se") is not None:
+                if pooled:
                     scale = 100 if m == "success" else 1
                     digits = 1 if m == "success" else 3
-                    extra = f", eval ± {scale * d['eval_se']:.{digits}f}"
+                    parts = (
+                        ("between", "between_se"),
+                        ("episodes", "episode_se"),
+                        ("eval", "eval_se"),
+                    )
+                    extra = "".join(
+                        f", {label} ± {scale * d[k]:.{digits}f}"
+                        for label, k in parts
+                        if d.get(k) is not None
+                    )
                 cells.append(f"{_fmt(d, m == 'success')} (z {_z(d)}{extra})")
             lines.append(f"| {name} | {_metric_name(m)} | " + " | ".join(cells) + " |")
     return lines
@@ -97,9 +106,11 @@ def markdown(report: dict[str, Any]) -> str:
         "Per seed, contrasts are paired by episode and sample (the same val-unseen episode "
         "seeds in every arm; sampled: keyed sampling noise, the same random numbers in every "
         "arm), ± their evaluation SE clustered by scene. "
-        "Pooled: the mean of the per-seed contrasts ± sd(per-seed) / sqrt(N) (between "
-        "training runs, evaluation noise included), beside it the mean per-seed evaluation "
-        "SE; z = mean / SE.",
+        "Pooled: the mean of the per-seed contrasts ± SE, SE² = between² + episodes² "
+        "(between: sd(per-seed) / sqrt(N), the training runs with their rollouts; episodes: "
+        "the scene-clustered SE of the per-episode differences averaged over seeds, the "
+        "episodes every seed shares), beside it the two parts and the mean per-seed "
+        "evaluation SE; z = mean / SE.",
         "",
     ]
     families = (*TASKS, "all")
