@@ -253,3 +253,27 @@ def test_trial_runs_every_seed_skips_what_is_done_and_resumes_an_interrupted_run
         run_trial(*args, **{**kw, "episodes": 7})
     with pytest.raises(ValueError, match="train-seeds expected >= 1"):
         run_trial(*args, **{**kw, "train_seeds": 0})
+
+
+def test_navrl_trial_command_finishes_with_status_0_and_prints_the_table(
+    tmp_path, fake_stages, capsys, monkeypatch
+):
+    from rl_service.app.cli import main as cli
+
+    monkeypatch.setattr(cli, "check_args", lambda args: None)  # the stand-ins are not real files
+    main = cli.main
+    sft = tmp_path / "sft.safetensors"
+    sft.write_text("sft")
+    for name in ("rvq.safetensors", "pool.json"):
+        (tmp_path / name).write_text("{}")
+    argv = ["trial", "--checkpoint", str(sft), "--tokenizer", str(tmp_path / "rvq.safetensors")]
+    argv += ["--pool", str(tmp_path / "pool.json"), "--out", str(tmp_path / "trial")]
+    argv += ["--episodes", "4", "--samples", "1", "--train-seeds", "2", "--workers", "1"]
+    assert main([*argv, "--set", "learner.iterations=2"]) == 0  # the report has no "arms" key
+    assert "# GRPO trial" in capsys.readouterr().out
+    assert fake_stages["train"] == [
+        ("grpo", 0, 0),
+        ("placebo", 0, 0),
+        ("grpo", 1, 0),
+        ("placebo", 1, 0),
+    ]

@@ -232,7 +232,7 @@ def _cmd_trial(args: argparse.Namespace) -> int:
         args.samples, args.workers, args.scenes, args.train_seeds,
     )  # fmt: skip
     print((args.out / "trial.md").read_text())
-    return 0 if report["arms"] else 1
+    return 0 if report["per_seed"] else 1
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
