@@ -32,12 +32,18 @@ older decision is refused and run again (:meth:`~learner.grpo.fleet.Fleet.collec
 decision it trains is of the current version (``swap_wait_s`` and ``stale_results_refused``
 per iteration say what that took).
 
+Every :data:`GC_EVERY` iterations the learner runs a full garbage collection
+(:func:`collect_garbage`): the cycles its checkpoints and weights payloads leave would
+otherwise wait thousands of iterations for CPython's own.
+
 Offers:
-    main, LearnerArgs, collect_iteration (with the refill), Rolled.
+    main, LearnerArgs, collect_iteration (with the refill), Rolled, collect_garbage,
+    GC_EVERY.
 """
 
 from __future__ import annotations
 
+import gc
 import json
 import signal
 import sys
@@ -83,7 +89,9 @@ from rl_service.policy import (
 )
 from rl_service.runtime.startlog import log_start
 
-__all__ = ["LearnerArgs", "Rolled", "collect_iteration", "main"]
+__all__ = ["GC_EVERY", "LearnerArgs", "Rolled", "collect_garbage", "collect_iteration", "main"]
+
+GC_EVERY = 100  # iterations between the learner's full garbage collections
 
 
 @dataclass(frozen=True)
@@ -226,6 +234,27 @@ def collect_iteration(fleet, sampler: PoolSampler, cfg: NavrlConfig, it: int, ve
     return out
 
 
+def collect_garbage(it: int, every: int = GC_EVERY) -> bool:
+    """A full ``gc.collect()`` at every ``every``-th iteration; True if it ran.
+
+    Each iteration's serialisation leaves reference cycles: ``safetensors.torch``'s ``save``
+    and ``save_file`` cast every tensor's pointer with ``ctypes.cast``, whose result refers
+    to itself (about 200 cycles per checkpoint, 50 per weights payload), and ``json.dumps``
+    with ``indent`` builds its encoder from closures. Those a collection finds alive (while
+    the save runs) are promoted, and CPython collects its oldest generation only once the
+    objects promoted since its last full collection exceed a quarter of those it holds: with
+    the learner's ~300k long-lived objects and ~18 promoted per iteration, some 4,000
+    iterations. Until then the garbage holds memory: the learner's RSS rose ~5 KB per
+    iteration over an hour's soak (issue 29; ``docs/results/issue29/``). A full collection
+    every ``every`` iterations bounds it to ``every`` iterations' garbage, for about a
+    quarter of a second (300k objects) each time.
+    """
+    if every <= 0 or it % every:
+        return False
+    gc.collect()
+    return True
+
+
 def _informative(results: list[RolloutResult]) -> list[str]:
     """Job ids of the groups whose rewards differ (the others carry no policy gradient)."""
     groups = groups_by_job(results).items()
@@ -347,6 +376,7 @@ def main(
                 )
                 save_checkpoint(run, trainer, saved)
             publish_status(fleet, args.learner_id, it, record, run_id)
+            collect_garbage(it)  # the serialisers' reference cycles, before they pile up
 
         def advance(v: int) -> None:  # the asynchronous loop's update went through
             nonlocal version
