@@ -3,6 +3,9 @@
 ``short_chaos`` is the report of the one short chaos run (with the soak's samples) that the
 chaos and soak tests share.
 
+``tiny`` and ``one_step`` are the SFT tests' tiny config, data and tokenizer and a
+one-step checkpoint (:mod:`tests.sft_tiny`), built once per module that asks for them.
+
 A test asks for ``assets`` (a folder of real files) instead of importing another test
 module; a module with its own ``assets`` fixture (``tests/test_probe.py``) overrides it.
 """
@@ -17,12 +20,25 @@ import pytest
 
 from rl_service.app.fleet.supervisord import FleetError, down
 from tests.fleet import KEY, SHORT_CHAOS, make_assets
+from tests.sft_tiny import one_step_checkpoint, tiny_assets
 
 
 @pytest.fixture(scope="session")
 def assets(tmp_path_factory) -> Path:
     """The tiny fleet's files of :func:`tests.fleet.make_assets` (read-only: shared)."""
     return make_assets(tmp_path_factory.mktemp("fleet"))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """The tiny config, expert data, RVQ tokenizer and checkpoint folder, built once per module."""
+    return tiny_assets(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def one_step(tiny, tmp_path_factory):
+    """A checkpoint after one SFT step on the tiny data (its sidecar records tok's hash)."""
+    return one_step_checkpoint(tiny, tmp_path_factory)
 
 
 @pytest.fixture(scope="session")

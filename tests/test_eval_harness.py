@@ -12,19 +12,7 @@ from learner.eval.tables import evaluate, markdown, write_report
 from rl_service.policy import load_policy
 from rl_service.tokens.rvq import RVQTokenizer
 from rl_service.tokens.vocab import Vocabulary
-from tests.sft_tiny import OVERRIDES, one_step_checkpoint, tiny_assets
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """The tiny config, expert data, RVQ tokenizer and checkpoint folder, built once here."""
-    return tiny_assets(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def one_step(tiny, tmp_path_factory):
-    """A checkpoint after one SFT step on the tiny data (its sidecar records tok's hash)."""
-    return one_step_checkpoint(tiny, tmp_path_factory)
+from tests.sft_tiny import OVERRIDES
 
 
 def test_eval_harness_on_a_tiny_model(tiny, one_step, tmp_path):

@@ -13,19 +13,7 @@ from rl_service.config import load_config
 from rl_service.policy import load_policy
 from rl_service.tokens.rvq import RVQTokenizer
 from rl_service.tokens.vocab import Decision, Vocabulary
-from tests.sft_tiny import OVERRIDES, SETS, one_step_checkpoint, tiny_assets
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """The tiny config, expert data, RVQ tokenizer and checkpoint folder, built once here."""
-    return tiny_assets(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def one_step(tiny, tmp_path_factory):
-    """A checkpoint after one SFT step on the tiny data (its sidecar records tok's hash)."""
-    return one_step_checkpoint(tiny, tmp_path_factory)
+from tests.sft_tiny import OVERRIDES, SETS
 
 
 def test_decision_tokens_and_the_no_pointing_ablation():
