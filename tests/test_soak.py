@@ -8,12 +8,13 @@ are checked by hand. The default one samples the short chaos run's fleet (the
 ``short_chaos`` fixture: one start-up for both benches); ``soak.run``'s own fleet is ``slow``.
 """
 
+import math
 import os
 
 import pytest
 
 from rl_service.app.bench.procstat import ols_slope, proc_cpu_s
-from rl_service.app.bench.soak import CpuPerIteration, slopes
+from rl_service.app.bench.soak import CpuPerIteration, block_slope, slopes
 
 
 def test_ols_slope_by_hand():
@@ -70,6 +71,35 @@ def test_a_warm_up_that_levels_off_is_not_flagged_and_a_leak_in_both_halves_is()
     assert out["grows_in_a_week"] is True
 
 
+def test_block_slope_by_hand():
+    # 6 points in 3 blocks: (t 0.5, y 2), (2.5, 2), (4.5, 5); t_mean 2.5, y_mean 3, Sxx 8,
+    # Sxy (-2)(-1) + 0 + (2)(2) = 6: slope 0.75; residuals 0.5, -1, 0.5: s^2 = 1.5 / 1,
+    # se = sqrt(1.5 / 8)
+    slope, se = block_slope([0, 1, 2, 3, 4, 5], [1, 3, 2, 2, 4, 6], blocks=3)
+    assert slope == pytest.approx(0.75)
+    assert se == pytest.approx((1.5 / 8) ** 0.5)
+    assert block_slope([0, 1, 2, 3, 4], [1, 3, 2, 2, 4], blocks=3) is None  # < 2 a block
+
+
+def test_a_wander_is_not_a_growth_though_every_point_fit_says_so():
+    # an hour of samples 20 s apart that follow a 27-minute swing of +-0.2 around 1: the fit
+    # of all 180 points (and of the second half) finds a slope over 2 of its SEs and a week
+    # of it past half the mean; the 15 block means (4 minutes each) find it within 1 SE
+    pts = [
+        (k * 20.0, 1.0 + 0.2 * math.sin(2 * math.pi * k * 20.0 / 1620.0 + 2.0)) for k in range(180)
+    ]
+    out = slopes({"p": {"iteration_cpu_s": pts}})["p"]["iteration_cpu_s"]
+    assert out["slope_per_h"] > 2 * out["se_per_h"] and out["week_growth"] > 0.5 * out["mean"]
+    assert out["second_half_slope_per_h"] > 2 * out["second_half_se_per_h"]
+    assert out["block_slope_per_h"] < out["block_se_per_h"]
+    assert out["grows_in_a_week"] is False
+    # the same swing on a steady climb of 0.5 per hour: flagged by every fit
+    climb = [(t, y + 0.5 * t / 3600.0) for t, y in pts]
+    out = slopes({"p": {"iteration_cpu_s": climb}})["p"]["iteration_cpu_s"]
+    assert out["block_slope_per_h"] > 2 * out["block_se_per_h"]
+    assert out["grows_in_a_week"] is True
+
+
 def test_cpu_seconds_per_iteration_between_samples_by_hand():
     meter = CpuPerIteration()
     assert meter.add(100, 5.0, 1) is None  # a new process: no mark yet (its start-up)
@@ -107,6 +137,8 @@ def _check_samples(report: dict, soak) -> None:
         assert s["infer0"][metric]["n"] >= 1, (metric, s["infer0"])
     for metric in ("replay_guard_entries", "membership_entries", "iteration_s", "iteration_cpu_s"):
         assert metric in s["learner"], s["learner"]
+    for proc in set(soak.PROCESSES) - {"learner"}:  # every process's CPU s per iteration
+        assert "cpu_s_per_iteration" in s[proc], (proc, s[proc])
     assert len(report["series"]["learner"]["rss_mb"]) == s["learner"]["rss_mb"]["n"]
     full = [m for p in s.values() for m in p.values() if m["n"] >= 3]
     assert full and all({"slope_per_h", "se_per_h", "grows_in_a_week"} <= set(m) for m in full)

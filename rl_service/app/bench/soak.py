@@ -11,8 +11,12 @@ membership tables (``membership_entries``). The learner has two iteration times:
 iteration, timed by the first sample that sees it; the first iteration, which holds the
 start-up, is left out), and ``iteration_cpu_s``, the learner process's CPU seconds (user +
 system, all threads: ``/proc/<pid>/stat``) between two samples over the iterations completed
-between them (:class:`CpuPerIteration`). Wall time grows when other jobs load the machine;
-CPU time per iteration grows only when the learner's own work per iteration does.
+between them (:class:`CpuPerIteration`). Every other process has the same figure,
+``cpu_s_per_iteration`` (its CPU seconds over the learner's iterations completed between
+two samples), so a learner whose own work grows can be told from a slower machine or a
+fleet whose work grew: wall time grows when other jobs load the machine; CPU time per
+iteration also grows a little under contention (caches, polling that runs longer), and then
+in every process alike.
 
 The report has, per process and metric, the samples' count, first, last and mean, the
 least-squares slope per hour with its standard error, the same fit over the second half of
@@ -21,7 +25,11 @@ allocation, which a short run's full fit mixes in, left out), the growth the ful
 projects over a week (168 h), and ``grows_in_a_week``: the slope is more than 2 SE above 0
 and a week of it would add more than :data:`WEEK_LIMIT` of the metric (a share of its mean,
 or an absolute floor for metrics near 0), and so is the second half's (where it has 3 points
-or more). The second condition keeps a warm-up that levels off from being flagged: a
+or more), and the slope of :data:`BLOCKS` block means (``block_slope_per_h``,
+``block_se_per_h``: :func:`block_slope`, where there are 2 points a block or more) is also
+more than 2 of its SEs above 0: samples 20 s apart wander together (lag-1 autocorrelation
+0.47 in the learner's CPU per iteration over an hour), which the all-points SE does not
+see. The second condition keeps a warm-up that levels off from being flagged: a
 process's RSS climbs for its first minutes (the heap reaching its working size: allocator
 caches, fragmentation of glibc's heap under tensors of varying shapes) and then stays, which
 an hour's full fit still reads as a slope; a leak grows in both halves. ``series`` has the
@@ -61,7 +69,9 @@ WEEK_LIMIT = {  # metric: (share of its mean, absolute floor) a week may add bef
     "membership_entries": (1.0, 16.0),
     "iteration_s": (0.5, 1.0),
     "iteration_cpu_s": (0.5, 1.0),
+    "cpu_s_per_iteration": (0.5, 1.0),
 }
+BLOCKS = 15  # block means the robust fit uses (4-minute blocks in an hour; see block_slope)
 STATUS_METRICS = ("cached_episodes", "replay_guard_entries", "membership_entries")
 PROCESSES = ("router", "infer0", "worker0", "worker1", "learner")
 
@@ -82,8 +92,11 @@ def slopes(series: dict[str, dict[str, list[tuple[float, float]]]]) -> dict[str,
                 row.update(first=ys[0], last=ys[-1], mean=sum(ys) / len(ys))
             fit = ols_slope(ts, ys)
             late = ols_slope(*_second_half(ts, ys)) if ts else None
+            block = block_slope(ts, ys)
             if late is not None:
                 row.update(second_half_slope_per_h=late[0], second_half_se_per_h=late[1])
+            if block is not None:
+                row.update(block_slope_per_h=block[0], block_se_per_h=block[1])
             if fit is not None:
                 slope, se = fit
                 share, floor = WEEK_LIMIT.get(metric, (0.5, 1.0))
@@ -91,9 +104,32 @@ def slopes(series: dict[str, dict[str, list[tuple[float, float]]]]) -> dict[str,
                 grows = slope > 2 * se and week > limit
                 if late is not None:  # a warm-up that levels off (caches, the heap) is no growth
                     grows = grows and late[0] > 2 * late[1] and late[0] * WEEK_H > limit
+                if block is not None:  # samples that wander together are not independent
+                    grows = grows and block[0] > 2 * block[1]
                 row.update(slope_per_h=slope, se_per_h=se, week_growth=week, grows_in_a_week=grows)
             out[proc][metric] = row
     return out
+
+
+def block_slope(
+    ts: list[float], ys: list[float], blocks: int = BLOCKS
+) -> tuple[float, float] | None:
+    """The slope and SE of the means of ``blocks`` runs of consecutive points; None if short.
+
+    Samples a few seconds apart are not independent (a series wanders: the learner's time
+    per iteration follows what the policy does, the machine's other work), so the OLS SE of
+    all points is too small. The points are cut into ``blocks`` runs of (nearly) equal
+    length in time order, and the block means are fitted on the block mean times
+    (:func:`~rl_service.app.bench.procstat.ols_slope`): an SE that holds while the wander is
+    shorter than a block. None with fewer than 2 points per block.
+    """
+    n = len(ts)
+    if n < 2 * blocks or n != len(ys):
+        return None
+    cuts = [round(k * n / blocks) for k in range(blocks + 1)]
+    tb = [sum(ts[a:b]) / (b - a) for a, b in zip(cuts, cuts[1:], strict=False)]
+    yb = [sum(ys[a:b]) / (b - a) for a, b in zip(cuts, cuts[1:], strict=False)]
+    return ols_slope(tb, yb)
 
 
 def _second_half(ts: list[float], ys: list[float]) -> tuple[list[float], list[float]]:
@@ -150,17 +186,21 @@ class Sampler:
         self.series: dict[str, dict[str, list]] = {p: {} for p in self.processes}
         self.samples, self._seen = 0, 0
         self._its: list[tuple[float, float]] = []  # (sample time, iteration wall s)
-        self._cpu: list[tuple[float, float]] = []  # (sample time, learner CPU s per iteration)
-        self._cpu_meter = CpuPerIteration()
+        self._meters = {p: CpuPerIteration() for p in self.processes}  # CPU s per iteration
 
     def sample(self, now: float) -> None:
         """One sample of every process, ``now`` seconds since the clock started."""
         rows = metrics_rows(self.run)
         self.samples += 1
         for name in self.processes:
-            s = proc_sample(self.fleet.procs[name].pid)
+            pid = self.fleet.procs[name].pid
+            s = proc_sample(pid)
             for k, v in (s or {}).items():
                 self.series[name].setdefault(k, []).append((now, v))
+            per_it = self._meters[name].add(pid, proc_cpu_s(pid), len(rows))
+            if per_it is not None:  # the learner's is its iteration_cpu_s
+                key = "iteration_cpu_s" if name == "learner" else "cpu_s_per_iteration"
+                self.series[name].setdefault(key, []).append((now, per_it))
             m = self.tap.get(name if name != "learner" else "learner0")
             for k in STATUS_METRICS:
                 if isinstance(m.get(k), int | float):
@@ -168,17 +208,14 @@ class Sampler:
         for r in rows[self._seen :]:  # iterations ended since: timed by this sample
             self._its.append((now, r["rollout_s"] + r["update_s"]))
         self._seen = len(rows)
-        if "learner" in self.processes:
-            pid = self.fleet.procs["learner"].pid
-            per_it = self._cpu_meter.add(pid, proc_cpu_s(pid), len(rows))
-            if per_it is not None:
-                self._cpu.append((now, per_it))
 
     def report(self) -> dict[str, Any]:
         """Samples, completeness and the slopes (the first iteration, the start-up's, left out)."""
         if "learner" in self.series:
             self.series["learner"]["iteration_s"] = self._its[1:]
-            self.series["learner"]["iteration_cpu_s"] = list(self._cpu)
+        for name in self.processes:  # present, if empty, where no two samples saw iterations
+            key = "iteration_cpu_s" if name == "learner" else "cpu_s_per_iteration"
+            self.series[name].setdefault(key, [])
         missing = [p for p in self.processes if not self.series[p].get("rss_mb")]
         fits = slopes(self.series)
         return {
