@@ -1,10 +1,12 @@
 """``navrl quickstart`` end to end on the tiny preset: every stage, the fleet, the probe, the table.
 
-The probe runs 3 iterations per arm here (the default, 12, is what separates GRPO from the
-placebo; ``tests/test_bench_learn.py`` checks the separation): this test checks that the
-stages run, the table reads, and that the output a user sees (stderr, not a terminal) has
-no warnings and no carriage-return runs. A second run finds every output in place, keeps
-it, and prints the JSON (``--json``).
+The test checks that the stages run, the table reads, and that the output a user sees
+(stderr, not a terminal) has no warnings and no carriage-return runs. A second run finds
+every output in place, keeps it, and prints the JSON (``--json``). The default run leaves
+the probe out (``--probe-iterations 0``: the same ``run_small`` that
+``tests/test_bench_learn.py`` runs in the default suite, where the separation of GRPO from
+the placebo is checked); the ``slow`` run adds it at 3 iterations per arm (the default, 12,
+is what separates the arms) with its table rows, plot and report.
 """
 
 from __future__ import annotations
@@ -14,22 +16,26 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from rl_service.net.transport import free_port
 
 STAGES = ["collect", "tokenizer", "sft", "pool", "eval sft", "grpo", "eval rl", "probe"]
 
 
-def _quickstart(run, *extra: str) -> subprocess.CompletedProcess:
+def _quickstart(run, probe: int, *extra: str) -> subprocess.CompletedProcess:
     argv = [sys.executable, "-m", "rl_service.app.cli", "quickstart", "--eval-episodes", "1"]
     argv += ["--config", "deploy/configs/quickstart_tiny.yaml", "--set", f"fleet.run_dir={run}"]
-    argv += ["--set", f"fleet.router=tcp/127.0.0.1:{free_port()}", "--probe-iterations", "3"]
+    argv += ["--set", f"fleet.router=tcp/127.0.0.1:{free_port()}", "--probe-iterations", str(probe)]
     env = {k: v for k, v in os.environ.items() if k != "NAVRL_FLEET_KEY"}
     return subprocess.run([*argv, *extra], env=env, capture_output=True, text=True, timeout=420)
 
 
-def test_tiny_quickstart_runs_every_stage_and_ends_in_a_table(tmp_path):
+@pytest.mark.parametrize("probe", [0, pytest.param(3, marks=pytest.mark.slow)])
+def test_tiny_quickstart_runs_every_stage_and_ends_in_a_table(tmp_path, probe: int):
     run = tmp_path / "qs"
-    done = _quickstart(run)
+    stages = STAGES if probe else STAGES[:-1]
+    done = _quickstart(run, probe)
     assert done.returncode == 0, done.stderr[-3000:]
     # what reaches the user: no warning, and one line per progress update (no '\r' runs)
     assert "Warning" not in done.stderr and "warning" not in done.stderr, done.stderr[-3000:]
@@ -42,33 +48,25 @@ def test_tiny_quickstart_runs_every_stage_and_ends_in_a_table(tmp_path):
     header = next(
         i for i, x in enumerate(lines) if x.split() == ["stage", "time", "produced", "files"]
     )
-    rows = lines[header + 1 : header + 1 + len(STAGES)]
-    for stage, row in zip(STAGES, rows, strict=True):
+    rows = lines[header + 1 : header + 1 + len(stages)]
+    for stage, row in zip(stages, rows, strict=True):
         assert row.startswith(stage + " "), (stage, row)
         assert row.split()[len(stage.split())] != "kept", row  # each stage ran this time
-    assert str(run / "sft.safetensors") in rows[2] and str(run / "probe") in rows[7]
+    assert str(run / "sft.safetensors") in rows[2]
     assert "SR vln " in rows[4] and "1 iteration of 2 x 2 rollouts" in rows[5]
-    probe_at = next(i for i, x in enumerate(lines) if x.startswith("probe success, "))
-    assert lines[probe_at] == "probe success, 3 iterations per arm (chance 0.125)"
-    assert lines[probe_at + 1].split()[:3] == ["arm", "before", "(iteration"]
-    for arm, line in zip(("GRPO", "placebo"), lines[probe_at + 2 : probe_at + 4], strict=True):
-        words = line.split()
-        assert words[0] == arm and 0 <= float(words[1]) <= 1 and 0 <= float(words[2]) <= 1
-    verdict = lines[probe_at + 4].strip()
-    assert verdict.startswith(("RL works: ", "not separated: ")), verdict
-    assert f"learning curve: {run / 'probe.png'} " in done.stdout
     assert f"json: {run / 'quickstart.json'} " in done.stdout
-
     summary = json.loads((run / "quickstart.json").read_text())
-    assert [s["stage"] for s in summary["stages"]] == STAGES
+    assert [s["stage"] for s in summary["stages"]] == stages
     assert all(s["seconds"] > 0 for s in summary["stages"])
+    if probe:
+        _check_probe(run, lines, rows, summary)
+    else:
+        assert summary["probe"] is None and not (run / "probe").exists()
+        assert not any(x.startswith("probe success, ") for x in lines), done.stdout
+
     for key in ("before_sr", "after_sr"):
         assert set(summary[key]) == {"vln", "objectnav", "tracking"}
         assert all(0.0 <= v <= 1.0 for v in summary[key].values())
-    probe = summary["probe"]
-    assert probe["iterations"] == 3 and set(probe["arms"]) == {"grpo", "placebo"}
-    for arm in probe["arms"].values():
-        assert len(arm["sr"]) == 3 and arm["clean_shutdown"]
     for stage in (
         "data/rvq.safetensors",
         "sft.safetensors",
@@ -78,8 +76,6 @@ def test_tiny_quickstart_runs_every_stage_and_ends_in_a_table(tmp_path):
         "policy_latest.safetensors",
         "reward.png",
         "grad_snr.png",
-        "probe.png",
-        "probe/report.json",
     ):
         assert (run / stage).is_file(), stage  # fmt: skip
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
@@ -97,11 +93,30 @@ def test_tiny_quickstart_runs_every_stage_and_ends_in_a_table(tmp_path):
     if pid:
         assert not os.path.exists(f"/proc/{pid}"), "supervisord still running"
 
-    again = _quickstart(run, "--json")  # everything in place: kept, and the JSON on stdout
+    again = _quickstart(run, probe, "--json")  # everything in place: kept, and the JSON on stdout
     assert again.returncode == 0, again.stderr[-3000:]
     second = json.loads(again.stdout)
     assert second == json.loads((run / "quickstart.json").read_text())
-    assert [s["stage"] for s in second["stages"]] == STAGES
+    assert [s["stage"] for s in second["stages"]] == stages
     kept = [s["stage"] for s in second["stages"] if s["seconds"] is None]
-    assert kept == STAGES, second["stages"]
+    assert kept == stages, second["stages"]
     assert second["probe"] == summary["probe"] and second["after_sr"] == summary["after_sr"]
+
+
+def _check_probe(run, lines: list[str], rows: list[str], summary: dict) -> None:
+    """The probe's table rows, verdict, plot and report (3 iterations per arm)."""
+    assert str(run / "probe") in rows[7]
+    probe_at = next(i for i, x in enumerate(lines) if x.startswith("probe success, "))
+    assert lines[probe_at] == "probe success, 3 iterations per arm (chance 0.125)"
+    assert lines[probe_at + 1].split()[:3] == ["arm", "before", "(iteration"]
+    for arm, line in zip(("GRPO", "placebo"), lines[probe_at + 2 : probe_at + 4], strict=True):
+        words = line.split()
+        assert words[0] == arm and 0 <= float(words[1]) <= 1 and 0 <= float(words[2]) <= 1
+    verdict = lines[probe_at + 4].strip()
+    assert verdict.startswith(("RL works: ", "not separated: ")), verdict
+    assert f"learning curve: {run / 'probe.png'} " in "\n".join(lines)
+    probe = summary["probe"]
+    assert probe["iterations"] == 3 and set(probe["arms"]) == {"grpo", "placebo"}
+    for arm in probe["arms"].values():
+        assert len(arm["sr"]) == 3 and arm["clean_shutdown"]
+    assert (run / "probe.png").is_file() and (run / "probe" / "report.json").is_file()
