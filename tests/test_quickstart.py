@@ -27,6 +27,7 @@ def _quickstart(run, probe: int, *extra: str) -> subprocess.CompletedProcess:
     argv = [sys.executable, "-m", "rl_service.app.cli", "quickstart", "--eval-episodes", "1"]
     argv += ["--config", "deploy/configs/quickstart_tiny.yaml", "--set", f"fleet.run_dir={run}"]
     argv += ["--set", f"fleet.router=tcp/127.0.0.1:{free_port()}", "--probe-iterations", str(probe)]
+    argv += ["--set", "learner.sft.time_budget_min=0.1"]  # 6 s of SFT, not the config's 18
     env = {k: v for k, v in os.environ.items() if k != "NAVRL_FLEET_KEY"}
     return subprocess.run([*argv, *extra], env=env, capture_output=True, text=True, timeout=420)
 
