@@ -139,6 +139,11 @@ def _second_half(ts: list[float], ys: list[float]) -> tuple[list[float], list[fl
     return [ts[k] for k in keep], [ys[k] for k in keep]
 
 
+def _cpu_key(process: str) -> str:
+    """The series of a process's CPU seconds per iteration: the learner's is its own."""
+    return "iteration_cpu_s" if process == "learner" else "cpu_s_per_iteration"
+
+
 class CpuPerIteration:
     """A process's CPU seconds per iteration, between samples that saw iterations complete.
 
@@ -198,9 +203,8 @@ class Sampler:
             for k, v in (s or {}).items():
                 self.series[name].setdefault(k, []).append((now, v))
             per_it = self._meters[name].add(pid, proc_cpu_s(pid), len(rows))
-            if per_it is not None:  # the learner's is its iteration_cpu_s
-                key = "iteration_cpu_s" if name == "learner" else "cpu_s_per_iteration"
-                self.series[name].setdefault(key, []).append((now, per_it))
+            if per_it is not None:
+                self.series[name].setdefault(_cpu_key(name), []).append((now, per_it))
             m = self.tap.get(name if name != "learner" else "learner0")
             for k in STATUS_METRICS:
                 if isinstance(m.get(k), int | float):
@@ -214,8 +218,7 @@ class Sampler:
         if "learner" in self.series:
             self.series["learner"]["iteration_s"] = self._its[1:]
         for name in self.processes:  # present, if empty, where no two samples saw iterations
-            key = "iteration_cpu_s" if name == "learner" else "cpu_s_per_iteration"
-            self.series[name].setdefault(key, [])
+            self.series[name].setdefault(_cpu_key(name), [])
         missing = [p for p in self.processes if not self.series[p].get("rss_mb")]
         fits = slopes(self.series)
         return {
