@@ -8,11 +8,13 @@ are checked by hand. The default one samples the short chaos run's fleet (the
 ``short_chaos`` fixture: one start-up for both benches); ``soak.run``'s own fleet is ``slow``.
 """
 
+import json
 import math
 import os
 
 import pytest
 
+from rl_service.app.bench.fleetrun import MetricsTail, metrics_rows
 from rl_service.app.bench.procstat import ols_slope, proc_cpu_s
 from rl_service.app.bench.soak import CpuPerIteration, block_slope, slopes
 
@@ -116,6 +118,32 @@ def test_cpu_seconds_per_iteration_between_samples_by_hand():
     assert meter.add(200, 6.0, 12) is None  # back: a new mark first
     assert meter.add(200, 7.0, 14) is None
     assert meter.add(200, 8.0, 16) == pytest.approx(0.5)
+
+
+def test_the_metrics_tail_reads_each_row_once_through_a_torn_line_and_a_trim(tmp_path):
+    from learner.grpo.runstate import trim_metrics
+
+    def row(i):
+        return json.dumps({"iteration": i, "rollout_s": 0.5, "update_s": 0.25}) + "\n"
+
+    tail = MetricsTail(tmp_path)
+    assert tail.read() == [] and tail.count == 0  # no file yet
+    path = tmp_path / "metrics.jsonl"
+    path.write_text(row(1) + row(2))
+    assert [r["iteration"] for r in tail.read()] == [1, 2] and tail.count == 2
+    assert tail.read() == [] and tail.count == 2  # nothing new
+    with path.open("a") as f:
+        f.write(row(3) + row(4)[:10])  # iteration 4 half-written: it waits
+    assert [r["iteration"] for r in tail.read()] == [3] and tail.count == 3
+    with path.open("a") as f:
+        f.write(row(4)[10:] + row(5))
+    assert [r["iteration"] for r in tail.read()] == [4, 5] and tail.count == 5
+    assert trim_metrics(tmp_path, 3) == 2  # a resume from iteration 3: a new file, 3 rows
+    assert tail.read() == [] and tail.count == 3  # rows 1-3 were returned already
+    with path.open("a") as f:
+        f.write(row(4) + row(5) + row(6))
+    assert [r["iteration"] for r in tail.read()] == [4, 5, 6] and tail.count == 6
+    assert tail.count == len(metrics_rows(tmp_path))
 
 
 def test_proc_cpu_s_reads_this_process():

@@ -10,7 +10,7 @@ learner's key pair in its run folder. :func:`set_up` is the start both share (ro
 latest status metrics.
 
 Offers:
-    SETTINGS, Roles, BenchFleet, StatusTap, prepare, set_up, metrics_rows,
+    SETTINGS, Roles, BenchFleet, StatusTap, MetricsTail, prepare, set_up, metrics_rows,
     wait_first_iteration.
 """
 
@@ -30,6 +30,7 @@ from rl_service.config import NavrlConfig, dump_config, load_config
 __all__ = [
     "SETTINGS",
     "BenchFleet",
+    "MetricsTail",
     "Roles",
     "StatusTap",
     "metrics_rows",
@@ -188,6 +189,44 @@ def metrics_rows(run: Path) -> list[dict]:
     if not path.is_file():
         return []
     return [json.loads(line) for line in path.read_text().split("\n")[:-1] if line.strip()]
+
+
+class MetricsTail:
+    """The rows of a run's ``metrics.jsonl`` as they are appended, each line read once.
+
+    A sampler that read the whole file every time would do work that grows with the run
+    (an hour's soak writes about 4,000 rows, 10 MB) on the machine it measures. :meth:`read`
+    goes on from where it stopped, up to the last complete line. When the file is replaced
+    (a resume trims it by an atomic rename: a new inode) or shrinks, it starts over and
+    returns only the rows past those it had counted, so ``count`` is the file's rows and
+    every row is returned once.
+
+    Args:
+        run: The learner's run folder.
+    """
+
+    def __init__(self, run: Path) -> None:
+        self.path = Path(run) / "metrics.jsonl"
+        self.count = 0  # complete rows in the file as last read
+        self._offset, self._inode = 0, None
+
+    def read(self) -> list[dict]:
+        """The rows completed since the last read (a half-written last line waits)."""
+        try:
+            st = self.path.stat()
+        except FileNotFoundError:
+            return []
+        seen = None
+        if st.st_ino != self._inode or st.st_size < self._offset:  # replaced or trimmed
+            seen, self.count, self._offset, self._inode = self.count, 0, 0, st.st_ino
+        with self.path.open("rb") as f:
+            f.seek(self._offset)
+            data = f.read()
+        end = data.rfind(b"\n") + 1
+        self._offset += end
+        rows = [json.loads(line) for line in data[:end].split(b"\n") if line.strip()]
+        self.count += len(rows)
+        return rows if seen is None else rows[seen:]
 
 
 def wait_first_iteration(fleet, run: Path, timeout_s: float = 300.0) -> None:

@@ -53,7 +53,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rl_service.app.bench.fleetrun import StatusTap, metrics_rows, set_up, wait_first_iteration
+from rl_service.app.bench.fleetrun import (
+    MetricsTail,
+    StatusTap,
+    metrics_rows,
+    set_up,
+    wait_first_iteration,
+)
 from rl_service.app.bench.procstat import ols_slope, proc_cpu_s, proc_sample
 
 __all__ = ["EVERY_S", "WEEK_LIMIT", "CpuPerIteration", "Sampler", "run", "slopes"]
@@ -189,29 +195,30 @@ class Sampler:
     def __init__(self, fleet, tap, run: Path, processes) -> None:
         self.fleet, self.tap, self.run, self.processes = fleet, tap, run, tuple(processes)
         self.series: dict[str, dict[str, list]] = {p: {} for p in self.processes}
-        self.samples, self._seen = 0, 0
+        self.samples = 0
+        self._tail = MetricsTail(run)  # each row read once: the sampler's work stays flat
         self._its: list[tuple[float, float]] = []  # (sample time, iteration wall s)
         self._meters = {p: CpuPerIteration() for p in self.processes}  # CPU s per iteration
 
     def sample(self, now: float) -> None:
         """One sample of every process, ``now`` seconds since the clock started."""
-        rows = metrics_rows(self.run)
+        new = self._tail.read()
+        rows = self._tail.count
         self.samples += 1
         for name in self.processes:
             pid = self.fleet.procs[name].pid
             s = proc_sample(pid)
             for k, v in (s or {}).items():
                 self.series[name].setdefault(k, []).append((now, v))
-            per_it = self._meters[name].add(pid, proc_cpu_s(pid), len(rows))
+            per_it = self._meters[name].add(pid, proc_cpu_s(pid), rows)
             if per_it is not None:
                 self.series[name].setdefault(_cpu_key(name), []).append((now, per_it))
             m = self.tap.get(name if name != "learner" else "learner0")
             for k in STATUS_METRICS:
                 if isinstance(m.get(k), int | float):
                     self.series[name].setdefault(k, []).append((now, float(m[k])))
-        for r in rows[self._seen :]:  # iterations ended since: timed by this sample
+        for r in new:  # iterations ended since: timed by this sample
             self._its.append((now, r["rollout_s"] + r["update_s"]))
-        self._seen = len(rows)
 
     def report(self) -> dict[str, Any]:
         """Samples, completeness and the slopes (the first iteration, the start-up's, left out)."""
