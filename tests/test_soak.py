@@ -124,9 +124,9 @@ def test_the_metrics_tail_reads_each_row_once_through_a_torn_line_and_a_trim(tmp
     from learner.grpo.runstate import trim_metrics
 
     def row(i):
-        return json.dumps({"iteration": i, "rollout_s": 0.5, "update_s": 0.25}) + "\n"
+        return json.dumps({"iteration": i, "decisions": 10.0 * i}) + "\n"
 
-    tail = MetricsTail(tmp_path)
+    tail = MetricsTail(tmp_path, ("decisions",))
     assert tail.read() == [] and tail.count == 0  # no file yet
     path = tmp_path / "metrics.jsonl"
     path.write_text(row(1) + row(2))
@@ -138,11 +138,14 @@ def test_the_metrics_tail_reads_each_row_once_through_a_torn_line_and_a_trim(tmp
     with path.open("a") as f:
         f.write(row(4)[10:] + row(5))
     assert [r["iteration"] for r in tail.read()] == [4, 5] and tail.count == 5
+    assert tail.totals == {"decisions": 150.0}  # 10 + 20 + 30 + 40 + 50
     assert trim_metrics(tmp_path, 3) == 2  # a resume from iteration 3: a new file, 3 rows
     assert tail.read() == [] and tail.count == 3  # rows 1-3 were returned already
+    assert tail.totals == {"decisions": 60.0}  # the file's rows: 10 + 20 + 30
     with path.open("a") as f:
         f.write(row(4) + row(5) + row(6))
     assert [r["iteration"] for r in tail.read()] == [4, 5, 6] and tail.count == 6
+    assert tail.totals == {"decisions": 210.0}
     assert tail.count == len(metrics_rows(tmp_path))
 
 
@@ -163,7 +166,8 @@ def _check_samples(report: dict, soak) -> None:
             assert s[proc][metric]["n"] >= 2, (proc, metric, s[proc])
     for metric in ("cached_episodes", "replay_guard_entries", "membership_entries"):
         assert s["infer0"][metric]["n"] >= 1, (metric, s["infer0"])
-    for metric in ("replay_guard_entries", "membership_entries", "iteration_s", "iteration_cpu_s"):
+    learner = ("replay_guard_entries", "membership_entries", "iteration_s", "iteration_cpu_s")
+    for metric in (*learner, "cpu_ms_per_decision"):
         assert metric in s["learner"], s["learner"]
     for proc in set(soak.PROCESSES) - {"learner"}:  # every process's CPU s per iteration
         assert "cpu_s_per_iteration" in s[proc], (proc, s[proc])

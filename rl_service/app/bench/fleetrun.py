@@ -195,19 +195,22 @@ class MetricsTail:
     """The rows of a run's ``metrics.jsonl`` as they are appended, each line read once.
 
     A sampler that read the whole file every time would do work that grows with the run
-    (an hour's soak writes about 4,000 rows, 10 MB) on the machine it measures. :meth:`read`
+    (an hour's soak writes about 4,000 rows, 8 MB) on the machine it measures. :meth:`read`
     goes on from where it stopped, up to the last complete line. When the file is replaced
     (a resume trims it by an atomic rename: a new inode) or shrinks, it starts over and
     returns only the rows past those it had counted, so ``count`` is the file's rows and
-    every row is returned once.
+    every row is returned once. ``totals`` has the sums over the file's rows of the fields
+    named in ``sums`` (a row without one counts 0).
 
     Args:
         run: The learner's run folder.
+        sums: Fields of a row to total (``("decisions",)``).
     """
 
-    def __init__(self, run: Path) -> None:
+    def __init__(self, run: Path, sums: tuple[str, ...] = ()) -> None:
         self.path = Path(run) / "metrics.jsonl"
         self.count = 0  # complete rows in the file as last read
+        self.totals = dict.fromkeys(sums, 0.0)
         self._offset, self._inode = 0, None
 
     def read(self) -> list[dict]:
@@ -219,6 +222,7 @@ class MetricsTail:
         seen = None
         if st.st_ino != self._inode or st.st_size < self._offset:  # replaced or trimmed
             seen, self.count, self._offset, self._inode = self.count, 0, 0, st.st_ino
+            self.totals = dict.fromkeys(self.totals, 0.0)
         with self.path.open("rb") as f:
             f.seek(self._offset)
             data = f.read()
@@ -226,6 +230,8 @@ class MetricsTail:
         self._offset += end
         rows = [json.loads(line) for line in data[:end].split(b"\n") if line.strip()]
         self.count += len(rows)
+        for k in self.totals:
+            self.totals[k] += sum(float(r.get(k) or 0.0) for r in rows)
         return rows if seen is None else rows[seen:]
 
 

@@ -16,7 +16,9 @@ between them (:class:`CpuPerIteration`). Every other process has the same figure
 two samples), so a learner whose own work grows can be told from a slower machine or a
 fleet whose work grew: wall time grows when other jobs load the machine; CPU time per
 iteration also grows a little under contention (caches, polling that runs longer), and then
-in every process alike.
+in every process alike. The learner's ``cpu_ms_per_decision`` is its CPU milliseconds over
+the decisions collected in those iterations (``decisions`` of ``metrics.jsonl``): a policy
+whose episodes get longer makes each iteration more work, not each decision.
 
 The report has, per process and metric, the samples' count, first, last and mean, the
 least-squares slope per hour with its standard error, the same fit over the second half of
@@ -76,6 +78,7 @@ WEEK_LIMIT = {  # metric: (share of its mean, absolute floor) a week may add bef
     "iteration_s": (0.5, 1.0),
     "iteration_cpu_s": (0.5, 1.0),
     "cpu_s_per_iteration": (0.5, 1.0),
+    "cpu_ms_per_decision": (0.5, 1.0),
 }
 BLOCKS = 15  # block means the robust fit uses (4-minute blocks in an hour; see block_slope)
 STATUS_METRICS = ("cached_episodes", "replay_guard_entries", "membership_entries")
@@ -158,7 +161,8 @@ class CpuPerIteration:
     the CPU seconds used over the iterations completed. A new pid (a restarted learner: its
     CPU count starts over, and its first iteration holds its start-up) or fewer rows (a
     resume trimmed them) starts over: the first sample that then sees a new iteration is the
-    next mark, so a process's start-up is never in a point.
+    next mark, so a process's start-up is never in a point. The count may be any total that
+    grows with the run: the learner's decisions collected give its CPU per decision.
     """
 
     def __init__(self) -> None:
@@ -166,7 +170,7 @@ class CpuPerIteration:
         self._cpu: float | None = None  # CPU seconds at the mark; None: no mark yet
         self._rows = 0  # iterations written at the mark
 
-    def add(self, pid: int, cpu_s: float | None, rows: int) -> float | None:
+    def add(self, pid: int, cpu_s: float | None, rows: float) -> float | None:
         """One sample; returns CPU seconds per iteration since the mark (None: no point)."""
         if cpu_s is None:  # the process is gone: its successor starts over
             self._pid = None
@@ -196,9 +200,10 @@ class Sampler:
         self.fleet, self.tap, self.run, self.processes = fleet, tap, run, tuple(processes)
         self.series: dict[str, dict[str, list]] = {p: {} for p in self.processes}
         self.samples = 0
-        self._tail = MetricsTail(run)  # each row read once: the sampler's work stays flat
+        self._tail = MetricsTail(run, ("decisions",))  # each row read once: flat work
         self._its: list[tuple[float, float]] = []  # (sample time, iteration wall s)
         self._meters = {p: CpuPerIteration() for p in self.processes}  # CPU s per iteration
+        self._per_decision = CpuPerIteration()  # the learner's CPU s per decision collected
 
     def sample(self, now: float) -> None:
         """One sample of every process, ``now`` seconds since the clock started."""
@@ -210,9 +215,17 @@ class Sampler:
             s = proc_sample(pid)
             for k, v in (s or {}).items():
                 self.series[name].setdefault(k, []).append((now, v))
-            per_it = self._meters[name].add(pid, proc_cpu_s(pid), rows)
+            cpu = proc_cpu_s(pid)
+            per_it = self._meters[name].add(pid, cpu, rows)
             if per_it is not None:
                 self.series[name].setdefault(_cpu_key(name), []).append((now, per_it))
+            if name == "learner":  # its work per unit: iterations may grow in decisions
+                decided = self._tail.totals["decisions"]
+                per_dec = self._per_decision.add(pid, cpu, decided)
+                if per_dec is not None:
+                    self.series[name].setdefault("cpu_ms_per_decision", []).append(
+                        (now, 1000.0 * per_dec)
+                    )
             m = self.tap.get(name if name != "learner" else "learner0")
             for k in STATUS_METRICS:
                 if isinstance(m.get(k), int | float):
@@ -226,6 +239,8 @@ class Sampler:
             self.series["learner"]["iteration_s"] = self._its[1:]
         for name in self.processes:  # present, if empty, where no two samples saw iterations
             self.series[name].setdefault(_cpu_key(name), [])
+        if "learner" in self.series:
+            self.series["learner"].setdefault("cpu_ms_per_decision", [])
         missing = [p for p in self.processes if not self.series[p].get("rss_mb")]
         fits = slopes(self.series)
         return {
