@@ -14,7 +14,7 @@ import os
 
 import pytest
 
-from rl_service.app.bench.fleetrun import MetricsTail, metrics_rows
+from rl_service.app.bench.fleetrun import MetricsTail
 from rl_service.app.bench.procstat import ols_slope, proc_cpu_s
 from rl_service.app.bench.soak import CpuPerIteration, block_slope, slopes
 
@@ -123,30 +123,41 @@ def test_cpu_seconds_per_iteration_between_samples_by_hand():
 def test_the_metrics_tail_reads_each_row_once_through_a_torn_line_and_a_trim(tmp_path):
     from learner.grpo.runstate import trim_metrics
 
-    def row(i):
-        return json.dumps({"iteration": i, "decisions": 10.0 * i}) + "\n"
+    def row(i, run=0):  # run: a second try of iteration i (after a resume) differs
+        return json.dumps({"iteration": i, "decisions": 10.0 * i, "try": run}) + "\n"
+
+    def its(rows):
+        return [(r["iteration"], r["try"]) for r in rows]
 
     tail = MetricsTail(tmp_path, ("decisions",))
     assert tail.read() == [] and tail.count == 0  # no file yet
     path = tmp_path / "metrics.jsonl"
     path.write_text(row(1) + row(2))
-    assert [r["iteration"] for r in tail.read()] == [1, 2] and tail.count == 2
+    assert its(tail.read()) == [(1, 0), (2, 0)] and tail.count == 2
     assert tail.read() == [] and tail.count == 2  # nothing new
     with path.open("a") as f:
         f.write(row(3) + row(4)[:10])  # iteration 4 half-written: it waits
-    assert [r["iteration"] for r in tail.read()] == [3] and tail.count == 3
+    assert its(tail.read()) == [(3, 0)] and tail.count == 3
     with path.open("a") as f:
         f.write(row(4)[10:] + row(5))
-    assert [r["iteration"] for r in tail.read()] == [4, 5] and tail.count == 5
+    assert its(tail.read()) == [(4, 0), (5, 0)] and tail.count == 5
     assert tail.totals == {"decisions": 150.0}  # 10 + 20 + 30 + 40 + 50
     assert trim_metrics(tmp_path, 3) == 2  # a resume from iteration 3: a new file, 3 rows
     assert tail.read() == [] and tail.count == 3  # rows 1-3 were returned already
     assert tail.totals == {"decisions": 60.0}  # the file's rows: 10 + 20 + 30
     with path.open("a") as f:
-        f.write(row(4) + row(5) + row(6))
-    assert [r["iteration"] for r in tail.read()] == [4, 5, 6] and tail.count == 6
+        f.write(row(4, 1) + row(5, 1))
+    assert its(tail.read()) == [(4, 1), (5, 1)] and tail.count == 5
+    # killed and resumed from 3 again, rows 4 and 5 run a third time before the next read
+    # (the file rewritten in place, as a freed inode come back would look): they are new
+    path.write_text(row(1) + row(2) + row(3) + row(4, 2) + row(5, 2) + row(6, 2))
+    assert its(tail.read()) == [(4, 2), (5, 2), (6, 2)] and tail.count == 6
     assert tail.totals == {"decisions": 210.0}
-    assert tail.count == len(metrics_rows(tmp_path))
+    with path.open("a") as f:
+        f.write('{"iteration": 7, "dec\n' + row(7))  # a torn line, then appended to
+    assert its(tail.read()) == [(7, 0)] and (tail.count, tail.torn) == (7, 1)
+    path.write_text(row(1))  # cut shorter than what was read: from the start, nothing new
+    assert tail.read() == [] and (tail.count, tail.torn) == (1, 0)
 
 
 def test_proc_cpu_s_reads_this_process():

@@ -16,6 +16,7 @@ Offers:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
@@ -192,47 +193,72 @@ def metrics_rows(run: Path) -> list[dict]:
 
 
 class MetricsTail:
-    """The rows of a run's ``metrics.jsonl`` as they are appended, each line read once.
+    """The rows of a run's ``metrics.jsonl`` as they are appended, each row returned once.
 
     A sampler that read the whole file every time would do work that grows with the run
     (an hour's soak writes about 4,000 rows, 8 MB) on the machine it measures. :meth:`read`
-    goes on from where it stopped, up to the last complete line. When the file is replaced
-    (a resume trims it by an atomic rename: a new inode) or shrinks, it starts over and
-    returns only the rows past those it had counted, so ``count`` is the file's rows and
-    every row is returned once. ``totals`` has the sums over the file's rows of the fields
-    named in ``sums`` (a row without one counts 0).
+    goes on from where it stopped, up to the last complete line. It goes on only where the
+    file still ends, at that point, in the bytes it last read; otherwise the file was
+    replaced (a resume trims it by an atomic rename; a freed inode may come back) or cut,
+    and it reads it again from the start: ``count`` and ``totals`` are recounted, and of its
+    rows those that open the file as they did before (the same bytes, row by row: rows a
+    resume kept) are not returned again, those after them are (an iteration run again after
+    a resume is a new row). A line that is not JSON (torn by a kill, then appended to) is
+    skipped and counted in ``torn``. ``totals`` has the sums over the file's rows of the
+    fields named in ``sums`` (a row without one counts 0).
 
     Args:
         run: The learner's run folder.
         sums: Fields of a row to total (``("decisions",)``).
     """
 
+    MARK = 256  # bytes of the end of what was read that must still be there
+
     def __init__(self, run: Path, sums: tuple[str, ...] = ()) -> None:
         self.path = Path(run) / "metrics.jsonl"
-        self.count = 0  # complete rows in the file as last read
+        self.count = 0  # rows in the file as last read
+        self.torn = 0  # lines skipped, not JSON
         self.totals = dict.fromkeys(sums, 0.0)
-        self._offset, self._inode = 0, None
+        self._offset, self._mark = 0, b""  # bytes read; the last MARK of them
+        self._digests: list[bytes] = []  # one per row counted, in file order
 
     def read(self) -> list[dict]:
         """The rows completed since the last read (a half-written last line waits)."""
         try:
-            st = self.path.stat()
+            f = self.path.open("rb")
         except FileNotFoundError:
             return []
-        seen = None
-        if st.st_ino != self._inode or st.st_size < self._offset:  # replaced or trimmed
-            seen, self.count, self._offset, self._inode = self.count, 0, 0, st.st_ino
-            self.totals = dict.fromkeys(self.totals, 0.0)
-        with self.path.open("rb") as f:
+        with f:
+            f.seek(max(0, self._offset - len(self._mark)))
+            before = self._digests
+            if f.read(len(self._mark)) != self._mark:  # replaced or cut: from the start
+                self._offset, self._mark, self._digests = 0, b"", []
+                self.count, self.torn = 0, 0
+                self.totals = dict.fromkeys(self.totals, 0.0)
             f.seek(self._offset)
             data = f.read()
         end = data.rfind(b"\n") + 1
+        rows, new = [], []
+        for line in data[:end].split(b"\n"):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except ValueError:
+                self.torn += 1
+                continue
+            digest = hashlib.blake2b(line, digest_size=8).digest()
+            i = len(self._digests)
+            self._digests.append(digest)
+            rows.append(row)
+            if before is self._digests or i >= len(before) or before[i] != digest or new:
+                new.append(row)
         self._offset += end
-        rows = [json.loads(line) for line in data[:end].split(b"\n") if line.strip()]
+        self._mark = (self._mark + data[:end])[-self.MARK :]
         self.count += len(rows)
         for k in self.totals:
             self.totals[k] += sum(float(r.get(k) or 0.0) for r in rows)
-        return rows if seen is None else rows[seen:]
+        return new
 
 
 def wait_first_iteration(fleet, run: Path, timeout_s: float = 300.0) -> None:
