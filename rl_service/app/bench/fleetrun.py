@@ -185,11 +185,8 @@ class StatusTap:
 
 
 def metrics_rows(run: Path) -> list[dict]:
-    """The complete lines of the run's ``metrics.jsonl`` (a half-written last line left out)."""
-    path = run / "metrics.jsonl"
-    if not path.is_file():
-        return []
-    return [json.loads(line) for line in path.read_text().split("\n")[:-1] if line.strip()]
+    """The rows of the run's ``metrics.jsonl`` (a half-written last line left out), at once."""
+    return MetricsTail(run).read()
 
 
 class MetricsTail:
@@ -204,8 +201,8 @@ class MetricsTail:
     rows those that open the file as they did before (the same bytes, row by row: rows a
     resume kept) are not returned again, those after them are (an iteration run again after
     a resume is a new row). A line that is not JSON (torn by a kill, then appended to) is
-    skipped and counted in ``torn``. ``totals`` has the sums over the file's rows of the
-    fields named in ``sums`` (a row without one counts 0).
+    skipped and counted in ``torn``. ``count`` is the file's rows as last read; ``totals``
+    has their sums of the fields named in ``sums`` (a row without one counts 0).
 
     Args:
         run: The learner's run folder.
@@ -216,11 +213,15 @@ class MetricsTail:
 
     def __init__(self, run: Path, sums: tuple[str, ...] = ()) -> None:
         self.path = Path(run) / "metrics.jsonl"
-        self.count = 0  # rows in the file as last read
         self.torn = 0  # lines skipped, not JSON
         self.totals = dict.fromkeys(sums, 0.0)
         self._offset, self._mark = 0, b""  # bytes read; the last MARK of them
         self._digests: list[bytes] = []  # one per row counted, in file order
+
+    @property
+    def count(self) -> int:
+        """The file's rows as last read."""
+        return len(self._digests)
 
     def read(self) -> list[dict]:
         """The rows completed since the last read (a half-written last line waits)."""
@@ -230,10 +231,10 @@ class MetricsTail:
             return []
         with f:
             f.seek(max(0, self._offset - len(self._mark)))
-            before = self._digests
+            before = None  # the digests of a first reading, when this one starts over
             if f.read(len(self._mark)) != self._mark:  # replaced or cut: from the start
-                self._offset, self._mark, self._digests = 0, b"", []
-                self.count, self.torn = 0, 0
+                before, self._digests = self._digests, []
+                self._offset, self._mark, self.torn = 0, b"", 0
                 self.totals = dict.fromkeys(self.totals, 0.0)
             f.seek(self._offset)
             data = f.read()
@@ -251,11 +252,10 @@ class MetricsTail:
             i = len(self._digests)
             self._digests.append(digest)
             rows.append(row)
-            if before is self._digests or i >= len(before) or before[i] != digest or new:
+            if before is None or new or i >= len(before) or before[i] != digest:
                 new.append(row)
         self._offset += end
         self._mark = (self._mark + data[:end])[-self.MARK :]
-        self.count += len(rows)
         for k in self.totals:
             self.totals[k] += sum(float(r.get(k) or 0.0) for r in rows)
         return new
