@@ -5,7 +5,8 @@ learner's work per iteration from metrics.jsonl (decisions collected, update and
 wall seconds), its CPU ms per decision, and its CPU over the other processes' together
 (the share of the fleet's work that is the learner's: flat unless the learner's own work
 grows). Then each column's least-squares slope per hour over the block means, its SE and
-z, and the learner's correlation with each column. Run from the repository root:
+z (``procstat.ols_slope``), and the learner's correlation with each column. Run from the
+repository root, the project installed:
 
     python docs/results/issue29/soak_blocks.py
 """
@@ -15,6 +16,8 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+from rl_service.app.bench.procstat import ols_slope
 
 HERE = Path(__file__).parent
 BLOCKS = 15
@@ -47,13 +50,10 @@ mid_h = (edges[:-1] + edges[1:]) / 2.0 / 3600.0
 print("block " + "".join(f"{n:>15s}" for n in cols))
 for i in range(BLOCKS):
     print(f"{i:5d} " + "".join(f"{c[i]:15.4f}" for c in cols.values()))
-X = np.c_[np.ones(BLOCKS), mid_h]
 fits = {}
 for name, y in cols.items():
-    b, *_ = np.linalg.lstsq(X, y, rcond=None)
-    res = y - X @ b
-    se = float(np.sqrt(res @ res / (BLOCKS - 2) * np.linalg.inv(X.T @ X)[1, 1]))
-    fits[name] = (b[1], se, y.mean())
+    slope, se = ols_slope(list(mid_h), list(y))
+    fits[name] = (slope, se, y.mean())
 for label, f in (
     ("slope/h", lambda s, e, m: s),
     ("se/h", lambda s, e, m: e),
